@@ -1,0 +1,90 @@
+"""Ingest settings: one dataclass, parsed from the command line, recorded in the manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+TtmStat = Literal["mean", "median", "trimmed"]
+
+
+class ConfigError(ValueError):
+    """A setting that cannot be used; the message names the option and the value."""
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """How raw fixes become trips, moves, traverse-time maps and demonstrations.
+
+    Defaults follow the paper: weekdays only, 08:00-20:00 local time, 20-minute slots, only the
+    "carrying a passenger" parts of a taxi's day when the source has an occupancy flag.
+    """
+
+    tz: str = "UTC"
+    slot_s: int = 1200
+    hours: tuple[float, float] = (8.0, 20.0)
+    weekdays_only: bool = True
+    max_speed_kmh: float = 150.0
+    gap_s: float = 300.0  # a longer gap between fixes ends the trip (cannot interpolate honestly)
+    stay_s: float = 300.0  # standing still this long splits a trip (sources without occupancy)
+    stay_radius_m: float = 100.0
+    min_cells: int = 3  # trips visiting fewer cells are dropped
+    occupied_only: bool = True
+    ttm_stat: TtmStat = "mean"
+    trim: float = 0.1  # share cut from each tail by ttm_stat="trimmed"
+
+    def __post_init__(self) -> None:
+        lo, hi = self.hours
+        if not (0 <= lo < hi <= 24):
+            raise ConfigError(f"--hours {lo:g}-{hi:g}: need 0 <= start < end <= 24")
+        if self.slot_s <= 0 or 86400 % self.slot_s:
+            raise ConfigError(f"--slot {self.slot_s}s: must divide a day evenly")
+        if (hi - lo) * 3600 % self.slot_s:
+            raise ConfigError(f"--hours {lo:g}-{hi:g} is not a whole number of {self.slot_s}s slots")
+        if self.ttm_stat not in ("mean", "median", "trimmed"):
+            raise ConfigError(f"--ttm-stat {self.ttm_stat!r}: choose mean, median or trimmed")
+        if not (0 <= self.trim < 0.5):
+            raise ConfigError(f"--trim {self.trim}: must be in [0, 0.5)")
+        for name in ("max_speed_kmh", "gap_s", "stay_s", "stay_radius_m"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{name}={getattr(self, name)}: must be positive")
+        if self.min_cells < 2:
+            raise ConfigError(f"--min-cells {self.min_cells}: a trip needs at least 2 cells")
+
+    @property
+    def n_slots(self) -> int:
+        """Return the number of slots per day inside the hours window."""
+        return int((self.hours[1] - self.hours[0]) * 3600 // self.slot_s)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Return the settings as a JSON-friendly dict."""
+        d = asdict(self)
+        d["hours"] = list(self.hours)
+        return d
+
+    def fingerprint(self, *extra: Any) -> str:
+        """Return a short hash of the settings (and extra inputs) for resume checks."""
+        blob = json.dumps([self.to_dict(), *extra], sort_keys=True, default=str)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def parse_hours(text: str) -> tuple[float, float]:
+    """Parse ``8-20`` or ``07:30-19:30`` into (start, end) hours."""
+    m = re.fullmatch(r"\s*(\d{1,2})(?::(\d{2}))?\s*-\s*(\d{1,2})(?::(\d{2}))?\s*", text)
+    if not m:
+        raise ConfigError(f"--hours {text!r}: expected START-END such as 8-20 or 07:30-19:30")
+    lo = int(m[1]) + int(m[2] or 0) / 60
+    hi = int(m[3]) + int(m[4] or 0) / 60
+    return lo, hi
+
+
+def parse_duration(text: str) -> int:
+    """Parse ``20min``, ``1h``, ``90s`` or a bare number of minutes into seconds."""
+    m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*(s|sec|m|min|h|hr)?\s*", text.lower())
+    if not m:
+        raise ConfigError(f"duration {text!r}: expected e.g. 20min, 1h or 90s")
+    unit = {"s": 1, "sec": 1, "m": 60, "min": 60, "h": 3600, "hr": 3600, None: 60}[m[2]]
+    return int(round(float(m[1]) * unit))

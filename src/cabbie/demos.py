@@ -1,0 +1,30 @@
+"""Moves + trips -> driving demonstrations (state, destination, action, day, slot)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import duckdb
+
+from cabbie.artifacts import atomic_path
+from cabbie.db import literal, scalar
+
+
+def write_demos(con: duckdb.DuckDBPyConnection, moves: Path, trips: Path, out: Path) -> int:
+    """Write demos.parquet (one row per driving decision) and return its row count.
+
+    Columns: trip_id, step, day, slot, row, col, dest_row, dest_col, action. The destination is
+    the trip's last cell; the action is the direction the driver left the cell in.
+    """
+    m, t = (str(p).replace("'", "''") for p in (moves, trips))
+    with atomic_path(out) as tmp:
+        q = str(tmp).replace("'", "''")
+        con.sql(f"""
+            COPY (
+                SELECT m.trip_id, m.step, m.day, m.slot, m.row, m.col,
+                       t.dest_row, t.dest_col, m.direction AS action
+                FROM read_parquet('{m}') m JOIN read_parquet('{t}') t USING (trip_id)
+                ORDER BY m.trip_id, m.step
+            ) TO '{q}' (FORMAT parquet, COMPRESSION zstd)
+        """)
+    return int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(out)})"))

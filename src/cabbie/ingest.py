@@ -1,0 +1,462 @@
+"""The ingest job: raw input -> RUN/ points, rejects, trips, moves, ttm.npz, demos, manifest.
+
+Stages (each skipped on a re-run when its inputs and settings are unchanged, so an interrupted
+ingest resumes at the first unfinished stage):
+
+1. ``clean``: DuckDB parses the input and sorts it by (vehicle, time); the sorted stream is read
+   in batches of whole vehicles, and each batch is cleaned, split into trips and matched to the
+   grid with vectorised numpy (:mod:`trajectories.clean`, :mod:`trajectories.trips`,
+   :mod:`matching`). Writes points, rejects, trips and moves.
+2. ``ttm``: moves -> ttm.npz (:mod:`traffic`).
+3. ``demos``: moves + trips -> demos.parquet (:mod:`demos`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from cabbie import __version__
+from cabbie.artifacts import (
+    DEMOS, MANIFEST, MOVES, POINTS, REJECTS, TRIPS, TTM, atomic_path, write_json,
+)
+from cabbie.config import IngestConfig
+from cabbie.db import connect, first_row, scalar
+from cabbie.demos import write_demos
+from cabbie.grid import Grid, parse_size
+from cabbie.matching import cell_visits, moves_from_visits, visits_per_trip
+from cabbie.timezone import local_to_utc, utc_offsets
+from cabbie.traffic import build_ttm
+from cabbie.trajectories import schema
+from cabbie.trajectories.clean import duplicate_masks, speed_spikes, window_masks
+from cabbie.trajectories.readers import Source, open_source
+from cabbie.trajectories.trips import segment_trips
+
+Progress = Callable[[int, int], None]  # (rows done, rows total)
+
+TRIPS_SCHEMA = pa.schema([
+    ("trip_id", pa.int64()), ("vehicle_id", pa.string()), ("source_trip", pa.string()),
+    ("start", pa.timestamp("ms", tz="UTC")), ("end", pa.timestamp("ms", tz="UTC")),
+    ("day", pa.date32()), ("slot", pa.int16()),
+    ("origin_row", pa.int16()), ("origin_col", pa.int16()),
+    ("dest_row", pa.int16()), ("dest_col", pa.int16()),
+    ("duration_s", pa.float64()), ("n_fixes", pa.int32()), ("n_cells", pa.int32()),
+])
+MOVES_SCHEMA = pa.schema([
+    ("trip_id", pa.int64()), ("step", pa.int32()), ("t_enter", pa.timestamp("ms", tz="UTC")),
+    ("day", pa.date32()), ("slot", pa.int16()), ("row", pa.int16()), ("col", pa.int16()),
+    ("direction", pa.int8()), ("traverse_s", pa.float64()),
+])
+_REASON_CODE = {r: i for i, r in enumerate(schema.REASONS)}
+
+
+@dataclass
+class IngestRequest:
+    """Everything that determines an ingest's output (and so its resume fingerprint)."""
+
+    fmt: str
+    input: Path
+    out: Path
+    bbox: str = "beijing-4th-ring"  # a preset, 'minlon,minlat,maxlon,maxlat', or 'data'
+    size: str = "20x20"
+    columns: dict[str, str] = field(default_factory=dict)
+    cfg: IngestConfig = field(default_factory=IngestConfig)
+
+    def input_fingerprint(self) -> list[Any]:
+        """Return (path, size, mtime) of the input files, to notice a changed input."""
+        p = Path(self.input)
+        files = sorted(p.rglob("*")) if p.is_dir() else [p]
+        return [(str(f), f.stat().st_size, int(f.stat().st_mtime)) for f in files if f.is_file()]
+
+
+def run_ingest(
+    req: IngestRequest, *, force: bool = False, progress: Progress | None = None,
+    batch_rows: int = 1_000_000,
+) -> dict[str, Any]:
+    """Run (or resume) the ingest and return the manifest it wrote."""
+    out = Path(req.out)
+    out.mkdir(parents=True, exist_ok=True)
+    con = connect(out / ".duckdb_tmp")
+    t0 = time.perf_counter()
+    src = open_source(con, req.fmt, req.input, columns=req.columns)
+    grid = _grid(con, req)
+    fp = req.cfg.fingerprint(req.fmt, req.columns, grid.to_dict(), req.input_fingerprint())
+    old = _old_manifest(out)
+    stages: dict[str, Any] = old.get("stages", {}) if old.get("fingerprint") == fp and not force \
+        else {}
+    manifest: dict[str, Any] = {
+        "cabbie_version": __version__, "fingerprint": fp, "format": req.fmt,
+        "input": str(req.input), "files": len(src.files), "columns": req.columns,
+        "config": req.cfg.to_dict(), "grid": grid.to_dict(),
+        "library_versions": {"duckdb": duckdb.__version__, "pyarrow": pa.__version__,
+                             "numpy": np.__version__},
+    }
+    open_s = time.perf_counter() - t0
+    if not _done(stages, "clean", out, POINTS, REJECTS, TRIPS, MOVES):
+        stages = {"clean": _clean_stage(con, src, grid, req.cfg, out, progress, batch_rows)}
+        stages["clean"]["seconds"] += open_s
+    if not _done(stages, "ttm", out, TTM):
+        t = time.perf_counter()
+        maps = build_ttm(con, out / MOVES, grid, req.cfg)
+        maps.save(out / TTM)
+        stages["ttm"] = {"done": True, "seconds": time.perf_counter() - t,
+                         "days": len(maps.day), "slots": len(maps.slot_start),
+                         "coverage_by_slot": [round(float(c), 4) for c in maps.coverage_by_slot()],
+                         "entries_with_data": int((maps.count > 0).sum())}
+    if not _done(stages, "demos", out, DEMOS):
+        t = time.perf_counter()
+        n = write_demos(con, out / MOVES, out / TRIPS, out / DEMOS)
+        stages["demos"] = {"done": True, "seconds": time.perf_counter() - t, "rows": n}
+    manifest["stages"] = stages
+    write_json(out / MANIFEST, manifest)
+    con.close()
+    return manifest
+
+
+def _old_manifest(out: Path) -> dict[str, Any]:
+    try:
+        data: dict[str, Any] = json.loads((out / MANIFEST).read_text())
+        return data
+    except (OSError, ValueError):
+        return {}
+
+
+def _done(stages: dict[str, Any], name: str, out: Path, *files: str) -> bool:
+    return bool(stages.get(name, {}).get("done")) and all((out / f).exists() for f in files)
+
+
+def _grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
+    if req.bbox != "data":
+        return Grid.from_spec(req.bbox, req.size)
+    # The data's own bbox, robust to the far-away garbage fixes real data has.
+    row = first_row(con, """
+        SELECT quantile_cont(lon, 0.001), quantile_cont(lat, 0.001),
+               quantile_cont(lon, 0.999), quantile_cont(lat, 0.999)
+        FROM src WHERE reason IS NULL AND NOT (lon = 0 AND lat = 0)
+          AND abs(lon) <= 180 AND abs(lat) <= 90
+    """)
+    if row is None or row[0] is None:
+        raise schema.InputError(f"{req.input}: no parseable fix to take a bbox from")
+    rows, cols = parse_size(req.size)
+    return Grid(*[float(v) for v in row], rows=rows, cols=cols)
+
+
+# --------------------------------------------------------------------------- the clean stage
+
+
+def _sorted_stream(con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int) -> pa.RecordBatchReader:
+    lo, hi = schema.MIN_EPOCH_S, schema.MAX_EPOCH_S
+    sql = f"""
+        SELECT fid, line, vehicle, t, lon, lat, occupied, trip_key, raw,
+            CASE
+              WHEN reason IS NOT NULL THEN reason
+              WHEN vehicle IS NULL OR t IS NULL OR lon IS NULL OR lat IS NULL THEN 'unparseable'
+              WHEN isnan(t) OR t < {lo} OR t >= {hi} THEN 'invalid_time'
+              WHEN isnan(lon) OR isnan(lat) OR abs(lon) > 180 OR abs(lat) > 90
+                   OR (lon = 0 AND lat = 0) THEN 'invalid_coordinate'
+              WHEN lon < {grid.min_lon} OR lon > {grid.max_lon}
+                   OR lat < {grid.min_lat} OR lat > {grid.max_lat} THEN 'outside_bbox'
+            END AS reason
+        FROM src
+        ORDER BY vehicle NULLS LAST, t NULLS LAST, fid, line
+    """
+    return con.sql(sql).to_arrow_reader(batch_rows)
+
+
+def _clean_stage(
+    con: duckdb.DuckDBPyConnection, src: Source, grid: Grid, cfg: IngestConfig, out: Path,
+    progress: Progress | None, batch_rows: int,
+) -> dict[str, Any]:
+    t_start = time.perf_counter()
+    total = int(scalar(con, "SELECT count(*) FROM src"))
+    counts = _Counts()
+    files = pa.array(src.files, pa.string())
+    with ExitStack() as stack:
+        writers = {
+            name: stack.enter_context(_ParquetSink(out / name, sch))
+            for name, sch in ((POINTS, schema.POINTS_SCHEMA), (REJECTS, schema.REJECTS_SCHEMA),
+                              (TRIPS, TRIPS_SCHEMA), (MOVES, MOVES_SCHEMA))
+        }
+        chunker = _VehicleChunker()
+        next_trip = 0
+        done = 0
+        for table in _batches(_sorted_stream(con, grid, batch_rows), chunker):
+            batch = table.combine_chunks()
+            done += counts.rows_in_batch(batch)
+            pre = pc.is_valid(batch.column("reason"))
+            if pc.any(pre).as_py():
+                rejects = _rejects_from_sql(batch.filter(pre), files)
+                writers[REJECTS].write(rejects)
+                counts.add_rejects(rejects)
+            cand = batch.filter(pc.invert(pre))
+            if len(cand):
+                result = process_vehicles(cand, src, grid, cfg, files, next_trip)
+                next_trip += result.n_trips
+                for name, table in result.tables().items():
+                    writers[name].write(table)
+                counts.add(result)
+            if progress:
+                progress(done, total)
+    if counts.rows_in != total:
+        raise RuntimeError(f"internal accounting error: streamed {counts.rows_in} of {total} rows")
+    return {"done": True, "seconds": time.perf_counter() - t_start,
+            "lines_skipped": src.lines_skipped, **counts.as_dict()}
+
+
+class _ParquetSink:
+    """A Parquet writer to a temporary file, renamed onto ``path`` when the block succeeds."""
+
+    def __init__(self, path: Path, sch: pa.Schema) -> None:
+        self.path, self.schema = path, sch
+        self._ctx = atomic_path(path)
+
+    def __enter__(self) -> _ParquetSink:
+        tmp = self._ctx.__enter__()
+        self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd")
+        return self
+
+    def write(self, table: pa.Table) -> None:
+        if len(table):
+            self._writer.write_table(table.select(self.schema.names).cast(self.schema))
+
+    def __exit__(self, *exc: object) -> None:
+        self._writer.close()
+        self._ctx.__exit__(*exc)  # type: ignore[arg-type]
+
+
+class _VehicleChunker:
+    """Cut a stream sorted by vehicle into batches that hold each vehicle whole."""
+
+    def __init__(self) -> None:
+        self.carry: pa.Table | None = None
+
+
+def _batches(reader: pa.RecordBatchReader, chunker: _VehicleChunker) -> Iterator[pa.Table]:
+    for rb in reader:
+        table = pa.Table.from_batches([rb])
+        if chunker.carry is not None:
+            table = pa.concat_tables([chunker.carry, table])
+            chunker.carry = None
+        veh = table.column("vehicle")
+        last = veh[len(veh) - 1]
+        if not last.is_valid:  # NULL vehicles sort last: all are rejects, nothing to carry
+            yield table
+            continue
+        same = pc.equal(veh, last).to_numpy(zero_copy_only=False)
+        cut = int(np.argmax(same))
+        chunker.carry = table.slice(cut)
+        if cut:
+            yield table.slice(0, cut)
+    if chunker.carry is not None and len(chunker.carry):
+        yield chunker.carry
+
+
+def _ms(t: np.ndarray) -> pa.Array:
+    return pa.array(np.round(t * 1000).astype(np.int64), pa.timestamp("ms", tz="UTC"))
+
+
+def _as_str(arr: pa.Array | pa.ChunkedArray) -> pa.Array:
+    return pc.cast(arr, pa.string())
+
+
+def _rejects_from_sql(batch: pa.Table, files: pa.Array) -> pa.Table:
+    t = batch.column("t").to_numpy(zero_copy_only=False)
+    ok = np.isfinite(t) & (t > -1e11) & (t < 1e11)
+    ts = pa.array(np.where(ok, np.round(np.where(ok, t, 0) * 1000), 0).astype(np.int64),
+                  pa.timestamp("ms", tz="UTC"), mask=~ok)
+    return pa.table({
+        "source": files.take(batch.column("fid")), "line": batch.column("line"),
+        "vehicle_id": _as_str(batch.column("vehicle")), "ts": ts,
+        "lon": batch.column("lon"), "lat": batch.column("lat"),
+        "raw": batch.column("raw"), "reason": batch.column("reason"),
+    })
+
+
+@dataclass
+class ChunkResult:
+    """Output of :func:`process_vehicles` for one batch of whole vehicles."""
+
+    points: pa.Table
+    rejects: pa.Table
+    trips: pa.Table
+    moves: pa.Table
+    n_trips: int
+    stats: Counter[str]
+
+    def tables(self) -> dict[str, pa.Table]:
+        return {POINTS: self.points, REJECTS: self.rejects, TRIPS: self.trips, MOVES: self.moves}
+
+
+def process_vehicles(
+    cand: pa.Table, src: Source, grid: Grid, cfg: IngestConfig, files: pa.Array, first_trip: int,
+) -> ChunkResult:
+    """Clean, segment and match one batch of whole vehicles sorted by (vehicle, time).
+
+    ``cand`` holds the rows that passed the row-level checks in SQL. Returns the kept points,
+    the rows rejected here, the kept trips (ids from ``first_trip``) and their moves.
+    """
+    cand = cand.combine_chunks()
+    n = len(cand)
+    veh = cand.column("vehicle")
+    vid = np.zeros(n, dtype=np.int64)
+    if n > 1:
+        vid[1:] = np.cumsum(pc.not_equal(veh.slice(1), veh.slice(0, n - 1)).to_numpy(
+            zero_copy_only=False))
+    t = cand.column("t").to_numpy(zero_copy_only=False).astype(np.float64)
+    if src.time_is_local:
+        local = t
+        t = local_to_utc(local, cfg.tz)
+    else:
+        local = t + utc_offsets(t, cfg.tz)
+    lon = cand.column("lon").to_numpy(zero_copy_only=False)
+    lat = cand.column("lat").to_numpy(zero_copy_only=False)
+
+    code = np.full(n, -1, dtype=np.int8)
+    not_weekday, outside_hours = window_masks(local, cfg)
+    code[not_weekday] = _REASON_CODE[schema.NOT_WEEKDAY]
+    code[outside_hours] = _REASON_CODE[schema.OUTSIDE_HOURS]
+    alive = np.flatnonzero(code < 0)
+    dup, conflict = duplicate_masks(vid[alive], t[alive], lon[alive], lat[alive])
+    code[alive[dup]] = _REASON_CODE[schema.DUPLICATE]
+    code[alive[conflict]] = _REASON_CODE[schema.TIME_CONFLICT]
+    alive = np.flatnonzero(code < 0)
+    spikes = speed_spikes(vid[alive], t[alive], lon[alive], lat[alive], cfg.max_speed_kmh)
+    code[alive[spikes]] = _REASON_CODE[schema.SPEED_JUMP]
+    keep = np.flatnonzero(code < 0)
+
+    occupied = None
+    occ_col = cand.column("occupied")
+    if occ_col.null_count < n:  # the source has an occupancy flag
+        occupied = pc.fill_null(occ_col, False).to_numpy(zero_copy_only=False)[keep]
+    trip_key = None
+    key_col = cand.column("trip_key")
+    if key_col.null_count < n:
+        trip_key = pc.dictionary_encode(pc.fill_null(key_col, "")).combine_chunks().indices
+        trip_key = trip_key.to_numpy(zero_copy_only=False).astype(np.int64)[keep]
+    kt, klon, klat = t[keep], lon[keep], lat[keep]
+    trip_no = segment_trips(vid[keep], kt, klon, klat, cfg, occupied=occupied, trip_key=trip_key)
+
+    in_trip = np.flatnonzero(trip_no >= 0)
+    y, x = grid.to_continuous(klon[in_trip], klat[in_trip])
+    visits = cell_visits(trip_no[in_trip], kt[in_trip], y, x)
+    n_raw = int(trip_no.max()) + 1 if len(trip_no) else 0
+    n_cells = visits_per_trip(visits, n_raw)
+    good = n_cells >= cfg.min_cells
+    new_id = np.where(good, first_trip + np.cumsum(good) - 1, -1)
+    trip_id = np.where(trip_no >= 0, new_id[np.maximum(trip_no, 0)], -1)
+    stats: Counter[str] = Counter(trips_too_short=int((~good).sum()))
+
+    # Points: every kept row, with its trip (NULL if in no kept trip).
+    kveh = _as_str(veh.take(pa.array(keep)))
+    points = pa.table({
+        "vehicle_id": kveh, "ts": _ms(kt), "lon": klon, "lat": klat,
+        "occupied": pa.array(occupied) if occupied is not None else pa.nulls(len(keep), pa.bool_()),
+        "trip_id": pa.array(trip_id, pa.int64(), mask=trip_id < 0),
+    })
+    stats["fixes_in_trips"] = int((trip_id >= 0).sum())
+    rej = np.flatnonzero(code >= 0)
+    rejects = pa.table({
+        "source": files.take(cand.column("fid").take(pa.array(rej))),
+        "line": cand.column("line").take(pa.array(rej)),
+        "vehicle_id": _as_str(veh.take(pa.array(rej))), "ts": _ms(t[rej]),
+        "lon": lon[rej], "lat": lat[rej], "raw": pa.nulls(len(rej), pa.string()),
+        "reason": pa.array(np.asarray(schema.REASONS, dtype=object)[code[rej]], pa.string()),
+    })
+
+    # Moves of the kept trips, with local day and slot of the time the cell was entered.
+    mv = moves_from_visits(visits)
+    mkeep = good[mv.trip]
+    m_t = mv.t_enter[mkeep]
+    m_day, m_slot = _day_slot(m_t, cfg)
+    moves = pa.table({
+        "trip_id": new_id[mv.trip[mkeep]], "step": mv.step[mkeep].astype(np.int32),
+        "t_enter": _ms(m_t), "day": m_day, "slot": m_slot,
+        "row": mv.row[mkeep].astype(np.int16), "col": mv.col[mkeep].astype(np.int16),
+        "direction": mv.direction[mkeep], "traverse_s": mv.traverse_s[mkeep],
+    })
+    trips = _trips_table(trip_no, trip_id, kt, kveh, key_col, keep, visits, good, n_cells, cfg)
+    return ChunkResult(points, rejects, trips, moves, int(good.sum()), stats)
+
+
+def _day_slot(t_utc: np.ndarray, cfg: IngestConfig) -> tuple[pa.Array, pa.Array]:
+    local = t_utc + utc_offsets(t_utc, cfg.tz)
+    day = np.floor(local / 86400)
+    sod = local - day * 86400
+    slot = np.clip((sod - cfg.hours[0] * 3600) // cfg.slot_s, 0, cfg.n_slots - 1)
+    return pa.array(day.astype(np.int32), pa.date32()), pa.array(slot.astype(np.int16))
+
+
+def _trips_table(
+    trip_no: np.ndarray, trip_id: np.ndarray, kt: np.ndarray, kveh: pa.Array,
+    key_col: pa.ChunkedArray, keep: np.ndarray, visits: Any, good: np.ndarray,
+    n_cells: np.ndarray, cfg: IngestConfig,
+) -> pa.Table:
+    in_trip = np.flatnonzero(trip_id >= 0)
+    ids = trip_id[in_trip]
+    first = in_trip[np.concatenate(([True], ids[1:] != ids[:-1]))] if len(ids) else in_trip
+    last = in_trip[np.concatenate((ids[1:] != ids[:-1], [True]))] if len(ids) else in_trip
+    n_fixes = last - first + 1
+    # First and last visit of each kept trip number (visits are ordered by trip number).
+    vt = visits.trip
+    v_first = np.flatnonzero(np.concatenate(([True], vt[1:] != vt[:-1]))) if len(vt) else vt
+    v_last = np.flatnonzero(np.concatenate((vt[1:] != vt[:-1], [True]))) if len(vt) else vt
+    kept_trip_no = np.flatnonzero(good)
+    order = np.searchsorted(vt[v_first], kept_trip_no)
+    vf, vl = v_first[order], v_last[order]
+    start, end = kt[first], kt[last]
+    day, slot = _day_slot(start, cfg)
+    return pa.table({
+        "trip_id": trip_id[first], "vehicle_id": kveh.take(pa.array(first)),
+        "source_trip": pc.cast(key_col, pa.string()).take(pa.array(keep[first])),
+        "start": _ms(start), "end": _ms(end), "day": day, "slot": slot,
+        "origin_row": visits.row[vf].astype(np.int16), "origin_col": visits.col[vf].astype(np.int16),
+        "dest_row": visits.row[vl].astype(np.int16), "dest_col": visits.col[vl].astype(np.int16),
+        "duration_s": end - start, "n_fixes": n_fixes.astype(np.int32),
+        "n_cells": n_cells[good].astype(np.int32),
+    })
+
+
+class _Counts:
+    """Row accounting across batches: rows_in == rows_kept + sum(rejected)."""
+
+    def __init__(self) -> None:
+        self.rows_in = 0
+        self.rows_kept = 0
+        self.trips = 0
+        self.moves = 0
+        self.rejected: Counter[str] = Counter()
+        self.stats: Counter[str] = Counter()
+
+    def rows_in_batch(self, batch: pa.Table) -> int:
+        self.rows_in += len(batch)
+        return len(batch)
+
+    def add(self, r: ChunkResult) -> None:
+        self.rows_kept += len(r.points)
+        self.trips += len(r.trips)
+        self.moves += len(r.moves)
+        self.stats.update(r.stats)
+        self.add_rejects(r.rejects)
+
+    def add_rejects(self, rejects: pa.Table) -> None:
+        for item in pc.value_counts(rejects.column("reason").combine_chunks()).to_pylist():
+            self.rejected[item["values"]] += item["counts"]
+
+    def as_dict(self) -> dict[str, Any]:
+        rejected = {r: self.rejected[r] for r in schema.REASONS if self.rejected[r]}
+        return {"rows_in": self.rows_in, "rows_kept": self.rows_kept,
+                "rows_rejected": sum(rejected.values()), "rejected": rejected,
+                "trips": self.trips, "moves": self.moves, **dict(self.stats)}
+

@@ -1,0 +1,1 @@
+"""Data generators: a fleet sample now; the built-in city later."""

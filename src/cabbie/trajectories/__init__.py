@@ -1,0 +1,1 @@
+"""Trajectory readers, cleaning with accounting, and trip segmentation."""

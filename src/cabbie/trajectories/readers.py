@@ -1,0 +1,396 @@
+"""Readers: T-Drive, GeoLife, Porto, generic CSV / Parquet -> one canonical DuckDB view.
+
+Each reader registers a view ``src`` with the columns of :data:`schema.SOURCE_COLUMNS` on the
+given connection and returns a :class:`Source` describing it. Parsing happens in DuckDB (text is
+split and cast there), so no reader loops over fixes in Python; the loops below are per file.
+A line that cannot be parsed becomes a row with ``reason = 'unparseable'``; a file that cannot be
+read at all raises :class:`schema.InputError` naming it.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from cabbie.db import scalar
+from cabbie.trajectories.schema import InputError
+
+FORMATS = ("tdrive", "geolife", "porto", "csv", "parquet")
+
+#: Local time zone per format, used for --hours / weekdays and the day/slot of the maps.
+DEFAULT_TZ = {"tdrive": "Asia/Shanghai", "geolife": "Asia/Shanghai", "porto": "Europe/Lisbon",
+              "csv": "UTC", "parquet": "UTC"}
+
+PORTO_INTERVAL_S = 15
+GEOLIFE_HEADER_LINES = 6
+
+
+@dataclass
+class Source:
+    """What a reader registered: view ``src`` over ``files``.
+
+    ``time_is_local``: ``src.t`` holds naive wall-clock epoch seconds in the local time zone
+    (T-Drive) that cleaning converts to UTC. ``lines_skipped``: header and blank lines, which are
+    not data rows and so are not counted in ``rows_in``.
+    """
+
+    fmt: str
+    files: list[str]
+    time_is_local: bool = False
+    lines_skipped: int = 0
+    notes: list[str] = field(default_factory=list)
+
+
+def open_source(
+    con: duckdb.DuckDBPyConnection,
+    fmt: str,
+    path: str | Path,
+    *,
+    columns: dict[str, str] | None = None,
+) -> Source:
+    """Register view ``src`` for the input at ``path`` and return its :class:`Source`."""
+    path = Path(path)
+    if fmt not in FORMATS:
+        raise InputError(f"unknown --format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    if fmt == "tdrive":
+        return _tdrive(con, path)
+    if fmt == "geolife":
+        return _geolife(con, path)
+    if fmt == "porto":
+        return _porto(con, path)
+    return _tabular(con, fmt, path, parse_columns(columns or {}))
+
+
+# --------------------------------------------------------------------------- text line formats
+
+
+def _iter_text_files(path: Path, suffix: str) -> Iterator[tuple[str, bytes]]:
+    """Yield (name, content) of the text files at ``path``: a file, a directory tree or a zip."""
+    if path.is_dir():
+        files = sorted(p for p in path.rglob(f"*{suffix}") if p.is_file())
+        if not files:
+            raise InputError(f"{path}: no *{suffix} files in this directory")
+        for p in files:
+            yield str(p), _read_bytes(p)
+    elif zipfile.is_zipfile(path):
+        try:
+            with zipfile.ZipFile(path) as zf:
+                names = sorted(n for n in zf.namelist() if n.endswith(suffix))
+                if not names:
+                    raise InputError(f"{path}: no *{suffix} files in this zip")
+                for n in names:
+                    yield f"{path}!{n}", zf.read(n)
+        except (zipfile.BadZipFile, OSError) as exc:
+            raise InputError(f"{path}: cannot read zip ({exc})") from exc
+    else:
+        yield str(path), _read_bytes(path)
+
+
+def _read_bytes(p: Path) -> bytes:
+    try:
+        return p.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read ({exc.strerror})") from exc
+
+
+def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
+    """Return (fid, line, text) for every line of every file, split by Arrow, not by Python."""
+    texts = []
+    for name, content in files:
+        nul = content.find(b"\0")
+        if nul >= 0:
+            line = content.count(b"\n", 0, nul) + 1
+            raise InputError(f"{name}: line {line}: binary content (NUL byte); not a text file")
+        # Undecodable bytes become U+FFFD, so that line fails to parse and is rejected alone.
+        texts.append(content.decode("utf-8", errors="replace"))
+    lists = pc.split_pattern(pa.array(texts, pa.large_string()), "\n")
+    fid = pc.list_parent_indices(lists)
+    offsets = lists.offsets.to_numpy()
+    values = pc.utf8_rtrim(pc.list_flatten(lists), characters="\r")
+    fid_np = fid.to_numpy()
+    line = np.arange(len(values)) - offsets[fid_np] + 1
+    table = pa.table({"fid": pa.array(fid_np, pa.int32()), "line": line, "text": values})
+    # A final newline leaves one empty trailing "line" per file: not a line, drop it.
+    last = line == (offsets[1:] - offsets[:-1])[fid_np]
+    empty = pc.equal(pc.utf8_length(values), 0).to_numpy(zero_copy_only=False)
+    return table.filter(pa.array(~(last & empty)))
+
+
+def _register_lines(con: duckdb.DuckDBPyConnection, path: Path, suffix: str) -> list[str]:
+    files = list(_iter_text_files(path, suffix))
+    con.register("lines", _lines_table(files))
+    return [name for name, _ in files]
+
+
+def _count(con: duckdb.DuckDBPyConnection, sql: str) -> int:
+    return int(scalar(con, sql) or 0)
+
+
+def _tdrive(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
+    files = _register_lines(con, path, ".txt")
+    # A header is a first line with no digit-led time field (the sample's "id,time,long,lat").
+    con.sql("""
+        CREATE OR REPLACE TEMP VIEW tdrive_lines AS
+        SELECT fid, line, text, string_split(text, ',') AS p,
+               trim(text) = '' AS blank,
+               line = 1 AND NOT regexp_matches(text, '^\\s*[^,]*,\\s*[0-9]') AS header
+        FROM lines
+    """)
+    con.sql("""
+        CREATE OR REPLACE TEMP VIEW src AS
+        WITH f AS (
+            SELECT fid, line, text, len(p) = 4 AS shape_ok, trim(p[1]) AS vehicle,
+                   epoch(try_strptime(trim(p[2]), '%Y-%m-%d %H:%M:%S')) AS t,
+                   try_cast(trim(p[3]) AS DOUBLE) AS lon, try_cast(trim(p[4]) AS DOUBLE) AS lat
+            FROM tdrive_lines WHERE NOT blank AND NOT header
+        )
+        SELECT fid, line, vehicle, t, lon, lat, NULL::BOOLEAN AS occupied,
+               NULL::VARCHAR AS trip_key,
+               CASE WHEN ok THEN NULL ELSE text END AS raw,
+               CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+        FROM (SELECT *, shape_ok AND vehicle <> '' AND t IS NOT NULL AND lon IS NOT NULL
+                        AND lat IS NOT NULL AS ok FROM f)
+    """)
+    skipped = _count(con, "SELECT count(*) FROM tdrive_lines WHERE blank OR header")
+    return Source("tdrive", files, time_is_local=True, lines_skipped=skipped)
+
+
+def _geolife(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
+    files = _register_lines(con, path, ".plt")
+    # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
+    users = [_geolife_user(name) for name in files]
+    con.register("geolife_users", pa.table({"fid": pa.array(range(len(files)), pa.int32()),
+                                            "user": pa.array(users)}))
+    con.sql(f"""
+        CREATE OR REPLACE TEMP VIEW src AS
+        WITH f AS (
+            SELECT l.fid, l.line, l.text, string_split(l.text, ',') AS p, u.user AS vehicle
+            FROM lines l JOIN geolife_users u USING (fid)
+            WHERE l.line > {GEOLIFE_HEADER_LINES} AND trim(l.text) <> ''
+        ), g AS (
+            SELECT fid, line, text, vehicle, len(p) = 7 AS shape_ok,
+                   try_cast(trim(p[1]) AS DOUBLE) AS lat, try_cast(trim(p[2]) AS DOUBLE) AS lon,
+                   epoch(try_strptime(trim(p[6]) || ' ' || trim(p[7]), '%Y-%m-%d %H:%M:%S')) AS t
+            FROM f
+        )
+        SELECT fid, line, vehicle, t, lon, lat, NULL::BOOLEAN AS occupied,
+               NULL::VARCHAR AS trip_key,
+               CASE WHEN ok THEN NULL ELSE text END AS raw,
+               CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+        FROM (SELECT *, shape_ok AND t IS NOT NULL AND lon IS NOT NULL AND lat IS NOT NULL AS ok
+              FROM g)
+    """)
+    skipped = _count(con, f"SELECT count(*) FROM lines WHERE line <= {GEOLIFE_HEADER_LINES} "
+                          "OR trim(text) = ''")
+    return Source("geolife", files, lines_skipped=skipped)
+
+
+def _geolife_user(name: str) -> str:
+    parts = Path(name.replace("!", "/")).parts
+    if "Trajectory" in parts:
+        i = len(parts) - 1 - parts[::-1].index("Trajectory")
+        if i > 0:
+            return parts[i - 1]
+    return Path(name).parent.name or "unknown"
+
+
+# --------------------------------------------------------------------------- CSV-like formats
+
+
+def _read_csv_sql(path: Path) -> str:
+    q = str(path).replace("'", "''")
+    return (f"read_csv('{q}', all_varchar=true, header=true, store_rejects=true, "
+            "rejects_table='csv_rejects', rejects_scan='csv_scan')")
+
+
+def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> None:
+    """Load a CSV as text columns, with its record number; broken lines go to csv_rejects."""
+    try:
+        con.sql(f"CREATE OR REPLACE TEMP TABLE {table} AS "
+                f"SELECT row_number() OVER () + 1 AS line, * FROM {_read_csv_sql(path)}")
+    except duckdb.Error as exc:
+        raise InputError(f"{path}: cannot read as CSV ({_first_line(exc)})") from exc
+
+
+def _csv_reject_rows() -> str:
+    """SQL rows (in src columns) for the lines DuckDB's CSV reader could not split."""
+    return """
+        SELECT 0::INTEGER AS fid, line::BIGINT AS line, NULL AS vehicle, NULL::DOUBLE AS t,
+               NULL::DOUBLE AS lon, NULL::DOUBLE AS lat, NULL::BOOLEAN AS occupied,
+               NULL::VARCHAR AS trip_key, csv_line AS raw, 'unparseable' AS reason
+        FROM csv_rejects
+    """
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+
+
+def _porto(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
+    _materialise_csv(con, path, "porto_raw")
+    cols = {r[0].upper() for r in con.sql("DESCRIBE porto_raw").fetchall()}
+    missing = {"TRIP_ID", "TAXI_ID", "TIMESTAMP", "POLYLINE"} - cols
+    if missing:
+        raise InputError(f"{path}: not a Porto (Kaggle ECML/PKDD 2015) CSV: missing columns "
+                         f"{', '.join(sorted(missing))}")
+    has_missing = "MISSING_DATA" in cols
+    missing_expr = "lower(trim(MISSING_DATA)) = 'true'" if has_missing else "false"
+    con.sql(f"""
+        CREATE OR REPLACE TEMP VIEW porto_rec AS
+        SELECT line, trim(TRIP_ID) AS trip_key, trim(TAXI_ID) AS vehicle,
+               try_cast(trim("TIMESTAMP") AS DOUBLE) AS t0, {missing_expr} AS missing,
+               try_cast(POLYLINE AS DOUBLE[][]) AS poly, POLYLINE AS raw
+        FROM porto_raw
+    """)
+    con.sql(f"""
+        CREATE OR REPLACE TEMP VIEW src AS
+        WITH good AS (SELECT * FROM porto_rec
+                      WHERE poly IS NOT NULL AND len(poly) > 0 AND t0 IS NOT NULL
+                        AND vehicle <> '' AND trip_key <> ''),
+        pts AS (SELECT line, trip_key, vehicle, missing, t0, poly,
+                       unnest(range(1, len(poly) + 1)) AS i FROM good)
+        SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle,
+               t0 + {PORTO_INTERVAL_S} * (i - 1) AS t,
+               CASE WHEN len(poly[i]) = 2 THEN poly[i][1] END AS lon,
+               CASE WHEN len(poly[i]) = 2 THEN poly[i][2] END AS lat,
+               NULL::BOOLEAN AS occupied, trip_key,
+               NULL::VARCHAR AS raw,
+               CASE WHEN missing THEN 'missing_data' END AS reason
+        FROM pts
+        UNION ALL
+        SELECT 0, line, vehicle, t0, NULL, NULL, NULL, trip_key,
+               left(raw, 200),
+               CASE WHEN poly IS NOT NULL AND len(poly) = 0 THEN 'no_fixes' ELSE 'unparseable' END
+        FROM porto_rec
+        WHERE poly IS NULL OR len(poly) = 0 OR t0 IS NULL OR vehicle = '' OR trip_key = ''
+        UNION ALL {_csv_reject_rows()}
+    """)
+    return Source("porto", [str(path)])
+
+
+# --------------------------------------------------------------------------- generic CSV / Parquet
+
+_ROLES = ("vehicle", "time", "lon", "lat", "occupied", "trip")
+_DEFAULT_COLUMNS = {"vehicle": "vehicle_id", "time": "ts", "lon": "lon", "lat": "lat"}
+
+
+def parse_columns(spec: dict[str, str] | str) -> dict[str, str]:
+    """Parse ``vehicle=...,time=...,lon=...,lat=...[,occupied=...][,trip=...]`` into a mapping.
+
+    Missing required roles default to the canonical names (vehicle_id, ts, lon, lat).
+    """
+    if isinstance(spec, str):
+        mapping: dict[str, str] = {}
+        for part in filter(None, (p.strip() for p in spec.split(","))):
+            role, sep, col = part.partition("=")
+            if not sep or not col.strip():
+                raise InputError(f"--columns: {part!r} is not ROLE=COLUMN")
+            mapping[role.strip()] = col.strip()
+    else:
+        mapping = dict(spec)
+    unknown = set(mapping) - set(_ROLES)
+    if unknown:
+        raise InputError(f"--columns: unknown role(s) {', '.join(sorted(unknown))}; "
+                         f"roles are {', '.join(_ROLES)}")
+    return {**_DEFAULT_COLUMNS, **mapping}
+
+
+def _q(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[str, str]) -> Source:
+    if fmt == "csv":
+        _materialise_csv(con, path, "tab_raw")
+        base = "tab_raw"
+    else:
+        q = str(path).replace("'", "''")
+        try:
+            con.sql(f"CREATE OR REPLACE TEMP VIEW tab_raw AS SELECT file_row_number + 1 AS line, * "
+                    f"EXCLUDE (file_row_number) FROM read_parquet('{q}', file_row_number=true)")
+        except duckdb.Error as exc:
+            raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc
+        base = "tab_raw"
+    types = {r[0]: r[1] for r in con.sql(f"DESCRIBE {base}").fetchall()}
+    for role, col in cols.items():
+        if col not in types:
+            raise InputError(
+                    f"{path}: column {cols[role]!r} (for {role}) not found; columns are "
+                    f"{', '.join(c for c in types if c != 'line')}; map them with --columns")
+    time_sql, local = _time_expr(con, base, cols["time"], types[cols["time"]])
+    lon = f"try_cast({_q(cols['lon'])} AS DOUBLE)"
+    lat = f"try_cast({_q(cols['lat'])} AS DOUBLE)"
+    occ = _occupied_expr(cols["occupied"], types[cols["occupied"]]) if "occupied" in cols else \
+        "NULL::BOOLEAN"
+    occ_bad = f"({_q(cols['occupied'])} IS NOT NULL AND occ IS NULL)" if "occupied" in cols else \
+        "false"
+    trip = f"CAST({_q(cols['trip'])} AS VARCHAR)" if "trip" in cols else "NULL::VARCHAR"
+    used = [cols[r] for r in _ROLES if r in cols]
+    raw = "concat_ws(',', " + ", ".join(f"CAST({_q(c)} AS VARCHAR)" for c in used) + ")"
+    vehicle = _q(cols["vehicle"])
+    if fmt == "csv":
+        vehicle = f"nullif(trim({vehicle}), '')"
+    rejects = f"UNION ALL {_csv_reject_rows()}" if fmt == "csv" else ""
+    con.sql(f"""
+        CREATE OR REPLACE TEMP VIEW src AS
+        WITH f AS (
+            SELECT line, {vehicle} AS vehicle, {time_sql} AS t, {lon} AS lon, {lat} AS lat,
+                   {occ} AS occ, {trip} AS trip_key, {raw} AS rawtext
+            FROM {base}
+        )
+        SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle, t, lon, lat, occ AS occupied,
+               trip_key, CASE WHEN ok THEN NULL ELSE rawtext END AS raw,
+               CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+        FROM (SELECT *, vehicle IS NOT NULL AND t IS NOT NULL AND lon IS NOT NULL
+                        AND lat IS NOT NULL AND NOT {occ_bad} AS ok FROM f)
+        {rejects}
+    """)
+    return Source(fmt, [str(path)], time_is_local=local)
+
+
+def _time_expr(con: duckdb.DuckDBPyConnection, base: str, col: str, typ: str) -> tuple[str, bool]:
+    """Return (SQL for epoch seconds, whether they are local wall-clock time) for a time column.
+
+    Numbers are epoch seconds (milliseconds when > 1e11), always UTC; zone-aware timestamps are
+    converted to UTC; naive timestamps and text are wall-clock time in the run's --tz.
+    """
+    c = _q(col)
+    typ = typ.upper()
+    numeric = "CASE WHEN abs(x) > 1e11 THEN x / 1000.0 ELSE x END"
+    if typ.startswith("TIMESTAMP WITH TIME ZONE"):
+        return f"epoch({c})", False
+    if typ.startswith("TIMESTAMP") or typ == "DATETIME":
+        return f"epoch({c})", True
+    if typ in {"BIGINT", "INTEGER", "DOUBLE", "FLOAT", "HUGEINT", "UBIGINT", "DECIMAL", "REAL"} or \
+            typ.startswith("DECIMAL"):
+        return numeric.replace("x", f"CAST({c} AS DOUBLE)"), False
+    # Text: decide epoch-number vs timestamp text from the first non-empty value.
+    first = scalar(con, f"SELECT {c} FROM {base} WHERE trim({c}) <> '' LIMIT 1")
+    if first is not None and _is_number(str(first)):
+        return numeric.replace("x", f"try_cast({c} AS DOUBLE)"), False
+    return f"epoch(try_cast(trim({c}) AS TIMESTAMP))", True
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def _occupied_expr(col: str, typ: str) -> str:
+    c = _q(col)
+    if typ.upper() == "BOOLEAN":
+        return c
+    return (f"CASE WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('1', 'true', 't', 'yes', 'y') THEN true "
+            f"WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('0', 'false', 'f', 'no', 'n') THEN false END")
