@@ -62,21 +62,44 @@ def speed_spikes(
     n = len(t)
     alive = np.ones(n, dtype=bool)
     vmax = max_kmh / 3.6
-    for _ in range(20):  # each round removes at least one fix; real data needs two or three
+    for _ in range(50):  # each round removes at least one fix; real data needs two or three
         idx = np.flatnonzero(alive)
         fast_in, starts = _fast_in(idx, vid, t, lon, lat, vmax)
         ends = np.append(starts[1:], True)
         fast_out = np.append(fast_in[1:], False) & ~ends
-        spike = fast_in & fast_out
-        if not spike.any():
+        bad = fast_in & fast_out
+        if not bad.any():
+            bad = _excursions(idx, fast_in, vid, t, lon, lat, vmax)
+        if not bad.any():
             edge = (starts & fast_out) | (ends & fast_in & ~starts)
             # A two-fix vehicle with one fast segment: drop its second fix, not both.
             pair = starts & np.append(ends[1:], False) & fast_out
-            edge &= ~pair
-            alive[idx[edge]] = False
+            alive[idx[edge & ~pair]] = False
             break
-        alive[idx[spike]] = False
+        alive[idx[bad]] = False
     return ~alive
+
+
+def _excursions(
+    idx: npt.NDArray[np.intp], fast_in: BoolArray, vid: IntArray, t: FloatArray, lon: FloatArray,
+    lat: FloatArray, vmax: float, max_len: int = 3,
+) -> BoolArray:
+    """Return a mask over ``idx`` of short runs (<= max_len fixes) entered and left too fast,
+    whose fixes before and after are plausible neighbours: a burst of garbage, not a jump."""
+    bad = np.zeros(len(idx), dtype=bool)
+    f = np.flatnonzero(fast_in)
+    if len(f) < 2:
+        return bad
+    p, q = f[:-1], f[1:]
+    ok = (q - p <= max_len) & (vid[idx[p - 1]] == vid[idx[q]])
+    p, q = p[ok], q[ok]
+    back = segment_speed(t[idx[p - 1]], lon[idx[p - 1]], lat[idx[p - 1]], t[idx[q]], lon[idx[q]],
+                         lat[idx[q]]) <= vmax
+    p, q = p[back], q[back]
+    diff = np.zeros(len(idx) + 1, dtype=np.int64)
+    np.add.at(diff, p, 1)
+    np.add.at(diff, q, -1)
+    return np.cumsum(diff[:-1]) > 0
 
 
 def _fast_in(

@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from cabbie.db import scalar
+from cabbie.db import literal, scalar
 from cabbie.trajectories.schema import InputError
 
 FORMATS = ("tdrive", "geolife", "porto", "csv", "parquet")
@@ -29,6 +29,7 @@ DEFAULT_TZ = {"tdrive": "Asia/Shanghai", "geolife": "Asia/Shanghai", "porto": "E
               "csv": "UTC", "parquet": "UTC"}
 
 PORTO_INTERVAL_S = 15
+_WS = "' ' || chr(9) || chr(13)"  # SQL for the characters trimmed from text fields
 GEOLIFE_HEADER_LINES = 6
 
 
@@ -206,19 +207,37 @@ def _geolife_user(name: str) -> str:
 # --------------------------------------------------------------------------- CSV-like formats
 
 
-def _read_csv_sql(path: Path) -> str:
-    q = str(path).replace("'", "''")
-    return (f"read_csv('{q}', all_varchar=true, header=true, store_rejects=true, "
-            "rejects_table='csv_rejects', rejects_scan='csv_scan')")
-
-
 def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> None:
-    """Load a CSV as text columns, with its record number; broken lines go to csv_rejects."""
+    """Load a CSV as text columns, with its record number; broken lines go to csv_rejects.
+
+    The strict read is tried first because DuckDB's reject store makes reading several times
+    slower; only a file with broken lines is read again with it.
+    """
+    con.sql("CREATE OR REPLACE TEMP TABLE csv_rejects (line BIGINT, csv_line VARCHAR)")
+    base = f"read_csv({literal(path)}, all_varchar=true, header=true, delim={literal(_delimiter(path))}"
+    select = f"CREATE OR REPLACE TEMP TABLE {table} AS SELECT row_number() OVER () + 1 AS line, *"
     try:
-        con.sql(f"CREATE OR REPLACE TEMP TABLE {table} AS "
-                f"SELECT row_number() OVER () + 1 AS line, * FROM {_read_csv_sql(path)}")
+        con.sql(f"{select} FROM {base})")
+        return
+    except duckdb.Error:
+        pass
+    try:
+        con.sql(f"{select} FROM {base}, store_rejects=true, rejects_table='csv_rej_raw', "
+                "rejects_scan='csv_scan')")
+        con.sql("INSERT INTO csv_rejects SELECT line, any_value(csv_line) FROM csv_rej_raw "
+                "GROUP BY line")  # one row per broken line, however many errors it has
     except duckdb.Error as exc:
         raise InputError(f"{path}: cannot read as CSV ({_first_line(exc)})") from exc
+
+
+def _delimiter(path: Path) -> str:
+    """Return the delimiter of a CSV from its header line (the sniffer can be fooled by bad lines)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            header = fh.readline()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from exc
+    return max(",;\t|", key=header.count)
 
 
 def _csv_reject_rows() -> str:
@@ -246,7 +265,7 @@ def _porto(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
     missing_expr = "lower(trim(MISSING_DATA)) = 'true'" if has_missing else "false"
     con.sql(f"""
         CREATE OR REPLACE TEMP VIEW porto_rec AS
-        SELECT line, trim(TRIP_ID) AS trip_key, trim(TAXI_ID) AS vehicle,
+        SELECT line, trim(TRIP_ID, {_WS}) AS trip_key, trim(TAXI_ID, {_WS}) AS vehicle,
                try_cast(trim("TIMESTAMP") AS DOUBLE) AS t0, {missing_expr} AS missing,
                try_cast(POLYLINE AS DOUBLE[][]) AS poly, POLYLINE AS raw
         FROM porto_raw
@@ -331,8 +350,8 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
     lat = f"try_cast({_q(cols['lat'])} AS DOUBLE)"
     occ = _occupied_expr(cols["occupied"], types[cols["occupied"]]) if "occupied" in cols else \
         "NULL::BOOLEAN"
-    occ_bad = f"({_q(cols['occupied'])} IS NOT NULL AND occ IS NULL)" if "occupied" in cols else \
-        "false"
+    occ_raw = _q(cols["occupied"]) if "occupied" in cols else "NULL"
+    occ_bad = "(occ_raw IS NOT NULL AND occ IS NULL)"
     trip = f"CAST({_q(cols['trip'])} AS VARCHAR)" if "trip" in cols else "NULL::VARCHAR"
     used = [cols[r] for r in _ROLES if r in cols]
     raw = "concat_ws(',', " + ", ".join(f"CAST({_q(c)} AS VARCHAR)" for c in used) + ")"
@@ -344,7 +363,7 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
         CREATE OR REPLACE TEMP VIEW src AS
         WITH f AS (
             SELECT line, {vehicle} AS vehicle, {time_sql} AS t, {lon} AS lon, {lat} AS lat,
-                   {occ} AS occ, {trip} AS trip_key, {raw} AS rawtext
+                   {occ} AS occ, {occ_raw} AS occ_raw, {trip} AS trip_key, {raw} AS rawtext
             FROM {base}
         )
         SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle, t, lon, lat, occ AS occupied,

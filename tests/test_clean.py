@@ -1,0 +1,123 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
+from cabbie.timezone import local_to_utc, utc_offsets
+from cabbie.trajectories.clean import duplicate_masks, speed_spikes, window_masks
+from cabbie.trajectories.trips import segment_trips
+
+DEG_PER_KM = 1 / 111.32  # latitude degrees per km
+
+
+def _track(lat_km: list[float], dt: float = 30.0, vid: list[int] | None = None):  # type: ignore[no-untyped-def]
+    n = len(lat_km)
+    t = np.arange(n) * dt
+    lat = 39.9 + np.array(lat_km) * DEG_PER_KM
+    lon = np.full(n, 116.4)
+    v = np.array(vid if vid is not None else [0] * n, dtype=np.int64)
+    return v, t.astype(float), lon, lat
+
+
+def test_single_spike_is_rejected_not_its_neighbours() -> None:
+    v, t, lon, lat = _track([0, 0.2, 5.0, 0.6, 0.8])  # 5 km away and back in 30 s
+    assert speed_spikes(v, t, lon, lat, 150).tolist() == [False, False, True, False, False]
+
+
+def test_two_garbage_fixes_in_a_row_are_both_rejected() -> None:
+    v, t, lon, lat = _track([0, 0.2, 5.0, 5.1, 0.8, 1.0])
+    assert speed_spikes(v, t, lon, lat, 150).tolist() == [False, False, True, True, False, False]
+
+
+def test_garbage_first_fix_is_rejected() -> None:
+    v, t, lon, lat = _track([9.0, 0.2, 0.4, 0.6])
+    assert speed_spikes(v, t, lon, lat, 150).tolist() == [True, False, False, False]
+
+
+def test_jump_between_two_plausible_runs_is_not_a_spike_but_splits_the_trip() -> None:
+    v, t, lon, lat = _track([0, 0.2, 0.4, 9.0, 9.2, 9.4])
+    assert not speed_spikes(v, t, lon, lat, 150).any()
+    trips = segment_trips(v, t, lon, lat, IngestConfig())
+    assert trips.tolist() == [0, 0, 0, 1, 1, 1]
+
+
+def test_speed_is_never_compared_across_vehicles() -> None:
+    v, t, lon, lat = _track([0, 0.2, 9.0, 9.2], vid=[0, 0, 1, 1])
+    t = np.array([0, 30, 30.5, 60], dtype=float)
+    assert not speed_spikes(v, t, lon, lat, 150).any()
+
+
+def test_duplicates_and_time_conflicts() -> None:
+    v = np.array([0, 0, 0, 0, 1], dtype=np.int64)
+    t = np.array([0, 0, 0, 10, 10], dtype=float)
+    lon = np.array([1.0, 1.0, 2.0, 1.0, 1.0])
+    lat = np.array([1.0, 1.0, 1.0, 1.0, 1.0])
+    dup, conflict = duplicate_masks(v, t, lon, lat)
+    assert dup.tolist() == [False, True, False, False, False]
+    assert conflict.tolist() == [False, False, True, False, False]
+
+
+def test_window_weekday_and_hours_in_local_time() -> None:
+    cfg = IngestConfig(tz="Asia/Shanghai", hours=(8, 20))
+    # 2008-02-01 was a Friday, 2008-02-02 a Saturday (local).
+    local = np.array([
+        np.datetime64("2008-02-01T08:00:00"), np.datetime64("2008-02-01T07:59:59"),
+        np.datetime64("2008-02-01T20:00:00"), np.datetime64("2008-02-02T12:00:00"),
+    ]).astype("datetime64[s]").astype(np.int64).astype(float)
+    not_weekday, outside = window_masks(local, cfg)
+    assert not_weekday.tolist() == [False, False, False, True]
+    assert outside.tolist() == [False, True, True, False]
+    _, outside_all = window_masks(local, IngestConfig(weekdays_only=False, hours=(0, 24)))
+    assert not outside_all.any()
+
+
+def test_time_zone_round_trip_with_dst() -> None:
+    t = np.array([1_372_636_858.0, 1_356_998_400.0])  # Porto July (UTC+1) and January (UTC+0)
+    assert utc_offsets(t, "Europe/Lisbon").tolist() == [3600, 0]
+    local = t + utc_offsets(t, "Europe/Lisbon")
+    np.testing.assert_allclose(local_to_utc(local, "Europe/Lisbon"), t)
+    assert utc_offsets(t, "Asia/Shanghai").tolist() == [8 * 3600] * 2
+
+
+def test_occupancy_defines_trips() -> None:
+    v, t, lon, lat = _track([0, 0.3, 0.6, 0.9, 1.2, 1.5, 1.8])
+    occ = np.array([False, True, True, False, True, True, True])
+    trips = segment_trips(v, t, lon, lat, IngestConfig(), occupied=occ)
+    assert trips.tolist() == [-1, 0, 0, -1, 1, 1, 1]
+    both = segment_trips(v, t, lon, lat, IngestConfig(occupied_only=False), occupied=occ)
+    assert both.tolist() == [0, 1, 1, 2, 3, 3, 3]
+
+
+def test_gap_splits_and_trip_key_splits() -> None:
+    v, t, lon, lat = _track([0, 0.3, 0.6, 0.9])
+    t = np.array([0, 30, 400, 430], dtype=float)
+    assert segment_trips(v, t, lon, lat, IngestConfig(gap_s=300)).tolist() == [0, 0, 1, 1]
+    key = np.array([7, 7, 7, 8])
+    t2 = np.arange(4) * 15.0
+    assert segment_trips(v, t2, lon, lat, IngestConfig(), trip_key=key).tolist() == [0, 0, 0, 1]
+
+
+def test_long_stay_splits_a_trip_and_its_fixes_leave_it() -> None:
+    # Drive, then stand still for 10 minutes (fixes every 60 s), then drive on.
+    km = [0, 0.5, 1.0] + [1.0] * 10 + [1.5, 2.0]
+    v, t, lon, lat = _track(km, dt=60)
+    trips = segment_trips(v, t, lon, lat, IngestConfig(stay_s=300, gap_s=300))
+    assert trips[:3].tolist() == [0, 0, 0]
+    assert (trips[3:12] == -1).all()
+    assert trips[12:].tolist() == [1, 1, 1]
+    # A short stop at a light does not split.
+    short = [0, 0.5, 1.0, 1.0, 1.0, 1.5, 2.0]
+    v, t, lon, lat = _track(short, dt=60)
+    assert (segment_trips(v, t, lon, lat, IngestConfig(stay_s=300)) == 0).all()
+
+
+def test_config_validation_names_values() -> None:
+    with pytest.raises(ConfigError, match="21-20"):
+        IngestConfig(hours=(21, 20))
+    with pytest.raises(ConfigError, match="420s"):
+        IngestConfig(slot_s=parse_duration("7min"))
+    assert parse_hours("07:30-19:30") == (7.5, 19.5)
+    assert parse_duration("1h") == 3600 and parse_duration("90s") == 90
+    with pytest.raises(ConfigError, match="banana"):
+        parse_hours("banana")
