@@ -384,7 +384,8 @@ def process_vehicles(
         "trip_id": new_id[mv.trip[mkeep]], "step": mv.step[mkeep].astype(np.int32),
         "t_enter": _ms(m_t), "day": m_day, "slot": m_slot,
         "row": mv.row[mkeep].astype(np.int16), "col": mv.col[mkeep].astype(np.int16),
-        "direction": mv.direction[mkeep], "traverse_s": mv.traverse_s[mkeep],
+        "direction": mv.direction[mkeep],
+        "traverse_s": pa.array(mv.traverse_s[mkeep], mask=np.isnan(mv.traverse_s[mkeep])),
     })
     trips = _trips_table(trip_no, trip_id, kt, kveh, key_col, keep, visits, good, n_cells, cfg)
     return ChunkResult(points, rejects, trips, moves, int(good.sum()), stats)

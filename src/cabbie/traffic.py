@@ -77,7 +77,7 @@ def build_ttm(
     """Aggregate moves.parquet into the TTM tensor with DuckDB (robust statistic if asked)."""
     m = str(moves_path).replace("'", "''")
     src = f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') " \
-          "WHERE traverse_s IS NOT NULL)"
+          "WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s))"
     keys = "day_no, slot, direction, row, col"
     if cfg.ttm_stat == "mean":
         sql = f"SELECT {keys}, avg(traverse_s), count(*) FROM {src} GROUP BY ALL"

@@ -340,6 +340,8 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
             raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc
         base = "tab_raw"
     types = {r[0]: r[1] for r in con.sql(f"DESCRIBE {base}").fetchall()}
+    if "occupied" not in cols and "occupied" in types:  # the canonical name maps itself
+        cols = {**cols, "occupied": "occupied"}
     for role, col in cols.items():
         if col not in types:
             raise InputError(
