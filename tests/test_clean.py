@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
+from cabbie.grid import haversine_m, local_metres
 from cabbie.timezone import local_to_utc, utc_offsets
 from cabbie.trajectories.clean import duplicate_masks, speed_spikes, window_masks
 from cabbie.trajectories.trips import segment_trips
@@ -17,7 +18,8 @@ def _track(lat_km: list[float], dt: float = 30.0, vid: list[int] | None = None):
     lat = 39.9 + np.array(lat_km) * DEG_PER_KM
     lon = np.full(n, 116.4)
     v = np.array(vid if vid is not None else [0] * n, dtype=np.int64)
-    return v, t.astype(float), lon, lat
+    x, y = local_metres(lon, lat, lat0=39.9)
+    return v, t.astype(float), x, y
 
 
 def test_single_spike_is_rejected_not_its_neighbours() -> None:
@@ -121,3 +123,12 @@ def test_config_validation_names_values() -> None:
     assert parse_duration("1h") == 3600 and parse_duration("90s") == 90
     with pytest.raises(ConfigError, match="banana"):
         parse_hours("banana")
+
+
+def test_local_metres_match_great_circle_distances() -> None:
+    lon = np.array([116.30, 116.31, 116.45, 116.27, 116.49])
+    lat = np.array([39.90, 39.91, 39.85, 39.83, 39.99])
+    x, y = local_metres(lon, lat, lat0=39.91)
+    for i, j in ((0, 1), (0, 2), (3, 4)):
+        d = np.hypot(x[i] - x[j], y[i] - y[j])
+        assert d == pytest.approx(float(haversine_m(lon[i], lat[i], lon[j], lat[j])), rel=5e-3)

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -177,14 +178,15 @@ _BAD = st.one_of(
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(st.one_of(_GOOD, _GOOD, _BAD), min_size=1, max_size=150), st.booleans())
 def test_fuzzed_tdrive_input_never_loses_a_row(tmp_path: Path, lines: list[str], header: bool) -> None:
-    d = tmp_path / f"in{abs(hash((tuple(lines), header)))}"
-    d.mkdir()
+    d = Path(tempfile.mkdtemp(dir=tmp_path))
     text = ("id,time,long,lat\n" if header else "") + "\n".join(lines) + "\n"
     (d / "1.txt").write_text(text, encoding="utf-8")
-    expected = sum(1 for ln in lines if ln.strip())
+    n_lines = len(text.split("\n")) - 1  # the text ends with a newline
+    non_blank = sum(1 for ln in lines if ln.strip())
     m = run_ingest(IngestRequest("tdrive", d, d / "run", cfg=IngestConfig(tz="Asia/Shanghai")))
     c = m["stages"]["clean"]
-    # A fuzzed first line may itself look like a header: then it is skipped and counted as such.
-    assert c["rows_in"] + c["lines_skipped"] == expected + header
+    # Every line is a row or a skipped header/blank line; only a first line can be a header.
+    assert c["rows_in"] + c["lines_skipped"] == n_lines
+    assert c["rows_in"] >= non_blank - 1
     assert c["rows_in"] == c["rows_kept"] + c["rows_rejected"]
     assert pq.read_metadata(d / "run" / "rejects.parquet").num_rows == c["rows_rejected"]

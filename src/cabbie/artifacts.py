@@ -49,9 +49,8 @@ def write_parquet(table: pa.Table, path: Path) -> None:
 
 def write_npz(path: Path, **arrays: Any) -> None:
     """Write arrays to a compressed .npz atomically."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

@@ -23,7 +23,7 @@ app = typer.Typer(help="cabbie: learn to route like an experienced taxi driver."
 simulate_app = typer.Typer(help="Generate data to run cabbie on.", no_args_is_help=True)
 app.add_typer(simulate_app, name="simulate")
 console = Console()
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 
 _USER_ERRORS = (InputError, ConfigError, GridError, RunError, TimeZoneError)
 

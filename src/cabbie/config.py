@@ -8,6 +8,8 @@ import re
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
+from cabbie.timezone import TimeZoneError, zone
+
 TtmStat = Literal["mean", "median", "trimmed"]
 
 
@@ -37,6 +39,10 @@ class IngestConfig:
     trim: float = 0.1  # share cut from each tail by ttm_stat="trimmed"
 
     def __post_init__(self) -> None:
+        try:
+            zone(self.tz)
+        except TimeZoneError as exc:
+            raise ConfigError(f"--tz: {exc}") from exc
         lo, hi = self.hours
         if not (0 <= lo < hi <= 24):
             raise ConfigError(f"--hours {lo:g}-{hi:g}: need 0 <= start < end <= 24")

@@ -151,6 +151,19 @@ def direction_of(d_row: npt.ArrayLike, d_col: npt.ArrayLike) -> npt.NDArray[np.i
     return _DIRECTION_OF[np.asarray(d_row) + 1, np.asarray(d_col) + 1]
 
 
+def local_metres(
+    lon: npt.ArrayLike, lat: npt.ArrayLike, *, lat0: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Return (x, y) in metres of an equirectangular projection around latitude ``lat0``.
+
+    Distances between fixes of one city from these coordinates match great-circle distances to
+    well under 1%, for a fraction of the cost of :func:`haversine_m`.
+    """
+    lon, lat = np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
+    k = np.pi / 180 * _EARTH_RADIUS_M
+    return lon * (k * np.cos(np.radians(lat0))), lat * k
+
+
 def haversine_m(
     lon1: npt.ArrayLike, lat1: npt.ArrayLike, lon2: npt.ArrayLike, lat2: npt.ArrayLike
 ) -> npt.NDArray[np.float64]:

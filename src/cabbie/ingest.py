@@ -17,6 +17,7 @@ import json
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,12 +31,20 @@ import pyarrow.parquet as pq
 
 from cabbie import __version__
 from cabbie.artifacts import (
-    DEMOS, MANIFEST, MOVES, POINTS, REJECTS, TRIPS, TTM, atomic_path, write_json,
+    DEMOS,
+    MANIFEST,
+    MOVES,
+    POINTS,
+    REJECTS,
+    TRIPS,
+    TTM,
+    atomic_path,
+    write_json,
 )
 from cabbie.config import IngestConfig
-from cabbie.db import connect, first_row, scalar
+from cabbie.db import connect, first_row, literal, scalar
 from cabbie.demos import write_demos
-from cabbie.grid import Grid, parse_size
+from cabbie.grid import Grid, local_metres, parse_size
 from cabbie.matching import cell_visits, moves_from_visits, visits_per_trip
 from cabbie.timezone import local_to_utc, utc_offsets
 from cabbie.traffic import build_ttm
@@ -90,8 +99,9 @@ def run_ingest(
     out.mkdir(parents=True, exist_ok=True)
     con = connect(out / ".duckdb_tmp")
     t0 = time.perf_counter()
+    grid = Grid.from_spec(req.bbox, req.size) if req.bbox != "data" else None  # fail fast
     src = open_source(con, req.fmt, req.input, columns=req.columns)
-    grid = _grid(con, req)
+    grid = grid or _data_grid(con, req)
     fp = req.cfg.fingerprint(req.fmt, req.columns, grid.to_dict(), req.input_fingerprint())
     old = _old_manifest(out)
     stages: dict[str, Any] = old.get("stages", {}) if old.get("fingerprint") == fp and not force \
@@ -137,10 +147,8 @@ def _done(stages: dict[str, Any], name: str, out: Path, *files: str) -> bool:
     return bool(stages.get(name, {}).get("done")) and all((out / f).exists() for f in files)
 
 
-def _grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
-    if req.bbox != "data":
-        return Grid.from_spec(req.bbox, req.size)
-    # The data's own bbox, robust to the far-away garbage fixes real data has.
+def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
+    """Return a grid over the data's own bbox, robust to the far-away garbage fixes of real data."""
     row = first_row(con, """
         SELECT quantile_cont(lon, 0.001), quantile_cont(lat, 0.001),
                quantile_cont(lon, 0.999), quantile_cont(lat, 0.999)
@@ -156,9 +164,10 @@ def _grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
 # --------------------------------------------------------------------------- the clean stage
 
 
-def _sorted_stream(con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int) -> pa.RecordBatchReader:
+def _checked(grid: Grid) -> str:
+    """SQL over ``src`` adding the row-level reject reasons that need no ordering."""
     lo, hi = schema.MIN_EPOCH_S, schema.MAX_EPOCH_S
-    sql = f"""
+    return f"""
         SELECT fid, line, vehicle, t, lon, lat, occupied, trip_key, raw,
             CASE
               WHEN reason IS NOT NULL THEN reason
@@ -170,9 +179,18 @@ def _sorted_stream(con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int) 
                    OR lat < {grid.min_lat} OR lat > {grid.max_lat} THEN 'outside_bbox'
             END AS reason
         FROM src
-        ORDER BY vehicle NULLS LAST, t NULLS LAST, fid, line
     """
-    return con.sql(sql).to_arrow_reader(batch_rows)
+
+
+def _stream(con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int) -> pa.RecordBatchReader:
+    """Return the rows that passed the SQL checks, sorted by vehicle and time.
+
+    Only these rows are sorted, and without the columns that only rejects need.
+    """
+    return con.sql(f"""
+        SELECT fid, line, vehicle, t, lon, lat, occupied, trip_key FROM ({_checked(grid)})
+        WHERE reason IS NULL ORDER BY vehicle, t, fid, line
+    """).to_arrow_reader(batch_rows)
 
 
 def _clean_stage(
@@ -183,32 +201,30 @@ def _clean_stage(
     total = int(scalar(con, "SELECT count(*) FROM src"))
     counts = _Counts()
     files = pa.array(src.files, pa.string())
+    sql_part, clean_part = out / ".rejects-sql.parquet", out / ".rejects-clean.parquet"
+    _copy_sql_rejects(con, grid, src.files, sql_part)
+    done = counts.rows_in = int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(sql_part)})"))
     with ExitStack() as stack:
+        pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
         writers = {
-            name: stack.enter_context(_ParquetSink(out / name, sch))
-            for name, sch in ((POINTS, schema.POINTS_SCHEMA), (REJECTS, schema.REJECTS_SCHEMA),
-                              (TRIPS, TRIPS_SCHEMA), (MOVES, MOVES_SCHEMA))
+            name: stack.enter_context(_ParquetSink(path, sch, pool))
+            for name, path, sch in ((POINTS, out / POINTS, schema.POINTS_SCHEMA),
+                                    (REJECTS, clean_part, schema.REJECTS_SCHEMA),
+                                    (TRIPS, out / TRIPS, TRIPS_SCHEMA),
+                                    (MOVES, out / MOVES, MOVES_SCHEMA))
         }
-        chunker = _VehicleChunker()
         next_trip = 0
-        done = 0
-        for table in _batches(_sorted_stream(con, grid, batch_rows), chunker):
-            batch = table.combine_chunks()
-            done += counts.rows_in_batch(batch)
-            pre = pc.is_valid(batch.column("reason"))
-            if pc.any(pre).as_py():
-                rejects = _rejects_from_sql(batch.filter(pre), files)
-                writers[REJECTS].write(rejects)
-                counts.add_rejects(rejects)
-            cand = batch.filter(pc.invert(pre))
-            if len(cand):
-                result = process_vehicles(cand, src, grid, cfg, files, next_trip)
-                next_trip += result.n_trips
-                for name, table in result.tables().items():
-                    writers[name].write(table)
-                counts.add(result)
+        for batch in _whole_vehicles(_stream(con, grid, batch_rows)):
+            result = process_vehicles(batch, src, grid, cfg, files, next_trip)
+            next_trip += result.n_trips
+            for name, table in result.tables().items():
+                writers[name].write(table)
+            counts.rows_in += len(batch)
+            counts.add(result)
+            done += len(batch)
             if progress:
                 progress(done, total)
+    counts.rejected.update(_merge_rejects(con, [sql_part, clean_part], out / REJECTS))
     if counts.rows_in != total:
         raise RuntimeError(f"internal accounting error: streamed {counts.rows_in} of {total} rows")
     return {"done": True, "seconds": time.perf_counter() - t_start,
@@ -216,51 +232,58 @@ def _clean_stage(
 
 
 class _ParquetSink:
-    """A Parquet writer to a temporary file, renamed onto ``path`` when the block succeeds."""
+    """A Parquet writer to a temporary file, renamed onto ``path`` when the block succeeds.
 
-    def __init__(self, path: Path, sch: pa.Schema) -> None:
-        self.path, self.schema = path, sch
+    Writes run on ``pool`` (one background thread shared by all sinks, so they keep their
+    order): Arrow releases the GIL while encoding, so writing overlaps the next batch's numpy
+    work on the second core. At most two writes are in flight per sink, which bounds memory.
+    """
+
+    def __init__(self, path: Path, sch: pa.Schema, pool: ThreadPoolExecutor) -> None:
+        self.path, self.schema, self._pool = path, sch, pool
         self._ctx = atomic_path(path)
+        self._pending: list[Future[None]] = []
 
     def __enter__(self) -> _ParquetSink:
         tmp = self._ctx.__enter__()
-        self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd")
+        strings = [f.name for f in self.schema if pa.types.is_string(f.type)]
+        floats = {f.name: "BYTE_STREAM_SPLIT" for f in self.schema if pa.types.is_floating(f.type)}
+        self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd",
+                                        use_dictionary=strings, column_encoding=floats)
         return self
 
     def write(self, table: pa.Table) -> None:
-        if len(table):
-            self._writer.write_table(table.select(self.schema.names).cast(self.schema))
+        if not len(table):
+            return
+        table = table.select(self.schema.names).cast(self.schema)
+        while len(self._pending) >= 2:
+            self._pending.pop(0).result()
+        self._pending.append(self._pool.submit(self._writer.write_table, table))
 
     def __exit__(self, *exc: object) -> None:
-        self._writer.close()
-        self._ctx.__exit__(*exc)  # type: ignore[arg-type]
+        try:
+            for f in self._pending:
+                f.result()
+        finally:
+            self._writer.close()
+            self._ctx.__exit__(*exc)  # type: ignore[arg-type]
 
 
-class _VehicleChunker:
-    """Cut a stream sorted by vehicle into batches that hold each vehicle whole."""
-
-    def __init__(self) -> None:
-        self.carry: pa.Table | None = None
-
-
-def _batches(reader: pa.RecordBatchReader, chunker: _VehicleChunker) -> Iterator[pa.Table]:
+def _whole_vehicles(reader: pa.RecordBatchReader) -> Iterator[pa.Table]:
+    """Re-cut a stream sorted by vehicle into tables that each hold whole vehicles."""
+    carry: pa.Table | None = None
     for rb in reader:
         table = pa.Table.from_batches([rb])
-        if chunker.carry is not None:
-            table = pa.concat_tables([chunker.carry, table])
-            chunker.carry = None
+        if carry is not None:
+            table = pa.concat_tables([carry, table])
         veh = table.column("vehicle")
-        last = veh[len(veh) - 1]
-        if not last.is_valid:  # NULL vehicles sort last: all are rejects, nothing to carry
-            yield table
-            continue
-        same = pc.equal(veh, last).to_numpy(zero_copy_only=False)
-        cut = int(np.argmax(same))
-        chunker.carry = table.slice(cut)
+        same = pc.equal(veh, veh[len(veh) - 1]).to_numpy(zero_copy_only=False)
+        cut = int(np.argmax(same))  # the last vehicle may go on in the next batch
+        carry = table.slice(cut)
         if cut:
-            yield table.slice(0, cut)
-    if chunker.carry is not None and len(chunker.carry):
-        yield chunker.carry
+            yield table.slice(0, cut).combine_chunks()
+    if carry is not None and len(carry):
+        yield carry.combine_chunks()
 
 
 def _ms(t: np.ndarray) -> pa.Array:
@@ -271,17 +294,33 @@ def _as_str(arr: pa.Array | pa.ChunkedArray) -> pa.Array:
     return pc.cast(arr, pa.string())
 
 
-def _rejects_from_sql(batch: pa.Table, files: pa.Array) -> pa.Table:
-    t = batch.column("t").to_numpy(zero_copy_only=False)
-    ok = np.isfinite(t) & (t > -1e11) & (t < 1e11)
-    ts = pa.array(np.where(ok, np.round(np.where(ok, t, 0) * 1000), 0).astype(np.int64),
-                  pa.timestamp("ms", tz="UTC"), mask=~ok)
-    return pa.table({
-        "source": files.take(batch.column("fid")), "line": batch.column("line"),
-        "vehicle_id": _as_str(batch.column("vehicle")), "ts": ts,
-        "lon": batch.column("lon"), "lat": batch.column("lat"),
-        "raw": batch.column("raw"), "reason": batch.column("reason"),
-    })
+def _copy_sql_rejects(con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str],
+                      path: Path) -> None:
+    """Write the rows rejected by SQL checks straight from DuckDB (never through Python)."""
+    con.register("files", pa.table({"fid": pa.array(range(len(files)), pa.int32()),
+                                    "source": pa.array(files, pa.string())}))
+    con.sql(f"""
+        COPY (
+            SELECT f.source, c.line::BIGINT AS line, CAST(c.vehicle AS VARCHAR) AS vehicle_id,
+                   CASE WHEN c.t BETWEEN -1e11 AND 1e11 THEN to_timestamp(c.t) END AS ts,
+                   c.lon, c.lat, c.raw, c.reason
+            FROM ({_checked(grid)}) c LEFT JOIN files f USING (fid)
+            WHERE c.reason IS NOT NULL
+        ) TO {literal(path)} (FORMAT parquet, COMPRESSION zstd)
+    """)
+
+
+def _merge_rejects(con: duckdb.DuckDBPyConnection, parts: list[Path], out: Path) -> dict[str, int]:
+    """Concatenate the reject parts into ``out`` (atomically) and return counts by reason."""
+    union = " UNION ALL ".join(
+        f"SELECT source, line, vehicle_id, ts::TIMESTAMPTZ AS ts, lon, lat, raw, reason "
+        f"FROM read_parquet({literal(p)})" for p in parts)
+    with atomic_path(out) as tmp:
+        con.sql(f"COPY ({union}) TO {literal(tmp)} (FORMAT parquet, COMPRESSION zstd)")
+    for p in parts:
+        p.unlink()
+    rows = con.sql(f"SELECT reason, count(*) FROM read_parquet({literal(out)}) GROUP BY 1")
+    return {str(r): int(n) for r, n in rows.fetchall()}
 
 
 @dataclass
@@ -304,10 +343,10 @@ def process_vehicles(
 ) -> ChunkResult:
     """Clean, segment and match one batch of whole vehicles sorted by (vehicle, time).
 
-    ``cand`` holds the rows that passed the row-level checks in SQL. Returns the kept points,
+    ``cand`` holds the rows that passed the row-level checks in SQL (one chunk per column).
+    Returns the kept points,
     the rows rejected here, the kept trips (ids from ``first_trip``) and their moves.
     """
-    cand = cand.combine_chunks()
     n = len(cand)
     veh = cand.column("vehicle")
     vid = np.zeros(n, dtype=np.int64)
@@ -332,7 +371,8 @@ def process_vehicles(
     code[alive[dup]] = _REASON_CODE[schema.DUPLICATE]
     code[alive[conflict]] = _REASON_CODE[schema.TIME_CONFLICT]
     alive = np.flatnonzero(code < 0)
-    spikes = speed_spikes(vid[alive], t[alive], lon[alive], lat[alive], cfg.max_speed_kmh)
+    x, y = local_metres(lon, lat, lat0=(grid.min_lat + grid.max_lat) / 2)
+    spikes = speed_spikes(vid[alive], t[alive], x[alive], y[alive], cfg.max_speed_kmh)
     code[alive[spikes]] = _REASON_CODE[schema.SPEED_JUMP]
     keep = np.flatnonzero(code < 0)
 
@@ -346,7 +386,8 @@ def process_vehicles(
         trip_key = pc.dictionary_encode(pc.fill_null(key_col, "")).combine_chunks().indices
         trip_key = trip_key.to_numpy(zero_copy_only=False).astype(np.int64)[keep]
     kt, klon, klat = t[keep], lon[keep], lat[keep]
-    trip_no = segment_trips(vid[keep], kt, klon, klat, cfg, occupied=occupied, trip_key=trip_key)
+    trip_no = segment_trips(vid[keep], kt, x[keep], y[keep], cfg, occupied=occupied,
+                            trip_key=trip_key)
 
     in_trip = np.flatnonzero(trip_no >= 0)
     y, x = grid.to_continuous(klon[in_trip], klat[in_trip])
@@ -440,20 +481,11 @@ class _Counts:
         self.rejected: Counter[str] = Counter()
         self.stats: Counter[str] = Counter()
 
-    def rows_in_batch(self, batch: pa.Table) -> int:
-        self.rows_in += len(batch)
-        return len(batch)
-
     def add(self, r: ChunkResult) -> None:
         self.rows_kept += len(r.points)
         self.trips += len(r.trips)
         self.moves += len(r.moves)
         self.stats.update(r.stats)
-        self.add_rejects(r.rejects)
-
-    def add_rejects(self, rejects: pa.Table) -> None:
-        for item in pc.value_counts(rejects.column("reason").combine_chunks()).to_pylist():
-            self.rejected[item["values"]] += item["counts"]
 
     def as_dict(self) -> dict[str, Any]:
         rejected = {r: self.rejected[r] for r in schema.REASONS if self.rejected[r]}

@@ -11,7 +11,6 @@ import numpy as np
 import numpy.typing as npt
 
 from cabbie.config import IngestConfig
-from cabbie.grid import haversine_m
 
 BoolArray = npt.NDArray[np.bool_]
 FloatArray = npt.NDArray[np.float64]
@@ -50,10 +49,11 @@ def duplicate_masks(
 
 
 def speed_spikes(
-    vid: IntArray, t: FloatArray, lon: FloatArray, lat: FloatArray, max_kmh: float
+    vid: IntArray, t: FloatArray, x: FloatArray, y: FloatArray, max_kmh: float
 ) -> BoolArray:
     """Return the mask of spike fixes: reached and left faster than ``max_kmh``.
 
+    ``x``, ``y``: positions in metres (:func:`grid.local_metres`).
     Interior spikes are removed in rounds (removing one can reveal the next, e.g. two garbage
     fixes in a row); then a vehicle's first or last fix is a spike if its one segment is too fast.
     A fast segment between two plausible fixes is not a spike: it is a jump that splits the trip.
@@ -64,12 +64,12 @@ def speed_spikes(
     vmax = max_kmh / 3.6
     for _ in range(50):  # each round removes at least one fix; real data needs two or three
         idx = np.flatnonzero(alive)
-        fast_in, starts = _fast_in(idx, vid, t, lon, lat, vmax)
+        fast_in, starts = _fast_in(idx, vid, t, x, y, vmax)
         ends = np.append(starts[1:], True)
         fast_out = np.append(fast_in[1:], False) & ~ends
         bad = fast_in & fast_out
         if not bad.any():
-            bad = _excursions(idx, fast_in, vid, t, lon, lat, vmax)
+            bad = _excursions(idx, fast_in, vid, t, x, y, vmax)
         if not bad.any():
             edge = (starts & fast_out) | (ends & fast_in & ~starts)
             # A two-fix vehicle with one fast segment: drop its second fix, not both.
@@ -81,8 +81,8 @@ def speed_spikes(
 
 
 def _excursions(
-    idx: npt.NDArray[np.intp], fast_in: BoolArray, vid: IntArray, t: FloatArray, lon: FloatArray,
-    lat: FloatArray, vmax: float, max_len: int = 3,
+    idx: npt.NDArray[np.intp], fast_in: BoolArray, vid: IntArray, t: FloatArray, x: FloatArray,
+    y: FloatArray, vmax: float, max_len: int = 3,
 ) -> BoolArray:
     """Return a mask over ``idx`` of short runs (<= max_len fixes) entered and left too fast,
     whose fixes before and after are plausible neighbours: a burst of garbage, not a jump."""
@@ -93,8 +93,8 @@ def _excursions(
     p, q = f[:-1], f[1:]
     ok = (q - p <= max_len) & (vid[idx[p - 1]] == vid[idx[q]])
     p, q = p[ok], q[ok]
-    back = segment_speed(t[idx[p - 1]], lon[idx[p - 1]], lat[idx[p - 1]], t[idx[q]], lon[idx[q]],
-                         lat[idx[q]]) <= vmax
+    a, b = idx[p - 1], idx[q]
+    back = segment_speed(t[a], x[a], y[a], t[b], x[b], y[b]) <= vmax
     p, q = p[back], q[back]
     diff = np.zeros(len(idx) + 1, dtype=np.int64)
     np.add.at(diff, p, 1)
@@ -103,8 +103,8 @@ def _excursions(
 
 
 def _fast_in(
-    idx: npt.NDArray[np.intp], vid: IntArray, t: FloatArray, lon: FloatArray,
-    lat: FloatArray, vmax: float,
+    idx: npt.NDArray[np.intp], vid: IntArray, t: FloatArray, x: FloatArray,
+    y: FloatArray, vmax: float,
 ) -> tuple[BoolArray, BoolArray]:
     """Return (segment into each listed fix is too fast, fix starts a vehicle) for ``idx``."""
     starts = np.ones(len(idx), dtype=bool)
@@ -112,17 +112,16 @@ def _fast_in(
     if len(idx) > 1:
         a, b = idx[:-1], idx[1:]
         starts[1:] = vid[b] != vid[a]
-        speed = segment_speed(t[a], lon[a], lat[a], t[b], lon[b], lat[b])
+        speed = segment_speed(t[a], x[a], y[a], t[b], x[b], y[b])
         fast[1:] = (speed > vmax) & ~starts[1:]
     return fast, starts
 
 
 def segment_speed(
-    t0: FloatArray, lon0: FloatArray, lat0: FloatArray, t1: FloatArray, lon1: FloatArray,
-    lat1: FloatArray,
+    t0: FloatArray, x0: FloatArray, y0: FloatArray, t1: FloatArray, x1: FloatArray, y1: FloatArray,
 ) -> FloatArray:
-    """Return the speed in m/s between paired fixes (inf for a zero time step with movement)."""
-    dist = haversine_m(lon0, lat0, lon1, lat1)
+    """Return the speed in m/s between paired fixes given in metres (inf for dt = 0 with movement)."""
+    dist = np.hypot(x1 - x0, y1 - y0)
     dt = t1 - t0
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(dt > 0, dist / np.where(dt > 0, dt, 1), np.where(dist > 0, np.inf, 0.0))

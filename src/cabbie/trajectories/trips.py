@@ -14,15 +14,14 @@ import numpy as np
 import numpy.typing as npt
 
 from cabbie.config import IngestConfig
-from cabbie.grid import haversine_m
 from cabbie.trajectories.clean import BoolArray, FloatArray, IntArray, segment_speed
 
 
 def segment_trips(
     vid: IntArray,
     t: FloatArray,
-    lon: FloatArray,
-    lat: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
     cfg: IngestConfig,
     *,
     occupied: BoolArray | None = None,
@@ -30,6 +29,7 @@ def segment_trips(
 ) -> IntArray:
     """Return the trip number (0, 1, ... in row order) of each fix, -1 for fixes in no trip.
 
+    ``x``, ``y``: positions in metres (:func:`grid.local_metres`).
     ``occupied``: the flag per fix (False for unknown), ``trip_key``: an integer code of the
     source trip per fix; both None when the source has none.
     """
@@ -37,7 +37,7 @@ def segment_trips(
     brk = np.ones(n, dtype=bool)  # brk[i]: a trip cannot continue from fix i-1 to fix i
     keep = np.ones(n, dtype=bool)
     if n > 1:
-        speed = segment_speed(t[:-1], lon[:-1], lat[:-1], t[1:], lon[1:], lat[1:])
+        speed = segment_speed(t[:-1], x[:-1], y[:-1], t[1:], x[1:], y[1:])
         brk[1:] = (vid[1:] != vid[:-1]) | (t[1:] - t[:-1] > cfg.gap_s) | (
             speed > cfg.max_speed_kmh / 3.6
         )
@@ -48,7 +48,7 @@ def segment_trips(
     if occupied is not None and cfg.occupied_only:
         keep &= occupied
     if occupied is None and trip_key is None:
-        in_stay, stay_end = _stays(brk, t, lon, lat, cfg)
+        in_stay, stay_end = _stays(brk, t, x, y, cfg)
         keep &= ~in_stay
         brk |= stay_end
     starts = keep & (brk | ~np.concatenate(([False], keep[:-1])))
@@ -56,19 +56,20 @@ def segment_trips(
 
 
 def _stays(
-    brk: BoolArray, t: FloatArray, lon: FloatArray, lat: FloatArray, cfg: IngestConfig
+    brk: BoolArray, t: FloatArray, x: FloatArray, y: FloatArray, cfg: IngestConfig
 ) -> tuple[BoolArray, BoolArray]:
     """Return (fix is inside a stay, fix ends a stay) for runs of near-stationary steps."""
     n = len(t)
     still = np.zeros(n, dtype=bool)  # still[i]: the step from fix i-1 to fix i barely moves
     if n > 1:
-        still[1:] = ~brk[1:] & (haversine_m(lon[:-1], lat[:-1], lon[1:], lat[1:]) < cfg.stay_radius_m)
+        step = np.hypot(x[1:] - x[:-1], y[1:] - y[:-1])
+        still[1:] = ~brk[1:] & (step < cfg.stay_radius_m)
     prev = np.concatenate(([False], still[:-1]))
     nxt = np.concatenate((still[1:], [False]))
     first_step = np.flatnonzero(still & ~prev)  # run of still steps s..e covers fixes s-1..e
     last_step = np.flatnonzero(still & ~nxt)
     a, e = first_step - 1, last_step
-    net = haversine_m(lon[a], lat[a], lon[e], lat[e])
+    net = np.hypot(x[e] - x[a], y[e] - y[a])
     stay = (t[e] - t[a] >= cfg.stay_s) & (net <= cfg.stay_radius_m)
     a, e = a[stay], e[stay]
     # Fixes a+1 .. e-1 are inside the stay; the trip before ends at a, the next starts at e.

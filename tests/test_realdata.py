@@ -1,0 +1,64 @@
+"""Integration tests on ../shared/data (skip cleanly when it is absent)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from cabbie.config import IngestConfig
+from cabbie.ingest import IngestRequest, run_ingest
+
+pytestmark = pytest.mark.realdata
+
+
+def _check_accounting(out: Path, m: dict) -> dict:
+    c = m["stages"]["clean"]
+    assert c["rows_in"] == c["rows_kept"] + c["rows_rejected"]
+    assert pq.read_metadata(out / "points.parquet").num_rows == c["rows_kept"]
+    assert pq.read_metadata(out / "rejects.parquet").num_rows == c["rows_rejected"]
+    assert c["trips"] > 0 and c["moves"] > 0
+    return c
+
+
+def test_tdrive_sample(shared_data: Path, tmp_path: Path) -> None:
+    cfg = IngestConfig(tz="Asia/Shanghai", hours=(16, 17), weekdays_only=False)
+    m = run_ingest(IngestRequest("tdrive", shared_data / "tdrive", tmp_path, cfg=cfg))
+    c = _check_accounting(tmp_path, m)
+    lines = sum(
+        sum(1 for ln in p.read_text().splitlines() if ln.strip())
+        for p in (shared_data / "tdrive").glob("*.txt"))
+    assert c["rows_in"] + c["lines_skipped"] == lines  # every line: a row or a header
+    assert c["lines_skipped"] == len(list((shared_data / "tdrive").glob("*.txt")))
+    # The README: about 73% of the points lie inside the 4th ring box; garbage exists.
+    assert 0.2 < c["rejected"]["outside_bbox"] / c["rows_in"] < 0.35
+    assert c["rejected"]["invalid_coordinate"] > 0
+    assert m["stages"]["ttm"]["days"] == 1 and m["stages"]["ttm"]["slots"] == 3
+    assert min(m["stages"]["ttm"]["coverage_by_slot"]) > 0.3
+
+
+def test_porto_trips(shared_data: Path, tmp_path: Path) -> None:
+    path = shared_data / "porto" / "train_800.csv"
+    cfg = IngestConfig(tz="Europe/Lisbon", hours=(0, 24), weekdays_only=False)
+    m = run_ingest(IngestRequest("porto", path, tmp_path, bbox="porto", cfg=cfg))
+    c = _check_accounting(tmp_path, m)
+    with open(path, newline="") as fh:
+        n_fixes = sum(max(len(json.loads(r["POLYLINE"])), 1) for r in csv.DictReader(fh))
+    assert c["rows_in"] == n_fixes  # one row per fix (an empty POLYLINE counts as one row)
+    trips = pq.read_table(tmp_path / "trips.parquet")
+    keys = set(trips["source_trip"].to_pylist())
+    assert len(keys) > 600 and all("\t" not in k for k in keys)  # TRIP_ID, tab trimmed
+
+
+def test_geolife_sample(shared_data: Path, tmp_path: Path) -> None:
+    cfg = IngestConfig(tz="Asia/Shanghai", hours=(0, 24), weekdays_only=False)
+    m = run_ingest(IngestRequest("geolife", shared_data / "geolife", tmp_path,
+                                 bbox="beijing-5th-ring", cfg=cfg))
+    c = _check_accounting(tmp_path, m)
+    files = list((shared_data / "geolife").rglob("*.plt"))
+    assert c["lines_skipped"] >= 6 * len(files)
+    vehicles = set(pq.read_table(tmp_path / "points.parquet")["vehicle_id"].to_pylist())
+    assert vehicles <= {"000", "010"} and vehicles
