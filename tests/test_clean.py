@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
 from cabbie.grid import haversine_m, local_metres
@@ -132,3 +134,25 @@ def test_local_metres_match_great_circle_distances() -> None:
     for i, j in ((0, 1), (0, 2), (3, 4)):
         d = np.hypot(x[i] - x[j], y[i] - y[j])
         assert d == pytest.approx(float(haversine_m(lon[i], lat[i], lon[j], lat[j])), rel=5e-3)
+
+
+def _reference_spikes(vid, t, x, y, vmax_kmh):  # type: ignore[no-untyped-def]
+    """The rounds run on every row (no windows): what the windowed version must equal."""
+    from cabbie.trajectories.clean import _spike_rounds
+
+    head = np.concatenate(([True], vid[1:] != vid[:-1]))
+    tail = np.concatenate((vid[1:] != vid[:-1], [True]))
+    return _spike_rounds(vid, t, x, y, vmax_kmh / 3.6, head, tail)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.floats(0, 0.4), st.booleans(),
+                          st.floats(-20, 20)), min_size=2, max_size=120))
+def test_windowed_spikes_equal_the_full_rounds(rows: list[tuple[int, float, bool, float]]) -> None:
+    vid = np.sort(np.array([r[0] for r in rows], dtype=np.int64))
+    t = np.arange(len(rows)) * 30.0
+    km = np.cumsum([r[1] for r in rows]) + np.array([r[3] if r[2] and r[1] < 0.05 else 0
+                                                     for r in rows])
+    v, _, x, y = _track(list(km))
+    got = speed_spikes(vid, t, x, y, 150)
+    np.testing.assert_array_equal(got, _reference_spikes(vid, t, x, y, 150))

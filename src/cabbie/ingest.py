@@ -201,9 +201,11 @@ def _clean_stage(
     total = int(scalar(con, "SELECT count(*) FROM src"))
     counts = _Counts()
     files = pa.array(src.files, pa.string())
+    clock = _Clock()
     sql_part, clean_part = out / ".rejects-sql.parquet", out / ".rejects-clean.parquet"
-    _copy_sql_rejects(con, grid, src.files, sql_part)
-    done = counts.rows_in = int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(sql_part)})"))
+    with clock("sql_rejects"):
+        _copy_sql_rejects(con, grid, src.files, sql_part)
+        done = counts.rows_in = int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(sql_part)})"))
     with ExitStack() as stack:
         pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
         writers = {
@@ -214,21 +216,62 @@ def _clean_stage(
                                     (MOVES, out / MOVES, MOVES_SCHEMA))
         }
         next_trip = 0
-        for batch in _whole_vehicles(_stream(con, grid, batch_rows)):
-            result = process_vehicles(batch, src, grid, cfg, files, next_trip)
+        with clock("sort"):
+            stream = _whole_vehicles(_stream(con, grid, batch_rows))
+            batch = next(stream, None)
+        while batch is not None:
+            with clock("process"):
+                result = process_vehicles(batch, src, grid, cfg, files, next_trip)
             next_trip += result.n_trips
-            for name, table in result.tables().items():
-                writers[name].write(table)
+            with clock("write_wait"):
+                for name, table in result.tables().items():
+                    writers[name].write(table)
             counts.rows_in += len(batch)
             counts.add(result)
             done += len(batch)
             if progress:
                 progress(done, total)
-    counts.rejected.update(_merge_rejects(con, [sql_part, clean_part], out / REJECTS))
+            with clock("fetch"):
+                batch = next(stream, None)
+        clock.start("write_wait")
+    clock.stop()
+    with clock("merge_rejects"):
+        counts.rejected.update(_merge_rejects(con, [sql_part, clean_part], out / REJECTS))
     if counts.rows_in != total:
         raise RuntimeError(f"internal accounting error: streamed {counts.rows_in} of {total} rows")
     return {"done": True, "seconds": time.perf_counter() - t_start,
-            "lines_skipped": src.lines_skipped, **counts.as_dict()}
+            "lines_skipped": src.lines_skipped, **counts.as_dict(), "timings_s": clock.totals()}
+
+
+class _Clock:
+    """Wall-clock seconds spent per named step (recorded in the manifest)."""
+
+    def __init__(self) -> None:
+        self._totals: Counter[str] = Counter()
+        self._open: tuple[str, float] | None = None
+
+    def start(self, name: str) -> None:
+        self.stop()
+        self._open = (name, time.perf_counter())
+
+    def stop(self) -> None:
+        if self._open is not None:
+            name, t = self._open
+            self._totals[name] += time.perf_counter() - t
+            self._open = None
+
+    def __call__(self, name: str) -> _Clock:
+        self.start(name)
+        return self
+
+    def __enter__(self) -> _Clock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def totals(self) -> dict[str, float]:
+        return {k: round(v, 3) for k, v in self._totals.items()}
 
 
 class _ParquetSink:

@@ -59,21 +59,79 @@ def speed_spikes(
     A fast segment between two plausible fixes is not a spike: it is a jump that splits the trip.
     Time must be strictly increasing within a vehicle (apply duplicate_masks first).
     """
-    n = len(t)
-    alive = np.ones(n, dtype=bool)
     vmax = max_kmh / 3.6
+    n = len(t)
+    spikes = np.zeros(n, dtype=bool)
+    if n < 2:
+        return spikes
+    same = vid[1:] == vid[:-1]
+    fast = same & (segment_speed(t[:-1], x[:-1], y[:-1], t[1:], x[1:], y[1:]) > vmax)
+    if not fast.any():
+        return spikes
+    # A fix can only turn out to be a spike near a fast segment, so the rounds run on windows of
+    # +-_WINDOW rows around them (a tiny share of the rows), each window an island of its own.
+    head = np.concatenate(([True], ~same))  # row starts its vehicle
+    tail = np.concatenate((~same, [True]))
+    f = np.flatnonzero(fast)  # segment f -> f+1
+    diff = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(diff, np.maximum(f - _WINDOW, 0), 1)
+    np.add.at(diff, np.minimum(f + 1 + _WINDOW + 1, n), -1)
+    sub = np.flatnonzero(np.cumsum(diff[:-1]) > 0)
+    island = np.concatenate(([True], (np.diff(sub) != 1) | head[sub[1:]]))
+    gid = np.cumsum(island)
+    bad = _spike_rounds(gid, t[sub], x[sub], y[sub], vmax, head[sub], tail[sub])
+    # Exactness guard: a removal close to a window's cut edge could have cascaded past it;
+    # redo such vehicles whole (rare).
+    cut_start = island & ~head[sub]
+    cut_end = np.concatenate((island[1:], [True])) & ~tail[sub]
+    near_cut = _near(cut_start | cut_end, _WINDOW // 2)
+    redo = np.unique(vid[sub[bad & near_cut]])
+    spikes[sub[bad]] = True
+    if len(redo):
+        rows = np.flatnonzero(np.isin(vid, redo))
+        spikes[rows] = _spike_rounds(vid[rows], t[rows], x[rows], y[rows], vmax,
+                                     head[rows], tail[rows])
+    return spikes
+
+
+_WINDOW = 8
+
+
+def _near(mask: BoolArray, k: int) -> BoolArray:
+    """Return rows within ``k`` positions of a True in ``mask``."""
+    out = mask.copy()
+    for s in range(1, k + 1):
+        out[s:] |= mask[:-s]
+        out[:-s] |= mask[s:]
+    return out
+
+
+def _spike_rounds(
+    gid: IntArray, t: FloatArray, x: FloatArray, y: FloatArray, vmax: float,
+    head: BoolArray, tail: BoolArray,
+) -> BoolArray:
+    """Run the spike rounds on groups ``gid``; ``head``/``tail``: the row is a vehicle's first /
+    last fix (the edge rule applies to real vehicle ends only, not to a window's cut)."""
+    n = len(t)
+    gstart = np.concatenate(([True], gid[1:] != gid[:-1]))
+    gno = np.cumsum(gstart) - 1
+    g_head = head[gstart]  # the group begins at its vehicle's first fix
+    g_tail = tail[np.concatenate((gstart[1:], [True]))]
+    alive = np.ones(n, dtype=bool)
     for _ in range(50):  # each round removes at least one fix; real data needs two or three
         idx = np.flatnonzero(alive)
-        fast_in, starts = _fast_in(idx, vid, t, x, y, vmax)
+        fast_in, starts = _fast_in(idx, gid, t, x, y, vmax)
         ends = np.append(starts[1:], True)
         fast_out = np.append(fast_in[1:], False) & ~ends
         bad = fast_in & fast_out
         if not bad.any():
-            bad = _excursions(idx, fast_in, vid, t, x, y, vmax)
+            bad = _excursions(idx, fast_in, gid, t, x, y, vmax)
         if not bad.any():
-            edge = (starts & fast_out) | (ends & fast_in & ~starts)
+            v_start = starts & g_head[gno[idx]]
+            v_end = ends & g_tail[gno[idx]]
+            edge = (v_start & fast_out) | (v_end & fast_in & ~starts)
             # A two-fix vehicle with one fast segment: drop its second fix, not both.
-            pair = starts & np.append(ends[1:], False) & fast_out
+            pair = v_start & np.append(v_end[1:], False) & fast_out
             alive[idx[edge & ~pair]] = False
             break
         alive[idx[bad]] = False

@@ -356,7 +356,9 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
     occ_bad = "(occ_raw IS NOT NULL AND occ IS NULL)"
     trip = f"CAST({_q(cols['trip'])} AS VARCHAR)" if "trip" in cols else "NULL::VARCHAR"
     used = [cols[r] for r in _ROLES if r in cols]
-    raw = "concat_ws(',', " + ", ".join(f"CAST({_q(c)} AS VARCHAR)" for c in used) + ")"
+    # The input values travel as they are and become text only for rejected rows (CASE is lazy).
+    passthrough = ", ".join(f"{_q(c)} AS _raw{i}" for i, c in enumerate(used))
+    raw = "concat_ws(',', " + ", ".join(f"CAST(_raw{i} AS VARCHAR)" for i in range(len(used))) + ")"
     vehicle = _q(cols["vehicle"])
     if fmt == "csv":
         vehicle = f"nullif(trim({vehicle}), '')"
@@ -365,11 +367,11 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
         CREATE OR REPLACE TEMP VIEW src AS
         WITH f AS (
             SELECT line, {vehicle} AS vehicle, {time_sql} AS t, {lon} AS lon, {lat} AS lat,
-                   {occ} AS occ, {occ_raw} AS occ_raw, {trip} AS trip_key, {raw} AS rawtext
+                   {occ} AS occ, {occ_raw} AS occ_raw, {trip} AS trip_key, {passthrough}
             FROM {base}
         )
         SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle, t, lon, lat, occ AS occupied,
-               trip_key, CASE WHEN ok THEN NULL ELSE rawtext END AS raw,
+               trip_key, CASE WHEN ok THEN NULL ELSE {raw} END AS raw,
                CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
         FROM (SELECT *, vehicle IS NOT NULL AND t IS NOT NULL AND lon IS NOT NULL
                         AND lat IS NOT NULL AND NOT {occ_bad} AS ok FROM f)
