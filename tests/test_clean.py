@@ -8,7 +8,13 @@ from hypothesis import strategies as st
 from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
 from cabbie.grid import haversine_m, local_metres
 from cabbie.timezone import local_to_utc, utc_offsets
-from cabbie.trajectories.clean import duplicate_masks, speed_spikes, window_masks
+from cabbie.trajectories.clean import (
+    duplicate_masks,
+    fast_after_removal,
+    fast_segments,
+    speed_spikes,
+    window_masks,
+)
 from cabbie.trajectories.trips import segment_trips
 
 DEG_PER_KM = 1 / 111.32  # latitude degrees per km
@@ -156,3 +162,17 @@ def test_windowed_spikes_equal_the_full_rounds(rows: list[tuple[int, float, bool
     v, _, x, y = _track(list(km))
     got = speed_spikes(vid, t, x, y, 150)
     np.testing.assert_array_equal(got, _reference_spikes(vid, t, x, y, 150))
+
+
+def test_fast_after_removal_equals_recomputing() -> None:
+    rng = np.random.default_rng(0)
+    n = 400
+    vid = np.sort(rng.integers(0, 5, n))
+    t = np.arange(n) * 20.0
+    x, y = np.cumsum(rng.normal(0, 300, n)), np.cumsum(rng.normal(0, 300, n))
+    fast = fast_segments(vid, t, x, y, 60)
+    assert fast.any() and not fast.all()
+    keep = np.sort(rng.choice(n, 250, replace=False))
+    np.testing.assert_array_equal(
+        fast_after_removal(fast, keep, vid, t, x, y, 60),
+        fast_segments(vid[keep], t[keep], x[keep], y[keep], 60))

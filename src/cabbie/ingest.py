@@ -49,7 +49,9 @@ from cabbie.matching import cell_visits, moves_from_visits, visits_per_trip
 from cabbie.timezone import local_to_utc, utc_offsets
 from cabbie.traffic import build_ttm
 from cabbie.trajectories import schema
-from cabbie.trajectories.clean import duplicate_masks, speed_spikes, window_masks
+from cabbie.trajectories.clean import (
+    duplicate_masks, fast_after_removal, fast_segments, speed_spikes, window_masks,
+)
 from cabbie.trajectories.readers import Source, open_source
 from cabbie.trajectories.trips import segment_trips
 
@@ -289,7 +291,8 @@ class _ParquetSink:
 
     def __enter__(self) -> _ParquetSink:
         tmp = self._ctx.__enter__()
-        strings = [f.name for f in self.schema if pa.types.is_string(f.type)]
+        strings = [f.name for f in self.schema
+                   if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)]
         floats = {f.name: "BYTE_STREAM_SPLIT" for f in self.schema if pa.types.is_floating(f.type)}
         self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd",
                                         use_dictionary=strings, column_encoding=floats)
@@ -334,6 +337,10 @@ def _ms(t: np.ndarray) -> pa.Array:
 
 
 def _as_str(arr: pa.Array | pa.ChunkedArray) -> pa.Array:
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks()
+    if pa.types.is_dictionary(arr.type):
+        arr = arr.dictionary_decode()
     return pc.cast(arr, pa.string())
 
 
@@ -415,9 +422,13 @@ def process_vehicles(
     code[alive[conflict]] = _REASON_CODE[schema.TIME_CONFLICT]
     alive = np.flatnonzero(code < 0)
     x, y = local_metres(lon, lat, lat0=(grid.min_lat + grid.max_lat) / 2)
-    spikes = speed_spikes(vid[alive], t[alive], x[alive], y[alive], cfg.max_speed_kmh)
+    av, at, ax, ay = vid[alive], t[alive], x[alive], y[alive]
+    fast = fast_segments(av, at, ax, ay, cfg.max_speed_kmh)
+    spikes = speed_spikes(av, at, ax, ay, cfg.max_speed_kmh, fast=fast)
     code[alive[spikes]] = _REASON_CODE[schema.SPEED_JUMP]
-    keep = np.flatnonzero(code < 0)
+    kept_alive = np.flatnonzero(~spikes)  # positions within ``alive``
+    fast = fast_after_removal(fast, kept_alive, av, at, ax, ay, cfg.max_speed_kmh)
+    keep = alive[kept_alive]
 
     occupied = None
     occ_col = cand.column("occupied")
@@ -430,7 +441,7 @@ def process_vehicles(
         trip_key = trip_key.to_numpy(zero_copy_only=False).astype(np.int64)[keep]
     kt, klon, klat = t[keep], lon[keep], lat[keep]
     trip_no = segment_trips(vid[keep], kt, x[keep], y[keep], cfg, occupied=occupied,
-                            trip_key=trip_key)
+                            trip_key=trip_key, fast=fast)
 
     in_trip = np.flatnonzero(trip_no >= 0)
     y, x = grid.to_continuous(klon[in_trip], klat[in_trip])
@@ -443,7 +454,9 @@ def process_vehicles(
     stats: Counter[str] = Counter(trips_too_short=int((~good).sum()))
 
     # Points: every kept row, with its trip (NULL if in no kept trip).
-    kveh = _as_str(veh.take(pa.array(keep)))
+    # Vehicle ids become text once per vehicle, not once per fix: a dictionary column.
+    names = _as_str(veh.take(pa.array(np.flatnonzero(np.diff(vid, prepend=-1)))))
+    kveh = pa.DictionaryArray.from_arrays(pa.array(vid[keep], pa.int32()), names)
     points = pa.table({
         "vehicle_id": kveh, "ts": _ms(kt), "lon": klon, "lat": klat,
         "occupied": pa.array(occupied) if occupied is not None else pa.nulls(len(keep), pa.bool_()),
@@ -454,7 +467,7 @@ def process_vehicles(
     rejects = pa.table({
         "source": files.take(cand.column("fid").take(pa.array(rej))),
         "line": cand.column("line").take(pa.array(rej)),
-        "vehicle_id": _as_str(veh.take(pa.array(rej))), "ts": _ms(t[rej]),
+        "vehicle_id": names.take(pa.array(vid[rej])), "ts": _ms(t[rej]),
         "lon": lon[rej], "lat": lat[rej], "raw": pa.nulls(len(rej), pa.string()),
         "reason": pa.array(np.asarray(schema.REASONS, dtype=object)[code[rej]], pa.string()),
     })
@@ -503,7 +516,7 @@ def _trips_table(
     start, end = kt[first], kt[last]
     day, slot = _day_slot(start, cfg)
     return pa.table({
-        "trip_id": trip_id[first], "vehicle_id": kveh.take(pa.array(first)),
+        "trip_id": trip_id[first], "vehicle_id": _as_str(kveh.take(pa.array(first))),
         "source_trip": pc.cast(key_col, pa.string()).take(pa.array(keep[first])),
         "start": _ms(start), "end": _ms(end), "day": day, "slot": slot,
         "origin_row": visits.row[vf].astype(np.int16), "origin_col": visits.col[vf].astype(np.int16),

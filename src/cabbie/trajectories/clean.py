@@ -48,13 +48,42 @@ def duplicate_masks(
     return later & same_pos, later & ~same_pos
 
 
-def speed_spikes(
+def fast_segments(
     vid: IntArray, t: FloatArray, x: FloatArray, y: FloatArray, max_kmh: float
+) -> BoolArray:
+    """Return fast[i]: the segment from row i to row i+1 of the same vehicle beats ``max_kmh``."""
+    if len(t) < 2:
+        return np.zeros(0, dtype=bool)
+    speed = segment_speed(t[:-1], x[:-1], y[:-1], t[1:], x[1:], y[1:])
+    return (vid[1:] == vid[:-1]) & (speed > max_kmh / 3.6)
+
+
+def fast_after_removal(
+    fast: BoolArray, keep: npt.NDArray[np.intp], vid: IntArray, t: FloatArray, x: FloatArray,
+    y: FloatArray, max_kmh: float,
+) -> BoolArray:
+    """Return :func:`fast_segments` of the rows ``keep`` (sorted indices), reusing ``fast`` for
+    the segments that removing rows did not change and computing only the new ones."""
+    if len(keep) < 2:
+        return np.zeros(0, dtype=bool)
+    a, b = keep[:-1], keep[1:]
+    out = fast[np.minimum(a, len(fast) - 1)] if len(fast) else np.zeros(len(a), dtype=bool)
+    new = np.flatnonzero(b != a + 1)
+    if len(new):
+        na, nb = a[new], b[new]
+        speed = segment_speed(t[na], x[na], y[na], t[nb], x[nb], y[nb])
+        out[new] = (vid[na] == vid[nb]) & (speed > max_kmh / 3.6)
+    return out
+
+
+def speed_spikes(
+    vid: IntArray, t: FloatArray, x: FloatArray, y: FloatArray, max_kmh: float,
+    fast: BoolArray | None = None,
 ) -> BoolArray:
     """Return the mask of spike fixes: reached and left faster than ``max_kmh``.
 
-    ``x``, ``y``: positions in metres (:func:`grid.local_metres`).
-    Interior spikes are removed in rounds (removing one can reveal the next, e.g. two garbage
+    ``x``, ``y``: positions in metres (:func:`grid.local_metres`); ``fast``: their
+    :func:`fast_segments`, if already known. Interior spikes are removed in rounds (removing one can reveal the next, e.g. two garbage
     fixes in a row); then a vehicle's first or last fix is a spike if its one segment is too fast.
     A fast segment between two plausible fixes is not a spike: it is a jump that splits the trip.
     Time must be strictly increasing within a vehicle (apply duplicate_masks first).
@@ -65,7 +94,8 @@ def speed_spikes(
     if n < 2:
         return spikes
     same = vid[1:] == vid[:-1]
-    fast = same & (segment_speed(t[:-1], x[:-1], y[:-1], t[1:], x[1:], y[1:]) > vmax)
+    if fast is None:
+        fast = fast_segments(vid, t, x, y, max_kmh)
     if not fast.any():
         return spikes
     # A fix can only turn out to be a spike near a fast segment, so the rounds run on windows of

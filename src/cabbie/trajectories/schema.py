@@ -39,7 +39,7 @@ MIN_EPOCH_S = 315_532_800.0  # 1980-01-01
 MAX_EPOCH_S = 4_102_444_800.0  # 2100-01-01
 
 POINTS_SCHEMA = pa.schema([
-    ("vehicle_id", pa.string()),
+    ("vehicle_id", pa.dictionary(pa.int32(), pa.string())),  # text, dictionary-encoded
     ("ts", pa.timestamp("ms", tz="UTC")),
     ("lon", pa.float64()),
     ("lat", pa.float64()),

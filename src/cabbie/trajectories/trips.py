@@ -14,7 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from cabbie.config import IngestConfig
-from cabbie.trajectories.clean import BoolArray, FloatArray, IntArray, segment_speed
+from cabbie.trajectories.clean import BoolArray, FloatArray, IntArray, fast_segments
 
 
 def segment_trips(
@@ -26,21 +26,22 @@ def segment_trips(
     *,
     occupied: BoolArray | None = None,
     trip_key: npt.NDArray[np.int64] | None = None,
+    fast: BoolArray | None = None,
 ) -> IntArray:
     """Return the trip number (0, 1, ... in row order) of each fix, -1 for fixes in no trip.
 
     ``x``, ``y``: positions in metres (:func:`grid.local_metres`).
     ``occupied``: the flag per fix (False for unknown), ``trip_key``: an integer code of the
-    source trip per fix; both None when the source has none.
+    source trip per fix; both None when the source has none. ``fast``: the rows'
+    :func:`clean.fast_segments`, if already known.
     """
     n = len(t)
     brk = np.ones(n, dtype=bool)  # brk[i]: a trip cannot continue from fix i-1 to fix i
     keep = np.ones(n, dtype=bool)
     if n > 1:
-        speed = segment_speed(t[:-1], x[:-1], y[:-1], t[1:], x[1:], y[1:])
-        brk[1:] = (vid[1:] != vid[:-1]) | (t[1:] - t[:-1] > cfg.gap_s) | (
-            speed > cfg.max_speed_kmh / 3.6
-        )
+        if fast is None:
+            fast = fast_segments(vid, t, x, y, cfg.max_speed_kmh)
+        brk[1:] = (vid[1:] != vid[:-1]) | (t[1:] - t[:-1] > cfg.gap_s) | fast
         if trip_key is not None:
             brk[1:] |= trip_key[1:] != trip_key[:-1]
         if occupied is not None:

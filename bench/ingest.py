@@ -1,0 +1,109 @@
+"""Ingest throughput and memory: generated fixes (Parquet) -> RUN/ttm.npz and demos.
+
+Usage: python bench/ingest.py [--fixes 10000000] [--repeat 3] [--dir /tmp/cabbie-bench]
+
+Prints, for the same Parquet file in the same run:
+- end-to-end ingest time (Parquet -> points, rejects, trips, moves, ttm.npz, demos) and fixes/s;
+- the baseline: DuckDB alone reading the file and sorting it by (vehicle, time) into Arrow,
+  the floor that any ingest pays; the ratio ingest / baseline says what cleaning, trips,
+  matching, maps and writing cost on top;
+- peak resident memory of an ingest of N/4 and of N fixes (separate processes), to show that
+  memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
+  sort spills to disk beyond its memory limit).
+Times are the best of --repeat runs; this machine is noisy, so read ratios, not absolutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from cabbie.config import IngestConfig
+from cabbie.db import connect, literal
+from cabbie.ingest import IngestRequest, run_ingest
+from cabbie.simulate.sample import write_sample
+
+
+def _ingest_once(raw: Path, out: Path) -> dict:
+    t = time.perf_counter()
+    m = run_ingest(IngestRequest("parquet", raw, out, cfg=IngestConfig(tz="Asia/Shanghai")),
+                   force=True)
+    return {"seconds": time.perf_counter() - t, "manifest": m}
+
+
+def _baseline_once(raw: Path) -> float:
+    con = connect()
+    t = time.perf_counter()
+    reader = con.sql(f"SELECT * FROM read_parquet({literal(raw)}) ORDER BY vehicle_id, ts"
+                     ).to_arrow_reader(1_000_000)
+    rows = sum(len(b) for b in reader)
+    assert rows > 0
+    return time.perf_counter() - t
+
+
+def _child(raw: Path, out: Path) -> None:
+    r = _ingest_once(raw, out)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"seconds": r["seconds"], "peak_mb": peak_mb}))
+
+
+def _peak(raw: Path, out: Path) -> dict:
+    res = subprocess.run([sys.executable, __file__, "--child", str(raw), str(out)],
+                         check=True, capture_output=True, text=True)
+    data: dict = json.loads(res.stdout.strip().splitlines()[-1])
+    return data
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fixes", type=int, default=10_000_000)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "cabbie-bench")
+    ap.add_argument("--child", nargs=2, type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        _child(*args.child)
+        return
+    args.dir.mkdir(parents=True, exist_ok=True)
+    sizes = {"N/4": args.fixes // 4, "N": args.fixes}
+    raws = {}
+    for label, n in sizes.items():
+        raw = args.dir / f"fixes-{n}.parquet"
+        if not raw.exists():
+            t = time.perf_counter()
+            write_sample(raw, n, seed=1)
+            print(f"generated {n:,} fixes in {time.perf_counter() - t:.1f} s -> {raw}")
+        raws[label] = raw
+
+    raw, out = raws["N"], args.dir / "run"
+    ingest_s = min(_ingest_once(raw, out)["seconds"] for _ in range(args.repeat))
+    base_s = min(_baseline_once(raw) for _ in range(args.repeat))
+    m = json.loads((out / "manifest.json").read_text())
+    c = m["stages"]["clean"]
+    print(f"\nfixes: {c['rows_in']:,}  kept: {c['rows_kept']:,}  trips: {c['trips']:,}  "
+          f"moves: {c['moves']:,}")
+    print(f"clean-stage step timings (last run): {c['timings_s']}")
+    print(f"ingest (Parquet -> ttm.npz + demos): {ingest_s:.2f} s = "
+          f"{c['rows_in'] / ingest_s / 1e6:.2f} M fixes/s   (goal: >= 2 M fixes/s)")
+    print(f"baseline (DuckDB read + sort only):  {base_s:.2f} s = "
+          f"{c['rows_in'] / base_s / 1e6:.2f} M fixes/s")
+    print(f"ratio ingest / baseline: {ingest_s / base_s:.2f}x")
+
+    peaks = {label: _peak(raws[label], args.dir / f"run-{label.replace('/', '')}")
+             for label in sizes}
+    for label, p in peaks.items():
+        print(f"peak RSS, ingest of {sizes[label]:>11,} fixes ({label}): {p['peak_mb']:7.0f} MB")
+    ratio = peaks["N"]["peak_mb"] / peaks["N/4"]["peak_mb"]
+    print(f"peak memory ratio N / (N/4): {ratio:.2f}x for 4x the fixes")
+    points_mb = (out / "points.parquet").stat().st_size / 1e6
+    print(f"output points.parquet for N: {points_mb:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
