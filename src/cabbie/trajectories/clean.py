@@ -22,8 +22,14 @@ _DAY = 86400
 def window_masks(local_s: FloatArray, cfg: IngestConfig) -> tuple[BoolArray, BoolArray]:
     """Return (not_weekday, outside_hours) masks from local epoch seconds."""
     day = np.floor(local_s / _DAY)
-    # 1970-01-01 was a Thursday: (day + 3) % 7 gives Monday = 0 ... Sunday = 6.
-    not_weekday = ((day + 3) % 7 >= 5) if cfg.weekdays_only else np.zeros(local_s.shape, bool)
+    if cfg.weekdays_only and len(day):
+        # 1970-01-01 was a Thursday: (day + 3) % 7 gives Monday = 0 ... Sunday = 6. Look the
+        # weekday up per calendar day (few) instead of a float modulo per fix (many).
+        first = day.min()
+        days = np.arange(first, day.max() + 1)
+        not_weekday = ((days + 3) % 7 >= 5)[(day - first).astype(np.int64)]
+    else:
+        not_weekday = np.zeros(local_s.shape, bool)
     sod = local_s - day * _DAY
     lo, hi = cfg.hours
     outside = (sod < lo * 3600) | (sod >= hi * 3600)
@@ -44,6 +50,8 @@ def duplicate_masks(
         tie_start[1:] = (vid[1:] != vid[:-1]) | (t[1:] != t[:-1])
     first = np.maximum.accumulate(np.where(tie_start, np.arange(n), 0))
     later = ~tie_start
+    if not later.any():  # the common case: no two fixes of a vehicle share a timestamp
+        return later, later.copy()
     same_pos = (lon == lon[first]) & (lat == lat[first])
     return later & same_pos, later & ~same_pos
 
