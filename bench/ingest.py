@@ -32,16 +32,18 @@ from cabbie.simulate.sample import write_sample
 
 def _ingest_once(raw: Path, out: Path) -> dict:
     t = time.perf_counter()
-    m = run_ingest(IngestRequest("parquet", raw, out, cfg=IngestConfig(tz="Asia/Shanghai")),
-                   force=True)
+    m = run_ingest(
+        IngestRequest("parquet", raw, out, cfg=IngestConfig(tz="Asia/Shanghai")), force=True
+    )
     return {"seconds": time.perf_counter() - t, "manifest": m}
 
 
 def _baseline_once(raw: Path) -> float:
     con = connect()
     t = time.perf_counter()
-    reader = con.sql(f"SELECT * FROM read_parquet({literal(raw)}) ORDER BY vehicle_id, ts"
-                     ).to_arrow_reader(1_000_000)
+    reader = con.sql(
+        f"SELECT * FROM read_parquet({literal(raw)}) ORDER BY vehicle_id, ts"
+    ).to_arrow_reader(1_000_000)
     rows = sum(len(b) for b in reader)
     assert rows > 0
     return time.perf_counter() - t
@@ -54,8 +56,12 @@ def _child(raw: Path, out: Path) -> None:
 
 
 def _peak(raw: Path, out: Path) -> dict:
-    res = subprocess.run([sys.executable, __file__, "--child", str(raw), str(out)],
-                         check=True, capture_output=True, text=True)
+    res = subprocess.run(
+        [sys.executable, __file__, "--child", str(raw), str(out)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     data: dict = json.loads(res.stdout.strip().splitlines()[-1])
     return data
 
@@ -86,17 +92,24 @@ def main() -> None:
     base_s = min(_baseline_once(raw) for _ in range(args.repeat))
     m = json.loads((out / "manifest.json").read_text())
     c = m["stages"]["clean"]
-    print(f"\nfixes: {c['rows_in']:,}  kept: {c['rows_kept']:,}  trips: {c['trips']:,}  "
-          f"moves: {c['moves']:,}")
+    print(
+        f"\nfixes: {c['rows_in']:,}  kept: {c['rows_kept']:,}  trips: {c['trips']:,}  "
+        f"moves: {c['moves']:,}"
+    )
     print(f"clean-stage step timings (last run): {c['timings_s']}")
-    print(f"ingest (Parquet -> ttm.npz + demos): {ingest_s:.2f} s = "
-          f"{c['rows_in'] / ingest_s / 1e6:.2f} M fixes/s   (goal: >= 2 M fixes/s)")
-    print(f"baseline (DuckDB read + sort only):  {base_s:.2f} s = "
-          f"{c['rows_in'] / base_s / 1e6:.2f} M fixes/s")
+    print(
+        f"ingest (Parquet -> ttm.npz + demos): {ingest_s:.2f} s = "
+        f"{c['rows_in'] / ingest_s / 1e6:.2f} M fixes/s   (goal: >= 2 M fixes/s)"
+    )
+    print(
+        f"baseline (DuckDB read + sort only):  {base_s:.2f} s = "
+        f"{c['rows_in'] / base_s / 1e6:.2f} M fixes/s"
+    )
     print(f"ratio ingest / baseline: {ingest_s / base_s:.2f}x")
 
-    peaks = {label: _peak(raws[label], args.dir / f"run-{label.replace('/', '')}")
-             for label in sizes}
+    peaks = {
+        label: _peak(raws[label], args.dir / f"run-{label.replace('/', '')}") for label in sizes
+    }
     for label, p in peaks.items():
         print(f"peak RSS, ingest of {sizes[label]:>11,} fixes ({label}): {p['peak_mb']:7.0f} MB")
     ratio = peaks["N"]["peak_mb"] / peaks["N/4"]["peak_mb"]

@@ -71,10 +71,19 @@ def test_duplicates_and_time_conflicts() -> None:
 def test_window_weekday_and_hours_in_local_time() -> None:
     cfg = IngestConfig(tz="Asia/Shanghai", hours=(8, 20))
     # 2008-02-01 was a Friday, 2008-02-02 a Saturday (local).
-    local = np.array([
-        np.datetime64("2008-02-01T08:00:00"), np.datetime64("2008-02-01T07:59:59"),
-        np.datetime64("2008-02-01T20:00:00"), np.datetime64("2008-02-02T12:00:00"),
-    ]).astype("datetime64[s]").astype(np.int64).astype(float)
+    local = (
+        np.array(
+            [
+                np.datetime64("2008-02-01T08:00:00"),
+                np.datetime64("2008-02-01T07:59:59"),
+                np.datetime64("2008-02-01T20:00:00"),
+                np.datetime64("2008-02-02T12:00:00"),
+            ]
+        )
+        .astype("datetime64[s]")
+        .astype(np.int64)
+        .astype(float)
+    )
     not_weekday, outside = window_masks(local, cfg)
     assert not_weekday.tolist() == [False, False, False, True]
     assert outside.tolist() == [False, True, True, False]
@@ -152,14 +161,20 @@ def _reference_spikes(vid, t, x, y, vmax_kmh):  # type: ignore[no-untyped-def]
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 3), st.floats(0, 0.4), st.booleans(),
-                          st.floats(-20, 20)), min_size=2, max_size=120))
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 3), st.floats(0, 0.4), st.booleans(), st.floats(-20, 20)),
+        min_size=2,
+        max_size=120,
+    )
+)
 def test_windowed_spikes_equal_the_full_rounds(rows: list[tuple[int, float, bool, float]]) -> None:
     vid = np.sort(np.array([r[0] for r in rows], dtype=np.int64))
     t = np.arange(len(rows)) * 30.0
-    km = np.cumsum([r[1] for r in rows]) + np.array([r[3] if r[2] and r[1] < 0.05 else 0
-                                                     for r in rows])
-    v, _, x, y = _track(list(km))
+    km = np.cumsum([r[1] for r in rows]) + np.array(
+        [r[3] if r[2] and r[1] < 0.05 else 0 for r in rows]
+    )
+    _v, _, x, y = _track(list(km))
     got = speed_spikes(vid, t, x, y, 150)
     np.testing.assert_array_equal(got, _reference_spikes(vid, t, x, y, 150))
 
@@ -175,4 +190,5 @@ def test_fast_after_removal_equals_recomputing() -> None:
     keep = np.sort(rng.choice(n, 250, replace=False))
     np.testing.assert_array_equal(
         fast_after_removal(fast, keep, vid, t, x, y, 60),
-        fast_segments(vid[keep], t[keep], x[keep], y[keep], 60))
+        fast_segments(vid[keep], t[keep], x[keep], y[keep], 60),
+    )

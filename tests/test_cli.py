@@ -14,8 +14,23 @@ def test_ingest_and_info_print_the_summary(tmp_path: Path) -> None:
     res = runner.invoke(app, ["simulate", "sample", "--out", str(raw), "--fixes", "20000"])
     assert res.exit_code == 0, res.output
     out = tmp_path / "run"
-    res = runner.invoke(app, ["ingest", "--format", "parquet", str(raw), "--out", str(out),
-                              "--tz", "Asia/Shanghai", "--slot", "30min", "--hours", "8-20"])
+    res = runner.invoke(
+        app,
+        [
+            "ingest",
+            "--format",
+            "parquet",
+            str(raw),
+            "--out",
+            str(out),
+            "--tz",
+            "Asia/Shanghai",
+            "--slot",
+            "30min",
+            "--hours",
+            "8-20",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "rows in" in res.output and "20,000" in res.output
     assert "trips kept" in res.output and "08:30" in res.output
@@ -24,20 +39,54 @@ def test_ingest_and_info_print_the_summary(tmp_path: Path) -> None:
 
 
 def test_user_errors_are_one_line_not_a_traceback(tmp_path: Path) -> None:
-    res = runner.invoke(app, ["ingest", "--format", "tdrive", str(tmp_path / "nope"),
-                              "--out", str(tmp_path / "r")])
+    res = runner.invoke(
+        app, ["ingest", "--format", "tdrive", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]
+    )
     assert res.exit_code == 2
     assert "nope: no such file" in res.output and "Traceback" not in res.output
-    res = runner.invoke(app, ["ingest", "--format", "csv", str(tmp_path), "--out",
-                              str(tmp_path / "r"), "--hours", "9-7"])
+    res = runner.invoke(
+        app,
+        [
+            "ingest",
+            "--format",
+            "csv",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "r"),
+            "--hours",
+            "9-7",
+        ],
+    )
     assert res.exit_code == 2 and "--hours 9-7" in res.output
-    res = runner.invoke(app, ["ingest", "--format", "csv", str(tmp_path), "--out",
-                              str(tmp_path / "r"), "--bbox", "atlantis"])
+    res = runner.invoke(
+        app,
+        [
+            "ingest",
+            "--format",
+            "csv",
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "r"),
+            "--bbox",
+            "atlantis",
+        ],
+    )
     assert res.exit_code == 2 and "atlantis" in res.output
     res = runner.invoke(app, ["info", str(tmp_path)])
     assert res.exit_code == 2 and "no manifest.json" in res.output
     bad = tmp_path / "x.csv"
     bad.write_text("a,b\n1,2\n")
-    res = runner.invoke(app, ["ingest", "--format", "csv", str(bad), "--out", str(tmp_path / "r"),
-                              "--tz", "Mars/Olympus"])
+    res = runner.invoke(
+        app,
+        [
+            "ingest",
+            "--format",
+            "csv",
+            str(bad),
+            "--out",
+            str(tmp_path / "r"),
+            "--tz",
+            "Mars/Olympus",
+        ],
+    )
     assert res.exit_code == 2 and "Mars/Olympus" in res.output

@@ -21,7 +21,14 @@ def test_max_edges_belong_to_last_cell() -> None:
 
 def test_direction_order_and_lookup() -> None:
     assert DIRECTION_OFFSETS.tolist() == [
-        [-1, 0], [-1, 1], [0, 1], [1, 1], [1, 0], [1, -1], [0, -1], [-1, -1]
+        [-1, 0],
+        [-1, 1],
+        [0, 1],
+        [1, 1],
+        [1, 0],
+        [1, -1],
+        [0, -1],
+        [-1, -1],
     ]
     assert direction_of(DIRECTION_OFFSETS[:, 0], DIRECTION_OFFSETS[:, 1]).tolist() == list(range(8))
     assert int(direction_of(0, 0)) == -1

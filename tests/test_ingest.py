@@ -76,15 +76,23 @@ def test_ttm_is_the_mean_of_its_moves_and_nan_without_data(run: tuple[Path, dict
     # Recompute one busy entry directly from the moves.
     d, s, k, r, c = np.unravel_index(np.argmax(maps.count), maps.count.shape)
     day = (maps.day[d] - np.datetime64("1970-01-01", "D")).astype(int)
-    sel = (ok & (mv["slot"].to_numpy() == s) & (mv["direction"].to_numpy() == k)
-           & (mv["row"].to_numpy() == r) & (mv["col"].to_numpy() == c)
-           & (mv["day"].cast("int32").to_numpy() == day))
+    sel = (
+        ok
+        & (mv["slot"].to_numpy() == s)
+        & (mv["direction"].to_numpy() == k)
+        & (mv["row"].to_numpy() == r)
+        & (mv["col"].to_numpy() == c)
+        & (mv["day"].cast("int32").to_numpy() == day)
+    )
     assert sel.sum() == maps.count[d, s, k, r, c]
-    assert maps.ttm[d, s, k, r, c] == pytest.approx(mv["traverse_s"].to_numpy()[sel].mean(), rel=1e-5)
+    assert maps.ttm[d, s, k, r, c] == pytest.approx(
+        mv["traverse_s"].to_numpy()[sel].mean(), rel=1e-5
+    )
     assert maps.ttm.shape[1:] == (36, 8, 20, 20) and maps.slot_start[0] == 8 * 3600
     assert all(np.datetime64(x, "D").astype(object).weekday() < 5 for x in maps.day)
     assert m["stages"]["ttm"]["coverage_by_slot"][0] == pytest.approx(
-        maps.coverage_by_slot()[0], abs=1e-4)
+        maps.coverage_by_slot()[0], abs=1e-4
+    )
 
 
 def test_demos_and_trips_tables(run: tuple[Path, dict]) -> None:
@@ -92,8 +100,17 @@ def test_demos_and_trips_tables(run: tuple[Path, dict]) -> None:
     demos = pq.read_table(out / "demos.parquet")
     trips = pq.read_table(out / "trips.parquet")
     assert len(demos) == m["stages"]["clean"]["moves"]
-    assert demos.column_names == ["trip_id", "step", "day", "slot", "row", "col", "dest_row",
-                                  "dest_col", "action"]
+    assert demos.column_names == [
+        "trip_id",
+        "step",
+        "day",
+        "slot",
+        "row",
+        "col",
+        "dest_row",
+        "dest_col",
+        "action",
+    ]
     assert len(trips) == m["stages"]["clean"]["trips"]
     assert len(set(trips["trip_id"].to_pylist())) == len(trips)
     dur = trips["duration_s"].to_numpy()
@@ -102,14 +119,17 @@ def test_demos_and_trips_tables(run: tuple[Path, dict]) -> None:
     last = pq.read_table(out / "moves.parquet").to_pylist()
     end = {}
     for mv in last:
-        end[mv["trip_id"]] = (mv["row"] + DIRECTION_OFFSETS[mv["direction"], 0],
-                              mv["col"] + DIRECTION_OFFSETS[mv["direction"], 1])
+        end[mv["trip_id"]] = (
+            mv["row"] + DIRECTION_OFFSETS[mv["direction"], 0],
+            mv["col"] + DIRECTION_OFFSETS[mv["direction"], 1],
+        )
     for t in trips.to_pylist()[:200]:
         assert end[t["trip_id"]] == (t["dest_row"], t["dest_col"])
 
 
-def test_batch_size_does_not_change_the_result(sample: Path, run: tuple[Path, dict],
-                                               tmp_path: Path) -> None:
+def test_batch_size_does_not_change_the_result(
+    sample: Path, run: tuple[Path, dict], tmp_path: Path
+) -> None:
     out, m = run
     req = IngestRequest("parquet", sample, tmp_path, cfg=IngestConfig(tz="Asia/Shanghai"))
     m2 = run_ingest(req, batch_rows=1_000_000)
@@ -119,8 +139,9 @@ def test_batch_size_does_not_change_the_result(sample: Path, run: tuple[Path, di
     assert pq.read_table(out / "moves.parquet").equals(pq.read_table(tmp_path / "moves.parquet"))
 
 
-def test_resume_skips_done_stages_and_force_redoes(sample: Path, tmp_path: Path,
-                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_resume_skips_done_stages_and_force_redoes(
+    sample: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     req = IngestRequest("parquet", sample, tmp_path, cfg=IngestConfig(tz="Asia/Shanghai"))
     calls = {"n": 0}
     real = ingest_mod.process_vehicles
@@ -146,8 +167,9 @@ def test_resume_skips_done_stages_and_force_redoes(sample: Path, tmp_path: Path,
     assert (tmp_path / "moves.parquet").stat().st_mtime_ns == mtime
     assert again["stages"] == first["stages"]
     monkeypatch.setattr(ingest_mod, "process_vehicles", real)
-    changed = IngestRequest("parquet", sample, tmp_path,
-                            cfg=IngestConfig(tz="Asia/Shanghai", ttm_stat="median"))
+    changed = IngestRequest(
+        "parquet", sample, tmp_path, cfg=IngestConfig(tz="Asia/Shanghai", ttm_stat="median")
+    )
     m3 = run_ingest(changed)
     assert m3["config"]["ttm_stat"] == "median" and m3["fingerprint"] != first["fingerprint"]
     forced = run_ingest(changed, force=True)
@@ -155,8 +177,16 @@ def test_resume_skips_done_stages_and_force_redoes(sample: Path, tmp_path: Path,
 
 
 def test_data_bbox(sample: Path, tmp_path: Path) -> None:
-    m = run_ingest(IngestRequest("parquet", sample, tmp_path, bbox="data", size="8x10",
-                                 cfg=IngestConfig(tz="Asia/Shanghai")))
+    m = run_ingest(
+        IngestRequest(
+            "parquet",
+            sample,
+            tmp_path,
+            bbox="data",
+            size="8x10",
+            cfg=IngestConfig(tz="Asia/Shanghai"),
+        )
+    )
     g = Grid.from_dict(m["grid"])
     assert (g.rows, g.cols) == (8, 10)
     assert 116.26 < g.min_lon < 116.3 and 116.46 < g.max_lon < 116.5
@@ -164,20 +194,34 @@ def test_data_bbox(sample: Path, tmp_path: Path) -> None:
 
 
 _GOOD = st.builds(
-    lambda v, s, lon, lat: f"{v},2008-02-0{4 + s // 7200} {8 + (s % 7200) // 3600:02d}:"
-                           f"{(s % 3600) // 60:02d}:{s % 60:02d},{lon:.5f},{lat:.5f}",
-    st.integers(1, 3), st.integers(0, 14399), st.floats(116.2, 116.6), st.floats(39.8, 40.0))
+    lambda v, s, lon, lat: (
+        f"{v},2008-02-0{4 + s // 7200} {8 + (s % 7200) // 3600:02d}:"
+        f"{(s % 3600) // 60:02d}:{s % 60:02d},{lon:.5f},{lat:.5f}"
+    ),
+    st.integers(1, 3),
+    st.integers(0, 14399),
+    st.floats(116.2, 116.6),
+    st.floats(39.8, 40.0),
+)
 _BAD = st.one_of(
-    st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\n\r\x00"),
-            max_size=40),
-    st.just("1,2008-02-04 09:00:00,0,0"), st.just("1,2008-02-04 09:00:00,116.4"),
-    st.just("1,2008-13-45 99:00:00,116.4,39.9"), st.just(",,,"), st.just("1,2008-02-04 09:00:00,nan,39.9"),
+    st.text(
+        st.characters(blacklist_categories=("Cs",), blacklist_characters="\n\r\x00"), max_size=40
+    ),
+    st.just("1,2008-02-04 09:00:00,0,0"),
+    st.just("1,2008-02-04 09:00:00,116.4"),
+    st.just("1,2008-13-45 99:00:00,116.4,39.9"),
+    st.just(",,,"),
+    st.just("1,2008-02-04 09:00:00,nan,39.9"),
 )
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(st.lists(st.one_of(_GOOD, _GOOD, _BAD), min_size=1, max_size=150), st.booleans())
-def test_fuzzed_tdrive_input_never_loses_a_row(tmp_path: Path, lines: list[str], header: bool) -> None:
+def test_fuzzed_tdrive_input_never_loses_a_row(
+    tmp_path: Path, lines: list[str], header: bool
+) -> None:
     d = Path(tempfile.mkdtemp(dir=tmp_path))
     text = ("id,time,long,lat\n" if header else "") + "\n".join(lines) + "\n"
     (d / "1.txt").write_text(text, encoding="utf-8")

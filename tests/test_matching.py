@@ -29,7 +29,12 @@ def test_straight_east_crossing_times_by_distance() -> None:
 def test_diagonal_skip_is_rasterised_8_connected() -> None:
     # (0.5, 0.5) -> (3.5, 3.5): a pure diagonal, 3 SE moves.
     v = _visits([(0.0, 0.5, 0.5), (60.0, 3.5, 3.5)])
-    assert list(zip(v.row.tolist(), v.col.tolist(), strict=True)) == [(0, 0), (1, 1), (2, 2), (3, 3)]
+    assert list(zip(v.row.tolist(), v.col.tolist(), strict=True)) == [
+        (0, 0),
+        (1, 1),
+        (2, 2),
+        (3, 3),
+    ]
     assert moves_from_visits(v).direction.tolist() == [3, 3, 3]
 
 
@@ -42,8 +47,10 @@ def test_north_moves_and_minor_axis() -> None:
 
 
 def test_fixes_inside_one_cell_make_no_move_and_trips_stay_apart() -> None:
-    v = _visits([(0, 0.2, 0.2), (10, 0.8, 0.8), (20, 0.5, 1.5), (0, 5.5, 5.5), (9, 5.5, 6.5)],
-                trip=[0, 0, 0, 1, 1])
+    v = _visits(
+        [(0, 0.2, 0.2), (10, 0.8, 0.8), (20, 0.5, 1.5), (0, 5.5, 5.5), (9, 5.5, 6.5)],
+        trip=[0, 0, 0, 1, 1],
+    )
     assert v.trip.tolist() == [0, 0, 1, 1]
     m = moves_from_visits(v)
     assert m.trip.tolist() == [0, 1]  # no move across the two trips
@@ -51,9 +58,13 @@ def test_fixes_inside_one_cell_make_no_move_and_trips_stay_apart() -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.floats(0, 19.999), st.floats(0, 19.999)), min_size=2, max_size=30),
-       st.lists(st.floats(0.5, 300), min_size=30, max_size=30))
-def test_visits_are_neighbours_in_time_order(pts: list[tuple[float, float]], dts: list[float]) -> None:
+@given(
+    st.lists(st.tuples(st.floats(0, 19.999), st.floats(0, 19.999)), min_size=2, max_size=30),
+    st.lists(st.floats(0.5, 300), min_size=30, max_size=30),
+)
+def test_visits_are_neighbours_in_time_order(
+    pts: list[tuple[float, float]], dts: list[float]
+) -> None:
     t = np.cumsum(dts[: len(pts)])
     y = np.array([p[0] for p in pts])
     x = np.array([p[1] for p in pts])

@@ -52,7 +52,11 @@ def test_tdrive_without_header_and_zip(tmp_path: Path) -> None:
     rows = _rows(con)
     assert len(src.files) == 2 and src.lines_skipped == 0
     assert [(r["vehicle"], r["line"], r["reason"]) for r in rows] == [
-        ("1", 1, None), ("1", 2, None), ("2", 1, None), ("2", 2, None)]
+        ("1", 1, None),
+        ("1", 2, None),
+        ("2", 1, None),
+        ("2", 2, None),
+    ]
 
 
 def test_unreadable_files_give_one_clear_error(tmp_path: Path) -> None:
@@ -64,9 +68,8 @@ def test_unreadable_files_give_one_clear_error(tmp_path: Path) -> None:
     (bad / "7.txt").write_bytes(b"1,2008-02-02 16:06:08,116.4,39.9\n\x00\x01\x02")
     with pytest.raises(InputError, match=r"7\.txt: line 2: binary"):
         open_source(con, "tdrive", bad)
-    with pytest.raises(InputError, match="no \\*.txt files"):
-        open_source(con, "tdrive", tmp_path / "bin" / ".." / "bin" / ".." / "empty" if False else
-                    _empty_dir(tmp_path))
+    with pytest.raises(InputError, match=r"no \*\.txt files"):
+        open_source(con, "tdrive", _empty_dir(tmp_path))
     with pytest.raises(InputError, match="unknown --format"):
         open_source(con, "gpx", tmp_path)
 
@@ -80,22 +83,34 @@ def _empty_dir(tmp_path: Path) -> Path:
 def test_geolife_user_from_path_and_header(tmp_path: Path) -> None:
     d = tmp_path / "Data" / "042" / "Trajectory"
     d.mkdir(parents=True)
-    header = "Geolife trajectory\nWGS 84\nAltitude is in Feet\nReserved 3\n0,2,255,My Track,0,0,2,8421376\n0\n"
+    header = (
+        "Geolife trajectory\nWGS 84\nAltitude is in Feet\nReserved 3\n"
+        "0,2,255,My Track,0,0,2,8421376\n0\n"
+    )
     (d / "20081023025304.plt").write_text(
         header + "39.984702,116.318417,0,492,39744.1201851852,2008-10-23,02:53:04\n"
-        "39.984683,116.31845,0,492,39744.1202546296,2008-10-23,02:53:10\nbroken\n")
+        "39.984683,116.31845,0,492,39744.1202546296,2008-10-23,02:53:10\nbroken\n"
+    )
     con = connect()
     src = open_source(con, "geolife", tmp_path / "Data")
     rows = _rows(con)
     assert src.lines_skipped == 6 and not src.time_is_local
     assert [(r["vehicle"], r["line"], r["reason"]) for r in rows] == [
-        ("042", 7, None), ("042", 8, None), ("042", 9, "unparseable")]
-    assert rows[0]["lat"] == pytest.approx(39.984702) and rows[0]["lon"] == pytest.approx(116.318417)
+        ("042", 7, None),
+        ("042", 8, None),
+        ("042", 9, "unparseable"),
+    ]
+    assert rows[0]["lat"] == pytest.approx(39.984702) and rows[0]["lon"] == pytest.approx(
+        116.318417
+    )
     assert rows[0]["t"] == pytest.approx(1224730384.0)  # 2008-10-23 02:53:04 GMT
 
 
 def _porto_csv(path: Path, records: list[list[str]]) -> None:
-    head = "TRIP_ID,CALL_TYPE,ORIGIN_CALL,ORIGIN_STAND,TAXI_ID,TIMESTAMP,DAY_TYPE,MISSING_DATA,POLYLINE"
+    head = (
+        "TRIP_ID,CALL_TYPE,ORIGIN_CALL,ORIGIN_STAND,TAXI_ID,TIMESTAMP,DAY_TYPE,MISSING_DATA,"
+        "POLYLINE"
+    )
     lines = [head] + [",".join(r) for r in records]
     path.write_text("\n".join(lines) + "\n")
 
@@ -103,12 +118,25 @@ def _porto_csv(path: Path, records: list[list[str]]) -> None:
 def test_porto_polyline_missing_data_and_bad_records(tmp_path: Path) -> None:
     poly = json.dumps([[-8.61, 41.14], [-8.62, 41.15], [-8.63, 41.16]])
     p = tmp_path / "train.csv"
-    _porto_csv(p, [
-        ["1372636858620000589\t", "C", "", "", "20000589", "1372636858", "A", "False", f'"{poly}"'],
-        ["2", "C", "", "", "20000590", "1372636900", "A", "True", f'"{poly}"'],
-        ["3", "C", "", "", "20000591", "1372636900", "A", "False", '"[]"'],
-        ["4", "C", "", "", "20000592", "1372636900", "A", "False", '"[[-8.6,"'],
-    ])
+    _porto_csv(
+        p,
+        [
+            [
+                "1372636858620000589\t",
+                "C",
+                "",
+                "",
+                "20000589",
+                "1372636858",
+                "A",
+                "False",
+                f'"{poly}"',
+            ],
+            ["2", "C", "", "", "20000590", "1372636900", "A", "True", f'"{poly}"'],
+            ["3", "C", "", "", "20000591", "1372636900", "A", "False", '"[]"'],
+            ["4", "C", "", "", "20000592", "1372636900", "A", "False", '"[[-8.6,"'],
+        ],
+    )
     con = connect()
     src = open_source(con, "porto", p)
     rows = _rows(con)
@@ -129,14 +157,17 @@ def test_porto_wrong_columns(tmp_path: Path) -> None:
 
 def test_csv_with_column_mapping_and_occupancy(tmp_path: Path) -> None:
     p = tmp_path / "fixes.csv"
-    p.write_text("car,when,x,y,busy\n"
-                 "a,2024-03-04 08:00:00,116.4,39.9,1\n"
-                 "a,2024-03-04 08:00:30,116.41,39.9,0\n"
-                 "a,2024-03-04 08:01:00,116.42,39.9,maybe\n"
-                 "b,,116.4,39.9,1\n")
+    p.write_text(
+        "car,when,x,y,busy\n"
+        "a,2024-03-04 08:00:00,116.4,39.9,1\n"
+        "a,2024-03-04 08:00:30,116.41,39.9,0\n"
+        "a,2024-03-04 08:01:00,116.42,39.9,maybe\n"
+        "b,,116.4,39.9,1\n"
+    )
     con = connect()
-    src = open_source(con, "csv", p, columns=parse_columns(
-        "vehicle=car,time=when,lon=x,lat=y,occupied=busy"))
+    src = open_source(
+        con, "csv", p, columns=parse_columns("vehicle=car,time=when,lon=x,lat=y,occupied=busy")
+    )
     rows = _rows(con)
     assert src.time_is_local  # naive text timestamps are wall-clock time in --tz
     assert [r["occupied"] for r in rows[:2]] == [True, False]
@@ -155,8 +186,10 @@ def test_csv_missing_column_is_named(tmp_path: Path) -> None:
 
 def test_csv_broken_lines_are_rejects_with_their_line(tmp_path: Path) -> None:
     p = tmp_path / "fixes.csv"
-    p.write_text("vehicle_id,ts,lon,lat\n1,1700000000,116.4,39.9\n1,1700000030,116.4\n"
-                 "1,1700000060,116.4,39.9,9,9\n1,1700000090,116.41,39.9\n")
+    p.write_text(
+        "vehicle_id,ts,lon,lat\n1,1700000000,116.4,39.9\n1,1700000030,116.4\n"
+        "1,1700000060,116.4,39.9,9,9\n1,1700000090,116.41,39.9\n"
+    )
     con = connect()
     open_source(con, "csv", p)
     rows = _rows(con)
@@ -166,20 +199,36 @@ def test_csv_broken_lines_are_rejects_with_their_line(tmp_path: Path) -> None:
 
 def test_parquet_epoch_ms_and_timestamptz(tmp_path: Path) -> None:
     p = tmp_path / "f.parquet"
-    pq.write_table(pa.table({
-        "vehicle_id": [1, 1], "ts": pa.array([1_700_000_000_000, 1_700_000_030_000]),
-        "lon": [116.4, 116.41], "lat": [39.9, 39.9]}), p)
+    pq.write_table(
+        pa.table(
+            {
+                "vehicle_id": [1, 1],
+                "ts": pa.array([1_700_000_000_000, 1_700_000_030_000]),
+                "lon": [116.4, 116.41],
+                "lat": [39.9, 39.9],
+            }
+        ),
+        p,
+    )
     con = connect()
     src = open_source(con, "parquet", p)
     assert [r["t"] for r in _rows(con)] == [1_700_000_000.0, 1_700_000_030.0]
     assert not src.time_is_local
     p2 = tmp_path / "g.parquet"
-    pq.write_table(pa.table({
-        "vehicle_id": ["x"], "ts": pa.array([1_700_000_000_000], pa.timestamp("ms", tz="UTC")),
-        "lon": [116.4], "lat": [39.9]}), p2)
+    pq.write_table(
+        pa.table(
+            {
+                "vehicle_id": ["x"],
+                "ts": pa.array([1_700_000_000_000], pa.timestamp("ms", tz="UTC")),
+                "lon": [116.4],
+                "lat": [39.9],
+            }
+        ),
+        p2,
+    )
     open_source(con, "parquet", p2)
     assert _rows(con)[0]["t"] == 1_700_000_000.0
     bad = tmp_path / "bad.parquet"
     bad.write_bytes(b"PAR1 not really")
-    with pytest.raises(InputError, match="bad.parquet: cannot read as Parquet"):
+    with pytest.raises(InputError, match=r"bad\.parquet: cannot read as Parquet"):
         open_source(con, "parquet", bad)

@@ -30,7 +30,8 @@ def test_tdrive_sample(shared_data: Path, tmp_path: Path) -> None:
     c = _check_accounting(tmp_path, m)
     lines = sum(
         sum(1 for ln in p.read_text().splitlines() if ln.strip())
-        for p in (shared_data / "tdrive").glob("*.txt"))
+        for p in (shared_data / "tdrive").glob("*.txt")
+    )
     assert c["rows_in"] + c["lines_skipped"] == lines  # every line: a row or a header
     assert c["lines_skipped"] == len(list((shared_data / "tdrive").glob("*.txt")))
     # The README: about 73% of the points lie inside the 4th ring box; garbage exists.
@@ -55,8 +56,11 @@ def test_porto_trips(shared_data: Path, tmp_path: Path) -> None:
 
 def test_geolife_sample(shared_data: Path, tmp_path: Path) -> None:
     cfg = IngestConfig(tz="Asia/Shanghai", hours=(0, 24), weekdays_only=False)
-    m = run_ingest(IngestRequest("geolife", shared_data / "geolife", tmp_path,
-                                 bbox="beijing-5th-ring", cfg=cfg))
+    m = run_ingest(
+        IngestRequest(
+            "geolife", shared_data / "geolife", tmp_path, bbox="beijing-5th-ring", cfg=cfg
+        )
+    )
     c = _check_accounting(tmp_path, m)
     files = list((shared_data / "geolife").rglob("*.plt"))
     assert c["lines_skipped"] >= 6 * len(files)

@@ -19,13 +19,23 @@ CFG = IngestConfig(hours=(8, 9))  # 3 slots of 20 min
 
 def _moves(path: Path, rows: list[tuple[date, int, int, int, int, float | None]]) -> Path:
     day, slot, d, r, c, ts = zip(*rows, strict=True)
-    pq.write_table(pa.table({
-        "trip_id": pa.array(range(len(rows)), pa.int64()),
-        "t_enter": pa.array([datetime(2024, 1, 1)] * len(rows), pa.timestamp("ms", tz="UTC")),
-        "day": pa.array(day, pa.date32()), "slot": pa.array(slot, pa.int16()),
-        "direction": pa.array(d, pa.int8()), "row": pa.array(r, pa.int16()),
-        "col": pa.array(c, pa.int16()), "traverse_s": pa.array(ts, pa.float64()),
-    }), path)
+    pq.write_table(
+        pa.table(
+            {
+                "trip_id": pa.array(range(len(rows)), pa.int64()),
+                "t_enter": pa.array(
+                    [datetime(2024, 1, 1)] * len(rows), pa.timestamp("ms", tz="UTC")
+                ),
+                "day": pa.array(day, pa.date32()),
+                "slot": pa.array(slot, pa.int16()),
+                "direction": pa.array(d, pa.int8()),
+                "row": pa.array(r, pa.int16()),
+                "col": pa.array(c, pa.int16()),
+                "traverse_s": pa.array(ts, pa.float64()),
+            }
+        ),
+        path,
+    )
     return path
 
 
@@ -34,18 +44,32 @@ MON, TUE, SAT, MON2 = date(2024, 3, 4), date(2024, 3, 5), date(2024, 3, 9), date
 
 @pytest.fixture
 def moves(tmp_path: Path) -> Path:
-    return _moves(tmp_path / "moves.parquet", [
-        (MON, 0, 2, 1, 1, 10.0), (MON, 0, 2, 1, 1, 20.0), (MON, 0, 2, 1, 1, 30.0),
-        (MON, 0, 2, 1, 1, 1000.0), (MON, 0, 2, 1, 1, None),  # an outlier; an unknown traverse
-        (TUE, 2, 4, 0, 0, 50.0), (MON2, 1, 0, 2, 2, 7.0),
-    ])
+    return _moves(
+        tmp_path / "moves.parquet",
+        [
+            (MON, 0, 2, 1, 1, 10.0),
+            (MON, 0, 2, 1, 1, 20.0),
+            (MON, 0, 2, 1, 1, 30.0),
+            (MON, 0, 2, 1, 1, 1000.0),
+            (MON, 0, 2, 1, 1, None),  # an outlier; an unknown traverse
+            (TUE, 2, 4, 0, 0, 50.0),
+            (MON2, 1, 0, 2, 2, 7.0),
+        ],
+    )
 
 
 def test_mean_median_trimmed_counts_and_days(moves: Path) -> None:
     con = connect()
     mean = build_ttm(con, moves, GRID, CFG)
     # Weekdays from the first to the last day with data; the weekend is not an axis entry.
-    assert mean.day.tolist() == [MON, TUE, date(2024, 3, 6), date(2024, 3, 7), date(2024, 3, 8), MON2]
+    assert mean.day.tolist() == [
+        MON,
+        TUE,
+        date(2024, 3, 6),
+        date(2024, 3, 7),
+        date(2024, 3, 8),
+        MON2,
+    ]
     assert mean.ttm.shape == (6, 3, 8, 3, 3)
     assert mean.count[0, 0, 2, 1, 1] == 4
     assert mean.ttm[0, 0, 2, 1, 1] == pytest.approx(265.0)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -64,8 +63,10 @@ def read_manifest(run: Path) -> dict[str, Any]:
     """Return the run's manifest, or raise RunError if the directory holds no run."""
     path = Path(run) / MANIFEST
     if not path.exists():
-        raise RunError(f"{run}: no {MANIFEST}; is this a run directory? (create one with "
-                       "`cabbie ingest ... --out RUN`)")
+        raise RunError(
+            f"{run}: no {MANIFEST}; is this a run directory? (create one with "
+            "`cabbie ingest ... --out RUN`)"
+        )
     try:
         data: dict[str, Any] = json.loads(path.read_text())
     except json.JSONDecodeError as exc:

@@ -18,8 +18,11 @@ from cabbie.timezone import TimeZoneError
 from cabbie.trajectories.readers import DEFAULT_TZ, FORMATS, parse_columns
 from cabbie.trajectories.schema import InputError
 
-app = typer.Typer(help="cabbie: learn to route like an experienced taxi driver.",
-                  no_args_is_help=True, pretty_exceptions_enable=False)
+app = typer.Typer(
+    help="cabbie: learn to route like an experienced taxi driver.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+)
 simulate_app = typer.Typer(help="Generate data to run cabbie on.", no_args_is_help=True)
 app.add_typer(simulate_app, name="simulate")
 console = Console()
@@ -34,8 +37,15 @@ def _fail(exc: Exception) -> None:
 
 
 def _ingest(req: IngestRequest, *, force: bool) -> None:
-    with Progress(TextColumn("[bold]ingest[/]"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("rows"), TimeElapsedColumn(), console=err, transient=True) as bar:
+    with Progress(
+        TextColumn("[bold]ingest[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("rows"),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
         task = bar.add_task("rows", total=None)
 
         def tick(done: int, total: int) -> None:
@@ -43,8 +53,9 @@ def _ingest(req: IngestRequest, *, force: bool) -> None:
 
         manifest = run_ingest(req, force=force, progress=tick)
     print_summary(manifest, console)
-    console.print(f"wrote [bold]{req.out}[/] (manifest.json, points, rejects, trips, moves, "
-                  "ttm.npz, demos)")
+    console.print(
+        f"wrote [bold]{req.out}[/] (manifest.json, points, rejects, trips, moves, ttm.npz, demos)"
+    )
 
 
 @app.command()
@@ -53,37 +64,64 @@ def ingest(
     out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
     fmt: Annotated[str, typer.Option("--format", help=f"One of {', '.join(FORMATS)}.")] = "csv",
     grid: Annotated[str, typer.Option(help="ROWSxCOLS.")] = "20x20",
-    bbox: Annotated[str, typer.Option(
-        help="Preset (beijing-4th-ring, beijing-5th-ring, porto), 'minlon,minlat,maxlon,maxlat' "
-             "or 'data' (the data's own 0.1-99.9% extent).")] = "beijing-4th-ring",
+    bbox: Annotated[
+        str,
+        typer.Option(
+            help="Preset (beijing-4th-ring, beijing-5th-ring, porto), "
+            "'minlon,minlat,maxlon,maxlat' "
+            "or 'data' (the data's own 0.1-99.9% extent)."
+        ),
+    ] = "beijing-4th-ring",
     slot: Annotated[str, typer.Option(help="Slot length, e.g. 20min.")] = "20min",
     hours: Annotated[str, typer.Option(help="Local hours kept, START-END.")] = "8-20",
     all_days: Annotated[bool, typer.Option("--all-days", help="Keep weekends too.")] = False,
-    tz: Annotated[str | None, typer.Option(
-        help="Local time zone (IANA); default per format (T-Drive/GeoLife Asia/Shanghai, "
-             "Porto Europe/Lisbon, csv/parquet UTC).")] = None,
-    columns: Annotated[str, typer.Option(
-        help="csv/parquet column mapping: vehicle=...,time=...,lon=...,lat=...[,occupied=...]"
-             "[,trip=...].")] = "",
+    tz: Annotated[
+        str | None,
+        typer.Option(
+            help="Local time zone (IANA); default per format (T-Drive/GeoLife Asia/Shanghai, "
+            "Porto Europe/Lisbon, csv/parquet UTC)."
+        ),
+    ] = None,
+    columns: Annotated[
+        str,
+        typer.Option(
+            help="csv/parquet column mapping: vehicle=...,time=...,lon=...,lat=...[,occupied=...]"
+            "[,trip=...]."
+        ),
+    ] = "",
     max_speed: Annotated[float, typer.Option(help="Implausible speed, km/h.")] = 150.0,
     gap: Annotated[str, typer.Option(help="A longer gap between fixes ends a trip.")] = "5min",
     stay: Annotated[str, typer.Option(help="Standing still this long splits a trip.")] = "5min",
     min_cells: Annotated[int, typer.Option(help="Drop trips visiting fewer cells.")] = 3,
-    all_trips: Annotated[bool, typer.Option(
-        "--all-trips", help="With an occupancy flag, keep the empty trips too.")] = False,
+    all_trips: Annotated[
+        bool, typer.Option("--all-trips", help="With an occupancy flag, keep the empty trips too.")
+    ] = False,
     ttm_stat: Annotated[str, typer.Option(help="mean, median or trimmed.")] = "mean",
     force: Annotated[bool, typer.Option("--force", help="Redo every stage.")] = False,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
     try:
         cfg = IngestConfig(
-            tz=tz or DEFAULT_TZ.get(fmt, "UTC"), slot_s=parse_duration(slot),
-            hours=parse_hours(hours), weekdays_only=not all_days, max_speed_kmh=max_speed,
-            gap_s=parse_duration(gap), stay_s=parse_duration(stay), min_cells=min_cells,
-            occupied_only=not all_trips, ttm_stat=ttm_stat,  # type: ignore[arg-type]
+            tz=tz or DEFAULT_TZ.get(fmt, "UTC"),
+            slot_s=parse_duration(slot),
+            hours=parse_hours(hours),
+            weekdays_only=not all_days,
+            max_speed_kmh=max_speed,
+            gap_s=parse_duration(gap),
+            stay_s=parse_duration(stay),
+            min_cells=min_cells,
+            occupied_only=not all_trips,
+            ttm_stat=ttm_stat,  # type: ignore[arg-type]
         )
-        req = IngestRequest(fmt=fmt, input=input, out=out, bbox=bbox, size=grid,
-                            columns=parse_columns(columns) if columns else {}, cfg=cfg)
+        req = IngestRequest(
+            fmt=fmt,
+            input=input,
+            out=out,
+            bbox=bbox,
+            size=grid,
+            columns=parse_columns(columns) if columns else {},
+            cfg=cfg,
+        )
         _ingest(req, force=force)
     except _USER_ERRORS as exc:
         _fail(exc)
@@ -94,7 +132,7 @@ def info(run: Annotated[Path, typer.Argument(help="Run directory.")]) -> None:
     """Print the summary of an ingested run."""
     try:
         print_summary(read_manifest(run), console)
-    except (_USER_ERRORS + (KeyError,)) as exc:
+    except (*_USER_ERRORS, KeyError) as exc:
         _fail(exc if not isinstance(exc, KeyError) else RunError(f"{run}: incomplete manifest"))
 
 
@@ -121,7 +159,7 @@ def demo(
 
     raw = out / "input" / "fixes.parquet"
     if not raw.exists():
-        n = write_sample(raw, fixes, seed=0)
+        n = write_sample(raw, fixes, seed=0, vehicles_per_day=60)  # a week of a small fleet
         console.print(f"generated {n:,} fixes -> {raw}")
     cfg = IngestConfig(tz="Asia/Shanghai")
     _ingest(IngestRequest(fmt="parquet", input=raw, out=out, cfg=cfg), force=False)

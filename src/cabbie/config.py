@@ -49,7 +49,9 @@ class IngestConfig:
         if self.slot_s <= 0 or 86400 % self.slot_s:
             raise ConfigError(f"--slot {self.slot_s}s: must divide a day evenly")
         if (hi - lo) * 3600 % self.slot_s:
-            raise ConfigError(f"--hours {lo:g}-{hi:g} is not a whole number of {self.slot_s}s slots")
+            raise ConfigError(
+                f"--hours {lo:g}-{hi:g} is not a whole number of {self.slot_s}s slots"
+            )
         if self.ttm_stat not in ("mean", "median", "trimmed"):
             raise ConfigError(f"--ttm-stat {self.ttm_stat!r}: choose mean, median or trimmed")
         if not (0 <= self.trim < 0.5):
@@ -93,4 +95,4 @@ def parse_duration(text: str) -> int:
     if not m:
         raise ConfigError(f"duration {text!r}: expected e.g. 20min, 1h or 90s")
     unit = {"s": 1, "sec": 1, "m": 60, "min": 60, "h": 3600, "hr": 3600, None: 60}[m[2]]
-    return int(round(float(m[1]) * unit))
+    return round(float(m[1]) * unit)

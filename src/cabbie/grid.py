@@ -49,11 +49,15 @@ class Grid:
 
     def __post_init__(self) -> None:
         if not (-180 <= self.min_lon < self.max_lon <= 180):
-            raise GridError(f"bbox longitudes must satisfy -180 <= min < max <= 180, got "
-                            f"{self.min_lon}, {self.max_lon}")
+            raise GridError(
+                f"bbox longitudes must satisfy -180 <= min < max <= 180, got "
+                f"{self.min_lon}, {self.max_lon}"
+            )
         if not (-90 <= self.min_lat < self.max_lat <= 90):
-            raise GridError(f"bbox latitudes must satisfy -90 <= min < max <= 90, got "
-                            f"{self.min_lat}, {self.max_lat}")
+            raise GridError(
+                f"bbox latitudes must satisfy -90 <= min < max <= 90, got "
+                f"{self.min_lat}, {self.max_lat}"
+            )
         if self.rows < 2 or self.cols < 2:
             raise GridError(f"grid must have at least 2x2 cells, got {self.rows}x{self.cols}")
 
@@ -62,7 +66,7 @@ class Grid:
         """Build a grid from a preset name or ``minlon,minlat,maxlon,maxlat`` and ``ROWSxCOLS``."""
         rows, cols = parse_size(size)
         if bbox in PRESETS:
-            return cls(*PRESETS[bbox], rows=rows, cols=cols)
+            return cls.from_bbox(PRESETS[bbox], rows=rows, cols=cols)
         parts = bbox.split(",")
         try:
             values = [float(p) for p in parts]
@@ -73,12 +77,20 @@ class Grid:
                 f"--bbox {bbox!r} is neither a preset ({', '.join(PRESETS)}) nor "
                 "'minlon,minlat,maxlon,maxlat'"
             )
-        return cls(*values, rows=rows, cols=cols)
+        return cls.from_bbox(values, rows=rows, cols=cols)
+
+    @classmethod
+    def from_bbox(cls, bbox: list[float] | tuple[float, ...], *, rows: int, cols: int) -> Grid:
+        """Build a grid from (min_lon, min_lat, max_lon, max_lat)."""
+        min_lon, min_lat, max_lon, max_lat = (float(v) for v in bbox)
+        return cls(min_lon, min_lat, max_lon, max_lat, rows=rows, cols=cols)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Grid:
         """Rebuild a grid from :meth:`to_dict` output."""
-        return cls(**{k: d[k] for k in ("min_lon", "min_lat", "max_lon", "max_lat", "rows", "cols")})
+        return cls(
+            **{k: d[k] for k in ("min_lon", "min_lat", "max_lon", "max_lat", "rows", "cols")}
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Return the grid as a JSON-friendly dict."""
@@ -95,8 +107,11 @@ class Grid:
     def contains(self, lon: npt.ArrayLike, lat: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """Return a mask of the points inside the bbox (max edges included)."""
         lon, lat = np.asarray(lon), np.asarray(lat)
-        return (lon >= self.min_lon) & (lon <= self.max_lon) & (lat >= self.min_lat) & (
-            lat <= self.max_lat
+        return (
+            (lon >= self.min_lon)
+            & (lon <= self.max_lon)
+            & (lat >= self.min_lat)
+            & (lat <= self.max_lat)
         )
 
     def to_continuous(
@@ -168,6 +183,11 @@ def haversine_m(
     lon1: npt.ArrayLike, lat1: npt.ArrayLike, lon2: npt.ArrayLike, lat2: npt.ArrayLike
 ) -> npt.NDArray[np.float64]:
     """Return great-circle distances in metres between paired points."""
-    lon1, lat1, lon2, lat2 = (np.radians(np.asarray(a, dtype=np.float64)) for a in (lon1, lat1, lon2, lat2))
-    a = np.sin((lat2 - lat1) / 2) ** 2 + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2) ** 2
+    lon1, lat1, lon2, lat2 = (
+        np.radians(np.asarray(a, dtype=np.float64)) for a in (lon1, lat1, lon2, lat2)
+    )
+    a = (
+        np.sin((lat2 - lat1) / 2) ** 2
+        + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2) ** 2
+    )
     return 2 * _EARTH_RADIUS_M * np.arcsin(np.sqrt(np.minimum(a, 1.0)))

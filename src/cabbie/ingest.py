@@ -50,26 +50,48 @@ from cabbie.timezone import local_to_utc, utc_offsets
 from cabbie.traffic import build_ttm
 from cabbie.trajectories import schema
 from cabbie.trajectories.clean import (
-    duplicate_masks, fast_after_removal, fast_segments, speed_spikes, window_masks,
+    duplicate_masks,
+    fast_after_removal,
+    fast_segments,
+    speed_spikes,
+    window_masks,
 )
 from cabbie.trajectories.readers import Source, open_source
 from cabbie.trajectories.trips import segment_trips
 
 Progress = Callable[[int, int], None]  # (rows done, rows total)
 
-TRIPS_SCHEMA = pa.schema([
-    ("trip_id", pa.int64()), ("vehicle_id", pa.string()), ("source_trip", pa.string()),
-    ("start", pa.timestamp("ms", tz="UTC")), ("end", pa.timestamp("ms", tz="UTC")),
-    ("day", pa.date32()), ("slot", pa.int16()),
-    ("origin_row", pa.int16()), ("origin_col", pa.int16()),
-    ("dest_row", pa.int16()), ("dest_col", pa.int16()),
-    ("duration_s", pa.float64()), ("n_fixes", pa.int32()), ("n_cells", pa.int32()),
-])
-MOVES_SCHEMA = pa.schema([
-    ("trip_id", pa.int64()), ("step", pa.int32()), ("t_enter", pa.timestamp("ms", tz="UTC")),
-    ("day", pa.date32()), ("slot", pa.int16()), ("row", pa.int16()), ("col", pa.int16()),
-    ("direction", pa.int8()), ("traverse_s", pa.float64()),
-])
+TRIPS_SCHEMA = pa.schema(
+    [
+        ("trip_id", pa.int64()),
+        ("vehicle_id", pa.string()),
+        ("source_trip", pa.string()),
+        ("start", pa.timestamp("ms", tz="UTC")),
+        ("end", pa.timestamp("ms", tz="UTC")),
+        ("day", pa.date32()),
+        ("slot", pa.int16()),
+        ("origin_row", pa.int16()),
+        ("origin_col", pa.int16()),
+        ("dest_row", pa.int16()),
+        ("dest_col", pa.int16()),
+        ("duration_s", pa.float64()),
+        ("n_fixes", pa.int32()),
+        ("n_cells", pa.int32()),
+    ]
+)
+MOVES_SCHEMA = pa.schema(
+    [
+        ("trip_id", pa.int64()),
+        ("step", pa.int32()),
+        ("t_enter", pa.timestamp("ms", tz="UTC")),
+        ("day", pa.date32()),
+        ("slot", pa.int16()),
+        ("row", pa.int16()),
+        ("col", pa.int16()),
+        ("direction", pa.int8()),
+        ("traverse_s", pa.float64()),
+    ]
+)
 _REASON_CODE = {r: i for i, r in enumerate(schema.REASONS)}
 
 
@@ -93,7 +115,10 @@ class IngestRequest:
 
 
 def run_ingest(
-    req: IngestRequest, *, force: bool = False, progress: Progress | None = None,
+    req: IngestRequest,
+    *,
+    force: bool = False,
+    progress: Progress | None = None,
     batch_rows: int = 1_000_000,
 ) -> dict[str, Any]:
     """Run (or resume) the ingest and return the manifest it wrote."""
@@ -106,14 +131,23 @@ def run_ingest(
     grid = grid or _data_grid(con, req)
     fp = req.cfg.fingerprint(req.fmt, req.columns, grid.to_dict(), req.input_fingerprint())
     old = _old_manifest(out)
-    stages: dict[str, Any] = old.get("stages", {}) if old.get("fingerprint") == fp and not force \
-        else {}
+    stages: dict[str, Any] = (
+        old.get("stages", {}) if old.get("fingerprint") == fp and not force else {}
+    )
     manifest: dict[str, Any] = {
-        "cabbie_version": __version__, "fingerprint": fp, "format": req.fmt,
-        "input": str(req.input), "files": len(src.files), "columns": req.columns,
-        "config": req.cfg.to_dict(), "grid": grid.to_dict(),
-        "library_versions": {"duckdb": duckdb.__version__, "pyarrow": pa.__version__,
-                             "numpy": np.__version__},
+        "cabbie_version": __version__,
+        "fingerprint": fp,
+        "format": req.fmt,
+        "input": str(req.input),
+        "files": len(src.files),
+        "columns": req.columns,
+        "config": req.cfg.to_dict(),
+        "grid": grid.to_dict(),
+        "library_versions": {
+            "duckdb": duckdb.__version__,
+            "pyarrow": pa.__version__,
+            "numpy": np.__version__,
+        },
     }
     open_s = time.perf_counter() - t0
     if not _done(stages, "clean", out, POINTS, REJECTS, TRIPS, MOVES):
@@ -123,10 +157,14 @@ def run_ingest(
         t = time.perf_counter()
         maps = build_ttm(con, out / MOVES, grid, req.cfg)
         maps.save(out / TTM)
-        stages["ttm"] = {"done": True, "seconds": time.perf_counter() - t,
-                         "days": len(maps.day), "slots": len(maps.slot_start),
-                         "coverage_by_slot": [round(float(c), 4) for c in maps.coverage_by_slot()],
-                         "entries_with_data": int((maps.count > 0).sum())}
+        stages["ttm"] = {
+            "done": True,
+            "seconds": time.perf_counter() - t,
+            "days": len(maps.day),
+            "slots": len(maps.slot_start),
+            "coverage_by_slot": [round(float(c), 4) for c in maps.coverage_by_slot()],
+            "entries_with_data": int((maps.count > 0).sum()),
+        }
     if not _done(stages, "demos", out, DEMOS):
         t = time.perf_counter()
         n = write_demos(con, out / MOVES, out / TRIPS, out / DEMOS)
@@ -151,16 +189,19 @@ def _done(stages: dict[str, Any], name: str, out: Path, *files: str) -> bool:
 
 def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
     """Return a grid over the data's own bbox, robust to the far-away garbage fixes of real data."""
-    row = first_row(con, """
+    row = first_row(
+        con,
+        """
         SELECT quantile_cont(lon, 0.001), quantile_cont(lat, 0.001),
                quantile_cont(lon, 0.999), quantile_cont(lat, 0.999)
         FROM src WHERE reason IS NULL AND NOT (lon = 0 AND lat = 0)
           AND abs(lon) <= 180 AND abs(lat) <= 90
-    """)
+    """,
+    )
     if row is None or row[0] is None:
         raise schema.InputError(f"{req.input}: no parseable fix to take a bbox from")
     rows, cols = parse_size(req.size)
-    return Grid(*[float(v) for v in row], rows=rows, cols=cols)
+    return Grid.from_bbox(row, rows=rows, cols=cols)
 
 
 # --------------------------------------------------------------------------- the clean stage
@@ -196,8 +237,13 @@ def _stream(con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int) -> pa.R
 
 
 def _clean_stage(
-    con: duckdb.DuckDBPyConnection, src: Source, grid: Grid, cfg: IngestConfig, out: Path,
-    progress: Progress | None, batch_rows: int,
+    con: duckdb.DuckDBPyConnection,
+    src: Source,
+    grid: Grid,
+    cfg: IngestConfig,
+    out: Path,
+    progress: Progress | None,
+    batch_rows: int,
 ) -> dict[str, Any]:
     t_start = time.perf_counter()
     total = int(scalar(con, "SELECT count(*) FROM src"))
@@ -207,15 +253,19 @@ def _clean_stage(
     sql_part, clean_part = out / ".rejects-sql.parquet", out / ".rejects-clean.parquet"
     with clock("sql_rejects"):
         _copy_sql_rejects(con, grid, src.files, sql_part)
-        done = counts.rows_in = int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(sql_part)})"))
+        done = counts.rows_in = int(
+            scalar(con, f"SELECT count(*) FROM read_parquet({literal(sql_part)})")
+        )
     with ExitStack() as stack:
         pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
         writers = {
             name: stack.enter_context(_ParquetSink(path, sch, pool))
-            for name, path, sch in ((POINTS, out / POINTS, schema.POINTS_SCHEMA),
-                                    (REJECTS, clean_part, schema.REJECTS_SCHEMA),
-                                    (TRIPS, out / TRIPS, TRIPS_SCHEMA),
-                                    (MOVES, out / MOVES, MOVES_SCHEMA))
+            for name, path, sch in (
+                (POINTS, out / POINTS, schema.POINTS_SCHEMA),
+                (REJECTS, clean_part, schema.REJECTS_SCHEMA),
+                (TRIPS, out / TRIPS, TRIPS_SCHEMA),
+                (MOVES, out / MOVES, MOVES_SCHEMA),
+            )
         }
         next_trip = 0
         with clock("sort"):
@@ -241,15 +291,20 @@ def _clean_stage(
         counts.rejected.update(_merge_rejects(con, [sql_part, clean_part], out / REJECTS))
     if counts.rows_in != total:
         raise RuntimeError(f"internal accounting error: streamed {counts.rows_in} of {total} rows")
-    return {"done": True, "seconds": time.perf_counter() - t_start,
-            "lines_skipped": src.lines_skipped, **counts.as_dict(), "timings_s": clock.totals()}
+    return {
+        "done": True,
+        "seconds": time.perf_counter() - t_start,
+        "lines_skipped": src.lines_skipped,
+        **counts.as_dict(),
+        "timings_s": clock.totals(),
+    }
 
 
 class _Clock:
     """Wall-clock seconds spent per named step (recorded in the manifest)."""
 
     def __init__(self) -> None:
-        self._totals: Counter[str] = Counter()
+        self._totals: dict[str, float] = {}
         self._open: tuple[str, float] | None = None
 
     def start(self, name: str) -> None:
@@ -259,7 +314,7 @@ class _Clock:
     def stop(self) -> None:
         if self._open is not None:
             name, t = self._open
-            self._totals[name] += time.perf_counter() - t
+            self._totals[name] = self._totals.get(name, 0.0) + time.perf_counter() - t
             self._open = None
 
     def __call__(self, name: str) -> _Clock:
@@ -291,11 +346,15 @@ class _ParquetSink:
 
     def __enter__(self) -> _ParquetSink:
         tmp = self._ctx.__enter__()
-        strings = [f.name for f in self.schema
-                   if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)]
+        strings = [
+            f.name
+            for f in self.schema
+            if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)
+        ]
         floats = {f.name: "BYTE_STREAM_SPLIT" for f in self.schema if pa.types.is_floating(f.type)}
-        self._writer = pq.ParquetWriter(tmp, self.schema, compression="zstd",
-                                        use_dictionary=strings, column_encoding=floats)
+        self._writer = pq.ParquetWriter(
+            tmp, self.schema, compression="zstd", use_dictionary=strings, column_encoding=floats
+        )
         return self
 
     def write(self, table: pa.Table) -> None:
@@ -344,11 +403,16 @@ def _as_str(arr: pa.Array | pa.ChunkedArray) -> pa.Array:
     return pc.cast(arr, pa.string())
 
 
-def _copy_sql_rejects(con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str],
-                      path: Path) -> None:
+def _copy_sql_rejects(
+    con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str], path: Path
+) -> None:
     """Write the rows rejected by SQL checks straight from DuckDB (never through Python)."""
-    con.register("files", pa.table({"fid": pa.array(range(len(files)), pa.int32()),
-                                    "source": pa.array(files, pa.string())}))
+    con.register(
+        "files",
+        pa.table(
+            {"fid": pa.array(range(len(files)), pa.int32()), "source": pa.array(files, pa.string())}
+        ),
+    )
     con.sql(f"""
         COPY (
             SELECT f.source, c.line::BIGINT AS line, CAST(c.vehicle AS VARCHAR) AS vehicle_id,
@@ -364,7 +428,9 @@ def _merge_rejects(con: duckdb.DuckDBPyConnection, parts: list[Path], out: Path)
     """Concatenate the reject parts into ``out`` (atomically) and return counts by reason."""
     union = " UNION ALL ".join(
         f"SELECT source, line, vehicle_id, ts::TIMESTAMPTZ AS ts, lon, lat, raw, reason "
-        f"FROM read_parquet({literal(p)})" for p in parts)
+        f"FROM read_parquet({literal(p)})"
+        for p in parts
+    )
     with atomic_path(out) as tmp:
         con.sql(f"COPY ({union}) TO {literal(tmp)} (FORMAT parquet, COMPRESSION zstd)")
     for p in parts:
@@ -389,7 +455,12 @@ class ChunkResult:
 
 
 def process_vehicles(
-    cand: pa.Table, src: Source, grid: Grid, cfg: IngestConfig, files: pa.Array, first_trip: int,
+    cand: pa.Table,
+    src: Source,
+    grid: Grid,
+    cfg: IngestConfig,
+    files: pa.Array,
+    first_trip: int,
 ) -> ChunkResult:
     """Clean, segment and match one batch of whole vehicles sorted by (vehicle, time).
 
@@ -401,8 +472,9 @@ def process_vehicles(
     veh = cand.column("vehicle")
     vid = np.zeros(n, dtype=np.int64)
     if n > 1:
-        vid[1:] = np.cumsum(pc.not_equal(veh.slice(1), veh.slice(0, n - 1)).to_numpy(
-            zero_copy_only=False))
+        vid[1:] = np.cumsum(
+            pc.not_equal(veh.slice(1), veh.slice(0, n - 1)).to_numpy(zero_copy_only=False)
+        )
     t = cand.column("t").to_numpy(zero_copy_only=False).astype(np.float64)
     if src.time_is_local:
         local = t
@@ -440,8 +512,9 @@ def process_vehicles(
         trip_key = pc.dictionary_encode(pc.fill_null(key_col, "")).combine_chunks().indices
         trip_key = trip_key.to_numpy(zero_copy_only=False).astype(np.int64)[keep]
     kt, klon, klat = t[keep], lon[keep], lat[keep]
-    trip_no = segment_trips(vid[keep], kt, x[keep], y[keep], cfg, occupied=occupied,
-                            trip_key=trip_key, fast=fast)
+    trip_no = segment_trips(
+        vid[keep], kt, x[keep], y[keep], cfg, occupied=occupied, trip_key=trip_key, fast=fast
+    )
 
     in_trip = np.flatnonzero(trip_no >= 0)
     y, x = grid.to_continuous(klon[in_trip], klat[in_trip])
@@ -457,33 +530,51 @@ def process_vehicles(
     # Vehicle ids become text once per vehicle, not once per fix: a dictionary column.
     names = _as_str(veh.take(pa.array(np.flatnonzero(np.diff(vid, prepend=-1)))))
     kveh = pa.DictionaryArray.from_arrays(pa.array(vid[keep], pa.int32()), names)
-    points = pa.table({
-        "vehicle_id": kveh, "ts": _ms(kt), "lon": klon, "lat": klat,
-        "occupied": pa.array(occupied) if occupied is not None else pa.nulls(len(keep), pa.bool_()),
-        "trip_id": pa.array(trip_id, pa.int64(), mask=trip_id < 0),
-    })
+    points = pa.table(
+        {
+            "vehicle_id": kveh,
+            "ts": _ms(kt),
+            "lon": klon,
+            "lat": klat,
+            "occupied": pa.array(occupied)
+            if occupied is not None
+            else pa.nulls(len(keep), pa.bool_()),
+            "trip_id": pa.array(trip_id, pa.int64(), mask=trip_id < 0),
+        }
+    )
     stats["fixes_in_trips"] = int((trip_id >= 0).sum())
     rej = np.flatnonzero(code >= 0)
-    rejects = pa.table({
-        "source": files.take(cand.column("fid").take(pa.array(rej))),
-        "line": cand.column("line").take(pa.array(rej)),
-        "vehicle_id": names.take(pa.array(vid[rej])), "ts": _ms(t[rej]),
-        "lon": lon[rej], "lat": lat[rej], "raw": pa.nulls(len(rej), pa.string()),
-        "reason": pa.array(np.asarray(schema.REASONS, dtype=object)[code[rej]], pa.string()),
-    })
+    rejects = pa.table(
+        {
+            "source": files.take(cand.column("fid").take(pa.array(rej))),
+            "line": cand.column("line").take(pa.array(rej)),
+            "vehicle_id": names.take(pa.array(vid[rej])),
+            "ts": _ms(t[rej]),
+            "lon": lon[rej],
+            "lat": lat[rej],
+            "raw": pa.nulls(len(rej), pa.string()),
+            "reason": pa.array(np.asarray(schema.REASONS, dtype=object)[code[rej]], pa.string()),
+        }
+    )
 
     # Moves of the kept trips, with local day and slot of the time the cell was entered.
     mv = moves_from_visits(visits)
     mkeep = good[mv.trip]
     m_t = mv.t_enter[mkeep]
     m_day, m_slot = _day_slot(m_t, cfg)
-    moves = pa.table({
-        "trip_id": new_id[mv.trip[mkeep]], "step": mv.step[mkeep].astype(np.int32),
-        "t_enter": _ms(m_t), "day": m_day, "slot": m_slot,
-        "row": mv.row[mkeep].astype(np.int16), "col": mv.col[mkeep].astype(np.int16),
-        "direction": mv.direction[mkeep],
-        "traverse_s": pa.array(mv.traverse_s[mkeep], mask=np.isnan(mv.traverse_s[mkeep])),
-    })
+    moves = pa.table(
+        {
+            "trip_id": new_id[mv.trip[mkeep]],
+            "step": mv.step[mkeep].astype(np.int32),
+            "t_enter": _ms(m_t),
+            "day": m_day,
+            "slot": m_slot,
+            "row": mv.row[mkeep].astype(np.int16),
+            "col": mv.col[mkeep].astype(np.int16),
+            "direction": mv.direction[mkeep],
+            "traverse_s": pa.array(mv.traverse_s[mkeep], mask=np.isnan(mv.traverse_s[mkeep])),
+        }
+    )
     trips = _trips_table(trip_no, trip_id, kt, kveh, key_col, keep, visits, good, n_cells, cfg)
     return ChunkResult(points, rejects, trips, moves, int(good.sum()), stats)
 
@@ -497,9 +588,16 @@ def _day_slot(t_utc: np.ndarray, cfg: IngestConfig) -> tuple[pa.Array, pa.Array]
 
 
 def _trips_table(
-    trip_no: np.ndarray, trip_id: np.ndarray, kt: np.ndarray, kveh: pa.Array,
-    key_col: pa.ChunkedArray, keep: np.ndarray, visits: Any, good: np.ndarray,
-    n_cells: np.ndarray, cfg: IngestConfig,
+    trip_no: np.ndarray,
+    trip_id: np.ndarray,
+    kt: np.ndarray,
+    kveh: pa.Array,
+    key_col: pa.ChunkedArray,
+    keep: np.ndarray,
+    visits: Any,
+    good: np.ndarray,
+    n_cells: np.ndarray,
+    cfg: IngestConfig,
 ) -> pa.Table:
     in_trip = np.flatnonzero(trip_id >= 0)
     ids = trip_id[in_trip]
@@ -515,15 +613,24 @@ def _trips_table(
     vf, vl = v_first[order], v_last[order]
     start, end = kt[first], kt[last]
     day, slot = _day_slot(start, cfg)
-    return pa.table({
-        "trip_id": trip_id[first], "vehicle_id": _as_str(kveh.take(pa.array(first))),
-        "source_trip": pc.cast(key_col, pa.string()).take(pa.array(keep[first])),
-        "start": _ms(start), "end": _ms(end), "day": day, "slot": slot,
-        "origin_row": visits.row[vf].astype(np.int16), "origin_col": visits.col[vf].astype(np.int16),
-        "dest_row": visits.row[vl].astype(np.int16), "dest_col": visits.col[vl].astype(np.int16),
-        "duration_s": end - start, "n_fixes": n_fixes.astype(np.int32),
-        "n_cells": n_cells[good].astype(np.int32),
-    })
+    return pa.table(
+        {
+            "trip_id": trip_id[first],
+            "vehicle_id": _as_str(kveh.take(pa.array(first))),
+            "source_trip": pc.cast(key_col, pa.string()).take(pa.array(keep[first])),
+            "start": _ms(start),
+            "end": _ms(end),
+            "day": day,
+            "slot": slot,
+            "origin_row": visits.row[vf].astype(np.int16),
+            "origin_col": visits.col[vf].astype(np.int16),
+            "dest_row": visits.row[vl].astype(np.int16),
+            "dest_col": visits.col[vl].astype(np.int16),
+            "duration_s": end - start,
+            "n_fixes": n_fixes.astype(np.int32),
+            "n_cells": n_cells[good].astype(np.int32),
+        }
+    )
 
 
 class _Counts:
@@ -545,7 +652,12 @@ class _Counts:
 
     def as_dict(self) -> dict[str, Any]:
         rejected = {r: self.rejected[r] for r in schema.REASONS if self.rejected[r]}
-        return {"rows_in": self.rows_in, "rows_kept": self.rows_kept,
-                "rows_rejected": sum(rejected.values()), "rejected": rejected,
-                "trips": self.trips, "moves": self.moves, **dict(self.stats)}
-
+        return {
+            "rows_in": self.rows_in,
+            "rows_kept": self.rows_kept,
+            "rows_rejected": sum(rejected.values()),
+            "rejected": rejected,
+            "trips": self.trips,
+            "moves": self.moves,
+            **dict(self.stats),
+        }

@@ -109,8 +109,15 @@ def moves_from_visits(visits: Visits) -> Moves:
     n = len(trip)
     if n < 2:
         z = np.zeros(0, dtype=np.int64)
-        return Moves(z, z, z.astype(float), z.astype(np.int32), z.astype(np.int32),
-                     z.astype(np.int8), z.astype(float))
+        return Moves(
+            z,
+            z,
+            z.astype(float),
+            z.astype(np.int32),
+            z.astype(np.int32),
+            z.astype(np.int8),
+            z.astype(float),
+        )
     cont = trip[1:] == trip[:-1]  # visit v is followed by visit v+1 of the same trip
     src = np.flatnonzero(cont)
     first = np.ones(n, dtype=bool)
@@ -120,6 +127,11 @@ def moves_from_visits(visits: Visits) -> Moves:
     traverse = visits.t_enter[src + 1] - visits.t_enter[src]
     traverse = np.where(first[src], np.nan, traverse)
     return Moves(
-        trip=trip[src], step=visit_no[src], t_enter=visits.t_enter[src], row=visits.row[src],
-        col=visits.col[src], direction=d, traverse_s=traverse,
+        trip=trip[src],
+        step=visit_no[src],
+        t_enter=visits.t_enter[src],
+        row=visits.row[src],
+        col=visits.col[src],
+        direction=d,
+        traverse_s=traverse,
     )

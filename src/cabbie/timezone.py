@@ -24,8 +24,9 @@ def zone(name: str) -> ZoneInfo:
     try:
         return ZoneInfo(name)
     except (ZoneInfoNotFoundError, ValueError) as exc:
-        raise TimeZoneError(f"unknown time zone {name!r} (use an IANA name such as "
-                            "'Asia/Shanghai' or 'UTC')") from exc
+        raise TimeZoneError(
+            f"unknown time zone {name!r} (use an IANA name such as 'Asia/Shanghai' or 'UTC')"
+        ) from exc
 
 
 def _hour_table(first_hour: int, last_hour: int, tz: ZoneInfo, *, local: bool) -> np.ndarray:

@@ -38,9 +38,15 @@ class TrafficMaps:
     def save(self, path: Path) -> None:
         """Write the maps to ``path`` (.npz, atomically)."""
         write_npz(
-            path, ttm=self.ttm, count=self.count, day=self.day, slot_start=self.slot_start,
-            grid=np.array(json.dumps(self.grid.to_dict())), slot_s=np.array(self.slot_s),
-            tz=np.array(self.tz), stat=np.array(self.stat),
+            path,
+            ttm=self.ttm,
+            count=self.count,
+            day=self.day,
+            slot_start=self.slot_start,
+            grid=np.array(json.dumps(self.grid.to_dict())),
+            slot_s=np.array(self.slot_s),
+            tz=np.array(self.tz),
+            stat=np.array(self.stat),
         )
 
     @classmethod
@@ -50,9 +56,14 @@ class TrafficMaps:
             raise RunError(f"{path}: no traverse-time maps; run `cabbie ingest` first")
         with np.load(path, allow_pickle=False) as z:
             return cls(
-                ttm=z["ttm"], count=z["count"], day=z["day"], slot_start=z["slot_start"],
-                grid=Grid.from_dict(json.loads(str(z["grid"]))), slot_s=int(z["slot_s"]),
-                tz=str(z["tz"]), stat=str(z["stat"]),
+                ttm=z["ttm"],
+                count=z["count"],
+                day=z["day"],
+                slot_start=z["slot_start"],
+                grid=Grid.from_dict(json.loads(str(z["grid"]))),
+                slot_s=int(z["slot_s"]),
+                tz=str(z["tz"]),
+                stat=str(z["stat"]),
             )
 
     def coverage_by_slot(self) -> npt.NDArray[np.float64]:
@@ -76,8 +87,10 @@ def build_ttm(
 ) -> TrafficMaps:
     """Aggregate moves.parquet into the TTM tensor with DuckDB (robust statistic if asked)."""
     m = str(moves_path).replace("'", "''")
-    src = f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') " \
-          "WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s))"
+    src = (
+        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') "
+        "WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s))"
+    )
     keys = "day_no, slot, direction, row, col"
     if cfg.ttm_stat == "mean":
         sql = f"SELECT {keys}, avg(traverse_s), count(*) FROM {src} GROUP BY ALL"
@@ -90,7 +103,8 @@ def build_ttm(
             q AS (SELECT {keys}, quantile_cont(traverse_s, {lo}) AS lo,
                          quantile_cont(traverse_s, {hi}) AS hi, count(*) AS n FROM s GROUP BY ALL)
             SELECT q.day_no, q.slot, q.direction, q.row, q.col,
-                   avg(s.traverse_s) FILTER (WHERE s.traverse_s BETWEEN q.lo AND q.hi), any_value(q.n)
+                   avg(s.traverse_s) FILTER (WHERE s.traverse_s BETWEEN q.lo AND q.hi),
+                   any_value(q.n)
             FROM s JOIN q USING ({keys}) GROUP BY ALL
         """
     rows = con.sql(sql).fetchnumpy()
@@ -104,8 +118,13 @@ def build_ttm(
     count = np.zeros(shape, dtype=np.int32)
     if len(day_no):
         di = day_index[day_no - first]
-        idx = (di, rows["slot"].astype(np.int64), rows["direction"].astype(np.int64),
-               rows["row"].astype(np.int64), rows["col"].astype(np.int64))
+        idx = (
+            di,
+            rows["slot"].astype(np.int64),
+            rows["direction"].astype(np.int64),
+            rows["row"].astype(np.int64),
+            rows["col"].astype(np.int64),
+        )
         values = list(rows.values())
         ttm[idx] = values[5]
         count[idx] = values[6]

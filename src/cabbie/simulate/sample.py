@@ -24,7 +24,8 @@ _M_PER_DEG = 111_320.0
 
 
 def _weekdays(start: date, n: int) -> list[date]:
-    days, d = [], start
+    days: list[date] = []
+    d = start
     while len(days) < n:
         if d.weekday() < 5:
             days.append(d)
@@ -33,9 +34,15 @@ def _weekdays(start: date, n: int) -> list[date]:
 
 
 def sample_fixes(
-    n_fixes: int, *, seed: int = 0, bbox: tuple[float, float, float, float] | None = None,
-    interval_s: float = 30.0, tz: str = "Asia/Shanghai", start: date = date(2026, 3, 2),
-    vehicles_per_day: int = 400, block: int = 200,
+    n_fixes: int,
+    *,
+    seed: int = 0,
+    bbox: tuple[float, float, float, float] | None = None,
+    interval_s: float = 30.0,
+    tz: str = "Asia/Shanghai",
+    start: date = date(2026, 3, 2),
+    vehicles_per_day: int = 400,
+    block: int = 200,
 ) -> Iterator[pa.Table]:
     """Yield tables (vehicle_id, ts, lon, lat, occupied) with about ``n_fixes`` rows in all."""
     rng = np.random.default_rng(seed)
@@ -47,8 +54,16 @@ def sample_fixes(
     for b0 in range(0, n_vd, block):
         vd = np.arange(b0, min(n_vd, b0 + block))
         steps = min(per_day, int(np.ceil((n_fixes - made) / len(vd))))
-        table = _block(rng, vd, steps, days, vehicles_per_day, interval_s, tz,
-                       (min_lon, min_lat, max_lon, max_lat))
+        table = _block(
+            rng,
+            vd,
+            steps,
+            days,
+            vehicles_per_day,
+            interval_s,
+            tz,
+            (min_lon, min_lat, max_lon, max_lat),
+        )
         table = table.slice(0, n_fixes - made)
         made += len(table)
         yield table
@@ -57,8 +72,14 @@ def sample_fixes(
 
 
 def _block(
-    rng: np.random.Generator, vd: np.ndarray, steps: int, days: list[date], per_day: int,
-    interval_s: float, tz: str, bbox: tuple[float, float, float, float],
+    rng: np.random.Generator,
+    vd: np.ndarray,
+    steps: int,
+    days: list[date],
+    per_day: int,
+    interval_s: float,
+    tz: str,
+    bbox: tuple[float, float, float, float],
 ) -> pa.Table:
     v, n = len(vd), steps
     min_lon, min_lat, max_lon, max_lat = bbox
@@ -90,12 +111,17 @@ def _block(
     order = np.sort(np.concatenate([np.arange(v * n), dup]))
     keep = (ts[order] - ts.min()) >= 0
     order = order[keep]
-    return pa.table({
-        "vehicle_id": pa.array(vehicle[order], pa.int64()),
-        "ts": pa.array(np.round(ts[order] * 1000).astype(np.int64), pa.timestamp("ms", tz="UTC")),
-        "lon": lon.ravel()[order], "lat": lat.ravel()[order],
-        "occupied": occupied.ravel()[order],
-    })
+    return pa.table(
+        {
+            "vehicle_id": pa.array(vehicle[order], pa.int64()),
+            "ts": pa.array(
+                np.round(ts[order] * 1000).astype(np.int64), pa.timestamp("ms", tz="UTC")
+            ),
+            "lon": lon.ravel()[order],
+            "lat": lat.ravel()[order],
+            "occupied": occupied.ravel()[order],
+        }
+    )
 
 
 def _reflect(x: np.ndarray, lo: float, hi: float) -> np.ndarray:

@@ -67,8 +67,13 @@ def fast_segments(
 
 
 def fast_after_removal(
-    fast: BoolArray, keep: npt.NDArray[np.intp], vid: IntArray, t: FloatArray, x: FloatArray,
-    y: FloatArray, max_kmh: float,
+    fast: BoolArray,
+    keep: npt.NDArray[np.intp],
+    vid: IntArray,
+    t: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    max_kmh: float,
 ) -> BoolArray:
     """Return :func:`fast_segments` of the rows ``keep`` (sorted indices), reusing ``fast`` for
     the segments that removing rows did not change and computing only the new ones."""
@@ -85,13 +90,18 @@ def fast_after_removal(
 
 
 def speed_spikes(
-    vid: IntArray, t: FloatArray, x: FloatArray, y: FloatArray, max_kmh: float,
+    vid: IntArray,
+    t: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    max_kmh: float,
     fast: BoolArray | None = None,
 ) -> BoolArray:
     """Return the mask of spike fixes: reached and left faster than ``max_kmh``.
 
     ``x``, ``y``: positions in metres (:func:`grid.local_metres`); ``fast``: their
-    :func:`fast_segments`, if already known. Interior spikes are removed in rounds (removing one can reveal the next, e.g. two garbage
+    :func:`fast_segments`, if already known. Interior spikes are removed in rounds (removing one
+    can reveal the next, e.g. two garbage
     fixes in a row); then a vehicle's first or last fix is a spike if its one segment is too fast.
     A fast segment between two plausible fixes is not a spike: it is a jump that splits the trip.
     Time must be strictly increasing within a vehicle (apply duplicate_masks first).
@@ -127,8 +137,9 @@ def speed_spikes(
     spikes[sub[bad]] = True
     if len(redo):
         rows = np.flatnonzero(np.isin(vid, redo))
-        spikes[rows] = _spike_rounds(vid[rows], t[rows], x[rows], y[rows], vmax,
-                                     head[rows], tail[rows])
+        spikes[rows] = _spike_rounds(
+            vid[rows], t[rows], x[rows], y[rows], vmax, head[rows], tail[rows]
+        )
     return spikes
 
 
@@ -145,8 +156,13 @@ def _near(mask: BoolArray, k: int) -> BoolArray:
 
 
 def _spike_rounds(
-    gid: IntArray, t: FloatArray, x: FloatArray, y: FloatArray, vmax: float,
-    head: BoolArray, tail: BoolArray,
+    gid: IntArray,
+    t: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    vmax: float,
+    head: BoolArray,
+    tail: BoolArray,
 ) -> BoolArray:
     """Run the spike rounds on groups ``gid``; ``head``/``tail``: the row is a vehicle's first /
     last fix (the edge rule applies to real vehicle ends only, not to a window's cut)."""
@@ -177,8 +193,14 @@ def _spike_rounds(
 
 
 def _excursions(
-    idx: npt.NDArray[np.intp], fast_in: BoolArray, vid: IntArray, t: FloatArray, x: FloatArray,
-    y: FloatArray, vmax: float, max_len: int = 3,
+    idx: npt.NDArray[np.intp],
+    fast_in: BoolArray,
+    vid: IntArray,
+    t: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    vmax: float,
+    max_len: int = 3,
 ) -> BoolArray:
     """Return a mask over ``idx`` of short runs (<= max_len fixes) entered and left too fast,
     whose fixes before and after are plausible neighbours: a burst of garbage, not a jump."""
@@ -199,8 +221,12 @@ def _excursions(
 
 
 def _fast_in(
-    idx: npt.NDArray[np.intp], vid: IntArray, t: FloatArray, x: FloatArray,
-    y: FloatArray, vmax: float,
+    idx: npt.NDArray[np.intp],
+    vid: IntArray,
+    t: FloatArray,
+    x: FloatArray,
+    y: FloatArray,
+    vmax: float,
 ) -> tuple[BoolArray, BoolArray]:
     """Return (segment into each listed fix is too fast, fix starts a vehicle) for ``idx``."""
     starts = np.ones(len(idx), dtype=bool)
@@ -214,9 +240,14 @@ def _fast_in(
 
 
 def segment_speed(
-    t0: FloatArray, x0: FloatArray, y0: FloatArray, t1: FloatArray, x1: FloatArray, y1: FloatArray,
+    t0: FloatArray,
+    x0: FloatArray,
+    y0: FloatArray,
+    t1: FloatArray,
+    x1: FloatArray,
+    y1: FloatArray,
 ) -> FloatArray:
-    """Return the speed in m/s between paired fixes given in metres (inf for dt = 0 with movement)."""
+    """Return the speed in m/s between paired fixes in metres (inf for dt = 0 with movement)."""
     dist = np.hypot(x1 - x0, y1 - y0)
     dt = t1 - t0
     with np.errstate(divide="ignore", invalid="ignore"):

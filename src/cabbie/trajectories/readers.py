@@ -25,8 +25,13 @@ from cabbie.trajectories.schema import InputError
 FORMATS = ("tdrive", "geolife", "porto", "csv", "parquet")
 
 #: Local time zone per format, used for --hours / weekdays and the day/slot of the maps.
-DEFAULT_TZ = {"tdrive": "Asia/Shanghai", "geolife": "Asia/Shanghai", "porto": "Europe/Lisbon",
-              "csv": "UTC", "parquet": "UTC"}
+DEFAULT_TZ = {
+    "tdrive": "Asia/Shanghai",
+    "geolife": "Asia/Shanghai",
+    "porto": "Europe/Lisbon",
+    "csv": "UTC",
+    "parquet": "UTC",
+}
 
 PORTO_INTERVAL_S = 15
 _WS = "' ' || chr(9) || chr(13)"  # SQL for the characters trimmed from text fields
@@ -169,8 +174,10 @@ def _geolife(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
     files = _register_lines(con, path, ".plt")
     # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
     users = [_geolife_user(name) for name in files]
-    con.register("geolife_users", pa.table({"fid": pa.array(range(len(files)), pa.int32()),
-                                            "user": pa.array(users)}))
+    con.register(
+        "geolife_users",
+        pa.table({"fid": pa.array(range(len(files)), pa.int32()), "user": pa.array(users)}),
+    )
     con.sql(f"""
         CREATE OR REPLACE TEMP VIEW src AS
         WITH f AS (
@@ -190,8 +197,9 @@ def _geolife(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
         FROM (SELECT *, shape_ok AND t IS NOT NULL AND lon IS NOT NULL AND lat IS NOT NULL AS ok
               FROM g)
     """)
-    skipped = _count(con, f"SELECT count(*) FROM lines WHERE line <= {GEOLIFE_HEADER_LINES} "
-                          "OR trim(text) = ''")
+    skipped = _count(
+        con, f"SELECT count(*) FROM lines WHERE line <= {GEOLIFE_HEADER_LINES} OR trim(text) = ''"
+    )
     return Source("geolife", files, lines_skipped=skipped)
 
 
@@ -214,7 +222,8 @@ def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> 
     slower; only a file with broken lines is read again with it.
     """
     con.sql("CREATE OR REPLACE TEMP TABLE csv_rejects (line BIGINT, csv_line VARCHAR)")
-    base = f"read_csv({literal(path)}, all_varchar=true, header=true, delim={literal(_delimiter(path))}"
+    delim = literal(_delimiter(path))
+    base = f"read_csv({literal(path)}, all_varchar=true, header=true, delim={delim}"
     select = f"CREATE OR REPLACE TEMP TABLE {table} AS SELECT row_number() OVER () + 1 AS line, *"
     try:
         con.sql(f"{select} FROM {base})")
@@ -222,16 +231,20 @@ def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> 
     except duckdb.Error:
         pass
     try:
-        con.sql(f"{select} FROM {base}, store_rejects=true, rejects_table='csv_rej_raw', "
-                "rejects_scan='csv_scan')")
-        con.sql("INSERT INTO csv_rejects SELECT line, any_value(csv_line) FROM csv_rej_raw "
-                "GROUP BY line")  # one row per broken line, however many errors it has
+        con.sql(
+            f"{select} FROM {base}, store_rejects=true, rejects_table='csv_rej_raw', "
+            "rejects_scan='csv_scan')"
+        )
+        con.sql(
+            "INSERT INTO csv_rejects SELECT line, any_value(csv_line) FROM csv_rej_raw "
+            "GROUP BY line"
+        )  # one row per broken line, however many errors it has
     except duckdb.Error as exc:
         raise InputError(f"{path}: cannot read as CSV ({_first_line(exc)})") from exc
 
 
 def _delimiter(path: Path) -> str:
-    """Return the delimiter of a CSV from its header line (the sniffer can be fooled by bad lines)."""
+    """Return the delimiter of a CSV from its header line (bad lines can fool the sniffer)."""
     try:
         with open(path, encoding="utf-8", errors="replace") as fh:
             header = fh.readline()
@@ -259,8 +272,10 @@ def _porto(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
     cols = {r[0].upper() for r in con.sql("DESCRIBE porto_raw").fetchall()}
     missing = {"TRIP_ID", "TAXI_ID", "TIMESTAMP", "POLYLINE"} - cols
     if missing:
-        raise InputError(f"{path}: not a Porto (Kaggle ECML/PKDD 2015) CSV: missing columns "
-                         f"{', '.join(sorted(missing))}")
+        raise InputError(
+            f"{path}: not a Porto (Kaggle ECML/PKDD 2015) CSV: missing columns "
+            f"{', '.join(sorted(missing))}"
+        )
     has_missing = "MISSING_DATA" in cols
     missing_expr = "lower(trim(MISSING_DATA)) = 'true'" if has_missing else "false"
     con.sql(f"""
@@ -318,8 +333,10 @@ def parse_columns(spec: dict[str, str] | str) -> dict[str, str]:
         mapping = dict(spec)
     unknown = set(mapping) - set(_ROLES)
     if unknown:
-        raise InputError(f"--columns: unknown role(s) {', '.join(sorted(unknown))}; "
-                         f"roles are {', '.join(_ROLES)}")
+        raise InputError(
+            f"--columns: unknown role(s) {', '.join(sorted(unknown))}; "
+            f"roles are {', '.join(_ROLES)}"
+        )
     return {**_DEFAULT_COLUMNS, **mapping}
 
 
@@ -334,8 +351,10 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
     else:
         q = str(path).replace("'", "''")
         try:
-            con.sql(f"CREATE OR REPLACE TEMP VIEW tab_raw AS SELECT file_row_number + 1 AS line, * "
-                    f"EXCLUDE (file_row_number) FROM read_parquet('{q}', file_row_number=true)")
+            con.sql(
+                f"CREATE OR REPLACE TEMP VIEW tab_raw AS SELECT file_row_number + 1 AS line, * "
+                f"EXCLUDE (file_row_number) FROM read_parquet('{q}', file_row_number=true)"
+            )
         except duckdb.Error as exc:
             raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc
         base = "tab_raw"
@@ -345,13 +364,17 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
     for role, col in cols.items():
         if col not in types:
             raise InputError(
-                    f"{path}: column {cols[role]!r} (for {role}) not found; columns are "
-                    f"{', '.join(c for c in types if c != 'line')}; map them with --columns")
+                f"{path}: column {cols[role]!r} (for {role}) not found; columns are "
+                f"{', '.join(c for c in types if c != 'line')}; map them with --columns"
+            )
     time_sql, local = _time_expr(con, base, cols["time"], types[cols["time"]])
     lon = f"try_cast({_q(cols['lon'])} AS DOUBLE)"
     lat = f"try_cast({_q(cols['lat'])} AS DOUBLE)"
-    occ = _occupied_expr(cols["occupied"], types[cols["occupied"]]) if "occupied" in cols else \
-        "NULL::BOOLEAN"
+    occ = (
+        _occupied_expr(cols["occupied"], types[cols["occupied"]])
+        if "occupied" in cols
+        else "NULL::BOOLEAN"
+    )
     occ_raw = _q(cols["occupied"]) if "occupied" in cols else "NULL"
     occ_bad = "(occ_raw IS NOT NULL AND occ IS NULL)"
     trip = f"CAST({_q(cols['trip'])} AS VARCHAR)" if "trip" in cols else "NULL::VARCHAR"
@@ -393,8 +416,16 @@ def _time_expr(con: duckdb.DuckDBPyConnection, base: str, col: str, typ: str) ->
         return f"epoch({c})", False
     if typ.startswith("TIMESTAMP") or typ == "DATETIME":
         return f"epoch({c})", True
-    if typ in {"BIGINT", "INTEGER", "DOUBLE", "FLOAT", "HUGEINT", "UBIGINT", "DECIMAL", "REAL"} or \
-            typ.startswith("DECIMAL"):
+    if typ in {
+        "BIGINT",
+        "INTEGER",
+        "DOUBLE",
+        "FLOAT",
+        "HUGEINT",
+        "UBIGINT",
+        "DECIMAL",
+        "REAL",
+    } or typ.startswith("DECIMAL"):
         return numeric.replace("x", f"CAST({c} AS DOUBLE)"), False
     # Text: decide epoch-number vs timestamp text from the first non-empty value.
     first = scalar(con, f"SELECT {c} FROM {base} WHERE trim({c}) <> '' LIMIT 1")
@@ -415,5 +446,7 @@ def _occupied_expr(col: str, typ: str) -> str:
     c = _q(col)
     if typ.upper() == "BOOLEAN":
         return c
-    return (f"CASE WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('1', 'true', 't', 'yes', 'y') THEN true "
-            f"WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('0', 'false', 'f', 'no', 'n') THEN false END")
+    return (
+        f"CASE WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('1', 'true', 't', 'yes', 'y') THEN true "
+        f"WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('0', 'false', 'f', 'no', 'n') THEN false END"
+    )

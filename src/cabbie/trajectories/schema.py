@@ -15,7 +15,18 @@ from __future__ import annotations
 
 import pyarrow as pa
 
-SOURCE_COLUMNS = ("fid", "line", "vehicle", "t", "lon", "lat", "occupied", "trip_key", "raw", "reason")
+SOURCE_COLUMNS = (
+    "fid",
+    "line",
+    "vehicle",
+    "t",
+    "lon",
+    "lat",
+    "occupied",
+    "trip_key",
+    "raw",
+    "reason",
+)
 
 # Reject reasons, in the order cleaning applies them; a row gets the first that applies.
 UNPARSEABLE = "unparseable"  # a line or value that cannot be read as a fix
@@ -31,32 +42,45 @@ TIME_CONFLICT = "time_conflict"  # same vehicle and time as an earlier fix but a
 SPEED_JUMP = "speed_jump"  # a fix both reached and left faster than --max-speed (a spike)
 
 REASONS = (
-    UNPARSEABLE, NO_FIXES, MISSING_DATA, INVALID_TIME, INVALID_COORDINATE, OUTSIDE_BBOX,
-    NOT_WEEKDAY, OUTSIDE_HOURS, DUPLICATE, TIME_CONFLICT, SPEED_JUMP,
+    UNPARSEABLE,
+    NO_FIXES,
+    MISSING_DATA,
+    INVALID_TIME,
+    INVALID_COORDINATE,
+    OUTSIDE_BBOX,
+    NOT_WEEKDAY,
+    OUTSIDE_HOURS,
+    DUPLICATE,
+    TIME_CONFLICT,
+    SPEED_JUMP,
 )
 
 MIN_EPOCH_S = 315_532_800.0  # 1980-01-01
 MAX_EPOCH_S = 4_102_444_800.0  # 2100-01-01
 
-POINTS_SCHEMA = pa.schema([
-    ("vehicle_id", pa.dictionary(pa.int32(), pa.string())),  # text, dictionary-encoded
-    ("ts", pa.timestamp("ms", tz="UTC")),
-    ("lon", pa.float64()),
-    ("lat", pa.float64()),
-    ("occupied", pa.bool_()),
-    ("trip_id", pa.int64()),  # NULL: the fix is clean but belongs to no kept trip
-])
+POINTS_SCHEMA = pa.schema(
+    [
+        ("vehicle_id", pa.dictionary(pa.int32(), pa.string())),  # text, dictionary-encoded
+        ("ts", pa.timestamp("ms", tz="UTC")),
+        ("lon", pa.float64()),
+        ("lat", pa.float64()),
+        ("occupied", pa.bool_()),
+        ("trip_id", pa.int64()),  # NULL: the fix is clean but belongs to no kept trip
+    ]
+)
 
-REJECTS_SCHEMA = pa.schema([
-    ("source", pa.string()),
-    ("line", pa.int64()),
-    ("vehicle_id", pa.string()),
-    ("ts", pa.timestamp("ms", tz="UTC")),
-    ("lon", pa.float64()),
-    ("lat", pa.float64()),
-    ("raw", pa.string()),
-    ("reason", pa.string()),
-])
+REJECTS_SCHEMA = pa.schema(
+    [
+        ("source", pa.string()),
+        ("line", pa.int64()),
+        ("vehicle_id", pa.string()),
+        ("ts", pa.timestamp("ms", tz="UTC")),
+        ("lon", pa.float64()),
+        ("lat", pa.float64()),
+        ("raw", pa.string()),
+        ("reason", pa.string()),
+    ]
+)
 
 
 class InputError(ValueError):
