@@ -28,7 +28,7 @@ def test_ingest_and_info_print_the_summary(tmp_path: Path) -> None:
             "--slot",
             "30min",
             "--hours",
-            "8-20",
+            "8-12",
         ],
     )
     assert res.exit_code == 0, res.output
