@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
+from rich.table import Table
 
 from cabbie.artifacts import RunError, read_manifest
 from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
@@ -149,20 +157,106 @@ def simulate_sample(
     console.print(f"wrote {n:,} fixes to [bold]{out}[/]")
 
 
+@simulate_app.command("city")
+def simulate_city_cmd(
+    out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
+    days: Annotated[int, typer.Option(help="Weekdays to simulate.")] = 21,
+    trips_per_day: Annotated[int, typer.Option(help="Trips per day.")] = 2400,
+    grid: Annotated[str, typer.Option(help="ROWSxCOLS.")] = "20x20",
+    seed: Annotated[int, typer.Option(help="Random seed (the scenario is deterministic).")] = 0,
+    naive_share: Annotated[
+        float, typer.Option(help="Share of drivers routing on current traffic only.")
+    ] = 0.2,
+    no_report: Annotated[
+        bool, typer.Option("--no-report", help="Skip the scenario report.")
+    ] = False,
+) -> None:
+    """Simulate the built-in city: GPS fixes and true maps, ingested into RUN, with a report."""
+    try:
+        _simulate_city(
+            out,
+            days=days,
+            trips_per_day=trips_per_day,
+            grid=grid,
+            seed=seed,
+            naive_share=naive_share,
+            report=not no_report,
+        )
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail(exc)
+
+
+def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
+    from cabbie.grid import parse_size
+    from cabbie.simulate.city import CityConfig
+    from cabbie.simulate.scenario import simulate_city
+
+    grid = parse_size(str(kwargs.pop("grid", "20x20")))
+    cfg = CityConfig(grid_size=grid, **kwargs)  # type: ignore[arg-type]
+    if cfg.days < 1 or cfg.trips_per_day < 1:
+        raise ValueError(f"--days {cfg.days} and --trips-per-day {cfg.trips_per_day} must be >= 1")
+    with Progress(
+        TextColumn("[bold]{task.description}[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
+        tasks: dict[str, TaskID] = {}
+
+        def tick(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        summary = simulate_city(cfg, out, progress=tick, report=report)
+    console.print(
+        f"simulated {summary['trips']:,} trips, {summary['fixes']:,} GPS fixes over "
+        f"{cfg.days} weekdays ({summary['seconds']:.1f} s); truth in {out / 'truth'}"
+    )
+    print_summary(read_manifest(out), console)
+    if report:
+        _print_scenario(summary["report"], out)
+
+
+def _print_scenario(rep: dict[str, Any], out: Path) -> None:
+    p, h = rep["predictors"], rep["headroom"]
+    table = Table(title="scenario: is the prediction question real?")
+    table.add_column("over slots")
+    table.add_column("peak", justify="right")
+    table.add_column("off-peak", justify="right")
+    for label, key in (
+        ("true map change, slot to slot", "slot_change"),
+        ("error of 'copy current slot'", "copy_current_error"),
+        ("error of 'mean of 4 prior days'", "ha4_error"),
+    ):
+        table.add_row(label, f"{100 * p[key + '_peak']:.1f}%", f"{100 * p[key + '_offpeak']:.1f}%")
+    console.print(table)
+    console.print(
+        f"headroom ({h['cases']} peak trips): Dijkstra on the departure map is "
+        f"{100 * h['dijkstra_departure_map_slower_mean']:.1f}% slower than the time-dependent "
+        f"optimum; experienced drivers {100 * h['experienced_driver_slower_mean']:.1f}%, naive "
+        f"{100 * h['naive_driver_slower_mean']:.1f}%"
+    )
+    full = rep["gps_vs_truth"][-1]
+    console.print(
+        f"GPS-built maps vs truth: coverage {100 * full['coverage']:.1f}%, mean relative "
+        f"error {100 * full['rel_error_mean']:.1f}% (median "
+        f"{100 * full['rel_error_median']:.1f}%); report: {out / 'report' / 'scenario.md'}"
+    )
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/demo"),
-    fixes: Annotated[int, typer.Option(help="Fixes in the generated sample.")] = 500_000,
+    days: Annotated[int, typer.Option(help="Weekdays to simulate.")] = 21,
 ) -> None:
-    """The main job on built-in data: generate a fleet sample, ingest it, print the summary."""
-    from cabbie.simulate.sample import write_sample
-
-    raw = out / "input" / "fixes.parquet"
-    if not raw.exists():
-        n = write_sample(raw, fixes, seed=0, vehicles_per_day=60)  # a week of a small fleet
-        console.print(f"generated {n:,} fixes -> {raw}")
-    cfg = IngestConfig(tz="Asia/Shanghai")
-    _ingest(IngestRequest(fmt="parquet", input=raw, out=out, cfg=cfg), force=False)
+    """The main job on built-in data: simulate the built-in city, ingest it, report on it."""
+    try:
+        _simulate_city(out, days=days)
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail(exc)
 
 
 def main() -> None:

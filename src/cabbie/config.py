@@ -67,6 +67,11 @@ class IngestConfig:
         """Return the number of slots per day inside the hours window."""
         return int((self.hours[1] - self.hours[0]) * 3600 // self.slot_s)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> IngestConfig:
+        """Rebuild settings from :meth:`to_dict` output (a manifest's ``config``)."""
+        return cls(**{**d, "hours": tuple(d["hours"])})
+
     def to_dict(self) -> dict[str, Any]:
         """Return the settings as a JSON-friendly dict."""
         d = asdict(self)

@@ -83,13 +83,21 @@ def calendar_days(first: int, last: int, *, weekdays_only: bool) -> npt.NDArray[
 
 
 def build_ttm(
-    con: duckdb.DuckDBPyConnection, moves_path: Path, grid: Grid, cfg: IngestConfig
+    con: duckdb.DuckDBPyConnection,
+    moves_path: Path,
+    grid: Grid,
+    cfg: IngestConfig,
+    *,
+    where: str = "true",
 ) -> TrafficMaps:
-    """Aggregate moves.parquet into the TTM tensor with DuckDB (robust statistic if asked)."""
+    """Aggregate moves.parquet into the TTM tensor with DuckDB (robust statistic if asked).
+
+    ``where``: an SQL condition on the moves' columns, to build maps from a subset of trips.
+    """
     m = str(moves_path).replace("'", "''")
     src = (
         f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') "
-        "WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s))"
+        f"WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s) AND ({where}))"
     )
     keys = "day_no, slot, direction, row, col"
     if cfg.ttm_stat == "mean":
