@@ -90,3 +90,31 @@ def test_user_errors_are_one_line_not_a_traceback(tmp_path: Path) -> None:
         ],
     )
     assert res.exit_code == 2 and "Mars/Olympus" in res.output
+
+
+def test_simulate_city_command(tmp_path: Path) -> None:
+    out = tmp_path / "city"
+    res = runner.invoke(
+        app,
+        [
+            "simulate",
+            "city",
+            "--out",
+            str(out),
+            "--days",
+            "5",
+            "--trips-per-day",
+            "200",
+            "--grid",
+            "12x12",
+            "--seed",
+            "3",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert "simulated 1,000 trips" in res.output and "headroom" in res.output
+    assert (out / "report" / "scenario.md").read_text().startswith("# Built-in city")
+    res = runner.invoke(app, ["simulate", "city", "--out", str(out), "--days", "0"])
+    assert res.exit_code == 2 and "--days 0" in res.output
+    res = runner.invoke(app, ["simulate", "city", "--out", str(out), "--grid", "1x9"])
+    assert res.exit_code == 2 and "1x9" in res.output
