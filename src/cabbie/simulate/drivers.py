@@ -1,18 +1,20 @@
-"""Trips, drivers and GPS: who goes where, how they choose their moves, what their GPS says.
+"""Trips, drivers and GPS: who goes where, how they choose their routes, what their GPS says.
 
 - Demand: departures over the day weighted towards the peaks; homes -> business districts in the
   morning, the reverse in the evening, mixed in between; origin and destination at least 4 cells
   apart (trips of mostly 10-40 minutes).
-- Drivers re-decide at every cell. An *experienced* driver scores each move by its traverse time
-  now (the current slot, which he sees) plus the time to go from the next cell on the *typical*
-  map of the coming slot (the pattern he knows); a *naive* driver scores the time to go on the
-  current map only (a navigation app on live traffic). The move is drawn from a Boltzmann
-  distribution over those scores (temperature ``temperature_s``), so near-equal alternatives
-  share the demonstrations.
+- Drivers plan a time-dependent fastest route on the traffic they anticipate and re-plan from
+  where they are whenever a new slot begins. An *experienced* driver anticipates the current map
+  for the current slot and the typical pattern for the later ones (scaled by how today differs
+  from it now); a *naive* driver plans on the current map only, as a navigation app on live
+  traffic does. Each driver perceives each move's time with his own lognormal error
+  (``perception_noise``): a random-utility choice, so near-equal routes share the drivers and
+  the demonstrations are not deterministic.
 - Vehicles drive on the true maps (each move's time with +-10% noise around the truth); a fleet
   of taxis serves the trips back to back, waiting (occupied = false) in between.
 - GPS: a fix every ``fix_interval_s`` (+-20%), ``gps_noise_m`` of noise, dropouts, garbage.
-All of it is vectorised over the trips of a day: one numpy step per cell move, not per second.
+Planning is a compiled (numba) time-dependent Dijkstra per trip; driving is vectorised over all
+trips, one numpy step per cell move, never a loop per second or per fix.
 """
 
 from __future__ import annotations

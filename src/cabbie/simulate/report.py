@@ -273,8 +273,8 @@ def _markdown(n: dict[str, Any]) -> str:
         f"{_pct(h['dijkstra_departure_map_slower_median'])}; over 5% slower for "
         f"{_pct(h['dijkstra_share_over_5pct'])} of trips). The experienced drivers' own routes: "
         f"{_pct(h['experienced_driver_slower_mean'])}; the naive drivers': "
-        f"{_pct(h['naive_driver_slower_mean'])} (their moves are Boltzmann choices, so some "
-        "slack is by design).",
+        f"{_pct(h['naive_driver_slower_mean'])} (each driver perceives move times with his own "
+        "noise, so some slack is by design).",
         "",
         "GPS-built maps against the truth (entries of all days and slots):",
         "",
