@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -195,21 +197,7 @@ def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
     cfg = CityConfig(grid_size=grid, **kwargs)  # type: ignore[arg-type]
     if cfg.days < 1 or cfg.trips_per_day < 1:
         raise ValueError(f"--days {cfg.days} and --trips-per-day {cfg.trips_per_day} must be >= 1")
-    with Progress(
-        TextColumn("[bold]{task.description}[/]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=err,
-        transient=True,
-    ) as bar:
-        tasks: dict[str, TaskID] = {}
-
-        def tick(stage: str, done: int, total: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done, total=total)
-
+    with _bars() as tick:
         summary = simulate_city(cfg, out, progress=tick, report=report)
     console.print(
         f"simulated {summary['trips']:,} trips, {summary['fixes']:,} GPS fixes over "
@@ -245,6 +233,101 @@ def _print_scenario(rep: dict[str, Any], out: Path) -> None:
         f"error {100 * full['rel_error_mean']:.1f}% (median "
         f"{100 * full['rel_error_median']:.1f}%); report: {out / 'report' / 'scenario.md'}"
     )
+
+
+@app.command()
+def forecast(
+    run: Annotated[Path, typer.Option("--run", help="Run directory (with ttm.npz).")],
+    model: Annotated[
+        str,
+        typer.Option(
+            help="last, yesterday, ha, gp, lstm, convlstm, a comma-separated list, or all."
+        ),
+    ] = "ha",
+    preset: Annotated[
+        str, typer.Option(help="Neural presets: paper, default or fast.")
+    ] = "default",
+    m: Annotated[int, typer.Option(help="Days of history per sample.")] = 4,
+    folds: Annotated[int, typer.Option(help="Folds for out-of-sample training-day forecasts.")] = 3,
+    epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from checkpoints.")] = False,
+) -> None:
+    """Forecast the next traverse-time maps; write RUN/forecast/<model>/ and Table II."""
+    from cabbie.forecast.data import ForecastDataError
+    from cabbie.forecast.job import MODELS, load_metrics, run_forecast
+
+    names = list(MODELS) if model == "all" else [n.strip() for n in model.split(",") if n.strip()]
+    try:
+        for name in names:
+            if name not in MODELS:
+                raise ValueError(f"--model {name!r}: choose from {', '.join(MODELS)} or 'all'")
+        for name in names:
+            with _bars() as tick:
+                run_forecast(
+                    run,
+                    name,
+                    preset=preset,
+                    m=m,
+                    folds=folds,
+                    resume=resume,
+                    epochs=epochs,
+                    progress=tick,
+                )
+        _print_forecasts(load_metrics(run))
+        console.print(f"wrote {run / 'forecast'} (table.md, <model>/forecast.npz, metrics.json)")
+    except (*_USER_ERRORS, ValueError, ForecastDataError) as exc:
+        _fail(exc)
+
+
+@contextmanager
+def _bars() -> Iterator[Callable[[str, int, int], None]]:
+    """Yield ``tick(stage, done, total)``, which shows one Rich progress bar per stage."""
+    with Progress(
+        TextColumn("[bold]{task.description}[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
+        tasks: dict[str, TaskID] = {}
+
+        def tick(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        yield tick
+
+
+def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
+    table = Table(title="next-slot forecasts, test days (Table II)")
+    for col in (
+        "model",
+        "against",
+        "rel. error",
+        "median rel.",
+        "RMSE (s)",
+        "entries",
+        "peak median rel.",
+        "off-peak median rel.",
+    ):
+        table.add_column(col, justify="left" if col in ("model", "against") else "right")
+    for name, m in metrics.items():
+        for against in ("vs_gps", "vs_truth"):
+            if against in m:
+                a, pk, op = m[against]["all"], m[against]["peak"], m[against]["offpeak"]
+                table.add_row(
+                    name,
+                    against[3:],
+                    f"{100 * a['rel_error']:.1f}%",
+                    f"{100 * a['rel_error_median']:.1f}%",
+                    f"{a['rmse']:.1f}",
+                    f"{a['n']:,}",
+                    f"{100 * pk['rel_error_median']:.1f}%",
+                    f"{100 * op['rel_error_median']:.1f}%",
+                )
+    console.print(table)
 
 
 @app.command()

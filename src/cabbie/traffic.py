@@ -20,6 +20,14 @@ from cabbie.config import IngestConfig
 from cabbie.grid import Grid
 
 _EPOCH_DAY = np.datetime64("1970-01-01", "D")
+#: Local hours counted as peak in reports and metrics (the paper's morning and evening rush).
+PEAK_HOURS = ((8.0, 10.0), (17.0, 19.0))
+
+
+def peak_mask(slot_start: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """Return which slots (seconds after local midnight) start inside the peak hours."""
+    h = np.asarray(slot_start) / 3600
+    return np.any([(h >= a) & (h < b) for a, b in PEAK_HOURS], axis=0)
 
 
 @dataclass

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import pyarrow.parquet as pq
 
 from cabbie.artifacts import read_manifest, write_json
@@ -29,16 +28,9 @@ from cabbie.config import IngestConfig
 from cabbie.db import connect
 from cabbie.planning.graph import route_time, static_route, td_route
 from cabbie.timezone import utc_offsets
-from cabbie.traffic import TrafficMaps, build_ttm
+from cabbie.traffic import PEAK_HOURS, TrafficMaps, build_ttm, peak_mask
 
-PEAK_HOURS = ((8.0, 10.0), (17.0, 19.0))
 HA_DAYS = 4
-
-
-def peak_mask(slot_start: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
-    """Return which slots start inside the peak hours."""
-    h = slot_start / 3600
-    return np.any([(h >= a) & (h < b) for a, b in PEAK_HOURS], axis=0)
 
 
 def _rel(pred: np.ndarray, real: np.ndarray) -> float:

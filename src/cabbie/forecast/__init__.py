@@ -1,0 +1,1 @@
+"""Forecasting the next traverse-time map: baselines, GP, LSTM, ConvLSTM; metrics."""
