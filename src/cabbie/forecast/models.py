@@ -10,6 +10,7 @@ climatology of the fitting days, so that every model is scored on the same entri
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -99,6 +100,7 @@ class GPForecaster:
         return np.moveaxis(feats, 1, -1).reshape(-1, self.m + 1)
 
     def fit(self, ttm: FloatArray, fit_days: list[int], val_days: list[int]) -> GPForecaster:
+        from sklearn.exceptions import ConvergenceWarning
         from sklearn.gaussian_process import GaussianProcessRegressor
         from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
@@ -114,7 +116,10 @@ class GPForecaster:
             length_scale=np.ones(self.m + 1), length_scale_bounds=(1e-2, 1e3)
         ) + WhiteKernel(0.1)
         self.gp_ = GaussianProcessRegressor(kernel=kernel, normalize_y=True, random_state=self.seed)
-        self.gp_.fit(x[pick], y[pick])
+        with warnings.catch_warnings():
+            # A length scale at its upper bound means that feature does not matter (ARD at work).
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            self.gp_.fit(x[pick], y[pick])
         self.fit_seconds_ = time.perf_counter() - t
         return self
 
