@@ -301,6 +301,8 @@ def _bars() -> Iterator[Callable[[str, int, int], None]]:
 
 
 def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
+    from cabbie.forecast.job import AGAINST
+
     table = Table(title="next-slot forecasts, test days (Table II)")
     for col in (
         "model",
@@ -314,12 +316,12 @@ def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
     ):
         table.add_column(col, justify="left" if col in ("model", "against") else "right")
     for name, m in metrics.items():
-        for against in ("vs_gps", "vs_truth"):
+        for against, label in AGAINST.items():
             if against in m:
                 a, pk, op = m[against]["all"], m[against]["peak"], m[against]["offpeak"]
                 table.add_row(
                     name,
-                    against[3:],
+                    label,
                     f"{100 * a['rel_error']:.1f}%",
                     f"{100 * a['rel_error_median']:.1f}%",
                     f"{a['rmse']:.1f}",

@@ -29,6 +29,7 @@ from cabbie.forecast.models import PRESETS, Baseline, Forecaster, GPForecaster
 from cabbie.traffic import TrafficMaps
 
 MODELS = ("last", "yesterday", "ha", "gp", "lstm", "convlstm")
+AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}
 Progress = Callable[[str, int, int], None]
 
 
@@ -143,7 +144,12 @@ def _metrics(run: Path, maps: TrafficMaps, pred: np.ndarray, split: Split) -> di
     if truth_path.exists():
         truth = TrafficMaps.load(truth_path)
         if truth.ttm.shape == maps.ttm.shape and truth.day.tolist() == maps.day.tolist():
-            out["vs_truth"] = report(pred[test], truth.ttm[test], maps.slot_start)
+            real = truth.ttm[test]
+            out["vs_truth"] = report(pred[test], real, maps.slot_start)
+            # The same, on the entries the GPS saw in the test slot: where a forecast is
+            # measurable at all, with a noise-free target.
+            seen = np.where(np.isfinite(maps.ttm[test]), real, np.nan)
+            out["vs_truth_observed"] = report(pred[test], seen, maps.slot_start)
     return out
 
 
@@ -175,26 +181,30 @@ def load_metrics(run: Path) -> dict[str, dict[str, Any]]:
 def write_table(run: Path) -> str:
     """Write RUN/forecast/table.md (the paper's Table II and more) and return it."""
     rows = [
-        "| model | against | rel. error | MSE | MAE | RMSE | entries | rel. error peak | "
-        "rel. error off-peak |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| model | against | rel. error | median rel. | MSE | MAE | RMSE | entries | "
+        "rel. error peak | median rel. peak | median rel. off-peak |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, m in load_metrics(run).items():
-        for against in ("vs_gps", "vs_truth"):
+        for against, label in AGAINST.items():
             if against not in m:
                 continue
             a, pk, op = m[against]["all"], m[against]["peak"], m[against]["offpeak"]
             rows.append(
-                f"| {name} | {against[3:]} | {100 * a['rel_error']:.2f}% | {a['mse']:.0f} | "
+                f"| {name} | {label} | {100 * a['rel_error']:.2f}% | "
+                f"{100 * a['rel_error_median']:.2f}% | {a['mse']:.0f} | "
                 f"{a['mae']:.1f} | {a['rmse']:.1f} | {a['n']:,} | "
-                f"{100 * pk['rel_error']:.2f}% | {100 * op['rel_error']:.2f}% |"
+                f"{100 * pk['rel_error']:.2f}% | {100 * pk['rel_error_median']:.2f}% | "
+                f"{100 * op['rel_error_median']:.2f}% |"
             )
     text = (
         "# Forecasts of the next traverse-time map (test days)\n\n"
         + "\n".join(rows)
         + "\n\nRelative error: the paper's eq. (13), mean |real - predicted| / real over the "
-        "observed entries; 'gps' scores against the maps built from GPS, 'truth' against the "
-        "built-in city's true maps.\n"
+        "observed entries (dominated by the few entries with a tiny real time, hence the "
+        "median beside it); 'gps' scores against the maps built from GPS, 'truth' against "
+        "the built-in city's true maps, 'truth where seen' against the true maps on the "
+        "entries the GPS observed in the test slot.\n"
     )
     (run / "forecast" / "table.md").write_text(text)
     return text
