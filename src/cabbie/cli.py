@@ -301,7 +301,7 @@ def _bars() -> Iterator[Callable[[str, int, int], None]]:
 
 
 def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
-    from cabbie.forecast.job import AGAINST
+    from cabbie.forecast.job import AGAINST, with_median
 
     table = Table(title="next-slot forecasts, test days (Table II)")
     for col in (
@@ -318,7 +318,7 @@ def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
     for name, m in metrics.items():
         for against, label in AGAINST.items():
             if against in m:
-                a, pk, op = m[against]["all"], m[against]["peak"], m[against]["offpeak"]
+                a, pk, op = (with_median(m[against][k]) for k in ("all", "peak", "offpeak"))
                 table.add_row(
                     name,
                     label,

@@ -178,6 +178,11 @@ def load_metrics(run: Path) -> dict[str, dict[str, Any]]:
     }
 
 
+def with_median(s: dict[str, Any]) -> dict[str, Any]:
+    """Metrics written before the median was recorded show it as NaN."""
+    return {"rel_error_median": float("nan"), **s}
+
+
 def write_table(run: Path) -> str:
     """Write RUN/forecast/table.md (the paper's Table II and more) and return it."""
     rows = [
@@ -189,7 +194,7 @@ def write_table(run: Path) -> str:
         for against, label in AGAINST.items():
             if against not in m:
                 continue
-            a, pk, op = m[against]["all"], m[against]["peak"], m[against]["offpeak"]
+            a, pk, op = (with_median(m[against][k]) for k in ("all", "peak", "offpeak"))
             rows.append(
                 f"| {name} | {label} | {100 * a['rel_error']:.2f}% | "
                 f"{100 * a['rel_error_median']:.2f}% | {a['mse']:.0f} | "
