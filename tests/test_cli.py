@@ -39,57 +39,20 @@ def test_ingest_and_info_print_the_summary(tmp_path: Path) -> None:
 
 
 def test_user_errors_are_one_line_not_a_traceback(tmp_path: Path) -> None:
-    res = runner.invoke(
-        app, ["ingest", "--format", "tdrive", str(tmp_path / "nope"), "--out", str(tmp_path / "r")]
-    )
-    assert res.exit_code == 2
-    assert "nope: no such file" in res.output and "Traceback" not in res.output
-    res = runner.invoke(
-        app,
-        [
-            "ingest",
-            "--format",
-            "csv",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "r"),
-            "--hours",
-            "9-7",
-        ],
-    )
-    assert res.exit_code == 2 and "--hours 9-7" in res.output
-    res = runner.invoke(
-        app,
-        [
-            "ingest",
-            "--format",
-            "csv",
-            str(tmp_path),
-            "--out",
-            str(tmp_path / "r"),
-            "--bbox",
-            "atlantis",
-        ],
-    )
-    assert res.exit_code == 2 and "atlantis" in res.output
-    res = runner.invoke(app, ["info", str(tmp_path)])
-    assert res.exit_code == 2 and "no manifest.json" in res.output
     bad = tmp_path / "x.csv"
     bad.write_text("a,b\n1,2\n")
-    res = runner.invoke(
-        app,
-        [
-            "ingest",
-            "--format",
-            "csv",
-            str(bad),
-            "--out",
-            str(tmp_path / "r"),
-            "--tz",
-            "Mars/Olympus",
-        ],
-    )
-    assert res.exit_code == 2 and "Mars/Olympus" in res.output
+    ingest = ["ingest", "--out", str(tmp_path / "r")]
+    cases = [
+        ([*ingest, "--format", "tdrive", str(tmp_path / "nope")], "nope: no such file"),
+        ([*ingest, "--format", "csv", str(tmp_path), "--hours", "9-7"], "--hours 9-7"),
+        ([*ingest, "--format", "csv", str(tmp_path), "--bbox", "atlantis"], "atlantis"),
+        ([*ingest, "--format", "csv", str(bad), "--tz", "Mars/Olympus"], "Mars/Olympus"),
+        (["info", str(tmp_path)], "no manifest.json"),
+    ]
+    for args, message in cases:
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert message in res.output and "Traceback" not in res.output
 
 
 def test_simulate_city_command(tmp_path: Path) -> None:

@@ -37,8 +37,11 @@ def test_baselines() -> None:
     ttm = _growing()
     s = split_days(len(ttm), m=4, n_test=2, n_val=2)
     days = list(s.test)
-    for name, expect in (("last", lambda d: ttm[d, :-1]), ("yesterday", lambda d: ttm[d - 1]),
-                         ("ha", lambda d: np.nanmean(ttm[d - 4 : d], axis=0))):
+    for name, expect in (
+        ("last", lambda d: ttm[d, :-1]),
+        ("yesterday", lambda d: ttm[d - 1]),
+        ("ha", lambda d: np.nanmean(ttm[d - 4 : d], axis=0)),
+    ):
         pred = Baseline(name).fit(ttm, list(s.fit), list(s.val)).predict(ttm, days)
         for i, d in enumerate(days):
             got = pred[i, 1:] if name == "last" else pred[i]
@@ -58,8 +61,11 @@ def test_scores_are_masked_and_pooled() -> None:
     assert s["rmse"] == pytest.approx(np.sqrt((100 + 400 + 100) / 3))
     import torch
 
-    loss = masked_rmse(torch.tensor([1.0, 5.0, 3.0]), torch.tensor([0.0, 0.0, 3.0]),
-                       torch.tensor([True, False, True]))
+    loss = masked_rmse(
+        torch.tensor([1.0, 5.0, 3.0]),
+        torch.tensor([0.0, 0.0, 3.0]),
+        torch.tensor([True, False, True]),
+    )
     assert float(loss) == pytest.approx(np.sqrt(0.5))
 
 
@@ -106,11 +112,14 @@ def test_resume_continues_from_the_checkpoint(tmp_path: Path) -> None:
     ttm = _growing()
     s = split_days(len(ttm), m=4, n_test=2, n_val=2)
     ck = tmp_path / "ck.pt"
-    p4, p8 = replace(PRESETS["fast"], epochs=4, patience=99), replace(PRESETS["fast"], epochs=8,
-                                                                       patience=99)
+    p4, p8 = (
+        replace(PRESETS["fast"], epochs=4, patience=99),
+        replace(PRESETS["fast"], epochs=8, patience=99),
+    )
     first = NeuralForecaster("lstm", p4, checkpoint=ck).fit(ttm, list(s.fit), list(s.val))
-    resumed = NeuralForecaster("lstm", p8, checkpoint=ck, resume=True).fit(ttm, list(s.fit),
-                                                                           list(s.val))
+    resumed = NeuralForecaster("lstm", p8, checkpoint=ck, resume=True).fit(
+        ttm, list(s.fit), list(s.val)
+    )
     straight = NeuralForecaster("lstm", p8).fit(ttm, list(s.fit), list(s.val))
     assert len(resumed.log_) == 8 and resumed.log_[:4] == first.log_
     assert [e["epoch"] for e in resumed.log_] == list(range(8))
@@ -143,8 +152,22 @@ def test_forecast_job_writes_out_of_sample_forecasts(city_run: Path) -> None:
 
 def test_forecast_cli(city_run: Path) -> None:
     runner = CliRunner()
-    res = runner.invoke(app, ["forecast", "--run", str(city_run), "--model", "last,lstm",
-                              "--preset", "fast", "--epochs", "3", "--folds", "2"])
+    res = runner.invoke(
+        app,
+        [
+            "forecast",
+            "--run",
+            str(city_run),
+            "--model",
+            "last,lstm",
+            "--preset",
+            "fast",
+            "--epochs",
+            "3",
+            "--folds",
+            "2",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "Table II" in res.output and "lstm" in res.output
     assert (city_run / "forecast" / "lstm" / "model.pt").exists()

@@ -61,37 +61,6 @@ from cabbie.trajectories.trips import segment_trips
 
 Progress = Callable[[int, int], None]  # (rows done, rows total)
 
-TRIPS_SCHEMA = pa.schema(
-    [
-        ("trip_id", pa.int64()),
-        ("vehicle_id", pa.string()),
-        ("source_trip", pa.string()),
-        ("start", pa.timestamp("ms", tz="UTC")),
-        ("end", pa.timestamp("ms", tz="UTC")),
-        ("day", pa.date32()),
-        ("slot", pa.int16()),
-        ("origin_row", pa.int16()),
-        ("origin_col", pa.int16()),
-        ("dest_row", pa.int16()),
-        ("dest_col", pa.int16()),
-        ("duration_s", pa.float64()),
-        ("n_fixes", pa.int32()),
-        ("n_cells", pa.int32()),
-    ]
-)
-MOVES_SCHEMA = pa.schema(
-    [
-        ("trip_id", pa.int64()),
-        ("step", pa.int32()),
-        ("t_enter", pa.timestamp("ms", tz="UTC")),
-        ("day", pa.date32()),
-        ("slot", pa.int16()),
-        ("row", pa.int16()),
-        ("col", pa.int16()),
-        ("direction", pa.int8()),
-        ("traverse_s", pa.float64()),
-    ]
-)
 _REASON_CODE = {r: i for i, r in enumerate(schema.REASONS)}
 
 
@@ -263,8 +232,8 @@ def _clean_stage(
             for name, path, sch in (
                 (POINTS, out / POINTS, schema.POINTS_SCHEMA),
                 (REJECTS, clean_part, schema.REJECTS_SCHEMA),
-                (TRIPS, out / TRIPS, TRIPS_SCHEMA),
-                (MOVES, out / MOVES, MOVES_SCHEMA),
+                (TRIPS, out / TRIPS, schema.TRIPS_SCHEMA),
+                (MOVES, out / MOVES, schema.MOVES_SCHEMA),
             )
         }
         next_trip = 0

@@ -82,6 +82,38 @@ REJECTS_SCHEMA = pa.schema(
     ]
 )
 
+TRIPS_SCHEMA = pa.schema(
+    [
+        ("trip_id", pa.int64()),
+        ("vehicle_id", pa.string()),
+        ("source_trip", pa.string()),
+        ("start", pa.timestamp("ms", tz="UTC")),
+        ("end", pa.timestamp("ms", tz="UTC")),
+        ("day", pa.date32()),
+        ("slot", pa.int16()),
+        ("origin_row", pa.int16()),
+        ("origin_col", pa.int16()),
+        ("dest_row", pa.int16()),
+        ("dest_col", pa.int16()),
+        ("duration_s", pa.float64()),
+        ("n_fixes", pa.int32()),
+        ("n_cells", pa.int32()),
+    ]
+)
+MOVES_SCHEMA = pa.schema(
+    [
+        ("trip_id", pa.int64()),
+        ("step", pa.int32()),
+        ("t_enter", pa.timestamp("ms", tz="UTC")),
+        ("day", pa.date32()),
+        ("slot", pa.int16()),
+        ("row", pa.int16()),
+        ("col", pa.int16()),
+        ("direction", pa.int8()),
+        ("traverse_s", pa.float64()),
+    ]
+)
+
 
 class InputError(ValueError):
     """An input that cannot be read at all; the message names the file (and line)."""
