@@ -332,6 +332,57 @@ def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
     console.print(table)
 
 
+@app.command("train")
+def train_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory (ingested, with a forecast).")],
+    model: Annotated[str, typer.Option(help="double or simple.")] = "double",
+    forecast: Annotated[
+        str, typer.Option(help="Forecast for the second reward (and the split of days).")
+    ] = "ha",
+    preset: Annotated[str, typer.Option(help="paper (Table III) or fast.")] = "fast",
+    epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint.")] = False,
+) -> None:
+    """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
+    from cabbie.planning.train import load_vin_metrics, train
+
+    try:
+        with _bars() as tick:
+            train(
+                run,
+                model,
+                forecast=forecast,
+                preset=preset,
+                epochs=epochs,
+                resume=resume,
+                progress=tick,
+            )
+        table = Table(title="value iteration networks: imitation of the drivers")
+        for col in (
+            "model",
+            "val top-1",
+            "val top-2",
+            "test top-1",
+            "test top-2",
+            "test route success",
+            "parameters",
+        ):
+            table.add_column(col, justify="left" if col == "model" else "right")
+        for name, m in load_vin_metrics(run).items():
+            table.add_row(
+                name,
+                f"{100 * m['val']['top1']:.1f}%",
+                f"{100 * m['val']['top2']:.1f}%",
+                f"{100 * m['test']['top1']:.1f}%",
+                f"{100 * m['test']['top2']:.1f}%",
+                f"{100 * m['test_routes']['success']:.1f}%",
+                f"{m['parameters']:,}",
+            )
+        console.print(table)
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail(exc)
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/demo"),

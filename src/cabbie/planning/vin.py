@@ -1,0 +1,238 @@
+"""Value iteration networks: the single-reward ``SimpleVIN`` and the paper's ``DoubleVIN``.
+
+Input: reward maps ``R[batch, 9, rows, cols]``: the 8 traverse-time rewards of a slot
+(``traffic.RewardTransform``: in [-1, 0], blanks and moves off the map a large negative) plus a
+destination layer (``dest_reward`` at the destination cell, 0 elsewhere).
+
+SimpleVIN (Tamar et al. 2016; the authors' 2018 design): ``q_r = conv1x1(R; 9 -> 8)``, then K
+times ``Q = q_r + conv3x3(V; 1 -> 8)``, ``V = max_a Q``, with tied weights; the 8 logits are Q at
+the agent's cell. DoubleVIN: two sub-VINs, one on the current and one on the predicted reward
+map, each with its own weights, run K-1 iterations; the K-th fuses them:
+``Q = conv1x1([R_cur, R_pred]; 18 -> 8) + conv3x3([V_cur, V_pred]; 2 -> 8)`` (``fusion="conv"``),
+or, for ablation, ``Q = w * Q_cur + (1 - w) * Q_pred`` with a learned weight per action
+(``fusion="weighted"``). Moves that leave the map or enter a blocked cell are masked (-inf).
+
+Value iteration runs once per distinct (maps, destination) and its Q maps are read out at every
+state that shares them (:func:`gather_logits`), which is what makes training fast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from cabbie.grid import DIRECTION_OFFSETS
+
+
+@dataclass(frozen=True)
+class VINConfig:
+    """Hyperparameters (paper Table III: K = 30, 3x3 kernels, 9 input and 8 action channels)."""
+
+    k: int = 30
+    channels_in: int = 9
+    actions: int = 8
+    learned_reward: bool = False  # a conv3x3(9 -> 150) -> conv1x1(150 -> 9) reward layer first
+    hidden: int = 150
+    fusion: str = "conv"  # DoubleVIN only: "conv" or "weighted"
+    absorbing_goal: bool = True  # the destination's value is held at 0 (see _clamp_goal)
+    vi_init: bool = True  # start from exact value iteration on the rewards (see SubVIN)
+
+
+class _Reward(nn.Module):
+    def __init__(self, cfg: VINConfig) -> None:
+        super().__init__()
+        self.net = (
+            nn.Sequential(
+                nn.Conv2d(cfg.channels_in, cfg.hidden, 3, padding=1),
+                nn.Conv2d(cfg.hidden, cfg.channels_in, 1),
+            )
+            if cfg.learned_reward
+            else nn.Identity()
+        )
+
+    def forward(self, r: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.net(r)
+        return out
+
+
+class SubVIN(nn.Module):
+    """The value iteration module on one reward map."""
+
+    def __init__(self, cfg: VINConfig) -> None:
+        super().__init__()
+        self.reward = _Reward(cfg)
+        # With a bias: eq. (12) is affine, and a per-step constant changes the optimal policy.
+        self.q_r = nn.Conv2d(cfg.channels_in, cfg.actions, 1, bias=True)
+        self.q_v = nn.Conv2d(1, cfg.actions, 3, padding=1, bias=False, padding_mode="replicate")
+        self.absorbing_goal = cfg.absorbing_goal
+        if cfg.vi_init:
+            self._vi_init()
+
+    def _vi_init(self) -> None:
+        """Start as exact value iteration: ``q_r`` passes move a's reward to action a, ``q_v``
+        shifts V from the neighbour in direction a. Learning then corrects it (e.g. the bias for
+        eq. 12's affine scale); from a random start the network learns the planning operator
+        itself and, on small data, much worse (test_vin)."""
+        with torch.no_grad():
+            self.q_r.weight.zero_()
+            self.q_v.weight.zero_()
+            if self.q_r.bias is not None:
+                self.q_r.bias.zero_()
+            for a, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+                self.q_r.weight[a, a] = 1.0
+                self.q_v.weight[a, 0, 1 + dr, 1 + dc] = 1.0
+
+    def forward(
+        self, r: torch.Tensor, iterations: int, allowed: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (Q [b, 8, R, C], V [b, 1, R, C]) after ``iterations`` backups.
+
+        V is padded by replicating the border (zero padding would make the outside of the map
+        look like free value); impossible moves carry the blank reward inside the backups and
+        are masked out of the policy at read-out (``allowed``).
+        """
+        del allowed  # only the read-out masks; see the docstring
+        goal = (r[:, -1:] > 0) if self.absorbing_goal else None
+        r = self.reward(r)
+        qr = self.q_r(r)
+        q = qr
+        v = _clamp_goal(q.max(dim=1, keepdim=True).values, goal)
+        for _ in range(iterations):
+            q = qr + self.q_v(v)
+            v = _clamp_goal(q.max(dim=1, keepdim=True).values, goal)
+        return q, v
+
+
+def _clamp_goal(v: torch.Tensor, goal: torch.Tensor | None) -> torch.Tensor:
+    """Hold the destination's value at 0: the trip ends there. Without this, a large goal reward
+    is collected again every second iteration (out and back in), V counts visits to the goal,
+    and the policy minimises hops instead of time."""
+    return v if goal is None else v.masked_fill(goal, 0.0)
+
+
+def _mask(q: torch.Tensor, allowed: torch.Tensor | None) -> torch.Tensor:
+    return q if allowed is None else q.masked_fill(~allowed, float("-inf"))
+
+
+class SimpleVIN(nn.Module):
+    """Single-reward VIN: Q maps from the current reward map only."""
+
+    def __init__(self, cfg: VINConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.vin = SubVIN(cfg)
+
+    def forward(
+        self,
+        r_cur: torch.Tensor,
+        r_pred: torch.Tensor | None = None,
+        allowed: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Return Q maps [b, 8, R, C] (``r_pred`` is ignored)."""
+        q, _ = self.vin(r_cur, self.cfg.k - 1, allowed)
+        return _mask(q, allowed)
+
+
+class DoubleVIN(nn.Module):
+    """Double-rewarded VIN: current and predicted reward maps, fused in the K-th iteration."""
+
+    def __init__(self, cfg: VINConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.cur, self.pred = SubVIN(cfg), SubVIN(cfg)
+        if cfg.fusion == "conv":
+            self.fuse_r = nn.Conv2d(2 * cfg.channels_in, cfg.actions, 1, bias=True)
+            self.fuse_v = nn.Conv2d(
+                2, cfg.actions, 3, padding=1, bias=False, padding_mode="replicate"
+            )
+            if cfg.vi_init:
+                self._vi_init()
+        elif cfg.fusion == "weighted":
+            self.w = nn.Parameter(torch.zeros(1, cfg.actions, 1, 1))
+        else:
+            raise ValueError(f"fusion {cfg.fusion!r}: choose 'conv' or 'weighted'")
+
+    def _vi_init(self) -> None:
+        """Start the fusion as the mean of the two sub-VINs' next backup."""
+        c = self.cfg.channels_in
+        with torch.no_grad():
+            self.fuse_r.weight.zero_()
+            nn.init.zeros_(self.fuse_r.bias)
+            self.fuse_v.weight.zero_()
+            for a, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+                self.fuse_r.weight[a, a] = 0.5
+                self.fuse_r.weight[a, c + a] = 0.5
+                self.fuse_v.weight[a, :, 1 + dr, 1 + dc] = 0.5
+
+    def forward(
+        self,
+        r_cur: torch.Tensor,
+        r_pred: torch.Tensor | None = None,
+        allowed: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Return fused Q maps [b, 8, R, C]."""
+        if r_pred is None:
+            raise ValueError("DoubleVIN needs the predicted reward map")
+        _, v_c = self.cur(r_cur, self.cfg.k - 2, allowed)
+        _, v_p = self.pred(r_pred, self.cfg.k - 2, allowed)
+        if self.cfg.fusion == "weighted":
+            w = torch.sigmoid(self.w)
+            q = w * (self.cur.q_r(self.cur.reward(r_cur)) + self.cur.q_v(v_c)) + (1 - w) * (
+                self.pred.q_r(self.pred.reward(r_pred)) + self.pred.q_v(v_p)
+            )
+        else:
+            rc, rp = self.cur.reward(r_cur), self.pred.reward(r_pred)
+            q = self.fuse_r(torch.cat([rc, rp], dim=1)) + self.fuse_v(torch.cat([v_c, v_p], dim=1))
+        return _mask(q, allowed)
+
+
+def action_mask(passable: torch.Tensor) -> torch.Tensor:
+    """Return allowed[8, R, C]: the move stays on the map and lands on a passable cell."""
+    rows, cols = passable.shape
+    out = torch.zeros(8, rows, cols, dtype=torch.bool)
+    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+        r0, r1 = max(0, -dr), rows - max(0, dr)
+        c0, c1 = max(0, -dc), cols - max(0, dc)
+        out[d, r0:r1, c0:c1] = (
+            passable[r0 + dr : r1 + dr, c0 + dc : c1 + dc] & passable[r0:r1, c0:c1]
+        )
+    return out
+
+
+def gather_logits(
+    q: torch.Tensor,
+    which: torch.Tensor,
+    row: torch.Tensor,
+    col: torch.Tensor,
+    allowed: torch.Tensor,
+) -> torch.Tensor:
+    """Return masked logits [n, 8]: ``q[which[i], :, row[i], col[i]]`` (-inf where not allowed)."""
+    logits = q[which, :, row, col]
+    return logits.masked_fill(~allowed[:, row, col].T, float("-inf"))
+
+
+def value_iteration(
+    reward: torch.Tensor, dest: tuple[int, int], allowed: torch.Tensor, iterations: int
+) -> torch.Tensor:
+    """Return V[R, C] after ``iterations`` exact Bellman backups with known rewards.
+
+    ``reward[8, R, C]``: the reward of each move (e.g. minus its traverse time); the destination
+    is absorbing with value 0. This is what SimpleVIN computes when its ``q_v`` kernels are the 8
+    one-hot shifts and ``q_r`` passes the rewards through: the planning part, before learning.
+    """
+    rows, cols = reward.shape[1:]
+    v = torch.full((rows, cols), -1e9)
+    v[dest] = 0.0
+    for _ in range(iterations):
+        q = torch.full((8, rows, cols), -1e9)
+        for d, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+            nxt = torch.full((rows, cols), -1e9)
+            r0, r1 = max(0, -dr), rows - max(0, dr)
+            c0, c1 = max(0, -dc), cols - max(0, dc)
+            nxt[r0:r1, c0:c1] = v[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
+            q[d] = torch.where(allowed[d], reward[d] + nxt, torch.tensor(-1e9))
+        v = q.max(dim=0).values
+        v[dest] = 0.0
+    return v
