@@ -159,7 +159,8 @@ class DoubleVIN(nn.Module):
         c = self.cfg.channels_in
         with torch.no_grad():
             self.fuse_r.weight.zero_()
-            nn.init.zeros_(self.fuse_r.bias)
+            if self.fuse_r.bias is not None:
+                self.fuse_r.bias.zero_()
             self.fuse_v.weight.zero_()
             for a, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
                 self.fuse_r.weight[a, a] = 0.5
