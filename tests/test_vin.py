@@ -45,8 +45,9 @@ def _triads(tt: np.ndarray, passable: np.ndarray, policy_dest: list[int]) -> Tri
                 continue
             r, c = divmod(int(node), COLS)
             best, arg = np.inf, -1
-            for a, (dr, dc) in enumerate([(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1),
-                                          (0, -1), (-1, -1)]):
+            for a, (dr, dc) in enumerate(
+                [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)]
+            ):
                 nr, nc = r + dr, c + dc
                 if allowed[a, r, c] and tt[a, r, c] + t[g, nr * COLS + nc] < best:
                     best, arg = tt[a, r, c] + t[g, nr * COLS + nc], a
@@ -56,9 +57,18 @@ def _triads(tt: np.ndarray, passable: np.ndarray, policy_dest: list[int]) -> Tri
             act.append(arg)
             day.append(0)
             slot.append(0)
-    return Triads(r_cur=rew[None, None], r_pred=rew[None, None], allowed=allowed,
-                  day=np.array(day), slot=np.array(slot), row=np.array(rows), col=np.array(cols_),
-                  dest=np.array(dest), action=np.array(act), role=np.array(["fit"]))
+    return Triads(
+        r_cur=rew[None, None],
+        r_pred=rew[None, None],
+        allowed=allowed,
+        day=np.array(day),
+        slot=np.array(slot),
+        row=np.array(rows),
+        col=np.array(cols_),
+        dest=np.array(dest),
+        action=np.array(act),
+        role=np.array(["fit"]),
+    )
 
 
 @pytest.mark.parametrize("kind", ["simple", "double"])
@@ -72,8 +82,9 @@ def test_vin_learns_a_fixed_policy(kind: str) -> None:
     rng = np.random.default_rng(0)
     for _ in range(40):
         for b in grouped_batches(t, idx, 64, rng):
-            loss = torch.nn.functional.cross_entropy(logits_for(model, t, b),
-                                                     torch.from_numpy(t.action[b]))
+            loss = torch.nn.functional.cross_entropy(
+                logits_for(model, t, b), torch.from_numpy(t.action[b])
+            )
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -98,11 +109,69 @@ def test_routes_never_leave_the_map_or_enter_walls() -> None:
     rng = np.random.default_rng(0)
     open_nodes = np.flatnonzero(passable.ravel())
     o, d = rng.choice(open_nodes, 50), rng.choice(open_nodes, 50)
-    r = plan_routes(model, t, tt[None, None].astype(np.float32), np.zeros(50, dtype=np.int64),
-                    np.zeros(50), o, d, slot_s=1200, first_slot_s=0, typical=np.full(8, 60.0))
+    r = plan_routes(
+        model,
+        t,
+        tt[None, None].astype(np.float32),
+        np.zeros(50, dtype=np.int64),
+        np.zeros(50),
+        o,
+        d,
+        slot_s=1200,
+        first_slot_s=0,
+        typical=np.full(8, 60.0),
+    )
     for path in r.nodes:
         rr, cc = np.divmod(np.array(path), COLS)
         assert ((rr >= 0) & (rr < ROWS) & (cc >= 0) & (cc < COLS)).all()
         assert passable[rr, cc].all()
         assert (np.maximum(np.abs(np.diff(rr)), np.abs(np.diff(cc))) == 1).all()
         assert len(path) <= 4 * ROWS + 1
+
+
+@pytest.fixture(scope="module")
+def small_city(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    from cabbie.forecast.job import run_forecast
+    from cabbie.simulate.city import CityConfig
+    from cabbie.simulate.scenario import simulate_city
+
+    out = tmp_path_factory.mktemp("vin")
+    simulate_city(CityConfig(days=11, trips_per_day=250, grid_size=(10, 10)), out, report=False)
+    run_forecast(out, "ha", folds=2)
+    return out
+
+
+def test_train_cli_writes_model_metrics_and_figure(small_city) -> None:  # type: ignore[no-untyped-def]
+    from typer.testing import CliRunner
+
+    from cabbie.cli import app
+
+    runner = CliRunner()
+    for model in ("simple", "double"):
+        res = runner.invoke(
+            app,
+            [
+                "train",
+                "--run",
+                str(small_city),
+                "--model",
+                model,
+                "--forecast",
+                "ha",
+                "--epochs",
+                "1",
+            ],
+        )
+        assert res.exit_code == 0, res.output
+    out = small_city / "vin" / "ha-vin"
+    for f in ("model.pt", "metrics.json", "log.csv", "fig5.png", "checkpoint.pt"):
+        assert (out / f).exists(), f
+    import json
+
+    m = json.loads((out / "metrics.json").read_text())
+    assert 0 < m["test"]["top1"] <= m["test"]["top2"] <= 1 and m["test"]["n"] > 0
+    assert m["test_routes"]["n"] > 0 and 0 <= m["test_routes"]["success"] <= 1
+    assert "imitation of the drivers" in res.output
+    assert (small_city / "vin" / "simple-vin" / "metrics.json").exists()
+    res = runner.invoke(app, ["train", "--run", str(small_city), "--forecast", "gp"])
+    assert res.exit_code == 2 and "cabbie forecast" in res.output

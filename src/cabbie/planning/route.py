@@ -71,7 +71,7 @@ def plan_routes(
         need = [k for k in np.unique(key) if int(k) not in cache]
         if need:
             nk = np.array(need)
-            with torch.no_grad():
+            with torch.inference_mode():
                 d_, s_, g_ = nk // 100_000 // 1000, nk // 100_000 % 1000, nk % 100_000
                 cur, pred = _inputs(t, d_, s_, g_)
                 q = model(cur, pred, t.allowed).numpy()

@@ -2,8 +2,10 @@
 
 A training triad (the paper's Algorithm 2) is (current reward map, predicted reward map, state,
 action) built from demos.parquet, RUN/ttm.npz and RUN/forecast/<model>/forecast.npz (the
-out-of-sample forecast of the same day and slot). Days keep the forecast's roles: demonstrations
-of fitting days train, of validation days select the epoch, of test days are scored.
+out-of-sample forecast of the same day and slot). The current map is the last complete slot's
+(what is known when the slot begins; the slot's own map contains the imitated trips). Days
+keep the forecast's roles: demonstrations of fitting days train, of validation days select the
+epoch, of test days are scored.
 
 Efficiency: demonstrations are grouped by (day, slot, destination); a mini-batch is a set of
 whole groups, value iteration runs once per group and its Q maps are read out at all the group's
@@ -83,7 +85,12 @@ def load_triads(run: Path, forecast: str | None) -> Triads:
     role = fc["role"].astype(str)
     fit = np.flatnonzero(role == "fit")
     rt = RewardTransform(upper_quantile=0.99).fit(maps.ttm, fit)
-    r_cur = torch.from_numpy(rt.transform(maps.ttm, maps.grid))
+    # The "current" map of slot s is the last complete slot, s - 1: at the start of slot s that
+    # is what is known. The map of slot s itself is built from the very trips being imitated
+    # (and their future), which would leak the answer (top-1 ~90% for a current-map-only VIN).
+    known = np.full_like(maps.ttm, np.nan)
+    known[:, 1:] = maps.ttm[:, :-1]
+    r_cur = torch.from_numpy(rt.transform(known, maps.grid))
     r_pred = torch.from_numpy(rt.transform(fc["pred"], maps.grid)) if forecast else None
     demos = pq.read_table(run / "demos.parquet")
     day_index = {d: i for i, d in enumerate(maps.day.tolist())}
@@ -289,7 +296,38 @@ def train(
         w.writeheader()
         w.writerows(log)
     write_json(out / "metrics.json", metrics)
+    _figure(model, t, run, out / "fig5.png")
     return metrics
+
+
+def _figure(model: nn.Module, t: Triads, run: Path, path: Path) -> None:
+    """Fig. 5 for the longest test-day trip."""
+    from cabbie.planning.plots import fig5
+
+    maps = TrafficMaps.load(run / "ttm.npz")
+    trips = pq.read_table(run / "trips.parquet")
+    day_index = {d: i for i, d in enumerate(maps.day.tolist())}
+    day = np.array([day_index.get(d, -1) for d in trips["day"].to_pylist()])
+    test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == "test"))
+    if not len(test):
+        return
+    i = int(test[np.argmax(trips["n_cells"].to_numpy()[test])])
+    cols = maps.grid.cols
+    slot = int(trips["slot"][i].as_py())
+    fig5(
+        path,
+        model,
+        t,
+        maps.ttm,
+        day=int(day[i]),
+        slot=slot,
+        origin=int(trips["origin_row"][i].as_py()) * cols + int(trips["origin_col"][i].as_py()),
+        dest=int(trips["dest_row"][i].as_py()) * cols + int(trips["dest_col"][i].as_py()),
+        t0=float(maps.slot_start[slot]),
+        slot_s=maps.slot_s,
+        first_slot_s=float(maps.slot_start[0]),
+        typical=np.full(8, 120.0),
+    )
 
 
 def route_success(
