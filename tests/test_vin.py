@@ -175,3 +175,26 @@ def test_train_cli_writes_model_metrics_and_figure(small_city) -> None:  # type:
     assert (small_city / "vin" / "simple-vin" / "metrics.json").exists()
     res = runner.invoke(app, ["train", "--run", str(small_city), "--forecast", "gp"])
     assert res.exit_code == 2 and "cabbie forecast" in res.output
+
+
+def test_train_resumes_from_its_checkpoint(small_city) -> None:  # type: ignore[no-untyped-def]
+    from cabbie.planning.train import train
+
+    first = train(small_city, "simple", epochs=1, name="resume-check")
+    log1 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()
+    second = train(small_city, "simple", epochs=2, resume=True, name="resume-check")
+    log2 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()
+    assert len(log1) == 2 and len(log2) == 3 and log2[1] == log1[1]  # epoch 0 kept, 1 added
+    assert first["config"]["epochs"] == 1 and second["config"]["epochs"] == 2
+    assert 0 <= second["val_routes"]["success"] <= 1
+
+
+def test_discount_shortens_the_horizon() -> None:
+    tt, passable = _world()
+    t = _triads(tt, passable, [48])
+    far = make_model("simple", VINConfig(k=20))
+    near = make_model("simple", VINConfig(k=20, discount=0.5))
+    idx = np.arange(len(t.action))
+    with torch.no_grad():
+        a, b = logits_for(far, t, idx), logits_for(near, t, idx)
+    assert not torch.allclose(a, b)

@@ -58,7 +58,7 @@ def fig5(
     rr, cc = np.divmod(np.array(route.nodes[0]), cols)
     fig, axes = plt.subplots(1, 2, figsize=(11, 5), constrained_layout=True)
     for ax, img, title in (
-        (axes[0], reward, "reward map (mean of the 8 moves, current slot)"),
+        (axes[0], reward, "current reward map (mean of 8 moves, last slot)"),
         (axes[1], v, "learned value map (max over actions of Q)"),
     ):
         im = ax.imshow(img, cmap="viridis")

@@ -286,6 +286,7 @@ def train(
         "config": asdict(cfg),
         "val": accuracy(model, t, by_role["val"]),
         "test": accuracy(model, t, by_role["test"]),
+        "val_routes": route_success(model, t, run, role="val"),
         "test_routes": route_success(model, t, run),
         "parameters": sum(p.numel() for p in model.parameters()),
     }
@@ -331,9 +332,9 @@ def _figure(model: nn.Module, t: Triads, run: Path, path: Path) -> None:
 
 
 def route_success(
-    model: nn.Module, t: Triads, run: Path, max_trips: int = 5000
+    model: nn.Module, t: Triads, run: Path, max_trips: int = 5000, role: str = "test"
 ) -> dict[str, float]:
-    """Return the success rate of routes planned for the test days' trips (origin -> dest)."""
+    """Return the success rate of routes planned for the ``role`` days' trips (origin -> dest)."""
     from cabbie.planning.route import plan_routes
     from cabbie.timezone import utc_offsets
 
@@ -341,7 +342,7 @@ def route_success(
     trips = pq.read_table(run / "trips.parquet")
     day_index = {d: i for i, d in enumerate(maps.day.tolist())}
     day = np.array([day_index.get(d, -1) for d in trips["day"].to_pylist()])
-    test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == "test"))[:max_trips]
+    test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == role))[:max_trips]
     if not len(test):
         return {"success": float("nan"), "n": 0}
     start = trips["start"].cast("int64").to_numpy()[test] / 1000

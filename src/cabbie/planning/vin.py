@@ -38,6 +38,7 @@ class VINConfig:
     fusion: str = "conv"  # DoubleVIN only: "conv" or "weighted"
     absorbing_goal: bool = True  # the destination's value is held at 0 (see _clamp_goal)
     vi_init: bool = True  # start from exact value iteration on the rewards (see SubVIN)
+    discount: float = 1.0  # gamma: Q = q_r + conv3x3(gamma * V); 1 = shortest time
 
 
 class _Reward(nn.Module):
@@ -67,6 +68,7 @@ class SubVIN(nn.Module):
         self.q_r = nn.Conv2d(cfg.channels_in, cfg.actions, 1, bias=True)
         self.q_v = nn.Conv2d(1, cfg.actions, 3, padding=1, bias=False, padding_mode="replicate")
         self.absorbing_goal = cfg.absorbing_goal
+        self.discount = cfg.discount
         if cfg.vi_init:
             self._vi_init()
 
@@ -100,7 +102,7 @@ class SubVIN(nn.Module):
         q = qr
         v = _clamp_goal(q.max(dim=1, keepdim=True).values, goal)
         for _ in range(iterations):
-            q = qr + self.q_v(v)
+            q = qr + self.q_v(self.discount * v)
             v = _clamp_goal(q.max(dim=1, keepdim=True).values, goal)
         return q, v
 
