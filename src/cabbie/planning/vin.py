@@ -100,10 +100,10 @@ class SubVIN(nn.Module):
         r = self.reward(r)
         qr = self.q_r(r)
         q = qr
-        v = _clamp_goal(q.max(dim=1, keepdim=True).values, goal)
+        v = _clamp_goal(torch.amax(q, dim=1, keepdim=True), goal)
         for _ in range(iterations):
             q = qr + self.q_v(self.discount * v)
-            v = _clamp_goal(q.max(dim=1, keepdim=True).values, goal)
+            v = _clamp_goal(torch.amax(q, dim=1, keepdim=True), goal)
         return q, v
 
 
