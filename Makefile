@@ -28,6 +28,7 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py
 	$(BIN)/python bench/forecast.py
+	$(BIN)/python bench/vin.py
 
 clean:
 	rm -rf $(VENV) runs
