@@ -86,16 +86,13 @@ class SubVIN(nn.Module):
                 self.q_r.weight[a, a] = 1.0
                 self.q_v.weight[a, 0, 1 + dr, 1 + dc] = 1.0
 
-    def forward(
-        self, r: torch.Tensor, iterations: int, allowed: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, r: torch.Tensor, iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Return (Q [b, 8, R, C], V [b, 1, R, C]) after ``iterations`` backups.
 
         V is padded by replicating the border (zero padding would make the outside of the map
         look like free value); impossible moves carry the blank reward inside the backups and
-        are masked out of the policy at read-out (``allowed``).
+        are masked out of the policy at read-out (by the caller).
         """
-        del allowed  # only the read-out masks; see the docstring
         goal = (r[:, -1:] > 0) if self.absorbing_goal else None
         r = self.reward(r)
         qr = self.q_r(r)
@@ -133,7 +130,7 @@ class SimpleVIN(nn.Module):
         allowed: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Return Q maps [b, 8, R, C] (``r_pred`` is ignored)."""
-        q, _ = self.vin(r_cur, self.cfg.k - 1, allowed)
+        q, _ = self.vin(r_cur, self.cfg.k - 1)
         return _mask(q, allowed)
 
 
@@ -178,8 +175,8 @@ class DoubleVIN(nn.Module):
         """Return fused Q maps [b, 8, R, C]."""
         if r_pred is None:
             raise ValueError("DoubleVIN needs the predicted reward map")
-        _, v_c = self.cur(r_cur, self.cfg.k - 2, allowed)
-        _, v_p = self.pred(r_pred, self.cfg.k - 2, allowed)
+        _, v_c = self.cur(r_cur, self.cfg.k - 2)
+        _, v_p = self.pred(r_pred, self.cfg.k - 2)
         if self.cfg.fusion == "weighted":
             w = torch.sigmoid(self.w)
             q = w * (self.cur.q_r(self.cur.reward(r_cur)) + self.cur.q_v(v_c)) + (1 - w) * (
