@@ -194,7 +194,8 @@ def test_csv_broken_lines_are_rejects_with_their_line(tmp_path: Path) -> None:
     open_source(con, "csv", p)
     rows = _rows(con)
     assert sorted(r["line"] for r in rows if r["reason"]) == [3, 4]
-    assert len([r for r in rows if r["reason"] is None]) == 2
+    # The good rows keep their own line numbers, after the broken lines too.
+    assert sorted(r["line"] for r in rows if r["reason"] is None) == [2, 5]
 
 
 def test_parquet_epoch_ms_and_timestamptz(tmp_path: Path) -> None:
@@ -232,3 +233,25 @@ def test_parquet_epoch_ms_and_timestamptz(tmp_path: Path) -> None:
     bad.write_bytes(b"PAR1 not really")
     with pytest.raises(InputError, match=r"bad\.parquet: cannot read as Parquet"):
         open_source(con, "parquet", bad)
+
+
+def test_csv_line_numbers_survive_many_broken_lines(tmp_path: Path) -> None:
+    p = tmp_path / "fixes.csv"
+    lines = [
+        "vehicle_id,ts,lon,lat",
+        "1,1700000000,116.4,39.9",
+        "1,1700000030",
+        "x",
+        "1,1700000060,116.41,39.9",
+        "1,1700000090,abc,39.9",
+        "1,2,3,4,5,6",
+        "1,1700000120,116.42,39.9",
+    ]
+    p.write_text("\n".join(lines) + "\n")
+    con = connect()
+    open_source(con, "csv", p)
+    rows = {r["line"]: r for r in _rows(con)}
+    assert sorted(rows) == [2, 3, 4, 5, 6, 7, 8]
+    assert rows[6]["reason"] == "unparseable" and rows[6]["raw"].startswith("1,1700000090,abc")
+    assert [rows[k]["reason"] for k in (2, 5, 8)] == [None, None, None]
+    assert rows[8]["t"] == 1700000120.0

@@ -216,7 +216,7 @@ def _geolife_user(name: str) -> str:
 
 
 def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> None:
-    """Load a CSV as text columns, with its record number; broken lines go to csv_rejects.
+    """Load a CSV as text columns with each row's line number; broken lines go to csv_rejects.
 
     The strict read is tried first because DuckDB's reject store makes reading several times
     slower; only a file with broken lines is read again with it.
@@ -239,8 +239,27 @@ def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> 
             "INSERT INTO csv_rejects SELECT line, any_value(csv_line) FROM csv_rej_raw "
             "GROUP BY line"
         )  # one row per broken line, however many errors it has
+        _restore_line_numbers(con, table)
     except duckdb.Error as exc:
         raise InputError(f"{path}: cannot read as CSV ({_first_line(exc)})") from exc
+
+
+def _restore_line_numbers(con: duckdb.DuckDBPyConnection, table: str) -> None:
+    """Turn the good rows' record numbers back into line numbers, skipping the broken lines.
+
+    Record k (counted from 1) is the k-th line >= 2 that is not broken: its line is
+    k + 1 + (number of broken lines before it). Broken line i (sorted) has g_i = line_i - 2 - i
+    good lines before it, so it precedes record k exactly when g_i < k.
+    """
+    con.sql("""
+        CREATE OR REPLACE TEMP TABLE csv_gaps AS
+        SELECT line - 2 - (row_number() OVER (ORDER BY line) - 1) AS good_before
+        FROM csv_rejects
+    """)
+    con.sql(f"""
+        UPDATE {table} SET line = line + (
+            SELECT count(*) FROM csv_gaps WHERE good_before < {table}.line - 1)
+    """)
 
 
 def _delimiter(path: Path) -> str:
