@@ -117,3 +117,9 @@ def test_reward_transform_range_blanks_and_training_days_only() -> None:
     assert (rt2.min_, rt2.max_) == (rt.min_, rt.max_)
     with pytest.raises(ValueError, match="no observed"):
         RewardTransform().fit(ttm, [False, False, True, False])
+
+
+def test_day_positions(moves: Path) -> None:
+    maps = build_ttm(connect(), moves, GRID, CFG)
+    dates = pa.array([MON2, SAT, MON, date(2030, 1, 1)], pa.date32())
+    assert maps.day_positions(dates).tolist() == [5, -1, 0, -1]

@@ -63,3 +63,9 @@ def _offsets(t: npt.NDArray[np.floating], tz_name: str, *, local: bool) -> npt.N
     uniq, inverse = np.unique(hours, return_inverse=True)  # sparse spread of years
     table = np.array([_hour_table(int(h), int(h), tz, local=local)[1] for h in uniq])
     return table[inverse]
+
+
+def seconds_of_day(t_utc: npt.NDArray[np.floating], tz_name: str) -> npt.NDArray[np.float64]:
+    """Return local seconds after midnight of UTC epoch-second timestamps."""
+    t = np.asarray(t_utc, dtype=np.float64)
+    return np.asarray((t + utc_offsets(t, tz_name)) % 86400, dtype=np.float64)

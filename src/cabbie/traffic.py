@@ -14,6 +14,8 @@ from pathlib import Path
 import duckdb
 import numpy as np
 import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from cabbie.artifacts import RunError, write_npz
 from cabbie.config import IngestConfig
@@ -73,6 +75,15 @@ class TrafficMaps:
                 tz=str(z["tz"]),
                 stat=str(z["stat"]),
             )
+
+    def day_positions(self, dates: pa.Array | pa.ChunkedArray) -> npt.NDArray[np.int64]:
+        """Return each date's index on the ``day`` axis (-1 for dates the maps do not have)."""
+        d = pc.cast(dates, pa.int32()).to_numpy(zero_copy_only=False).astype(np.int64)
+        axis = (self.day - _EPOCH_DAY).astype(np.int64)
+        if not len(axis):
+            return np.full(len(d), -1, dtype=np.int64)
+        pos = np.clip(np.searchsorted(axis, d), 0, len(axis) - 1)
+        return np.where(axis[pos] == d, pos, -1)
 
     def coverage_by_slot(self) -> npt.NDArray[np.float64]:
         """Return, per slot of day, the share of on-map (day, dir, cell) entries with data."""

@@ -93,8 +93,7 @@ def load_triads(run: Path, forecast: str | None) -> Triads:
     r_cur = torch.from_numpy(rt.transform(known, maps.grid))
     r_pred = torch.from_numpy(rt.transform(fc["pred"], maps.grid)) if forecast else None
     demos = pq.read_table(run / "demos.parquet")
-    day_index = {d: i for i, d in enumerate(maps.day.tolist())}
-    day = np.array([day_index.get(d, -1) for d in demos["day"].to_pylist()])
+    day = maps.day_positions(demos["day"])
     cols = maps.grid.cols
     row, col = demos["row"].to_numpy().astype(np.int64), demos["col"].to_numpy().astype(np.int64)
     visited = np.zeros((maps.grid.rows, cols), dtype=bool)
@@ -307,8 +306,7 @@ def _figure(model: nn.Module, t: Triads, run: Path, path: Path) -> None:
 
     maps = TrafficMaps.load(run / "ttm.npz")
     trips = pq.read_table(run / "trips.parquet")
-    day_index = {d: i for i, d in enumerate(maps.day.tolist())}
-    day = np.array([day_index.get(d, -1) for d in trips["day"].to_pylist()])
+    day = maps.day_positions(trips["day"])
     test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == "test"))
     if not len(test):
         return
@@ -336,17 +334,16 @@ def route_success(
 ) -> dict[str, float]:
     """Return the success rate of routes planned for the ``role`` days' trips (origin -> dest)."""
     from cabbie.planning.route import plan_routes
-    from cabbie.timezone import utc_offsets
+    from cabbie.timezone import seconds_of_day
 
     maps = TrafficMaps.load(run / "ttm.npz")
     trips = pq.read_table(run / "trips.parquet")
-    day_index = {d: i for i, d in enumerate(maps.day.tolist())}
-    day = np.array([day_index.get(d, -1) for d in trips["day"].to_pylist()])
+    day = maps.day_positions(trips["day"])
     test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == role))[:max_trips]
     if not len(test):
         return {"success": float("nan"), "n": 0}
     start = trips["start"].cast("int64").to_numpy()[test] / 1000
-    sod = (start + utc_offsets(start, maps.tz)) % 86400
+    sod = seconds_of_day(start, maps.tz)
     cols = maps.grid.cols
     o = trips["origin_row"].to_numpy()[test] * cols + trips["origin_col"].to_numpy()[test]
     d = trips["dest_row"].to_numpy()[test] * cols + trips["dest_col"].to_numpy()[test]

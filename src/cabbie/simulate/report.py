@@ -27,7 +27,7 @@ from cabbie.artifacts import read_manifest, write_json
 from cabbie.config import IngestConfig
 from cabbie.db import connect
 from cabbie.planning.graph import route_time, static_route, td_route
-from cabbie.timezone import utc_offsets
+from cabbie.timezone import seconds_of_day
 from cabbie.traffic import PEAK_HOURS, TrafficMaps, build_ttm, peak_mask
 
 HA_DAYS = 4
@@ -76,8 +76,7 @@ def headroom(run: Path, truth: TrafficMaps, n_cases: int = 300, seed: int = 0) -
     trips = pq.read_table(run / "truth" / "trips.parquet")
     cols = truth.grid.cols
     t_dep = trips["depart"].cast("int64").to_numpy() / 1000
-    local = t_dep + utc_offsets(t_dep, truth.tz)
-    sod = local % 86400
+    sod = seconds_of_day(t_dep, truth.tz)
     peak = np.any([(sod >= a * 3600) & (sod < b * 3600) for a, b in PEAK_HOURS], axis=0)
     day_idx = trips["day_index"].to_numpy()
     last_days = day_idx >= truth.ttm.shape[0] - 5
