@@ -17,6 +17,8 @@ DIRECTION_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
 DIRECTION_OFFSETS: npt.NDArray[np.int8] = np.array(
     [(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)], dtype=np.int8
 )
+#: The same offsets as Python ints (no int8 overflow in index arithmetic).
+DIRECTION_STEPS: tuple[tuple[int, int], ...] = tuple((int(r), int(c)) for r, c in DIRECTION_OFFSETS)
 # Lookup from (d_row + 1, d_col + 1) to the direction index; -1 where the offset is no move.
 _DIRECTION_OF = np.full((3, 3), -1, dtype=np.int8)
 for _d, (_dr, _dc) in enumerate(DIRECTION_OFFSETS):

@@ -45,7 +45,7 @@ from cabbie.config import IngestConfig
 from cabbie.db import connect, first_row, literal, scalar
 from cabbie.demos import write_demos
 from cabbie.grid import Grid, local_metres, parse_size
-from cabbie.matching import cell_visits, moves_from_visits, visits_per_trip
+from cabbie.matching import Visits, cell_visits, moves_from_visits, visits_per_trip
 from cabbie.timezone import local_to_utc, utc_offsets
 from cabbie.traffic import build_ttm
 from cabbie.trajectories import schema
@@ -563,7 +563,7 @@ def _trips_table(
     kveh: pa.Array,
     key_col: pa.ChunkedArray,
     keep: np.ndarray,
-    visits: Any,
+    visits: Visits,
     good: np.ndarray,
     n_cells: np.ndarray,
     cfg: IngestConfig,

@@ -16,10 +16,9 @@ import numpy.typing as npt
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from cabbie.grid import DIRECTION_OFFSETS
+from cabbie.grid import DIRECTION_OFFSETS, DIRECTION_STEPS
 
 FloatArray = npt.NDArray[np.floating]
-_STEPS = [(int(dr), int(dc)) for dr, dc in DIRECTION_OFFSETS]  # Python ints: no int8 overflow
 
 
 def _edges(tt: FloatArray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -84,7 +83,7 @@ def td_route(
             break
         r, c = divmod(node, cols)
         tt = maps[slot_of(t), :, r, c]
-        for d, (dr, dc) in enumerate(_STEPS):
+        for d, (dr, dc) in enumerate(DIRECTION_STEPS):
             w = float(tt[d])
             nr, nc = r + dr, c + dc
             if not (np.isfinite(w) and 0 <= nr < rows and 0 <= nc < cols):
@@ -108,6 +107,6 @@ def route_time(
     t = t0
     for a, b in itertools.pairwise(nodes):
         (ra, ca), (rb, cb) = divmod(a, cols), divmod(b, cols)
-        d = _STEPS.index((rb - ra, cb - ca))
+        d = DIRECTION_STEPS.index((rb - ra, cb - ca))
         t += float(maps[slot_of(t), d, ra, ca])
     return t

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
-from cabbie.grid import DIRECTION_OFFSETS
+from cabbie.grid import DIRECTION_STEPS, direction_of
 from cabbie.simulate.city import City, CityConfig
 
 _M_PER_DEG = 111_320.0
@@ -126,7 +126,7 @@ def td_plan(
         dest.astype(np.int64),
         seed.astype(np.int64),
         float(sigma),
-        np.array(_STEPS, dtype=np.int64),
+        np.array(DIRECTION_STEPS, dtype=np.int64),
     )
     paths = []
     for i in range(len(start)):  # backtrack (a loop over trips, each a few dozen steps)
@@ -199,9 +199,6 @@ def _perception(seed, key, sigma):  # type: ignore[no-untyped-def]
     u2 = float(h2 >> np.uint64(11)) / 9007199254740992.0
     z = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
     return np.exp(sigma * z)
-
-
-_STEPS = [(int(dr), int(dc)) for dr, dc in DIRECTION_OFFSETS]
 
 
 def anticipated_maps(
@@ -297,7 +294,7 @@ def drive_days(
             gi = act[go]
             nxt = np.array([plans[int(i)][j] for i, j in zip(gi, k[go], strict=True)])
             r, c = node[gi] // cols, node[gi] % cols
-            d = _DIR_OF[(nxt // cols - r) + 1, (nxt % cols - c) + 1]
+            d = direction_of(nxt // cols - r, nxt % cols - c).astype(np.int64)
             tt = truth[day[gi], slot_of(t[gi]), d, r, c] * rng.lognormal(-0.005, 0.1, len(gi))
             node[gi], t[gi] = nxt, t[gi] + tt
             steps[gi] += 1
@@ -354,11 +351,6 @@ def _split_days(
             )
         )
     return out
-
-
-_DIR_OF = np.full((3, 3), -1, dtype=np.int64)
-for _d, (_dr, _dc) in enumerate(_STEPS):
-    _DIR_OF[_dr + 1, _dc + 1] = _d
 
 
 def gps_fixes(

@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 from cabbie.artifacts import read_manifest, write_json
 from cabbie.config import IngestConfig
 from cabbie.db import connect
+from cabbie.forecast.metrics import scores
 from cabbie.planning.graph import route_time, static_route, td_route
 from cabbie.timezone import seconds_of_day
 from cabbie.traffic import PEAK_HOURS, TrafficMaps, build_ttm, peak_mask
@@ -34,8 +35,7 @@ HA_DAYS = 4
 
 
 def _rel(pred: np.ndarray, real: np.ndarray) -> float:
-    ok = np.isfinite(pred) & np.isfinite(real) & (real > 0)
-    return float(np.mean(np.abs(pred[ok] - real[ok]) / real[ok])) if ok.any() else float("nan")
+    return float(scores(pred, real)["rel_error"])
 
 
 def predictor_errors(truth: np.ndarray, peak: np.ndarray) -> dict[str, Any]:

@@ -11,7 +11,6 @@ RUN/report/scenario.md    the scenario report (numbers and figures), see :mod:`s
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from datetime import date, timedelta
@@ -189,9 +188,3 @@ def simulate_city(
         summary["report"] = scenario_report(run)
     write_json(run / "truth" / "scenario.json", summary)
     return summary
-
-
-def load_summary(run: Path) -> dict[str, Any]:
-    """Return RUN/truth/scenario.json."""
-    data: dict[str, Any] = json.loads((run / "truth" / "scenario.json").read_text())
-    return data

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import zipfile
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import duckdb
@@ -51,7 +51,6 @@ class Source:
     files: list[str]
     time_is_local: bool = False
     lines_skipped: int = 0
-    notes: list[str] = field(default_factory=list)
 
 
 def open_source(
