@@ -62,7 +62,7 @@ def main() -> None:
         run_forecast(run, "ha")
     torch.manual_seed(0)
     t = load_triads(run, "ha")
-    fit = np.flatnonzero(t.role[t.day] == "fit")
+    fit = np.flatnonzero(t.demo_role == "fit")
     rng = np.random.default_rng(0)
     batches = grouped_batches(t, fit, 64, rng)[: args.batches]
     cfg = VINConfig(k=args.k)
@@ -97,7 +97,7 @@ def main() -> None:
     # One route is a chain of tiny convolutions: thread hand-offs cost more than they save.
     torch.set_num_threads(1)
     open_nodes = np.flatnonzero(t.allowed.any(dim=0).numpy().ravel())
-    test_days = np.flatnonzero(t.role == "test")
+    test_days = np.unique(t.day[t.demo_role == "test"])
     lat = []
     for _ in range(200):
         o, d = rng.choice(open_nodes, 2, replace=False)

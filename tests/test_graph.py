@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cabbie.planning.graph import route_time, static_route, td_route, times_to
-from cabbie.simulate.drivers import td_plan
+from cabbie.planning.td import td_plan
 
 
 def _maps(rng: np.random.Generator, slots: int, rows: int, cols: int) -> np.ndarray:

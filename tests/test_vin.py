@@ -67,7 +67,7 @@ def _triads(tt: np.ndarray, passable: np.ndarray, policy_dest: list[int]) -> Tri
         col=np.array(cols_),
         dest=np.array(dest),
         action=np.array(act),
-        role=np.array(["fit"]),
+        demo_role=np.full(len(act), "fit"),
     )
 
 

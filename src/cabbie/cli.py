@@ -342,6 +342,11 @@ def train_cmd(
     preset: Annotated[str, typer.Option(help="paper (Table III) or fast.")] = "fast",
     epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint.")] = False,
+    seed: Annotated[int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")] = 0,
+    split: Annotated[
+        str,
+        typer.Option(help="days (the forecast's split) or vehicles (taxis split by id)."),
+    ] = "days",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
     from cabbie.planning.train import load_vin_metrics, train
@@ -356,6 +361,8 @@ def train_cmd(
                 epochs=epochs,
                 resume=resume,
                 progress=tick,
+                seed=seed,
+                split=split,
             )
         table = Table(title="value iteration networks: imitation of the drivers")
         for col in (
@@ -375,7 +382,7 @@ def train_cmd(
                 f"{100 * m['val']['top2']:.1f}%",
                 f"{100 * m['test']['top1']:.1f}%",
                 f"{100 * m['test']['top2']:.1f}%",
-                f"{100 * m['test_routes']['success']:.1f}%",
+                f"{100 * m['test_routes']['success']:.1f}%" if m.get("test_routes") else "-",
                 f"{m['parameters']:,}",
             )
         console.print(table)
@@ -384,13 +391,76 @@ def train_cmd(
 
 
 @app.command()
+def evaluate(
+    run: Annotated[Path, typer.Option("--run", help="Run directory with trained VINs.")],
+    max_cases: Annotated[
+        int | None, typer.Option(help="Score at most this many test trips (random).")
+    ] = None,
+) -> None:
+    """Score every router on the test trips; write RUN/report/report.md, .html, results.json."""
+    from cabbie.evaluation.job import evaluate as run_evaluate
+
+    try:
+        with _bars() as tick:
+            results = run_evaluate(run, max_cases=max_cases, progress=tick)
+        _print_results(results, run)
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail(exc)
+
+
+def _print_results(results: dict[str, Any], run: Path) -> None:
+    from cabbie.evaluation.report import COLUMNS, main_table, pct
+
+    header, rows = main_table(results)
+    table = Table(title=f"Table IV ({results['cases']:,} test trips; paper: Beijing taxis)")
+    for col in header:
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for r in rows:
+        table.add_row(*r)
+    console.print(table)
+    ext = Table(title="scored on the traffic each route meets (all trips)")
+    for col in ("method", *COLUMNS.values()):
+        ext.add_column(col, justify="left" if col == "method" else "right")
+    for m in results["methods"].values():
+        ext.add_row(m["label"], *(pct(m["all"][k]) for k in COLUMNS))
+    console.print(ext)
+    console.print(
+        f"report: [bold]{run / 'report' / 'report.html'}[/] (and report.md, results.json)"
+    )
+
+
+def _pipeline(out: Path, name: str, **overrides: Any) -> None:
+    from dataclasses import replace
+
+    from cabbie.pipeline import PIPELINES, run_pipeline
+
+    cfg = replace(PIPELINES[name], **overrides)
+    with _bars() as tick:
+        results = run_pipeline(out, cfg, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))
+    _print_results(results, out)
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/demo"),
-    days: Annotated[int, typer.Option(help="Weekdays to simulate.")] = 21,
+    seeds: Annotated[int, typer.Option(help="Training seeds per VIN.")] = 3,
 ) -> None:
-    """The main job on built-in data: simulate the built-in city, ingest it, report on it."""
+    """The main job on built-in data, small presets: city -> ingest -> forecasts -> VINs ->
+    evaluation -> report (stages already done in OUT are kept)."""
     try:
-        _simulate_city(out, days=days)
+        _pipeline(out, "demo", seeds=seeds)
+    except (*_USER_ERRORS, ValueError) as exc:
+        _fail(exc)
+
+
+@app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/paper"),
+    seeds: Annotated[int, typer.Option(help="Training seeds per VIN.")] = 3,
+) -> None:
+    """The paper's full settings (Table I forecaster, Table III VIN, 200 epochs): hours."""
+    try:
+        _pipeline(out, "paper", seeds=seeds)
     except (*_USER_ERRORS, ValueError) as exc:
         _fail(exc)
 

@@ -85,6 +85,15 @@ class TrafficMaps:
         pos = np.clip(np.searchsorted(axis, d), 0, len(axis) - 1)
         return np.where(axis[pos] == d, pos, -1)
 
+    def on_days(self, days: npt.NDArray[np.datetime64]) -> npt.NDArray[np.float32]:
+        """Return the TTM on another day axis ``days`` (NaN for the days these maps lack)."""
+        out = np.full((len(days), *self.ttm.shape[1:]), np.nan, dtype=np.float32)
+        index = {d: i for i, d in enumerate(self.day.tolist())}
+        for j, d in enumerate(days.tolist()):
+            if d in index:
+                out[j] = self.ttm[index[d]]
+        return out
+
     def coverage_by_slot(self) -> npt.NDArray[np.float64]:
         """Return, per slot of day, the share of on-map (day, dir, cell) entries with data."""
         valid = self.grid.valid_moves()  # [dir, row, col]

@@ -183,33 +183,64 @@ def with_median(s: dict[str, Any]) -> dict[str, Any]:
     return {"rel_error_median": float("nan"), **s}
 
 
-def write_table(run: Path) -> str:
-    """Write RUN/forecast/table.md (the paper's Table II and more) and return it."""
-    rows = [
-        "| model | against | rel. error | median rel. | MSE | MAE | RMSE | entries | "
-        "rel. error peak | median rel. peak | median rel. off-peak |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
+TABLE_HEADER = (
+    "model",
+    "against",
+    "rel. error",
+    "median rel.",
+    "MSE",
+    "MAE",
+    "RMSE",
+    "entries",
+    "rel. error peak",
+    "median rel. peak",
+    "median rel. off-peak",
+)
+TABLE_NOTE = (
+    "Relative error: the paper's eq. (13), mean |real - predicted| / real over the observed "
+    "entries (dominated by the few entries with a tiny real time, hence the median beside "
+    "it); 'gps' scores against the maps built from GPS, 'truth' against the built-in city's "
+    "true maps, 'truth where seen' against the true maps on the entries the GPS observed in "
+    "the test slot."
+)
+
+
+def table_rows(run: Path) -> list[list[str]]:
+    """Return the rows of the prediction table (the paper's Table II and more), TABLE_HEADER."""
+    rows = []
     for name, m in load_metrics(run).items():
         for against, label in AGAINST.items():
             if against not in m:
                 continue
             a, pk, op = (with_median(m[against][k]) for k in ("all", "peak", "offpeak"))
             rows.append(
-                f"| {name} | {label} | {100 * a['rel_error']:.2f}% | "
-                f"{100 * a['rel_error_median']:.2f}% | {a['mse']:.0f} | "
-                f"{a['mae']:.1f} | {a['rmse']:.1f} | {a['n']:,} | "
-                f"{100 * pk['rel_error']:.2f}% | {100 * pk['rel_error_median']:.2f}% | "
-                f"{100 * op['rel_error_median']:.2f}% |"
+                [
+                    name,
+                    label,
+                    f"{100 * a['rel_error']:.2f}%",
+                    f"{100 * a['rel_error_median']:.2f}%",
+                    f"{a['mse']:.0f}",
+                    f"{a['mae']:.1f}",
+                    f"{a['rmse']:.1f}",
+                    f"{a['n']:,}",
+                    f"{100 * pk['rel_error']:.2f}%",
+                    f"{100 * pk['rel_error_median']:.2f}%",
+                    f"{100 * op['rel_error_median']:.2f}%",
+                ]
             )
+    return rows
+
+
+def write_table(run: Path) -> str:
+    """Write RUN/forecast/table.md (the paper's Table II and more) and return it."""
+    lines = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
+    lines += ["| " + " | ".join(r) + " |" for r in table_rows(run)]
     text = (
         "# Forecasts of the next traverse-time map (test days)\n\n"
-        + "\n".join(rows)
-        + "\n\nRelative error: the paper's eq. (13), mean |real - predicted| / real over the "
-        "observed entries (dominated by the few entries with a tiny real time, hence the "
-        "median beside it); 'gps' scores against the maps built from GPS, 'truth' against "
-        "the built-in city's true maps, 'truth where seen' against the true maps on the "
-        "entries the GPS observed in the test slot.\n"
+        + "\n".join(lines)
+        + "\n\n"
+        + TABLE_NOTE
+        + "\n"
     )
     (run / "forecast" / "table.md").write_text(text)
     return text

@@ -20,6 +20,8 @@ from __future__ import annotations
 import csv
 import json
 import time
+import warnings
+import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -32,7 +34,7 @@ from torch import nn
 
 from cabbie.artifacts import RunError, write_json
 from cabbie.planning.vin import DoubleVIN, SimpleVIN, VINConfig, action_mask, gather_logits
-from cabbie.traffic import RewardTransform, TrafficMaps
+from cabbie.traffic import RewardTransform, TrafficMaps, build_ttm
 
 Progress = Callable[[str, int, int], None]
 DEST_REWARD = 10.0
@@ -53,12 +55,22 @@ class TrainConfig:
 PRESETS = {
     "paper": TrainConfig(),
     "fast": TrainConfig(vin=VINConfig(k=20), epochs=4, batch=256, lr=3e-3, max_train_demos=60_000),
+    # `make demo`: three seeds of three models in a few minutes on two cores.
+    "demo": TrainConfig(vin=VINConfig(k=20), epochs=3, batch=256, lr=3e-3, max_train_demos=20_000),
 }
+
+
+SPLITS = ("days", "vehicles")
+HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
 
 
 @dataclass
 class Triads:
-    """Everything needed to build mini-batches: rewards per (day, slot) and the demo table."""
+    """Everything needed to build mini-batches: rewards per (day, slot) and the demo table.
+
+    ``demo_role`` (per demonstration) and ``trip_role`` (per row of trips.parquet) say which
+    demonstrations train (fit), select the epoch (val) or are scored (test).
+    """
 
     r_cur: torch.Tensor  # [day, slot, 8, R, C]
     r_pred: torch.Tensor | None
@@ -69,36 +81,81 @@ class Triads:
     col: np.ndarray
     dest: np.ndarray  # node
     action: np.ndarray
-    role: np.ndarray  # per day: fit / val / test / history
+    demo_role: np.ndarray
+    trip_role: np.ndarray = field(default_factory=lambda: np.array([], dtype=str))
+    split: str = "days"
+    current: np.ndarray | None = None  # the raw current maps (seconds) behind r_cur
+    fit_days: np.ndarray | None = None  # days whose statistics the rewards were fitted on
 
 
-def load_triads(run: Path, forecast: str | None) -> Triads:
-    """Return the reward maps and demonstrations of RUN (with the named forecast, if any)."""
-    maps = TrafficMaps.load(run / "ttm.npz")
-    fc_path = run / "forecast" / (forecast or "ha") / "forecast.npz"
+def vehicle_roles(vehicles: np.ndarray) -> np.ndarray:
+    """Return fit / val / test per vehicle id, from a stable hash of the id (CRC-32)."""
+    h = np.array([zlib.crc32(str(v).encode()) % HOLDOUT for v in vehicles])
+    return np.where(h == 0, "test", np.where(h == 1, "val", "fit"))
+
+
+def day_roles(run: Path, forecast: str) -> np.ndarray:
+    """Return the role of each day (fit / val / test / history) from RUN's forecast."""
+    fc_path = run / "forecast" / forecast / "forecast.npz"
     if not fc_path.exists():
         raise RunError(
-            f"{fc_path} missing: run `cabbie forecast --run {run} --model "
-            f"{forecast or 'ha'}` first (the split of days comes from it)"
+            f"{fc_path} missing: run `cabbie forecast --run {run} --model {forecast}` first "
+            "(the split of days comes from it), or train with --split vehicles"
         )
-    fc = np.load(fc_path)
-    role = fc["role"].astype(str)
-    fit = np.flatnonzero(role == "fit")
-    rt = RewardTransform(upper_quantile=0.99).fit(maps.ttm, fit)
-    # The "current" map of slot s is the last complete slot, s - 1: at the start of slot s that
-    # is what is known. The map of slot s itself is built from the very trips being imitated
-    # (and their future), which would leak the answer (top-1 ~90% for a current-map-only VIN).
-    known = np.full_like(maps.ttm, np.nan)
-    known[:, 1:] = maps.ttm[:, :-1]
-    r_cur = torch.from_numpy(rt.transform(known, maps.grid))
-    r_pred = torch.from_numpy(rt.transform(fc["pred"], maps.grid)) if forecast else None
+    return np.load(fc_path)["role"].astype(str)
+
+
+def load_triads(
+    run: Path, forecast: str | None, *, split: str = "days", roles_from: str = "ha"
+) -> Triads:
+    """Return the reward maps and demonstrations of RUN (with the named forecast, if any).
+
+    ``split="days"``: days keep the forecast's roles (``roles_from`` names the forecast whose
+    split a model without a forecast uses); the current map of slot s is that day's slot s - 1.
+    ``split="vehicles"``: taxis are split by id; the current map is the slot's own map built
+    from the fit taxis' trips only, and the "predicted" map (for a double VIN) the same
+    slot's mean over all days of those maps, a historical prior.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
+    maps = TrafficMaps.load(run / "ttm.npz")
+    trips = pq.read_table(run / "trips.parquet", columns=["trip_id", "vehicle_id", "day"])
     demos = pq.read_table(run / "demos.parquet")
+    if split == "days":
+        role = day_roles(run, forecast or roles_from)
+        tday = maps.day_positions(trips["day"])
+        trip_role = np.where(tday >= 0, role[np.maximum(tday, 0)], "none")
+        fit_days = np.flatnonzero(role == "fit")
+        # The "current" map of slot s is the last complete slot, s - 1: at the start of slot s
+        # that is what is known. The map of slot s itself is built from the very trips being
+        # imitated (and their future), which would leak the answer (top-1 ~90% for a
+        # current-map-only VIN).
+        known = np.full_like(maps.ttm, np.nan)
+        known[:, 1:] = maps.ttm[:, :-1]
+        pred = np.load(run / "forecast" / forecast / "forecast.npz")["pred"] if forecast else None
+    else:
+        trip_role = vehicle_roles(trips["vehicle_id"].to_numpy(zero_copy_only=False))
+        known = fit_vehicle_maps(run, trips["trip_id"].to_numpy()[trip_role == "fit"], maps)
+        fit_days = np.arange(len(maps.day))
+        pred = None
+        if forecast:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
+                pred = np.broadcast_to(np.nanmean(known, axis=0), known.shape)
+    rt = RewardTransform(upper_quantile=0.99).fit(
+        known if split == "vehicles" else maps.ttm, fit_days
+    )
+    r_cur = torch.from_numpy(rt.transform(known, maps.grid))
+    r_pred = torch.from_numpy(rt.transform(pred, maps.grid)) if pred is not None else None
     day = maps.day_positions(demos["day"])
     cols = maps.grid.cols
     row, col = demos["row"].to_numpy().astype(np.int64), demos["col"].to_numpy().astype(np.int64)
     visited = np.zeros((maps.grid.rows, cols), dtype=bool)
     visited[row, col] = True
     visited[demos["dest_row"].to_numpy(), demos["dest_col"].to_numpy()] = True
+    tid = trips["trip_id"].to_numpy()
+    order = np.argsort(tid)
+    trip_pos = order[np.searchsorted(tid[order], demos["trip_id"].to_numpy())]
     keep = day >= 0
     return Triads(
         r_cur=r_cur,
@@ -113,8 +170,24 @@ def load_triads(run: Path, forecast: str | None) -> Triads:
             + demos["dest_col"].to_numpy().astype(np.int64)
         )[keep],
         action=demos["action"].to_numpy().astype(np.int64)[keep],
-        role=role,
+        demo_role=trip_role[trip_pos][keep],
+        trip_role=trip_role,
+        split=split,
+        current=known,
+        fit_days=fit_days,
     )
+
+
+def fit_vehicle_maps(run: Path, fit_trips: np.ndarray, maps: TrafficMaps) -> np.ndarray:
+    """Return the TTM built from the moves of ``fit_trips`` only, on ``maps``' day axis."""
+    from cabbie.artifacts import read_manifest
+    from cabbie.config import IngestConfig
+    from cabbie.db import connect
+
+    cfg = IngestConfig.from_dict(read_manifest(run)["config"])
+    ids = ",".join(str(int(i)) for i in fit_trips) or "NULL"
+    sub = build_ttm(connect(), run / "moves.parquet", maps.grid, cfg, where=f"trip_id IN ({ids})")
+    return sub.on_days(maps.day)
 
 
 def _inputs(
@@ -169,19 +242,30 @@ def logits_for(model: nn.Module, t: Triads, idx: np.ndarray) -> torch.Tensor:
     )
 
 
-def accuracy(model: nn.Module, t: Triads, idx: np.ndarray, batch: int = 512) -> dict[str, float]:
-    """Return top-1 and top-2 accuracy of the driver's action among the model's choices."""
-    if not len(idx):
-        return {"top1": float("nan"), "top2": float("nan"), "n": 0}
+def topk_hits(
+    model: nn.Module, t: Triads, idx: np.ndarray, batch: int = 512
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return per demonstration of ``idx``: is the driver's action the model's first choice,
+    and is it among its first two."""
+    hit1, hit2 = np.zeros(len(idx), dtype=bool), np.zeros(len(idx), dtype=bool)
+    pos = {int(v): i for i, v in enumerate(idx)}
     model.eval()
-    hit1 = hit2 = 0
     with torch.no_grad():
         for b in grouped_batches(t, idx, batch, np.random.default_rng(0)):
             top = logits_for(model, t, b).topk(2, dim=1).indices.numpy()
             a = t.action[b]
-            hit1 += int((top[:, 0] == a).sum())
-            hit2 += int(((top[:, 0] == a) | (top[:, 1] == a)).sum())
-    return {"top1": hit1 / len(idx), "top2": hit2 / len(idx), "n": len(idx)}
+            where = np.array([pos[int(v)] for v in b])
+            hit1[where] = top[:, 0] == a
+            hit2[where] = (top[:, 0] == a) | (top[:, 1] == a)
+    return hit1, hit2
+
+
+def accuracy(model: nn.Module, t: Triads, idx: np.ndarray, batch: int = 512) -> dict[str, float]:
+    """Return top-1 and top-2 accuracy of the driver's action among the model's choices."""
+    if not len(idx):
+        return {"top1": float("nan"), "top2": float("nan"), "n": 0}
+    hit1, hit2 = topk_hits(model, t, idx, batch)
+    return {"top1": float(hit1.mean()), "top2": float(hit2.mean()), "n": len(idx)}
 
 
 def make_model(kind: str, cfg: VINConfig) -> nn.Module:
@@ -191,6 +275,12 @@ def make_model(kind: str, cfg: VINConfig) -> nn.Module:
     if kind == "double":
         return DoubleVIN(cfg)
     raise ValueError(f"--model {kind!r}: choose 'simple' or 'double'")
+
+
+def vin_name(kind: str, forecast: str, seed: int = 0) -> str:
+    """Return the model's directory name: simple-vin or <forecast>-vin, '-s<seed>' past seed 0."""
+    base = f"{forecast}-vin" if kind == "double" else "simple-vin"
+    return base if seed == 0 else f"{base}-s{seed}"
 
 
 def train(
@@ -203,22 +293,25 @@ def train(
     resume: bool = False,
     progress: Progress | None = None,
     name: str | None = None,
+    seed: int = 0,
+    split: str = "days",
+    score_routes: bool = True,
 ) -> dict[str, Any]:
     """Train a VIN on RUN's demonstrations; write RUN/vin/<name>/ and return its metrics."""
     if preset not in PRESETS:
         raise ValueError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = PRESETS[preset] if epochs is None else replace(PRESETS[preset], epochs=epochs)
-    name = name or (f"{forecast}-vin" if kind == "double" else "simple-vin")
+    cfg = replace(PRESETS[preset], seed=seed)
+    cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
+    name = name or vin_name(kind, forecast, seed)
     out = run / "vin" / name
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    t = load_triads(run, forecast if kind == "double" else None)
-    if kind == "simple":  # same days as the double model: the forecast's split
-        t = replace(
-            t, role=np.load(run / "forecast" / forecast / "forecast.npz")["role"].astype(str)
-        )
-    by_role = {r: np.flatnonzero(t.role[t.day] == r) for r in ("fit", "val", "test")}
+    # A simple VIN takes the same days as the double model: the forecast's split.
+    t = load_triads(run, forecast if kind == "double" else None, split=split, roles_from=forecast)
+    by_role = {r: np.flatnonzero(t.demo_role == r) for r in ("fit", "val", "test")}
+    if not len(by_role["fit"]):
+        raise RunError(f"{run}: no training demonstrations in the '{split}' split")
     model = make_model(kind, cfg.vin)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ck = out / "checkpoint.pt"
@@ -282,15 +375,20 @@ def train(
         "model": kind,
         "forecast": forecast if kind == "double" else None,
         "preset": preset,
+        "split": split,
+        "seed": seed,
         "config": asdict(cfg),
         "val": accuracy(model, t, by_role["val"]),
         "test": accuracy(model, t, by_role["test"]),
-        "val_routes": route_success(model, t, run, role="val"),
-        "test_routes": route_success(model, t, run),
+        # Route success here is a quick check; `cabbie evaluate` scores routes in full.
+        "val_routes": route_success(model, t, run, role="val") if score_routes else None,
+        "test_routes": route_success(model, t, run) if score_routes else None,
         "parameters": sum(p.numel() for p in model.parameters()),
     }
     torch.save(model.state_dict(), out / "model.pt")
-    write_json(out / "config.json", {"kind": kind, "forecast": forecast, **asdict(cfg)})
+    write_json(
+        out / "config.json", {"kind": kind, "forecast": forecast, "split": split, **asdict(cfg)}
+    )
     with open(out / "log.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=["epoch", "loss", "val_top1", "val_top2", "seconds"])
         w.writeheader()
@@ -307,7 +405,7 @@ def _figure(model: nn.Module, t: Triads, run: Path, path: Path) -> None:
     maps = TrafficMaps.load(run / "ttm.npz")
     trips = pq.read_table(run / "trips.parquet")
     day = maps.day_positions(trips["day"])
-    test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == "test"))
+    test = np.flatnonzero((day >= 0) & (t.trip_role == "test"))
     if not len(test):
         return
     i = int(test[np.argmax(trips["n_cells"].to_numpy()[test])])
@@ -339,7 +437,7 @@ def route_success(
     maps = TrafficMaps.load(run / "ttm.npz")
     trips = pq.read_table(run / "trips.parquet")
     day = maps.day_positions(trips["day"])
-    test = np.flatnonzero((day >= 0) & (t.role[np.maximum(day, 0)] == role))[:max_trips]
+    test = np.flatnonzero((day >= 0) & (t.trip_role == role))[:max_trips]
     if not len(test):
         return {"success": float("nan"), "n": 0}
     start = trips["start"].cast("int64").to_numpy()[test] / 1000
@@ -347,9 +445,9 @@ def route_success(
     cols = maps.grid.cols
     o = trips["origin_row"].to_numpy()[test] * cols + trips["origin_col"].to_numpy()[test]
     d = trips["dest_row"].to_numpy()[test] * cols + trips["dest_col"].to_numpy()[test]
-    fit = np.flatnonzero(t.role == "fit")
-    with np.errstate(all="ignore"):
-        typical = np.nan_to_num(np.nanmedian(maps.ttm[fit], axis=(0, 1, 3, 4)), nan=120.0)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        typical = np.nan_to_num(np.nanmedian(maps.ttm, axis=(0, 1, 3, 4)), nan=120.0)
     r = plan_routes(
         model,
         t,

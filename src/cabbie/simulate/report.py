@@ -128,7 +128,7 @@ def gps_vs_truth(
     out = []
     for k in shares:
         maps = build_ttm(con, run / "moves.parquet", truth.grid, cfg, where=f"trip_id % 8 < {k}")
-        gps = _align(maps, truth)
+        gps = maps.on_days(truth.day)
         has = np.isfinite(gps) & valid
         err = np.abs(gps[has] - truth.ttm[has]) / truth.ttm[has]
         out.append(
@@ -143,16 +143,6 @@ def gps_vs_truth(
     trips = pq.read_metadata(run / "trips.parquet").num_rows
     for row in out:
         row["trips"] = round(trips * row["share_of_trips"])
-    return out
-
-
-def _align(maps: TrafficMaps, truth: TrafficMaps) -> np.ndarray:
-    """Return ``maps.ttm`` on the truth's day axis (NaN for days the maps lack)."""
-    out = np.full(truth.ttm.shape, np.nan, dtype=np.float32)
-    index = {d: i for i, d in enumerate(maps.day.tolist())}
-    for j, d in enumerate(truth.day.tolist()):
-        if d in index:
-            out[j] = maps.ttm[index[d]]
     return out
 
 
@@ -218,7 +208,7 @@ def scenario_report(run: Path) -> dict[str, Any]:
     """Compute the scenario report's numbers, draw its figures, write it; return the numbers."""
     truth = TrafficMaps.load(run / "truth" / "ttm.npz")
     gps_maps = TrafficMaps.load(run / "ttm.npz")
-    gps = _align(gps_maps, truth)
+    gps = gps_maps.on_days(truth.day)
     peak = peak_mask(truth.slot_start)
     pred = predictor_errors(truth.ttm.astype(np.float64), peak)
     head = headroom(run, truth)

@@ -1,0 +1,1 @@
+"""Evaluation: routers, test cases, scoring, the report."""
