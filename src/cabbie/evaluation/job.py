@@ -108,7 +108,7 @@ class Harness:
     cases: Cases
     gps: np.ndarray  # filled GPS maps of each slot: the eq. (14) map
     known: np.ndarray  # filled current maps (known at the start of a slot)
-    score: np.ndarray  # time-dependent scoring maps (truth where it exists, else gps)
+    score: np.ndarray  # the maps the oracle plans on: the truth (inf: blocked), else gps
     truth: np.ndarray | None  # the true maps (NaN: no true entry), where the run has them
     test_demos: np.ndarray
     split: str
@@ -141,7 +141,13 @@ def build_harness(run: Path, max_cases: int | None = None) -> tuple[Harness, dic
     if not vins:
         raise RunError(f"{run}/vin has no trained model: run `cabbie train --run {run}` first")
     cfgs = [json.loads((d / "config.json").read_text()) for ds in vins.values() for d in ds]
-    split = str(cfgs[0].get("split", "days"))
+    splits = {str(c.get("split", "days")) for c in cfgs}
+    if len(splits) > 1:
+        raise RunError(
+            f"{run}/vin mixes models trained on different splits ({', '.join(sorted(splits))}); "
+            "evaluate them in separate runs"
+        )
+    split = splits.pop()
     roles_from = next((str(c["forecast"]) for c in cfgs if c["kind"] == "double"), "ha")
     maps = TrafficMaps.load(run / "ttm.npz")
     base = load_triads(run, None, split=split, roles_from=roles_from)
@@ -153,7 +159,9 @@ def build_harness(run: Path, max_cases: int | None = None) -> tuple[Harness, dic
     score, truth = gps, None
     if truth_path.exists():
         truth = TrafficMaps.load(truth_path).on_days(maps.day).astype(np.float64)
-        score = np.where(np.isfinite(truth), truth, gps)
+        # The oracle plans on the truth alone: a cell the truth blocks is no shortcut for it
+        # (GPS lines cut across blocked cells; their filled entries are optimistic).
+        score = np.where(np.isfinite(truth), truth, np.inf)
     cases = load_cases(run, maps, base.trip_role, max_cases=max_cases)
     if not len(cases):
         raise RunError(f"{run}: no test trips to evaluate on")

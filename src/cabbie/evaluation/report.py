@@ -43,6 +43,8 @@ def pct(x: dict[str, float] | float | None, *, std: bool = True) -> str:
 
 def main_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Return the paper's Table IV layout: ours beside the published numbers."""
+    from cabbie.evaluation.job import label
+
     header = ["method", "seeds"]
     for k in ("top1", "top2", "success", "saved"):
         header += [COLUMNS[k], "paper"]
@@ -50,7 +52,7 @@ def main_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     for method in MAIN_ROWS:
         m = results["methods"].get(method)
         paper = results["paper"][method]
-        row = [m["label"] if m else method, str(m["seeds"]) if m else "0"]
+        row = [label(method), str(m["seeds"]) if m else "0"]
         for k in ("top1", "top2", "success", "saved"):
             ours = pct(m["all"][k]) if m else "not run"
             p = paper[k]

@@ -56,7 +56,7 @@ PRESETS = {
     "paper": TrainConfig(),
     "fast": TrainConfig(vin=VINConfig(k=20), epochs=4, batch=256, lr=3e-3, max_train_demos=60_000),
     # `make demo`: three seeds of three models in a few minutes on two cores.
-    "demo": TrainConfig(vin=VINConfig(k=20), epochs=3, batch=256, lr=3e-3, max_train_demos=20_000),
+    "demo": TrainConfig(vin=VINConfig(k=20), epochs=3, batch=256, lr=3e-3, max_train_demos=12_000),
 }
 
 
