@@ -409,16 +409,23 @@ def evaluate(
 
 
 def _print_results(results: dict[str, Any], run: Path) -> None:
-    from cabbie.evaluation.report import COLUMNS, main_table, pct
+    from cabbie.evaluation.job import label
+    from cabbie.evaluation.report import COLUMNS, MAIN_ROWS, pct
 
-    header, rows = main_table(results)
-    table = Table(title=f"Table IV ({results['cases']:,} test trips; paper: Beijing taxis)")
-    for col in header:
+    table = Table(title=f"Table IV: ours (paper), {results['cases']:,} test trips")
+    keys = ("top1", "top2", "success", "saved")
+    for col in ("method", "seeds", *(COLUMNS[k] for k in keys)):
         table.add_column(col, justify="left" if col == "method" else "right")
-    for r in rows:
-        table.add_row(*r)
+    for method in MAIN_ROWS:
+        m, paper = results["methods"].get(method), results["paper"][method]
+        cells = [
+            f"{pct(m['all'][k]) if m else 'not run'} "
+            f"({'-' if paper[k] is None else f'{paper[k]:.1f}%'})"
+            for k in keys
+        ]
+        table.add_row(label(method), str(m["seeds"]) if m else "0", *cells)
     console.print(table)
-    ext = Table(title="scored on the traffic each route meets (all trips)")
+    ext = Table(title="every method, all test trips (TD: timed on the slots each route meets)")
     for col in ("method", *COLUMNS.values()):
         ext.add_column(col, justify="left" if col == "method" else "right")
     for m in results["methods"].values():
