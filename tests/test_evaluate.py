@@ -120,3 +120,25 @@ def test_vehicle_split_keeps_test_taxis_out_of_the_maps(city: Path, tmp_path: Pa
     shutil.copytree(city / "vin" / "simple-vin", run / "vin" / "days-vin")  # trained on days
     res = CliRunner().invoke(app, ["evaluate", "--run", str(run)])
     assert res.exit_code == 2 and "different splits" in res.output
+
+
+def test_pipeline_runs_every_stage_then_resumes(tmp_path: Path) -> None:
+    from cabbie.pipeline import PipelineConfig, run_pipeline
+
+    cfg = PipelineConfig(
+        forecasts=("ha",),
+        vins=(("simple", "ha"), ("double", "ha")),
+        seeds=1,
+        days=11,
+        trips_per_day=200,
+        grid=(10, 10),
+        vin_epochs=1,
+    )
+    said: list[str] = []
+    results = run_pipeline(tmp_path, cfg, say=said.append)
+    assert {"simple-vin", "ha-vin", "dijkstra", "td-oracle"} <= set(results["methods"])
+    assert (tmp_path / "report" / "report.html").exists()
+    assert not any("done before" in s for s in said)
+    said.clear()
+    run_pipeline(tmp_path, cfg, say=said.append)
+    assert sum("done before" in s for s in said) == 4  # city, forecast, two VINs

@@ -66,3 +66,23 @@ def test_geolife_sample(shared_data: Path, tmp_path: Path) -> None:
     assert c["lines_skipped"] >= 6 * len(files)
     vehicles = set(pq.read_table(tmp_path / "points.parquet")["vehicle_id"].to_pylist())
     assert vehicles <= {"000", "010"} and vehicles
+
+
+@pytest.mark.slow
+def test_tdrive_vins_against_dijkstra_by_taxi(shared_data: Path, tmp_path: Path) -> None:
+    """The T-Drive sample, one slot, taxis split by id: VINs imitate better than Dijkstra."""
+    from typer.testing import CliRunner
+
+    from cabbie.cli import app
+    from cabbie.planning.train import train
+
+    cfg = IngestConfig(
+        tz="Asia/Shanghai", slot_s=3600, hours=(16, 17), weekdays_only=False, gap_s=600
+    )
+    run_ingest(IngestRequest("tdrive", shared_data / "tdrive", tmp_path, cfg=cfg))
+    train(tmp_path, "simple", split="vehicles", preset="fast", epochs=2, score_routes=False)
+    res = CliRunner().invoke(app, ["evaluate", "--run", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    r = json.loads((tmp_path / "report" / "results.json").read_text())["methods"]
+    assert r["simple-vin"]["all"]["top1"]["mean"] > r["dijkstra"]["all"]["top1"]["mean"] + 0.05
+    assert r["simple-vin"]["all"]["success"]["mean"] > 0.95

@@ -29,7 +29,10 @@ class PipelineConfig:
     seeds: int = 3
     days: int = 21
     trips_per_day: int = 2400
+    grid: tuple[int, int] = (20, 20)
     city_seed: int = 0
+    forecast_epochs: int | None = None  # None: the preset's
+    vin_epochs: int | None = None
 
 
 PIPELINES = {
@@ -62,7 +65,9 @@ def run_pipeline(
         fn()
         say(f"{name}: {time.perf_counter() - t:.0f} s")
 
-    city = CityConfig(days=cfg.days, trips_per_day=cfg.trips_per_day, seed=cfg.city_seed)
+    city = CityConfig(
+        days=cfg.days, trips_per_day=cfg.trips_per_day, grid_size=cfg.grid, seed=cfg.city_seed
+    )
     stage(
         "built-in city + ingest",
         (out / "demos.parquet").exists() and (out / "truth" / "scenario.json").exists(),
@@ -73,7 +78,12 @@ def run_pipeline(
             f"forecast {name}",
             (out / "forecast" / name / "metrics.json").exists(),
             lambda name=name: run_forecast(  # type: ignore[misc]
-                out, name, preset=cfg.forecast_preset, resume=True, progress=progress
+                out,
+                name,
+                preset=cfg.forecast_preset,
+                epochs=cfg.forecast_epochs,
+                resume=True,
+                progress=progress,
             ),
         )
     for seed in range(cfg.seeds):
@@ -87,6 +97,7 @@ def run_pipeline(
                     kind,
                     forecast=fc,
                     preset=cfg.vin_preset,
+                    epochs=cfg.vin_epochs,
                     seed=seed,
                     resume=True,
                     progress=progress,
