@@ -8,6 +8,7 @@ of the moves that leave cell (row, col) in direction ``dir`` and entered it duri
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,6 +101,15 @@ class TrafficMaps:
         has = (self.count > 0) & valid[None, None]
         denom = valid.sum() * self.count.shape[0]
         return has.sum(axis=(0, 2, 3, 4)) / max(int(denom), 1)
+
+
+def direction_medians(ttm: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
+    """Return the median finite traverse time per direction of ``ttm[..., 8, R, C]`` (NaN: none)."""
+    finite = np.where(np.isfinite(ttm), ttm, np.nan).astype(np.float64)
+    flat = np.moveaxis(finite, -3, 0).reshape(finite.shape[-3], -1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a direction with no data stays NaN
+        return np.asarray(np.nanmedian(flat, axis=1))
 
 
 def calendar_days(first: int, last: int, *, weekdays_only: bool) -> npt.NDArray[np.datetime64]:

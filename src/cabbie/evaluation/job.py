@@ -42,7 +42,7 @@ from cabbie.evaluation.scoring import (
     route_times,
 )
 from cabbie.planning.train import Triads, load_triads, topk_hits
-from cabbie.traffic import TrafficMaps, peak_mask
+from cabbie.traffic import TrafficMaps, direction_medians, peak_mask
 
 Progress = Callable[[str, int, int], None]
 
@@ -240,8 +240,7 @@ def _routers(h: Harness, run: Path, vins: dict[str, list[Path]]) -> list[tuple[s
         out.append(("dijkstra-predicted", StaticDijkstra("dijkstra-predicted", pred), pred))
     if h.truth is not None:  # what Dijkstra could do with perfect knowledge of the departure
         out.append(("dijkstra-true-map", StaticDijkstra("dijkstra-true-map", h.score), h.score))
-    with np.errstate(all="ignore"):
-        typical = np.nanmedian(np.where(np.isfinite(h.known), h.known, np.nan), axis=(0, 1, 3, 4))
+    typical = direction_medians(h.known)
     for method, dirs in vins.items():
         triads: Triads | None = None
         for d in dirs:

@@ -16,6 +16,7 @@ import numpy.typing as npt
 
 from cabbie.grid import DIRECTION_STEPS
 from cabbie.planning.graph import times_to
+from cabbie.traffic import direction_medians
 
 # direction index by (d_row + 1) * 3 + (d_col + 1); -1 where no single move
 _DIR_OF = np.full(9, -1, dtype=np.int64)
@@ -33,7 +34,7 @@ def fill_blanks(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
         hist = np.nanmedian(ttm[fit_days], axis=0)  # [slot, 8, R, C]
-        typical = np.nanmedian(ttm[fit_days], axis=(0, 1, 3, 4))  # [8]
+    typical = direction_medians(ttm[fit_days])  # [8]
     typical = np.nan_to_num(
         typical, nan=float(np.nanmedian(typical)) if np.isfinite(typical).any() else 120.0
     )

@@ -34,7 +34,7 @@ from torch import nn
 
 from cabbie.artifacts import RunError, write_json
 from cabbie.planning.vin import DoubleVIN, SimpleVIN, VINConfig, action_mask, gather_logits
-from cabbie.traffic import RewardTransform, TrafficMaps, build_ttm
+from cabbie.traffic import RewardTransform, TrafficMaps, build_ttm, direction_medians
 
 Progress = Callable[[str, int, int], None]
 DEST_REWARD = 10.0
@@ -445,9 +445,7 @@ def route_success(
     cols = maps.grid.cols
     o = trips["origin_row"].to_numpy()[test] * cols + trips["origin_col"].to_numpy()[test]
     d = trips["dest_row"].to_numpy()[test] * cols + trips["dest_col"].to_numpy()[test]
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        typical = np.nan_to_num(np.nanmedian(maps.ttm, axis=(0, 1, 3, 4)), nan=120.0)
+    typical = np.nan_to_num(direction_medians(maps.ttm), nan=120.0)
     r = plan_routes(
         model,
         t,
