@@ -29,7 +29,7 @@ def _child(run: Path, preset: str, steps: int) -> None:
     from cabbie.forecast.data import split_days
     from cabbie.forecast.models import PRESETS
     from cabbie.forecast.neural import NeuralForecaster, masked_rmse
-    from cabbie.traffic import TrafficMaps
+    from cabbie.maps import TrafficMaps
 
     maps = TrafficMaps.load(run / "ttm.npz")
     split = split_days(len(maps.day))
@@ -108,7 +108,7 @@ def main() -> None:
 
     from cabbie.forecast.data import split_days
     from cabbie.forecast.models import GPForecaster
-    from cabbie.traffic import TrafficMaps
+    from cabbie.maps import TrafficMaps
 
     maps = TrafficMaps.load(run / "ttm.npz")
     split = split_days(len(maps.day))

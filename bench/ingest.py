@@ -24,9 +24,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from cabbie.config import IngestConfig
 from cabbie.db import connect, literal
-from cabbie.ingest import IngestRequest, run_ingest
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.simulate.sample import write_sample
 
 

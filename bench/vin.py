@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cabbie.planning.route import plan_routes
-from cabbie.planning.train import grouped_batches, load_triads, logits_for, make_model
-from cabbie.planning.vin import VINConfig
-from cabbie.traffic import TrafficMaps
+from cabbie.maps import TrafficMaps
+from cabbie.vin.model import VINConfig
+from cabbie.vin.route import plan_routes
+from cabbie.vin.train import grouped_batches, load_triads, logits_for, make_model
 
 
 def _steps_per_s(model: torch.nn.Module, t, batches: list[np.ndarray], grouped: bool) -> float:  # type: ignore[no-untyped-def]

@@ -5,17 +5,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
 from cabbie.grid import haversine_m, local_metres
-from cabbie.timezone import local_to_utc, utc_offsets
-from cabbie.trajectories.clean import (
+from cabbie.ingest.clean import (
     duplicate_masks,
     fast_after_removal,
     fast_segments,
     speed_spikes,
     window_masks,
 )
-from cabbie.trajectories.trips import segment_trips
+from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
+from cabbie.ingest.trips import segment_trips
+from cabbie.timezone import local_to_utc, utc_offsets
 
 DEG_PER_KM = 1 / 111.32  # latitude degrees per km
 
@@ -153,7 +153,7 @@ def test_local_metres_match_great_circle_distances() -> None:
 
 def _reference_spikes(vid, t, x, y, vmax_kmh):  # type: ignore[no-untyped-def]
     """The rounds run on every row (no windows): what the windowed version must equal."""
-    from cabbie.trajectories.clean import _spike_rounds
+    from cabbie.ingest.clean import _spike_rounds
 
     head = np.concatenate(([True], vid[1:] != vid[:-1]))
     tail = np.concatenate((vid[1:] != vid[:-1], [True]))

@@ -29,7 +29,7 @@ def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def evaluated(city: Path) -> dict:  # type: ignore[type-arg]
-    from cabbie.planning.train import train
+    from cabbie.vin.train import train
 
     for seed in (0, 1):
         train(city, "simple", forecast="ha", preset="demo", epochs=1, seed=seed, score_routes=False)
@@ -92,7 +92,7 @@ def test_evaluate_without_models_says_what_to_do(city: Path, tmp_path: Path) -> 
 
 
 def test_vehicle_split_keeps_test_taxis_out_of_the_maps(city: Path, tmp_path: Path) -> None:
-    from cabbie.planning.train import load_triads, train
+    from cabbie.vin.train import load_triads, train
 
     run = tmp_path / "veh"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report", "forecast"))
@@ -101,7 +101,7 @@ def test_vehicle_split_keeps_test_taxis_out_of_the_maps(city: Path, tmp_path: Pa
     share = np.mean(t.trip_role == "test")
     assert 0.1 < share < 0.3
     assert t.current is not None
-    from cabbie.traffic import TrafficMaps
+    from cabbie.maps import TrafficMaps
 
     full = TrafficMaps.load(run / "ttm.npz").ttm
     assert np.isfinite(t.current).sum() < np.isfinite(full).sum()

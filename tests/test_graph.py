@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cabbie.planning.graph import route_time, static_route, td_route, times_to
-from cabbie.planning.td import td_plan
+from cabbie.routing.graph import route_time, static_route, td_route, times_to
+from cabbie.routing.td import td_plan
 
 
 def _maps(rng: np.random.Generator, slots: int, rows: int, cols: int) -> np.ndarray:

@@ -11,12 +11,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cabbie import ingest as ingest_mod
-from cabbie.config import IngestConfig
 from cabbie.grid import DIRECTION_OFFSETS, Grid
-from cabbie.ingest import IngestRequest, run_ingest
+from cabbie.ingest import job as ingest_mod
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.maps import TrafficMaps
 from cabbie.simulate.sample import write_sample
-from cabbie.traffic import TrafficMaps
 
 
 @pytest.fixture(scope="module")

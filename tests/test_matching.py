@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cabbie.matching import cell_visits, moves_from_visits
+from cabbie.ingest.matching import cell_visits, moves_from_visits
 
 
 def _visits(points: list[tuple[float, float, float]], trip: list[int] | None = None):  # type: ignore[no-untyped-def]

@@ -9,8 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from cabbie.db import connect
-from cabbie.trajectories.readers import open_source, parse_columns
-from cabbie.trajectories.schema import SOURCE_COLUMNS, InputError
+from cabbie.ingest.readers import open_source, parse_columns
+from cabbie.ingest.schema import SOURCE_COLUMNS, InputError
 
 TDRIVE = """id,time,long,lat
 1,2008-02-02 16:06:08,116.47186,39.91248

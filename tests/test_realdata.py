@@ -9,8 +9,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from cabbie.config import IngestConfig
-from cabbie.ingest import IngestRequest, run_ingest
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.job import IngestRequest, run_ingest
 
 pytestmark = pytest.mark.realdata
 
@@ -74,7 +74,7 @@ def test_tdrive_vins_against_dijkstra_by_taxi(shared_data: Path, tmp_path: Path)
     from typer.testing import CliRunner
 
     from cabbie.cli import app
-    from cabbie.planning.train import train
+    from cabbie.vin.train import train
 
     cfg = IngestConfig(
         tz="Asia/Shanghai", slot_s=3600, hours=(16, 17), weekdays_only=False, gap_s=600

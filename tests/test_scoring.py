@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from cabbie.evaluation.cases import Cases
-from cabbie.evaluation.routers import RecordedDriver, StaticDijkstra, TimeDependentOracle
 from cabbie.evaluation.scoring import (
     dijkstra_policy_hits,
     fill_blanks,
@@ -15,7 +14,8 @@ from cabbie.evaluation.scoring import (
     route_times,
 )
 from cabbie.grid import DIRECTION_STEPS
-from cabbie.planning.graph import route_time, times_to
+from cabbie.routing.graph import route_time, times_to
+from cabbie.routing.routers import RecordedDriver, StaticDijkstra, TimeDependentOracle
 
 R = C = 6
 

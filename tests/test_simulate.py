@@ -7,10 +7,10 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.sparse.csgraph import connected_components
 
-from cabbie.planning.graph import move_graph
+from cabbie.maps import TrafficMaps
+from cabbie.routing.graph import move_graph
 from cabbie.simulate.city import CityConfig, build_city, congestion, day_factors, true_maps
 from cabbie.simulate.scenario import simulate_city
-from cabbie.traffic import TrafficMaps
 
 
 @pytest.mark.parametrize("size", [(12, 12), (20, 20), (32, 24)])

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from cabbie.planning.graph import times_to
-from cabbie.planning.route import plan_routes
-from cabbie.planning.train import Triads, accuracy, grouped_batches, logits_for, make_model
-from cabbie.planning.vin import VINConfig, action_mask, value_iteration
+from cabbie.routing.graph import times_to
+from cabbie.vin.model import VINConfig, action_mask, value_iteration
+from cabbie.vin.route import plan_routes
+from cabbie.vin.train import Triads, accuracy, grouped_batches, logits_for, make_model
 
 ROWS = COLS = 7
 
@@ -178,7 +178,7 @@ def test_train_cli_writes_model_metrics_and_figure(small_city) -> None:  # type:
 
 
 def test_train_resumes_from_its_checkpoint(small_city) -> None:  # type: ignore[no-untyped-def]
-    from cabbie.planning.train import train
+    from cabbie.vin.train import train
 
     first = train(small_city, "simple", epochs=1, name="resume-check")
     log1 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()

@@ -19,14 +19,14 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from cabbie.artifacts import RunError, read_manifest
-from cabbie.config import ConfigError, IngestConfig, parse_duration, parse_hours
 from cabbie.grid import GridError
-from cabbie.ingest import IngestRequest, run_ingest
+from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
+from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.ingest.readers import DEFAULT_TZ, FORMATS, parse_columns
+from cabbie.ingest.schema import InputError
+from cabbie.run import RunError, read_manifest
 from cabbie.summary import print_summary
 from cabbie.timezone import TimeZoneError
-from cabbie.trajectories.readers import DEFAULT_TZ, FORMATS, parse_columns
-from cabbie.trajectories.schema import InputError
 
 app = typer.Typer(
     help="cabbie: learn to route like an experienced taxi driver.",
@@ -349,7 +349,7 @@ def train_cmd(
     ] = "days",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
-    from cabbie.planning.train import load_vin_metrics, train
+    from cabbie.vin.train import load_vin_metrics, train
 
     try:
         with _bars() as tick:

@@ -51,9 +51,9 @@ def run_pipeline(
     """Run every stage into ``out``; return the evaluation results (see evaluation.job)."""
     from cabbie.evaluation.job import evaluate
     from cabbie.forecast.job import run_forecast
-    from cabbie.planning.train import train, vin_name
     from cabbie.simulate.city import CityConfig
     from cabbie.simulate.scenario import simulate_city
+    from cabbie.vin.train import train, vin_name
 
     t_all = time.perf_counter()
 

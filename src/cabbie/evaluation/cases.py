@@ -11,8 +11,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cabbie.grid import DIRECTION_OFFSETS
+from cabbie.maps import TrafficMaps, peak_mask
 from cabbie.timezone import seconds_of_day
-from cabbie.traffic import TrafficMaps, peak_mask
 
 
 @dataclass

@@ -24,16 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from cabbie.artifacts import RunError
 from cabbie.evaluation.cases import Cases, load_cases
-from cabbie.evaluation.routers import (
-    RecordedDriver,
-    Router,
-    StaticDijkstra,
-    TimeDependentOracle,
-    VINRouter,
-    load_vin,
-)
 from cabbie.evaluation.scoring import (
     dijkstra_policy_hits,
     fill_blanks,
@@ -41,8 +32,17 @@ from cabbie.evaluation.scoring import (
     paired_bootstrap,
     route_times,
 )
-from cabbie.planning.train import Triads, load_triads, topk_hits
-from cabbie.traffic import TrafficMaps, direction_medians, peak_mask
+from cabbie.maps import TrafficMaps, direction_medians, peak_mask
+from cabbie.routing.routers import (
+    RecordedDriver,
+    Router,
+    StaticDijkstra,
+    TimeDependentOracle,
+    VINRouter,
+    load_vin,
+)
+from cabbie.run import RunError
+from cabbie.vin.train import Triads, load_triads, topk_hits
 
 Progress = Callable[[str, int, int], None]
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from cabbie.artifacts import write_json
+from cabbie.run import write_json
 
 if TYPE_CHECKING:
     from cabbie.evaluation.job import Harness, PerCase
@@ -260,8 +260,8 @@ def report_blocks(run: Path, results: dict[str, Any], figs: dict[str, str | None
 
 
 def _prediction_blocks(run: Path) -> list[Block]:
-    from cabbie.artifacts import RunError
     from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
+    from cabbie.run import RunError
 
     try:
         rows = table_rows(run)

@@ -15,8 +15,8 @@ import numpy as np
 import numpy.typing as npt
 
 from cabbie.grid import DIRECTION_STEPS
-from cabbie.planning.graph import times_to
-from cabbie.traffic import direction_medians
+from cabbie.maps import direction_medians
+from cabbie.routing.graph import times_to
 
 # direction index by (d_row + 1) * 3 + (d_col + 1); -1 where no single move
 _DIR_OF = np.full(9, -1, dtype=np.int64)

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from cabbie.traffic import peak_mask
+from cabbie.maps import peak_mask
 
 
 def scores(pred: np.ndarray, real: np.ndarray) -> dict[str, float | int]:

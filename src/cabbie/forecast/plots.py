@@ -9,7 +9,7 @@ import numpy as np
 from cabbie.forecast.data import Split
 from cabbie.forecast.metrics import scores
 from cabbie.grid import DIRECTION_NAMES
-from cabbie.traffic import TrafficMaps
+from cabbie.maps import TrafficMaps
 
 
 def fig6(path: Path, maps: TrafficMaps, pred: np.ndarray, split: Split, name: str) -> None:

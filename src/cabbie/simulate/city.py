@@ -26,7 +26,7 @@ from scipy.ndimage import gaussian_filter
 from scipy.sparse.csgraph import connected_components
 
 from cabbie.grid import DIRECTION_OFFSETS, Grid
-from cabbie.planning.graph import move_graph
+from cabbie.routing.graph import move_graph
 
 ARTERIAL_KMH = 60.0
 LOCAL_KMH = 28.0

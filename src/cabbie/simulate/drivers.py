@@ -27,7 +27,7 @@ import numpy.typing as npt
 import pyarrow as pa
 
 from cabbie.grid import direction_of
-from cabbie.planning.td import td_plan
+from cabbie.routing.td import td_plan
 from cabbie.simulate.city import City, CityConfig
 
 _M_PER_DEG = 111_320.0

@@ -23,13 +23,14 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from cabbie.artifacts import read_manifest, write_json
-from cabbie.config import IngestConfig
 from cabbie.db import connect
 from cabbie.forecast.metrics import scores
-from cabbie.planning.graph import route_time, static_route, td_route
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.ttm import build_ttm
+from cabbie.maps import PEAK_HOURS, TrafficMaps, peak_mask
+from cabbie.routing.graph import route_time, static_route, td_route
+from cabbie.run import read_manifest, write_json
 from cabbie.timezone import seconds_of_day
-from cabbie.traffic import PEAK_HOURS, TrafficMaps, build_ttm, peak_mask
 
 HA_DAYS = 4
 

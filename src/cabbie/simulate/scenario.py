@@ -21,13 +21,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cabbie.artifacts import atomic_path, write_json, write_npz, write_parquet
-from cabbie.config import IngestConfig
-from cabbie.ingest import IngestRequest, run_ingest
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.maps import TrafficMaps
+from cabbie.run import atomic_path, write_json, write_npz, write_parquet
 from cabbie.simulate.city import CityConfig, build_city, day_factors, pattern_maps, true_maps
 from cabbie.simulate.drivers import assign_vehicles, drive_days, gps_fixes
 from cabbie.timezone import local_to_utc
-from cabbie.traffic import TrafficMaps
 
 TZ = "Asia/Shanghai"
 Progress = Callable[[str, int, int], None]

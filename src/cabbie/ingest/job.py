@@ -30,7 +30,23 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cabbie import __version__
-from cabbie.artifacts import (
+from cabbie.db import connect, first_row, literal, scalar
+from cabbie.grid import Grid, local_metres, parse_size
+from cabbie.ingest import schema
+from cabbie.ingest.clean import (
+    duplicate_masks,
+    fast_after_removal,
+    fast_segments,
+    speed_spikes,
+    window_masks,
+)
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.demos import write_demos
+from cabbie.ingest.matching import Visits, cell_visits, moves_from_visits, visits_per_trip
+from cabbie.ingest.readers import Source, open_source
+from cabbie.ingest.trips import segment_trips
+from cabbie.ingest.ttm import build_ttm
+from cabbie.run import (
     DEMOS,
     MANIFEST,
     MOVES,
@@ -41,23 +57,7 @@ from cabbie.artifacts import (
     atomic_path,
     write_json,
 )
-from cabbie.config import IngestConfig
-from cabbie.db import connect, first_row, literal, scalar
-from cabbie.demos import write_demos
-from cabbie.grid import Grid, local_metres, parse_size
-from cabbie.matching import Visits, cell_visits, moves_from_visits, visits_per_trip
 from cabbie.timezone import local_to_utc, utc_offsets
-from cabbie.traffic import build_ttm
-from cabbie.trajectories import schema
-from cabbie.trajectories.clean import (
-    duplicate_masks,
-    fast_after_removal,
-    fast_segments,
-    speed_spikes,
-    window_masks,
-)
-from cabbie.trajectories.readers import Source, open_source
-from cabbie.trajectories.trips import segment_trips
 
 Progress = Callable[[int, int], None]  # (rows done, rows total)
 

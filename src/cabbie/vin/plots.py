@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from cabbie.planning.route import plan_routes
-from cabbie.planning.train import Triads, _inputs
+from cabbie.vin.route import plan_routes
+from cabbie.vin.train import Triads, _inputs
 
 
 def fig5(

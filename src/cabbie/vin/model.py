@@ -1,7 +1,7 @@
 """Value iteration networks: the single-reward ``SimpleVIN`` and the paper's ``DoubleVIN``.
 
 Input: reward maps ``R[batch, 9, rows, cols]``: the 8 traverse-time rewards of a slot
-(``traffic.RewardTransform``: in [-1, 0], blanks and moves off the map a large negative) plus a
+(``vin.rewards.RewardTransform``: in [-1, 0], blanks and moves off the map a large negative) plus a
 destination layer (``dest_reward`` at the destination cell, 0 elsewhere).
 
 SimpleVIN (Tamar et al. 2016; the authors' 2018 design): ``q_r = conv1x1(R; 9 -> 8)``, then K

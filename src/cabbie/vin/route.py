@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from cabbie.grid import DIRECTION_OFFSETS
-from cabbie.planning.train import Triads, _inputs
+from cabbie.vin.train import Triads, _inputs
 
 
 @dataclass

@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from cabbie.config import IngestConfig
-from cabbie.trajectories.clean import BoolArray, FloatArray, IntArray, fast_segments
+from cabbie.ingest.clean import BoolArray, FloatArray, IntArray, fast_segments
+from cabbie.ingest.config import IngestConfig
 
 
 def segment_trips(

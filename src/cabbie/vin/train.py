@@ -32,9 +32,11 @@ import pyarrow.parquet as pq
 import torch
 from torch import nn
 
-from cabbie.artifacts import RunError, write_json
-from cabbie.planning.vin import DoubleVIN, SimpleVIN, VINConfig, action_mask, gather_logits
-from cabbie.traffic import RewardTransform, TrafficMaps, build_ttm, direction_medians
+from cabbie.ingest.ttm import build_ttm
+from cabbie.maps import TrafficMaps, direction_medians
+from cabbie.run import RunError, write_json
+from cabbie.vin.model import DoubleVIN, SimpleVIN, VINConfig, action_mask, gather_logits
+from cabbie.vin.rewards import RewardTransform
 
 Progress = Callable[[str, int, int], None]
 DEST_REWARD = 10.0
@@ -180,9 +182,9 @@ def load_triads(
 
 def fit_vehicle_maps(run: Path, fit_trips: np.ndarray, maps: TrafficMaps) -> np.ndarray:
     """Return the TTM built from the moves of ``fit_trips`` only, on ``maps``' day axis."""
-    from cabbie.artifacts import read_manifest
-    from cabbie.config import IngestConfig
     from cabbie.db import connect
+    from cabbie.ingest.config import IngestConfig
+    from cabbie.run import read_manifest
 
     cfg = IngestConfig.from_dict(read_manifest(run)["config"])
     ids = ",".join(str(int(i)) for i in fit_trips) or "NULL"
@@ -400,7 +402,7 @@ def train(
 
 def _figure(model: nn.Module, t: Triads, run: Path, path: Path) -> None:
     """Fig. 5 for the longest test-day trip."""
-    from cabbie.planning.plots import fig5
+    from cabbie.vin.plots import fig5
 
     maps = TrafficMaps.load(run / "ttm.npz")
     trips = pq.read_table(run / "trips.parquet")
@@ -431,8 +433,8 @@ def route_success(
     model: nn.Module, t: Triads, run: Path, max_trips: int = 5000, role: str = "test"
 ) -> dict[str, float]:
     """Return the success rate of routes planned for the ``role`` days' trips (origin -> dest)."""
-    from cabbie.planning.route import plan_routes
     from cabbie.timezone import seconds_of_day
+    from cabbie.vin.route import plan_routes
 
     maps = TrafficMaps.load(run / "ttm.npz")
     trips = pq.read_table(run / "trips.parquet")

@@ -16,10 +16,10 @@ import torch
 from torch import nn
 
 from cabbie.evaluation.cases import Cases
-from cabbie.planning.route import plan_routes
-from cabbie.planning.td import td_plan
-from cabbie.planning.train import Triads, make_model
-from cabbie.planning.vin import VINConfig
+from cabbie.routing.td import td_plan
+from cabbie.vin.model import VINConfig
+from cabbie.vin.route import plan_routes
+from cabbie.vin.train import Triads, make_model
 
 
 class Router(Protocol):

@@ -8,10 +8,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from cabbie.config import IngestConfig
 from cabbie.db import connect
 from cabbie.grid import Grid
-from cabbie.traffic import RewardTransform, TrafficMaps, build_ttm, calendar_days
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.ttm import build_ttm, calendar_days
+from cabbie.maps import TrafficMaps
+from cabbie.vin.rewards import RewardTransform
 
 GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=3, cols=3)
 CFG = IngestConfig(hours=(8, 9))  # 3 slots of 20 min

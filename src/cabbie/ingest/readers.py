@@ -20,7 +20,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cabbie.db import literal, scalar
-from cabbie.trajectories.schema import InputError
+from cabbie.ingest.schema import InputError
 
 FORMATS = ("tdrive", "geolife", "porto", "csv", "parquet")
 

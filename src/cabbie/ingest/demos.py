@@ -6,8 +6,8 @@ from pathlib import Path
 
 import duckdb
 
-from cabbie.artifacts import atomic_path
 from cabbie.db import literal, scalar
+from cabbie.run import atomic_path
 
 
 def write_demos(con: duckdb.DuckDBPyConnection, moves: Path, trips: Path, out: Path) -> int:

@@ -1,0 +1,1 @@
+"""Raw GPS fixes -> a run: readers, cleaning with accounting, trips, grid matching, maps, demos."""

@@ -1,0 +1,79 @@
+"""Moves -> traverse-time maps: DuckDB aggregation of moves.parquet into ``TrafficMaps``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import numpy.typing as npt
+
+from cabbie.grid import Grid
+from cabbie.ingest.config import IngestConfig
+from cabbie.maps import EPOCH_DAY, TrafficMaps
+
+
+def calendar_days(first: int, last: int, *, weekdays_only: bool) -> npt.NDArray[np.datetime64]:
+    """Return the local dates between day numbers ``first`` and ``last`` (days since 1970-01-01)."""
+    days = np.arange(first, last + 1)
+    if weekdays_only:
+        days = days[(days + 3) % 7 < 5]
+    return EPOCH_DAY + days.astype("timedelta64[D]")
+
+
+def build_ttm(
+    con: duckdb.DuckDBPyConnection,
+    moves_path: Path,
+    grid: Grid,
+    cfg: IngestConfig,
+    *,
+    where: str = "true",
+) -> TrafficMaps:
+    """Aggregate moves.parquet into the TTM tensor with DuckDB (robust statistic if asked).
+
+    ``where``: an SQL condition on the moves' columns, to build maps from a subset of trips.
+    """
+    m = str(moves_path).replace("'", "''")
+    src = (
+        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') "
+        f"WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s) AND ({where}))"
+    )
+    keys = "day_no, slot, direction, row, col"
+    if cfg.ttm_stat == "mean":
+        sql = f"SELECT {keys}, avg(traverse_s), count(*) FROM {src} GROUP BY ALL"
+    elif cfg.ttm_stat == "median":
+        sql = f"SELECT {keys}, median(traverse_s), count(*) FROM {src} GROUP BY ALL"
+    else:  # trimmed mean: drop cfg.trim of each tail, count every move
+        lo, hi = cfg.trim, 1 - cfg.trim
+        sql = f"""
+            WITH s AS (SELECT * FROM {src}),
+            q AS (SELECT {keys}, quantile_cont(traverse_s, {lo}) AS lo,
+                         quantile_cont(traverse_s, {hi}) AS hi, count(*) AS n FROM s GROUP BY ALL)
+            SELECT q.day_no, q.slot, q.direction, q.row, q.col,
+                   avg(s.traverse_s) FILTER (WHERE s.traverse_s BETWEEN q.lo AND q.hi),
+                   any_value(q.n)
+            FROM s JOIN q USING ({keys}) GROUP BY ALL
+        """
+    rows = con.sql(sql).fetchnumpy()
+    day_no = rows["day_no"].astype(np.int64)
+    first, last = (int(day_no.min()), int(day_no.max())) if len(day_no) else (0, -1)
+    days = calendar_days(first, last, weekdays_only=cfg.weekdays_only)
+    day_index = np.full(max(last - first + 1, 0), -1, dtype=np.int64)
+    day_index[(days - EPOCH_DAY).astype(np.int64) - first] = np.arange(len(days))
+    shape = (len(days), cfg.n_slots, 8, grid.rows, grid.cols)
+    ttm = np.full(shape, np.nan, dtype=np.float32)
+    count = np.zeros(shape, dtype=np.int32)
+    if len(day_no):
+        di = day_index[day_no - first]
+        idx = (
+            di,
+            rows["slot"].astype(np.int64),
+            rows["direction"].astype(np.int64),
+            rows["row"].astype(np.int64),
+            rows["col"].astype(np.int64),
+        )
+        values = list(rows.values())
+        ttm[idx] = values[5]
+        count[idx] = values[6]
+    slot_start = (cfg.hours[0] * 3600 + np.arange(cfg.n_slots) * cfg.slot_s).astype(np.int64)
+    return TrafficMaps(ttm, count, days, slot_start, grid, cfg.slot_s, cfg.tz, cfg.ttm_stat)

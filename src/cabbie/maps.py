@@ -1,0 +1,110 @@
+"""Traverse-time maps (TTM): the tensor, its axes, slots and peak hours, direction medians.
+
+``ttm[day, slot, dir, row, col]`` is the mean (or median / trimmed mean) traverse time in seconds
+of the moves that leave cell (row, col) in direction ``dir`` and entered it during that slot;
+``count`` holds the number of moves behind each entry; no data is NaN, never 0.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from cabbie.grid import Grid
+from cabbie.run import RunError, write_npz
+
+EPOCH_DAY = np.datetime64("1970-01-01", "D")
+#: Local hours counted as peak in reports and metrics (the paper's morning and evening rush).
+PEAK_HOURS = ((8.0, 10.0), (17.0, 19.0))
+
+
+def peak_mask(slot_start: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """Return which slots (seconds after local midnight) start inside the peak hours."""
+    h = np.asarray(slot_start) / 3600
+    return np.any([(h >= a) & (h < b) for a, b in PEAK_HOURS], axis=0)
+
+
+@dataclass
+class TrafficMaps:
+    """The TTM tensor of a run with its axes."""
+
+    ttm: npt.NDArray[np.float32]  # [day, slot, dir, row, col] seconds, NaN = no data
+    count: npt.NDArray[np.int32]  # [day, slot, dir, row, col] moves behind each entry
+    day: npt.NDArray[np.datetime64]  # [day] local calendar dates
+    slot_start: npt.NDArray[np.int64]  # [slot] seconds after local midnight
+    grid: Grid
+    slot_s: int
+    tz: str
+    stat: str
+
+    def save(self, path: Path) -> None:
+        """Write the maps to ``path`` (.npz, atomically)."""
+        write_npz(
+            path,
+            ttm=self.ttm,
+            count=self.count,
+            day=self.day,
+            slot_start=self.slot_start,
+            grid=np.array(json.dumps(self.grid.to_dict())),
+            slot_s=np.array(self.slot_s),
+            tz=np.array(self.tz),
+            stat=np.array(self.stat),
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> TrafficMaps:
+        """Read maps written by :meth:`save`."""
+        if not Path(path).exists():
+            raise RunError(f"{path}: no traverse-time maps; run `cabbie ingest` first")
+        with np.load(path, allow_pickle=False) as z:
+            return cls(
+                ttm=z["ttm"],
+                count=z["count"],
+                day=z["day"],
+                slot_start=z["slot_start"],
+                grid=Grid.from_dict(json.loads(str(z["grid"]))),
+                slot_s=int(z["slot_s"]),
+                tz=str(z["tz"]),
+                stat=str(z["stat"]),
+            )
+
+    def day_positions(self, dates: pa.Array | pa.ChunkedArray) -> npt.NDArray[np.int64]:
+        """Return each date's index on the ``day`` axis (-1 for dates the maps do not have)."""
+        d = pc.cast(dates, pa.int32()).to_numpy(zero_copy_only=False).astype(np.int64)
+        axis = (self.day - EPOCH_DAY).astype(np.int64)
+        if not len(axis):
+            return np.full(len(d), -1, dtype=np.int64)
+        pos = np.clip(np.searchsorted(axis, d), 0, len(axis) - 1)
+        return np.where(axis[pos] == d, pos, -1)
+
+    def on_days(self, days: npt.NDArray[np.datetime64]) -> npt.NDArray[np.float32]:
+        """Return the TTM on another day axis ``days`` (NaN for the days these maps lack)."""
+        out = np.full((len(days), *self.ttm.shape[1:]), np.nan, dtype=np.float32)
+        index = {d: i for i, d in enumerate(self.day.tolist())}
+        for j, d in enumerate(days.tolist()):
+            if d in index:
+                out[j] = self.ttm[index[d]]
+        return out
+
+    def coverage_by_slot(self) -> npt.NDArray[np.float64]:
+        """Return, per slot of day, the share of on-map (day, dir, cell) entries with data."""
+        valid = self.grid.valid_moves()  # [dir, row, col]
+        has = (self.count > 0) & valid[None, None]
+        denom = valid.sum() * self.count.shape[0]
+        return has.sum(axis=(0, 2, 3, 4)) / max(int(denom), 1)
+
+
+def direction_medians(ttm: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
+    """Return the median finite traverse time per direction of ``ttm[..., 8, R, C]`` (NaN: none)."""
+    finite = np.where(np.isfinite(ttm), ttm, np.nan).astype(np.float64)
+    flat = np.moveaxis(finite, -3, 0).reshape(finite.shape[-3], -1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a direction with no data stays NaN
+        return np.asarray(np.nanmedian(flat, axis=1))

@@ -1,1 +1,0 @@
-"""Trajectory readers, cleaning with accounting, and trip segmentation."""

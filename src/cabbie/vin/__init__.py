@@ -1,0 +1,1 @@
+"""Value iteration networks: the models, their reward-map inputs, training and route read-out."""
