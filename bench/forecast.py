@@ -26,10 +26,10 @@ def _child(run: Path, preset: str, steps: int) -> None:
     import numpy as np
     import torch
 
-    from cabbie.forecast.data import split_days
     from cabbie.forecast.models import PRESETS
     from cabbie.forecast.neural import NeuralForecaster, masked_rmse
     from cabbie.maps import TrafficMaps
+    from cabbie.run import split_days
 
     maps = TrafficMaps.load(run / "ttm.npz")
     split = split_days(len(maps.day))
@@ -106,9 +106,9 @@ def main() -> None:
     ratio = rows["paper"]["seconds_per_epoch"] / rows["default"]["seconds_per_epoch"]
     print(f"paper / default seconds per epoch: {ratio:.1f}x")
 
-    from cabbie.forecast.data import split_days
     from cabbie.forecast.models import GPForecaster
     from cabbie.maps import TrafficMaps
+    from cabbie.run import split_days
 
     maps = TrafficMaps.load(run / "ttm.npz")
     split = split_days(len(maps.day))

@@ -7,18 +7,19 @@ import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
-from cabbie.forecast.data import ForecastDataError, Scaler, split_days
+from cabbie.forecast.data import Scaler
 from cabbie.forecast.job import run_forecast
 from cabbie.forecast.metrics import scores
 from cabbie.forecast.models import PRESETS, Baseline, GPForecaster
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
+from cabbie.run import SplitError, split_days
 
 
 def test_split_is_by_whole_days_in_time_order() -> None:
     s = split_days(21, m=4)
     assert s.fit == tuple(range(4, 16)) and s.val == (16, 17) and s.test == (18, 19, 20)
     assert len(s.train) == 14 and s.role(2) == "history" and s.role(19) == "test"
-    with pytest.raises(ForecastDataError, match="8 days leave 4 target days"):
+    with pytest.raises(SplitError, match="8 days leave 4 target days"):
         split_days(8, m=4)
 
 

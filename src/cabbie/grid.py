@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from cabbie.errors import CabbieError
+
 DIRECTION_NAMES: tuple[str, ...] = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
 #: (d_row, d_col) of each direction, in DIRECTION_NAMES order.
 DIRECTION_OFFSETS: npt.NDArray[np.int8] = np.array(
@@ -34,7 +36,7 @@ PRESETS: dict[str, tuple[float, float, float, float]] = {
 _EARTH_RADIUS_M = 6_371_008.8
 
 
-class GridError(ValueError):
+class GridError(CabbieError):
     """A grid specification that cannot be used (the message names the bad value)."""
 
 
@@ -141,6 +143,24 @@ class Grid:
         lon = self.min_lon + (col + 0.5) * (self.max_lon - self.min_lon) / self.cols
         lat = self.max_lat - (row + 0.5) * (self.max_lat - self.min_lat) / self.rows
         return lon, lat
+
+    @property
+    def n_cells(self) -> int:
+        """Return the number of cells (graph nodes), ``rows * cols``."""
+        return self.rows * self.cols
+
+    @property
+    def step_cap(self) -> int:
+        """Return the most moves a planned route may take: 4 x the grid diameter in moves."""
+        return 4 * max(self.rows, self.cols)
+
+    def node(self, row: npt.ArrayLike, col: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """Return the graph node of each cell, ``row * cols + col``."""
+        return np.asarray(row, dtype=np.int64) * self.cols + np.asarray(col, dtype=np.int64)
+
+    def cell(self, node: npt.ArrayLike) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+        """Return (row, col) of each graph node (the inverse of :meth:`node`)."""
+        return np.divmod(np.asarray(node, dtype=np.int64), self.cols)
 
     def valid_moves(self) -> npt.NDArray[np.bool_]:
         """Return mask[dir, row, col]: True where the move stays on the map."""

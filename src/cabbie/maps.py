@@ -25,6 +25,16 @@ EPOCH_DAY = np.datetime64("1970-01-01", "D")
 PEAK_HOURS = ((8.0, 10.0), (17.0, 19.0))
 
 
+def slot_of(
+    seconds: npt.ArrayLike, *, first_s: float, slot_s: float, n_slots: int
+) -> npt.NDArray[np.int64]:
+    """Return the slot index of each time ``seconds`` (on the same clock as ``first_s``, the start
+    of slot 0), clipped into ``0 .. n_slots - 1`` so that a time before the first slot or after
+    the last one reads the nearest slot's map."""
+    s = (np.asarray(seconds, dtype=np.float64) - first_s) // slot_s
+    return np.clip(s, 0, n_slots - 1).astype(np.int64)
+
+
 def peak_mask(slot_start: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
     """Return which slots (seconds after local midnight) start inside the peak hours."""
     h = np.asarray(slot_start) / 3600
@@ -74,6 +84,19 @@ class TrafficMaps:
                 tz=str(z["tz"]),
                 stat=str(z["stat"]),
             )
+
+    def slot_of(self, seconds_of_day: npt.ArrayLike) -> npt.NDArray[np.int64]:
+        """Return the slot index of each local time of day (seconds after midnight), clipped."""
+        return slot_of(
+            seconds_of_day,
+            first_s=float(self.slot_start[0]),
+            slot_s=self.slot_s,
+            n_slots=len(self.slot_start),
+        )
+
+    def peak_slots(self) -> npt.NDArray[np.bool_]:
+        """Return which slots start inside the peak hours."""
+        return peak_mask(self.slot_start)
 
     def day_positions(self, dates: pa.Array | pa.ChunkedArray) -> npt.NDArray[np.int64]:
         """Return each date's index on the ``day`` axis (-1 for dates the maps do not have)."""

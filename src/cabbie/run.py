@@ -1,17 +1,24 @@
-"""The run directory: artifact names, atomic writes, the manifest."""
+"""The run directory: every artifact path (``Run``), atomic writes, the manifest, stage
+fingerprints and the one split of days (``split.json``) that forecast, train and evaluate share.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from cabbie.errors import CabbieError
 
 MANIFEST = "manifest.json"
 POINTS = "points.parquet"
@@ -20,9 +27,13 @@ TRIPS = "trips.parquet"
 MOVES = "moves.parquet"
 TTM = "ttm.npz"
 DEMOS = "demos.parquet"
+SPLIT = "split.json"
+STAGE = "stage.json"
+#: A name the user gives (forecast, model, preset) becomes a directory only if it matches this.
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
-class RunError(ValueError):
+class RunError(CabbieError):
     """A run directory that lacks what a command needs."""
 
 
@@ -72,3 +83,243 @@ def read_manifest(run: Path) -> dict[str, Any]:
     except json.JSONDecodeError as exc:
         raise RunError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from exc
     return data
+
+
+def fingerprint(settings: Any, *inputs: Path) -> str:
+    """Return a short hash of ``settings`` (JSON-able) and the bytes of each input file.
+
+    A stage whose recorded fingerprint equals this one was made from exactly these settings and
+    inputs, so it may be skipped; anything else (a changed setting, a re-made input) redoes it.
+    """
+    h = hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode())
+    for path in inputs:
+        h.update(str(Path(path).name).encode())
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Split:
+    """Day indices (into the maps' day axis) of each role, in time order.
+
+    ``history`` days (the first ``m``) have no forecast target; ``fit`` days train every model,
+    ``val`` days choose epochs and settings, ``test`` days are only ever scored.
+    """
+
+    fit: tuple[int, ...]
+    val: tuple[int, ...]
+    test: tuple[int, ...]
+    m: int = 4
+
+    @property
+    def train(self) -> tuple[int, ...]:
+        """Return fit + validation days (the training range)."""
+        return tuple(sorted(self.fit + self.val))
+
+    def role(self, day: int) -> str:
+        """Return 'fit', 'val', 'test' or 'history' (a day with no forecast target)."""
+        for name in ("fit", "val", "test"):
+            if day in getattr(self, name):
+                return name
+        return "history"
+
+    def roles(self, n_days: int) -> list[str]:
+        """Return the role of each of the ``n_days`` days."""
+        return [self.role(d) for d in range(n_days)]
+
+
+#: Days of history each forecast sample sees (the paper's m); the split starts after them.
+HISTORY_DAYS = 4
+
+
+class SplitError(RunError):
+    """Too few days for the requested history and split."""
+
+
+def split_days(n_days: int, *, m: int = HISTORY_DAYS, n_test: int = 3, n_val: int = 2) -> Split:
+    """Return the time-ordered split of the target days ``m .. n_days-1``.
+
+    With 21 days and m = 4 that is 17 target days: 14 for training (as in the paper; the last 2
+    held out for validation) and the last 3 for testing.
+    """
+    if m < 1:
+        raise SplitError(f"history of m={m} days: need m >= 1")
+    targets = list(range(m, n_days))
+    if len(targets) < n_test + n_val + 1:
+        raise SplitError(
+            f"{n_days} days leave {len(targets)} target days after m={m} days of history; "
+            f"need at least {n_test + n_val + 1} (test {n_test}, validation {n_val}, fit >= 1)"
+        )
+    test = targets[len(targets) - n_test :]
+    train = targets[: len(targets) - n_test]
+    return Split(
+        fit=tuple(train[: len(train) - n_val]),
+        val=tuple(train[len(train) - n_val :]),
+        test=tuple(test),
+        m=m,
+    )
+
+
+class Run:
+    """A run directory: where every artifact lives, and the state shared between stages.
+
+    Every module asks a ``Run`` for a path instead of spelling a file name, so the layout
+    (docs/architecture.md, "Run layout") is written down once, here.
+    """
+
+    def __init__(self, root: Path | str) -> None:
+        self.root = Path(root)
+
+    def __repr__(self) -> str:
+        return f"Run({str(self.root)!r})"
+
+    # ingest artifacts
+    @property
+    def manifest(self) -> Path:
+        """Return the path of manifest.json."""
+        return self.root / MANIFEST
+
+    @property
+    def points(self) -> Path:
+        """Return the path of the cleaned fixes."""
+        return self.root / POINTS
+
+    @property
+    def rejects(self) -> Path:
+        """Return the path of the rejected rows."""
+        return self.root / REJECTS
+
+    @property
+    def trips(self) -> Path:
+        """Return the path of trips.parquet."""
+        return self.root / TRIPS
+
+    @property
+    def moves(self) -> Path:
+        """Return the path of moves.parquet."""
+        return self.root / MOVES
+
+    @property
+    def ttm(self) -> Path:
+        """Return the path of the GPS-built traverse-time maps."""
+        return self.root / TTM
+
+    @property
+    def demos(self) -> Path:
+        """Return the path of the demonstrations."""
+        return self.root / DEMOS
+
+    @property
+    def split_path(self) -> Path:
+        """Return the path of split.json."""
+        return self.root / SPLIT
+
+    # simulator truth
+    @property
+    def truth_dir(self) -> Path:
+        """Return RUN/truth (what only a simulator knows)."""
+        return self.root / "truth"
+
+    @property
+    def truth_ttm(self) -> Path:
+        """Return the path of the true maps."""
+        return self.truth_dir / TTM
+
+    @property
+    def truth_trips(self) -> Path:
+        """Return the path of the simulator's trips."""
+        return self.truth_dir / TRIPS
+
+    @property
+    def has_truth(self) -> bool:
+        """Return whether the run holds true maps (a simulated city)."""
+        return self.truth_ttm.exists()
+
+    # later stages
+    def forecast_dir(self, model: str) -> Path:
+        """Return RUN/forecast/<model> (``model`` must be a plain name, never a path)."""
+        return self.root / "forecast" / safe_name(model, "forecast")
+
+    def forecast_npz(self, model: str) -> Path:
+        """Return the path of a forecast's predictions."""
+        return self.forecast_dir(model) / "forecast.npz"
+
+    @property
+    def vin_root(self) -> Path:
+        """Return RUN/vin (one folder per trained VIN)."""
+        return self.root / "vin"
+
+    def vin_dir(self, name: str) -> Path:
+        """Return RUN/vin/<name>."""
+        return self.vin_root / safe_name(name, "model")
+
+    @property
+    def report_dir(self) -> Path:
+        """Return RUN/report."""
+        return self.root / "report"
+
+    def external_dir(self, name: str) -> Path:
+        """Return RUN/external/<name> (trips of other fixes, ingested with this run's settings)."""
+        return self.root / "external" / safe_name(name, "external input")
+
+    def read_manifest(self) -> dict[str, Any]:
+        """Return the manifest, or raise RunError if the directory holds no run."""
+        return read_manifest(self.root)
+
+    # the split of days, shared by every stage
+    def split(self, n_days: int, *, m: int = HISTORY_DAYS) -> Split:
+        """Return the run's split of days: read split.json, or make and write it the first time.
+
+        A later call with another ``m`` or day count is a different experiment on the same run
+        and raises ``RunError`` instead of silently mixing splits.
+        """
+        want = split_days(n_days, m=m)
+        path = self.split_path
+        if path.exists():
+            have = read_split(path)
+            if have != want:
+                raise RunError(
+                    f"{path} holds another split (m={have.m}, test days {list(have.test)}) than "
+                    f"asked for (m={m}, {n_days} days); use a new run directory"
+                )
+            return have
+        write_json(path, {"n_days": n_days, **asdict(want)})
+        return want
+
+    # stage fingerprints
+    def stage_done(self, folder: Path, fp: str) -> bool:
+        """Return whether ``folder``'s stage.json records a completed stage with fingerprint fp."""
+        path = folder / STAGE
+        if not path.exists():
+            return False
+        try:
+            return bool(json.loads(path.read_text()).get("fingerprint") == fp)
+        except json.JSONDecodeError:
+            return False
+
+    def mark_done(self, folder: Path, fp: str, **info: Any) -> None:
+        """Record in ``folder``/stage.json that its stage finished with fingerprint ``fp``."""
+        write_json(folder / STAGE, {"fingerprint": fp, **info})
+
+
+def safe_name(name: str, what: str) -> str:
+    """Return ``name`` if it can be a directory name inside a run; else raise RunError."""
+    if not _SAFE_NAME.fullmatch(name) or name in {".", ".."}:
+        raise RunError(f"{what} name {name!r}: use letters, digits, '-', '_' or '.' only")
+    return name
+
+
+def read_split(path: Path) -> Split:
+    """Return the split recorded in ``path`` (split.json)."""
+    try:
+        d = json.loads(Path(path).read_text())
+        return Split(
+            fit=tuple(int(x) for x in d["fit"]),
+            val=tuple(int(x) for x in d["val"]),
+            test=tuple(int(x) for x in d["test"]),
+            m=int(d["m"]),
+        )
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise RunError(f"{path}: not a split file ({exc})") from exc

@@ -12,10 +12,12 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import numpy as np
 import numpy.typing as npt
 
+from cabbie.errors import CabbieError
+
 _HOUR = 3600
 
 
-class TimeZoneError(ValueError):
+class TimeZoneError(CabbieError):
     """An unknown time-zone name."""
 
 

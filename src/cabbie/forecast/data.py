@@ -18,53 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from cabbie.errors import CabbieError
+
 FloatArray = npt.NDArray[np.float32]
 
 
-class ForecastDataError(ValueError):
-    """Too few days for the requested history and split."""
-
-
-@dataclass(frozen=True)
-class Split:
-    """Target-day indices (into the maps' day axis) of each role, in time order."""
-
-    fit: tuple[int, ...]
-    val: tuple[int, ...]
-    test: tuple[int, ...]
-
-    @property
-    def train(self) -> tuple[int, ...]:
-        """Return fit + validation days (the training range)."""
-        return tuple(sorted(self.fit + self.val))
-
-    def role(self, day: int) -> str:
-        """Return 'fit', 'val', 'test' or 'history' (a day with no forecast target)."""
-        for name in ("fit", "val", "test"):
-            if day in getattr(self, name):
-                return name
-        return "history"
-
-
-def split_days(n_days: int, *, m: int = 4, n_test: int = 3, n_val: int = 2) -> Split:
-    """Return the time-ordered split of the target days ``m .. n_days-1``.
-
-    With 21 days and m = 4 that is 17 target days: 14 for training (as in the paper; the last 2
-    held out for validation) and the last 3 for testing.
-    """
-    targets = list(range(m, n_days))
-    if len(targets) < n_test + n_val + 1:
-        raise ForecastDataError(
-            f"{n_days} days leave {len(targets)} target days after m={m} days of history; "
-            f"need at least {n_test + n_val + 1} (test {n_test}, validation {n_val}, fit >= 1)"
-        )
-    test = targets[len(targets) - n_test :]
-    train = targets[: len(targets) - n_test]
-    return Split(
-        fit=tuple(train[: len(train) - n_val]),
-        val=tuple(train[len(train) - n_val :]),
-        test=tuple(test),
-    )
+class ForecastDataError(CabbieError):
+    """Data a forecaster cannot be fitted on (e.g. no observed time on the fitting days)."""
 
 
 @dataclass

@@ -22,11 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from cabbie.forecast.data import Split, split_days
 from cabbie.forecast.metrics import report
 from cabbie.forecast.models import PRESETS, Baseline, Forecaster, GPForecaster
 from cabbie.maps import TrafficMaps
-from cabbie.run import RunError, write_json, write_npz
+from cabbie.run import RunError, Split, split_days, write_json, write_npz
 
 MODELS = ("last", "yesterday", "ha", "gp", "lstm", "convlstm")
 AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}

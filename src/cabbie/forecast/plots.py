@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cabbie.forecast.data import Split
 from cabbie.forecast.metrics import scores
 from cabbie.grid import DIRECTION_NAMES
 from cabbie.maps import TrafficMaps
+from cabbie.run import Split
 
 
 def fig6(path: Path, maps: TrafficMaps, pred: np.ndarray, split: Split, name: str) -> None:

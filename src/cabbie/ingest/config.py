@@ -8,12 +8,13 @@ import re
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
+from cabbie.errors import CabbieError
 from cabbie.timezone import TimeZoneError, zone
 
 TtmStat = Literal["mean", "median", "trimmed"]
 
 
-class ConfigError(ValueError):
+class ConfigError(CabbieError):
     """A setting that cannot be used; the message names the option and the value."""
 
 

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import pyarrow as pa
 
+from cabbie.errors import CabbieError
+
 SOURCE_COLUMNS = (
     "fid",
     "line",
@@ -115,5 +117,5 @@ MOVES_SCHEMA = pa.schema(
 )
 
 
-class InputError(ValueError):
+class InputError(CabbieError):
     """An input that cannot be read at all; the message names the file (and line)."""

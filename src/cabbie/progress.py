@@ -1,0 +1,9 @@
+"""The one progress-callback type every long stage accepts (the CLI draws it with Rich)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+#: ``progress(task, done, total)``: ``task`` names what is counted (e.g. "rows", "epoch",
+#: "gp"); ``done`` of ``total`` units are finished (``total`` 0 when unknown).
+Progress = Callable[[str, int, int], None]
