@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from cabbie.db import connect
-from cabbie.ingest.readers import open_source, parse_columns
+from cabbie.ingest.readers import READERS, Source, open_source, parse_columns, reader_for
 from cabbie.ingest.schema import SOURCE_COLUMNS, InputError
 
 TDRIVE = """id,time,long,lat
@@ -70,8 +70,45 @@ def test_unreadable_files_give_one_clear_error(tmp_path: Path) -> None:
         open_source(con, "tdrive", bad)
     with pytest.raises(InputError, match=r"no \*\.txt files"):
         open_source(con, "tdrive", _empty_dir(tmp_path))
-    with pytest.raises(InputError, match="unknown --format"):
+    with pytest.raises(InputError, match=r"unknown --format 'gpx'; choose one of tdrive, geo"):
         open_source(con, "gpx", tmp_path)
+
+
+def test_the_registry_names_every_format_with_its_time_zone() -> None:
+    assert {name: r.default_tz for name, r in READERS.items()} == {
+        "tdrive": "Asia/Shanghai",
+        "geolife": "Asia/Shanghai",
+        "porto": "Europe/Lisbon",
+        "csv": "UTC",
+        "parquet": "UTC",
+    }
+    assert all(r.name == name for name, r in READERS.items())
+    assert reader_for("porto") is READERS["porto"]
+    with pytest.raises(InputError, match=r"'GPX'.*tdrive, geolife, porto, csv, parquet"):
+        reader_for("GPX")
+
+
+def test_a_new_format_is_one_class_and_one_registry_entry(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    class OneFixReader:
+        name = "onefix"
+        default_tz = "Europe/Paris"
+
+        def register(self, con, path: Path, columns: dict[str, str]) -> Source:  # type: ignore[no-untyped-def]
+            con.sql(
+                "CREATE OR REPLACE TEMP VIEW src AS SELECT 0::INTEGER AS fid, 1::BIGINT AS line, "
+                "'v' AS vehicle, 1.2e9::DOUBLE AS t, 2.35 AS lon, 48.85 AS lat, "
+                "NULL::BOOLEAN AS occupied, NULL::VARCHAR AS trip_key, NULL::VARCHAR AS raw, "
+                "NULL::VARCHAR AS reason"
+            )
+            return Source(self.name, [str(path)])
+
+    monkeypatch.setitem(READERS, "onefix", OneFixReader())
+    con = connect()
+    src = open_source(con, "onefix", tmp_path)
+    assert src.fmt == "onefix" and reader_for("onefix").default_tz == "Europe/Paris"
+    assert [c[0] for c in con.sql("DESCRIBE src").fetchall()] == list(SOURCE_COLUMNS)
 
 
 def _empty_dir(tmp_path: Path) -> Path:

@@ -22,7 +22,7 @@ from rich.table import Table
 from cabbie.grid import GridError
 from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest
-from cabbie.ingest.readers import DEFAULT_TZ, FORMATS, parse_columns
+from cabbie.ingest.readers import READERS, parse_columns, reader_for
 from cabbie.ingest.schema import InputError
 from cabbie.run import RunError, read_manifest
 from cabbie.summary import print_summary
@@ -58,7 +58,7 @@ def _ingest(req: IngestRequest, *, force: bool) -> None:
     ) as bar:
         task = bar.add_task("rows", total=None)
 
-        def tick(done: int, total: int) -> None:
+        def tick(_what: str, done: int, total: int) -> None:  # ("rows", done, total)
             bar.update(task, completed=done, total=total)
 
         manifest = run_ingest(req, force=force, progress=tick)
@@ -72,7 +72,7 @@ def _ingest(req: IngestRequest, *, force: bool) -> None:
 def ingest(
     input: Annotated[Path, typer.Argument(help="File, directory or zip to read.")],
     out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
-    fmt: Annotated[str, typer.Option("--format", help=f"One of {', '.join(FORMATS)}.")] = "csv",
+    fmt: Annotated[str, typer.Option("--format", help=f"One of {', '.join(READERS)}.")] = "csv",
     grid: Annotated[str, typer.Option(help="ROWSxCOLS.")] = "20x20",
     bbox: Annotated[
         str,
@@ -88,8 +88,9 @@ def ingest(
     tz: Annotated[
         str | None,
         typer.Option(
-            help="Local time zone (IANA); default per format (T-Drive/GeoLife Asia/Shanghai, "
-            "Porto Europe/Lisbon, csv/parquet UTC)."
+            help="Local time zone (IANA); default per format ("
+            + ", ".join(f"{name} {r.default_tz}" for name, r in READERS.items())
+            + ")."
         ),
     ] = None,
     columns: Annotated[
@@ -112,7 +113,7 @@ def ingest(
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
     try:
         cfg = IngestConfig(
-            tz=tz or DEFAULT_TZ.get(fmt, "UTC"),
+            tz=tz or reader_for(fmt).default_tz,
             slot_s=parse_duration(slot),
             hours=parse_hours(hours),
             weekdays_only=not all_days,

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -46,6 +46,7 @@ from cabbie.ingest.matching import Visits, cell_visits, moves_from_visits, visit
 from cabbie.ingest.readers import Source, open_source
 from cabbie.ingest.trips import segment_trips
 from cabbie.ingest.ttm import build_ttm
+from cabbie.progress import Progress
 from cabbie.run import (
     DEMOS,
     MANIFEST,
@@ -58,8 +59,6 @@ from cabbie.run import (
     write_json,
 )
 from cabbie.timezone import local_to_utc, utc_offsets
-
-Progress = Callable[[int, int], None]  # (rows done, rows total)
 
 _REASON_CODE = {r: i for i, r in enumerate(schema.REASONS)}
 
@@ -251,7 +250,7 @@ def _clean_stage(
             counts.add(result)
             done += len(batch)
             if progress:
-                progress(done, total)
+                progress("rows", done, total)
             with clock("fetch"):
                 batch = next(stream, None)
         clock.start("write_wait")

@@ -1,7 +1,9 @@
 """Readers: T-Drive, GeoLife, Porto, generic CSV / Parquet -> one canonical DuckDB view.
 
-Each reader registers a view ``src`` with the columns of :data:`schema.SOURCE_COLUMNS` on the
-given connection and returns a :class:`Source` describing it. Parsing happens in DuckDB (text is
+Every format is one :class:`Reader` class in :data:`READERS` (name -> reader), which carries its
+name, its default time zone and how it registers a view ``src`` with the columns of
+:data:`schema.SOURCE_COLUMNS` on the given connection, returning a :class:`Source` describing
+it; :func:`open_source` is the one entry point. Parsing happens in DuckDB (text is
 split and cast there), so no reader loops over fixes in Python; the loops below are per file.
 A line that cannot be parsed becomes a row with ``reason = 'unparseable'``; a file that cannot be
 read at all raises :class:`schema.InputError` naming it.
@@ -13,6 +15,7 @@ import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import duckdb
 import numpy as np
@@ -21,17 +24,6 @@ import pyarrow.compute as pc
 
 from cabbie.db import literal, scalar
 from cabbie.ingest.schema import InputError
-
-FORMATS = ("tdrive", "geolife", "porto", "csv", "parquet")
-
-#: Local time zone per format, used for --hours / weekdays and the day/slot of the maps.
-DEFAULT_TZ = {
-    "tdrive": "Asia/Shanghai",
-    "geolife": "Asia/Shanghai",
-    "porto": "Europe/Lisbon",
-    "csv": "UTC",
-    "parquet": "UTC",
-}
 
 PORTO_INTERVAL_S = 15
 _WS = "' ' || chr(9) || chr(13)"  # SQL for the characters trimmed from text fields
@@ -53,6 +45,31 @@ class Source:
     lines_skipped: int = 0
 
 
+class Reader(Protocol):
+    """One input format: its name, its local time zone, and how it registers the view ``src``.
+
+    ``default_tz`` is the zone of --hours, weekdays and the maps' days and slots when the user
+    gives no --tz. ``register`` creates view ``src`` (columns of :data:`schema.SOURCE_COLUMNS`)
+    over the existing input at ``path`` on ``con``; ``columns`` is the --columns mapping (only
+    the generic formats use it).
+    """
+
+    name: str
+    default_tz: str
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+    ) -> Source: ...
+
+
+def reader_for(fmt: str) -> Reader:
+    """Return the reader of format ``fmt``, or raise InputError naming it and the choices."""
+    try:
+        return READERS[fmt]
+    except KeyError:
+        raise InputError(f"unknown --format {fmt!r}; choose one of {', '.join(READERS)}") from None
+
+
 def open_source(
     con: duckdb.DuckDBPyConnection,
     fmt: str,
@@ -62,17 +79,10 @@ def open_source(
 ) -> Source:
     """Register view ``src`` for the input at ``path`` and return its :class:`Source`."""
     path = Path(path)
-    if fmt not in FORMATS:
-        raise InputError(f"unknown --format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    reader = reader_for(fmt)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
-    if fmt == "tdrive":
-        return _tdrive(con, path)
-    if fmt == "geolife":
-        return _geolife(con, path)
-    if fmt == "porto":
-        return _porto(con, path)
-    return _tabular(con, fmt, path, parse_columns(columns or {}))
+    return reader.register(con, path, columns or {})
 
 
 # --------------------------------------------------------------------------- text line formats
@@ -140,66 +150,92 @@ def _count(con: duckdb.DuckDBPyConnection, sql: str) -> int:
     return int(scalar(con, sql) or 0)
 
 
-def _tdrive(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
-    files = _register_lines(con, path, ".txt")
-    # A header is a first line with no digit-led time field (the sample's "id,time,long,lat").
-    con.sql("""
-        CREATE OR REPLACE TEMP VIEW tdrive_lines AS
-        SELECT fid, line, text, string_split(text, ',') AS p,
-               trim(text) = '' AS blank,
-               line = 1 AND NOT regexp_matches(text, '^\\s*[^,]*,\\s*[0-9]') AS header
-        FROM lines
-    """)
-    con.sql("""
-        CREATE OR REPLACE TEMP VIEW src AS
-        WITH f AS (
-            SELECT fid, line, text, len(p) = 4 AS shape_ok, trim(p[1]) AS vehicle,
-                   epoch(try_strptime(trim(p[2]), '%Y-%m-%d %H:%M:%S')) AS t,
-                   try_cast(trim(p[3]) AS DOUBLE) AS lon, try_cast(trim(p[4]) AS DOUBLE) AS lat
-            FROM tdrive_lines WHERE NOT blank AND NOT header
-        )
-        SELECT fid, line, vehicle, t, lon, lat, NULL::BOOLEAN AS occupied,
-               NULL::VARCHAR AS trip_key,
-               CASE WHEN ok THEN NULL ELSE text END AS raw,
-               CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
-        FROM (SELECT *, shape_ok AND vehicle <> '' AND t IS NOT NULL AND lon IS NOT NULL
-                        AND lat IS NOT NULL AS ok FROM f)
-    """)
-    skipped = _count(con, "SELECT count(*) FROM tdrive_lines WHERE blank OR header")
-    return Source("tdrive", files, time_is_local=True, lines_skipped=skipped)
+class TDriveReader:
+    """Microsoft T-Drive text: ``taxi_id,YYYY-MM-DD HH:MM:SS,lon,lat``, local Beijing time.
+
+    A file, a directory of *.txt or a zip of them; an optional header line is skipped.
+    """
+
+    name = "tdrive"
+    default_tz = "Asia/Shanghai"
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+    ) -> Source:
+        """Register view ``src`` over the input at ``path``."""
+        files = _register_lines(con, path, ".txt")
+        # A header is a first line with no digit-led time field (the sample's "id,time,long,lat").
+        con.sql("""
+            CREATE OR REPLACE TEMP VIEW tdrive_lines AS
+            SELECT fid, line, text, string_split(text, ',') AS p,
+                   trim(text) = '' AS blank,
+                   line = 1 AND NOT regexp_matches(text, '^\\s*[^,]*,\\s*[0-9]') AS header
+            FROM lines
+        """)
+        con.sql("""
+            CREATE OR REPLACE TEMP VIEW src AS
+            WITH f AS (
+                SELECT fid, line, text, len(p) = 4 AS shape_ok, trim(p[1]) AS vehicle,
+                       epoch(try_strptime(trim(p[2]), '%Y-%m-%d %H:%M:%S')) AS t,
+                       try_cast(trim(p[3]) AS DOUBLE) AS lon, try_cast(trim(p[4]) AS DOUBLE) AS lat
+                FROM tdrive_lines WHERE NOT blank AND NOT header
+            )
+            SELECT fid, line, vehicle, t, lon, lat, NULL::BOOLEAN AS occupied,
+                   NULL::VARCHAR AS trip_key,
+                   CASE WHEN ok THEN NULL ELSE text END AS raw,
+                   CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+            FROM (SELECT *, shape_ok AND vehicle <> '' AND t IS NOT NULL AND lon IS NOT NULL
+                            AND lat IS NOT NULL AS ok FROM f)
+        """)
+        skipped = _count(con, "SELECT count(*) FROM tdrive_lines WHERE blank OR header")
+        return Source(self.name, files, time_is_local=True, lines_skipped=skipped)
 
 
-def _geolife(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
-    files = _register_lines(con, path, ".plt")
-    # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
-    users = [_geolife_user(name) for name in files]
-    con.register(
-        "geolife_users",
-        pa.table({"fid": pa.array(range(len(files)), pa.int32()), "user": pa.array(users)}),
-    )
-    con.sql(f"""
-        CREATE OR REPLACE TEMP VIEW src AS
-        WITH f AS (
-            SELECT l.fid, l.line, l.text, string_split(l.text, ',') AS p, u.user AS vehicle
-            FROM lines l JOIN geolife_users u USING (fid)
-            WHERE l.line > {GEOLIFE_HEADER_LINES} AND trim(l.text) <> ''
-        ), g AS (
-            SELECT fid, line, text, vehicle, len(p) = 7 AS shape_ok,
-                   try_cast(trim(p[1]) AS DOUBLE) AS lat, try_cast(trim(p[2]) AS DOUBLE) AS lon,
-                   epoch(try_strptime(trim(p[6]) || ' ' || trim(p[7]), '%Y-%m-%d %H:%M:%S')) AS t
-            FROM f
+class GeoLifeReader:
+    """Microsoft GeoLife .plt files (6 header lines, then ``lat,lon,0,alt,days,date,time``).
+
+    The user id (the vehicle) is the directory above ``Trajectory``.
+    """
+
+    name = "geolife"
+    default_tz = "Asia/Shanghai"
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+    ) -> Source:
+        """Register view ``src`` over the input at ``path``."""
+        files = _register_lines(con, path, ".plt")
+        # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
+        users = [_geolife_user(name) for name in files]
+        con.register(
+            "geolife_users",
+            pa.table({"fid": pa.array(range(len(files)), pa.int32()), "user": pa.array(users)}),
         )
-        SELECT fid, line, vehicle, t, lon, lat, NULL::BOOLEAN AS occupied,
-               NULL::VARCHAR AS trip_key,
-               CASE WHEN ok THEN NULL ELSE text END AS raw,
-               CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
-        FROM (SELECT *, shape_ok AND t IS NOT NULL AND lon IS NOT NULL AND lat IS NOT NULL AS ok
-              FROM g)
-    """)
-    skipped = _count(
-        con, f"SELECT count(*) FROM lines WHERE line <= {GEOLIFE_HEADER_LINES} OR trim(text) = ''"
-    )
-    return Source("geolife", files, lines_skipped=skipped)
+        con.sql(f"""
+            CREATE OR REPLACE TEMP VIEW src AS
+            WITH f AS (
+                SELECT l.fid, l.line, l.text, string_split(l.text, ',') AS p, u.user AS vehicle
+                FROM lines l JOIN geolife_users u USING (fid)
+                WHERE l.line > {GEOLIFE_HEADER_LINES} AND trim(l.text) <> ''
+            ), g AS (
+                SELECT fid, line, text, vehicle, len(p) = 7 AS shape_ok,
+                       try_cast(trim(p[1]) AS DOUBLE) AS lat, try_cast(trim(p[2]) AS DOUBLE) AS lon,
+                       epoch(try_strptime(trim(p[6]) || ' ' || trim(p[7]), '%Y-%m-%d %H:%M:%S'))
+                           AS t
+                FROM f
+            )
+            SELECT fid, line, vehicle, t, lon, lat, NULL::BOOLEAN AS occupied,
+                   NULL::VARCHAR AS trip_key,
+                   CASE WHEN ok THEN NULL ELSE text END AS raw,
+                   CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+            FROM (SELECT *, shape_ok AND t IS NOT NULL AND lon IS NOT NULL AND lat IS NOT NULL AS ok
+                  FROM g)
+        """)
+        skipped = _count(
+            con,
+            f"SELECT count(*) FROM lines WHERE line <= {GEOLIFE_HEADER_LINES} OR trim(text) = ''",
+        )
+        return Source(self.name, files, lines_skipped=skipped)
 
 
 def _geolife_user(name: str) -> str:
@@ -285,48 +321,58 @@ def _first_line(exc: BaseException) -> str:
     return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
-def _porto(con: duckdb.DuckDBPyConnection, path: Path) -> Source:
-    _materialise_csv(con, path, "porto_raw")
-    cols = {r[0].upper() for r in con.sql("DESCRIBE porto_raw").fetchall()}
-    missing = {"TRIP_ID", "TAXI_ID", "TIMESTAMP", "POLYLINE"} - cols
-    if missing:
-        raise InputError(
-            f"{path}: not a Porto (Kaggle ECML/PKDD 2015) CSV: missing columns "
-            f"{', '.join(sorted(missing))}"
-        )
-    has_missing = "MISSING_DATA" in cols
-    missing_expr = "lower(trim(MISSING_DATA)) = 'true'" if has_missing else "false"
-    con.sql(f"""
-        CREATE OR REPLACE TEMP VIEW porto_rec AS
-        SELECT line, trim(TRIP_ID, {_WS}) AS trip_key, trim(TAXI_ID, {_WS}) AS vehicle,
-               try_cast(trim("TIMESTAMP") AS DOUBLE) AS t0, {missing_expr} AS missing,
-               try_cast(POLYLINE AS DOUBLE[][]) AS poly, POLYLINE AS raw
-        FROM porto_raw
-    """)
-    con.sql(f"""
-        CREATE OR REPLACE TEMP VIEW src AS
-        WITH good AS (SELECT * FROM porto_rec
-                      WHERE poly IS NOT NULL AND len(poly) > 0 AND t0 IS NOT NULL
-                        AND vehicle <> '' AND trip_key <> ''),
-        pts AS (SELECT line, trip_key, vehicle, missing, t0, poly,
-                       unnest(range(1, len(poly) + 1)) AS i FROM good)
-        SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle,
-               t0 + {PORTO_INTERVAL_S} * (i - 1) AS t,
-               CASE WHEN len(poly[i]) = 2 THEN poly[i][1] END AS lon,
-               CASE WHEN len(poly[i]) = 2 THEN poly[i][2] END AS lat,
-               NULL::BOOLEAN AS occupied, trip_key,
-               NULL::VARCHAR AS raw,
-               CASE WHEN missing THEN 'missing_data' END AS reason
-        FROM pts
-        UNION ALL
-        SELECT 0, line, vehicle, t0, NULL, NULL, NULL, trip_key,
-               left(raw, 200),
-               CASE WHEN poly IS NOT NULL AND len(poly) = 0 THEN 'no_fixes' ELSE 'unparseable' END
-        FROM porto_rec
-        WHERE poly IS NULL OR len(poly) = 0 OR t0 IS NULL OR vehicle = '' OR trip_key = ''
-        UNION ALL {_csv_reject_rows()}
-    """)
-    return Source("porto", [str(path)])
+class PortoReader:
+    """The Porto taxi CSV (Kaggle ECML/PKDD 2015): one record per trip, a fix every 15 s."""
+
+    name = "porto"
+    default_tz = "Europe/Lisbon"
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+    ) -> Source:
+        """Register view ``src`` over the input at ``path``."""
+        _materialise_csv(con, path, "porto_raw")
+        cols = {r[0].upper() for r in con.sql("DESCRIBE porto_raw").fetchall()}
+        missing = {"TRIP_ID", "TAXI_ID", "TIMESTAMP", "POLYLINE"} - cols
+        if missing:
+            raise InputError(
+                f"{path}: not a Porto (Kaggle ECML/PKDD 2015) CSV: missing columns "
+                f"{', '.join(sorted(missing))}"
+            )
+        has_missing = "MISSING_DATA" in cols
+        missing_expr = "lower(trim(MISSING_DATA)) = 'true'" if has_missing else "false"
+        con.sql(f"""
+            CREATE OR REPLACE TEMP VIEW porto_rec AS
+            SELECT line, trim(TRIP_ID, {_WS}) AS trip_key, trim(TAXI_ID, {_WS}) AS vehicle,
+                   try_cast(trim("TIMESTAMP") AS DOUBLE) AS t0, {missing_expr} AS missing,
+                   try_cast(POLYLINE AS DOUBLE[][]) AS poly, POLYLINE AS raw
+            FROM porto_raw
+        """)
+        con.sql(f"""
+            CREATE OR REPLACE TEMP VIEW src AS
+            WITH good AS (SELECT * FROM porto_rec
+                          WHERE poly IS NOT NULL AND len(poly) > 0 AND t0 IS NOT NULL
+                            AND vehicle <> '' AND trip_key <> ''),
+            pts AS (SELECT line, trip_key, vehicle, missing, t0, poly,
+                           unnest(range(1, len(poly) + 1)) AS i FROM good)
+            SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle,
+                   t0 + {PORTO_INTERVAL_S} * (i - 1) AS t,
+                   CASE WHEN len(poly[i]) = 2 THEN poly[i][1] END AS lon,
+                   CASE WHEN len(poly[i]) = 2 THEN poly[i][2] END AS lat,
+                   NULL::BOOLEAN AS occupied, trip_key,
+                   NULL::VARCHAR AS raw,
+                   CASE WHEN missing THEN 'missing_data' END AS reason
+            FROM pts
+            UNION ALL
+            SELECT 0, line, vehicle, t0, NULL, NULL, NULL, trip_key,
+                   left(raw, 200),
+                   CASE WHEN poly IS NOT NULL AND len(poly) = 0 THEN 'no_fixes'
+                        ELSE 'unparseable' END
+            FROM porto_rec
+            WHERE poly IS NULL OR len(poly) = 0 OR t0 IS NULL OR vehicle = '' OR trip_key = ''
+            UNION ALL {_csv_reject_rows()}
+        """)
+        return Source(self.name, [str(path)])
 
 
 # --------------------------------------------------------------------------- generic CSV / Parquet
@@ -362,11 +408,30 @@ def _q(name: str) -> str:
     return '"' + name.replace('"', '""') + '"'
 
 
-def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[str, str]) -> Source:
-    if fmt == "csv":
+class CsvReader:
+    """Any delimited text with a header: --columns maps the roles (vehicle, time, lon, lat, ...)."""
+
+    name = "csv"
+    default_tz = "UTC"
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+    ) -> Source:
+        """Register view ``src`` over the CSV at ``path``; broken lines become rejects."""
         _materialise_csv(con, path, "tab_raw")
-        base = "tab_raw"
-    else:
+        return _register_tabular(con, self.name, path, parse_columns(columns), csv=True)
+
+
+class ParquetReader:
+    """Any Parquet file: --columns maps the roles (vehicle, time, lon, lat, ...)."""
+
+    name = "parquet"
+    default_tz = "UTC"
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+    ) -> Source:
+        """Register view ``src`` over the Parquet file at ``path``."""
         q = str(path).replace("'", "''")
         try:
             con.sql(
@@ -375,16 +440,16 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
             )
         except duckdb.Error as exc:
             raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc
-        base = "tab_raw"
+        return _register_tabular(con, self.name, path, parse_columns(columns), csv=False)
+
+
+def _register_tabular(
+    con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[str, str], *, csv: bool
+) -> Source:
+    """Register view ``src`` over table ``tab_raw`` (a loaded CSV or Parquet file)."""
+    base = "tab_raw"
     types = {r[0]: r[1] for r in con.sql(f"DESCRIBE {base}").fetchall()}
-    if "occupied" not in cols and "occupied" in types:  # the canonical name maps itself
-        cols = {**cols, "occupied": "occupied"}
-    for role, col in cols.items():
-        if col not in types:
-            raise InputError(
-                f"{path}: column {cols[role]!r} (for {role}) not found; columns are "
-                f"{', '.join(c for c in types if c != 'line')}; map them with --columns"
-            )
+    cols = _checked_columns(path, cols, types)
     time_sql, local = _time_expr(con, base, cols["time"], types[cols["time"]])
     lon = f"try_cast({_q(cols['lon'])} AS DOUBLE)"
     lat = f"try_cast({_q(cols['lat'])} AS DOUBLE)"
@@ -401,9 +466,9 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
     passthrough = ", ".join(f"{_q(c)} AS _raw{i}" for i, c in enumerate(used))
     raw = "concat_ws(',', " + ", ".join(f"CAST(_raw{i} AS VARCHAR)" for i in range(len(used))) + ")"
     vehicle = _q(cols["vehicle"])
-    if fmt == "csv":
+    if csv:
         vehicle = f"nullif(trim({vehicle}), '')"
-    rejects = f"UNION ALL {_csv_reject_rows()}" if fmt == "csv" else ""
+    rejects = f"UNION ALL {_csv_reject_rows()}" if csv else ""
     con.sql(f"""
         CREATE OR REPLACE TEMP VIEW src AS
         WITH f AS (
@@ -419,6 +484,22 @@ def _tabular(con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[st
         {rejects}
     """)
     return Source(fmt, [str(path)], time_is_local=local)
+
+
+def _checked_columns(path: Path, cols: dict[str, str], types: dict[str, str]) -> dict[str, str]:
+    """Return the role -> column mapping after checking every column exists in ``types``.
+
+    A column named ``occupied`` maps the occupied role when --columns does not.
+    """
+    if "occupied" not in cols and "occupied" in types:  # the canonical name maps itself
+        cols = {**cols, "occupied": "occupied"}
+    for role, col in cols.items():
+        if col not in types:
+            raise InputError(
+                f"{path}: column {cols[role]!r} (for {role}) not found; columns are "
+                f"{', '.join(c for c in types if c != 'line')}; map them with --columns"
+            )
+    return cols
 
 
 def _time_expr(con: duckdb.DuckDBPyConnection, base: str, col: str, typ: str) -> tuple[str, bool]:
@@ -468,3 +549,11 @@ def _occupied_expr(col: str, typ: str) -> str:
         f"CASE WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('1', 'true', 't', 'yes', 'y') THEN true "
         f"WHEN lower(trim(CAST({c} AS VARCHAR))) IN ('0', 'false', 'f', 'no', 'n') THEN false END"
     )
+
+
+#: Every input format by name (the --format choices, in this order). A new format is one class
+#: with ``name``, ``default_tz`` and ``register``, and one entry here.
+READERS: dict[str, Reader] = {
+    r.name: r
+    for r in (TDriveReader(), GeoLifeReader(), PortoReader(), CsvReader(), ParquetReader())
+}
