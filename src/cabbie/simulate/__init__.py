@@ -1,1 +1,1 @@
-"""Data generators: a fleet sample now; the built-in city later."""
+"""Data generators: the built-in city (truth, drivers, GPS, scenario report) and a fleet sample."""

@@ -21,16 +21,20 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
-from cabbie.grid import direction_of
+from cabbie.grid import Grid, direction_of
+from cabbie.maps import slot_of
 from cabbie.routing.td import td_plan
 from cabbie.simulate.city import City, CityConfig
 
 _M_PER_DEG = 111_320.0
+#: Origin and destination of a trip are at least this many cells apart (king moves).
+MIN_TRIP_CELLS = 4
 
 
 @dataclass
@@ -69,21 +73,21 @@ def demand(
     a, b = _draw(rng, anyw, n), _draw(rng, anyw, n)
     origin = np.where(inbound, home, np.where(outbound, work, a))
     dest = np.where(inbound, work, np.where(outbound, home, b))
-    cols = city.passable.shape[1]
-    far = (
-        np.maximum(np.abs(origin // cols - dest // cols), np.abs(origin % cols - dest % cols)) >= 4
-    )
+    far = _cells_apart(city.grid, origin, dest) >= MIN_TRIP_CELLS
     for _ in range(20):  # redraw the destinations of trips that are too short
         if far.all():
             break
         k = int((~far).sum())
         dest[~far] = _draw(rng, anyw, k)
-        far = (
-            np.maximum(np.abs(origin // cols - dest // cols), np.abs(origin % cols - dest % cols))
-            >= 4
-        )
+        far = _cells_apart(city.grid, origin, dest) >= MIN_TRIP_CELLS
     keep = far
     return hour[keep] * 3600, origin[keep], dest[keep]
+
+
+def _cells_apart(grid: Grid, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return the number of king moves between nodes ``a`` and ``b`` on an open grid."""
+    (ra, ca), (rb, cb) = grid.cell(a), grid.cell(b)
+    return np.maximum(np.abs(ra - rb), np.abs(ca - cb))
 
 
 def _draw(rng: np.random.Generator, weight: np.ndarray, n: int) -> np.ndarray:
@@ -128,7 +132,7 @@ def drive_days(
     and re-plans from where he is whenever a new slot begins. All days advance together, slot by
     slot, so each planning call covers every day's active trips at once.
     """
-    rows, cols = city.passable.shape
+    grid = city.grid
     n_days = truth.shape[0]
     per_day = [demand(cfg, city, rng, cfg.trips_per_day) for _ in range(n_days)]
     day = np.concatenate([np.full(len(d[0]), i) for i, d in enumerate(per_day)])
@@ -140,17 +144,17 @@ def drive_days(
     n_slots = cfg.n_slots
     node, t = origin.copy(), depart.copy()
     nodes, times, trips = [node.copy()], [t.copy()], [np.arange(n)]
-    step_cap = 4 * (rows + cols)
+    # The routes' cap; on the default city no driver's route comes near it (at most 37 moves
+    # against 80), so it only guards against a plan that never arrives.
+    step_cap = grid.step_cap
     steps = np.zeros(n, dtype=np.int64)
     done = node == dest
-
-    def slot_of(x: np.ndarray) -> np.ndarray:
-        return np.clip(((x - t_first) // cfg.slot_s).astype(np.int64), 0, n_slots - 1)
+    slot_at = partial(slot_of, first_s=t_first, slot_s=cfg.slot_s, n_slots=n_slots)
 
     for _ in range(4 * n_slots):
         if done.all():
             break
-        cur = slot_of(t)
+        cur = slot_at(t)
         s = int(cur[~done].min())
         act = np.flatnonzero(~done & (cur == s))
         plans: dict[int, np.ndarray] = {}
@@ -158,6 +162,8 @@ def drive_days(
             sel = act[naive[act] == kind]
             if len(sel):
                 maps = anticipated_maps(truth, pattern, s, naive=kind)
+                # td_plan's numba kernel finds each move's slot with its own arithmetic on the
+                # same origin and slot length (compiled code cannot call maps.slot_of).
                 for i, p in zip(
                     sel,
                     td_plan(
@@ -178,14 +184,14 @@ def drive_days(
         k = np.ones(len(act), dtype=np.int64)
         path_len = np.array([len(plans[int(i)]) for i in act])
         while True:
-            go = (k < path_len) & (slot_of(t[act]) == s) & (steps[act] < step_cap)
+            go = (k < path_len) & (slot_at(t[act]) == s) & (steps[act] < step_cap)
             if not go.any():
                 break
             gi = act[go]
             nxt = np.array([plans[int(i)][j] for i, j in zip(gi, k[go], strict=True)])
-            r, c = node[gi] // cols, node[gi] % cols
-            d = direction_of(nxt // cols - r, nxt % cols - c).astype(np.int64)
-            tt = truth[day[gi], slot_of(t[gi]), d, r, c] * rng.lognormal(-0.005, 0.1, len(gi))
+            (r, c), (nr, nc) = grid.cell(node[gi]), grid.cell(nxt)
+            d = direction_of(nr - r, nc - c).astype(np.int64)
+            tt = truth[day[gi], slot_at(t[gi]), d, r, c] * rng.lognormal(-0.005, 0.1, len(gi))
             node[gi], t[gi] = nxt, t[gi] + tt
             steps[gi] += 1
             k[go] += 1
@@ -260,8 +266,7 @@ def gps_fixes(
     ``tz_offset_s``: local - UTC per trip.
     """
     grid = city.grid
-    cols = city.passable.shape[1]
-    pr, pc = trips.path_node // cols, trips.path_node % cols
+    pr, pc = grid.cell(trips.path_node)
     lon_c, lat_c = grid.cell_center(pr, pc)
     first = np.concatenate(([True], trips.path_trip[1:] != trips.path_trip[:-1]))
     last = np.concatenate((trips.path_trip[1:] != trips.path_trip[:-1], [True]))
@@ -301,7 +306,7 @@ def gps_fixes(
     # Waiting after the trip, empty: two fixes at the destination.
     wait_trip = np.repeat(np.arange(len(start)), 2)
     wt = end[wait_trip] + np.tile([cfg.fix_interval_s, 2 * cfg.fix_interval_s], len(start))
-    wlon, wlat = grid.cell_center(trips.dest[wait_trip] // cols, trips.dest[wait_trip] % cols)
+    wlon, wlat = grid.cell_center(*grid.cell(trips.dest[wait_trip]))
     ftrip = np.concatenate([ftrip, wait_trip])
     ft = np.concatenate([ft, wt])
     flon, flat = np.concatenate([flon, wlon]), np.concatenate([flat, wlat])

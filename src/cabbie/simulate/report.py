@@ -29,9 +29,11 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import PEAK_HOURS, TrafficMaps, peak_mask
 from cabbie.routing.graph import route_time, static_route, td_route
-from cabbie.run import read_manifest, write_json
+from cabbie.run import write_json
+from cabbie.simulate.files import CityRun
 from cabbie.timezone import seconds_of_day
 
+#: Days of history of the "historical average" predictor (the ``ha4`` entries of the report).
 HA_DAYS = 4
 
 
@@ -74,23 +76,24 @@ def predictor_errors(truth: np.ndarray, peak: np.ndarray) -> dict[str, Any]:
 def headroom(run: Path, truth: TrafficMaps, n_cases: int = 300, seed: int = 0) -> dict[str, Any]:
     """Return how much slower Dijkstra on the departure map is than the time-dependent optimum,
     on the true maps, for peak-hour trips of the last days; and the drivers' own regret."""
-    trips = pq.read_table(run / "truth" / "trips.parquet")
+    files = CityRun(run)
+    trips = pq.read_table(files.truth_trips)
     cols = truth.grid.cols
     t_dep = trips["depart"].cast("int64").to_numpy() / 1000
     sod = seconds_of_day(t_dep, truth.tz)
-    peak = np.any([(sod >= a * 3600) & (sod < b * 3600) for a, b in PEAK_HOURS], axis=0)
+    # Departures inside the peak hours (peak_mask reads any seconds of day, not only slot starts).
+    peak = peak_mask(sod)  # type: ignore[arg-type]
     day_idx = trips["day_index"].to_numpy()
     last_days = day_idx >= truth.ttm.shape[0] - 5
     cand = np.flatnonzero(peak & last_days & trips["reached"].to_numpy())
     rng = np.random.default_rng(seed)
     pick = rng.choice(cand, size=min(n_cases, len(cand)), replace=False)
-    paths = pq.read_table(run / "truth" / "paths.parquet")
+    paths = pq.read_table(files.truth_paths)
     p_day, p_trip, p_node = (paths[c].to_numpy() for c in ("day_index", "trip", "node"))
     first_of_day = {int(d): int(np.flatnonzero(day_idx == d)[0]) for d in np.unique(day_idx)}
-    start_s = truth.slot_start[0]
 
     def slot_of(t: float) -> int:
-        return int(np.clip((t - start_s) // truth.slot_s, 0, len(truth.slot_start) - 1))
+        return int(truth.slot_of(t))
 
     regret_dij, regret_drv, naive = [], [], []
     for i in pick:
@@ -122,13 +125,14 @@ def gps_vs_truth(
     run: Path, truth: TrafficMaps, shares: tuple[int, ...] = (1, 2, 4, 8)
 ) -> list[dict[str, Any]]:
     """Return coverage and relative error of GPS-built maps from 1/8, 2/8, 4/8, 8/8 of trips."""
-    m = read_manifest(run)
+    files = CityRun(run)
+    m = files.read_manifest()
     cfg = IngestConfig.from_dict(m["config"])
     con = connect()
     valid = np.isfinite(truth.ttm)
     out = []
     for k in shares:
-        maps = build_ttm(con, run / "moves.parquet", truth.grid, cfg, where=f"trip_id % 8 < {k}")
+        maps = build_ttm(con, files.moves, truth.grid, cfg, where=f"trip_id % 8 < {k}")
         gps = maps.on_days(truth.day)
         has = np.isfinite(gps) & valid
         err = np.abs(gps[has] - truth.ttm[has]) / truth.ttm[has]
@@ -141,7 +145,7 @@ def gps_vs_truth(
                 "rel_error_median": float(np.median(err)),
             }
         )
-    trips = pq.read_metadata(run / "trips.parquet").num_rows
+    trips = pq.read_metadata(files.trips).num_rows
     for row in out:
         row["trips"] = round(trips * row["share_of_trips"])
     return out
@@ -154,18 +158,19 @@ def figures(run: Path, truth: TrafficMaps, gps: np.ndarray, pred: dict[str, Any]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rep = run / "report"
+    files = CityRun(run)
+    rep = files.report_dir
     rep.mkdir(parents=True, exist_ok=True)
     day = truth.ttm.shape[0] - 1
     hours = [8, 10, 12, 14, 16, 18]
-    slots = [int((h * 3600 - truth.slot_start[0]) // truth.slot_s) for h in hours]
+    slots = truth.slot_of(np.array(hours) * 3600).tolist()
     # Mean over the moves with data (the paper sums all 8; GPS maps miss some, so a sum would
     # compare unlike things).
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # cells with no data: NaN, shown white
         summed_t = np.nanmean(truth.ttm[day], axis=1)  # [slot, row, col]
         summed_g = np.nanmean(np.where(np.isfinite(truth.ttm[day]), gps[day], np.nan), axis=1)
-    city = np.load(run / "truth" / "city.npz")
+    city = np.load(files.truth_city)
     blocked = ~city["passable"]
     vmax = np.nanpercentile(summed_t[slots], 99)
     fig, axes = plt.subplots(2, len(hours), figsize=(3 * len(hours), 6.4), constrained_layout=True)
@@ -207,10 +212,11 @@ def figures(run: Path, truth: TrafficMaps, gps: np.ndarray, pred: dict[str, Any]
 
 def scenario_report(run: Path) -> dict[str, Any]:
     """Compute the scenario report's numbers, draw its figures, write it; return the numbers."""
-    truth = TrafficMaps.load(run / "truth" / "ttm.npz")
-    gps_maps = TrafficMaps.load(run / "ttm.npz")
+    files = CityRun(run)
+    truth = TrafficMaps.load(files.truth_ttm)
+    gps_maps = TrafficMaps.load(files.ttm)
     gps = gps_maps.on_days(truth.day)
-    peak = peak_mask(truth.slot_start)
+    peak = truth.peak_slots()
     pred = predictor_errors(truth.ttm.astype(np.float64), peak)
     head = headroom(run, truth)
     fit = gps_vs_truth(run, truth)
@@ -221,8 +227,8 @@ def scenario_report(run: Path) -> dict[str, Any]:
         "gps_vs_truth": fit,
         "figures": figs,
     }
-    write_json(run / "report" / "scenario.json", {**numbers, "by_slot": pred["by_slot"]})
-    (run / "report" / "scenario.md").write_text(_markdown(numbers))
+    write_json(files.scenario_json, {**numbers, "by_slot": pred["by_slot"]})
+    files.scenario_md.write_text(_markdown(numbers))
     return numbers
 
 

@@ -12,7 +12,6 @@ RUN/report/scenario.md    the scenario report (numbers and figures), see :mod:`s
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from datetime import date, timedelta
 from pathlib import Path
 from typing import Any
@@ -24,13 +23,15 @@ import pyarrow.parquet as pq
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps
+from cabbie.progress import Progress
 from cabbie.run import atomic_path, write_json, write_npz, write_parquet
 from cabbie.simulate.city import CityConfig, build_city, day_factors, pattern_maps, true_maps
-from cabbie.simulate.drivers import assign_vehicles, drive_days, gps_fixes
+from cabbie.simulate.drivers import DayTrips, assign_vehicles, drive_days, gps_fixes
+from cabbie.simulate.files import CityRun
+from cabbie.simulate.report import scenario_report
 from cabbie.timezone import local_to_utc
 
 TZ = "Asia/Shanghai"
-Progress = Callable[[str, int, int], None]
 
 
 def weekdays(start: str, n: int) -> list[date]:
@@ -45,6 +46,7 @@ def weekdays(start: str, n: int) -> list[date]:
 
 def generate(cfg: CityConfig, run: Path, progress: Progress | None = None) -> dict[str, Any]:
     """Write RUN/input and RUN/truth for ``cfg``; return a summary of what was generated."""
+    files = CityRun(run)
     t0 = time.perf_counter()
     rng = np.random.default_rng(cfg.seed)
     city = build_city(cfg)
@@ -52,10 +54,10 @@ def generate(cfg: CityConfig, run: Path, progress: Progress | None = None) -> di
     truth = true_maps(cfg, city, days, rng)
     pattern = pattern_maps(cfg, city)
     dates = weekdays(cfg.start_date, cfg.days)
-    (run / "input").mkdir(parents=True, exist_ok=True)
-    (run / "truth").mkdir(parents=True, exist_ok=True)
+    files.input_dir.mkdir(parents=True, exist_ok=True)
+    files.truth_dir.mkdir(parents=True, exist_ok=True)
 
-    fixes_path = run / "input" / "fixes.parquet"
+    fixes_path = files.input_fixes
     trip_tables, path_tables = [], []
     n_fixes = 0
     next_vehicle = 0
@@ -99,9 +101,9 @@ def generate(cfg: CityConfig, run: Path, progress: Progress | None = None) -> di
         tz=TZ,
         stat="truth",
     )
-    maps.save(run / "truth" / "ttm.npz")
+    maps.save(files.truth_ttm)
     write_npz(
-        run / "truth" / "city.npz",
+        files.truth_city,
         passable=city.passable,
         arterial=city.arterial,
         free=np.where(np.isfinite(city.free), city.free, np.nan).astype(np.float32),
@@ -110,8 +112,8 @@ def generate(cfg: CityConfig, run: Path, progress: Progress | None = None) -> di
         residential=city.residential,
     )
     trips_all = pa.concat_tables(trip_tables)
-    write_parquet(trips_all, run / "truth" / "trips.parquet")
-    write_parquet(pa.concat_tables(path_tables), run / "truth" / "paths.parquet")
+    write_parquet(trips_all, files.truth_trips)
+    write_parquet(pa.concat_tables(path_tables), files.truth_paths)
     summary = {
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
         "fixes": n_fixes,
@@ -123,12 +125,12 @@ def generate(cfg: CityConfig, run: Path, progress: Progress | None = None) -> di
         "rainy_days": sum(f.rain for f in days),
         "seconds": time.perf_counter() - t0,
     }
-    write_json(run / "truth" / "scenario.json", summary)
+    write_json(files.truth_summary, summary)
     return summary
 
 
 def _trip_table(
-    di: int, day: date, trips: Any, vehicle: np.ndarray, midnight_utc: float, first_id: int
+    di: int, day: date, trips: DayTrips, vehicle: np.ndarray, midnight_utc: float, first_id: int
 ) -> pa.Table:
     n = len(trips.depart)
     ms = pa.timestamp("ms", tz="UTC")
@@ -149,7 +151,7 @@ def _trip_table(
     )
 
 
-def _path_table(di: int, trips: Any, midnight_utc: float) -> pa.Table:
+def _path_table(di: int, trips: DayTrips, midnight_utc: float) -> pa.Table:
     return pa.table(
         {
             "day_index": pa.array(np.full(len(trips.path_trip), di), pa.int32()),
@@ -167,24 +169,32 @@ def simulate_city(
     cfg: CityConfig, run: Path, *, progress: Progress | None = None, report: bool = True
 ) -> dict[str, Any]:
     """Generate the scenario, ingest its fixes into RUN and write the scenario report."""
+    files = CityRun(run)
     summary = generate(cfg, run, progress)
     icfg = IngestConfig(tz=TZ, slot_s=cfg.slot_s, hours=cfg.hours)
     rows, cols = cfg.grid_size
     manifest = run_ingest(
         IngestRequest(
             "parquet",
-            run / "input" / "fixes.parquet",
-            run,
+            files.input_fixes,
+            files.root,
             bbox=cfg.bbox,
             size=f"{rows}x{cols}",
             cfg=icfg,
         ),
-        progress=(lambda d, t: progress("ingest", d, t)) if progress else None,
+        progress=_renamed(progress, "ingest") if progress else None,
     )
     summary["ingest"] = manifest["stages"]
     if report:
-        from cabbie.simulate.report import scenario_report
-
         summary["report"] = scenario_report(run)
-    write_json(run / "truth" / "scenario.json", summary)
+    write_json(files.truth_summary, summary)
     return summary
+
+
+def _renamed(progress: Progress, task: str) -> Progress:
+    """Return ``progress`` reporting every task under the name ``task`` (one bar per stage)."""
+
+    def tick(_task: str, done: int, total: int) -> None:
+        progress(task, done, total)
+
+    return tick
