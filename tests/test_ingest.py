@@ -15,6 +15,7 @@ from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.ingest import job as ingest_mod
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.ingest.tables import day_slot
 from cabbie.maps import TrafficMaps
 from cabbie.simulate.sample import write_sample
 
@@ -174,6 +175,28 @@ def test_resume_skips_done_stages_and_force_redoes(
     assert m3["config"]["ttm_stat"] == "median" and m3["fingerprint"] != first["fingerprint"]
     forced = run_ingest(changed, force=True)
     assert forced["stages"]["clean"]["rows_in"] == first["stages"]["clean"]["rows_in"]
+
+
+def test_progress_reports_rows(sample: Path, tmp_path: Path) -> None:
+    calls: list[tuple[str, int, int]] = []
+    req = IngestRequest("parquet", sample, tmp_path, cfg=IngestConfig(tz="Asia/Shanghai"))
+    m = run_ingest(req, batch_rows=20_000, progress=lambda *a: calls.append(a))
+    total = m["stages"]["clean"]["rows_in"]
+    assert len(calls) > 1 and {c[0] for c in calls} == {"rows"}
+    assert all(c[2] == total for c in calls) and calls[-1][1] == total
+    assert [c[1] for c in calls] == sorted(c[1] for c in calls)
+
+
+def test_day_and_slot_are_local_and_clipped_to_the_hours() -> None:
+    cfg = IngestConfig(tz="Europe/Lisbon", hours=(8.0, 20.0), slot_s=1200)
+    # 2026-03-30 is after the DST change (UTC+1): 07:10 UTC is 08:10 local, slot 0.
+    t0 = float(np.datetime64("2026-03-30T07:10:00", "s").astype(np.int64))
+    t = np.array([t0, t0 - 3600, t0 + 20 * 60, t0 + 12 * 3600, t0 + 16.9 * 3600])
+    day, slot = day_slot(t, cfg)
+    # 07:10 (before the hours) and 20:10 (after them) are clipped to the first and last slot.
+    assert slot.to_pylist() == [0, 0, 1, 35, 0]
+    assert day.type == "date32[day]" and str(day[0]) == "2026-03-30"
+    assert str(day[4]) == "2026-03-31"  # 01:04 local the next day: its first slot
 
 
 def test_data_bbox(sample: Path, tmp_path: Path) -> None:

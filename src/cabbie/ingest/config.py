@@ -64,6 +64,11 @@ class IngestConfig:
             raise ConfigError(f"--min-cells {self.min_cells}: a trip needs at least 2 cells")
 
     @property
+    def first_slot_s(self) -> float:
+        """Return when slot 0 starts: local seconds after midnight (the start of --hours)."""
+        return self.hours[0] * 3600
+
+    @property
     def n_slots(self) -> int:
         """Return the number of slots per day inside the hours window."""
         return int((self.hours[1] - self.hours[0]) * 3600 // self.slot_s)

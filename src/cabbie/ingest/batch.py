@@ -1,0 +1,265 @@
+"""One batch of whole vehicles, sorted by (vehicle, time): clean, split into trips, match to
+the grid (:mod:`clean`, :mod:`trips`, :mod:`matching`), as the Arrow tables of :mod:`tables`.
+
+Also the stream that cuts DuckDB's sorted rows into such batches, and the row accounting
+across batches.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from cabbie.grid import Grid, local_metres
+from cabbie.ingest import schema
+from cabbie.ingest.clean import (
+    duplicate_masks,
+    fast_after_removal,
+    fast_segments,
+    speed_spikes,
+    window_masks,
+)
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.matching import Visits, cell_visits, moves_from_visits, visits_per_trip
+from cabbie.ingest.readers import Source
+from cabbie.ingest.tables import (
+    moves_table,
+    points_table,
+    rejects_table,
+    trips_table,
+    vehicle_names,
+)
+from cabbie.ingest.trips import segment_trips
+from cabbie.timezone import local_to_utc, utc_offsets
+
+IntArray = npt.NDArray[np.int64]
+FloatArray = npt.NDArray[np.float64]
+BoolArray = npt.NDArray[np.bool_]
+
+_REASON_CODE = {r: i for i, r in enumerate(schema.REASONS)}
+
+
+def whole_vehicles(reader: pa.RecordBatchReader) -> Iterator[pa.Table]:
+    """Re-cut a stream sorted by vehicle into tables that each hold whole vehicles."""
+    carry: pa.Table | None = None
+    for rb in reader:
+        table = pa.Table.from_batches([rb])
+        if carry is not None:
+            table = pa.concat_tables([carry, table])
+        veh = table.column("vehicle")
+        same = pc.equal(veh, veh[len(veh) - 1]).to_numpy(zero_copy_only=False)
+        cut = int(np.argmax(same))  # the last vehicle may go on in the next batch
+        carry = table.slice(cut)
+        if cut:
+            yield table.slice(0, cut).combine_chunks()
+    if carry is not None and len(carry):
+        yield carry.combine_chunks()
+
+
+@dataclass
+class BatchResult:
+    """Output of :func:`process_vehicles` for one batch of whole vehicles."""
+
+    points: pa.Table
+    rejects: pa.Table
+    trips: pa.Table
+    moves: pa.Table
+    n_trips: int
+    stats: Counter[str]
+
+    def tables(self) -> dict[str, pa.Table]:
+        """Return the tables by artifact: points, rejects, trips, moves."""
+        return {
+            "points": self.points,
+            "rejects": self.rejects,
+            "trips": self.trips,
+            "moves": self.moves,
+        }
+
+
+@dataclass
+class Fixes:
+    """One batch's rows as arrays, in stream order."""
+
+    vid: IntArray  # vehicle number, non-decreasing from 0
+    t: FloatArray  # UTC epoch seconds
+    local: FloatArray  # local wall-clock epoch seconds (the run's time zone)
+    lon: FloatArray
+    lat: FloatArray
+    x: FloatArray  # metres east and north (equirectangular, grid.local_metres)
+    y: FloatArray
+
+
+@dataclass
+class Matched:
+    """A batch's trips on the grid: raw trip numbers (from segmentation) and kept trip ids."""
+
+    visits: Visits  # cell visits, numbered by raw trip number
+    n_cells: IntArray  # visits per raw trip number
+    good: BoolArray  # raw trip number kept (at least min_cells visits)
+    new_id: IntArray  # trip id of each raw trip number (-1: dropped)
+    trip_id: IntArray  # trip id of each kept fix (-1: in no kept trip)
+
+
+def process_vehicles(
+    cand: pa.Table,
+    src: Source,
+    grid: Grid,
+    cfg: IngestConfig,
+    files: pa.Array,
+    first_trip: int,
+) -> BatchResult:
+    """Clean, segment and match one batch of whole vehicles sorted by (vehicle, time).
+
+    ``cand`` holds the rows that passed the row-level checks in SQL (one chunk per column).
+    Returns the kept points, the rows rejected here, the kept trips (ids from ``first_trip``)
+    and their moves.
+    """
+    f = batch_fixes(cand, src, grid, cfg)
+    code, keep, fast = reject_codes(f, cfg)
+    occupied, trip_key = source_trips(cand, keep)
+    kt = f.t[keep]
+    trip_no = segment_trips(
+        f.vid[keep], kt, f.x[keep], f.y[keep], cfg, occupied=occupied, trip_key=trip_key, fast=fast
+    )
+    m = match_trips(trip_no, kt, f.lon[keep], f.lat[keep], grid, cfg.min_cells, first_trip)
+    names = vehicle_names(cand.column("vehicle"), f.vid)
+    kveh = pa.DictionaryArray.from_arrays(pa.array(f.vid[keep], pa.int32()), names)
+    stats: Counter[str] = Counter(trips_too_short=int((~m.good).sum()))
+    stats["fixes_in_trips"] = int((m.trip_id >= 0).sum())
+    return BatchResult(
+        points=points_table(kveh, kt, f.lon[keep], f.lat[keep], occupied, m.trip_id),
+        rejects=rejects_table(cand, files, names, f.vid, f.t, f.lon, f.lat, code),
+        trips=trips_table(
+            m.trip_id, kt, kveh, cand.column("trip_key"), keep, m.visits, m.good, m.n_cells, cfg
+        ),
+        moves=moves_table(moves_from_visits(m.visits), m.good, m.new_id, cfg),
+        n_trips=int(m.good.sum()),
+        stats=stats,
+    )
+
+
+def batch_fixes(cand: pa.Table, src: Source, grid: Grid, cfg: IngestConfig) -> Fixes:
+    """Return the batch's columns as arrays, with vehicle numbers, UTC and local times, metres."""
+    n = len(cand)
+    veh = cand.column("vehicle")
+    vid = np.zeros(n, dtype=np.int64)
+    if n > 1:
+        vid[1:] = np.cumsum(
+            pc.not_equal(veh.slice(1), veh.slice(0, n - 1)).to_numpy(zero_copy_only=False)
+        )
+    t = cand.column("t").to_numpy(zero_copy_only=False).astype(np.float64)
+    if src.time_is_local:
+        local = t
+        t = local_to_utc(local, cfg.tz)
+    else:
+        local = t + utc_offsets(t, cfg.tz)
+    lon = cand.column("lon").to_numpy(zero_copy_only=False)
+    lat = cand.column("lat").to_numpy(zero_copy_only=False)
+    x, y = local_metres(lon, lat, lat0=(grid.min_lat + grid.max_lat) / 2)
+    return Fixes(vid, t, local, lon, lat, x, y)
+
+
+def reject_codes(f: Fixes, cfg: IngestConfig) -> tuple[npt.NDArray[np.int8], IntArray, BoolArray]:
+    """Apply the cleaning steps in the order of ``schema.REASONS``.
+
+    Returns each row's reject code (an index into ``schema.REASONS``, -1 when kept), the kept
+    rows, and which of the kept rows are reached too fast from the previous kept row.
+    """
+    code = np.full(len(f.t), -1, dtype=np.int8)
+    not_weekday, outside_hours = window_masks(f.local, cfg)
+    code[not_weekday] = _REASON_CODE[schema.NOT_WEEKDAY]
+    code[outside_hours] = _REASON_CODE[schema.OUTSIDE_HOURS]
+    alive = np.flatnonzero(code < 0)
+    dup, conflict = duplicate_masks(f.vid[alive], f.t[alive], f.lon[alive], f.lat[alive])
+    code[alive[dup]] = _REASON_CODE[schema.DUPLICATE]
+    code[alive[conflict]] = _REASON_CODE[schema.TIME_CONFLICT]
+    alive = np.flatnonzero(code < 0)
+    av, at, ax, ay = f.vid[alive], f.t[alive], f.x[alive], f.y[alive]
+    fast = fast_segments(av, at, ax, ay, cfg.max_speed_kmh)
+    spikes = speed_spikes(av, at, ax, ay, cfg.max_speed_kmh, fast=fast)
+    code[alive[spikes]] = _REASON_CODE[schema.SPEED_JUMP]
+    kept_alive = np.flatnonzero(~spikes)  # positions within ``alive``
+    fast = fast_after_removal(fast, kept_alive, av, at, ax, ay, cfg.max_speed_kmh)
+    return code, alive[kept_alive], fast
+
+
+def source_trips(cand: pa.Table, keep: IntArray) -> tuple[BoolArray | None, IntArray | None]:
+    """Return the occupancy flag and an integer code of the source trip key of the kept rows.
+
+    Either is None when the source has none (the column is all NULL).
+    """
+    n = len(cand)
+    occupied = None
+    occ_col = cand.column("occupied")
+    if occ_col.null_count < n:  # the source has an occupancy flag
+        occupied = pc.fill_null(occ_col, False).to_numpy(zero_copy_only=False)[keep]
+    trip_key = None
+    key_col = cand.column("trip_key")
+    if key_col.null_count < n:
+        codes = pc.dictionary_encode(pc.fill_null(key_col, "")).combine_chunks().indices
+        trip_key = codes.to_numpy(zero_copy_only=False).astype(np.int64)[keep]
+    return occupied, trip_key
+
+
+def match_trips(
+    trip_no: IntArray,
+    t: FloatArray,
+    lon: FloatArray,
+    lat: FloatArray,
+    grid: Grid,
+    min_cells: int,
+    first_trip: int,
+) -> Matched:
+    """Place the fixes of each trip on the grid; keep trips of ``min_cells`` visits or more.
+
+    Kept trips get ids ``first_trip, first_trip + 1, ...`` in trip-number order.
+    """
+    in_trip = np.flatnonzero(trip_no >= 0)
+    y, x = grid.to_continuous(lon[in_trip], lat[in_trip])
+    visits = cell_visits(trip_no[in_trip], t[in_trip], y, x)
+    n_raw = int(trip_no.max()) + 1 if len(trip_no) else 0
+    n_cells = visits_per_trip(visits, n_raw)
+    good = n_cells >= min_cells
+    new_id = np.where(good, first_trip + np.cumsum(good) - 1, -1)
+    trip_id = np.where(trip_no >= 0, new_id[np.maximum(trip_no, 0)], -1)
+    return Matched(visits, n_cells, good, new_id, trip_id)
+
+
+class Counts:
+    """Row accounting across batches: rows_in == rows_kept + sum(rejected)."""
+
+    def __init__(self) -> None:
+        self.rows_in = 0
+        self.rows_kept = 0
+        self.trips = 0
+        self.moves = 0
+        self.rejected: Counter[str] = Counter()
+        self.stats: Counter[str] = Counter()
+
+    def add(self, r: BatchResult) -> None:
+        """Count a batch's kept rows, trips, moves and stats (its rows_in by the caller)."""
+        self.rows_kept += len(r.points)
+        self.trips += len(r.trips)
+        self.moves += len(r.moves)
+        self.stats.update(r.stats)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the counts as recorded in the manifest's clean stage."""
+        rejected = {r: self.rejected[r] for r in schema.REASONS if self.rejected[r]}
+        return {
+            "rows_in": self.rows_in,
+            "rows_kept": self.rows_kept,
+            "rows_rejected": sum(rejected.values()),
+            "rejected": rejected,
+            "trips": self.trips,
+            "moves": self.moves,
+            **dict(self.stats),
+        }

@@ -1,0 +1,56 @@
+"""The background Parquet writer of the clean stage: ordered, bounded, atomic."""
+
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cabbie.run import atomic_path
+
+
+class ParquetSink:
+    """A Parquet writer to a temporary file, renamed onto ``path`` when the block succeeds.
+
+    Writes run on ``pool`` (one background thread shared by all sinks, so they keep their
+    order): Arrow releases the GIL while encoding, so writing overlaps the next batch's numpy
+    work on the second core. At most two writes are in flight per sink, which bounds memory.
+    Text and dictionary columns are dictionary-encoded, floats byte-stream-split, all zstd.
+    """
+
+    def __init__(self, path: Path, sch: pa.Schema, pool: ThreadPoolExecutor) -> None:
+        self.path, self.schema, self._pool = path, sch, pool
+        self._ctx = atomic_path(path)
+        self._pending: list[Future[None]] = []
+
+    def __enter__(self) -> ParquetSink:
+        tmp = self._ctx.__enter__()
+        strings = [
+            f.name
+            for f in self.schema
+            if pa.types.is_string(f.type) or pa.types.is_dictionary(f.type)
+        ]
+        floats = {f.name: "BYTE_STREAM_SPLIT" for f in self.schema if pa.types.is_floating(f.type)}
+        self._writer = pq.ParquetWriter(
+            tmp, self.schema, compression="zstd", use_dictionary=strings, column_encoding=floats
+        )
+        return self
+
+    def write(self, table: pa.Table) -> None:
+        """Queue ``table`` (cast to the sink's schema) for writing; skip an empty one."""
+        if not len(table):
+            return
+        table = table.select(self.schema.names).cast(self.schema)
+        while len(self._pending) >= 2:
+            self._pending.pop(0).result()
+        self._pending.append(self._pool.submit(self._writer.write_table, table))
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            for f in self._pending:
+                f.result()
+        finally:
+            self._writer.close()
+            self._ctx.__exit__(*exc)  # type: ignore[arg-type]

@@ -1,0 +1,110 @@
+"""The ingest's SQL over the view ``src``: row checks that need no ordering, the sorted stream,
+the rejects written straight from DuckDB, and the data's own bounding box.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import duckdb
+import pyarrow as pa
+
+from cabbie.db import first_row, literal, scalar
+from cabbie.grid import Grid
+from cabbie.ingest import schema
+from cabbie.run import atomic_path
+
+
+def checked(grid: Grid) -> str:
+    """SQL over ``src`` adding the row-level reject reasons that need no ordering."""
+    lo, hi = schema.MIN_EPOCH_S, schema.MAX_EPOCH_S
+    return f"""
+        SELECT fid, line, vehicle, t, lon, lat, occupied, trip_key, raw,
+            CASE
+              WHEN reason IS NOT NULL THEN reason
+              WHEN vehicle IS NULL OR t IS NULL OR lon IS NULL OR lat IS NULL THEN 'unparseable'
+              WHEN isnan(t) OR t < {lo} OR t >= {hi} THEN 'invalid_time'
+              WHEN isnan(lon) OR isnan(lat) OR abs(lon) > 180 OR abs(lat) > 90
+                   OR (lon = 0 AND lat = 0) THEN 'invalid_coordinate'
+              WHEN lon < {grid.min_lon} OR lon > {grid.max_lon}
+                   OR lat < {grid.min_lat} OR lat > {grid.max_lat} THEN 'outside_bbox'
+            END AS reason
+        FROM src
+    """
+
+
+def sorted_rows(
+    con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int
+) -> pa.RecordBatchReader:
+    """Return the rows that passed the SQL checks, sorted by vehicle and time.
+
+    Only these rows are sorted, and without the columns that only rejects need.
+    """
+    return con.sql(f"""
+        SELECT fid, line, vehicle, t, lon, lat, occupied, trip_key FROM ({checked(grid)})
+        WHERE reason IS NULL ORDER BY vehicle, t, fid, line
+    """).to_arrow_reader(batch_rows)
+
+
+def count_rows(con: duckdb.DuckDBPyConnection, relation: str) -> int:
+    """Return the number of rows of ``relation`` (a table, a view or ``read_parquet(...)``)."""
+    return int(scalar(con, f"SELECT count(*) FROM {relation}"))
+
+
+def copy_sql_rejects(
+    con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str], path: Path
+) -> int:
+    """Write the rows rejected by SQL checks straight from DuckDB (never through Python).
+
+    Returns how many rows were written.
+    """
+    con.register(
+        "files",
+        pa.table(
+            {"fid": pa.array(range(len(files)), pa.int32()), "source": pa.array(files, pa.string())}
+        ),
+    )
+    con.sql(f"""
+        COPY (
+            SELECT f.source, c.line::BIGINT AS line, CAST(c.vehicle AS VARCHAR) AS vehicle_id,
+                   CASE WHEN c.t BETWEEN -1e11 AND 1e11 THEN to_timestamp(c.t) END AS ts,
+                   c.lon, c.lat, c.raw, c.reason
+            FROM ({checked(grid)}) c LEFT JOIN files f USING (fid)
+            WHERE c.reason IS NOT NULL
+        ) TO {literal(path)} (FORMAT parquet, COMPRESSION zstd)
+    """)
+    return count_rows(con, f"read_parquet({literal(path)})")
+
+
+def merge_rejects(con: duckdb.DuckDBPyConnection, parts: list[Path], out: Path) -> dict[str, int]:
+    """Concatenate the reject parts into ``out`` (atomically) and return counts by reason."""
+    union = " UNION ALL ".join(
+        f"SELECT source, line, vehicle_id, ts::TIMESTAMPTZ AS ts, lon, lat, raw, reason "
+        f"FROM read_parquet({literal(p)})"
+        for p in parts
+    )
+    with atomic_path(out) as tmp:
+        con.sql(f"COPY ({union}) TO {literal(tmp)} (FORMAT parquet, COMPRESSION zstd)")
+    for p in parts:
+        p.unlink()
+    rows = con.sql(f"SELECT reason, count(*) FROM read_parquet({literal(out)}) GROUP BY 1")
+    return {str(r): int(n) for r, n in rows.fetchall()}
+
+
+def data_bbox(con: duckdb.DuckDBPyConnection) -> tuple[float, float, float, float] | None:
+    """Return the 0.1-99.9% extent (min lon, min lat, max lon, max lat) of the parsed fixes.
+
+    Robust to the far-away garbage fixes of real data; None when no fix is usable.
+    """
+    row = first_row(
+        con,
+        """
+        SELECT quantile_cont(lon, 0.001), quantile_cont(lat, 0.001),
+               quantile_cont(lon, 0.999), quantile_cont(lat, 0.999)
+        FROM src WHERE reason IS NULL AND NOT (lon = 0 AND lat = 0)
+          AND abs(lon) <= 180 AND abs(lat) <= 90
+    """,
+    )
+    if row is None or row[0] is None:
+        return None
+    return (float(row[0]), float(row[1]), float(row[2]), float(row[3]))
