@@ -120,13 +120,8 @@ def speed_spikes(
     # +-_WINDOW rows around them (a tiny share of the rows), each window an island of its own.
     head = np.concatenate(([True], ~same))  # row starts its vehicle
     tail = np.concatenate((~same, [True]))
-    f = np.flatnonzero(fast)  # segment f -> f+1
-    diff = np.zeros(n + 1, dtype=np.int64)
-    np.add.at(diff, np.maximum(f - _WINDOW, 0), 1)
-    np.add.at(diff, np.minimum(f + 1 + _WINDOW + 1, n), -1)
-    sub = np.flatnonzero(np.cumsum(diff[:-1]) > 0)
-    island = np.concatenate(([True], (np.diff(sub) != 1) | head[sub[1:]]))
-    gid = np.cumsum(island)
+    sub, island = _windows(fast, head)
+    gid = np.cumsum(island, dtype=np.int64)
     bad = _spike_rounds(gid, t[sub], x[sub], y[sub], vmax, head[sub], tail[sub])
     # Exactness guard: a removal close to a window's cut edge could have cascaded past it;
     # redo such vehicles whole (rare).
@@ -144,6 +139,21 @@ def speed_spikes(
 
 
 _WINDOW = 8
+
+
+def _windows(fast: BoolArray, head: BoolArray) -> tuple[npt.NDArray[np.intp], BoolArray]:
+    """Return the rows within +-_WINDOW rows of a fast segment, and which of them begin a window.
+
+    A window begins after a gap in those rows or at a vehicle's first fix (``head``).
+    """
+    n = len(head)
+    f = np.flatnonzero(fast)  # segment f -> f+1
+    diff = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(diff, np.maximum(f - _WINDOW, 0), 1)
+    np.add.at(diff, np.minimum(f + 1 + _WINDOW + 1, n), -1)
+    sub = np.flatnonzero(np.cumsum(diff[:-1]) > 0)
+    island = np.concatenate(([True], (np.diff(sub) != 1) | head[sub[1:]]))
+    return sub, island
 
 
 def _near(mask: BoolArray, k: int) -> BoolArray:

@@ -33,28 +33,7 @@ def build_ttm(
 
     ``where``: an SQL condition on the moves' columns, to build maps from a subset of trips.
     """
-    m = str(moves_path).replace("'", "''")
-    src = (
-        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') "
-        f"WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s) AND ({where}))"
-    )
-    keys = "day_no, slot, direction, row, col"
-    if cfg.ttm_stat == "mean":
-        sql = f"SELECT {keys}, avg(traverse_s), count(*) FROM {src} GROUP BY ALL"
-    elif cfg.ttm_stat == "median":
-        sql = f"SELECT {keys}, median(traverse_s), count(*) FROM {src} GROUP BY ALL"
-    else:  # trimmed mean: drop cfg.trim of each tail, count every move
-        lo, hi = cfg.trim, 1 - cfg.trim
-        sql = f"""
-            WITH s AS (SELECT * FROM {src}),
-            q AS (SELECT {keys}, quantile_cont(traverse_s, {lo}) AS lo,
-                         quantile_cont(traverse_s, {hi}) AS hi, count(*) AS n FROM s GROUP BY ALL)
-            SELECT q.day_no, q.slot, q.direction, q.row, q.col,
-                   avg(s.traverse_s) FILTER (WHERE s.traverse_s BETWEEN q.lo AND q.hi),
-                   any_value(q.n)
-            FROM s JOIN q USING ({keys}) GROUP BY ALL
-        """
-    rows = con.sql(sql).fetchnumpy()
+    rows = con.sql(_aggregate_sql(moves_path, cfg, where)).fetchnumpy()
     day_no = rows["day_no"].astype(np.int64)
     first, last = (int(day_no.min()), int(day_no.max())) if len(day_no) else (0, -1)
     days = calendar_days(first, last, weekdays_only=cfg.weekdays_only)
@@ -75,5 +54,29 @@ def build_ttm(
         values = list(rows.values())
         ttm[idx] = values[5]
         count[idx] = values[6]
-    slot_start = (cfg.hours[0] * 3600 + np.arange(cfg.n_slots) * cfg.slot_s).astype(np.int64)
+    slot_start = (cfg.first_slot_s + np.arange(cfg.n_slots) * cfg.slot_s).astype(np.int64)
     return TrafficMaps(ttm, count, days, slot_start, grid, cfg.slot_s, cfg.tz, cfg.ttm_stat)
+
+
+def _aggregate_sql(moves_path: Path, cfg: IngestConfig, where: str) -> str:
+    """SQL: (day_no, slot, direction, row, col, statistic, count) of the moves with a time."""
+    m = str(moves_path).replace("'", "''")
+    src = (
+        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') "
+        f"WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s) AND ({where}))"
+    )
+    keys = "day_no, slot, direction, row, col"
+    if cfg.ttm_stat == "mean":
+        return f"SELECT {keys}, avg(traverse_s), count(*) FROM {src} GROUP BY ALL"
+    if cfg.ttm_stat == "median":
+        return f"SELECT {keys}, median(traverse_s), count(*) FROM {src} GROUP BY ALL"
+    lo, hi = cfg.trim, 1 - cfg.trim  # trimmed mean: drop cfg.trim of each tail, count every move
+    return f"""
+        WITH s AS (SELECT * FROM {src}),
+        q AS (SELECT {keys}, quantile_cont(traverse_s, {lo}) AS lo,
+                     quantile_cont(traverse_s, {hi}) AS hi, count(*) AS n FROM s GROUP BY ALL)
+        SELECT q.day_no, q.slot, q.direction, q.row, q.col,
+               avg(s.traverse_s) FILTER (WHERE s.traverse_s BETWEEN q.lo AND q.hi),
+               any_value(q.n)
+        FROM s JOIN q USING ({keys}) GROUP BY ALL
+    """
