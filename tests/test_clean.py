@@ -11,6 +11,7 @@ from cabbie.ingest.clean import (
     fast_after_removal,
     fast_segments,
     speed_spikes,
+    spike_rounds,
     window_masks,
 )
 from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
@@ -153,11 +154,9 @@ def test_local_metres_match_great_circle_distances() -> None:
 
 def _reference_spikes(vid, t, x, y, vmax_kmh):  # type: ignore[no-untyped-def]
     """The rounds run on every row (no windows): what the windowed version must equal."""
-    from cabbie.ingest.clean import _spike_rounds
-
     head = np.concatenate(([True], vid[1:] != vid[:-1]))
     tail = np.concatenate((vid[1:] != vid[:-1], [True]))
-    return _spike_rounds(vid, t, x, y, vmax_kmh / 3.6, head, tail)
+    return spike_rounds(vid, t, x, y, vmax_kmh / 3.6, head, tail)
 
 
 @settings(max_examples=300, deadline=None)

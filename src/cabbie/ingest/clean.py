@@ -122,7 +122,7 @@ def speed_spikes(
     tail = np.concatenate((~same, [True]))
     sub, island = _windows(fast, head)
     gid = np.cumsum(island, dtype=np.int64)
-    bad = _spike_rounds(gid, t[sub], x[sub], y[sub], vmax, head[sub], tail[sub])
+    bad = spike_rounds(gid, t[sub], x[sub], y[sub], vmax, head[sub], tail[sub])
     # Exactness guard: a removal close to a window's cut edge could have cascaded past it;
     # redo such vehicles whole (rare).
     cut_start = island & ~head[sub]
@@ -132,7 +132,7 @@ def speed_spikes(
     spikes[sub[bad]] = True
     if len(redo):
         rows = np.flatnonzero(np.isin(vid, redo))
-        spikes[rows] = _spike_rounds(
+        spikes[rows] = spike_rounds(
             vid[rows], t[rows], x[rows], y[rows], vmax, head[rows], tail[rows]
         )
     return spikes
@@ -165,7 +165,7 @@ def _near(mask: BoolArray, k: int) -> BoolArray:
     return out
 
 
-def _spike_rounds(
+def spike_rounds(
     gid: IntArray,
     t: FloatArray,
     x: FloatArray,
@@ -174,8 +174,12 @@ def _spike_rounds(
     head: BoolArray,
     tail: BoolArray,
 ) -> BoolArray:
-    """Run the spike rounds on groups ``gid``; ``head``/``tail``: the row is a vehicle's first /
-    last fix (the edge rule applies to real vehicle ends only, not to a window's cut)."""
+    """Return the spikes found by the removal rounds run on every row of groups ``gid``.
+
+    ``head``/``tail``: the row is a vehicle's first / last fix (the edge rule applies to real
+    vehicle ends only, not to a window's cut). :func:`speed_spikes` runs this on windows around
+    fast segments; run on whole vehicles it is the reference that the windows must equal.
+    """
     n = len(t)
     gstart = np.concatenate(([True], gid[1:] != gid[:-1]))
     gno = np.cumsum(gstart) - 1
