@@ -16,15 +16,14 @@ def write_demos(con: duckdb.DuckDBPyConnection, moves: Path, trips: Path, out: P
     Columns: trip_id, step, day, slot, row, col, dest_row, dest_col, action. The destination is
     the trip's last cell; the action is the direction the driver left the cell in.
     """
-    m, t = (str(p).replace("'", "''") for p in (moves, trips))
     with atomic_path(out) as tmp:
-        q = str(tmp).replace("'", "''")
         con.sql(f"""
             COPY (
                 SELECT m.trip_id, m.step, m.day, m.slot, m.row, m.col,
                        t.dest_row, t.dest_col, m.direction AS action
-                FROM read_parquet('{m}') m JOIN read_parquet('{t}') t USING (trip_id)
+                FROM read_parquet({literal(moves)}) m JOIN read_parquet({literal(trips)}) t
+                    USING (trip_id)
                 ORDER BY m.trip_id, m.step
-            ) TO '{q}' (FORMAT parquet, COMPRESSION zstd)
+            ) TO {literal(tmp)} (FORMAT parquet, COMPRESSION zstd)
         """)
     return int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(out)})"))

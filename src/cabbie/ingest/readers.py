@@ -432,11 +432,11 @@ class ParquetReader:
         self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
     ) -> Source:
         """Register view ``src`` over the Parquet file at ``path``."""
-        q = str(path).replace("'", "''")
         try:
             con.sql(
-                f"CREATE OR REPLACE TEMP VIEW tab_raw AS SELECT file_row_number + 1 AS line, * "
-                f"EXCLUDE (file_row_number) FROM read_parquet('{q}', file_row_number=true)"
+                "CREATE OR REPLACE TEMP VIEW tab_raw AS SELECT file_row_number + 1 AS line, * "
+                f"EXCLUDE (file_row_number) FROM read_parquet({literal(path)}, "
+                "file_row_number=true)"
             )
         except duckdb.Error as exc:
             raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc

@@ -8,6 +8,7 @@ import duckdb
 import numpy as np
 import numpy.typing as npt
 
+from cabbie.db import literal
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.maps import EPOCH_DAY, TrafficMaps
@@ -60,9 +61,8 @@ def build_ttm(
 
 def _aggregate_sql(moves_path: Path, cfg: IngestConfig, where: str) -> str:
     """SQL: (day_no, slot, direction, row, col, statistic, count) of the moves with a time."""
-    m = str(moves_path).replace("'", "''")
     src = (
-        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet('{m}') "
+        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet({literal(moves_path)}) "
         f"WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s) AND ({where}))"
     )
     keys = "day_no, slot, direction, row, col"
