@@ -2,9 +2,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.errors import CabbieError
 
 runner = CliRunner()
 
@@ -81,3 +83,25 @@ def test_simulate_city_command(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "--days 0" in res.output
     res = runner.invoke(app, ["simulate", "city", "--out", str(out), "--grid", "1x9"])
     assert res.exit_code == 2 and "1x9" in res.output
+
+
+def test_only_user_errors_become_exit_2_a_bug_keeps_its_traceback(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The CLI catches CabbieError alone: a numpy or logic bug must not pass as a user error."""
+    import cabbie.cli as cli
+
+    def user_error(*_: object, **__: object) -> None:
+        raise CabbieError("--thing 7: must be below 5")
+
+    def bug(*_: object, **__: object) -> None:
+        raise ValueError("operands could not be broadcast together")
+
+    monkeypatch.setattr(cli, "read_manifest", user_error)
+    res = runner.invoke(app, ["info", str(tmp_path)])
+    assert res.exit_code == 2
+    assert res.output.strip() == "error: --thing 7: must be below 5"
+    monkeypatch.setattr(cli, "read_manifest", bug)
+    res = runner.invoke(app, ["info", str(tmp_path)])
+    assert res.exit_code == 1 and isinstance(res.exception, ValueError)
+    assert "broadcast" in str(res.exception)
