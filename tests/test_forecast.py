@@ -1,18 +1,31 @@
 from __future__ import annotations
 
+import json
+import os
+import pickle
+import re
+import shutil
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.errors import CabbieError
 from cabbie.forecast.data import Scaler
-from cabbie.forecast.job import run_forecast
+from cabbie.forecast.job import forecast_done, run_forecast
 from cabbie.forecast.metrics import scores
-from cabbie.forecast.models import PRESETS, Baseline, GPForecaster
+from cabbie.forecast.models import PRESETS, Baseline, ForecastSettings, GPForecaster, Hooks
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
-from cabbie.run import SplitError, split_days
+from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster, parse_models
+from cabbie.forecast.store import CheckpointError
+from cabbie.run import HISTORY_DAYS, Run, RunError, SplitError, read_split, split_days
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
 
 
 def test_split_is_by_whole_days_in_time_order() -> None:
@@ -60,8 +73,6 @@ def test_scores_are_masked_and_pooled() -> None:
     assert s["rel_error"] == pytest.approx((0.1 + 0.1 + 1.0) / 3)
     assert s["mae"] == pytest.approx((10 + 20 + 10) / 3)
     assert s["rmse"] == pytest.approx(np.sqrt((100 + 400 + 100) / 3))
-    import torch
-
     loss = masked_rmse(
         torch.tensor([1.0, 5.0, 3.0]),
         torch.tensor([0.0, 0.0, 3.0]),
@@ -81,8 +92,6 @@ def test_test_days_never_leak_into_fitting(name: str) -> None:
         if name == "gp":
             model = GPForecaster(n_train=200)
         elif name == "lstm":
-            from dataclasses import replace
-
             model = NeuralForecaster("lstm", replace(PRESETS["fast"], epochs=3))
         else:
             model = Baseline("ha")
@@ -108,8 +117,6 @@ def test_neural_models_learn_what_history_misses(name: str) -> None:
 
 
 def test_resume_continues_from_the_checkpoint(tmp_path: Path) -> None:
-    from dataclasses import replace
-
     ttm = _growing()
     s = split_days(len(ttm), m=4, n_test=2, n_val=2)
     ck = tmp_path / "ck.pt"
@@ -124,14 +131,21 @@ def test_resume_continues_from_the_checkpoint(tmp_path: Path) -> None:
     straight = NeuralForecaster("lstm", p8).fit(ttm, list(s.fit), list(s.val))
     assert len(resumed.log_) == 8 and resumed.log_[:4] == first.log_
     assert [e["epoch"] for e in resumed.log_] == list(range(8))
-    assert len(straight.log_) == 8
+    # The checkpoint restores the shuffling RNG too: resumed == uninterrupted, bit for bit.
+    assert _losses(resumed) == _losses(straight)
+    assert all(torch.equal(a, b) for a, b in zip(*_weights(resumed, straight), strict=True))
+
+
+def _losses(f: NeuralForecaster) -> list[tuple[float, float]]:
+    return [(e["train_rmse"], e["val_rmse"]) for e in f.log_]
+
+
+def _weights(*fs: NeuralForecaster) -> list[list[torch.Tensor]]:
+    return [list(f.net_.state_dict().values()) for f in fs if f.net_ is not None]
 
 
 @pytest.fixture(scope="module")
 def city_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from cabbie.simulate.city import CityConfig
-    from cabbie.simulate.scenario import simulate_city
-
     out = tmp_path_factory.mktemp("fc")
     simulate_city(CityConfig(days=10, trips_per_day=600, grid_size=(12, 12)), out, report=False)
     return out
@@ -175,3 +189,191 @@ def test_forecast_cli(city_run: Path) -> None:
     assert (city_run / "forecast" / "lstm" / "log.csv").read_text().count("\n") == 4
     res = runner.invoke(app, ["forecast", "--run", str(city_run), "--model", "prophet"])
     assert res.exit_code == 2 and "prophet" in res.output
+
+
+# ---------------------------------------------------------------- one interface, one registry
+
+
+def test_the_registry_names_every_forecaster_and_refuses_others() -> None:
+    assert list(FORECASTERS) == ["last", "yesterday", "ha", "gp", "lstm", "convlstm"]
+    assert parse_models("all") == list(FORECASTERS)
+    assert parse_models(" ha, lstm ") == ["ha", "lstm"]
+    with pytest.raises(CabbieError, match=r"'prophet': choose from last, yesterday, ha, gp"):
+        parse_models("ha,prophet")
+    res = CliRunner().invoke(app, ["forecast", "--help"])
+    assert res.exit_code == 0
+    assert all(name in res.output for name in FORECASTERS)
+    assert all(name in res.output for name in PRESETS)
+
+
+@pytest.mark.parametrize(
+    ("settings", "bad"),
+    [({"folds": 0}, "--folds 0"), ({"m": -1}, "--m -1"), ({"epochs": 0}, "--epochs 0")],
+)
+def test_settings_out_of_range_are_refused(settings: dict[str, int], bad: str) -> None:
+    with pytest.raises(CabbieError, match=bad):
+        ForecastSettings(**settings)
+
+
+def test_unknown_names_are_refused_before_any_path_is_built(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    with pytest.raises(CabbieError, match=r"'\.\./\.\./escaped': choose from last, .*convlstm"):
+        run_forecast(run, "../../escaped")
+    with pytest.raises(CabbieError, match=r"'bogus': choose one of paper, default, fast"):
+        run_forecast(run, "lstm", preset="bogus")
+    with pytest.raises(CabbieError, match="escaped"):
+        forecast_done(run, "../../escaped")
+    assert list(tmp_path.rglob("*")) == []
+
+
+@pytest.mark.parametrize("name", list(FORECASTERS))
+def test_every_forecaster_saves_and_loads_as_arrays_and_json(name: str, tmp_path: Path) -> None:
+    ttm = _growing()
+    s = split_days(len(ttm), m=4, n_test=2, n_val=2)
+    settings = ForecastSettings(preset="fast", epochs=2)
+    model = make_forecaster(name, settings).fit(ttm, list(s.fit), list(s.val))
+    model.save(tmp_path)
+    back = load_forecaster(tmp_path)
+    assert type(back) is type(model) and back.config() == model.config()
+    np.testing.assert_array_equal(back.predict(ttm, list(s.test)), model.predict(ttm, list(s.test)))
+    timing = {"fit_seconds", "predict_seconds"}
+    assert {k: v for k, v in back.state().items() if k not in timing} == {
+        k: v for k, v in model.state().items() if k not in timing
+    }
+    allowed = {"model.json", "model.npz", "model.pt", "log.csv"}
+    assert {p.name for p in tmp_path.iterdir()} <= allowed  # no pickle, no joblib
+
+
+def test_neural_progress_is_the_one_progress_type() -> None:
+    ttm = _growing()
+    s = split_days(len(ttm), m=4, n_test=2, n_val=2)
+    calls: list[tuple[str, int, int]] = []
+    hooks = Hooks(progress=lambda task, done, total: calls.append((task, done, total)))
+    make_forecaster("lstm", ForecastSettings(preset="fast", epochs=2), hooks).fit(
+        ttm, list(s.fit), list(s.val)
+    )
+    assert calls == [("lstm epochs", 1, 2), ("lstm epochs", 2, 2)]
+
+
+# ---------------------------------------------------------------- no code runs from a file
+
+
+class _Payload:
+    """Unpickling this creates ``marker``: what a crafted checkpoint does with a shell command."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (open, (str(self.marker), "w"))
+
+
+def _crafted_checkpoint(path: Path, marker: Path) -> Path:
+    """Write a checkpoint with every expected key whose weights run code when unpickled."""
+    keys = ("model", "optim", "sched", "epoch", "best", "best_state", "stale", "log")
+    torch.save({k: _Payload(marker) for k in keys}, path)
+    return path
+
+
+def test_the_crafted_checkpoint_would_run_code(tmp_path: Path) -> None:
+    """The payload of the tests below is live: an unsafe load runs it (as 71cf04a's did)."""
+    marker = tmp_path / "ran"
+    ck = _crafted_checkpoint(tmp_path / "ck.pt", marker)
+    torch.load(ck, weights_only=False)
+    assert marker.exists()
+
+
+def test_a_crafted_checkpoint_is_refused_and_runs_no_code(tmp_path: Path) -> None:
+    marker = tmp_path / "ran"
+    ck = _crafted_checkpoint(tmp_path / "checkpoint.pt", marker)
+    ttm = _growing()
+    s = split_days(len(ttm), m=4, n_test=2, n_val=2)
+    net = NeuralForecaster("lstm", replace(PRESETS["fast"], epochs=2), checkpoint=ck, resume=True)
+    with pytest.raises(CheckpointError, match=re.escape(str(ck))):
+        net.fit(ttm, list(s.fit), list(s.val))
+    # A saved model whose weights file is crafted, and one whose arrays hold a pickled object.
+    folder = tmp_path / "model"
+    make_forecaster("lstm", ForecastSettings(preset="fast", epochs=1)).fit(
+        ttm, list(s.fit), list(s.val)
+    ).save(folder)
+    _crafted_checkpoint(folder / "model.pt", marker)
+    with pytest.raises(CheckpointError, match=re.escape(str(folder / "model.pt"))):
+        load_forecaster(folder)
+    ha = tmp_path / "ha"
+    Baseline("ha").fit(ttm, list(s.fit), list(s.val)).save(ha)
+    arrays = dict(np.load(ha / "model.npz"))
+    arrays["scaler_mean"] = np.array([_Payload(marker)], dtype=object)
+    np.savez(ha / "model.npz", **arrays)
+    with pytest.raises(CheckpointError, match=re.escape(str(ha / "model.npz"))):
+        load_forecaster(ha)
+    assert not marker.exists()
+
+
+def test_damaged_checkpoints_give_a_clear_error(tmp_path: Path) -> None:
+    ttm = _growing()
+    s = split_days(len(ttm), m=4, n_test=2, n_val=2)
+    p2 = replace(PRESETS["fast"], epochs=2)
+    ck = tmp_path / "ck.pt"
+    NeuralForecaster("lstm", p2, checkpoint=ck).fit(ttm, list(s.fit), list(s.val))
+    good = ck.read_bytes()
+    other = NeuralForecaster("lstm", replace(p2, hidden=8), checkpoint=ck, resume=True)
+    with pytest.raises(CheckpointError, match="another model or settings"):
+        other.fit(ttm, list(s.fit), list(s.val))
+    for damaged in (good[: len(good) // 2], b"not a checkpoint", pickle.dumps([1, 2], protocol=2)):
+        ck.write_bytes(damaged)
+        net = NeuralForecaster("lstm", p2, checkpoint=ck, resume=True)
+        with pytest.raises(CheckpointError, match=re.escape(str(ck))):
+            net.fit(ttm, list(s.fit), list(s.val))
+
+
+# ---------------------------------------------------------------- the run's split and stages
+
+
+@pytest.fixture
+def fresh_run(city_run: Path, tmp_path: Path) -> Path:
+    """A copy of the city's ingest (no forecasts, no split yet)."""
+    out = tmp_path / "run"
+    shutil.copytree(city_run, out, ignore=shutil.ignore_patterns("forecast", "split.json"))
+    return out
+
+
+def test_the_split_comes_from_the_run_and_stages_are_fingerprinted(fresh_run: Path) -> None:
+    run = Run(fresh_run)
+    assert not forecast_done(fresh_run, "ha", folds=2)
+    run_forecast(fresh_run, "ha", folds=2)
+    n_days = len(np.load(run.forecast_npz("ha"))["day"])
+    split = read_split(run.split_path)
+    assert split == split_days(n_days, m=HISTORY_DAYS)
+    assert np.load(run.forecast_npz("ha"))["role"].tolist() == split.roles(n_days)
+    assert forecast_done(fresh_run, "ha", folds=2)
+    assert forecast_done(fresh_run, "ha", folds=2, preset="fast")  # no setting of ha's
+    assert not forecast_done(fresh_run, "ha", folds=3)
+    assert not forecast_done(fresh_run, "yesterday", folds=2)
+    assert not forecast_done(fresh_run, "lstm", folds=2)
+    with pytest.raises(RunError, match="another split"):
+        run_forecast(fresh_run, "ha", m=3)
+    # The stage is done only while its inputs are the ones it was made from.
+    z = dict(np.load(run.ttm))
+    z["ttm"] = z["ttm"] * np.float32(1.01)
+    np.savez_compressed(run.ttm, **z)
+    assert not forecast_done(fresh_run, "ha", folds=2)
+
+
+def test_cli_refuses_a_crafted_checkpoint_in_one_line(fresh_run: Path) -> None:
+    marker = fresh_run.parent / "ran"
+    folder = Run(fresh_run).forecast_dir("lstm")
+    folder.mkdir(parents=True)
+    _crafted_checkpoint(folder / "checkpoint-fold0.pt", marker)
+    res = CliRunner().invoke(
+        app,
+        [
+            *("forecast", "--run", str(fresh_run), "--model", "lstm", "--preset", "fast"),
+            *("--epochs", "1", "--folds", "2", "--resume"),
+        ],
+    )
+    assert res.exit_code == 2, res.output
+    assert "checkpoint-fold0.pt" in res.output and "Traceback" not in res.output
+    assert not marker.exists() and not (folder / "stage.json").exists()
+    assert json.loads(Run(fresh_run).split_path.read_text())["m"] == HISTORY_DAYS
+    assert not any(p.suffix == ".joblib" for p in fresh_run.rglob("*"))
+    assert os.listdir(folder) == ["checkpoint-fold0.pt"]

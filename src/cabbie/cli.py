@@ -19,6 +19,8 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from cabbie.forecast.models import PRESETS, ForecastSettings
+from cabbie.forecast.registry import FORECASTERS, parse_models
 from cabbie.grid import GridError
 from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest
@@ -236,48 +238,45 @@ def _print_scenario(rep: dict[str, Any], out: Path) -> None:
     )
 
 
+_FORECAST = ForecastSettings()  # the forecast command's defaults
+
+
 @app.command()
 def forecast(
     run: Annotated[Path, typer.Option("--run", help="Run directory (with ttm.npz).")],
     model: Annotated[
         str,
-        typer.Option(
-            help="last, yesterday, ha, gp, lstm, convlstm, a comma-separated list, or all."
-        ),
+        typer.Option(help=f"{', '.join(FORECASTERS)}, a comma-separated list, or all."),
     ] = "ha",
     preset: Annotated[
-        str, typer.Option(help="Neural presets: paper, default or fast.")
-    ] = "default",
-    m: Annotated[int, typer.Option(help="Days of history per sample.")] = 4,
-    folds: Annotated[int, typer.Option(help="Folds for out-of-sample training-day forecasts.")] = 3,
+        str, typer.Option(help=f"Neural presets: {', '.join(PRESETS)}.")
+    ] = _FORECAST.preset,
+    m: Annotated[int, typer.Option(help="Days of history per sample.")] = _FORECAST.m,
+    folds: Annotated[
+        int, typer.Option(help="Folds for out-of-sample training-day forecasts.")
+    ] = _FORECAST.folds,
     epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from checkpoints.")] = False,
 ) -> None:
     """Forecast the next traverse-time maps; write RUN/forecast/<model>/ and Table II."""
-    from cabbie.forecast.data import ForecastDataError
-    from cabbie.forecast.job import MODELS, load_metrics, run_forecast
+    from cabbie.forecast.job import load_metrics, run_forecast
 
-    names = list(MODELS) if model == "all" else [n.strip() for n in model.split(",") if n.strip()]
-    try:
-        for name in names:
-            if name not in MODELS:
-                raise ValueError(f"--model {name!r}: choose from {', '.join(MODELS)} or 'all'")
-        for name in names:
-            with _bars() as tick:
-                run_forecast(
-                    run,
-                    name,
-                    preset=preset,
-                    m=m,
-                    folds=folds,
-                    resume=resume,
-                    epochs=epochs,
-                    progress=tick,
-                )
-        _print_forecasts(load_metrics(run))
-        console.print(f"wrote {run / 'forecast'} (table.md, <model>/forecast.npz, metrics.json)")
-    except (*_USER_ERRORS, ValueError, ForecastDataError) as exc:
-        _fail(exc)
+    names = parse_models(model)
+    ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)  # checks them up front
+    for name in names:
+        with _bars() as tick:
+            run_forecast(
+                run,
+                name,
+                preset=preset,
+                m=m,
+                folds=folds,
+                resume=resume,
+                epochs=epochs,
+                progress=tick,
+            )
+    _print_forecasts(load_metrics(run))
+    console.print(f"wrote {run / 'forecast'} (table.md, <model>/forecast.npz, metrics.json)")
 
 
 @contextmanager

@@ -1,17 +1,16 @@
-"""The forecasting data set (the paper's Algorithm 1), day splits and training-only statistics.
+"""The forecasting data set (the paper's Algorithm 1) and training-only statistics.
 
 A sample predicts the map of slot ``s`` of day ``j`` from the maps of slot ``s`` on the previous
-``m`` days (default 4), optionally with the ``k`` most recent slots of day ``j`` itself (known
-online; the paper does not use them). Days are split in time order: the first target days are
-for training (the last ``n_val`` of them held out for early stopping and model selection), the
-last ``n_test`` for testing. Every statistic a model uses (scalers, the climatology that fills
-blank inputs) is fitted on the fitting days only.
+``m`` days (``cabbie.run.HISTORY_DAYS``), optionally with the ``k`` most recent slots of day
+``j`` itself (known online; the paper does not use them). The days are split once per run
+(``cabbie.run.Split``, RUN/split.json). Every statistic a model uses (scalers, the climatology
+that fills blank inputs) is fitted on the fitting days only.
 """
 
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -51,6 +50,23 @@ class Scaler:
         with np.errstate(invalid="ignore"), quiet():
             clim = np.nanmean(z, axis=0)
         return cls(mean, std, np.nan_to_num(clim, nan=0.0).astype(np.float32))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Return the fitted statistics as plain arrays (for an .npz)."""
+        return {
+            "scaler_mean": np.array(self.mean_, dtype=np.float64),
+            "scaler_std": np.array(self.std_, dtype=np.float64),
+            "scaler_climatology": self.climatology_,
+        }
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> Scaler:
+        """Return the scaler that :meth:`arrays` wrote."""
+        return cls(
+            float(arrays["scaler_mean"]),
+            float(arrays["scaler_std"]),
+            np.asarray(arrays["scaler_climatology"], dtype=np.float32),
+        )
 
     def transform(self, ttm: np.ndarray) -> FloatArray:
         """Return scaled values (NaN stays NaN)."""

@@ -4,7 +4,9 @@ RUN/forecast/<model>/forecast.npz  pred[day, slot, dir, row, col] seconds (NaN o
                                    role[day] (history/fit/val/test), fold[day] (which fit made it)
 RUN/forecast/<model>/metrics.json  scores on the test days against the GPS-built maps and, for
                                    the built-in city, the true maps; peak / off-peak / per slot
-RUN/forecast/<model>/model.pt|gp.joblib|params.json, log.csv (neural models), fig6.png
+RUN/forecast/<model>/model.json, model.npz (+ model.pt, log.csv for the neural models): the
+                                   test days' model (forecast.store; no pickles), params.json
+RUN/forecast/<model>/fig6.png, stage.json (the fingerprint of the finished stage)
 RUN/forecast/table.md              Table II: every model forecast so far, side by side
 
 Forecasts of training days are out-of-sample: the training days are cut into ``folds`` groups of
@@ -16,52 +18,24 @@ on the fitting days (validation days for early stopping).
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cabbie.forecast.metrics import report
-from cabbie.forecast.models import PRESETS, Baseline, Forecaster, GPForecaster
+from cabbie.forecast.models import Forecaster, ForecastSettings, Hooks
+from cabbie.forecast.plots import fig6
+from cabbie.forecast.registry import FORECASTERS, check_model, make_forecaster
 from cabbie.maps import TrafficMaps
-from cabbie.run import RunError, Split, split_days, write_json, write_npz
+from cabbie.progress import Progress
+from cabbie.run import HISTORY_DAYS, STAGE, Run, RunError, Split, fingerprint, write_json, write_npz
 
-MODELS = ("last", "yesterday", "ha", "gp", "lstm", "convlstm")
 AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}
-Progress = Callable[[str, int, int], None]
-
-
-def make_model(
-    name: str,
-    *,
-    preset: str = "default",
-    m: int = 4,
-    checkpoint: Path | None = None,
-    resume: bool = False,
-    progress: Progress | None = None,
-    epochs: int | None = None,
-) -> Forecaster:
-    """Return an unfitted forecaster by name."""
-    if name in ("last", "yesterday", "ha"):
-        return Baseline(name, m=m)
-    if name == "gp":
-        return GPForecaster(m=m)
-    if name in ("lstm", "convlstm"):
-        from dataclasses import replace
-
-        from cabbie.forecast.neural import NeuralForecaster
-
-        if preset not in PRESETS:
-            raise ValueError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
-        p = PRESETS[preset] if epochs is None else replace(PRESETS[preset], epochs=epochs)
-        tick = (lambda e, n, v: progress(f"{name} epochs", e, n)) if progress else None
-        return NeuralForecaster(name, p, m=m, checkpoint=checkpoint, resume=resume, progress=tick)
-    raise ValueError(f"--model {name!r}: choose one of {', '.join(MODELS)}")
-
-
-def _folds(days: tuple[int, ...], k: int) -> list[list[int]]:
-    return [list(f) for f in np.array_split(np.array(days), min(k, len(days))) if len(f)]
+METRICS = "metrics.json"
+PARAMS = "params.json"
+FIG6 = "fig6.png"
+TABLE = "table.md"
 
 
 def run_forecast(
@@ -69,79 +43,127 @@ def run_forecast(
     name: str,
     *,
     preset: str = "default",
-    m: int = 4,
+    m: int = HISTORY_DAYS,
     folds: int = 3,
     resume: bool = False,
     epochs: int | None = None,
     progress: Progress | None = None,
 ) -> dict[str, Any]:
-    """Forecast with model ``name`` on RUN/ttm.npz and write RUN/forecast/<name>; return metrics."""
-    maps = TrafficMaps.load(run / "ttm.npz")
-    ttm = maps.ttm
-    split = split_days(len(maps.day), m=m)
-    out = run / "forecast" / name
+    """Forecast with model ``name`` on RUN/ttm.npz and write RUN/forecast/<name>; return metrics.
+
+    The days are split as RUN/split.json says (written by the first stage that asks). When every
+    output is written, RUN/forecast/<name>/stage.json records the stage's fingerprint
+    (:func:`forecast_done`).
+    """
+    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)
+    r = Run(run)
+    out = r.forecast_dir(check_model(name))
+    maps = TrafficMaps.load(r.ttm)
+    split = r.split(len(maps.day), m=settings.m)
     out.mkdir(parents=True, exist_ok=True)
+    (out / STAGE).unlink(missing_ok=True)  # a re-run is not done until it has finished
+    pred, fold_of, final = _forecast(maps.ttm, split, name, settings, out, resume, progress)
+    write_npz(
+        r.forecast_npz(name),
+        pred=pred,
+        role=np.array(split.roles(len(maps.day))),
+        fold=fold_of,
+        day=maps.day,
+        slot_start=maps.slot_start,
+        model=np.array(name),
+    )
+    metrics = _metrics(r, maps, pred, split)
+    metrics["model"] = final.state()
+    metrics["split"] = {
+        "fit": _dates(maps, split.fit),
+        "val": _dates(maps, split.val),
+        "test": _dates(maps, split.test),
+        "folds": int(fold_of.max()),  # the test days' fit comes after the training folds
+    }
+    final.save(out)
+    write_json(out / PARAMS, final.state())
+    write_json(out / METRICS, metrics)
+    fig6(out / FIG6, maps, pred, split, name)
+    r.mark_done(out, stage_fingerprint(r, name, settings), model=name)
+    write_table(run)
+    return metrics
+
+
+def forecast_done(
+    run: Path,
+    name: str,
+    *,
+    preset: str = "default",
+    m: int = HISTORY_DAYS,
+    folds: int = 3,
+    epochs: int | None = None,
+) -> bool:
+    """Return whether RUN/forecast/<name> holds a finished forecast with exactly these settings
+    and inputs (RUN/ttm.npz, RUN/split.json, the true maps if any): a stage to skip."""
+    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)
+    r = Run(run)
+    out = r.forecast_dir(check_model(name))
+    if not (r.ttm.exists() and r.split_path.exists()):
+        return False
+    return r.stage_done(out, stage_fingerprint(r, name, settings))
+
+
+def stage_fingerprint(r: Run, name: str, settings: ForecastSettings) -> str:
+    """Return the fingerprint of forecast ``name``: the model's settings (incl. preset, seed and
+    m), the folds, the maps, the split and the true maps that metrics.json scores against."""
+    config = make_forecaster(name, settings).config()
+    inputs = [r.ttm, r.split_path, *([r.truth_ttm] if r.has_truth else [])]
+    return fingerprint({"model": name, "folds": settings.folds, "config": config}, *inputs)
+
+
+def _folds(days: tuple[int, ...], k: int) -> list[list[int]]:
+    return [list(f) for f in np.array_split(np.array(days), min(k, len(days))) if len(f)]
+
+
+def _forecast(
+    ttm: np.ndarray,
+    split: Split,
+    name: str,
+    settings: ForecastSettings,
+    out: Path,
+    resume: bool,
+    progress: Progress | None,
+) -> tuple[np.ndarray, np.ndarray, Forecaster]:
+    """Return (pred, fold of each day, the test days' model): training days forecast out of
+    sample, one fit per fold; test days by the model fitted on the fitting days."""
     pred = np.full(ttm.shape, np.nan, dtype=np.float32)
-    fold_of = np.full(len(maps.day), -1, dtype=np.int64)
+    fold_of = np.full(ttm.shape[0], -1, dtype=np.int64)
 
-    def fitted(fit: list[int], val: list[int], ck: Path | None) -> Forecaster:
-        return make_model(
-            name, preset=preset, m=m, checkpoint=ck, resume=resume, progress=progress, epochs=epochs
-        ).fit(ttm, fit, val)
+    def fitted(fit: list[int], val: list[int], ck: Path) -> Forecaster:
+        hooks = Hooks(checkpoint=ck, resume=resume, progress=progress)
+        return make_forecaster(name, settings, hooks).fit(ttm, fit, val)
 
-    # Out-of-sample forecasts of the training days, one fit per fold.
-    train_folds = _folds(split.train, folds)
+    train_folds = _folds(split.train, settings.folds)
+    n_fits = len(train_folds) + 1
     for f, held in enumerate(train_folds):
         rest = [d for d in split.train if d not in held]
         model = fitted(rest[:-1] or rest, rest[-1:], out / f"checkpoint-fold{f}.pt")
         pred[held] = model.predict(ttm, held)
         fold_of[held] = f
         if progress:
-            progress(f"{name} folds", f + 1, len(train_folds) + 1)
-    # The model for the test days.
+            progress(f"{name} folds", f + 1, n_fits)
     final = fitted(list(split.fit), list(split.val), out / "checkpoint.pt")
     pred[list(split.test)] = final.predict(ttm, list(split.test))
     fold_of[list(split.test)] = len(train_folds)
     if progress:
-        progress(f"{name} folds", len(train_folds) + 1, len(train_folds) + 1)
-
-    roles = np.array([split.role(d) for d in range(len(maps.day))])
-    write_npz(
-        out / "forecast.npz",
-        pred=pred,
-        role=roles,
-        fold=fold_of,
-        day=maps.day,
-        slot_start=maps.slot_start,
-        model=np.array(name),
-    )
-    metrics = _metrics(run, maps, pred, split)
-    metrics["model"] = final.state()
-    metrics["split"] = {
-        "fit": _dates(maps, split.fit),
-        "val": _dates(maps, split.val),
-        "test": _dates(maps, split.test),
-        "folds": len(train_folds),
-    }
-    _save_model(final, out)
-    write_json(out / "metrics.json", metrics)
-    from cabbie.forecast.plots import fig6
-
-    fig6(out / "fig6.png", maps, pred, split, name)
-    write_table(run)
-    return metrics
+        progress(f"{name} folds", n_fits, n_fits)
+    return pred, fold_of, final
 
 
 def _dates(maps: TrafficMaps, days: tuple[int, ...]) -> list[str]:
     return [str(maps.day[d]) for d in days]
 
 
-def _metrics(run: Path, maps: TrafficMaps, pred: np.ndarray, split: Split) -> dict[str, Any]:
+def _metrics(r: Run, maps: TrafficMaps, pred: np.ndarray, split: Split) -> dict[str, Any]:
     test = list(split.test)
     out: dict[str, Any] = {"vs_gps": report(pred[test], maps.ttm[test], maps.slot_start)}
-    truth_path = run / "truth" / "ttm.npz"
-    if truth_path.exists():
-        truth = TrafficMaps.load(truth_path)
+    if r.has_truth:
+        truth = TrafficMaps.load(r.truth_ttm)
         if truth.ttm.shape == maps.ttm.shape and truth.day.tolist() == maps.day.tolist():
             real = truth.ttm[test]
             out["vs_truth"] = report(pred[test], real, maps.slot_start)
@@ -152,29 +174,26 @@ def _metrics(run: Path, maps: TrafficMaps, pred: np.ndarray, split: Split) -> di
     return out
 
 
-def _save_model(model: Forecaster, out: Path) -> None:
-    from cabbie.forecast.neural import NeuralForecaster
-
-    if isinstance(model, NeuralForecaster):
-        model.save(out / "model.pt")
-        model.write_log(out / "log.csv")
-    elif isinstance(model, GPForecaster):
-        import joblib
-
-        joblib.dump({"gp": model.gp_, "scaler": model.scaler_}, out / "gp.joblib")
-    write_json(out / "params.json", model.state())
+def forecast_root(run: Path) -> Path:
+    """Return RUN/forecast (one folder per model, and Table II)."""
+    return Run(run).root / "forecast"
 
 
 def load_metrics(run: Path) -> dict[str, dict[str, Any]]:
-    """Return the metrics of every model forecast in RUN, by model name (in MODELS order)."""
-    root = run / "forecast"
-    if not root.exists():
+    """Return the metrics of every model forecast in RUN, by model name (in FORECASTERS order)."""
+    if not forecast_root(run).exists():
         raise RunError(f"{run}: no forecasts yet; run `cabbie forecast --run {run} --model ha`")
-    found = {p.parent.name: json.loads(p.read_text()) for p in root.glob("*/metrics.json")}
-    return {
-        k: found[k]
-        for k in sorted(found, key=lambda k: MODELS.index(k) if k in MODELS else len(MODELS))
-    }
+    r = Run(run)
+    paths = {name: r.forecast_dir(name) / METRICS for name in FORECASTERS}
+    return {name: _read_metrics(p) for name, p in paths.items() if p.exists()}
+
+
+def _read_metrics(path: Path) -> dict[str, Any]:
+    try:
+        data: dict[str, Any] = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise RunError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from exc
+    return data
 
 
 def with_median(s: dict[str, Any]) -> dict[str, Any]:
@@ -241,5 +260,5 @@ def write_table(run: Path) -> str:
         + TABLE_NOTE
         + "\n"
     )
-    (run / "forecast" / "table.md").write_text(text)
+    (forecast_root(run) / TABLE).write_text(text)
     return text

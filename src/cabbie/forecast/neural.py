@@ -13,8 +13,8 @@ from __future__ import annotations
 import copy
 import csv
 import itertools
+import logging
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,9 +24,34 @@ import torch
 from torch import nn
 
 from cabbie.forecast.data import Scaler, history, recent
-from cabbie.forecast.models import FloatArray, Presets, fallback
+from cabbie.forecast.models import (
+    SCALER_KEYS,
+    FloatArray,
+    ForecastSettings,
+    Hooks,
+    Presets,
+    fallback,
+)
+from cabbie.forecast.store import (
+    CONFIG,
+    WEIGHTS,
+    CheckpointError,
+    load_torch,
+    read_arrays,
+    read_config,
+    refused,
+    save_model,
+    save_torch,
+)
+from cabbie.progress import Progress
+from cabbie.run import HISTORY_DAYS, atomic_path
 
-Progress = Callable[[int, int, float], None]  # (epoch, epochs, validation loss)
+log = logging.getLogger(__name__)
+#: Samples per forward pass when scoring or predicting (no gradients).
+EVAL_BATCH = 64
+LOG = "log.csv"
+LOG_FIELDS = ("epoch", "train_rmse", "val_rmse", "seconds")
+CHECKPOINT_KEYS = ("model", "optim", "sched", "epoch", "best", "best_state", "stale", "log")
 
 
 class LSTMNet(nn.Module):
@@ -78,18 +103,43 @@ def masked_rmse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) ->
 
 
 @dataclass
+class TrainState:
+    """Where a training stands: the next epoch, the best validation loss so far and its weights,
+    and how many epochs in a row have not improved on it."""
+
+    best_state: dict[str, Any]
+    start: int = 0
+    best: float = np.inf
+    stale: int = 0
+
+
+@dataclass
 class NeuralForecaster:
     """``lstm`` or ``convlstm``; hyperparameters from a :class:`Presets`."""
 
     name: str
     preset: Presets
-    m: int = 4
+    m: int = HISTORY_DAYS
     checkpoint: Path | None = None  # written every epoch; ``resume`` continues from it
     resume: bool = False
-    progress: Progress | None = None
+    progress: Progress | None = None  # ("<name> epochs", epoch, epochs)
     scaler_: Scaler | None = None
     net_: nn.Module | None = None
     log_: list[dict[str, float]] = field(default_factory=list)
+
+    @classmethod
+    def create(cls, name: str, settings: ForecastSettings, hooks: Hooks) -> NeuralForecaster:
+        return cls(
+            name,
+            settings.presets(),
+            m=settings.m,
+            checkpoint=hooks.checkpoint,
+            resume=hooks.resume,
+            progress=hooks.progress,
+        )
+
+    def config(self) -> dict[str, Any]:
+        return {"name": self.name, "m": self.m, "preset": asdict(self.preset)}
 
     # ------------------------------------------------------------------ data
     def _tensors(self, z: FloatArray, days: list[int]) -> tuple[torch.Tensor, ...]:
@@ -114,6 +164,7 @@ class NeuralForecaster:
         )
 
     def _net(self, z: FloatArray) -> nn.Module:
+        """Return an untrained network for maps shaped like ``z`` [day, slot, dir, row, col]."""
         if self.name == "lstm":
             return LSTMNet(int(np.prod(z.shape[2:])), self.preset)
         return ConvLSTMNet(z.shape[2], self.preset)
@@ -123,6 +174,13 @@ class NeuralForecaster:
         out = self.net_(x)
         return out + ha if self.preset.residual else out
 
+    def _optimizer(self) -> torch.optim.Optimizer:
+        assert self.net_ is not None
+        p = self.preset
+        if p.optimizer == "sgd":
+            return torch.optim.SGD(self.net_.parameters(), lr=p.lr)
+        return torch.optim.Adam(self.net_.parameters(), lr=p.lr)
+
     # ------------------------------------------------------------------ fit / predict
     def fit(self, ttm: FloatArray, fit_days: list[int], val_days: list[int]) -> NeuralForecaster:
         p = self.preset
@@ -130,111 +188,143 @@ class NeuralForecaster:
         rng = np.random.default_rng(p.seed)
         self.scaler_ = Scaler.fit(ttm, fit_days)
         z = self.scaler_.transform(ttm)
-        x, ha, y, mask = self._tensors(z, fit_days)
-        xv, hav, yv, mv = self._tensors(z, val_days) if val_days else (x, ha, y, mask)
+        train = self._tensors(z, fit_days)
+        val = self._tensors(z, val_days) if val_days else train
         self.net_ = self._net(z)
-        opt: torch.optim.Optimizer = (
-            torch.optim.SGD(self.net_.parameters(), lr=p.lr)
-            if p.optimizer == "sgd"
-            else torch.optim.Adam(self.net_.parameters(), lr=p.lr)
-        )
+        opt = self._optimizer()
         sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=p.decay)
-        start, best, best_state, stale = 0, np.inf, copy.deepcopy(self.net_.state_dict()), 0
+        t = TrainState(copy.deepcopy(self.net_.state_dict()))
         if self.resume and self.checkpoint is not None and self.checkpoint.exists():
-            ck = torch.load(self.checkpoint, weights_only=False)
-            self.net_.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optim"])
-            sched.load_state_dict(ck["sched"])
-            start, best, best_state, stale, self.log_ = (
-                ck["epoch"] + 1,
-                ck["best"],
-                ck["best_state"],
-                ck["stale"],
-                ck["log"],
-            )
-        for epoch in range(start, p.epochs):
-            if stale >= p.patience:
+            t = self._restore(self.checkpoint, opt, sched, rng)
+        for epoch in range(t.start, p.epochs):
+            if t.stale >= p.patience:
                 break
-            t0 = time.perf_counter()
-            self.net_.train()
-            order = rng.permutation(len(x))
-            losses = []
-            for i in range(0, len(order), p.batch):
-                b = torch.from_numpy(order[i : i + p.batch])
-                loss = masked_rmse(self._forward(x[b], ha[b]), y[b], mask[b])
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                losses.append(loss.item())
-            sched.step()
-            val = self._loss(xv, hav, yv, mv)
-            if val < best:
-                best, best_state, stale = val, copy.deepcopy(self.net_.state_dict()), 0
-            else:
-                stale += 1
-            self.log_.append(
-                {
-                    "epoch": epoch,
-                    "train_rmse": float(np.mean(losses)),
-                    "val_rmse": val,
-                    "seconds": time.perf_counter() - t0,
-                }
-            )
+            self._epoch(epoch, train, val, opt, sched, rng, t)
             if self.checkpoint is not None:
-                self._save_checkpoint(epoch, opt, sched, best, best_state, stale)
+                self._save_checkpoint(self.checkpoint, epoch, opt, sched, rng, t)
             if self.progress:
-                self.progress(epoch + 1, p.epochs, val)
-        self.net_.load_state_dict(best_state)
+                self.progress(f"{self.name} epochs", epoch + 1, p.epochs)
+        self.net_.load_state_dict(t.best_state)
         return self
+
+    def _epoch(
+        self,
+        epoch: int,
+        train: tuple[torch.Tensor, ...],
+        val: tuple[torch.Tensor, ...],
+        opt: torch.optim.Optimizer,
+        sched: Any,
+        rng: np.random.Generator,
+        t: TrainState,
+    ) -> None:
+        """Train one epoch on shuffled mini-batches, score it on ``val``, keep the best."""
+        assert self.net_ is not None
+        t0 = time.perf_counter()
+        x, ha, y, mask = train
+        self.net_.train()
+        order = rng.permutation(len(x))
+        losses = []
+        for i in range(0, len(order), self.preset.batch):
+            b = torch.from_numpy(order[i : i + self.preset.batch])
+            loss = masked_rmse(self._forward(x[b], ha[b]), y[b], mask[b])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        sched.step()
+        v = self._loss(*val)
+        if v < t.best:
+            t.best, t.best_state, t.stale = v, copy.deepcopy(self.net_.state_dict()), 0
+        else:
+            t.stale += 1
+        row = {
+            "epoch": epoch,
+            "train_rmse": float(np.mean(losses)),
+            "val_rmse": v,
+            "seconds": time.perf_counter() - t0,
+        }
+        self.log_.append(row)
+        log.info(
+            "%s epoch %d: train RMSE %.4f, validation RMSE %.4f",
+            self.name,
+            epoch,
+            row["train_rmse"],
+            v,
+        )
 
     def _loss(self, x: torch.Tensor, ha: torch.Tensor, y: torch.Tensor, m: torch.Tensor) -> float:
         assert self.net_ is not None
         self.net_.eval()
+        n_b = EVAL_BATCH
         with torch.no_grad():
             sq, n = 0.0, 0
-            for i in range(0, len(x), 64):
+            for i in range(0, len(x), n_b):
                 err = torch.where(
-                    m[i : i + 64], self._forward(x[i : i + 64], ha[i : i + 64]) - y[i : i + 64], 0.0
+                    m[i : i + n_b],
+                    self._forward(x[i : i + n_b], ha[i : i + n_b]) - y[i : i + n_b],
+                    0.0,
                 )
                 sq += float((err**2).sum())
-                n += int(m[i : i + 64].sum())
+                n += int(m[i : i + n_b].sum())
         return float(np.sqrt(sq / max(n, 1)))
 
     def _save_checkpoint(
         self,
+        path: Path,
         epoch: int,
         opt: torch.optim.Optimizer,
         sched: Any,
-        best: float,
-        best_state: dict[str, Any],
-        stale: int,
+        rng: np.random.Generator,
+        t: TrainState,
     ) -> None:
-        assert self.checkpoint is not None and self.net_ is not None
-        self.checkpoint.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.checkpoint.with_name(f".{self.checkpoint.name}.tmp")
-        torch.save(
+        """Write everything a resumed fit needs (tensors, numbers, lists and dicts only)."""
+        assert self.net_ is not None
+        save_torch(
+            path,
             {
                 "model": self.net_.state_dict(),
                 "optim": opt.state_dict(),
                 "sched": sched.state_dict(),
                 "epoch": epoch,
-                "best": best,
-                "best_state": best_state,
-                "stale": stale,
+                "best": t.best,
+                "best_state": t.best_state,
+                "stale": t.stale,
                 "log": self.log_,
+                "rng": rng.bit_generator.state,
             },
-            tmp,
         )
-        tmp.replace(self.checkpoint)
+
+    def _restore(
+        self, path: Path, opt: torch.optim.Optimizer, sched: Any, rng: np.random.Generator
+    ) -> TrainState:
+        """Load the checkpoint at ``path`` (safely) into the network, optimiser, schedule and
+        shuffling RNG; return where the training stood."""
+        assert self.net_ is not None
+        ck = load_torch(path, CHECKPOINT_KEYS)
+        try:
+            self.net_.load_state_dict(ck["best_state"])  # checks the best weights fit, too
+            self.net_.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optim"])
+            sched.load_state_dict(ck["sched"])
+            if "rng" in ck:
+                rng.bit_generator.state = ck["rng"]
+            self.log_ = list(ck["log"])
+            return TrainState(ck["best_state"], int(ck["epoch"]) + 1, ck["best"], int(ck["stale"]))
+        except (RuntimeError, ValueError, TypeError, KeyError) as exc:
+            raise CheckpointError(
+                f"{path}: a checkpoint of another model or settings; delete it or run without "
+                f"--resume ({str(exc).strip().splitlines()[0][:200]})"
+            ) from exc
 
     def predict(self, ttm: FloatArray, days: list[int]) -> FloatArray:
         assert self.scaler_ is not None and self.net_ is not None
         z = self.scaler_.transform(ttm)
         x, ha, _, _ = self._tensors(z, days)
         self.net_.eval()
+        n_b = EVAL_BATCH
         with torch.no_grad():
             out = torch.cat(
-                [self._forward(x[i : i + 64], ha[i : i + 64]) for i in range(0, len(x), 64)]
+                [self._forward(x[i : i + n_b], ha[i : i + n_b]) for i in range(0, len(x), n_b)]
             )
         pred = self.scaler_.inverse(out.numpy().reshape(len(days), *ttm.shape[1:]))
         return fallback(pred, self.scaler_)
@@ -249,27 +339,34 @@ class NeuralForecaster:
             "epochs_run": len(self.log_),
         }
 
-    def save(self, path: Path) -> None:
-        """Write the weights and the scaler (torch format) to ``path``."""
+    # ------------------------------------------------------------------ save / load
+    def save(self, folder: Path) -> None:
+        """Write model.json, the scaler (model.npz), the weights (model.pt) and log.csv."""
         assert self.net_ is not None and self.scaler_ is not None
-        tmp = path.with_name(f".{path.name}.tmp")
-        torch.save(
-            {
-                "model": self.net_.state_dict(),
-                "state": self.state(),
-                "scaler": {
-                    "mean": self.scaler_.mean_,
-                    "std": self.scaler_.std_,
-                    "climatology": self.scaler_.climatology_,
-                },
-            },
-            tmp,
-        )
-        tmp.replace(path)
+        save_model(folder, self.config(), self.scaler_.arrays())
+        save_torch(folder / WEIGHTS, {"model": self.net_.state_dict(), "log": self.log_})
+        self.write_log(folder / LOG)
+
+    @classmethod
+    def load(cls, folder: Path) -> NeuralForecaster:
+        c = read_config(folder, ("name", "m", "preset"))
+        try:
+            model = cls(str(c["name"]), Presets.from_dict(c["preset"]), m=int(c["m"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise refused(folder / CONFIG, exc) from exc
+        model.scaler_ = Scaler.from_arrays(read_arrays(folder, SCALER_KEYS))
+        model.net_ = model._net(model.scaler_.climatology_[None])
+        w = load_torch(folder / WEIGHTS, ("model", "log"))
+        try:
+            model.net_.load_state_dict(w["model"])
+        except (RuntimeError, ValueError, TypeError) as exc:
+            raise refused(folder / WEIGHTS, exc) from exc
+        model.log_ = list(w["log"])
+        return model
 
     def write_log(self, path: Path) -> None:
-        """Write the training log as CSV."""
-        with open(path, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=["epoch", "train_rmse", "val_rmse", "seconds"])
+        """Write the training log as CSV (atomically)."""
+        with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(LOG_FIELDS))
             w.writeheader()
             w.writerows(self.log_)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
 
 from cabbie.forecast.metrics import scores
 from cabbie.grid import DIRECTION_NAMES
@@ -14,14 +15,10 @@ from cabbie.run import Split
 
 def fig6(path: Path, maps: TrafficMaps, pred: np.ndarray, split: Split, name: str) -> None:
     """Draw three busy (dir, cell) entries over the test days' slots, and the error by slot."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     test = list(split.test)
     busy = np.argsort((maps.count[test] > 0).sum(axis=(0, 1)).ravel())[::-1][:3]
-    fig, axes = plt.subplots(4, 1, figsize=(10, 10), constrained_layout=True)
+    fig = Figure(figsize=(10, 10), layout="constrained")  # no pyplot: no global backend state
+    axes = fig.subplots(4, 1)
     n_slots = maps.ttm.shape[1]
     x = np.arange(len(test) * n_slots)
     for ax, flat in zip(axes[:3], busy, strict=True):
@@ -39,4 +36,3 @@ def fig6(path: Path, maps: TrafficMaps, pred: np.ndarray, split: Split, name: st
     axes[3].set_ylabel("relative error (%)")
     axes[3].set_title("relative error by slot, test days")
     fig.savefig(path, dpi=80)
-    plt.close(fig)
