@@ -1,6 +1,6 @@
 """Forecasting cost: parameters, peak memory and seconds per epoch of the LSTM presets; GP times.
 
-Usage: python bench/forecast.py [--run RUN] [--steps 5]
+Usage: python bench/forecast.py [--run RUN] [--steps 5] [--smoke]
 
 On the maps of RUN (default: a fresh built-in city, 21 days, 20x20), for the ``paper`` preset
 (Table I: hidden 4000, FC 3500/3200/3200, ~280 M parameters) and the ``default`` preset:
@@ -8,6 +8,9 @@ parameter count, peak resident memory of a process that builds and trains it, an
 epoch, measured over ``--steps`` mini-batches and scaled to the epoch's number of batches (a
 full paper-preset epoch takes minutes on 2 cores). The baseline measured in the same run is the
 default preset, so the printed ratio is what the paper's size costs. GP: fit and predict time.
+
+``--smoke``: a 10-day 10x10 city, one step, the paper preset's layers at 1/20 of their width and
+a GP on 100 points (seconds; for the test that keeps this script working, not a measurement).
 """
 
 from __future__ import annotations
@@ -19,34 +22,46 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+import torch
 
-def _child(run: Path, preset: str, steps: int) -> None:
-    import numpy as np
-    import torch
+from cabbie.forecast.data import Scaler
+from cabbie.forecast.models import PRESETS, GPForecaster, Presets
+from cabbie.forecast.neural import NeuralForecaster, masked_rmse
+from cabbie.maps import TrafficMaps
+from cabbie.run import HISTORY_DAYS, Run
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
 
-    from cabbie.forecast.models import PRESETS
-    from cabbie.forecast.neural import NeuralForecaster, masked_rmse
-    from cabbie.maps import TrafficMaps
-    from cabbie.run import split_days
+#: The smoke city: the fewest days the day split accepts (m history days + 1 fit, 2 val, 3 test).
+SMOKE_CITY = CityConfig(days=HISTORY_DAYS + 6, trips_per_day=250, grid_size=(10, 10))
+SMOKE_SHRINK = 20  # the smoke's "paper" preset: every layer 1/20 as wide
+SMOKE_GP_POINTS = 100
 
-    maps = TrafficMaps.load(run / "ttm.npz")
-    split = split_days(len(maps.day))
-    p = PRESETS[preset]
+
+def _preset(name: str, smoke: bool) -> Presets:
+    p = PRESETS[name]
+    if smoke and name == "paper":
+        p = replace(p, hidden=p.hidden // SMOKE_SHRINK, fc=tuple(f // SMOKE_SHRINK for f in p.fc))
+    return p
+
+
+def _child(run: Path, preset: str, steps: int, smoke: bool) -> None:
+    # One training step at a time needs the forecaster's own pieces (its tensors, network and
+    # optimiser): the private methods of NeuralForecaster, on purpose.
+    maps = TrafficMaps.load(Run(run).ttm)
+    split = Run(run).split(len(maps.day))
+    p = _preset(preset, smoke)
     f = NeuralForecaster("lstm", p)
-    from cabbie.forecast.data import Scaler
-
     f.scaler_ = Scaler.fit(maps.ttm, list(split.fit))
     z = f.scaler_.transform(maps.ttm)
     x, ha, y, mask = f._tensors(z, list(split.fit))
     f.net_ = f._net(z)
     params = sum(q.numel() for q in f.net_.parameters())
-    opt = (
-        torch.optim.SGD(f.net_.parameters(), lr=p.lr)
-        if p.optimizer == "sgd"
-        else torch.optim.Adam(f.net_.parameters(), lr=p.lr)
-    )
+    opt = f._optimizer()
     batches = int(np.ceil(len(x) / p.batch))
     t = time.perf_counter()
     for i in range(min(steps, batches)):
@@ -75,30 +90,37 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", type=Path)
     ap.add_argument("--steps", type=int, default=5)
-    ap.add_argument("--child", nargs=2)
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
+    ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        _child(args.run, args.child[0], int(args.child[1]))
+        _child(args.run, args.child[0], int(args.child[1]), args.smoke)
+        return
+    if args.smoke:
+        with tempfile.TemporaryDirectory(prefix="cabbie-bench-smoke-") as tmp:
+            run = Path(tmp) / "city"
+            simulate_city(SMOKE_CITY, run, report=False)
+            _bench(run, 1, smoke=True)
         return
     run = args.run
     if run is None:
-        from cabbie.simulate.city import CityConfig
-        from cabbie.simulate.scenario import simulate_city
-
         run = Path(tempfile.mkdtemp(prefix="cabbie-bench-")) / "city"
         simulate_city(CityConfig(), run, report=False)
+    _bench(run, args.steps, smoke=False)
+
+
+def _bench(run: Path, steps: int, *, smoke: bool) -> None:
     rows = {}
     for preset in ("default", "paper"):
-        res = subprocess.run(
-            [sys.executable, __file__, "--run", str(run), "--child", preset, str(args.steps)],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
+        cmd = [sys.executable, __file__, "--run", str(run), "--child", preset, str(steps)]
+        res = subprocess.run([*cmd, "--smoke"] if smoke else cmd, capture_output=True, text=True)
+        if res.returncode:
+            sys.exit(f"the {preset} preset's process failed:\n{res.stderr}")
         rows[preset] = json.loads(res.stdout.strip().splitlines()[-1])
     for r in rows.values():
+        label = f"{r['preset']}/{SMOKE_SHRINK}" if smoke and r["preset"] == "paper" else r["preset"]
         print(
-            f"lstm {r['preset']:>7}: {r['parameters']:>12,} parameters, "
+            f"lstm {label:>7}: {r['parameters']:>12,} parameters, "
             f"peak {r['peak_mb']:7.0f} MB,"
             f" {r['seconds_per_step']:.3f} s/step x {r['batches_per_epoch']} steps = "
             f"{r['seconds_per_epoch']:.1f} s/epoch ({r['samples']} samples)"
@@ -106,18 +128,15 @@ def main() -> None:
     ratio = rows["paper"]["seconds_per_epoch"] / rows["default"]["seconds_per_epoch"]
     print(f"paper / default seconds per epoch: {ratio:.1f}x")
 
-    from cabbie.forecast.models import GPForecaster
-    from cabbie.maps import TrafficMaps
-    from cabbie.run import split_days
-
-    maps = TrafficMaps.load(run / "ttm.npz")
-    split = split_days(len(maps.day))
-    gp = GPForecaster().fit(maps.ttm, list(split.fit), list(split.val))
+    maps = TrafficMaps.load(Run(run).ttm)
+    split = Run(run).split(len(maps.day))
+    gp = GPForecaster(n_train=SMOKE_GP_POINTS) if smoke else GPForecaster()
+    gp.fit(maps.ttm, list(split.fit), list(split.val))
     gp.predict(maps.ttm, list(split.test))
     n = len(split.test) * maps.ttm[0].size
     print(
         f"gp: fit {gp.fit_seconds_:.1f} s on {gp.n_train} points; predict {gp.predict_seconds_:.1f}"
-        f" s for {n:,} entries; kernel {gp.gp_.kernel_}"
+        f" s for {n:,} entries; kernel {gp.state()['kernel']}"
     )
 
 

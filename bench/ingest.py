@@ -1,6 +1,6 @@
 """Ingest throughput and memory: generated fixes (Parquet) -> RUN/ttm.npz and demos.
 
-Usage: python bench/ingest.py [--fixes 10000000] [--repeat 3] [--dir /tmp/cabbie-bench]
+Usage: python bench/ingest.py [--fixes 10000000] [--repeat 3] [--dir /tmp/cabbie-bench] [--smoke]
 
 Prints, for the same Parquet file in the same run:
 - end-to-end ingest time (Parquet -> points, rejects, trips, moves, ttm.npz, demos) and fixes/s;
@@ -11,6 +11,8 @@ Prints, for the same Parquet file in the same run:
   memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
   sort spills to disk beyond its memory limit).
 Times are the best of --repeat runs; this machine is noisy, so read ratios, not absolutes.
+``--smoke``: 40,000 fixes, one repeat, a fresh temporary directory (seconds; for the test that
+keeps this script working, not a measurement).
 """
 
 from __future__ import annotations
@@ -27,7 +29,10 @@ from pathlib import Path
 from cabbie.db import connect, literal
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.run import Run
 from cabbie.simulate.sample import write_sample
+
+SMOKE_FIXES = 40_000
 
 
 def _ingest_once(raw: Path, out: Path) -> dict:
@@ -71,26 +76,35 @@ def main() -> None:
     ap.add_argument("--fixes", type=int, default=10_000_000)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "cabbie-bench")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
     ap.add_argument("--child", nargs=2, type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(*args.child)
         return
-    args.dir.mkdir(parents=True, exist_ok=True)
-    sizes = {"N/4": args.fixes // 4, "N": args.fixes}
+    if args.smoke:
+        with tempfile.TemporaryDirectory(prefix="cabbie-bench-smoke-") as tmp:
+            _bench(SMOKE_FIXES, 1, Path(tmp))
+    else:
+        _bench(args.fixes, args.repeat, args.dir)
+
+
+def _bench(n_fixes: int, repeat: int, work: Path) -> None:
+    work.mkdir(parents=True, exist_ok=True)
+    sizes = {"N/4": n_fixes // 4, "N": n_fixes}
     raws = {}
     for label, n in sizes.items():
-        raw = args.dir / f"fixes-{n}.parquet"
+        raw = work / f"fixes-{n}.parquet"
         if not raw.exists():
             t = time.perf_counter()
             write_sample(raw, n, seed=1)
             print(f"generated {n:,} fixes in {time.perf_counter() - t:.1f} s -> {raw}")
         raws[label] = raw
 
-    raw, out = raws["N"], args.dir / "run"
-    ingest_s = min(_ingest_once(raw, out)["seconds"] for _ in range(args.repeat))
-    base_s = min(_baseline_once(raw) for _ in range(args.repeat))
-    m = json.loads((out / "manifest.json").read_text())
+    raw, out = raws["N"], work / "run"
+    ingest_s = min(_ingest_once(raw, out)["seconds"] for _ in range(repeat))
+    base_s = min(_baseline_once(raw) for _ in range(repeat))
+    m = Run(out).read_manifest()
     c = m["stages"]["clean"]
     print(
         f"\nfixes: {c['rows_in']:,}  kept: {c['rows_kept']:,}  trips: {c['trips']:,}  "
@@ -107,14 +121,12 @@ def main() -> None:
     )
     print(f"ratio ingest / baseline: {ingest_s / base_s:.2f}x")
 
-    peaks = {
-        label: _peak(raws[label], args.dir / f"run-{label.replace('/', '')}") for label in sizes
-    }
+    peaks = {label: _peak(raws[label], work / f"run-{label.replace('/', '')}") for label in sizes}
     for label, p in peaks.items():
         print(f"peak RSS, ingest of {sizes[label]:>11,} fixes ({label}): {p['peak_mb']:7.0f} MB")
     ratio = peaks["N"]["peak_mb"] / peaks["N/4"]["peak_mb"]
     print(f"peak memory ratio N / (N/4): {ratio:.2f}x for 4x the fixes")
-    points_mb = (out / "points.parquet").stat().st_size / 1e6
+    points_mb = Run(out).points.stat().st_size / 1e6
     print(f"output points.parquet for N: {points_mb:.0f} MB")
 
 

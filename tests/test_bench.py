@@ -1,0 +1,39 @@
+"""Every benchmark still runs: each script with ``--smoke`` (tiny sizes) exits 0 and prints its
+ratio against the baseline it measured in the same run, so none can rot unnoticed."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+NUMBER = r"\d+(\.\d+)?"
+
+#: The line each benchmark prints with its ratio against the same run's baseline.
+RATIO_LINES = {
+    "ingest.py": rf"^ratio ingest / baseline: {NUMBER}x$",
+    "forecast.py": rf"^paper / default seconds per epoch: {NUMBER}x$",
+    "vin.py": rf"^training steps/s .*: grouped {NUMBER}, per-state {NUMBER} -> {NUMBER}x",
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script", sorted(RATIO_LINES))
+def test_bench_smoke_runs_and_prints_its_ratio(script: str, tmp_path: Path) -> None:
+    res = subprocess.run(
+        [sys.executable, str(BENCH / script), "--smoke"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, f"{script} --smoke failed:\n{res.stdout}\n{res.stderr}"
+    assert re.search(RATIO_LINES[script], res.stdout, flags=re.MULTILINE), res.stdout
+
+
+def test_every_bench_script_has_a_smoke_test() -> None:
+    assert sorted(p.name for p in BENCH.glob("*.py")) == sorted(RATIO_LINES)
