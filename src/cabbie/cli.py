@@ -72,7 +72,10 @@ def _ingest(req: IngestRequest, *, force: bool) -> None:
 
 @app.command()
 def ingest(
-    input: Annotated[Path, typer.Argument(help="File, directory or zip to read.")],
+    input: Annotated[
+        Path,
+        typer.Argument(help="File, directory or zip to read (literally; see --glob)."),
+    ],
     out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
     fmt: Annotated[str, typer.Option("--format", help=f"One of {', '.join(READERS)}.")] = "csv",
     grid: Annotated[str, typer.Option(help="ROWSxCOLS.")] = "20x20",
@@ -99,7 +102,7 @@ def ingest(
         str,
         typer.Option(
             help="csv/parquet column mapping: vehicle=...,time=...,lon=...,lat=...[,occupied=...]"
-            "[,trip=...]."
+            "[,trip=...] (an error with the other formats, whose columns are fixed)."
         ),
     ] = "",
     max_speed: Annotated[float, typer.Option(help="Implausible speed, km/h.")] = 150.0,
@@ -110,6 +113,14 @@ def ingest(
         bool, typer.Option("--all-trips", help="With an occupancy flag, keep the empty trips too.")
     ] = False,
     ttm_stat: Annotated[str, typer.Option(help="mean, median or trimmed.")] = "mean",
+    glob: Annotated[
+        bool,
+        typer.Option(
+            "--glob",
+            help="INPUT is a pattern (*, ?, [...], ** for any depth; quote it from the shell): "
+            "read every matching file. Without it, INPUT is one path read literally.",
+        ),
+    ] = False,
     force: Annotated[bool, typer.Option("--force", help="Redo every stage.")] = False,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
@@ -134,6 +145,7 @@ def ingest(
             size=grid,
             columns=parse_columns(columns) if columns else {},
             cfg=cfg,
+            glob=glob,
         )
         _ingest(req, force=force)
     except _USER_ERRORS as exc:

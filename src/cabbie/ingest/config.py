@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import numbers
 import re
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
@@ -16,6 +18,16 @@ TtmStat = Literal["mean", "median", "trimmed"]
 
 class ConfigError(CabbieError):
     """A setting that cannot be used; the message names the option and the value."""
+
+
+#: The settings that must be positive and finite: field -> (option, unit, largest value).
+_POSITIVE = {
+    "max_speed_kmh": ("--max-speed", "km/h", 2000.0),
+    "gap_s": ("--gap", "seconds", 86400.0),
+    "stay_s": ("--stay", "seconds", 86400.0),
+    "stay_radius_m": ("stay_radius_m", "metres", 100_000.0),
+}
+_MAX_MIN_CELLS = 10_000
 
 
 @dataclass(frozen=True)
@@ -45,23 +57,40 @@ class IngestConfig:
         except TimeZoneError as exc:
             raise ConfigError(f"--tz: {exc}") from exc
         lo, hi = self.hours
-        if not (0 <= lo < hi <= 24):
-            raise ConfigError(f"--hours {lo:g}-{hi:g}: need 0 <= start < end <= 24")
-        if self.slot_s <= 0 or 86400 % self.slot_s:
-            raise ConfigError(f"--slot {self.slot_s}s: must divide a day evenly")
-        if (hi - lo) * 3600 % self.slot_s:
+        if not all(isinstance(h, numbers.Real) and math.isfinite(h) for h in self.hours) or not (
+            0 <= lo < hi <= 24
+        ):
+            raise ConfigError(f"--hours {lo:g}-{hi:g}: need 0 <= start < end <= 24 (hours)")
+        if (
+            not isinstance(self.slot_s, numbers.Integral)
+            or not (0 < self.slot_s <= 86400)
+            or 86400 % self.slot_s
+        ):
             raise ConfigError(
-                f"--hours {lo:g}-{hi:g} is not a whole number of {self.slot_s}s slots"
+                f"--slot {self.slot_s}s: must be a whole number of seconds from 1 s to 24 h "
+                "that divides a day evenly (e.g. 5min, 15min, 20min, 1h)"
+            )
+        if round((hi - lo) * 3600) % self.slot_s or (hi - lo) * 3600 < self.slot_s:
+            raise ConfigError(
+                f"--hours {lo:g}-{hi:g} is not a whole number of --slot {self.slot_s}s slots"
             )
         if self.ttm_stat not in ("mean", "median", "trimmed"):
             raise ConfigError(f"--ttm-stat {self.ttm_stat!r}: choose mean, median or trimmed")
-        if not (0 <= self.trim < 0.5):
+        if not (0 <= self.trim < 0.5):  # False for NaN
             raise ConfigError(f"--trim {self.trim}: must be in [0, 0.5)")
-        for name in ("max_speed_kmh", "gap_s", "stay_s", "stay_radius_m"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"{name}={getattr(self, name)}: must be positive")
-        if self.min_cells < 2:
-            raise ConfigError(f"--min-cells {self.min_cells}: a trip needs at least 2 cells")
+        for name, (option, unit, top) in _POSITIVE.items():
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and 0 < value <= top):
+                raise ConfigError(
+                    f"{option} {value}: must be a number of {unit} above 0 and at most {top:g}"
+                )
+        if not isinstance(self.min_cells, numbers.Integral) or not (
+            2 <= self.min_cells <= _MAX_MIN_CELLS
+        ):
+            raise ConfigError(
+                f"--min-cells {self.min_cells}: must be a whole number from 2 (a trip needs at "
+                f"least 2 cells) to {_MAX_MIN_CELLS}"
+            )
 
     @property
     def first_slot_s(self) -> float:
@@ -95,8 +124,16 @@ def parse_hours(text: str) -> tuple[float, float]:
     m = re.fullmatch(r"\s*(\d{1,2})(?::(\d{2}))?\s*-\s*(\d{1,2})(?::(\d{2}))?\s*", text)
     if not m:
         raise ConfigError(f"--hours {text!r}: expected START-END such as 8-20 or 07:30-19:30")
+    for h, mins in ((m[1], m[2]), (m[3], m[4])):
+        if int(mins or 0) >= 60 or int(h) + int(mins or 0) / 60 > 24:
+            raise ConfigError(
+                f"--hours {text!r}: {h}:{mins or '00'} is not a time of day "
+                "(hours 0-24, minutes 00-59)"
+            )
     lo = int(m[1]) + int(m[2] or 0) / 60
     hi = int(m[3]) + int(m[4] or 0) / 60
+    if not lo < hi:
+        raise ConfigError(f"--hours {text!r}: the start must come before the end")
     return lo, hi
 
 

@@ -35,7 +35,7 @@ from cabbie.ingest.batch import Counts, process_vehicles, whole_vehicles
 from cabbie.ingest.clock import Clock
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.demos import write_demos
-from cabbie.ingest.readers import Source, open_source
+from cabbie.ingest.readers import Source, input_paths, open_source
 from cabbie.ingest.sink import ParquetSink
 from cabbie.ingest.sql import copy_sql_rejects, count_rows, data_bbox, merge_rejects, sorted_rows
 from cabbie.ingest.ttm import build_ttm
@@ -54,12 +54,22 @@ class IngestRequest:
     size: str = "20x20"
     columns: dict[str, str] = field(default_factory=dict)
     cfg: IngestConfig = field(default_factory=IngestConfig)
+    glob: bool = False  # ``input`` is a pattern (--glob); otherwise it is read literally
 
     def input_fingerprint(self) -> list[Any]:
-        """Return (path, size, mtime) of the input files, to notice a changed input."""
-        p = Path(self.input)
-        files = sorted(p.rglob("*")) if p.is_dir() else [p]
-        return [(str(f), f.stat().st_size, int(f.stat().st_mtime)) for f in files if f.is_file()]
+        """Return (path, size, mtime) of the input files, to notice a changed input.
+
+        Files under ``out`` are not input (``--out`` may be inside the input directory).
+        """
+        out = Path(self.out).resolve()
+        files: list[Path] = []
+        for p in input_paths(self.input, glob=self.glob):
+            files += sorted(p.rglob("*")) if p.is_dir() else [p]
+        return [
+            (str(f), f.stat().st_size, int(f.stat().st_mtime))
+            for f in files
+            if f.is_file() and not f.resolve().is_relative_to(out)
+        ]
 
 
 def run_ingest(
@@ -74,11 +84,11 @@ def run_ingest(
     ``progress`` is told ``("rows", done, total)`` after each batch of the clean stage.
     """
     run = Run(req.out)
-    run.root.mkdir(parents=True, exist_ok=True)
+    _prepare_out(run.root)
     con = connect(run.root / ".duckdb_tmp")
     t0 = time.perf_counter()
     grid = Grid.from_spec(req.bbox, req.size) if req.bbox != "data" else None  # fail fast
-    src = open_source(con, req.fmt, req.input, columns=req.columns)
+    src = open_source(con, req.fmt, req.input, columns=req.columns, glob=req.glob)
     grid = grid or _data_grid(con, req)
     manifest = _manifest(req, src, grid)
     stages = _reusable_stages(run, manifest["fingerprint"], force)
@@ -98,14 +108,31 @@ def run_ingest(
     return manifest
 
 
+def _prepare_out(root: Path) -> None:
+    """Create the run directory and check it is writable, or raise InputError naming it."""
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        probe = root / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+        (root / ".duckdb_tmp").mkdir(exist_ok=True)
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise schema.InputError(
+            f"--out {root}: cannot write a run directory there ({why})"
+        ) from None
+
+
 def _manifest(req: IngestRequest, src: Source, grid: Grid) -> dict[str, Any]:
     """Return the manifest's head: what was read, with which settings, and its fingerprint."""
-    fp = req.cfg.fingerprint(req.fmt, req.columns, grid.to_dict(), req.input_fingerprint())
+    extra = [req.fmt, req.columns, grid.to_dict(), req.input_fingerprint()]
+    fp = req.cfg.fingerprint(*extra, *(["glob"] if req.glob else []))
     return {
         "cabbie_version": __version__,
         "fingerprint": fp,
         "format": req.fmt,
         "input": str(req.input),
+        "glob": req.glob,
         "files": len(src.files),
         "columns": req.columns,
         "config": req.cfg.to_dict(),
@@ -152,7 +179,9 @@ def _ttm_stage(
         "seconds": time.perf_counter() - t,
         "days": len(maps.day),
         "slots": len(maps.slot_start),
-        "coverage_by_slot": [round(float(c), 4) for c in maps.coverage_by_slot()],
+        "coverage_by_slot": [  # no day with data: 0, never NaN (manifest.json is strict JSON)
+            round(float(c), 4) if np.isfinite(c) else 0.0 for c in maps.coverage_by_slot()
+        ],
         "entries_with_data": int((maps.count > 0).sum()),
     }
 

@@ -7,10 +7,18 @@ it; :func:`open_source` is the one entry point. Parsing happens in DuckDB (text 
 split and cast there), so no reader loops over fixes in Python; the loops below are per file.
 A line that cannot be parsed becomes a row with ``reason = 'unparseable'``; a file that cannot be
 read at all raises :class:`schema.InputError` naming it.
+
+An input path is read literally (a file named ``a*.csv`` is that file, not a pattern); only
+``glob=True`` (``--glob``) expands it, in Python, to the sorted matching files, each read as
+one input file (``fid``). Zip members are streamed and refused beyond
+:data:`ZIP_MAX_MEMBER_BYTES` expanded or :data:`ZIP_MAX_RATIO` times their compressed size.
 """
 
 from __future__ import annotations
 
+import glob as globbing
+import re
+import tempfile
 import zipfile
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -19,6 +27,7 @@ from typing import Protocol
 
 import duckdb
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -28,6 +37,17 @@ from cabbie.ingest.schema import InputError
 PORTO_INTERVAL_S = 15
 _WS = "' ' || chr(9) || chr(13)"  # SQL for the characters trimmed from text fields
 GEOLIFE_HEADER_LINES = 6
+#: The one T-Drive header line (of the shared sample; the release has none), spaces ignored.
+TDRIVE_HEADER = "id,time,long,lat"
+_HEADER = literal(TDRIVE_HEADER)
+
+#: Zip bombs: a member is refused when it expands beyond this many bytes...
+ZIP_MAX_MEMBER_BYTES = 2 * 1024**3
+#: ... or, once past ZIP_RATIO_MIN_BYTES, beyond this many times its compressed size
+#: (text GPS logs compress about 5-20x; a run of one repeated byte, about 1000x).
+ZIP_MAX_RATIO = 200
+ZIP_RATIO_MIN_BYTES = 1024**2
+_ZIP_CHUNK = 1024**2
 
 
 @dataclass
@@ -50,15 +70,16 @@ class Reader(Protocol):
 
     ``default_tz`` is the zone of --hours, weekdays and the maps' days and slots when the user
     gives no --tz. ``register`` creates view ``src`` (columns of :data:`schema.SOURCE_COLUMNS`)
-    over the existing input at ``path`` on ``con``; ``columns`` is the --columns mapping (only
-    the generic formats use it).
+    over the existing inputs at ``paths`` (one unless --glob matched several) on ``con``;
+    ``columns`` is the --columns mapping, which only formats with ``uses_columns`` accept.
     """
 
     name: str
     default_tz: str
+    uses_columns: bool
 
     def register(
-        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source: ...
 
 
@@ -76,20 +97,49 @@ def open_source(
     path: str | Path,
     *,
     columns: dict[str, str] | None = None,
+    glob: bool = False,
 ) -> Source:
-    """Register view ``src`` for the input at ``path`` and return its :class:`Source`."""
-    path = Path(path)
+    """Register view ``src`` for the input at ``path`` and return its :class:`Source`.
+
+    ``path`` is literal unless ``glob`` (then a pattern, ``**`` included, see :func:`input_paths`).
+    """
     reader = reader_for(fmt)
-    if not path.exists():
-        raise InputError(f"{path}: no such file or directory")
-    return reader.register(con, path, columns or {})
+    if columns and not reader.uses_columns:
+        takes = ", ".join(name for name, r in READERS.items() if r.uses_columns)
+        raise InputError(
+            f"--columns is only for --format {takes}; --format {fmt} has fixed columns"
+        )
+    return reader.register(con, input_paths(path, glob=glob), columns or {})
+
+
+def input_paths(path: str | Path, *, glob: bool = False) -> list[Path]:
+    """Return the inputs named by ``path``: itself (it must exist), or with ``glob`` the sorted
+    files and directories matching the pattern (``*``, ``?``, ``[...]``, ``**``)."""
+    if not glob:
+        if not Path(path).exists():
+            raise InputError(f"{path}: no such file or directory")
+        return [Path(path)]
+    matches = sorted(globbing.glob(str(path), recursive=True))
+    if not matches:
+        raise InputError(f"{path}: --glob matched no file")
+    return [Path(m) for m in matches]
+
+
+def _duck_path(path: Path) -> str:
+    """Return ``path`` as a DuckDB file literal that DuckDB reads literally (it globs otherwise)."""
+    return literal(re.sub(r"([*?\[])", r"[\1]", str(path)))
 
 
 # --------------------------------------------------------------------------- text line formats
 
 
-def _iter_text_files(path: Path, suffix: str) -> Iterator[tuple[str, bytes]]:
-    """Yield (name, content) of the text files at ``path``: a file, a directory tree or a zip."""
+def _iter_text_files(paths: list[Path], suffix: str) -> Iterator[tuple[str, bytes]]:
+    """Yield (name, content) of the text files at ``paths``: files, directory trees or zips."""
+    for path in paths:
+        yield from _iter_text_path(path, suffix)
+
+
+def _iter_text_path(path: Path, suffix: str) -> Iterator[tuple[str, bytes]]:
     if path.is_dir():
         files = sorted(p for p in path.rglob(f"*{suffix}") if p.is_file())
         if not files:
@@ -103,11 +153,37 @@ def _iter_text_files(path: Path, suffix: str) -> Iterator[tuple[str, bytes]]:
                 if not names:
                     raise InputError(f"{path}: no *{suffix} files in this zip")
                 for n in names:
-                    yield f"{path}!{n}", zf.read(n)
-        except (zipfile.BadZipFile, OSError) as exc:
+                    yield f"{path}!{n}", _read_member(path, zf, zf.getinfo(n))
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
             raise InputError(f"{path}: cannot read zip ({exc})") from exc
     else:
         yield str(path), _read_bytes(path)
+
+
+def _read_member(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
+    """Return a zip member's content, read in chunks; refuse it past the zip-bomb limits.
+
+    The sizes in the zip's directory are checked first, and the bytes actually read as they
+    come (a crafted zip can understate them).
+    """
+    _check_member(path, info, info.file_size)
+    chunks, total = [], 0
+    with zf.open(info) as fh:
+        while chunk := fh.read(_ZIP_CHUNK):
+            total += len(chunk)
+            _check_member(path, info, total)
+            chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _check_member(path: Path, info: zipfile.ZipInfo, size: int) -> None:
+    ratio = size / max(info.compress_size, 1)
+    if size > ZIP_MAX_MEMBER_BYTES or (size > ZIP_RATIO_MIN_BYTES and ratio > ZIP_MAX_RATIO):
+        raise InputError(
+            f"{path}: member {info.filename} expands to over {size:,} bytes from "
+            f"{info.compress_size:,} (limits: {ZIP_MAX_MEMBER_BYTES:,} bytes, "
+            f"{ZIP_MAX_RATIO}x compression); refusing a possible zip bomb, unzip it yourself"
+        )
 
 
 def _read_bytes(p: Path) -> bytes:
@@ -140,8 +216,8 @@ def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
     return table.filter(pa.array(~(last & empty)))
 
 
-def _register_lines(con: duckdb.DuckDBPyConnection, path: Path, suffix: str) -> list[str]:
-    files = list(_iter_text_files(path, suffix))
+def _register_lines(con: duckdb.DuckDBPyConnection, paths: list[Path], suffix: str) -> list[str]:
+    files = list(_iter_text_files(paths, suffix))
     con.register("lines", _lines_table(files))
     return [name for name, _ in files]
 
@@ -153,23 +229,24 @@ def _count(con: duckdb.DuckDBPyConnection, sql: str) -> int:
 class TDriveReader:
     """Microsoft T-Drive text: ``taxi_id,YYYY-MM-DD HH:MM:SS,lon,lat``, local Beijing time.
 
-    A file, a directory of *.txt or a zip of them; an optional header line is skipped.
+    A file, a directory of *.txt or a zip of them. The T-Drive release has no header; the only
+    header skipped is :data:`TDRIVE_HEADER` (the widely shared sample's) as a file's first line.
+    Any other line that is not a fix, the first one included, is a row rejected as unparseable.
     """
 
     name = "tdrive"
     default_tz = "Asia/Shanghai"
+    uses_columns = False
 
     def register(
-        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
-        """Register view ``src`` over the input at ``path``."""
-        files = _register_lines(con, path, ".txt")
-        # A header is a first line with no digit-led time field (the sample's "id,time,long,lat").
-        con.sql("""
+        """Register view ``src`` over the inputs at ``paths``."""
+        files = _register_lines(con, paths, ".txt")
+        con.sql(f"""
             CREATE OR REPLACE TEMP VIEW tdrive_lines AS
-            SELECT fid, line, text, string_split(text, ',') AS p,
-                   trim(text) = '' AS blank,
-                   line = 1 AND NOT regexp_matches(text, '^\\s*[^,]*,\\s*[0-9]') AS header
+            SELECT fid, line, text, string_split(text, ',') AS p, trim(text) = '' AS blank,
+                   line = 1 AND lower(regexp_replace(text, '\\s', '', 'g')) = {_HEADER} AS header
             FROM lines
         """)
         con.sql("""
@@ -199,12 +276,13 @@ class GeoLifeReader:
 
     name = "geolife"
     default_tz = "Asia/Shanghai"
+    uses_columns = False
 
     def register(
-        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
-        """Register view ``src`` over the input at ``path``."""
-        files = _register_lines(con, path, ".plt")
+        """Register view ``src`` over the inputs at ``paths``."""
+        files = _register_lines(con, paths, ".plt")
         # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
         users = [_geolife_user(name) for name in files]
         con.register(
@@ -250,33 +328,108 @@ def _geolife_user(name: str) -> str:
 # --------------------------------------------------------------------------- CSV-like formats
 
 
-def _materialise_csv(con: duckdb.DuckDBPyConnection, path: Path, table: str) -> None:
-    """Load a CSV as text columns with each row's line number; broken lines go to csv_rejects.
+def _materialise_csv(
+    con: duckdb.DuckDBPyConnection,
+    paths: list[Path],
+    table: str,
+    *,
+    one_line_records: bool = False,
+) -> None:
+    """Load CSVs as text columns with each row's ``__fid`` and line; broken lines go to csv_rejects.
+
+    ``one_line_records``: a record never spans lines (Porto), so a line with an unclosed quote
+    is broken alone instead of swallowing the lines after it.
+    """
+    con.sql("CREATE OR REPLACE TEMP TABLE csv_rejects (fid INTEGER, line BIGINT, csv_line VARCHAR)")
+    if len(paths) == 1:
+        _materialise_one_csv(con, paths[0], 0, table, one_line_records)
+        return
+    parts = [f"{table}_{fid}" for fid in range(len(paths))]
+    for fid, (path, part) in enumerate(zip(paths, parts, strict=True)):
+        _materialise_one_csv(con, path, fid, part, one_line_records)
+    union = " UNION ALL BY NAME ".join(f"SELECT * FROM {part}" for part in parts)
+    con.sql(f"CREATE OR REPLACE TEMP TABLE {table} AS {union}")
+    for part in parts:
+        con.sql(f"DROP TABLE {part}")
+
+
+def _materialise_one_csv(
+    con: duckdb.DuckDBPyConnection, path: Path, fid: int, table: str, one_line_records: bool
+) -> None:
+    """Load one CSV into ``table`` and its broken lines into csv_rejects.
 
     The strict read is tried first because DuckDB's reject store makes reading several times
     slower; only a file with broken lines is read again with it.
     """
-    con.sql("CREATE OR REPLACE TEMP TABLE csv_rejects (line BIGINT, csv_line VARCHAR)")
     delim = literal(_delimiter(path))
-    base = f"read_csv({literal(path)}, all_varchar=true, header=true, delim={delim}"
-    select = f"CREATE OR REPLACE TEMP TABLE {table} AS SELECT row_number() OVER () + 1 AS line, *"
+    select = (
+        f"CREATE OR REPLACE TEMP TABLE {table} AS "
+        f"SELECT {fid}::INTEGER AS __fid, row_number() OVER () + 1 AS line, *"
+    )
+    opts = f"all_varchar=true, header=true, delim={delim}"
+    if one_line_records:  # the dialect is known: a damaged line must not fool the sniffer
+        opts += ", quote='\"', escape='\"'"
     try:
-        con.sql(f"{select} FROM {base})")
+        con.sql(f"{select} FROM read_csv({_duck_path(path)}, {opts})")
         return
     except duckdb.Error:
         pass
+    with tempfile.TemporaryDirectory(prefix="cabbie-csv-") as tmp:
+        read, kept = path, None
+        con.sql("CREATE OR REPLACE TEMP TABLE csv_rej_file (line BIGINT, csv_line VARCHAR)")
+        if one_line_records:
+            read, kept = _without_open_quotes(con, path, Path(tmp) / "lines.csv")
+        try:
+            con.sql(
+                f"{select} FROM read_csv({_duck_path(read)}, {opts}, store_rejects=true, "
+                "rejects_table='csv_rej_raw', rejects_scan='csv_scan')"
+            )
+            con.sql(
+                "INSERT INTO csv_rej_file SELECT line, any_value(csv_line) FROM csv_rej_raw "
+                "GROUP BY line"
+            )  # one row per broken line, however many errors it has
+            _restore_line_numbers(con, table)
+        except duckdb.Error as exc:
+            raise InputError(f"{path}: cannot read as CSV ({_first_line(exc)})") from exc
+    if kept is not None:  # line numbers of the copy without the open-quote lines -> the file's
+        con.register("csv_kept", pa.table({"new": np.arange(1, len(kept) + 1), "orig": kept}))
+        for t in (table, "csv_rej_file"):
+            con.sql(f"UPDATE {t} SET line = k.orig FROM csv_kept k WHERE {t}.line = k.new")
+        con.unregister("csv_kept")
+        con.sql("INSERT INTO csv_rej_file SELECT line, text FROM csv_open_quotes")
+    con.sql(f"INSERT INTO csv_rejects SELECT {fid}, line, csv_line FROM csv_rej_file")
+
+
+def _without_open_quotes(
+    con: duckdb.DuckDBPyConnection, path: Path, copy: Path
+) -> tuple[Path, npt.NDArray[np.int64] | None]:
+    """Copy ``path`` to ``copy`` without the lines holding an odd number of quotes.
+
+    Returns what to read and, when lines were left out, the original line number of each line
+    of the copy; the left-out lines go to table csv_open_quotes (line, text).
+    """
+    bad: list[tuple[int, str]] = []
+    kept: list[int] = []
     try:
-        con.sql(
-            f"{select} FROM {base}, store_rejects=true, rejects_table='csv_rej_raw', "
-            "rejects_scan='csv_scan')"
-        )
-        con.sql(
-            "INSERT INTO csv_rejects SELECT line, any_value(csv_line) FROM csv_rej_raw "
-            "GROUP BY line"
-        )  # one row per broken line, however many errors it has
-        _restore_line_numbers(con, table)
-    except duckdb.Error as exc:
-        raise InputError(f"{path}: cannot read as CSV ({_first_line(exc)})") from exc
+        with open(path, "rb") as src, open(copy, "wb") as dst:
+            for n, line in enumerate(src, start=1):
+                if n > 1 and line.count(b'"') % 2:
+                    bad.append((n, line.rstrip(b"\r\n").decode("utf-8", errors="replace")))
+                else:
+                    kept.append(n)
+                    dst.write(line)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from exc
+    lines, texts = zip(*bad, strict=True) if bad else ((), ())
+    con.register(
+        "csv_open_quotes_arrow",
+        pa.table({"line": pa.array(lines, pa.int64()), "text": pa.array(texts, pa.string())}),
+    )
+    con.sql("CREATE OR REPLACE TEMP TABLE csv_open_quotes AS SELECT * FROM csv_open_quotes_arrow")
+    con.unregister("csv_open_quotes_arrow")
+    if not bad:
+        return path, None
+    return copy, np.array(kept, dtype=np.int64)
 
 
 def _restore_line_numbers(con: duckdb.DuckDBPyConnection, table: str) -> None:
@@ -289,7 +442,7 @@ def _restore_line_numbers(con: duckdb.DuckDBPyConnection, table: str) -> None:
     con.sql("""
         CREATE OR REPLACE TEMP TABLE csv_gaps AS
         SELECT line - 2 - (row_number() OVER (ORDER BY line) - 1) AS good_before
-        FROM csv_rejects
+        FROM csv_rej_file
     """)
     con.sql(f"""
         UPDATE {table} SET line = line + (
@@ -310,7 +463,7 @@ def _delimiter(path: Path) -> str:
 def _csv_reject_rows() -> str:
     """SQL rows (in src columns) for the lines DuckDB's CSV reader could not split."""
     return """
-        SELECT 0::INTEGER AS fid, line::BIGINT AS line, NULL AS vehicle, NULL::DOUBLE AS t,
+        SELECT fid, line::BIGINT AS line, NULL AS vehicle, NULL::DOUBLE AS t,
                NULL::DOUBLE AS lon, NULL::DOUBLE AS lat, NULL::BOOLEAN AS occupied,
                NULL::VARCHAR AS trip_key, csv_line AS raw, 'unparseable' AS reason
         FROM csv_rejects
@@ -326,12 +479,14 @@ class PortoReader:
 
     name = "porto"
     default_tz = "Europe/Lisbon"
+    uses_columns = False
 
     def register(
-        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
-        """Register view ``src`` over the input at ``path``."""
-        _materialise_csv(con, path, "porto_raw")
+        """Register view ``src`` over the inputs at ``paths``."""
+        _materialise_csv(con, paths, "porto_raw", one_line_records=True)
+        path = paths[0] if len(paths) == 1 else paths[0].parent
         cols = {r[0].upper() for r in con.sql("DESCRIBE porto_raw").fetchall()}
         missing = {"TRIP_ID", "TAXI_ID", "TIMESTAMP", "POLYLINE"} - cols
         if missing:
@@ -343,7 +498,8 @@ class PortoReader:
         missing_expr = "lower(trim(MISSING_DATA)) = 'true'" if has_missing else "false"
         con.sql(f"""
             CREATE OR REPLACE TEMP VIEW porto_rec AS
-            SELECT line, trim(TRIP_ID, {_WS}) AS trip_key, trim(TAXI_ID, {_WS}) AS vehicle,
+            SELECT __fid AS fid, line, trim(TRIP_ID, {_WS}) AS trip_key,
+                   trim(TAXI_ID, {_WS}) AS vehicle,
                    try_cast(trim("TIMESTAMP") AS DOUBLE) AS t0, {missing_expr} AS missing,
                    try_cast(POLYLINE AS DOUBLE[][]) AS poly, POLYLINE AS raw
             FROM porto_raw
@@ -353,9 +509,9 @@ class PortoReader:
             WITH good AS (SELECT * FROM porto_rec
                           WHERE poly IS NOT NULL AND len(poly) > 0 AND t0 IS NOT NULL
                             AND vehicle <> '' AND trip_key <> ''),
-            pts AS (SELECT line, trip_key, vehicle, missing, t0, poly,
+            pts AS (SELECT fid, line, trip_key, vehicle, missing, t0, poly,
                            unnest(range(1, len(poly) + 1)) AS i FROM good)
-            SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle,
+            SELECT fid, line::BIGINT AS line, vehicle,
                    t0 + {PORTO_INTERVAL_S} * (i - 1) AS t,
                    CASE WHEN len(poly[i]) = 2 THEN poly[i][1] END AS lon,
                    CASE WHEN len(poly[i]) = 2 THEN poly[i][2] END AS lat,
@@ -364,7 +520,7 @@ class PortoReader:
                    CASE WHEN missing THEN 'missing_data' END AS reason
             FROM pts
             UNION ALL
-            SELECT 0, line, vehicle, t0, NULL, NULL, NULL, trip_key,
+            SELECT fid, line, vehicle, t0, NULL, NULL, NULL, trip_key,
                    left(raw, 200),
                    CASE WHEN poly IS NOT NULL AND len(poly) = 0 THEN 'no_fixes'
                         ELSE 'unparseable' END
@@ -372,7 +528,7 @@ class PortoReader:
             WHERE poly IS NULL OR len(poly) = 0 OR t0 IS NULL OR vehicle = '' OR trip_key = ''
             UNION ALL {_csv_reject_rows()}
         """)
-        return Source(self.name, [str(path)])
+        return Source(self.name, [str(p) for p in paths])
 
 
 # --------------------------------------------------------------------------- generic CSV / Parquet
@@ -413,13 +569,14 @@ class CsvReader:
 
     name = "csv"
     default_tz = "UTC"
+    uses_columns = True
 
     def register(
-        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
-        """Register view ``src`` over the CSV at ``path``; broken lines become rejects."""
-        _materialise_csv(con, path, "tab_raw")
-        return _register_tabular(con, self.name, path, parse_columns(columns), csv=True)
+        """Register view ``src`` over the CSVs at ``paths``; broken lines become rejects."""
+        _materialise_csv(con, paths, "tab_raw")
+        return _register_tabular(con, self.name, paths, parse_columns(columns), csv=True)
 
 
 class ParquetReader:
@@ -427,29 +584,40 @@ class ParquetReader:
 
     name = "parquet"
     default_tz = "UTC"
+    uses_columns = True
 
     def register(
-        self, con: duckdb.DuckDBPyConnection, path: Path, columns: dict[str, str]
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
-        """Register view ``src`` over the Parquet file at ``path``."""
-        try:
-            con.sql(
-                "CREATE OR REPLACE TEMP VIEW tab_raw AS SELECT file_row_number + 1 AS line, * "
-                f"EXCLUDE (file_row_number) FROM read_parquet({literal(path)}, "
+        """Register view ``src`` over the Parquet files at ``paths``."""
+        parts = []
+        for fid, path in enumerate(paths):
+            part = (
+                f"SELECT {fid}::INTEGER AS __fid, file_row_number + 1 AS line, * "
+                f"EXCLUDE (file_row_number) FROM read_parquet({_duck_path(path)}, "
                 "file_row_number=true)"
             )
+            try:
+                con.sql(f"DESCRIBE {part}")
+            except duckdb.Error as exc:
+                raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc
+            parts.append(part)
+        try:
+            con.sql(f"CREATE OR REPLACE TEMP VIEW tab_raw AS {' UNION ALL BY NAME '.join(parts)}")
         except duckdb.Error as exc:
-            raise InputError(f"{path}: cannot read as Parquet ({_first_line(exc)})") from exc
-        return _register_tabular(con, self.name, path, parse_columns(columns), csv=False)
+            raise InputError(f"{paths[0]}: cannot read as Parquet ({_first_line(exc)})") from exc
+        return _register_tabular(con, self.name, paths, parse_columns(columns), csv=False)
 
 
 def _register_tabular(
-    con: duckdb.DuckDBPyConnection, fmt: str, path: Path, cols: dict[str, str], *, csv: bool
+    con: duckdb.DuckDBPyConnection, fmt: str, paths: list[Path], cols: dict[str, str], *, csv: bool
 ) -> Source:
-    """Register view ``src`` over table ``tab_raw`` (a loaded CSV or Parquet file)."""
+    """Register view ``src`` over table ``tab_raw`` (loaded CSV or Parquet files)."""
     base = "tab_raw"
-    types = {r[0]: r[1] for r in con.sql(f"DESCRIBE {base}").fetchall()}
+    path = paths[0]
+    types = {r[0]: r[1] for r in con.sql(f"DESCRIBE {base}").fetchall() if r[0] != "__fid"}
     cols = _checked_columns(path, cols, types)
+    _check_types(path, cols, types)
     time_sql, local = _time_expr(con, base, cols["time"], types[cols["time"]])
     lon = f"try_cast({_q(cols['lon'])} AS DOUBLE)"
     lat = f"try_cast({_q(cols['lat'])} AS DOUBLE)"
@@ -472,18 +640,18 @@ def _register_tabular(
     con.sql(f"""
         CREATE OR REPLACE TEMP VIEW src AS
         WITH f AS (
-            SELECT line, {vehicle} AS vehicle, {time_sql} AS t, {lon} AS lon, {lat} AS lat,
+            SELECT __fid, line, {vehicle} AS vehicle, {time_sql} AS t, {lon} AS lon, {lat} AS lat,
                    {occ} AS occ, {occ_raw} AS occ_raw, {trip} AS trip_key, {passthrough}
             FROM {base}
         )
-        SELECT 0::INTEGER AS fid, line::BIGINT AS line, vehicle, t, lon, lat, occ AS occupied,
+        SELECT __fid AS fid, line::BIGINT AS line, vehicle, t, lon, lat, occ AS occupied,
                trip_key, CASE WHEN ok THEN NULL ELSE {raw} END AS raw,
                CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
         FROM (SELECT *, vehicle IS NOT NULL AND t IS NOT NULL AND lon IS NOT NULL
                         AND lat IS NOT NULL AND NOT {occ_bad} AS ok FROM f)
         {rejects}
     """)
-    return Source(fmt, [str(path)], time_is_local=local)
+    return Source(fmt, [str(p) for p in paths], time_is_local=local)
 
 
 def _checked_columns(path: Path, cols: dict[str, str], types: dict[str, str]) -> dict[str, str]:
@@ -515,22 +683,67 @@ def _time_expr(con: duckdb.DuckDBPyConnection, base: str, col: str, typ: str) ->
         return f"epoch({c})", False
     if typ.startswith("TIMESTAMP") or typ == "DATETIME":
         return f"epoch({c})", True
-    if typ in {
-        "BIGINT",
-        "INTEGER",
-        "DOUBLE",
-        "FLOAT",
-        "HUGEINT",
-        "UBIGINT",
-        "DECIMAL",
-        "REAL",
-    } or typ.startswith("DECIMAL"):
+    if _is_numeric(typ):
         return numeric.replace("x", f"CAST({c} AS DOUBLE)"), False
-    # Text: decide epoch-number vs timestamp text from the first non-empty value.
+    # Text (the only type left, see _check_types): epoch number or timestamp text, decided
+    # from the first non-empty value.
     first = scalar(con, f"SELECT {c} FROM {base} WHERE trim({c}) <> '' LIMIT 1")
     if first is not None and _is_number(str(first)):
         return numeric.replace("x", f"try_cast({c} AS DOUBLE)"), False
     return f"epoch(try_cast(trim({c}) AS TIMESTAMP))", True
+
+
+_NUMERIC = {
+    "TINYINT",
+    "SMALLINT",
+    "INTEGER",
+    "BIGINT",
+    "HUGEINT",
+    "UTINYINT",
+    "USMALLINT",
+    "UINTEGER",
+    "UBIGINT",
+    "UHUGEINT",
+    "FLOAT",
+    "REAL",
+    "DOUBLE",
+    "DECIMAL",
+}
+_TIMESTAMP = ("TIMESTAMP", "DATETIME")
+
+
+def _is_numeric(typ: str) -> bool:
+    return typ.upper() in _NUMERIC or typ.upper().startswith("DECIMAL")
+
+
+def _check_types(path: Path, cols: dict[str, str], types: dict[str, str]) -> None:
+    """Raise InputError naming the column when a role's column has a type it cannot hold.
+
+    time: a timestamp, a number (epoch s or ms) or text; lon/lat: a number or text; vehicle:
+    any scalar but bytes. occupied and trip are read through text, so any type is fine.
+    """
+    for role, what in _ROLE_TYPES.items():
+        typ = types[cols[role]].upper()
+        if role == "time":
+            ok = typ == "VARCHAR" or _is_numeric(typ) or typ.startswith(_TIMESTAMP)
+        elif role == "vehicle":
+            ok = typ != "BLOB" and not typ.endswith("]") and not typ.startswith(_NESTED)
+        else:
+            ok = typ == "VARCHAR" or _is_numeric(typ)
+        if not ok:
+            raise InputError(
+                f"{path}: column {cols[role]!r} (for {role}) has type {types[cols[role]]}; "
+                f"it must hold {what}"
+            )
+
+
+_ROLE_TYPES = {
+    "time": "a timestamp, epoch seconds/milliseconds or text",
+    "lon": "a number or text",
+    "lat": "a number or text",
+    "vehicle": "a number or text (not bytes, a list or a struct)",
+}
+_NESTED = ("STRUCT", "MAP", "UNION", "LIST")
 
 
 def _is_number(s: str) -> bool:

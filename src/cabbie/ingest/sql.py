@@ -54,7 +54,8 @@ def count_rows(con: duckdb.DuckDBPyConnection, relation: str) -> int:
 def copy_sql_rejects(
     con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str], path: Path
 ) -> int:
-    """Write the rows rejected by SQL checks straight from DuckDB (never through Python).
+    """Write the rows rejected by SQL checks straight from DuckDB (never through Python), in
+    file order.
 
     Returns how many rows were written.
     """
@@ -71,6 +72,7 @@ def copy_sql_rejects(
                    c.lon, c.lat, c.raw, c.reason
             FROM ({checked(grid)}) c LEFT JOIN files f USING (fid)
             WHERE c.reason IS NOT NULL
+            ORDER BY c.fid, c.line, c.t  -- in file order, the same on every run
         ) TO {literal(path)} (FORMAT parquet, COMPRESSION zstd)
     """)
     return count_rows(con, f"read_parquet({literal(path)})")

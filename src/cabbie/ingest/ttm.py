@@ -11,7 +11,13 @@ import numpy.typing as npt
 from cabbie.db import literal
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.schema import InputError
 from cabbie.maps import EPOCH_DAY, TrafficMaps
+
+#: The most calendar days the maps' day axis may span, first to last day with data. The axis
+#: lists every day in between (so "the same slot on the previous day" is an index step), and
+#: a span of decades would ask for gigabytes; data spanning more is an error.
+MAX_DAY_SPAN = 366
 
 
 def calendar_days(first: int, last: int, *, weekdays_only: bool) -> npt.NDArray[np.datetime64]:
@@ -37,6 +43,13 @@ def build_ttm(
     rows = con.sql(_aggregate_sql(moves_path, cfg, where)).fetchnumpy()
     day_no = rows["day_no"].astype(np.int64)
     first, last = (int(day_no.min()), int(day_no.max())) if len(day_no) else (0, -1)
+    if last - first + 1 > MAX_DAY_SPAN:
+        a, b = (str(EPOCH_DAY + np.timedelta64(d, "D")) for d in (first, last))
+        raise InputError(
+            f"the moves span {last - first + 1:,} days, {a} to {b}; the maps hold at most "
+            f"{MAX_DAY_SPAN} days from the first to the last day with data: filter the input "
+            "to one period (stray fixes far from the rest often have a wrong clock)"
+        )
     days = calendar_days(first, last, weekdays_only=cfg.weekdays_only)
     day_index = np.full(max(last - first + 1, 0), -1, dtype=np.int64)
     day_index[(days - EPOCH_DAY).astype(np.int64) - first] = np.arange(len(days))
