@@ -238,9 +238,14 @@ class Run:
         return self.truth_ttm.exists()
 
     # later stages
+    @property
+    def forecast_root(self) -> Path:
+        """Return RUN/forecast (one folder per forecaster, plus table.md)."""
+        return self.root / "forecast"
+
     def forecast_dir(self, model: str) -> Path:
         """Return RUN/forecast/<model> (``model`` must be a plain name, never a path)."""
-        return self.root / "forecast" / safe_name(model, "forecast")
+        return self.forecast_root / safe_name(model, "forecast")
 
     def forecast_npz(self, model: str) -> Path:
         """Return the path of a forecast's predictions."""
@@ -259,6 +264,21 @@ class Run:
     def report_dir(self) -> Path:
         """Return RUN/report."""
         return self.root / "report"
+
+    @property
+    def results(self) -> Path:
+        """Return RUN/report/results.json (every number of the evaluation)."""
+        return self.report_dir / "results.json"
+
+    def read_results(self) -> dict[str, Any]:
+        """Return the evaluation's results.json, or raise RunError if there is none."""
+        try:
+            data: dict[str, Any] = json.loads(self.results.read_text())
+        except FileNotFoundError:
+            raise RunError(f"{self.results}: missing; run `cabbie evaluate` first") from None
+        except json.JSONDecodeError as exc:
+            raise RunError(f"{self.results}: line {exc.lineno}: not valid JSON") from exc
+        return data
 
     def external_dir(self, name: str) -> Path:
         """Return RUN/external/<name> (trips of other fixes, ingested with this run's settings)."""
@@ -301,7 +321,12 @@ class Run:
 
     def mark_done(self, folder: Path, fp: str, **info: Any) -> None:
         """Record in ``folder``/stage.json that its stage finished with fingerprint ``fp``."""
+        folder.mkdir(parents=True, exist_ok=True)
         write_json(folder / STAGE, {"fingerprint": fp, **info})
+
+    def clear_done(self, folder: Path) -> None:
+        """Forget that ``folder``'s stage finished (called before a stage starts to redo it)."""
+        (folder / STAGE).unlink(missing_ok=True)
 
 
 def safe_name(name: str, what: str) -> str:
