@@ -36,8 +36,6 @@ LAYERS: list[tuple[str, ...]] = [
     ("cabbie.serve",),
     ("cabbie.cli",),
 ]
-# Lifted as the restructuring of issue 10 lands (strict: an unexpected pass fails too).
-IN_PROGRESS = pytest.mark.xfail(strict=True, reason="issue 10 in progress")
 DEFERRED_OK = {"cabbie.cli"}
 
 
@@ -93,7 +91,6 @@ def _graph() -> dict[str, set[str]]:
     }
 
 
-@IN_PROGRESS
 def test_every_module_has_a_layer_and_imports_point_down() -> None:
     wrong = []
     for mod, deps in _graph().items():
@@ -104,7 +101,6 @@ def test_every_module_has_a_layer_and_imports_point_down() -> None:
     assert not wrong, "\n".join(sorted(wrong))
 
 
-@IN_PROGRESS
 def test_import_graph_is_acyclic() -> None:
     graph = _graph()
     state: dict[str, int] = {}  # 1 = on the stack, 2 = done
@@ -127,7 +123,6 @@ def test_import_graph_is_acyclic() -> None:
     assert not cycles, "\n".join(cycles)
 
 
-@IN_PROGRESS
 def test_no_imports_inside_functions() -> None:
     deferred = [
         f"{name}:{node.lineno}"
@@ -139,7 +134,6 @@ def test_no_imports_inside_functions() -> None:
     assert not deferred, "imports inside functions: " + ", ".join(deferred)
 
 
-@IN_PROGRESS
 def test_no_private_names_across_modules() -> None:
     leaks = [
         f"{name}:{node.lineno} imports {node.module}.{alias.name}"

@@ -46,7 +46,7 @@ def test_user_errors_are_one_line_not_a_traceback(tmp_path: Path) -> None:
     ingest = ["ingest", "--out", str(tmp_path / "r")]
     cases = [
         ([*ingest, "--format", "tdrive", str(tmp_path / "nope")], "nope: no such file"),
-        ([*ingest, "--format", "csv", str(tmp_path), "--hours", "9-7"], "--hours 9-7"),
+        ([*ingest, "--format", "csv", str(tmp_path), "--hours", "9-7"], "--hours '9-7'"),
         ([*ingest, "--format", "csv", str(tmp_path), "--bbox", "atlantis"], "atlantis"),
         ([*ingest, "--format", "csv", str(bad), "--tz", "Mars/Olympus"], "Mars/Olympus"),
         (["info", str(tmp_path)], "no manifest.json"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -11,16 +12,25 @@ import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.evaluation.harness import label
+from cabbie.evaluation.job import evaluate, evaluate_done
+from cabbie.evaluation.report import COLUMNS, MAIN_ROWS, pct
+from cabbie.forecast.job import run_forecast
+from cabbie.grid import Grid, direction_of
+from cabbie.maps import TrafficMaps
+from cabbie.pipeline import PipelineConfig, run_pipeline
+from cabbie.routing.routers import ROUTERS, Queries, States
+from cabbie.run import Run
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
+from cabbie.vin.demos import load_vin_data
+from cabbie.vin.train import train
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
 def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from cabbie.forecast.job import run_forecast
-    from cabbie.simulate.city import CityConfig
-    from cabbie.simulate.scenario import simulate_city
-
     out = tmp_path_factory.mktemp("eval")
     simulate_city(CityConfig(days=11, trips_per_day=250, grid_size=(10, 10)), out, report=False)
     run_forecast(out, "ha", folds=2)
@@ -29,8 +39,6 @@ def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def evaluated(city: Path) -> dict:  # type: ignore[type-arg]
-    from cabbie.vin.train import train
-
     for seed in (0, 1):
         train(city, "simple", forecast="ha", preset="demo", epochs=1, seed=seed, score_routes=False)
     train(city, "double", forecast="ha", preset="demo", epochs=1, score_routes=False)
@@ -42,14 +50,14 @@ def evaluated(city: Path) -> dict:  # type: ignore[type-arg]
 
 def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> None:  # type: ignore[type-arg]
     m = evaluated["methods"]
-    assert set(m) == {
+    assert list(m) == [
         "td-oracle",
         "driver",
         "dijkstra",
         "dijkstra-true-map",
-        "simple-vin",
         "ha-vin",
-    }
+        "simple-vin",
+    ]
     assert m["simple-vin"]["seeds"] == 2 and m["simple-vin"]["models"] == [
         "simple-vin",
         "simple-vin-s1",
@@ -59,29 +67,110 @@ def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> Non
     )
     assert evaluated["reference"] == "ha-vin"
     assert set(evaluated["bootstrap"]) == set(m) - {"ha-vin"}
-    assert (
-        m["td-oracle"]["all"]["regret"]["mean"] == 0
-        and m["td-oracle"]["all"]["success"]["mean"] == 1
-    )
-    assert m["driver"]["all"]["td_saved"]["mean"] == 0
+    # The oracle plans on the scoring maps themselves: it always arrives, and beats the
+    # experienced (but noisy, anticipating) drivers on their own trips.
+    assert m["td-oracle"]["all"]["success"]["mean"] == 1
+    assert m["td-oracle"]["all"]["td_saved"]["mean"] > 0
+    assert m["driver"]["all"]["regret"]["mean"] > 0
     for name, v in m.items():
         # the oracle is the fastest route on the scoring maps (up to slot-boundary effects)
         assert v["all"]["regret"]["mean"] >= -0.005, name
-        assert 0 <= v["all"]["success"]["mean"] <= 1
         for period in ("peak", "offpeak"):
             assert v[period]["cases"]["mean"] > 0
-    assert 0 < m["dijkstra"]["all"]["top1"]["mean"] <= m["dijkstra"]["all"]["top2"]["mean"] <= 1
+        assert v["peak"]["cases"]["mean"] + v["offpeak"]["cases"]["mean"] == evaluated["cases"]
+    # Dijkstra finds a path on the filled maps for every case; the VINs nearly always arrive.
+    assert m["dijkstra"]["all"]["success"]["mean"] == 1
+    assert m["simple-vin"]["all"]["success"]["mean"] > 0.9
+    assert m["ha-vin"]["all"]["success"]["mean"] > 0.9
+    # Actions are ranked by the methods that rank them (VIN: Q, Dijkstra: time to go) ...
+    for name in ("dijkstra", "dijkstra-true-map", "ha-vin", "simple-vin"):
+        top1, top2 = m[name]["all"]["top1"]["mean"], m[name]["all"]["top2"]["mean"]
+        assert 0.2 < top1 < top2 < 1, name
+    # ... and not by those that do not.
+    assert m["driver"]["all"]["top1"]["n"] == 0 and m["td-oracle"]["all"]["top1"]["n"] == 0
     assert evaluated["truth"] and evaluated["cases"] == m["driver"]["all"]["cases"]["mean"]
 
 
-def test_report_has_the_papers_table_and_figures(city: Path, evaluated: dict) -> None:  # type: ignore[type-arg]
+def _md_row(md: str, label: str) -> list[str]:
+    rows = [line for line in md.splitlines() if line.startswith(f"| {label} |")]
+    assert len(rows) >= 1, label
+    return [cell.strip() for cell in rows[0].strip("|").split("|")]
+
+
+def test_report_tables_show_the_numbers_of_results_json(city: Path, evaluated: dict) -> None:  # type: ignore[type-arg]
     md = (city / "report" / "report.md").read_text()
-    assert "| LSTM-VIN | 0 | not run | 50.9% |" in md and "| GS-VIN |" in md
-    assert "| Simple-VIN | 2 |" in md and "Table II" in md and "paired bootstrap" in md
+    for method in MAIN_ROWS:
+        row = _md_row(md, label(method))
+        m, paper = evaluated["methods"].get(method), evaluated["paper"][method]
+        assert row[1] == str(m["seeds"] if m else 0)
+        for i, k in enumerate(("top1", "top2", "success", "saved")):
+            assert row[2 + 2 * i] == (pct(m["all"][k]) if m else "not run"), (method, k)
+            assert row[3 + 2 * i] == ("-" if paper[k] is None else f"{paper[k]:.1f}%")
+    every = md.split("## Every method")[1]  # the extended table of all trips: every method
+    for m in evaluated["methods"].values():
+        row = _md_row(every, m["label"])
+        assert row[2] == f"{int(m['all']['cases']['mean']):,}"
+        assert row[3:9] == [pct(m["all"][k]) for k in COLUMNS]
     page = (city / "report" / "report.html").read_text()
     assert page.count("<table>") >= 5 and "Simple-VIN" in page
     for f in evaluated["figures"]:
         assert (city / "report" / f).stat().st_size > 1000, f
+
+
+def test_evaluate_records_a_fingerprint(city: Path, evaluated: dict) -> None:  # type: ignore[type-arg]
+    assert evaluate_done(city)
+    assert not evaluate_done(city, max_cases=10)
+
+
+@dataclass(frozen=True)
+class StraightLine:
+    """The docs/architecture.md example: head straight for the destination, ignoring traffic."""
+
+    grid: Grid
+    method: str = "straight"
+    name: str = "straight"
+
+    def plan(self, queries: Queries) -> list[np.ndarray]:
+        routes = []
+        for o, d in zip(queries.origin, queries.dest, strict=True):
+            (r, c), (dr, dc) = self.grid.cell(o), self.grid.cell(d)
+            path = [int(o)]
+            while (r, c) != (dr, dc):
+                r, c = r + np.sign(dr - r), c + np.sign(dc - c)
+                path.append(int(self.grid.node(r, c)))
+            routes.append(np.array(path))
+        return routes
+
+    def rank(self, states: States, k: int) -> np.ndarray:
+        dr, dc = self.grid.cell(states.dest)
+        first = direction_of(np.sign(dr - states.row), np.sign(dc - states.col))
+        return np.stack([(first + i) % 8 for i in range(k)], axis=1)  # then clockwise
+
+
+def test_add_a_router_as_the_architecture_notes_say(
+    city: Path,
+    evaluated: dict,  # type: ignore[type-arg]
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(city, run, ignore=shutil.ignore_patterns("report"))
+    monkeypatch.setitem(ROUTERS, "straight", lambda s: [StraightLine(s.grid)])
+    r = evaluate(run, max_cases=40)
+    s = r["methods"]["straight"]
+    assert list(r["methods"])[-1] == "straight" and s["seeds"] == 1
+    assert s["all"]["cases"]["mean"] == r["cases"] == 40
+    assert s["all"]["success"]["mean"] == 1  # a straight line is never longer than the cap
+    assert (
+        "straight" in r["bootstrap"]
+        and "| straight |" in (run / "report" / "report.md").read_text()
+    )
+    # Its top-1 is the share of test moves that head straight for the destination.
+    _, demos, _ = load_vin_data(Run(run), None)
+    test = demos.of_role("test")
+    dr, dc = TrafficMaps.load(run / "ttm.npz").grid.cell(demos.dest[test])
+    straight = direction_of(np.sign(dr - demos.row[test]), np.sign(dc - demos.col[test]))
+    assert s["all"]["top1"]["mean"] == pytest.approx(np.mean(straight == demos.action[test]))
 
 
 def test_evaluate_without_models_says_what_to_do(city: Path, tmp_path: Path) -> None:
@@ -92,19 +181,14 @@ def test_evaluate_without_models_says_what_to_do(city: Path, tmp_path: Path) -> 
 
 
 def test_vehicle_split_keeps_test_taxis_out_of_the_maps(city: Path, tmp_path: Path) -> None:
-    from cabbie.vin.train import load_triads, train
-
     run = tmp_path / "veh"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report", "forecast"))
-    t = load_triads(run, None, split="vehicles")
-    assert set(np.unique(t.demo_role)) == {"fit", "val", "test"}
-    share = np.mean(t.trip_role == "test")
+    rewards, demos, roles = load_vin_data(Run(run), None, split="vehicles")
+    assert set(np.unique(demos.role)) == {"fit", "val", "test"}
+    share = np.mean(roles.trip == "test")
     assert 0.1 < share < 0.3
-    assert t.current is not None
-    from cabbie.maps import TrafficMaps
-
     full = TrafficMaps.load(run / "ttm.npz").ttm
-    assert np.isfinite(t.current).sum() < np.isfinite(full).sum()
+    assert np.isfinite(rewards.known_s).sum() < np.isfinite(full).sum()
     train(run, "simple", split="vehicles", preset="demo", epochs=1, score_routes=False)
     train(
         run, "double", forecast="ha", split="vehicles", preset="demo", epochs=1, score_routes=False
@@ -123,8 +207,6 @@ def test_vehicle_split_keeps_test_taxis_out_of_the_maps(city: Path, tmp_path: Pa
 
 
 def test_pipeline_runs_every_stage_then_resumes(tmp_path: Path) -> None:
-    from cabbie.pipeline import PipelineConfig, run_pipeline
-
     cfg = PipelineConfig(
         forecasts=("ha",),
         vins=(("simple", "ha"), ("double", "ha")),
@@ -141,4 +223,4 @@ def test_pipeline_runs_every_stage_then_resumes(tmp_path: Path) -> None:
     assert not any("done before" in s for s in said)
     said.clear()
     run_pipeline(tmp_path, cfg, say=said.append)
-    assert sum("done before" in s for s in said) == 4  # city, forecast, two VINs
+    assert sum("done before" in s for s in said) == 5  # city, forecast, two VINs, evaluate

@@ -5,17 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cabbie.evaluation.cases import Cases
-from cabbie.evaluation.scoring import (
-    dijkstra_policy_hits,
-    fill_blanks,
-    mean_std,
-    paired_bootstrap,
-    route_times,
-)
+from cabbie.evaluation.scoring import mean_std, paired_bootstrap, route_times
 from cabbie.grid import DIRECTION_STEPS
+from cabbie.routing.fill import fill_blanks
 from cabbie.routing.graph import route_time, times_to
-from cabbie.routing.routers import RecordedDriver, StaticDijkstra, TimeDependentOracle
+from cabbie.routing.routers import (
+    Queries,
+    RecordedDriver,
+    States,
+    StaticDijkstra,
+    TimeDependentOracle,
+)
 
 R = C = 6
 
@@ -25,19 +25,14 @@ def _maps(days: int = 2, slots: int = 3, seed: int = 0) -> np.ndarray:
     return rng.uniform(30, 120, size=(days, slots, 8, R, C))
 
 
-def _cases(origin: list[int], dest: list[int], day: list[int], t0: list[float]) -> Cases:
+def _queries(origin: list[int], dest: list[int], day: list[int], t0: list[float]) -> Queries:
     n = len(origin)
-    return Cases(
-        trip_id=np.arange(n),
-        vehicle=np.zeros(n).astype(str),
+    return Queries(
+        origin=np.array(origin),
+        dest=np.array(dest),
         day=np.array(day),
         slot=np.zeros(n, dtype=np.int64),
         t0=np.array(t0, dtype=np.float64),
-        origin=np.array(origin),
-        dest=np.array(dest),
-        real_s=np.full(n, 600.0),
-        driver=[np.array([o, d]) for o, d in zip(origin, dest, strict=True)],
-        peak=np.zeros(n, dtype=bool),
     )
 
 
@@ -102,6 +97,15 @@ def test_route_times_match_the_reference_and_count_fallbacks() -> None:
     )
 
 
+def test_a_move_with_no_time_makes_the_route_infinite_not_an_error() -> None:
+    maps = _maps(days=1, slots=2)
+    maps[:, :, :, 0, 1] = np.inf  # leaving cell (0, 1) is impossible
+    paths = [np.array([0, 1, 2, 3]), np.array([6, 7, 8])]
+    ok = np.ones(2, dtype=bool)
+    t = route_times(maps, paths, np.zeros(2, int), np.zeros(2), slot_start=0.0, slot_s=50.0, ok=ok)
+    assert np.isinf(t.seconds[0]) and np.isfinite(t.seconds[1]) and t.moves == 5
+
+
 def test_dijkstra_policy_ranks_its_own_route_first() -> None:
     maps = _maps(days=1, slots=1)
     allowed = np.ones((8, R, C), dtype=bool)
@@ -121,20 +125,21 @@ def test_dijkstra_policy_ranks_its_own_route_first() -> None:
         best.append(int(np.argmin(q)))
         worst.append(int(np.argsort(q)[1]))
     n = len(rows)
-    args = (maps, allowed, np.zeros(n, int), np.zeros(n, int), np.array(rows), np.array(cols))
-    h1, h2 = dijkstra_policy_hits(*args, np.full(n, dest), np.array(best))
-    assert h1.all() and h2.all()
-    h1, h2 = dijkstra_policy_hits(*args, np.full(n, dest), np.array(worst))
-    assert not h1.any() and h2.all()
+    zero = np.zeros(n, dtype=np.int64)
+    states = States(zero, zero, np.array(rows), np.array(cols), np.full(n, dest))
+    top = StaticDijkstra("dijkstra", maps, allowed).rank(states, 2)
+    assert top.shape == (n, 2)
+    assert (top[:, 0] == best).all() and (top[:, 1] == worst).all()
 
 
 def test_static_dijkstra_is_optimal_on_its_map_and_the_oracle_on_changing_maps() -> None:
     maps = _maps(days=1, slots=3, seed=3)
     maps[0, 1:] *= 3.0  # later slots are slow: planning on slot 0 underestimates
     origins, dests = [0, 7, 30, 12], [35, 28, 5, 23]
-    cases = _cases(origins, dests, [0] * 4, [0.0] * 4)
-    static = StaticDijkstra("dijkstra", maps).plan(cases)
-    oracle = TimeDependentOracle("td-oracle", maps, 0.0, 100.0).plan(cases)
+    cases = _queries(origins, dests, [0] * 4, [0.0] * 4)
+    allowed = np.ones((8, R, C), dtype=bool)
+    static = StaticDijkstra("dijkstra", maps, allowed).plan(cases)
+    oracle = TimeDependentOracle(maps, 0.0, 100.0).plan(cases)
     ok = np.ones(4, dtype=bool)
     kw = {"slot_start": 0.0, "slot_s": 100.0, "ok": ok}
     t_fixed = route_times(maps, static, cases.day, cases.t0, fixed_slot=cases.slot, **kw)
@@ -145,7 +150,9 @@ def test_static_dijkstra_is_optimal_on_its_map_and_the_oracle_on_changing_maps()
     assert np.all(t_oracle <= t_static + 1e-9) and np.all(
         [p[-1] == d for p, d in zip(oracle, dests, strict=True)]
     )
-    assert RecordedDriver().plan(cases) is cases.driver
+    recorded = [np.array([o, d]) for o, d in zip(origins, dests, strict=True)]
+    assert RecordedDriver(recorded).plan(cases) is recorded
+    assert TimeDependentOracle(maps, 0.0, 100.0).rank(States(*[np.zeros(1, int)] * 5), 2) is None
 
 
 def test_paired_bootstrap_and_mean_std() -> None:

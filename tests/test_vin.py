@@ -1,15 +1,30 @@
 from __future__ import annotations
 
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+from typer.testing import CliRunner
 
+from cabbie.cli import app
+from cabbie.forecast.job import run_forecast
+from cabbie.grid import DIRECTION_OFFSETS, Grid
+from cabbie.maps import TrafficMaps
 from cabbie.routing.graph import times_to
-from cabbie.vin.model import VINConfig, action_mask, value_iteration
+from cabbie.run import Run, RunError, read_split
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
+from cabbie.vin.demos import Demonstrations, load_vin_data
+from cabbie.vin.model import VINConfig, action_mask, make_model, value_iteration
+from cabbie.vin.rewards import RewardMaps
 from cabbie.vin.route import plan_routes
-from cabbie.vin.train import Triads, accuracy, grouped_batches, logits_for, make_model
+from cabbie.vin.train import accuracy, demo_batches, logits_for, train, train_done
 
 ROWS = COLS = 7
+GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=ROWS, cols=COLS)
 
 
 def _world(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -31,7 +46,9 @@ def test_value_iteration_with_known_rewards_reproduces_dijkstra() -> None:
     np.testing.assert_allclose(-v[ok], t[ok], rtol=1e-4)
 
 
-def _triads(tt: np.ndarray, passable: np.ndarray, policy_dest: list[int]) -> Triads:
+def _triads(
+    tt: np.ndarray, passable: np.ndarray, policy_dest: list[int]
+) -> tuple[RewardMaps, Demonstrations]:
     """Demonstrations of a fixed policy: the fastest path on ``tt`` to each destination."""
     allowed = action_mask(torch.from_numpy(passable))
     m = np.where(allowed.numpy(), tt, np.inf)
@@ -57,61 +74,70 @@ def _triads(tt: np.ndarray, passable: np.ndarray, policy_dest: list[int]) -> Tri
             act.append(arg)
             day.append(0)
             slot.append(0)
-    return Triads(
-        r_cur=rew[None, None],
-        r_pred=rew[None, None],
+    rewards = RewardMaps(
+        current=rew[None, None],
+        predicted=rew[None, None],
         allowed=allowed,
+        grid=GRID,
+        dest_reward=VINConfig.dest_reward,
+        known_s=tt[None, None],
+        fit_days=np.array([0]),
+    )
+    demos = Demonstrations(
         day=np.array(day),
         slot=np.array(slot),
         row=np.array(rows),
         col=np.array(cols_),
         dest=np.array(dest),
         action=np.array(act),
-        demo_role=np.full(len(act), "fit"),
+        role=np.full(len(act), "fit"),
     )
+    return rewards, demos
 
 
 @pytest.mark.parametrize("kind", ["simple", "double"])
 def test_vin_learns_a_fixed_policy(kind: str) -> None:
     torch.manual_seed(0)
     tt, passable = _world()
-    t = _triads(tt, passable, [0, 6, 48, 42, 24])
+    rewards, demos = _triads(tt, passable, [0, 6, 48, 42, 24])
     model = make_model(kind, VINConfig(k=20))
     opt = torch.optim.Adam(model.parameters(), lr=0.01)
-    idx = np.arange(len(t.action))
+    idx = np.arange(len(demos))
     rng = np.random.default_rng(0)
     for _ in range(40):
-        for b in grouped_batches(t, idx, 64, rng):
+        for b in demo_batches(rewards, demos, idx, 64, rng):
             loss = torch.nn.functional.cross_entropy(
-                logits_for(model, t, b), torch.from_numpy(t.action[b])
+                logits_for(model, rewards, demos, b), torch.from_numpy(demos.action[b])
             )
             opt.zero_grad()
             loss.backward()
             opt.step()
-    acc = accuracy(model, t, idx)
+    acc = accuracy(model, rewards, demos, idx)
     assert acc["top1"] > 0.8 and acc["top2"] > 0.95
 
 
 def test_grouped_value_iteration_equals_one_per_state() -> None:
     tt, passable = _world(1)
-    t = _triads(tt, passable, [0, 48])
+    rewards, demos = _triads(tt, passable, [0, 48])
     model = make_model("double", VINConfig(k=10))
-    idx = np.arange(len(t.action))
-    grouped = logits_for(model, t, idx)
-    single = torch.cat([logits_for(model, t, idx[i : i + 1]) for i in range(0, len(idx), 7)])
+    idx = np.arange(len(demos))
+    grouped = logits_for(model, rewards, demos, idx)
+    single = torch.cat(
+        [logits_for(model, rewards, demos, idx[i : i + 1]) for i in range(0, len(idx), 7)]
+    )
     np.testing.assert_allclose(grouped[::7].detach().numpy(), single.detach().numpy(), rtol=1e-5)
 
 
 def test_routes_never_leave_the_map_or_enter_walls() -> None:
     tt, passable = _world(2)
-    t = _triads(tt, passable, [0])
+    rewards, _ = _triads(tt, passable, [0])
     model = make_model("simple", VINConfig(k=10))  # untrained: arbitrary Q values
     rng = np.random.default_rng(0)
     open_nodes = np.flatnonzero(passable.ravel())
     o, d = rng.choice(open_nodes, 50), rng.choice(open_nodes, 50)
     r = plan_routes(
         model,
-        t,
+        rewards,
         tt[None, None].astype(np.float32),
         np.zeros(50, dtype=np.int64),
         np.zeros(50),
@@ -126,26 +152,61 @@ def test_routes_never_leave_the_map_or_enter_walls() -> None:
         assert ((rr >= 0) & (rr < ROWS) & (cc >= 0) & (cc < COLS)).all()
         assert passable[rr, cc].all()
         assert (np.maximum(np.abs(np.diff(rr)), np.abs(np.diff(cc))) == 1).all()
-        assert len(path) <= 4 * ROWS + 1
+        assert len(path) <= GRID.step_cap + 1
+
+
+def _discounted_vi_logits(rewards: RewardMaps, dest: int, k: int, gamma: float) -> np.ndarray:
+    """Reference: K - 1 discounted Bellman backups, as a VI-initialised SimpleVIN runs them.
+
+    Q = r + gamma * V(neighbour) with the border replicated, V = max Q, the destination's V
+    held at 0; logits = Q of the last backup, -inf where a move is not allowed.
+    """
+    r = rewards.current[0, 0].numpy().astype(np.float64)  # [8, R, C]
+    goal = np.zeros((ROWS, COLS), dtype=bool)
+    goal[divmod(dest, COLS)] = True
+    rr, cc = np.meshgrid(np.arange(ROWS), np.arange(COLS), indexing="ij")
+
+    def backup(v: np.ndarray) -> np.ndarray:
+        q = np.empty((8, ROWS, COLS))
+        for a, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+            nb = v[np.clip(rr + dr, 0, ROWS - 1), np.clip(cc + dc, 0, COLS - 1)]
+            q[a] = r[a] + gamma * nb
+        return q
+
+    q = r.copy()
+    v = np.where(goal, 0.0, q.max(axis=0))
+    for _ in range(k - 1):
+        q = backup(v)
+        v = np.where(goal, 0.0, q.max(axis=0))
+    return np.where(rewards.allowed.numpy(), q, -np.inf)
+
+
+@pytest.mark.parametrize("gamma", [1.0, 0.5])
+def test_vi_initialised_vin_is_discounted_value_iteration(gamma: float) -> None:
+    tt, passable = _world()
+    rewards, demos = _triads(tt, passable, [48])
+    model = make_model("simple", VINConfig(k=12, discount=gamma))
+    idx = np.arange(len(demos))
+    with torch.no_grad():
+        got = logits_for(model, rewards, demos, idx).numpy()
+    want = _discounted_vi_logits(rewards, 48, 12, gamma)[:, demos.row, demos.col].T
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    if gamma < 1:  # a discount shrinks the value of distant states towards 0
+        far = _discounted_vi_logits(rewards, 48, 12, 1.0)[:, demos.row, demos.col].T
+        finite = np.isfinite(far)
+        assert (np.abs(got[finite]) <= np.abs(far[finite]) + 1e-5).all()
+        assert (np.abs(got[finite]) < np.abs(far[finite]) - 1e-3).any()
 
 
 @pytest.fixture(scope="module")
-def small_city(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    from cabbie.forecast.job import run_forecast
-    from cabbie.simulate.city import CityConfig
-    from cabbie.simulate.scenario import simulate_city
-
+def small_city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("vin")
     simulate_city(CityConfig(days=11, trips_per_day=250, grid_size=(10, 10)), out, report=False)
     run_forecast(out, "ha", folds=2)
     return out
 
 
-def test_train_cli_writes_model_metrics_and_figure(small_city) -> None:  # type: ignore[no-untyped-def]
-    from typer.testing import CliRunner
-
-    from cabbie.cli import app
-
+def test_train_cli_writes_model_metrics_and_figure(small_city: Path) -> None:
     runner = CliRunner()
     for model in ("simple", "double"):
         res = runner.invoke(
@@ -164,37 +225,69 @@ def test_train_cli_writes_model_metrics_and_figure(small_city) -> None:  # type:
         )
         assert res.exit_code == 0, res.output
     out = small_city / "vin" / "ha-vin"
-    for f in ("model.pt", "metrics.json", "log.csv", "fig5.png", "checkpoint.pt"):
+    for f in ("model.pt", "metrics.json", "log.csv", "fig5.png", "checkpoint.pt", "stage.json"):
         assert (out / f).exists(), f
-    import json
-
     m = json.loads((out / "metrics.json").read_text())
-    assert 0 < m["test"]["top1"] <= m["test"]["top2"] <= 1 and m["test"]["n"] > 0
-    assert m["test_routes"]["n"] > 0 and 0 <= m["test_routes"]["success"] <= 1
+    # Top-1 well above a uniform guess among the (at most 8) moves, top-2 at least top-1.
+    assert 0.3 < m["test"]["top1"] <= m["test"]["top2"] and m["test"]["n"] > 0
+    # From the exact value-iteration start, planned routes reach nearly every destination.
+    assert m["test_routes"]["n"] > 0 and m["test_routes"]["success"] > 0.9
     assert "imitation of the drivers" in res.output
     assert (small_city / "vin" / "simple-vin" / "metrics.json").exists()
     res = runner.invoke(app, ["train", "--run", str(small_city), "--forecast", "gp"])
     assert res.exit_code == 2 and "cabbie forecast" in res.output
 
 
-def test_train_resumes_from_its_checkpoint(small_city) -> None:  # type: ignore[no-untyped-def]
-    from cabbie.vin.train import train
-
+def test_train_resumes_from_its_checkpoint(small_city: Path) -> None:
     first = train(small_city, "simple", epochs=1, name="resume-check")
     log1 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()
     second = train(small_city, "simple", epochs=2, resume=True, name="resume-check")
     log2 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()
     assert len(log1) == 2 and len(log2) == 3 and log2[1] == log1[1]  # epoch 0 kept, 1 added
     assert first["config"]["epochs"] == 1 and second["config"]["epochs"] == 2
-    assert 0 <= second["val_routes"]["success"] <= 1
+    # The best epoch's weights are kept: validation top-1 never drops by resuming.
+    assert second["val"]["top1"] >= first["val"]["top1"]
+    assert second["val_routes"]["n"] > 0 and second["val_routes"]["success"] > 0.9
 
 
-def test_discount_shortens_the_horizon() -> None:
-    tt, passable = _world()
-    t = _triads(tt, passable, [48])
-    far = make_model("simple", VINConfig(k=20))
-    near = make_model("simple", VINConfig(k=20, discount=0.5))
-    idx = np.arange(len(t.action))
-    with torch.no_grad():
-        a, b = logits_for(far, t, idx), logits_for(near, t, idx)
-    assert not torch.allclose(a, b)
+def test_days_come_from_the_runs_split_not_a_forecast(small_city: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(small_city, run, ignore=shutil.ignore_patterns("vin", "forecast"))
+    Run(run).split_path.unlink(missing_ok=True)
+    _, demos, roles = load_vin_data(Run(run), None)  # a simple VIN needs no forecast
+    split = read_split(Run(run).split_path)  # ... and writes the run's split when it has none
+    maps = TrafficMaps.load(run / "ttm.npz")
+    assert list(roles.fit_days) == list(split.fit)
+    for role in ("fit", "val", "test"):
+        days = set(np.unique(demos.day[demos.role == role]).tolist())
+        assert days and days <= set(getattr(split, role)), role
+    assert not set(np.unique(demos.day[demos.role == "none"]).tolist()) & set(split.train)
+    assert len(maps.day) == 11
+    # A forecast made on another split is refused instead of silently mixing days.
+    fc = Run(small_city).forecast_npz("ha")
+    (run / "forecast" / "ha").mkdir(parents=True)
+    with np.load(fc) as z:
+        arrays = dict(z)
+    arrays["role"] = np.roll(arrays["role"], 1)
+    np.savez(Run(run).forecast_npz("ha"), **arrays)
+    with pytest.raises(RunError, match="another split"):
+        load_vin_data(Run(run), "ha")
+
+
+def test_train_records_a_fingerprint_the_pipeline_can_check(small_city: Path) -> None:
+    kw = {"forecast": "ha", "preset": "demo", "epochs": 1, "name": "fp-check"}
+    assert not train_done(small_city, "simple", **kw)
+    train(small_city, "simple", score_routes=False, **kw)
+    assert train_done(small_city, "simple", score_routes=False, **kw)
+    assert not train_done(small_city, "simple", score_routes=False, **{**kw, "epochs": 2})
+    assert not train_done(small_city, "simple", score_routes=False, seed=1, **kw)
+    stage = json.loads((small_city / "vin" / "fp-check" / "stage.json").read_text())
+    assert stage["split"]["kind"] == "days" and stage["split"]["trips"]["test"] > 0
+    demos = small_city / "demos.parquet"
+    saved = demos.read_bytes()
+    try:
+        demos.write_bytes(saved + b"x")  # a changed input
+        assert not train_done(small_city, "simple", score_routes=False, **kw)
+    finally:
+        demos.write_bytes(saved)
+    assert train_done(small_city, "simple", score_routes=False, **kw)

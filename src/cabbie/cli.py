@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -18,7 +19,10 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 from rich.table import Table
+from typer import _click
+from typer.core import TyperGroup
 
+from cabbie.errors import CabbieError
 from cabbie.forecast.models import PRESETS, ForecastSettings
 from cabbie.forecast.registry import FORECASTERS, parse_models
 from cabbie.grid import GridError
@@ -26,19 +30,36 @@ from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, pars
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import READERS, parse_columns, reader_for
 from cabbie.ingest.schema import InputError
+from cabbie.pipeline import PIPELINES, run_pipeline
 from cabbie.run import RunError, read_manifest
 from cabbie.summary import print_summary
 from cabbie.timezone import TimeZoneError
 
+console = Console()
+err = Console(stderr=True, soft_wrap=True)
+
+
+class _Commands(TyperGroup):
+    """Every command runs inside this: a user error (``CabbieError``: bad input, a missing stage,
+    a bad setting) prints one line and exits 2; anything else is a bug and keeps its traceback."""
+
+    def invoke(self, ctx: _click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except CabbieError as exc:
+            err.print(f"[bold red]error:[/] {exc}")
+            raise typer.Exit(code=2) from None
+
+
 app = typer.Typer(
+    cls=_Commands,
     help="cabbie: learn to route like an experienced taxi driver.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
 )
 simulate_app = typer.Typer(help="Generate data to run cabbie on.", no_args_is_help=True)
+_DEMO = PIPELINES["demo"]
 app.add_typer(simulate_app, name="simulate")
-console = Console()
-err = Console(stderr=True, soft_wrap=True)
 
 _USER_ERRORS = (InputError, ConfigError, GridError, RunError, TimeZoneError)
 
@@ -155,10 +176,11 @@ def ingest(
 @app.command()
 def info(run: Annotated[Path, typer.Argument(help="Run directory.")]) -> None:
     """Print the summary of an ingested run."""
+    manifest = read_manifest(run)
     try:
-        print_summary(read_manifest(run), console)
-    except (*_USER_ERRORS, KeyError) as exc:
-        _fail(exc if not isinstance(exc, KeyError) else RunError(f"{run}: incomplete manifest"))
+        print_summary(manifest, console)
+    except KeyError as exc:
+        raise RunError(f"{run / 'manifest.json'}: incomplete manifest (no {exc})") from None
 
 
 @simulate_app.command("sample")
@@ -346,60 +368,57 @@ def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
 
 @app.command("train")
 def train_cmd(
-    run: Annotated[Path, typer.Option("--run", help="Run directory (ingested, with a forecast).")],
+    run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
     model: Annotated[str, typer.Option(help="double or simple.")] = "double",
     forecast: Annotated[
-        str, typer.Option(help="Forecast for the second reward (and the split of days).")
+        str, typer.Option(help="Forecast for a double model's second reward (RUN/forecast/<name>).")
     ] = "ha",
-    preset: Annotated[str, typer.Option(help="paper (Table III) or fast.")] = "fast",
+    preset: Annotated[str, typer.Option(help="paper (Table III), fast or demo.")] = "fast",
     epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint.")] = False,
     seed: Annotated[int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")] = 0,
     split: Annotated[
         str,
-        typer.Option(help="days (the forecast's split) or vehicles (taxis split by id)."),
+        typer.Option(help="days (the run's split.json) or vehicles (taxis split by id)."),
     ] = "days",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
     from cabbie.vin.train import load_vin_metrics, train
 
-    try:
-        with _bars() as tick:
-            train(
-                run,
-                model,
-                forecast=forecast,
-                preset=preset,
-                epochs=epochs,
-                resume=resume,
-                progress=tick,
-                seed=seed,
-                split=split,
-            )
-        table = Table(title="value iteration networks: imitation of the drivers")
-        for col in (
-            "model",
-            "val top-1",
-            "val top-2",
-            "test top-1",
-            "test top-2",
-            "test route success",
-            "parameters",
-        ):
-            table.add_column(col, justify="left" if col == "model" else "right")
-        for name, m in load_vin_metrics(run).items():
-            table.add_row(
-                name,
-                f"{100 * m['val']['top1']:.1f}%",
-                f"{100 * m['val']['top2']:.1f}%",
-                f"{100 * m['test']['top1']:.1f}%",
-                f"{100 * m['test']['top2']:.1f}%",
-                f"{100 * m['test_routes']['success']:.1f}%" if m.get("test_routes") else "-",
-                f"{m['parameters']:,}",
-            )
-        console.print(table)
-    except (*_USER_ERRORS, ValueError) as exc:
-        _fail(exc)
+    with _bars() as tick:
+        train(
+            run,
+            model,
+            forecast=forecast,
+            preset=preset,
+            epochs=epochs,
+            resume=resume,
+            progress=tick,
+            seed=seed,
+            split=split,
+        )
+    table = Table(title="value iteration networks: imitation of the drivers")
+    for col in (
+        "model",
+        "val top-1",
+        "val top-2",
+        "test top-1",
+        "test top-2",
+        "test route success",
+        "parameters",
+    ):
+        table.add_column(col, justify="left" if col == "model" else "right")
+    for name, m in load_vin_metrics(run).items():
+        table.add_row(
+            name,
+            f"{100 * m['val']['top1']:.1f}%",
+            f"{100 * m['val']['top2']:.1f}%",
+            f"{100 * m['test']['top1']:.1f}%",
+            f"{100 * m['test']['top2']:.1f}%",
+            f"{100 * m['test_routes']['success']:.1f}%" if m.get("test_routes") else "-",
+            f"{m['parameters']:,}",
+        )
+    console.print(table)
 
 
 @app.command()
@@ -409,15 +428,13 @@ def evaluate(
         int | None, typer.Option(help="Score at most this many test trips (random).")
     ] = None,
 ) -> None:
-    """Score every router on the test trips; write RUN/report/report.md, .html, results.json."""
+    """Score every router (routing.routers.ROUTERS) on the test trips; write RUN/report/
+    (report.md, report.html, results.json)."""
     from cabbie.evaluation.job import evaluate as run_evaluate
 
-    try:
-        with _bars() as tick:
-            results = run_evaluate(run, max_cases=max_cases, progress=tick)
-        _print_results(results, run)
-    except (*_USER_ERRORS, ValueError) as exc:
-        _fail(exc)
+    with _bars() as tick:
+        results = run_evaluate(run, max_cases=max_cases, progress=tick)
+    _print_results(results, run)
 
 
 def _print_results(results: dict[str, Any], run: Path) -> None:
@@ -449,10 +466,6 @@ def _print_results(results: dict[str, Any], run: Path) -> None:
 
 
 def _pipeline(out: Path, name: str, **overrides: Any) -> None:
-    from dataclasses import replace
-
-    from cabbie.pipeline import PIPELINES, run_pipeline
-
     cfg = replace(PIPELINES[name], **overrides)
     with _bars() as tick:
         results = run_pipeline(out, cfg, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))
@@ -462,26 +475,23 @@ def _pipeline(out: Path, name: str, **overrides: Any) -> None:
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/demo"),
-    seeds: Annotated[int, typer.Option(help="Training seeds per VIN.")] = 3,
+    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = _DEMO.seeds,
+    city_seed: Annotated[
+        int, typer.Option(help="Seed of the built-in city (0: the demo city; see docs/results.md).")
+    ] = _DEMO.city_seed,
 ) -> None:
     """The main job on built-in data, small presets: city -> ingest -> forecasts -> VINs ->
-    evaluation -> report (stages already done in OUT are kept)."""
-    try:
-        _pipeline(out, "demo", seeds=seeds)
-    except (*_USER_ERRORS, ValueError) as exc:
-        _fail(exc)
+    evaluation -> report (stages already done in OUT with the same settings are kept)."""
+    _pipeline(out, "demo", seeds=seeds, city_seed=city_seed)
 
 
 @app.command()
 def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/paper"),
-    seeds: Annotated[int, typer.Option(help="Training seeds per VIN.")] = 3,
+    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = _DEMO.seeds,
 ) -> None:
     """The paper's full settings (Table I forecaster, Table III VIN, 200 epochs): hours."""
-    try:
-        _pipeline(out, "paper", seeds=seeds)
-    except (*_USER_ERRORS, ValueError) as exc:
-        _fail(exc)
+    _pipeline(out, "paper", seeds=seeds)
 
 
 def main() -> None:

@@ -1,20 +1,28 @@
 """The main job, end to end: built-in city -> ingest -> forecasts -> VINs -> evaluation.
 
 ``cabbie demo`` runs it with small presets (minutes on two cores), ``cabbie reproduce`` with the
-paper's (Table I forecaster, Table III VIN: 200 epochs). Every stage whose output exists is
-skipped, so an interrupted run picks up where it stopped (and the neural stages resume from
-their own checkpoints).
+paper's (Table I forecaster, Table III VIN: 200 epochs). A stage is skipped only when its own
+record (``stage.json``: a fingerprint of its settings and input artifacts) matches what it would
+do now, so an interrupted run picks up where it stopped, a changed setting redoes what depends
+on it, and the neural stages resume from their own checkpoints.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-Progress = Callable[[str, int, int], None]
+from cabbie.evaluation.job import evaluate, evaluate_done
+from cabbie.forecast.job import forecast_done, run_forecast
+from cabbie.progress import Progress
+from cabbie.run import Run, fingerprint
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
+from cabbie.vin.train import train, train_done, vin_name
+
 Say = Callable[[str], None]
 
 
@@ -49,17 +57,12 @@ def run_pipeline(
     say: Say = print,
 ) -> dict[str, Any]:
     """Run every stage into ``out``; return the evaluation results (see evaluation.job)."""
-    from cabbie.evaluation.job import evaluate
-    from cabbie.forecast.job import run_forecast
-    from cabbie.simulate.city import CityConfig
-    from cabbie.simulate.scenario import simulate_city
-    from cabbie.vin.train import train, vin_name
-
     t_all = time.perf_counter()
+    run = Run(out)
 
     def stage(name: str, done: bool, fn: Callable[[], object]) -> None:
         if done:
-            say(f"{name}: done before, kept")
+            say(f"{name}: done before with the same settings and inputs, kept")
             return
         t = time.perf_counter()
         fn()
@@ -68,44 +71,44 @@ def run_pipeline(
     city = CityConfig(
         days=cfg.days, trips_per_day=cfg.trips_per_day, grid_size=cfg.grid, seed=cfg.city_seed
     )
-    stage(
-        "built-in city + ingest",
-        (out / "demos.parquet").exists() and (out / "truth" / "scenario.json").exists(),
-        lambda: simulate_city(city, out, progress=progress),
-    )
+    city_fp = fingerprint({"city": asdict(city)})
+
+    def make_city() -> None:
+        simulate_city(city, out, progress=progress)
+        run.mark_done(run.truth_dir, city_fp, stage="city")
+
+    stage("built-in city + ingest", run.stage_done(run.truth_dir, city_fp), make_city)
+    fc_settings: dict[str, Any] = {"preset": cfg.forecast_preset, "epochs": cfg.forecast_epochs}
     for name in cfg.forecasts:
         stage(
             f"forecast {name}",
-            (out / "forecast" / name / "metrics.json").exists(),
+            forecast_done(out, name, **fc_settings),
             lambda name=name: run_forecast(  # type: ignore[misc]
-                out,
-                name,
-                preset=cfg.forecast_preset,
-                epochs=cfg.forecast_epochs,
-                resume=True,
-                progress=progress,
+                out, name, resume=True, progress=progress, **fc_settings
             ),
         )
     for seed in range(cfg.seeds):
         for kind, fc in cfg.vins:
-            name = vin_name(kind, fc, seed)
+            vin: dict[str, Any] = {
+                "forecast": fc,
+                "preset": cfg.vin_preset,
+                "epochs": cfg.vin_epochs,
+                "seed": seed,
+                "score_routes": False,
+            }
             stage(
-                f"train {name}",
-                (out / "vin" / name / "metrics.json").exists(),
-                lambda kind=kind, fc=fc, seed=seed: train(  # type: ignore[misc]
-                    out,
-                    kind,
-                    forecast=fc,
-                    preset=cfg.vin_preset,
-                    epochs=cfg.vin_epochs,
-                    seed=seed,
-                    resume=True,
-                    progress=progress,
-                    score_routes=False,
+                f"train {vin_name(kind, fc, seed)}",
+                train_done(out, kind, **vin),
+                lambda kind=kind, vin=vin: train(  # type: ignore[misc]
+                    out, kind, resume=True, progress=progress, **vin
                 ),
             )
     t = time.perf_counter()
-    results = evaluate(out, progress=progress)
+    if evaluate_done(out):
+        say("evaluate: done before with the same settings and inputs, kept")
+        results: dict[str, Any] = Run(out).read_results()
+    else:
+        results = evaluate(out, progress=progress)
     say(
         f"evaluate: {time.perf_counter() - t:.0f} s; all stages {time.perf_counter() - t_all:.0f} s"
     )

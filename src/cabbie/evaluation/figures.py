@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from cabbie.evaluation.job import Harness, PerCase
+from cabbie.evaluation.harness import Harness, PerCase
 
 
 def _plt() -> Any:
@@ -38,7 +37,7 @@ def fig4_maps(path: Path, h: Harness) -> str:
         for x in range(0, 24, 2)
         if h.maps.slot_start[0] <= x * 3600 < h.maps.slot_start[-1] + h.maps.slot_s
     ]
-    slots = [int((x * 3600 - h.maps.slot_start[0]) // h.maps.slot_s) for x in hours][:6] or [0]
+    slots = [int(s) for s in h.maps.slot_of(np.array(hours) * 3600)][:6] or [0]
     rows = [("GPS-built", _mean_over_moves(h.maps.ttm[day]))]
     if h.has_truth:
         rows.append(
@@ -88,7 +87,7 @@ def fig7_routes(
         return None
     i = int(cand[np.argmax(length[cand])])
     plt = _plt()
-    cols = h.maps.grid.cols
+    grid = h.maps.grid
     fig, ax = plt.subplots(figsize=(7, 6.5))
     im = ax.imshow(_mean_over_moves(h.known[c.day[i], c.slot[i]]), cmap="magma_r")
     fig.colorbar(im, ax=ax, shrink=0.8, label="current map: mean traverse time (s)")
@@ -100,16 +99,18 @@ def fig7_routes(
         color, ls = styles.get(method, (f"C{(k + 3) % 10}", "-"))
         off = 0.08 * (k - len(paths) / 2)  # small offsets so shared stretches stay visible
         td = per[method][0].td_seconds[i]
+        rows, cols = grid.cell(p)
         ax.plot(
-            p % cols + off,
-            p // cols + off,
+            cols + off,
+            rows + off,
             ls,
             color=color,
             lw=2,
             label=f"{method} ({td / 60:.1f} min)" if np.isfinite(td) else method,
         )
-    ax.plot(c.origin[i] % cols, c.origin[i] // cols, "o", color="white", mec="k", ms=10)
-    ax.plot(c.dest[i] % cols, c.dest[i] // cols, "*", color="white", mec="k", ms=14)
+    (o_row, o_col), (d_row, d_col) = grid.cell(c.origin[i]), grid.cell(c.dest[i])
+    ax.plot(o_col, o_row, "o", color="white", mec="k", ms=10)
+    ax.plot(d_col, d_row, "*", color="white", mec="k", ms=14)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.25, 1))
     t0 = int(c.t0[i])
     ax.set_title(

@@ -8,43 +8,27 @@ recorded duration; and, beyond the paper, every route (the driver's included) ti
 of the slots it passes through, the true maps where the run has them (RUN/truth), the GPS-built
 maps otherwise: time-dependent saved time rate against the driver's route timed the same way,
 and regret against the time-dependent oracle. Per test demonstration: top-1 / top-2 action
-accuracy (VINs, and Dijkstra read as a policy). Means and standard deviations over seeds;
-paired bootstrap intervals of the reference model (LSTM-VIN) against every other method.
+accuracy of every router that ranks actions (``Router.rank``: VINs by Q, Dijkstra by time to
+go). Means and standard deviations over seeds; paired bootstrap intervals of the reference
+model (LSTM-VIN) against every other method. The routers are those of
+``routing.routers.ROUTERS``.
 """
 
 from __future__ import annotations
 
-import json
-import re
 import warnings
-from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cabbie.evaluation.cases import Cases, load_cases
-from cabbie.evaluation.scoring import (
-    dijkstra_policy_hits,
-    fill_blanks,
-    mean_std,
-    paired_bootstrap,
-    route_times,
-)
-from cabbie.maps import TrafficMaps, direction_medians, peak_mask
-from cabbie.routing.routers import (
-    RecordedDriver,
-    Router,
-    StaticDijkstra,
-    TimeDependentOracle,
-    VINRouter,
-    load_vin,
-)
-from cabbie.run import RunError
-from cabbie.vin.train import Triads, load_triads, topk_hits
-
-Progress = Callable[[str, int, int], None]
+from cabbie.evaluation.harness import Harness, PerCase, build_harness, label
+from cabbie.evaluation.report import write_report
+from cabbie.evaluation.scoring import mean_std, paired_bootstrap
+from cabbie.progress import Progress
+from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Router, States, make_routers
+from cabbie.run import Run, fingerprint
+from cabbie.vin.train import discover_vins
 
 # Table IV of the paper: top-1, top-2, success rate, saved time rate (%).
 PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
@@ -53,127 +37,18 @@ PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
     "dijkstra": (None, None, 100.0, 46.0),
     "gp-vin": (50.3, 72.8, 99.7, 61.6),
 }
-LABELS = {
-    "lstm-vin": "LSTM-VIN",
-    "simple-vin": "Simple-VIN",
-    "dijkstra": "Dijkstra",
-    "gp-vin": "GS-VIN",
-    "ha-vin": "HA-VIN",
-    "convlstm-vin": "ConvLSTM-VIN",
-    "dijkstra-predicted": "Dijkstra (LSTM forecast)",
-    "td-oracle": "TD oracle",
-    "dijkstra-true-map": "Dijkstra (true departure map)",
-    "driver": "Driver (recorded)",
-}
 REFERENCE = "lstm-vin"
 PERIODS = ("all", "peak", "offpeak")
 METRICS = ("top1", "top2", "success", "saved", "td_saved", "regret")
 
-
-def label(method: str) -> str:
-    """Return the report's name of a method (the paper's where it has one)."""
-    return LABELS.get(method, method)
+__all__ = ["evaluate", "evaluate_done", "label"]  # label: the CLI's table uses it
 
 
-def discover_vins(run: Path) -> dict[str, list[Path]]:
-    """Return RUN/vin/<name>/ model directories by method ('lstm-vin-s2' -> 'lstm-vin')."""
-    out: dict[str, list[Path]] = {}
-    for d in sorted((run / "vin").glob("*/model.pt")):
-        method = re.sub(r"-s\d+$", "", d.parent.name)
-        out.setdefault(method, []).append(d.parent)
-    return out
-
-
-@dataclass
-class PerCase:
-    """One router instance's per-case and per-demonstration results (NaN where not scored)."""
-
-    ok: np.ndarray
-    saved: np.ndarray
-    td_saved: np.ndarray
-    regret: np.ndarray
-    td_seconds: np.ndarray
-    fallback_moves: int
-    moves: int
-    hit1: np.ndarray | None = None
-    hit2: np.ndarray | None = None
-
-
-@dataclass
-class Harness:
-    """The shared test cases and maps every router is scored on."""
-
-    maps: TrafficMaps
-    base: Triads
-    cases: Cases
-    gps: np.ndarray  # filled GPS maps of each slot: the eq. (14) map
-    known: np.ndarray  # filled current maps (known at the start of a slot)
-    score: np.ndarray  # the maps the oracle plans on: the truth (inf: blocked), else gps
-    truth: np.ndarray | None  # the true maps (NaN: no true entry), where the run has them
-    test_demos: np.ndarray
-    split: str
-
-    @property
-    def cap(self) -> int:
-        return 4 * max(self.maps.grid.rows, self.maps.grid.cols)
-
-    def times(self, paths: list[np.ndarray], ok: np.ndarray, *, departure_map: bool) -> Any:
-        c = self.cases
-        kw: dict[str, Any] = {
-            "slot_start": float(self.maps.slot_start[0]),
-            "slot_s": float(self.maps.slot_s),
-            "ok": ok,
-        }
-        if departure_map:
-            return route_times(self.gps, paths, c.day, c.t0, fixed_slot=c.slot, **kw)
-        if self.truth is None:
-            return route_times(self.gps, paths, c.day, c.t0, **kw)
-        return route_times(self.truth, paths, c.day, c.t0, backup=self.gps, **kw)
-
-    @property
-    def has_truth(self) -> bool:
-        return self.truth is not None
-
-
-def build_harness(run: Path, max_cases: int | None = None) -> tuple[Harness, dict[str, list[Path]]]:
-    """Return the harness of RUN and its trained VINs by method."""
-    vins = discover_vins(run)
-    if not vins:
-        raise RunError(f"{run}/vin has no trained model: run `cabbie train --run {run}` first")
-    cfgs = [json.loads((d / "config.json").read_text()) for ds in vins.values() for d in ds]
-    splits = {str(c.get("split", "days")) for c in cfgs}
-    if len(splits) > 1:
-        raise RunError(
-            f"{run}/vin mixes models trained on different splits ({', '.join(sorted(splits))}); "
-            "evaluate them in separate runs"
-        )
-    split = splits.pop()
-    roles_from = next((str(c["forecast"]) for c in cfgs if c["kind"] == "double"), "ha")
-    maps = TrafficMaps.load(run / "ttm.npz")
-    base = load_triads(run, None, split=split, roles_from=roles_from)
-    assert base.current is not None and base.fit_days is not None
-    allowed = base.allowed.numpy()
-    gps = fill_blanks(maps.ttm, base.fit_days, allowed)
-    known = fill_blanks(base.current, base.fit_days, allowed)
-    truth_path = run / "truth" / "ttm.npz"
-    score, truth = gps, None
-    if truth_path.exists():
-        truth = TrafficMaps.load(truth_path).on_days(maps.day).astype(np.float64)
-        # The oracle plans on the truth alone: a cell the truth blocks is no shortcut for it
-        # (GPS lines cut across blocked cells; their filled entries are optimistic).
-        score = np.where(np.isfinite(truth), truth, np.inf)
-    cases = load_cases(run, maps, base.trip_role, max_cases=max_cases)
-    if not len(cases):
-        raise RunError(f"{run}: no test trips to evaluate on")
-    test_demos = np.flatnonzero(base.demo_role == "test")
-    h = Harness(maps, base, cases, gps, known, score, truth, test_demos, split)
-    return h, vins
-
-
-def score_router(h: Harness, router: Router) -> tuple[PerCase, list[np.ndarray]]:
-    """Plan the cases with ``router``; return its timed routes (ratios: see ``relate``) and them."""
+def score_router(h: Harness, router: Router, states: States) -> tuple[PerCase, list[np.ndarray]]:
+    """Plan the cases with ``router`` and rank the test states; return its timed routes (ratios
+    to the oracle and driver: see ``relate``) and the routes."""
     c = h.cases
-    paths = router.plan(c)
+    paths = router.plan(c.queries)
     ok = np.array(
         [
             len(p) > 0 and p[-1] == d and len(p) - 1 <= h.cap
@@ -185,7 +60,13 @@ def score_router(h: Harness, router: Router) -> tuple[PerCase, list[np.ndarray]]
     with np.errstate(all="ignore"):
         saved = (c.real_s - t14) / c.real_s
     nan = np.full(len(c), np.nan)
-    return PerCase(ok, saved, nan, nan, td.seconds, td.fallback_moves, td.moves), paths
+    r = PerCase(ok, saved, nan, nan, td.seconds, td.fallback_moves, td.moves)
+    top = router.rank(states, 2)
+    if top is not None:
+        action = h.demos.action[h.test_demos]
+        r.hit1 = top[:, 0] == action
+        r.hit2 = r.hit1 | (top[:, 1] == action)
+    return r, paths
 
 
 def relate(r: PerCase, oracle: PerCase, driver: PerCase) -> None:
@@ -198,7 +79,7 @@ def relate(r: PerCase, oracle: PerCase, driver: PerCase) -> None:
 def period_masks(h: Harness) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Return (test-case mask, test-demonstration mask) for all, peak and off-peak."""
     cp = h.cases.peak
-    dp = peak_mask(h.maps.slot_start)[h.base.slot[h.test_demos]]
+    dp = h.maps.peak_slots()[h.demos.slot[h.test_demos]]
     return {
         "all": (np.ones(len(cp), dtype=bool), np.ones(len(dp), dtype=bool)),
         "peak": (cp, dp),
@@ -228,86 +109,76 @@ def summarize(h: Harness, r: PerCase) -> dict[str, dict[str, float]]:
     return out
 
 
-def _routers(h: Harness, run: Path, vins: dict[str, list[Path]]) -> list[tuple[str, Router, Any]]:
-    """Return (method, router, extra) for every router; extra: the VIN (model, triads) or maps."""
-    slot0, slot_s = float(h.maps.slot_start[0]), float(h.maps.slot_s)
-    out: list[tuple[str, Router, Any]] = [
-        ("dijkstra", StaticDijkstra("dijkstra", h.known), h.known),
-    ]
-    fc = run / "forecast" / "lstm" / "forecast.npz"
-    if h.split == "days" and fc.exists():
-        pred = fill_blanks(np.load(fc)["pred"], h.base.fit_days, h.base.allowed.numpy())  # type: ignore[arg-type]
-        out.append(("dijkstra-predicted", StaticDijkstra("dijkstra-predicted", pred), pred))
-    if h.truth is not None:  # what Dijkstra could do with perfect knowledge of the departure
-        out.append(("dijkstra-true-map", StaticDijkstra("dijkstra-true-map", h.score), h.score))
-    typical = direction_medians(h.known)
-    for method, dirs in vins.items():
-        triads: Triads | None = None
-        for d in dirs:
-            model, cfg = load_vin(d)
-            if triads is None:
-                fc_name = str(cfg["forecast"]) if cfg["kind"] == "double" else None
-                triads = load_triads(run, fc_name, split=h.split, roles_from=str(cfg["forecast"]))
-            vin = VINRouter(d.name, model, triads, h.known, typical, slot0, slot_s)
-            out.append((method, vin, (model, triads)))
-    return out
+def score_all(
+    h: Harness, routers: list[Router], progress: Progress | None = None
+) -> tuple[dict[str, list[PerCase]], dict[str, list[np.ndarray]]]:
+    """Score every router; return per method its seeds' results and the first seed's routes."""
+    states = h.states()
+    per: dict[str, list[PerCase]] = {}
+    paths: dict[str, list[np.ndarray]] = {}
+    for i, router in enumerate(routers):
+        if progress:
+            progress("evaluate", i, len(routers))
+        r, planned = score_router(h, router, states)
+        per.setdefault(router.method, []).append(r)
+        paths.setdefault(router.method, planned)
+    if progress:
+        progress("evaluate", len(routers), len(routers))
+    for ref in (ORACLE, DRIVER):
+        if ref not in per:
+            raise ValueError(f"no {ref!r} router: ROUTERS must keep it (the others relate to it)")
+    oracle, driver = per[ORACLE][0], per[DRIVER][0]
+    for runs in per.values():
+        for r in runs:
+            relate(r, oracle, driver)
+    return per, paths
+
+
+def evaluate_inputs(run: Run) -> list[Path]:
+    """Return the files of RUN an evaluation reads (ingest, split, truth, forecasts, models)."""
+    paths = [run.ttm, run.trips, run.moves, run.demos, run.split_path, run.truth_ttm]
+    paths += sorted(run.forecast_root.glob("*/forecast.npz"))
+    paths += sorted(run.vin_root.glob("*/model.pt")) + sorted(run.vin_root.glob("*/config.json"))
+    return [p for p in paths if p.exists()]
+
+
+def evaluate_fingerprint(run: Run, max_cases: int | None) -> str:
+    """Return the fingerprint of an evaluation's settings (and router registry) and inputs."""
+    return fingerprint({"max_cases": max_cases, "routers": list(ROUTERS)}, *evaluate_inputs(run))
+
+
+def evaluate_done(run: Path | Run, *, max_cases: int | None = None) -> bool:
+    """Return whether RUN/report holds an evaluation of exactly these settings and inputs."""
+    r = run if isinstance(run, Run) else Run(run)
+    if not r.results.exists():
+        return False
+    return r.stage_done(r.report_dir, evaluate_fingerprint(r, max_cases))
 
 
 def evaluate(
-    run: Path, *, max_cases: int | None = None, progress: Progress | None = None
+    run: Path | Run, *, max_cases: int | None = None, progress: Progress | None = None
 ) -> dict[str, Any]:
     """Score every router of RUN; write RUN/report/ (results.json, report.md/html, figures)."""
-    h, vins = build_harness(run, max_cases)
-    slot0, slot_s = float(h.maps.slot_start[0]), float(h.maps.slot_s)
-    oracle_r = TimeDependentOracle("td-oracle", h.score, slot0, slot_s)
-    routers = _routers(h, run, vins)
-    total = len(routers) + 2
-    tick = progress or (lambda *_: None)
-    tick("evaluate", 0, total)
-    oracle, oracle_paths = score_router(h, oracle_r)
-    driver, _ = score_router(h, RecordedDriver())
-    relate(oracle, oracle, driver)
-    relate(driver, oracle, driver)
-    per: dict[str, list[PerCase]] = {"td-oracle": [oracle], "driver": [driver]}
-    paths: dict[str, list[np.ndarray]] = {"td-oracle": oracle_paths, "driver": h.cases.driver}
-    b, dm = h.base, h.test_demos
-    for i, (method, router, extra) in enumerate(routers):
-        tick("evaluate", i + 2, total)
-        r, planned = score_router(h, router)
-        relate(r, oracle, driver)
-        if isinstance(router, VINRouter):
-            model, triads = extra
-            r.hit1, r.hit2 = topk_hits(model, triads, dm)
-        else:
-            r.hit1, r.hit2 = dijkstra_policy_hits(
-                extra,
-                b.allowed.numpy(),
-                b.day[dm],
-                b.slot[dm],
-                b.row[dm],
-                b.col[dm],
-                b.dest[dm],
-                b.action[dm],
-            )
-        per.setdefault(method, []).append(r)
-        paths.setdefault(method, planned)
-    tick("evaluate", total, total)
-    results = _results(run, h, per, vins)
-    from cabbie.evaluation.report import write_report
-
-    write_report(run, h, results, per, paths)
+    r = run if isinstance(run, Run) else Run(run)
+    h = build_harness(r, max_cases)
+    fp = evaluate_fingerprint(r, max_cases)  # after the harness: it may write split.json
+    r.clear_done(r.report_dir)
+    routers = make_routers(h.setting(r))
+    per, paths = score_all(h, routers, progress)
+    results = _results(r, h, per)
+    write_report(r, h, results, per, paths)
+    r.mark_done(r.report_dir, fp, cases=len(h.cases), routers=[x.name for x in routers])
     return results
 
 
-def _results(
-    run: Path, h: Harness, per: dict[str, list[PerCase]], vins: dict[str, list[Path]]
-) -> dict[str, Any]:
+def _results(run: Run, h: Harness, per: dict[str, list[PerCase]]) -> dict[str, Any]:
     methods: dict[str, Any] = {}
+    trained = discover_vins(run)
     for method, runs in per.items():
         seeds = [summarize(h, r) for r in runs]
         methods[method] = {
             "label": label(method),
-            "models": [d.name for d in vins.get(method, [])],
+            "models": [d.name for d in trained.get(method, [])],  # RUN/vin/<name> folders
             "seeds": len(runs),
             "per_seed": seeds,
             **{
@@ -327,7 +198,7 @@ def _results(
     if ref is not None:
         boot = {other: _bootstrap(h, per[ref], per[other]) for other in per if other != ref}
     return {
-        "run": str(run),
+        "run": str(run.root),
         "split": h.split,
         "truth": h.has_truth,
         "cases": len(h.cases),

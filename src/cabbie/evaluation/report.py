@@ -5,15 +5,15 @@ from __future__ import annotations
 import html
 import math
 import shutil
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-from cabbie.run import write_json
-
-if TYPE_CHECKING:
-    from cabbie.evaluation.job import Harness, PerCase
+from cabbie.evaluation.figures import fig4_maps, fig7_routes, regret_bars
+from cabbie.evaluation.harness import Harness, PerCase, label
+from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
+from cabbie.run import Run, RunError, write_json
+from cabbie.vin.plots import FIG5
 
 Block = tuple[
     str, Any
@@ -43,8 +43,6 @@ def pct(x: dict[str, float] | float | None, *, std: bool = True) -> str:
 
 def main_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Return the paper's Table IV layout: ours beside the published numbers."""
-    from cabbie.evaluation.job import label
-
     header = ["method", "seeds"]
     for k in ("top1", "top2", "success", "saved"):
         header += [COLUMNS[k], "paper"]
@@ -152,16 +150,14 @@ def to_html(blocks: list[Block], title: str) -> str:
 
 
 def write_report(
-    run: Path,
+    run: Run,
     h: Harness,
     results: dict[str, Any],
     per: dict[str, list[PerCase]],
     paths: dict[str, list[np.ndarray]],
 ) -> list[Block]:
     """Write RUN/report/results.json, report.md, report.html and figures; return the blocks."""
-    from cabbie.evaluation.figures import fig4_maps, fig7_routes, regret_bars
-
-    out = run / "report"
+    out = run.report_dir
     out.mkdir(parents=True, exist_ok=True)
     figs = {
         "fig4": fig4_maps(out / "fig4_maps.png", h),
@@ -169,35 +165,33 @@ def write_report(
         "regret": regret_bars(out / "regret.png", results),
     }
     for name, src in (
-        ("fig5_vin.png", run / "vin" / (results["reference"] or "simple-vin") / "fig5.png"),
-        ("fig6_prediction.png", run / "forecast" / "lstm" / "fig6.png"),
+        ("fig5_vin.png", run.vin_dir(results["reference"] or "simple-vin") / FIG5),
+        ("fig6_prediction.png", run.forecast_dir("lstm") / "fig6.png"),
     ):
         if src.exists():
             shutil.copyfile(src, out / name)
             figs[name] = name
     results["figures"] = [v for v in figs.values() if v]
-    write_json(out / "results.json", results)
+    write_json(run.results, results)
     blocks = report_blocks(run, results, figs)
     (out / "report.md").write_text(to_markdown(blocks))
-    (out / "report.html").write_text(to_html(blocks, f"cabbie evaluation: {run}"))
+    (out / "report.html").write_text(to_html(blocks, f"cabbie evaluation: {run.root}"))
     return blocks
 
 
-def report_blocks(run: Path, results: dict[str, Any], figs: dict[str, str | None]) -> list[Block]:
+def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]) -> list[Block]:
     """Return the report's content."""
     r = results
     where = "the built-in city's true maps" if r["truth"] else "the GPS-built maps"
     split = (
-        "test days (the forecast's split)"
-        if r["split"] == "days"
-        else "test taxis (taxis split by id)"
+        "test days (the run's split)" if r["split"] == "days" else "test taxis (taxis split by id)"
     )
     blocks: list[Block] = [
         ("h1", "cabbie evaluation: routes learned from experienced drivers"),
         (
             "p",
-            f"Run {run}: {r['cases']:,} test trips of the {split} ({r['peak_cases']:,} departing "
-            f"in a peak slot), {r['test_demos']:,} test demonstrations; step cap "
+            f"Run {run.root}: {r['cases']:,} test trips of the {split} ({r['peak_cases']:,} "
+            f"departing in a peak slot), {r['test_demos']:,} test demonstrations; step cap "
             f"{r['step_cap']} moves. Mean ± standard deviation over the training seeds of each "
             "model (a single seed shows no ±).",
         ),
@@ -259,12 +253,9 @@ def report_blocks(run: Path, results: dict[str, Any], figs: dict[str, str | None
     return blocks
 
 
-def _prediction_blocks(run: Path) -> list[Block]:
-    from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
-    from cabbie.run import RunError
-
+def _prediction_blocks(run: Run) -> list[Block]:
     try:
-        rows = table_rows(run)
+        rows = table_rows(run.root)
     except RunError:
         return []
     return [

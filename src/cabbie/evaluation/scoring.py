@@ -1,46 +1,17 @@
-"""How routes are timed and compared: filled maps, route times, per-case metrics, statistics.
+"""How routes are timed and compared: route times, statistics over cases and seeds.
 
-Blank entries (no GPS move observed in that slot) get, in order: the median of the same
-(slot, direction, cell) over the fitting days; the median of that direction over all fitting
-data. Moves out of or into a cell no driver ever visited stay unusable (inf). Every router and
-every score sees maps filled this one way.
+Every route is timed on maps filled one way (``routing.fill.fill_blanks``), the same for every
+router.
 """
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
-from cabbie.grid import DIRECTION_STEPS
-from cabbie.maps import direction_medians
-from cabbie.routing.graph import times_to
-
-# direction index by (d_row + 1) * 3 + (d_col + 1); -1 where no single move
-_DIR_OF = np.full(9, -1, dtype=np.int64)
-for _k, (_dr, _dc) in enumerate(DIRECTION_STEPS):
-    _DIR_OF[(_dr + 1) * 3 + (_dc + 1)] = _k
-
-
-def fill_blanks(
-    ttm: npt.NDArray[np.floating], fit_days: np.ndarray, allowed: np.ndarray
-) -> npt.NDArray[np.float64]:
-    """Return ``ttm`` [day, slot, 8, R, C] with blank entries filled (see the module doc).
-
-    ``allowed[8, R, C]``: the usable moves; all others become inf.
-    """
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
-        hist = np.nanmedian(ttm[fit_days], axis=0)  # [slot, 8, R, C]
-    typical = direction_medians(ttm[fit_days])  # [8]
-    typical = np.nan_to_num(
-        typical, nan=float(np.nanmedian(typical)) if np.isfinite(typical).any() else 120.0
-    )
-    out = np.where(np.isfinite(ttm), ttm, hist[None]).astype(np.float64)
-    out = np.where(np.isfinite(out), out, typical[None, None, :, None, None])
-    return np.where(allowed[None, None], out, np.inf)
+from cabbie.grid import direction_of
+from cabbie.maps import slot_of
 
 
 @dataclass
@@ -85,12 +56,14 @@ def route_times(
         act = np.flatnonzero((a >= 0) & (b >= 0))
         if not len(act):
             break
-        ra, ca, rb, cb = a[act] // cols, a[act] % cols, b[act] // cols, b[act] % cols
-        d = _DIR_OF[(rb - ra + 1).clip(0, 2) * 3 + (cb - ca + 1).clip(0, 2)]
+        (ra, ca), (rb, cb) = np.divmod(a[act], cols), np.divmod(b[act], cols)
+        d = direction_of(np.clip(rb - ra, -1, 1), np.clip(cb - ca, -1, 1))
         if fixed_slot is not None:
             s = fixed_slot[act]
         else:
-            s = np.clip(((clock[act] - slot_start) // slot_s).astype(np.int64), 0, n_slots - 1)
+            # A route that took a move with no time (inf) has no slot left: read slot 0's map.
+            t = np.where(np.isfinite(clock[act]), clock[act], slot_start)
+            s = slot_of(t, first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
         w = primary[day[act], s, d, ra, ca]
         if backup is not None:
             miss = ~np.isfinite(w)
@@ -100,42 +73,6 @@ def route_times(
         clock[act] += w
     sec = np.where(ok, clock - t0, np.nan)
     return Timed(sec, fallback, moves)
-
-
-def dijkstra_policy_hits(
-    maps: np.ndarray,
-    allowed: np.ndarray,
-    day: np.ndarray,
-    slot: np.ndarray,
-    row: np.ndarray,
-    col: np.ndarray,
-    dest: np.ndarray,
-    action: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Return top-1 and top-2 hits of Dijkstra read as a policy on ``maps[day, slot]``.
-
-    At a state the actions rank by (move time + shortest remaining time to the destination);
-    one shortest-path tree per (day, slot, destination).
-    """
-    _, _, _, rows, cols = maps.shape
-    hit1, hit2 = np.zeros(len(day), dtype=bool), np.zeros(len(day), dtype=bool)
-    steps = np.array(DIRECTION_STEPS)
-    key = day * 10_000 + slot
-    for k in np.unique(key):
-        sel = np.flatnonzero(key == k)
-        tt = maps[day[sel[0]], slot[sel[0]]]
-        dests, inv = np.unique(dest[sel], return_inverse=True)
-        to = times_to(tt, dests)  # [dest, node]
-        r, c = row[sel], col[sel]
-        nr, nc = r[:, None] + steps[None, :, 0], c[:, None] + steps[None, :, 1]
-        inside = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
-        nxt = np.where(inside, nr * cols + nc, 0)
-        q = tt[:, r, c].T + to[inv[:, None], nxt]
-        q = np.where(inside & allowed[:, r, c].T, q, np.inf)
-        order = np.argsort(q, axis=1, kind="stable")
-        hit1[sel] = order[:, 0] == action[sel]
-        hit2[sel] = hit1[sel] | (order[:, 1] == action[sel])
-    return hit1, hit2
 
 
 def paired_bootstrap(

@@ -2,7 +2,7 @@
 
 Input: reward maps ``R[batch, 9, rows, cols]``: the 8 traverse-time rewards of a slot
 (``vin.rewards.RewardTransform``: in [-1, 0], blanks and moves off the map a large negative) plus a
-destination layer (``dest_reward`` at the destination cell, 0 elsewhere).
+destination layer (``VINConfig.dest_reward`` at the destination cell, 0 elsewhere).
 
 SimpleVIN (Tamar et al. 2016; the authors' 2018 design): ``q_r = conv1x1(R; 9 -> 8)``, then K
 times ``Q = q_r + conv3x3(V; 1 -> 8)``, ``V = max_a Q``, with tied weights; the 8 logits are Q at
@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
 
 
@@ -39,6 +40,10 @@ class VINConfig:
     absorbing_goal: bool = True  # the destination's value is held at 0 (see _clamp_goal)
     vi_init: bool = True  # start from exact value iteration on the rewards (see SubVIN)
     discount: float = 1.0  # gamma: Q = q_r + conv3x3(gamma * V); 1 = shortest time
+    dest_reward: float = 10.0  # the destination layer's value at the destination cell
+    blank: float = -5.0  # the reward of a blank entry or a move off the map (eq. 12: [-1, 0])
+    #: The traverse time assumed for a move that no map gives a time for (planning clock, filling).
+    typical_s: float = 120.0
 
 
 class _Reward(nn.Module):
@@ -186,6 +191,15 @@ class DoubleVIN(nn.Module):
             rc, rp = self.cur.reward(r_cur), self.pred.reward(r_pred)
             q = self.fuse_r(torch.cat([rc, rp], dim=1)) + self.fuse_v(torch.cat([v_c, v_p], dim=1))
         return _mask(q, allowed)
+
+
+def make_model(kind: str, cfg: VINConfig) -> nn.Module:
+    """Return a SimpleVIN ('simple') or DoubleVIN ('double')."""
+    if kind == "simple":
+        return SimpleVIN(cfg)
+    if kind == "double":
+        return DoubleVIN(cfg)
+    raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
 
 
 def action_mask(passable: torch.Tensor) -> torch.Tensor:

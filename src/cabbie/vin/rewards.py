@@ -1,13 +1,22 @@
-"""Reward maps as model inputs: the paper's eq. (12) transform of traverse times."""
+"""A VIN's inputs: the paper's eq. (12) transform of traverse times into reward maps, the maps of
+a run (current and predicted) and the model inputs of (day, slot, destination) keys."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
+from cabbie.db import connect
 from cabbie.grid import Grid
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.ttm import build_ttm
+from cabbie.maps import TrafficMaps
+from cabbie.run import Run, RunError
+from cabbie.vin.model import VINConfig, action_mask
 
 
 @dataclass
@@ -46,3 +55,126 @@ class RewardTransform:
         r = np.where(np.isfinite(r), r, self.blank)
         r = np.where(grid.valid_moves(), r, self.blank)
         return r.astype(np.float32)
+
+
+@dataclass
+class RewardMaps:
+    """A VIN's inputs: eq. (12) reward maps of every (day, slot) and the moves it may take.
+
+    ``current[day, slot]`` are the rewards of the map known when slot ``slot`` begins (the last
+    complete slot's, or with the vehicle split the slot's map of the fit taxis); ``predicted``
+    those of the forecast of that slot (a DoubleVIN's second input; None for a SimpleVIN). A
+    model input adds a destination layer (:func:`model_inputs`). Inputs are looked up by
+    (day, slot, destination), packed into one integer by :meth:`key`.
+    """
+
+    current: torch.Tensor  # [day, slot, 8, R, C] float32 rewards
+    predicted: torch.Tensor | None  # [day, slot, 8, R, C] or None
+    allowed: torch.Tensor  # [8, R, C] bool: the move stays on the map between passable cells
+    grid: Grid
+    dest_reward: float  # the destination layer's value at the destination cell
+    known_s: np.ndarray  # [day, slot, 8, R, C] the current maps in seconds (NaN: no data)
+    fit_days: np.ndarray  # the days whose statistics the rewards were fitted on
+
+    @property
+    def key_shape(self) -> tuple[int, int, int]:
+        """Return (days, slots, cells): the ranges of the three parts of a key."""
+        days, slots = self.current.shape[:2]
+        return int(days), int(slots), self.grid.n_cells
+
+    def key(self, day: np.ndarray, slot: np.ndarray, dest: np.ndarray) -> np.ndarray:
+        """Return one integer per (day, slot, destination node): the identity of a model input.
+
+        Keys sort like the (day, slot, dest) triples they pack (row-major over ``key_shape``).
+        """
+        return np.ravel_multi_index((day, slot, dest), self.key_shape).astype(np.int64)
+
+    def unkey(self, key: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (day, slot, dest) of each key (the inverse of :meth:`key`)."""
+        day, slot, dest = np.unravel_index(key, self.key_shape)
+        return day.astype(np.int64), slot.astype(np.int64), dest.astype(np.int64)
+
+
+def model_inputs(
+    rewards: RewardMaps, day: np.ndarray, slot: np.ndarray, dest: np.ndarray
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Return the model inputs [n, 9, R, C] (current, and predicted) of (day, slot, dest) keys:
+    the 8 rewards of the slot's map and a destination layer."""
+    rows, cols = rewards.grid.rows, rewards.grid.cols
+    goal = torch.zeros(len(day), 1, rows, cols)
+    r, c = rewards.grid.cell(dest)
+    goal[torch.arange(len(day)), 0, torch.from_numpy(r), torch.from_numpy(c)] = rewards.dest_reward
+    d, s = torch.from_numpy(day), torch.from_numpy(slot)
+    cur = torch.cat([rewards.current[d, s], goal], dim=1)
+    pred = None
+    if rewards.predicted is not None:
+        pred = torch.cat([rewards.predicted[d, s], goal], dim=1)
+    return cur, pred
+
+
+def load_rewards(
+    run: Run,
+    maps: TrafficMaps,
+    *,
+    split: str,
+    fit_days: np.ndarray,
+    fit_trips: np.ndarray,
+    passable: np.ndarray,
+    forecast: str | None,
+    cfg: VINConfig,
+) -> RewardMaps:
+    """Return the reward maps of RUN (with the named forecast as the predicted map, if any).
+
+    ``split="days"``: the current map of slot s is that day's slot s - 1 (the last complete
+    one: the slot's own map is built from the very trips being imitated, and their future);
+    the predicted map is RUN/forecast/<forecast>. ``split="vehicles"``: the current map is the
+    slot's own map built from the trips ``fit_trips`` (of the fit taxis) only, and the
+    "predicted" map the same slot's mean over all days of those maps, a historical prior.
+    ``passable[R, C]``: the cells a demonstration visits (the others are blocked).
+    """
+    if split == "days":
+        known = np.full_like(maps.ttm, np.nan)
+        known[:, 1:] = maps.ttm[:, :-1]
+        pred = forecast_maps(run, forecast, fit_days) if forecast else None
+    else:
+        known = fit_vehicle_maps(run, fit_trips, maps)
+        pred = None
+        if forecast:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
+                pred = np.broadcast_to(np.nanmean(known, axis=0), known.shape)
+    rt = RewardTransform(blank=cfg.blank, upper_quantile=0.99).fit(
+        known if split == "vehicles" else maps.ttm, fit_days
+    )
+    return RewardMaps(
+        current=torch.from_numpy(rt.transform(known, maps.grid)),
+        predicted=torch.from_numpy(rt.transform(pred, maps.grid)) if pred is not None else None,
+        allowed=action_mask(torch.from_numpy(passable)),
+        grid=maps.grid,
+        dest_reward=cfg.dest_reward,
+        known_s=known,
+        fit_days=fit_days,
+    )
+
+
+def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
+    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split."""
+    path = run.forecast_npz(forecast)
+    if not path.exists():
+        raise RunError(
+            f"{path} missing: run `cabbie forecast --run {run.root} --model {forecast}` first, "
+            "or train a simple model"
+        )
+    with np.load(path) as z:
+        pred, role = z["pred"], z["role"].astype(str)
+    if not np.array_equal(np.flatnonzero(role == "fit"), fit_days):
+        raise RunError(f"{path} was made on another split of days than {run.split_path}")
+    return np.asarray(pred)
+
+
+def fit_vehicle_maps(run: Run, fit_trips: np.ndarray, maps: TrafficMaps) -> np.ndarray:
+    """Return the TTM built from the moves of ``fit_trips`` only, on ``maps``' day axis."""
+    cfg = IngestConfig.from_dict(run.read_manifest()["config"])
+    ids = ",".join(str(int(i)) for i in fit_trips) or "NULL"
+    sub = build_ttm(connect(), run.moves, maps.grid, cfg, where=f"trip_id IN ({ids})")
+    return sub.on_days(maps.day)

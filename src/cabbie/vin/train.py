@@ -1,10 +1,11 @@
 """``cabbie train``: imitate the drivers' moves with a SimpleVIN or a DoubleVIN.
 
-A training triad (the paper's Algorithm 2) is (current reward map, predicted reward map, state,
-action) built from demos.parquet, RUN/ttm.npz and RUN/forecast/<model>/forecast.npz (the
-out-of-sample forecast of the same day and slot). The current map is the last complete slot's
-(what is known when the slot begins; the slot's own map contains the imitated trips). Days
-keep the forecast's roles: demonstrations of fitting days train, of validation days select the
+A training example (the paper's Algorithm 2) is a model input (current reward map, predicted
+reward map, destination: ``vin.rewards``) and a label (the state and the driver's action:
+``vin.demos``). The current map is the last complete slot's (what is known when the slot
+begins; the slot's own map contains the imitated trips); the predicted one is the out-of-sample
+forecast RUN/forecast/<model> of the same day and slot (DoubleVIN only). Days keep the run's
+split (RUN/split.json): demonstrations of fitting days train, of validation days select the
 epoch, of test days are scored.
 
 Efficiency: demonstrations are grouped by (day, slot, destination); a mini-batch is a set of
@@ -12,17 +13,16 @@ whole groups, value iteration runs once per group and its Q maps are read out at
 states (``bench/vin.py`` measures this against one VI per state).
 
 Writes RUN/vin/<name>/: model.pt, config.json, log.csv, metrics.json (top-1 / top-2 accuracy on
-validation and test demonstrations; success rate of planned routes on test trips).
+validation and test demonstrations; success rate of planned routes on test trips), fig5.png and
+stage.json (the fingerprint of settings and inputs: :func:`train_done`).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import re
 import time
-import warnings
-import zlib
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -32,14 +32,22 @@ import pyarrow.parquet as pq
 import torch
 from torch import nn
 
-from cabbie.ingest.ttm import build_ttm
-from cabbie.maps import TrafficMaps, direction_medians
-from cabbie.run import RunError, write_json
-from cabbie.vin.model import DoubleVIN, SimpleVIN, VINConfig, action_mask, gather_logits
-from cabbie.vin.rewards import RewardTransform
+from cabbie.errors import CabbieError
+from cabbie.maps import TrafficMaps
+from cabbie.progress import Progress
+from cabbie.run import Run, RunError, fingerprint, write_json
+from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
+from cabbie.vin.model import VINConfig, gather_logits, make_model
+from cabbie.vin.plots import FIG5, fig5_longest_trip
+from cabbie.vin.rewards import RewardMaps, model_inputs
+from cabbie.vin.route import route_success
 
-Progress = Callable[[str, int, int], None]
-DEST_REWARD = 10.0
+MODEL = "model.pt"
+CONFIG = "config.json"
+METRICS = "metrics.json"
+LOG = "log.csv"
+CHECKPOINT = "checkpoint.pt"
+LOG_FIELDS = ["epoch", "loss", "val_top1", "val_top2", "seconds"]
 
 
 @dataclass(frozen=True)
@@ -62,160 +70,101 @@ PRESETS = {
 }
 
 
-SPLITS = ("days", "vehicles")
-HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
+@dataclass(frozen=True)
+class Job:
+    """One training job: what to train on which inputs, and where it goes."""
+
+    run: Run
+    kind: str  # "simple" or "double"
+    forecast: str | None  # the predicted map's forecast (DoubleVIN only)
+    split: str
+    cfg: TrainConfig
+    preset: str
+    name: str
+    score_routes: bool
+
+    @property
+    def out(self) -> Path:
+        """Return RUN/vin/<name>."""
+        return self.run.vin_dir(self.name)
+
+    def settings(self) -> dict[str, Any]:
+        """Return every setting the model depends on (the fingerprint's settings part)."""
+        return {
+            "kind": self.kind,
+            "forecast": self.forecast,
+            "split": self.split,
+            "config": asdict(self.cfg),
+            "score_routes": self.score_routes,
+        }
+
+    def inputs(self) -> list[Path]:
+        """Return the run's files the model is made from."""
+        r = self.run
+        paths = [r.demos, r.trips, r.ttm]
+        paths += [r.split_path] if self.split == "days" else [r.moves, r.manifest]
+        if self.forecast is not None and self.split == "days":
+            paths.append(r.forecast_npz(self.forecast))
+        return paths
+
+    def fingerprint(self, *, resume: bool = False) -> str:
+        """Return the fingerprint of settings and inputs. ``resume``: of what a checkpoint
+        depends on (not the epochs, which a resumed run may raise, nor the route check)."""
+        settings = self.settings()
+        if resume:
+            del settings["score_routes"]
+            settings["config"] = {k: v for k, v in settings["config"].items() if k != "epochs"}
+        return fingerprint(settings, *self.inputs())
 
 
-@dataclass
-class Triads:
-    """Everything needed to build mini-batches: rewards per (day, slot) and the demo table.
-
-    ``demo_role`` (per demonstration) and ``trip_role`` (per row of trips.parquet) say which
-    demonstrations train (fit), select the epoch (val) or are scored (test).
-    """
-
-    r_cur: torch.Tensor  # [day, slot, 8, R, C]
-    r_pred: torch.Tensor | None
-    allowed: torch.Tensor  # [8, R, C]
-    day: np.ndarray
-    slot: np.ndarray
-    row: np.ndarray
-    col: np.ndarray
-    dest: np.ndarray  # node
-    action: np.ndarray
-    demo_role: np.ndarray
-    trip_role: np.ndarray = field(default_factory=lambda: np.array([], dtype=str))
-    split: str = "days"
-    current: np.ndarray | None = None  # the raw current maps (seconds) behind r_cur
-    fit_days: np.ndarray | None = None  # days whose statistics the rewards were fitted on
-
-
-def vehicle_roles(vehicles: np.ndarray) -> np.ndarray:
-    """Return fit / val / test per vehicle id, from a stable hash of the id (CRC-32)."""
-    h = np.array([zlib.crc32(str(v).encode()) % HOLDOUT for v in vehicles])
-    return np.where(h == 0, "test", np.where(h == 1, "val", "fit"))
-
-
-def day_roles(run: Path, forecast: str) -> np.ndarray:
-    """Return the role of each day (fit / val / test / history) from RUN's forecast."""
-    fc_path = run / "forecast" / forecast / "forecast.npz"
-    if not fc_path.exists():
-        raise RunError(
-            f"{fc_path} missing: run `cabbie forecast --run {run} --model {forecast}` first "
-            "(the split of days comes from it), or train with --split vehicles"
-        )
-    return np.load(fc_path)["role"].astype(str)
-
-
-def load_triads(
-    run: Path, forecast: str | None, *, split: str = "days", roles_from: str = "ha"
-) -> Triads:
-    """Return the reward maps and demonstrations of RUN (with the named forecast, if any).
-
-    ``split="days"``: days keep the forecast's roles (``roles_from`` names the forecast whose
-    split a model without a forecast uses); the current map of slot s is that day's slot s - 1.
-    ``split="vehicles"``: taxis are split by id; the current map is the slot's own map built
-    from the fit taxis' trips only, and the "predicted" map (for a double VIN) the same
-    slot's mean over all days of those maps, a historical prior.
-    """
-    if split not in SPLITS:
-        raise ValueError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
-    maps = TrafficMaps.load(run / "ttm.npz")
-    trips = pq.read_table(run / "trips.parquet", columns=["trip_id", "vehicle_id", "day"])
-    demos = pq.read_table(run / "demos.parquet")
-    if split == "days":
-        role = day_roles(run, forecast or roles_from)
-        tday = maps.day_positions(trips["day"])
-        trip_role = np.where(tday >= 0, role[np.maximum(tday, 0)], "none")
-        fit_days = np.flatnonzero(role == "fit")
-        # The "current" map of slot s is the last complete slot, s - 1: at the start of slot s
-        # that is what is known. The map of slot s itself is built from the very trips being
-        # imitated (and their future), which would leak the answer (top-1 ~90% for a
-        # current-map-only VIN).
-        known = np.full_like(maps.ttm, np.nan)
-        known[:, 1:] = maps.ttm[:, :-1]
-        pred = np.load(run / "forecast" / forecast / "forecast.npz")["pred"] if forecast else None
-    else:
-        trip_role = vehicle_roles(trips["vehicle_id"].to_numpy(zero_copy_only=False))
-        known = fit_vehicle_maps(run, trips["trip_id"].to_numpy()[trip_role == "fit"], maps)
-        fit_days = np.arange(len(maps.day))
-        pred = None
-        if forecast:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
-                pred = np.broadcast_to(np.nanmean(known, axis=0), known.shape)
-    rt = RewardTransform(upper_quantile=0.99).fit(
-        known if split == "vehicles" else maps.ttm, fit_days
-    )
-    r_cur = torch.from_numpy(rt.transform(known, maps.grid))
-    r_pred = torch.from_numpy(rt.transform(pred, maps.grid)) if pred is not None else None
-    day = maps.day_positions(demos["day"])
-    cols = maps.grid.cols
-    row, col = demos["row"].to_numpy().astype(np.int64), demos["col"].to_numpy().astype(np.int64)
-    visited = np.zeros((maps.grid.rows, cols), dtype=bool)
-    visited[row, col] = True
-    visited[demos["dest_row"].to_numpy(), demos["dest_col"].to_numpy()] = True
-    tid = trips["trip_id"].to_numpy()
-    order = np.argsort(tid)
-    trip_pos = order[np.searchsorted(tid[order], demos["trip_id"].to_numpy())]
-    keep = day >= 0
-    return Triads(
-        r_cur=r_cur,
-        r_pred=r_pred,
-        allowed=action_mask(torch.from_numpy(visited)),
-        day=day[keep],
-        slot=demos["slot"].to_numpy().astype(np.int64)[keep],
-        row=row[keep],
-        col=col[keep],
-        dest=(
-            demos["dest_row"].to_numpy().astype(np.int64) * cols
-            + demos["dest_col"].to_numpy().astype(np.int64)
-        )[keep],
-        action=demos["action"].to_numpy().astype(np.int64)[keep],
-        demo_role=trip_role[trip_pos][keep],
-        trip_role=trip_role,
+def make_job(
+    run: Path | Run,
+    kind: str,
+    *,
+    forecast: str = "ha",
+    preset: str = "fast",
+    epochs: int | None = None,
+    name: str | None = None,
+    seed: int = 0,
+    split: str = "days",
+    score_routes: bool = True,
+) -> Job:
+    """Return the training job of these settings (see :func:`train`)."""
+    if preset not in PRESETS:
+        raise CabbieError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    if kind not in ("simple", "double"):
+        raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
+    cfg = replace(PRESETS[preset], seed=seed)
+    cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
+    return Job(
+        run=run if isinstance(run, Run) else Run(run),
+        kind=kind,
+        forecast=forecast if kind == "double" else None,
         split=split,
-        current=known,
-        fit_days=fit_days,
+        cfg=cfg,
+        preset=preset,
+        name=name or vin_name(kind, forecast, seed),
+        score_routes=score_routes,
     )
 
 
-def fit_vehicle_maps(run: Path, fit_trips: np.ndarray, maps: TrafficMaps) -> np.ndarray:
-    """Return the TTM built from the moves of ``fit_trips`` only, on ``maps``' day axis."""
-    from cabbie.db import connect
-    from cabbie.ingest.config import IngestConfig
-    from cabbie.run import read_manifest
-
-    cfg = IngestConfig.from_dict(read_manifest(run)["config"])
-    ids = ",".join(str(int(i)) for i in fit_trips) or "NULL"
-    sub = build_ttm(connect(), run / "moves.parquet", maps.grid, cfg, where=f"trip_id IN ({ids})")
-    return sub.on_days(maps.day)
+def vin_name(kind: str, forecast: str, seed: int = 0) -> str:
+    """Return the model's directory name: simple-vin or <forecast>-vin, '-s<seed>' past seed 0."""
+    base = f"{forecast}-vin" if kind == "double" else "simple-vin"
+    return base if seed == 0 else f"{base}-s{seed}"
 
 
-def _inputs(
-    t: Triads, day: np.ndarray, slot: np.ndarray, dest: np.ndarray
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Return reward inputs [n, 9, R, C] (current, and predicted) for (day, slot, dest) keys."""
-    rows, cols = t.r_cur.shape[-2:]
-    goal = torch.zeros(len(day), 1, rows, cols)
-    goal[
-        torch.arange(len(day)), 0, torch.from_numpy(dest // cols), torch.from_numpy(dest % cols)
-    ] = DEST_REWARD
-    d, s = torch.from_numpy(day), torch.from_numpy(slot)
-    cur = torch.cat([t.r_cur[d, s], goal], dim=1)
-    pred = torch.cat([t.r_pred[d, s], goal], dim=1) if t.r_pred is not None else None
-    return cur, pred
+# --- mini-batches and logits ------------------------------------------------------------------
 
 
-def grouped_batches(
-    t: Triads, idx: np.ndarray, batch: int, rng: np.random.Generator
-) -> list[np.ndarray]:
-    """Return mini-batches of demonstration indices made of whole (day, slot, dest) groups."""
-    key = (t.day[idx] * 10_000 + t.slot[idx]) * 100_000 + t.dest[idx]
+def grouped_batches(key: np.ndarray, batch: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Return mini-batches of positions into ``key`` made of whole groups of equal keys
+    (``RewardMaps.key``: one (day, slot, dest) group shares one value iteration), in random
+    order, each of at least ``batch`` positions (the last may be smaller)."""
     order = np.argsort(key, kind="stable")
-    idx, key = idx[order], key[order]
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    groups = np.split(idx, starts[1:])
+    sorted_key = key[order]
+    starts = np.flatnonzero(np.r_[True, sorted_key[1:] != sorted_key[:-1]])
+    groups = np.split(order, starts[1:])
     rng.shuffle(groups)
     out, cur, n = [], [], 0
     for g in groups:
@@ -229,64 +178,275 @@ def grouped_batches(
     return out
 
 
-def logits_for(model: nn.Module, t: Triads, idx: np.ndarray) -> torch.Tensor:
-    """Return masked logits [len(idx), 8]: one value iteration per distinct group of ``idx``."""
-    key = (t.day[idx] * 10_000 + t.slot[idx]) * 100_000 + t.dest[idx]
-    _uniq, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    cur, pred = _inputs(t, t.day[idx][first], t.slot[idx][first], t.dest[idx][first])
-    q = model(cur, pred, t.allowed)
+def demo_batches(
+    rewards: RewardMaps,
+    demos: Demonstrations,
+    idx: np.ndarray,
+    batch: int,
+    rng: np.random.Generator,
+) -> list[np.ndarray]:
+    """Return mini-batches of the demonstration indices ``idx`` (see :func:`grouped_batches`)."""
+    key = rewards.key(demos.day[idx], demos.slot[idx], demos.dest[idx])
+    return [idx[b] for b in grouped_batches(key, batch, rng)]
+
+
+def state_logits(
+    model: nn.Module,
+    rewards: RewardMaps,
+    day: np.ndarray,
+    slot: np.ndarray,
+    row: np.ndarray,
+    col: np.ndarray,
+    dest: np.ndarray,
+) -> torch.Tensor:
+    """Return masked logits [n, 8] at states: one value iteration per distinct (day, slot, dest)."""
+    _uniq, first, inverse = np.unique(
+        rewards.key(day, slot, dest), return_index=True, return_inverse=True
+    )
+    cur, pred = model_inputs(rewards, day[first], slot[first], dest[first])
+    q = model(cur, pred, rewards.allowed)
     return gather_logits(
         q,
         torch.from_numpy(inverse),
-        torch.from_numpy(t.row[idx]),
-        torch.from_numpy(t.col[idx]),
-        t.allowed,
+        torch.from_numpy(row),
+        torch.from_numpy(col),
+        rewards.allowed,
     )
 
 
+def logits_for(
+    model: nn.Module, rewards: RewardMaps, demos: Demonstrations, idx: np.ndarray
+) -> torch.Tensor:
+    """Return masked logits [len(idx), 8] at the states of demonstrations ``idx``."""
+    return state_logits(model, rewards, *demos.states(idx))
+
+
+def top_actions(
+    model: nn.Module,
+    rewards: RewardMaps,
+    day: np.ndarray,
+    slot: np.ndarray,
+    row: np.ndarray,
+    col: np.ndarray,
+    dest: np.ndarray,
+    *,
+    k: int = 2,
+    batch: int = 512,
+) -> np.ndarray:
+    """Return [n, k]: at each state the model's ``k`` best actions, best first."""
+    out = np.zeros((len(day), k), dtype=np.int64)
+    model.eval()
+    with torch.no_grad():
+        key = rewards.key(day, slot, dest)
+        for b in grouped_batches(key, batch, np.random.default_rng(0)):
+            logits = state_logits(model, rewards, day[b], slot[b], row[b], col[b], dest[b])
+            out[b] = logits.topk(k, dim=1).indices.numpy()
+    return out
+
+
 def topk_hits(
-    model: nn.Module, t: Triads, idx: np.ndarray, batch: int = 512
+    model: nn.Module, rewards: RewardMaps, demos: Demonstrations, idx: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Return per demonstration of ``idx``: is the driver's action the model's first choice,
     and is it among its first two."""
-    hit1, hit2 = np.zeros(len(idx), dtype=bool), np.zeros(len(idx), dtype=bool)
-    pos = {int(v): i for i, v in enumerate(idx)}
-    model.eval()
-    with torch.no_grad():
-        for b in grouped_batches(t, idx, batch, np.random.default_rng(0)):
-            top = logits_for(model, t, b).topk(2, dim=1).indices.numpy()
-            a = t.action[b]
-            where = np.array([pos[int(v)] for v in b])
-            hit1[where] = top[:, 0] == a
-            hit2[where] = (top[:, 0] == a) | (top[:, 1] == a)
-    return hit1, hit2
+    top = top_actions(model, rewards, *demos.states(idx))
+    a = demos.action[idx]
+    hit1 = top[:, 0] == a
+    return hit1, hit1 | (top[:, 1] == a)
 
 
-def accuracy(model: nn.Module, t: Triads, idx: np.ndarray, batch: int = 512) -> dict[str, float]:
+def accuracy(
+    model: nn.Module, rewards: RewardMaps, demos: Demonstrations, idx: np.ndarray
+) -> dict[str, float]:
     """Return top-1 and top-2 accuracy of the driver's action among the model's choices."""
     if not len(idx):
         return {"top1": float("nan"), "top2": float("nan"), "n": 0}
-    hit1, hit2 = topk_hits(model, t, idx, batch)
+    hit1, hit2 = topk_hits(model, rewards, demos, idx)
     return {"top1": float(hit1.mean()), "top2": float(hit2.mean()), "n": len(idx)}
 
 
-def make_model(kind: str, cfg: VINConfig) -> nn.Module:
-    """Return a SimpleVIN ('simple') or DoubleVIN ('double')."""
-    if kind == "simple":
-        return SimpleVIN(cfg)
-    if kind == "double":
-        return DoubleVIN(cfg)
-    raise ValueError(f"--model {kind!r}: choose 'simple' or 'double'")
+# --- the training loop ------------------------------------------------------------------------
 
 
-def vin_name(kind: str, forecast: str, seed: int = 0) -> str:
-    """Return the model's directory name: simple-vin or <forecast>-vin, '-s<seed>' past seed 0."""
-    base = f"{forecast}-vin" if kind == "double" else "simple-vin"
-    return base if seed == 0 else f"{base}-s{seed}"
+@dataclass
+class Fit:
+    """The state of a training run: what a checkpoint holds."""
+
+    model: nn.Module
+    opt: torch.optim.Optimizer
+    rng: np.random.Generator
+    start: int = 0  # the next epoch
+    best: float = -1.0  # the best validation top-1 so far
+    best_state: dict[str, torch.Tensor] | None = None
+    log: list[dict[str, float]] = field(default_factory=list)
+
+
+def start_fit(job: Job, *, resume: bool) -> Fit:
+    """Return a fresh model and optimiser, or the checkpoint's if ``resume`` and it matches."""
+    model = make_model(job.kind, job.cfg.vin)
+    fit = Fit(model, torch.optim.Adam(model.parameters(), lr=job.cfg.lr), rng=job_rng(job))
+    ck = job.out / CHECKPOINT
+    if not (resume and ck.exists()):
+        return fit
+    state = torch.load(ck, weights_only=False)
+    if state.get("fingerprint", None) not in (None, job.fingerprint(resume=True)):
+        return fit  # made from other settings or inputs: start over
+    model.load_state_dict(state["model"])
+    fit.opt.load_state_dict(state["optim"])
+    fit.start, fit.best, fit.best_state, fit.log = (
+        state["epoch"] + 1,
+        state["best"],
+        state["best_state"],
+        state["log"],
+    )
+    fit.rng = np.random.default_rng(job.cfg.seed + fit.start)
+    return fit
+
+
+def job_rng(job: Job) -> np.random.Generator:
+    """Return the job's generator of mini-batch draws (seeded by the training seed)."""
+    return np.random.default_rng(job.cfg.seed)
+
+
+def run_epoch(
+    fit: Fit,
+    rewards: RewardMaps,
+    demos: Demonstrations,
+    fit_idx: np.ndarray,
+    cfg: TrainConfig,
+    progress: Progress | None = None,
+    task: str = "epoch",
+) -> float:
+    """Train one epoch on the demonstrations ``fit_idx`` (subsampled); return the mean loss."""
+    fit.model.train()
+    idx = fit_idx
+    if cfg.max_train_demos and len(idx) > cfg.max_train_demos:
+        idx = fit.rng.choice(idx, cfg.max_train_demos, replace=False)
+    loss_fn = nn.CrossEntropyLoss()
+    losses = []
+    batches = demo_batches(rewards, demos, idx, cfg.batch, fit.rng)
+    for i, b in enumerate(batches):
+        loss = loss_fn(logits_for(fit.model, rewards, demos, b), torch.from_numpy(demos.action[b]))
+        fit.opt.zero_grad()
+        loss.backward()
+        fit.opt.step()
+        losses.append(loss.item())
+        if progress:
+            progress(task, i + 1, len(batches))
+    return float(np.mean(losses))
+
+
+def save_checkpoint(fit: Fit, epoch: int, path: Path, fp: str) -> None:
+    """Write the training state after ``epoch`` (atomically)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(
+        {
+            "model": fit.model.state_dict(),
+            "optim": fit.opt.state_dict(),
+            "epoch": epoch,
+            "best": fit.best,
+            "best_state": fit.best_state,
+            "log": fit.log,
+            "fingerprint": fp,
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
+def fit_epochs(
+    job: Job,
+    fit: Fit,
+    rewards: RewardMaps,
+    demos: Demonstrations,
+    progress: Progress | None,
+) -> None:
+    """Train from ``fit.start`` to the last epoch; keep the best validation epoch's weights."""
+    cfg, fit_idx, val_idx = job.cfg, demos.of_role("fit"), demos.of_role("val")
+    fp = job.fingerprint(resume=True)
+    for epoch in range(fit.start, cfg.epochs):
+        t0 = time.perf_counter()
+        task = f"{job.name} epoch {epoch + 1}/{cfg.epochs}"
+        loss = run_epoch(fit, rewards, demos, fit_idx, cfg, progress, task)
+        val = accuracy(fit.model, rewards, demos, val_idx)
+        fit.log.append(
+            {
+                "epoch": epoch,
+                "loss": loss,
+                "val_top1": val["top1"],
+                "val_top2": val["top2"],
+                "seconds": time.perf_counter() - t0,
+            }
+        )
+        if val["top1"] > fit.best:
+            fit.best = val["top1"]
+            fit.best_state = {k: v.clone() for k, v in fit.model.state_dict().items()}
+        save_checkpoint(fit, epoch, job.out / CHECKPOINT, fp)
+    if fit.best_state is not None:
+        fit.model.load_state_dict(fit.best_state)
+
+
+# --- results ----------------------------------------------------------------------------------
+
+
+def model_metrics(
+    job: Job, model: nn.Module, rewards: RewardMaps, demos: Demonstrations, roles: Roles
+) -> dict[str, Any]:
+    """Return metrics.json's content: accuracy on validation and test, quick route success."""
+    routes: dict[str, Any] = {"val_routes": None, "test_routes": None}
+    if job.score_routes:  # a quick check; `cabbie evaluate` scores routes in full
+        maps = TrafficMaps.load(job.run.ttm)
+        trips = pq.read_table(job.run.trips)
+        for role in ("val", "test"):
+            routes[f"{role}_routes"] = route_success(
+                model, rewards, maps, trips, roles.trip, role=role, typical_s=job.cfg.vin.typical_s
+            )
+    return {
+        "model": job.kind,
+        "forecast": job.forecast,
+        "preset": job.preset,
+        "split": job.split,
+        "seed": job.cfg.seed,
+        "config": asdict(job.cfg),
+        "val": accuracy(model, rewards, demos, demos.of_role("val")),
+        "test": accuracy(model, rewards, demos, demos.of_role("test")),
+        **routes,
+        "parameters": sum(p.numel() for p in model.parameters()),
+    }
+
+
+def save_outputs(job: Job, fit: Fit, metrics: dict[str, Any]) -> None:
+    """Write model.pt, config.json, log.csv and metrics.json."""
+    out = job.out
+    torch.save(fit.model.state_dict(), out / MODEL)
+    config = {"kind": job.kind, "forecast": job.forecast, "split": job.split, **asdict(job.cfg)}
+    write_json(out / CONFIG, config)
+    with open(out / LOG, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+        w.writeheader()
+        w.writerows(fit.log)
+    write_json(out / METRICS, metrics)
+
+
+def draw_figure(job: Job, model: nn.Module, rewards: RewardMaps, roles: Roles) -> None:
+    """Fig. 5 for the longest test trip."""
+    maps = TrafficMaps.load(job.run.ttm)
+    trips = pq.read_table(job.run.trips)
+    fig5_longest_trip(
+        job.out / FIG5, model, rewards, maps, trips, roles.trip, typical_s=job.cfg.vin.typical_s
+    )
+
+
+def split_info(roles: Roles) -> dict[str, Any]:
+    """Return how the trips were split (recorded in stage.json)."""
+    info: dict[str, Any] = {"kind": roles.split, "trips": roles.counts()}
+    if roles.split == "vehicles":
+        info["rule"] = VEHICLE_RULE
+    return info
 
 
 def train(
-    run: Path,
+    run: Path | Run,
     kind: str,
     *,
     forecast: str = "ha",
@@ -299,177 +459,93 @@ def train(
     split: str = "days",
     score_routes: bool = True,
 ) -> dict[str, Any]:
-    """Train a VIN on RUN's demonstrations; write RUN/vin/<name>/ and return its metrics."""
-    if preset not in PRESETS:
-        raise ValueError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    cfg = replace(PRESETS[preset], seed=seed)
-    cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
-    name = name or vin_name(kind, forecast, seed)
-    out = run / "vin" / name
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    # A simple VIN takes the same days as the double model: the forecast's split.
-    t = load_triads(run, forecast if kind == "double" else None, split=split, roles_from=forecast)
-    by_role = {r: np.flatnonzero(t.demo_role == r) for r in ("fit", "val", "test")}
-    if not len(by_role["fit"]):
-        raise RunError(f"{run}: no training demonstrations in the '{split}' split")
-    model = make_model(kind, cfg.vin)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    ck = out / "checkpoint.pt"
-    start, best, best_state, log = 0, -1.0, None, []
-    if resume and ck.exists():
-        state = torch.load(ck, weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optim"])
-        start, best, best_state, log = (
-            state["epoch"] + 1,
-            state["best"],
-            state["best_state"],
-            state["log"],
-        )
-        rng = np.random.default_rng(cfg.seed + start)
-    loss_fn = nn.CrossEntropyLoss()
-    for epoch in range(start, cfg.epochs):
-        t0 = time.perf_counter()
-        model.train()
-        idx = by_role["fit"]
-        if cfg.max_train_demos and len(idx) > cfg.max_train_demos:
-            idx = rng.choice(idx, cfg.max_train_demos, replace=False)
-        losses = []
-        batches = grouped_batches(t, idx, cfg.batch, rng)
-        for i, b in enumerate(batches):
-            loss = loss_fn(logits_for(model, t, b), torch.from_numpy(t.action[b]))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
-            if progress:
-                progress(f"{name} epoch {epoch + 1}/{cfg.epochs}", i + 1, len(batches))
-        val = accuracy(model, t, by_role["val"])
-        log.append(
-            {
-                "epoch": epoch,
-                "loss": float(np.mean(losses)),
-                "val_top1": val["top1"],
-                "val_top2": val["top2"],
-                "seconds": time.perf_counter() - t0,
-            }
-        )
-        if val["top1"] > best:
-            best, best_state = val["top1"], {k: v.clone() for k, v in model.state_dict().items()}
-        tmp = ck.with_name(f".{ck.name}.tmp")
-        torch.save(
-            {
-                "model": model.state_dict(),
-                "optim": opt.state_dict(),
-                "epoch": epoch,
-                "best": best,
-                "best_state": best_state,
-                "log": log,
-            },
-            tmp,
-        )
-        tmp.replace(ck)
-    if best_state is not None:
-        model.load_state_dict(best_state)
-    metrics = {
-        "model": kind,
-        "forecast": forecast if kind == "double" else None,
-        "preset": preset,
-        "split": split,
-        "seed": seed,
-        "config": asdict(cfg),
-        "val": accuracy(model, t, by_role["val"]),
-        "test": accuracy(model, t, by_role["test"]),
-        # Route success here is a quick check; `cabbie evaluate` scores routes in full.
-        "val_routes": route_success(model, t, run, role="val") if score_routes else None,
-        "test_routes": route_success(model, t, run) if score_routes else None,
-        "parameters": sum(p.numel() for p in model.parameters()),
-    }
-    torch.save(model.state_dict(), out / "model.pt")
-    write_json(
-        out / "config.json", {"kind": kind, "forecast": forecast, "split": split, **asdict(cfg)}
+    """Train a VIN on RUN's demonstrations; write RUN/vin/<name>/ and return its metrics.
+
+    ``forecast`` names the predicted map of a double model (a simple one ignores it).
+    """
+    job = make_job(
+        run,
+        kind,
+        forecast=forecast,
+        preset=preset,
+        epochs=epochs,
+        name=name,
+        seed=seed,
+        split=split,
+        score_routes=score_routes,
     )
-    with open(out / "log.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=["epoch", "loss", "val_top1", "val_top2", "seconds"])
-        w.writeheader()
-        w.writerows(log)
-    write_json(out / "metrics.json", metrics)
-    _figure(model, t, run, out / "fig5.png")
+    job.out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(job.cfg.seed)
+    rewards, demos, roles = load_vin_data(job.run, job.forecast, split=split, cfg=job.cfg.vin)
+    if not len(demos.of_role("fit")):
+        raise RunError(f"{job.run.root}: no training demonstrations in the '{split}' split")
+    fp = job.fingerprint()
+    job.run.clear_done(job.out)  # until this training has finished
+    fit = start_fit(job, resume=resume)
+    fit_epochs(job, fit, rewards, demos, progress)
+    metrics = model_metrics(job, fit.model, rewards, demos, roles)
+    save_outputs(job, fit, metrics)
+    draw_figure(job, fit.model, rewards, roles)
+    job.run.mark_done(job.out, fp, name=job.name, split=split_info(roles))
     return metrics
 
 
-def _figure(model: nn.Module, t: Triads, run: Path, path: Path) -> None:
-    """Fig. 5 for the longest test-day trip."""
-    from cabbie.vin.plots import fig5
-
-    maps = TrafficMaps.load(run / "ttm.npz")
-    trips = pq.read_table(run / "trips.parquet")
-    day = maps.day_positions(trips["day"])
-    test = np.flatnonzero((day >= 0) & (t.trip_role == "test"))
-    if not len(test):
-        return
-    i = int(test[np.argmax(trips["n_cells"].to_numpy()[test])])
-    cols = maps.grid.cols
-    slot = int(trips["slot"][i].as_py())
-    fig5(
-        path,
-        model,
-        t,
-        maps.ttm,
-        day=int(day[i]),
-        slot=slot,
-        origin=int(trips["origin_row"][i].as_py()) * cols + int(trips["origin_col"][i].as_py()),
-        dest=int(trips["dest_row"][i].as_py()) * cols + int(trips["dest_col"][i].as_py()),
-        t0=float(maps.slot_start[slot]),
-        slot_s=maps.slot_s,
-        first_slot_s=float(maps.slot_start[0]),
-        typical=np.full(8, 120.0),
-    )
+def train_done(run: Path | Run, kind: str, **settings: Any) -> bool:
+    """Return whether RUN/vin/<name> holds a model trained with exactly these settings (those of
+    :func:`train`, less ``resume`` and ``progress``) on the run's current inputs."""
+    job = make_job(run, kind, **settings)
+    if not all(p.exists() for p in job.inputs()):
+        return False
+    return (job.out / METRICS).exists() and job.run.stage_done(job.out, job.fingerprint())
 
 
-def route_success(
-    model: nn.Module, t: Triads, run: Path, max_trips: int = 5000, role: str = "test"
-) -> dict[str, float]:
-    """Return the success rate of routes planned for the ``role`` days' trips (origin -> dest)."""
-    from cabbie.timezone import seconds_of_day
-    from cabbie.vin.route import plan_routes
-
-    maps = TrafficMaps.load(run / "ttm.npz")
-    trips = pq.read_table(run / "trips.parquet")
-    day = maps.day_positions(trips["day"])
-    test = np.flatnonzero((day >= 0) & (t.trip_role == role))[:max_trips]
-    if not len(test):
-        return {"success": float("nan"), "n": 0}
-    start = trips["start"].cast("int64").to_numpy()[test] / 1000
-    sod = seconds_of_day(start, maps.tz)
-    cols = maps.grid.cols
-    o = trips["origin_row"].to_numpy()[test] * cols + trips["origin_col"].to_numpy()[test]
-    d = trips["dest_row"].to_numpy()[test] * cols + trips["dest_col"].to_numpy()[test]
-    typical = np.nan_to_num(direction_medians(maps.ttm), nan=120.0)
-    r = plan_routes(
-        model,
-        t,
-        maps.ttm,
-        day[test],
-        sod,
-        o.astype(np.int64),
-        d.astype(np.int64),
-        slot_s=maps.slot_s,
-        first_slot_s=float(maps.slot_start[0]),
-        typical=typical,
-    )
-    return {
-        "success": float(r.success.mean()),
-        "n": len(test),
-        "mean_steps": float(r.steps.mean()),
-    }
+# --- trained models ---------------------------------------------------------------------------
 
 
-def load_vin_metrics(run: Path) -> dict[str, dict[str, Any]]:
+def discover_vins(run: Path | Run) -> dict[str, list[Path]]:
+    """Return RUN/vin/<name>/ model directories by method ('lstm-vin-s2' -> 'lstm-vin')."""
+    r = run if isinstance(run, Run) else Run(run)
+    out: dict[str, list[Path]] = {}
+    for d in sorted(r.vin_root.glob(f"*/{MODEL}")):
+        method = re.sub(r"-s\d+$", "", d.parent.name)
+        out.setdefault(method, []).append(d.parent)
+    return out
+
+
+def model_config(model_dir: Path) -> dict[str, Any]:
+    """Return RUN/vin/<name>/config.json."""
+    cfg: dict[str, Any] = json.loads((model_dir / CONFIG).read_text())
+    return cfg
+
+
+def load_vin(model_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
+    """Return the trained VIN of ``RUN/vin/<name>`` (in eval mode) and its config.json."""
+    cfg = model_config(model_dir)
+    model = make_model(str(cfg["kind"]), VINConfig(**cfg["vin"]))
+    model.load_state_dict(torch.load(model_dir / MODEL, weights_only=True))
+    model.eval()
+    return model, cfg
+
+
+def trained_split(run: Path | Run) -> str:
+    """Return the split RUN's trained VINs share; RunError if none is trained or they differ."""
+    r = run if isinstance(run, Run) else Run(run)
+    dirs = [d for ds in discover_vins(r).values() for d in ds]
+    if not dirs:
+        raise RunError(
+            f"{r.vin_root} has no trained model: run `cabbie train --run {r.root}` first"
+        )
+    splits = {str(model_config(d).get("split", "days")) for d in dirs}
+    if len(splits) > 1:
+        raise RunError(
+            f"{r.vin_root} mixes models trained on different splits ({', '.join(sorted(splits))}); "
+            "evaluate them in separate runs"
+        )
+    return splits.pop()
+
+
+def load_vin_metrics(run: Path | Run) -> dict[str, dict[str, Any]]:
     """Return RUN/vin/*/metrics.json by model name."""
-    return {
-        p.parent.name: json.loads(p.read_text())
-        for p in sorted((run / "vin").glob("*/metrics.json"))
-    }
+    r = run if isinstance(run, Run) else Run(run)
+    found = sorted(r.vin_root.glob(f"*/{METRICS}"))
+    return {p.parent.name: json.loads(p.read_text()) for p in found}
