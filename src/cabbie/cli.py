@@ -25,15 +25,12 @@ from typer.core import TyperGroup
 from cabbie.errors import CabbieError
 from cabbie.forecast.models import PRESETS, ForecastSettings
 from cabbie.forecast.registry import FORECASTERS, parse_models
-from cabbie.grid import GridError
-from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
+from cabbie.ingest.config import IngestConfig, parse_duration, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import READERS, parse_columns, reader_for
-from cabbie.ingest.schema import InputError
 from cabbie.pipeline import PIPELINES, run_pipeline
 from cabbie.run import RunError, read_manifest
 from cabbie.summary import print_summary
-from cabbie.timezone import TimeZoneError
 
 console = Console()
 err = Console(stderr=True, soft_wrap=True)
@@ -59,14 +56,15 @@ app = typer.Typer(
 )
 simulate_app = typer.Typer(help="Generate data to run cabbie on.", no_args_is_help=True)
 _DEMO = PIPELINES["demo"]
+_INGEST = IngestConfig()  # the CLI's defaults are the dataclass's, written once
+
+
+def _minutes(seconds: float) -> str:
+    """Return a duration as the CLI writes it (``20min``)."""
+    return f"{seconds / 60:g}min"
+
+
 app.add_typer(simulate_app, name="simulate")
-
-_USER_ERRORS = (InputError, ConfigError, GridError, RunError, TimeZoneError)
-
-
-def _fail(exc: Exception) -> None:
-    err.print(f"[bold red]error:[/] {exc}")
-    raise typer.Exit(code=2)
 
 
 def _ingest(req: IngestRequest, *, force: bool) -> None:
@@ -108,8 +106,10 @@ def ingest(
             "or 'data' (the data's own 0.1-99.9% extent)."
         ),
     ] = "beijing-4th-ring",
-    slot: Annotated[str, typer.Option(help="Slot length, e.g. 20min.")] = "20min",
-    hours: Annotated[str, typer.Option(help="Local hours kept, START-END.")] = "8-20",
+    slot: Annotated[str, typer.Option(help="Slot length, e.g. 20min.")] = _minutes(_INGEST.slot_s),
+    hours: Annotated[str, typer.Option(help="Local hours kept, START-END.")] = "-".join(
+        f"{h:g}" for h in _INGEST.hours
+    ),
     all_days: Annotated[bool, typer.Option("--all-days", help="Keep weekends too.")] = False,
     tz: Annotated[
         str | None,
@@ -126,14 +126,22 @@ def ingest(
             "[,trip=...] (an error with the other formats, whose columns are fixed)."
         ),
     ] = "",
-    max_speed: Annotated[float, typer.Option(help="Implausible speed, km/h.")] = 150.0,
-    gap: Annotated[str, typer.Option(help="A longer gap between fixes ends a trip.")] = "5min",
-    stay: Annotated[str, typer.Option(help="Standing still this long splits a trip.")] = "5min",
-    min_cells: Annotated[int, typer.Option(help="Drop trips visiting fewer cells.")] = 3,
+    max_speed: Annotated[
+        float, typer.Option(help="Implausible speed, km/h.")
+    ] = _INGEST.max_speed_kmh,
+    gap: Annotated[str, typer.Option(help="A longer gap between fixes ends a trip.")] = _minutes(
+        _INGEST.gap_s
+    ),
+    stay: Annotated[str, typer.Option(help="Standing still this long splits a trip.")] = _minutes(
+        _INGEST.stay_s
+    ),
+    min_cells: Annotated[
+        int, typer.Option(help="Drop trips visiting fewer cells.")
+    ] = _INGEST.min_cells,
     all_trips: Annotated[
         bool, typer.Option("--all-trips", help="With an occupancy flag, keep the empty trips too.")
     ] = False,
-    ttm_stat: Annotated[str, typer.Option(help="mean, median or trimmed.")] = "mean",
+    ttm_stat: Annotated[str, typer.Option(help="mean, median or trimmed.")] = _INGEST.ttm_stat,
     glob: Annotated[
         bool,
         typer.Option(
@@ -145,32 +153,29 @@ def ingest(
     force: Annotated[bool, typer.Option("--force", help="Redo every stage.")] = False,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
-    try:
-        cfg = IngestConfig(
-            tz=tz or reader_for(fmt).default_tz,
-            slot_s=parse_duration(slot),
-            hours=parse_hours(hours),
-            weekdays_only=not all_days,
-            max_speed_kmh=max_speed,
-            gap_s=parse_duration(gap),
-            stay_s=parse_duration(stay),
-            min_cells=min_cells,
-            occupied_only=not all_trips,
-            ttm_stat=ttm_stat,  # type: ignore[arg-type]
-        )
-        req = IngestRequest(
-            fmt=fmt,
-            input=input,
-            out=out,
-            bbox=bbox,
-            size=grid,
-            columns=parse_columns(columns) if columns else {},
-            cfg=cfg,
-            glob=glob,
-        )
-        _ingest(req, force=force)
-    except _USER_ERRORS as exc:
-        _fail(exc)
+    cfg = IngestConfig(
+        tz=tz or reader_for(fmt).default_tz,
+        slot_s=parse_duration(slot),
+        hours=parse_hours(hours),
+        weekdays_only=not all_days,
+        max_speed_kmh=max_speed,
+        gap_s=parse_duration(gap),
+        stay_s=parse_duration(stay),
+        min_cells=min_cells,
+        occupied_only=not all_trips,
+        ttm_stat=ttm_stat,  # type: ignore[arg-type]
+    )
+    req = IngestRequest(
+        fmt=fmt,
+        input=input,
+        out=out,
+        bbox=bbox,
+        size=grid,
+        columns=parse_columns(columns) if columns else {},
+        cfg=cfg,
+        glob=glob,
+    )
+    _ingest(req, force=force)
 
 
 @app.command()
@@ -211,18 +216,15 @@ def simulate_city_cmd(
     ] = False,
 ) -> None:
     """Simulate the built-in city: GPS fixes and true maps, ingested into RUN, with a report."""
-    try:
-        _simulate_city(
-            out,
-            days=days,
-            trips_per_day=trips_per_day,
-            grid=grid,
-            seed=seed,
-            naive_share=naive_share,
-            report=not no_report,
-        )
-    except (*_USER_ERRORS, ValueError) as exc:
-        _fail(exc)
+    _simulate_city(
+        out,
+        days=days,
+        trips_per_day=trips_per_day,
+        grid=grid,
+        seed=seed,
+        naive_share=naive_share,
+        report=not no_report,
+    )
 
 
 def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
@@ -233,7 +235,7 @@ def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
     grid = parse_size(str(kwargs.pop("grid", "20x20")))
     cfg = CityConfig(grid_size=grid, **kwargs)  # type: ignore[arg-type]
     if cfg.days < 1 or cfg.trips_per_day < 1:
-        raise ValueError(f"--days {cfg.days} and --trips-per-day {cfg.trips_per_day} must be >= 1")
+        raise CabbieError(f"--days {cfg.days} and --trips-per-day {cfg.trips_per_day} must be >= 1")
     with _bars() as tick:
         summary = simulate_city(cfg, out, progress=tick, report=report)
     console.print(
