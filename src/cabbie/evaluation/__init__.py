@@ -1,1 +1,1 @@
-"""Evaluation: routers, test cases, scoring, the report."""
+"""Evaluation: test cases, the harness, scoring, the report (the routers: ``routing``)."""

@@ -28,7 +28,7 @@ from cabbie.evaluation.scoring import mean_std, paired_bootstrap
 from cabbie.progress import Progress
 from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Router, States, make_routers
 from cabbie.run import Run, fingerprint
-from cabbie.vin.train import discover_vins
+from cabbie.vin.train import CONFIG, MODEL, discover_vins
 
 # Table IV of the paper: top-1, top-2, success rate, saved time rate (%).
 PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
@@ -138,7 +138,8 @@ def evaluate_inputs(run: Run) -> list[Path]:
     """Return the files of RUN an evaluation reads (ingest, split, truth, forecasts, models)."""
     paths = [run.ttm, run.trips, run.moves, run.demos, run.split_path, run.truth_ttm]
     paths += sorted(run.forecast_root.glob("*/forecast.npz"))
-    paths += sorted(run.vin_root.glob("*/model.pt")) + sorted(run.vin_root.glob("*/config.json"))
+    for name in (MODEL, CONFIG):  # every trained VIN
+        paths += sorted(run.vin_root.glob(f"*/{name}"))
     return [p for p in paths if p.exists()]
 
 
