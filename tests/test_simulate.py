@@ -10,7 +10,8 @@ from scipy.sparse.csgraph import connected_components
 from cabbie.maps import TrafficMaps
 from cabbie.routing.graph import move_graph
 from cabbie.simulate.city import CityConfig, build_city, congestion, day_factors, true_maps
-from cabbie.simulate.scenario import simulate_city
+from cabbie.simulate.report import headroom
+from cabbie.simulate.scenario import generate, simulate_city
 
 
 @pytest.mark.parametrize("size", [(12, 12), (20, 20), (32, 24)])
@@ -84,6 +85,11 @@ def test_scenario_writes_input_truth_run_and_report(small_run: tuple[Path, dict]
     trips = pq.read_table(out / "truth" / "trips.parquet")
     mins = trips["duration_s"].to_numpy() / 60
     assert 8 < np.median(mins) < 40
+    # Every route stays well inside the step cap (Grid.step_cap), so the cap never shapes a route.
+    paths = pq.read_table(out / "truth" / "paths.parquet")
+    trip = np.stack([paths["day_index"].to_numpy(), paths["trip"].to_numpy()])
+    moves = np.unique(trip, axis=1, return_counts=True)[1] - 1
+    assert moves.max() < build_city(CityConfig()).grid.step_cap // 2
 
 
 def test_gps_maps_approach_the_truth(small_run: tuple[Path, dict]) -> None:
@@ -111,8 +117,6 @@ def test_report_numbers_are_present_and_plausible(small_run: tuple[Path, dict]) 
 
 
 def test_deterministic_for_a_seed(tmp_path: Path) -> None:
-    from cabbie.simulate.scenario import generate
-
     cfg = CityConfig(days=2, trips_per_day=150, grid_size=(12, 12))
     generate(cfg, tmp_path / "a")
     generate(cfg, tmp_path / "b")
@@ -123,9 +127,6 @@ def test_deterministic_for_a_seed(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_experienced_drivers_beat_naive_and_dijkstra(tmp_path: Path) -> None:
-    from cabbie.simulate.report import headroom
-    from cabbie.simulate.scenario import generate
-
     generate(CityConfig(days=8), tmp_path)
     h = headroom(tmp_path, TrafficMaps.load(tmp_path / "truth" / "ttm.npz"))
     assert h["experienced_driver_slower_mean"] < h["naive_driver_slower_mean"]
