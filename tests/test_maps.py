@@ -12,7 +12,7 @@ from cabbie.db import connect
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm, calendar_days
-from cabbie.maps import TrafficMaps
+from cabbie.maps import TrafficMaps, slot_of
 from cabbie.vin.rewards import RewardTransform
 
 GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=3, cols=3)
@@ -125,3 +125,13 @@ def test_day_positions(moves: Path) -> None:
     maps = build_ttm(connect(), moves, GRID, CFG)
     dates = pa.array([MON2, SAT, MON, date(2030, 1, 1)], pa.date32())
     assert maps.day_positions(dates).tolist() == [5, -1, 0, -1]
+
+
+def test_slot_of_clips_and_reads_slot_0_for_a_time_that_is_not_finite() -> None:
+    got = slot_of(
+        np.array([0.0, 1199.0, 1200.0, -5.0, 1e9, np.nan, np.inf, -np.inf]),
+        first_s=0.0,
+        slot_s=1200,
+        n_slots=3,
+    )
+    assert got.tolist() == [0, 0, 1, 0, 2, 0, 0, 0]

@@ -32,6 +32,9 @@ def slot_of(
     of slot 0), clipped into ``0 .. n_slots - 1`` so that a time before the first slot or after
     the last one reads the nearest slot's map."""
     s = (np.asarray(seconds, dtype=np.float64) - first_s) // slot_s
+    # A time that is not finite (a route through a blocked move) has no slot: read slot 0, as
+    # NaN would otherwise cast to -2**63 and break every index taken with it.
+    s = np.where(np.isfinite(s), s, 0)
     return np.clip(s, 0, n_slots - 1).astype(np.int64)
 
 

@@ -62,8 +62,7 @@ def route_times(
             s = fixed_slot[act]
         else:
             # A route that took a move with no time (inf) has no slot left: read slot 0's map.
-            t = np.where(np.isfinite(clock[act]), clock[act], slot_start)
-            s = slot_of(t, first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
+            s = slot_of(clock[act], first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
         w = primary[day[act], s, d, ra, ca]
         if backup is not None:
             miss = ~np.isfinite(w)
