@@ -1,7 +1,27 @@
-"""How routes are timed and compared: route times, statistics over cases and seeds.
+"""How routes are timed and compared: route times, blocked moves, statistics over cases and seeds.
 
 Every route is timed on maps filled one way (``routing.fill.fill_blanks``), the same for every
 router.
+
+**Blocked moves.** A route that takes a blocked move is not a route: in the time-dependent
+metrics it is a failed route (``Timed.seconds`` NaN, ``Timed.blocked`` True), never timed on a
+fallback map. Which moves are blocked is the harness's rule (``evaluation.harness``):
+
+- *with truth* (the built-in city): a move whose true entry is not finite (the simulator writes
+  NaN exactly where a move is impossible: a river, a palace, the map's edge) on a day the truth
+  covers; the harness's ``score`` map has inf there, so the oracle never takes one.
+- *without truth*: a move (direction, row, col) with no finite entry in the run's GPS maps on
+  any day and slot: no driver was ever seen making it (``never_seen``).
+
+What still falls back (``Timed.fallback_moves``): a move whose primary entry is not finite and
+which is not blocked. With truth that is only a move on a day the truth does not cover (none on
+the built-in city, whose truth has every day of the GPS maps); without truth the GPS maps are
+the primary maps and nothing falls back. The eq. (14) metric (the departure slot's own GPS map
+for every move) is the paper's and knows no blocked moves.
+
+**Distribution** (``regret_stats``): mean, median, p90, p99 and the share above 25% of the
+regrets of the routes that were scored (successful, not blocked); ``revisits`` flags routes
+that enter a cell twice.
 """
 
 from __future__ import annotations
@@ -13,14 +33,24 @@ import numpy as np
 from cabbie.grid import direction_of
 from cabbie.maps import slot_of
 
+#: A route's regret counts as large above this (share of routes > 25% slower than the oracle).
+LARGE_REGRET = 0.25
+
 
 @dataclass
 class Timed:
-    """Arrival times of routes and how many of their moves fell back from the primary map."""
+    """Arrival times of routes, which took a blocked move, how many moves fell back."""
 
-    seconds: np.ndarray  # travel time; NaN for failed routes
+    seconds: np.ndarray  # travel time; NaN for failed and blocked routes
+    blocked: np.ndarray  # bool: the route (one that reached) took a blocked move
     fallback_moves: int
     moves: int
+
+
+def never_seen(ttm: np.ndarray) -> np.ndarray:
+    """Return mask[dir, row, col]: True where ``ttm[day, slot, dir, row, col]`` has no finite
+    entry on any day and slot (a move no GPS trace ever made)."""
+    return ~np.isfinite(ttm).any(axis=(0, 1))
 
 
 def route_times(
@@ -34,26 +64,25 @@ def route_times(
     ok: np.ndarray,
     fixed_slot: np.ndarray | None = None,
     backup: np.ndarray | None = None,
+    blocked: np.ndarray | None = None,
 ) -> Timed:
     """Time every route ``paths[i]`` from ``t0[i]`` on ``primary[day, slot, dir, row, col]``.
 
     Each move takes the entry of the slot in which it starts (time-dependent), or of
-    ``fixed_slot[i]`` for every move (the paper's "TTM invariant assumption"). Where
-    ``primary`` is not finite the entry of ``backup`` is used and counted. Routes with
-    ``ok[i]`` false get NaN. Vectorised over routes, one step of all routes at a time.
+    ``fixed_slot[i]`` for every move (the paper's "TTM invariant assumption"). A move where
+    ``blocked[day, slot, dir, row, col]`` is True stops its route: the route is flagged and its
+    time is NaN. Elsewhere, where ``primary`` is not finite the entry of ``backup`` is used and
+    counted. Routes with ``ok[i]`` false get NaN (and are never flagged). Vectorised over
+    routes, one step of all routes at a time. Returns the ``Timed`` routes.
     """
     n_slots, cols = primary.shape[1], primary.shape[-1]
-    n = len(paths)
-    length = max((len(p) for p in paths), default=0)
-    pad = np.full((n, max(length, 1)), -1, dtype=np.int64)
-    for i, p in enumerate(paths):
-        if ok[i]:
-            pad[i, : len(p)] = p
+    pad = _padded(paths, ok)
     clock = t0.astype(np.float64).copy()
+    hit = np.zeros(len(paths), dtype=bool)
     fallback = moves = 0
-    for k in range(length - 1):
+    for k in range(pad.shape[1] - 1):
         a, b = pad[:, k], pad[:, k + 1]
-        act = np.flatnonzero((a >= 0) & (b >= 0))
+        act = np.flatnonzero((a >= 0) & (b >= 0) & ~hit)
         if not len(act):
             break
         (ra, ca), (rb, cb) = np.divmod(a[act], cols), np.divmod(b[act], cols)
@@ -63,15 +92,61 @@ def route_times(
         else:
             # A route that took a move with no time (inf) has no slot left: read slot 0's map.
             s = slot_of(clock[act], first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
-        w = primary[day[act], s, d, ra, ca]
+        where = (day[act], s, d, ra, ca)
+        if blocked is not None:
+            stop = blocked[where]
+            hit[act[stop]] = True
+            act, where = act[~stop], tuple(x[~stop] for x in where)
+        w = primary[where]
         if backup is not None:
             miss = ~np.isfinite(w)
             fallback += int(miss.sum())
-            w = np.where(miss, backup[day[act], s, d, ra, ca], w)
+            w = np.where(miss, backup[where], w)
         moves += len(act)
         clock[act] += w
-    sec = np.where(ok, clock - t0, np.nan)
-    return Timed(sec, fallback, moves)
+    sec = np.where(ok & ~hit, clock - t0, np.nan)
+    return Timed(sec, hit, fallback, moves)
+
+
+def _padded(paths: list[np.ndarray], ok: np.ndarray) -> np.ndarray:
+    """Return [n, longest] node sequences of the ``ok`` routes, -1 after a route's end."""
+    length = max((len(p) for p in paths), default=0)
+    pad = np.full((len(paths), max(length, 1)), -1, dtype=np.int64)
+    for i, p in enumerate(paths):
+        if ok[i]:
+            pad[i, : len(p)] = p
+    return pad
+
+
+def reaches(paths: list[np.ndarray], dest: np.ndarray, cap: int) -> np.ndarray:
+    """Return per route whether it ends at its destination within ``cap`` moves."""
+    return np.array(
+        [len(p) > 0 and p[-1] == d and len(p) - 1 <= cap for p, d in zip(paths, dest, strict=True)],
+        dtype=bool,
+    )
+
+
+def revisits(paths: list[np.ndarray]) -> np.ndarray:
+    """Return per route whether it enters some cell more than once."""
+    return np.array([len(np.unique(p)) < len(p) for p in paths], dtype=bool)
+
+
+def regret_stats(regret: np.ndarray) -> dict[str, float]:
+    """Return mean, median, p90, p99 and the share above ``LARGE_REGRET`` of the finite values
+    of ``regret`` (the routes scored); NaN for each when there is none."""
+    v = regret[np.isfinite(regret)]
+    if not len(v):
+        return dict.fromkeys(
+            ("regret", "regret_median", "regret_p90", "regret_p99", "regret_over_25"), np.nan
+        )
+    median, p90, p99 = np.percentile(v, [50, 90, 99])
+    return {
+        "regret": float(v.mean()),
+        "regret_median": float(median),
+        "regret_p90": float(p90),
+        "regret_p99": float(p99),
+        "regret_over_25": float(np.mean(v > LARGE_REGRET)),
+    }
 
 
 def paired_bootstrap(
