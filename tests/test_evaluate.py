@@ -8,13 +8,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
 from cabbie.evaluation.harness import label
 from cabbie.evaluation.job import evaluate, evaluate_done
-from cabbie.evaluation.report import COLUMNS, MAIN_ROWS, pct
+from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import Grid, direction_of
 from cabbie.maps import TrafficMaps
@@ -53,6 +54,7 @@ def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> Non
     assert list(m) == [
         "td-oracle",
         "driver",
+        "driver-true",
         "dijkstra",
         "dijkstra-true-map",
         "ha-vin",
@@ -79,9 +81,30 @@ def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> Non
             assert v[period]["cases"]["mean"] > 0
         assert v["peak"]["cases"]["mean"] + v["offpeak"]["cases"]["mean"] == evaluated["cases"]
     # Dijkstra finds a path on the filled maps for every case; the VINs nearly always arrive.
-    assert m["dijkstra"]["all"]["success"]["mean"] == 1
-    assert m["simple-vin"]["all"]["success"]["mean"] > 0.9
-    assert m["ha-vin"]["all"]["success"]["mean"] > 0.9
+    assert m["dijkstra"]["all"]["reached"]["mean"] == 1
+    assert m["simple-vin"]["all"]["reached"]["mean"] > 0.9
+    assert m["ha-vin"]["all"]["reached"]["mean"] > 0.9
+    # A route through a move the truth blocks fails: Dijkstra on the GPS map cuts across
+    # blocked cells (their filled entries are optimistic); the oracle and the true path never.
+    assert evaluated["blocked_rule"] == "truth"
+    assert m["dijkstra"]["all"]["blocked"]["mean"] > 0.05
+    for name, v in m.items():
+        for period in ("all", "peak", "offpeak"):
+            p = v[period]
+            assert p["success"]["mean"] + p["blocked"]["mean"] == pytest.approx(
+                p["reached"]["mean"]
+            ), name
+    for name in ("td-oracle", "driver-true", "dijkstra-true-map"):
+        assert m[name]["all"]["blocked"]["mean"] == 0 and m[name]["all"]["success"]["mean"] == 1
+        assert m[name]["all"]["revisit"]["mean"] == 0 and m[name]["fallback_share"] == 0
+    # The drivers' true paths: every test trip maps to one, and they are no slower than the
+    # GPS-matched routes (which cut corners a real car cannot).
+    assert evaluated["true_paths"] == {"mapped": evaluated["cases"], "unmapped": 0}
+    assert m["driver-true"]["label"] == "Driver (true path)"
+    assert m["driver-true"]["all"]["regret"]["mean"] <= m["driver"]["all"]["regret"]["mean"]
+    for v in m.values():  # the distribution is ordered
+        a = v["all"]
+        assert a["regret_median"]["mean"] <= a["regret_p90"]["mean"] <= a["regret_p99"]["mean"]
     # Actions are ranked by the methods that rank them (VIN: Q, Dijkstra: time to go) ...
     for name in ("dijkstra", "dijkstra-true-map", "ha-vin", "simple-vin"):
         top1, top2 = m[name]["all"]["top1"]["mean"], m[name]["all"]["top2"]["mean"]
@@ -111,10 +134,58 @@ def test_report_tables_show_the_numbers_of_results_json(city: Path, evaluated: d
         row = _md_row(every, m["label"])
         assert row[2] == f"{int(m['all']['cases']['mean']):,}"
         assert row[3:9] == [pct(m["all"][k]) for k in COLUMNS]
+    dist = md.split("## How the routes are distributed")[1]  # all trips first
+    for m in evaluated["methods"].values():
+        row = _md_row(dist, m["label"])
+        assert row[1] == str(m["seeds"])
+        assert row[2:] == [pct(m["all"][k], std=False) for k in DIST_COLUMNS], m["label"]
     page = (city / "report" / "report.html").read_text()
-    assert page.count("<table>") >= 5 and "Simple-VIN" in page
+    assert page.count("<table>") >= 8 and "Simple-VIN" in page
+    assert "How the routes are distributed" in page and "Driver (true path)" in page
     for f in evaluated["figures"]:
         assert (city / "report" / f).stat().st_size > 1000, f
+
+
+def test_routes_parquet_holds_every_route_of_every_router(city: Path, evaluated: dict) -> None:  # type: ignore[type-arg]
+    t = pq.read_table(city / "report" / "routes.parquet")
+    assert t.schema == ROUTES_SCHEMA
+    n = evaluated["cases"]
+    m = evaluated["methods"]
+    models = [(k, k) for k in m if k not in ("simple-vin", "ha-vin")]
+    models += [("ha-vin", "ha-vin"), ("simple-vin", "simple-vin"), ("simple-vin", "simple-vin-s1")]
+    counts = t.group_by(["method", "model"]).aggregate([("trip_id", "count")]).to_pylist()
+    assert {(r["method"], r["model"]): r["trip_id_count"] for r in counts} == dict.fromkeys(
+        models, n
+    )
+    rows = t.to_pydict()
+    success, blocked = np.array(rows["success"]), np.array(rows["blocked"])
+    td, regret = np.array(rows["td_seconds"]), np.array(rows["regret"])
+    assert np.array_equal(np.isfinite(td), success) and not (success & blocked).any()
+    assert np.isnan(regret[~success]).all()
+    method, model = np.array(rows["method"]), np.array(rows["model"])
+    assert np.allclose(regret[(method == "td-oracle") & success], 0)
+    # Per model, the rows agree with results.json's per-seed numbers.
+    for k, v in m.items():
+        for seed, name in enumerate(dict.fromkeys(model[method == k].tolist())):
+            sel = model == name
+            assert success[sel].mean() == pytest.approx(v["per_seed"][seed]["all"]["success"])
+            assert blocked[sel].mean() == pytest.approx(v["per_seed"][seed]["all"]["blocked"])
+            assert np.nanmean(regret[sel]) == pytest.approx(v["per_seed"][seed]["all"]["regret"])
+    # The cells are the routes: 8-connected steps from the trip's origin, at its departure.
+    trips = pq.read_table(city / "trips.parquet").to_pydict()
+    at = {tid: i for i, tid in enumerate(trips["trip_id"])}
+    cols = TrafficMaps.load(city / "ttm.npz").grid.cols
+    for i in range(0, t.num_rows, 97):
+        j, cells = at[rows["trip_id"][i]], np.array(rows["cells"][i])
+        if not len(cells):  # no route at all (a failure)
+            assert not success[i]
+            continue
+        assert divmod(int(cells[0]), cols) == (trips["origin_row"][j], trips["origin_col"][j])
+        assert rows["day"][i] == trips["day"][j] and rows["depart_utc"][i] == trips["start"][j]
+        steps = np.abs(np.diff(np.stack(np.divmod(cells, cols)), axis=1))
+        assert steps.max(initial=1) <= 1 and (steps.sum(axis=0) > 0).all()
+        if success[i]:
+            assert divmod(int(cells[-1]), cols) == (trips["dest_row"][j], trips["dest_col"][j])
 
 
 def test_evaluate_records_a_fingerprint(city: Path, evaluated: dict) -> None:  # type: ignore[type-arg]
@@ -160,7 +231,7 @@ def test_add_a_router_as_the_architecture_notes_say(
     s = r["methods"]["straight"]
     assert list(r["methods"])[-1] == "straight" and s["seeds"] == 1
     assert s["all"]["cases"]["mean"] == r["cases"] == 40
-    assert s["all"]["success"]["mean"] == 1  # a straight line is never longer than the cap
+    assert s["all"]["reached"]["mean"] == 1  # a straight line is never longer than the cap
     assert (
         "straight" in r["bootstrap"]
         and "| straight |" in (run / "report" / "report.md").read_text()

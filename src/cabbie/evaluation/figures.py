@@ -66,13 +66,13 @@ def fig4_maps(path: Path, h: Harness) -> str:
     return path.name
 
 
-def fig7_routes(
-    path: Path, h: Harness, per: dict[str, list[PerCase]], paths: dict[str, list[np.ndarray]]
-) -> str | None:
-    """One peak test trip: every method's route (seed 0) over the departure's current map."""
+def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | None:
+    """One peak test trip: every method's route (seed 0) over the departure's current map;
+    returns the file name, or None when there is no such trip."""
     ref = next((m for m in ("lstm-vin", "gp-vin", "ha-vin", "simple-vin") if m in per), None)
     if ref is None or "dijkstra" not in per:
         return None
+    paths = {method: runs[0].routes for method, runs in per.items()}
     c = h.cases
     ok = per[ref][0].ok & per["dijkstra"][0].ok & c.peak
     differs = np.array(

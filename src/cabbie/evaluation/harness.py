@@ -1,6 +1,14 @@
 """The harness: the test cases, maps and demonstrations every router is scored on, and the
 per-case results of one router. Built once per evaluation (:func:`build_harness`); the job, the
-report and the figures read it."""
+report and the figures read it.
+
+Which moves the time-dependent scoring blocks (``Harness.blocked``, the rule of
+``evaluation.scoring``): with truth, a move whose true entry is not finite on a day the truth
+covers (``score`` is inf there); without truth, a move never seen in the run's GPS maps on any
+day or slot (``score`` is inf there too, so the oracle never takes one). With truth the primary
+TD maps are the true ones and a move falls back to the filled GPS map only on a day the truth
+does not cover; without truth the filled GPS maps are primary and nothing falls back.
+"""
 
 from __future__ import annotations
 
@@ -8,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cabbie.evaluation.cases import Cases, load_cases
-from cabbie.evaluation.scoring import Timed, route_times
+from cabbie.evaluation.cases import Cases, load_cases, true_routes
+from cabbie.evaluation.scoring import Timed, never_seen, route_times
 from cabbie.maps import TrafficMaps
 from cabbie.routing.fill import fill_blanks
-from cabbie.routing.routers import Setting, States
+from cabbie.routing.routers import RecordedDriver, Router, Setting, States
 from cabbie.run import Run, RunError
 from cabbie.vin.demos import Demonstrations, load_vin_data
 from cabbie.vin.train import trained_split
@@ -28,7 +36,10 @@ LABELS = {
     "td-oracle": "TD oracle",
     "dijkstra-true-map": "Dijkstra (true departure map)",
     "driver": "Driver (recorded)",
+    "driver-true": "Driver (true path)",
 }
+#: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
+DRIVER_TRUE = "driver-true"
 
 
 def label(method: str) -> str:
@@ -40,15 +51,24 @@ def label(method: str) -> str:
 class PerCase:
     """One router instance's per-case and per-demonstration results (NaN where not scored)."""
 
-    ok: np.ndarray
+    model: str  # the router's name (a trained model's directory; else the method)
+    routes: list[np.ndarray]  # its route of every case (node sequences)
+    ok: np.ndarray  # the route reaches the destination within the step cap
+    blocked: np.ndarray  # it reaches, but takes a move the scoring blocks
+    revisit: np.ndarray  # it enters some cell twice
     saved: np.ndarray
     td_saved: np.ndarray
     regret: np.ndarray
-    td_seconds: np.ndarray
+    td_seconds: np.ndarray  # NaN where the route failed or was blocked
     fallback_moves: int
     moves: int
     hit1: np.ndarray | None = None
     hit2: np.ndarray | None = None
+
+    @property
+    def success(self) -> np.ndarray:
+        """Return per case whether the route reaches the destination and takes no blocked move."""
+        return self.ok & ~self.blocked
 
 
 @dataclass
@@ -61,11 +81,13 @@ class Harness:
     test_demos: np.ndarray
     gps: np.ndarray  # filled GPS maps of each slot: the eq. (14) map
     known: np.ndarray  # filled current maps (known at the start of a slot)
-    score: np.ndarray  # the maps the oracle plans on: the truth (inf: blocked), else gps
+    score: np.ndarray  # the maps the oracle plans on: the truth, else gps (inf: blocked)
     truth: np.ndarray | None  # the true maps (NaN: no true entry), where the run has them
+    blocked: np.ndarray  # [day, slot, 8, R, C] bool: the moves TD scoring blocks
     allowed: np.ndarray  # [8, R, C] the usable moves
     fit_days: np.ndarray
     split: str
+    true_paths: list[np.ndarray] | None = None  # the drivers' true paths (empty: not mapped)
 
     @property
     def cap(self) -> int:
@@ -76,22 +98,53 @@ class Harness:
     def has_truth(self) -> bool:
         return self.truth is not None
 
+    @property
+    def blocked_rule(self) -> str:
+        """Return which moves TD scoring blocks: "truth" (no true entry) or "never-seen"."""
+        return "truth" if self.has_truth else "never-seen"
+
+    @property
+    def true_unmapped(self) -> int | None:
+        """Return how many test cases have no true path (None: the run has no true paths)."""
+        if self.true_paths is None:
+            return None
+        return sum(len(p) == 0 for p in self.true_paths)
+
     def times(self, paths: list[np.ndarray], ok: np.ndarray, *, departure_map: bool) -> Timed:
-        """Time the routes: on the departure slot's GPS map (eq. 14), or time-dependently on
-        the maps of the slots they pass through (the truth, falling back to the GPS maps)."""
+        """Time the routes: on the departure slot's GPS map (eq. 14, nothing blocked), or
+        time-dependently on the maps of the slots they pass through (the truth, else the GPS
+        maps), a blocked move failing its route. Returns the ``Timed`` routes."""
         c = self.cases
-        on_truth = not departure_map and self.truth is not None
+        start, slot_s = float(self.maps.slot_start[0]), float(self.maps.slot_s)
+        if departure_map:
+            return route_times(
+                self.gps,
+                paths,
+                c.day,
+                c.t0,
+                slot_start=start,
+                slot_s=slot_s,
+                ok=ok,
+                fixed_slot=c.slot,
+            )
+        primary, backup = (self.gps, None) if self.truth is None else (self.truth, self.gps)
         return route_times(
-            self.truth if on_truth and self.truth is not None else self.gps,
+            primary,
             paths,
             c.day,
             c.t0,
-            slot_start=float(self.maps.slot_start[0]),
-            slot_s=float(self.maps.slot_s),
+            slot_start=start,
+            slot_s=slot_s,
             ok=ok,
-            fixed_slot=c.slot if departure_map else None,
-            backup=self.gps if on_truth else None,
+            backup=backup,
+            blocked=self.blocked,
         )
+
+    def extra_routers(self) -> list[Router]:
+        """Return the routers the harness itself knows: the drivers' true paths, if any."""
+        if self.true_paths is None:
+            return []
+        return [RecordedDriver(self.true_paths, method=DRIVER_TRUE)]
 
     def states(self) -> States:
         """Return the test demonstrations' states (what routers rank actions at)."""
@@ -123,12 +176,10 @@ def build_harness(run: Run, max_cases: int | None = None) -> Harness:
     allowed = rewards.allowed.numpy()
     gps = fill_blanks(maps.ttm, rewards.fit_days, allowed)
     known = fill_blanks(rewards.known_s, rewards.fit_days, allowed)
-    score, truth = gps, None
+    truth = None
     if run.has_truth:
         truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day).astype(np.float64)
-        # The oracle plans on the truth alone: a cell the truth blocks is no shortcut for it
-        # (GPS lines cut across blocked cells; their filled entries are optimistic).
-        score = np.where(np.isfinite(truth), truth, np.inf)
+    score, blocked = scoring_maps(gps, maps.ttm, truth)
     cases = load_cases(run, maps, roles.trip, max_cases=max_cases)
     if not len(cases):
         raise RunError(f"{run.root}: no test trips to evaluate on")
@@ -141,7 +192,28 @@ def build_harness(run: Run, max_cases: int | None = None) -> Harness:
         known=known,
         score=score,
         truth=truth,
+        blocked=blocked,
         allowed=allowed,
         fit_days=rewards.fit_days,
         split=split,
+        true_paths=true_routes(run, cases, maps.grid) if truth is not None else None,
     )
+
+
+def scoring_maps(
+    gps: np.ndarray, ttm: np.ndarray, truth: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (score, blocked): the maps the oracle plans on (inf where blocked) and the mask
+    [day, slot, 8, R, C] of the moves TD scoring blocks (the module's rule).
+
+    ``gps``: the filled GPS maps; ``ttm``: the raw GPS maps (NaN: no data); ``truth``: the true
+    maps (NaN: no true entry), or None.
+    """
+    if truth is None:
+        blocked = np.broadcast_to(never_seen(ttm)[None, None], gps.shape)
+        return np.where(blocked, np.inf, gps), blocked
+    # The oracle plans on the truth alone: a cell the truth blocks is no shortcut for it
+    # (GPS lines cut across blocked cells; their filled entries are optimistic).
+    covered = np.isfinite(truth).any(axis=(1, 2, 3, 4))  # days the truth has
+    blocked = ~np.isfinite(truth) & covered[:, None, None, None, None]
+    return np.where(np.isfinite(truth), truth, np.inf), blocked

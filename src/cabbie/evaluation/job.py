@@ -1,7 +1,9 @@
 """``cabbie evaluate``: score every router on the same test cases; write RUN/report/.
 
 Per router and seed, per test case: success (the route ends at the destination within the step
-cap of 4 x the grid's diameter, the VIN planner's own cap, applied to every router); the paper's
+cap of 4 x the grid's diameter, the VIN planner's own cap, applied to every router, and takes
+no blocked move: ``reached`` without the second condition, ``blocked`` the share that reached
+through a blocked move, see ``evaluation.scoring``); the paper's
 saved time rate, eq. (14), ``(T_real - T_route) / T_real`` with ``T_route`` estimated on the
 departure slot's own map for every move (the "TTM invariant assumption") and ``T_real`` the
 recorded duration; and, beyond the paper, every route (the driver's included) timed on the maps
@@ -9,9 +11,12 @@ of the slots it passes through, the true maps where the run has them (RUN/truth)
 maps otherwise: time-dependent saved time rate against the driver's route timed the same way,
 and regret against the time-dependent oracle. Per test demonstration: top-1 / top-2 action
 accuracy of every router that ranks actions (``Router.rank``: VINs by Q, Dijkstra by time to
-go). Means and standard deviations over seeds; paired bootstrap intervals of the reference
+go). The distribution of regret (mean, median, p90, p99, share above 25%) and the shares of
+routes that revisit a cell or take a blocked move, per period. Means and standard deviations
+over seeds (each statistic computed per seed); paired bootstrap intervals of the reference
 model (LSTM-VIN) against every other method. The routers are those of
-``routing.routers.ROUTERS``.
+``routing.routers.ROUTERS``, plus the drivers' true paths (``driver-true``) on the built-in
+city. Every router instance's route of every case goes to RUN/report/routes.parquet.
 """
 
 from __future__ import annotations
@@ -22,9 +27,16 @@ from typing import Any
 
 import numpy as np
 
+from cabbie.evaluation.cases import TRUE_PATHS
 from cabbie.evaluation.harness import Harness, PerCase, build_harness, label
 from cabbie.evaluation.report import write_report
-from cabbie.evaluation.scoring import mean_std, paired_bootstrap
+from cabbie.evaluation.scoring import (
+    mean_std,
+    paired_bootstrap,
+    reaches,
+    regret_stats,
+    revisits,
+)
 from cabbie.progress import Progress
 from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Router, States, make_routers
 from cabbie.run import Run, fingerprint
@@ -40,33 +52,50 @@ PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
 REFERENCE = "lstm-vin"
 PERIODS = ("all", "peak", "offpeak")
 METRICS = ("top1", "top2", "success", "saved", "td_saved", "regret")
+#: The distribution of each router's routes, per period (``summarize``).
+DISTRIBUTION = (
+    "reached",
+    "blocked",
+    "revisit",
+    "regret_median",
+    "regret_p90",
+    "regret_p99",
+    "regret_over_25",
+)
 
 __all__ = ["evaluate", "evaluate_done", "label"]  # label: the CLI's table uses it
 
 
-def score_router(h: Harness, router: Router, states: States) -> tuple[PerCase, list[np.ndarray]]:
+def score_router(h: Harness, router: Router, states: States) -> PerCase:
     """Plan the cases with ``router`` and rank the test states; return its timed routes (ratios
-    to the oracle and driver: see ``relate``) and the routes."""
+    to the oracle and driver: see ``relate``)."""
     c = h.cases
     paths = router.plan(c.queries)
-    ok = np.array(
-        [
-            len(p) > 0 and p[-1] == d and len(p) - 1 <= h.cap
-            for p, d in zip(paths, c.dest, strict=True)
-        ]
-    )
+    ok = reaches(paths, c.dest, h.cap)
     t14 = h.times(paths, ok, departure_map=True).seconds
     td = h.times(paths, ok, departure_map=False)
     with np.errstate(all="ignore"):
         saved = (c.real_s - t14) / c.real_s
     nan = np.full(len(c), np.nan)
-    r = PerCase(ok, saved, nan, nan, td.seconds, td.fallback_moves, td.moves)
+    r = PerCase(
+        model=router.name,
+        routes=paths,
+        ok=ok,
+        blocked=td.blocked,
+        revisit=revisits(paths),
+        saved=saved,
+        td_saved=nan,
+        regret=nan,
+        td_seconds=td.seconds,
+        fallback_moves=td.fallback_moves,
+        moves=td.moves,
+    )
     top = router.rank(states, 2)
     if top is not None:
         action = h.demos.action[h.test_demos]
         r.hit1 = top[:, 0] == action
         r.hit2 = r.hit1 | (top[:, 1] == action)
-    return r, paths
+    return r
 
 
 def relate(r: PerCase, oracle: PerCase, driver: PerCase) -> None:
@@ -88,7 +117,8 @@ def period_masks(h: Harness) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def summarize(h: Harness, r: PerCase) -> dict[str, dict[str, float]]:
-    """Return the router's metrics over all cases, peak and off-peak departures."""
+    """Return the router's metrics over all cases, peak and off-peak departures: ``METRICS``,
+    ``DISTRIBUTION`` and the number of cases."""
     out = {}
     for period, (m, dm) in period_masks(h).items():
         ok = r.ok & m
@@ -97,31 +127,41 @@ def summarize(h: Harness, r: PerCase) -> dict[str, dict[str, float]]:
             v = x[ok & np.isfinite(x)]
             return float(v.mean()) if len(v) else float("nan")
 
+        def share(x: np.ndarray | None, sel: np.ndarray = m) -> float:
+            return float(x[sel].mean()) if x is not None and sel.any() else float("nan")
+
         out[period] = {
             "cases": int(m.sum()),
-            "success": float(r.ok[m].mean()) if m.any() else float("nan"),
+            "success": share(r.success),
+            "reached": share(r.ok),
+            "blocked": share(r.blocked),
+            "revisit": share(r.revisit),
             "saved": mean(r.saved),
             "td_saved": mean(r.td_saved),
-            "regret": mean(r.regret),
-            "top1": float(r.hit1[dm].mean()) if r.hit1 is not None and dm.any() else float("nan"),
-            "top2": float(r.hit2[dm].mean()) if r.hit2 is not None and dm.any() else float("nan"),
+            **regret_stats(r.regret[ok]),
+            "top1": share(r.hit1, dm),
+            "top2": share(r.hit2, dm),
         }
     return out
 
 
+def with_harness_routers(routers: list[Router], h: Harness) -> list[Router]:
+    """Return ``routers`` with the harness's own (the drivers' true paths) after the driver."""
+    extra = h.extra_routers()
+    at = max((i + 1 for i, x in enumerate(routers) if x.method == DRIVER), default=len(routers))
+    return [*routers[:at], *extra, *routers[at:]]
+
+
 def score_all(
     h: Harness, routers: list[Router], progress: Progress | None = None
-) -> tuple[dict[str, list[PerCase]], dict[str, list[np.ndarray]]]:
-    """Score every router; return per method its seeds' results and the first seed's routes."""
+) -> dict[str, list[PerCase]]:
+    """Score every router; return per method its seeds' results (routes included)."""
     states = h.states()
     per: dict[str, list[PerCase]] = {}
-    paths: dict[str, list[np.ndarray]] = {}
     for i, router in enumerate(routers):
         if progress:
             progress("evaluate", i, len(routers))
-        r, planned = score_router(h, router, states)
-        per.setdefault(router.method, []).append(r)
-        paths.setdefault(router.method, planned)
+        per.setdefault(router.method, []).append(score_router(h, router, states))
     if progress:
         progress("evaluate", len(routers), len(routers))
     for ref in (ORACLE, DRIVER):
@@ -131,12 +171,13 @@ def score_all(
     for runs in per.values():
         for r in runs:
             relate(r, oracle, driver)
-    return per, paths
+    return per
 
 
 def evaluate_inputs(run: Run) -> list[Path]:
     """Return the files of RUN an evaluation reads (ingest, split, truth, forecasts, models)."""
     paths = [run.ttm, run.trips, run.moves, run.demos, run.split_path, run.truth_ttm]
+    paths += [run.truth_trips, run.truth_dir / TRUE_PATHS]  # the drivers' true paths
     paths += sorted(run.forecast_root.glob("*/forecast.npz"))
     for name in (MODEL, CONFIG):  # every trained VIN
         paths += sorted(run.vin_root.glob(f"*/{name}"))
@@ -164,10 +205,10 @@ def evaluate(
     h = build_harness(r, max_cases)
     fp = evaluate_fingerprint(r, max_cases)  # after the harness: it may write split.json
     r.clear_done(r.report_dir)
-    routers = make_routers(h.setting(r))
-    per, paths = score_all(h, routers, progress)
+    routers = with_harness_routers(make_routers(h.setting(r)), h)
+    per = score_all(h, routers, progress)
     results = _results(r, h, per)
-    write_report(r, h, results, per, paths)
+    write_report(r, h, results, per)
     r.mark_done(r.report_dir, fp, cases=len(h.cases), routers=[x.name for x in routers])
     return results
 
@@ -183,7 +224,10 @@ def _results(run: Run, h: Harness, per: dict[str, list[PerCase]]) -> dict[str, A
             "seeds": len(runs),
             "per_seed": seeds,
             **{
-                period: {k: mean_std([s[period][k] for s in seeds]) for k in (*METRICS, "cases")}
+                period: {
+                    k: mean_std([s[period][k] for s in seeds])
+                    for k in (*METRICS, *DISTRIBUTION, "cases")
+                }
                 for period in PERIODS
             },
             "fallback_share": float(
@@ -206,6 +250,8 @@ def _results(run: Run, h: Harness, per: dict[str, list[PerCase]]) -> dict[str, A
         "peak_cases": int(h.cases.peak.sum()),
         "test_demos": len(h.test_demos),
         "step_cap": h.cap,
+        "blocked_rule": h.blocked_rule,
+        "true_paths": _true_paths(h),
         "reference": ref,
         "methods": methods,
         "bootstrap": boot,
@@ -214,6 +260,14 @@ def _results(run: Run, h: Harness, per: dict[str, list[PerCase]]) -> dict[str, A
             for k, v in PAPER.items()
         },
     }
+
+
+def _true_paths(h: Harness) -> dict[str, int] | None:
+    """Return how many test cases have (and lack) a true driven path; None without truth."""
+    unmapped = h.true_unmapped
+    if unmapped is None:
+        return None
+    return {"mapped": len(h.cases) - unmapped, "unmapped": unmapped}
 
 
 def _seed_mean(runs: list[PerCase], key: str) -> np.ndarray:

@@ -1,18 +1,21 @@
-"""RUN/report/: report.md and report.html from one list of blocks, results.json, figures."""
+"""RUN/report/: report.md and report.html from one list of blocks, results.json, figures, and
+routes.parquet (every router instance's route of every test case, ``routes_table``)."""
 
 from __future__ import annotations
 
 import html
 import math
 import shutil
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from cabbie.evaluation.figures import fig4_maps, fig7_routes, regret_bars
 from cabbie.evaluation.harness import Harness, PerCase, label
 from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
-from cabbie.run import Run, RunError, write_json
+from cabbie.run import Run, RunError, write_json, write_parquet
 from cabbie.vin.plots import FIG5
 
 Block = tuple[
@@ -27,6 +30,33 @@ COLUMNS = {
     "td_saved": "TD saved time vs driver",
     "regret": "TD regret vs oracle",
 }
+#: The distribution table: results.json key -> column (per period, every method).
+DIST_COLUMNS = {
+    "success": "success",
+    "reached": "reached",
+    "blocked": "blocked move",
+    "revisit": "revisits a cell",
+    "regret": "regret mean",
+    "regret_median": "median",
+    "regret_p90": "p90",
+    "regret_p99": "p99",
+    "regret_over_25": "regret > 25%",
+}
+ROUTES = "routes.parquet"
+ROUTES_SCHEMA = pa.schema(
+    [
+        ("method", pa.string()),
+        ("model", pa.string()),
+        ("trip_id", pa.int64()),
+        ("day", pa.date32()),
+        ("depart_utc", pa.timestamp("ms", tz="UTC")),
+        ("cells", pa.list_(pa.int64())),
+        ("success", pa.bool_()),
+        ("blocked", pa.bool_()),
+        ("td_seconds", pa.float64()),
+        ("regret", pa.float64()),
+    ]
+)
 
 
 def pct(x: dict[str, float] | float | None, *, std: bool = True) -> str:
@@ -70,6 +100,17 @@ def extended_table(results: dict[str, Any], period: str) -> tuple[list[str], lis
             + [pct(p[k]) for k in COLUMNS]
             + [pct(m["fallback_share"])]
         )
+    return header, rows
+
+
+def distribution_table(results: dict[str, Any], period: str) -> tuple[list[str], list[list[str]]]:
+    """Return every method's route distribution over one period: success, blocked and revisit
+    shares, regret mean, median, p90, p99 and share above 25% (means over seeds)."""
+    header = ["method", "seeds", *DIST_COLUMNS.values()]
+    rows = [
+        [m["label"], str(m["seeds"])] + [pct(m[period][k], std=False) for k in DIST_COLUMNS]
+        for m in results["methods"].values()
+    ]
     return header, rows
 
 
@@ -150,18 +191,16 @@ def to_html(blocks: list[Block], title: str) -> str:
 
 
 def write_report(
-    run: Run,
-    h: Harness,
-    results: dict[str, Any],
-    per: dict[str, list[PerCase]],
-    paths: dict[str, list[np.ndarray]],
+    run: Run, h: Harness, results: dict[str, Any], per: dict[str, list[PerCase]]
 ) -> list[Block]:
-    """Write RUN/report/results.json, report.md, report.html and figures; return the blocks."""
+    """Write RUN/report/results.json, routes.parquet, report.md, report.html and figures;
+    return the blocks."""
     out = run.report_dir
     out.mkdir(parents=True, exist_ok=True)
+    write_parquet(routes_table(h, per), out / ROUTES)
     figs = {
         "fig4": fig4_maps(out / "fig4_maps.png", h),
-        "fig7": fig7_routes(out / "fig7_routes.png", h, per, paths),
+        "fig7": fig7_routes(out / "fig7_routes.png", h, per),
         "regret": regret_bars(out / "regret.png", results),
     }
     for name, src in (
@@ -177,6 +216,34 @@ def write_report(
     (out / "report.md").write_text(to_markdown(blocks))
     (out / "report.html").write_text(to_html(blocks, f"cabbie evaluation: {run.root}"))
     return blocks
+
+
+def routes_table(h: Harness, per: dict[str, list[PerCase]]) -> pa.Table:
+    """Return every router instance's route of every test case (``ROUTES_SCHEMA``): cells as
+    ``row * cols + col``, TD seconds and regret NaN where the route failed or was blocked."""
+    c = h.cases
+    runs = [r for rs in per.values() for r in rs]
+    methods = [m for m, rs in per.items() for _ in rs]
+    n = len(c)
+    cells = pa.array([np.asarray(p, dtype=np.int64) for r in runs for p in r.routes])
+    columns = {
+        "method": pa.array(np.repeat(methods, n).tolist(), pa.string()),
+        "model": pa.array(np.repeat([r.model for r in runs], n).tolist(), pa.string()),
+        "trip_id": pa.array(np.tile(c.trip_id, len(runs)), pa.int64()),
+        "day": pa.array(np.tile(h.maps.day[c.day], len(runs)), pa.date32()),
+        "depart_utc": pa.array(np.tile(c.start, len(runs)), pa.timestamp("ms", tz="UTC")),
+        "cells": cells.cast(pa.list_(pa.int64())),
+        "success": pa.array(_stack(runs, lambda r: r.success), pa.bool_()),
+        "blocked": pa.array(_stack(runs, lambda r: r.blocked), pa.bool_()),
+        "td_seconds": pa.array(_stack(runs, lambda r: r.td_seconds), pa.float64()),
+        "regret": pa.array(_stack(runs, lambda r: r.regret), pa.float64()),
+    }
+    return pa.table(columns, schema=ROUTES_SCHEMA)
+
+
+def _stack(runs: list[PerCase], get: Callable[[PerCase], np.ndarray]) -> np.ndarray:
+    """Return ``get(r)`` of every run, one after another (empty if there is none)."""
+    return np.concatenate([get(r) for r in runs]) if runs else np.zeros(0)
 
 
 def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]) -> list[Block]:
@@ -215,16 +282,22 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
             f"{where} of the slots they pass through, (T_driver - T) / T_driver. TD regret: "
             "(T - T_oracle) / T_oracle against the time-dependent fastest route on those "
             "same maps. Blank GPS entries are filled with the fitting days' median of that "
-            "slot, direction and cell, else the direction's median; the last column is the "
-            "share of timed moves that had no true entry and used the filled GPS map instead.",
+            "slot, direction and cell, else the direction's median. Success: the route "
+            f"reaches the destination and takes no {_blocked_words(r)}; a route that does is "
+            "a failure in every time-dependent column (no fallback map times it). The last "
+            "column is the share of timed moves that still used the filled GPS map (with "
+            "truth: moves on a day the truth does not cover).",
         ),
     ]
-    for period, name in (
-        ("all", "all trips"),
-        ("peak", "peak departures"),
-        ("offpeak", "off-peak"),
-    ):
+    periods = (("all", "all trips"), ("peak", "peak departures"), ("offpeak", "off-peak"))
+    for period, name in periods:
         blocks += [("p", f"{name}:"), ("table", extended_table(r, period))]
+    blocks += [
+        ("h2", "How the routes are distributed"),
+        ("p", _distribution_note(r)),
+    ]
+    for period, name in periods:
+        blocks += [("p", f"{name}:"), ("table", distribution_table(r, period))]
     if r["bootstrap"]:
         ref = r["methods"][r["reference"]]["label"]
         blocks += [
@@ -251,6 +324,33 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
         if figs.get(key):
             blocks += [("p", cap), ("img", (str(figs[key]), cap))]
     return blocks
+
+
+def _blocked_words(results: dict[str, Any]) -> str:
+    """Return what a blocked move is under the run's rule, in words."""
+    if results.get("blocked_rule") == "truth":
+        return "move the truth blocks (no true entry: a river, a palace)"
+    return "move never seen in the run's GPS data"
+
+
+def _distribution_note(results: dict[str, Any]) -> str:
+    """Return the distribution table's caption (with the true paths' coverage, if any)."""
+    note = (
+        "Per method, each statistic computed per seed, then averaged over seeds. Success: "
+        "reaches the destination within the step cap and takes no blocked move; reached: "
+        "within the cap, blocked or not; blocked move: reached through a "
+        f"{_blocked_words(results)}; revisits a cell: the route enters a cell twice (all "
+        "routes). Regret mean, median, p90, p99 and the share above 25% are over the routes "
+        "scored (successful, and the oracle's too)."
+    )
+    tp = results.get("true_paths")
+    if tp:
+        note += (
+            f" Driver (true path): the cells the simulated driver actually drove "
+            f"(truth/paths.parquet), {tp['mapped']:,} test trips mapped to their true path, "
+            f"{tp['unmapped']:,} not (counted as failures)."
+        )
+    return note
 
 
 def _prediction_blocks(run: Run) -> list[Block]:
