@@ -251,7 +251,11 @@ def test_evaluate_without_models_says_what_to_do(city: Path, tmp_path: Path) -> 
     assert res.exit_code == 2 and "cabbie train" in res.output
 
 
-def test_vehicle_split_keeps_test_taxis_out_of_the_maps(city: Path, tmp_path: Path) -> None:
+def test_vehicle_split_keeps_test_taxis_out_of_the_maps(
+    city: Path,
+    evaluated: dict,  # type: ignore[type-arg]  # trains the days-split VIN copied below
+    tmp_path: Path,
+) -> None:
     run = tmp_path / "veh"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report", "forecast"))
     rewards, demos, roles = load_vin_data(Run(run), None, split="vehicles")
