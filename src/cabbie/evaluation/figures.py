@@ -91,7 +91,12 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
     fig, ax = plt.subplots(figsize=(7, 6.5))
     im = ax.imshow(_mean_over_moves(h.known[c.day[i], c.slot[i]]), cmap="magma_r")
     fig.colorbar(im, ax=ax, shrink=0.8, label="current map: mean traverse time (s)")
-    styles = {"driver": ("k", "--"), "td-oracle": ("tab:green", "-"), "dijkstra": ("tab:blue", "-")}
+    styles = {
+        "driver": ("k", "--"),
+        "driver-true": ("k", ":"),
+        "td-oracle": ("tab:green", "-"),
+        "dijkstra": ("tab:blue", "-"),
+    }
     for k, (method, ps) in enumerate(paths.items()):
         p = ps[i]
         if len(p) < 2:

@@ -269,11 +269,12 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
             "Top-1 / top-2: share of test demonstrations where the driver's move is the "
             "method's first (first two) choice; Dijkstra is read as a policy (actions ranked "
             "by move time plus remaining shortest time), which the paper does not report. "
-            "Success: the route reaches the destination within the step cap. Saved time rate, "
-            "eq. (14): (recorded duration - route time) / recorded duration over successful "
-            "trips, the route timed on the departure slot's own map for every move (the "
-            "paper's TTM invariant assumption); it compares a map estimate with a GPS "
-            "duration, so it is not a saving anyone would see on the road.",
+            "Success: the route reaches the destination within the step cap and takes no "
+            "blocked move (the paper's success is only the first: 'reached' below). Saved "
+            "time rate, eq. (14): (recorded duration - route time) / recorded duration over "
+            "the trips that reached, as the paper, the route timed on the departure slot's "
+            "own map for every move (the paper's TTM invariant assumption); it compares a map "
+            "estimate with a GPS duration, so it is not a saving anyone would see on the road.",
         ),
         ("h2", "Every method, scored on the traffic it meets"),
         (
