@@ -228,6 +228,11 @@ class Run:
         return self.truth_dir / TTM
 
     @property
+    def truth_paths(self) -> Path:
+        """Return the path of the cells each driver drove, with entry times."""
+        return self.truth_dir / "paths.parquet"
+
+    @property
     def truth_trips(self) -> Path:
         """Return the path of the simulator's trips."""
         return self.truth_dir / TRIPS

@@ -125,14 +125,11 @@ def driver_routes(moves_path: Path, trip_ids: np.ndarray, grid: Grid) -> list[np
     return out
 
 
-#: The simulator's true driven paths, in RUN/truth (columns day_index, trip, node, t_enter).
-TRUE_PATHS = "paths.parquet"
-
-
 def true_routes(run: Run, cases: Cases, grid: Grid) -> list[np.ndarray] | None:
     """Return each case's true driven path, origin .. destination (empty where it cannot be
-    mapped: see the module's rule); None if the run has no true paths."""
-    path_file = run.truth_dir / TRUE_PATHS
+    mapped: see the module's rule); None if the run has no true paths (RUN/truth/paths.parquet,
+    columns day_index, trip, node, t_enter)."""
+    path_file = run.truth_paths
     if not run.truth_trips.exists() or not path_file.exists():
         return None
     sim = pq.read_table(run.truth_trips, columns=["day_index", "vehicle_id", "depart", "arrive"])

@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 
-from cabbie.evaluation.cases import TRUE_PATHS
 from cabbie.evaluation.harness import Harness, PerCase, build_harness, label
 from cabbie.evaluation.report import write_report
 from cabbie.evaluation.scoring import (
@@ -177,7 +176,7 @@ def score_all(
 def evaluate_inputs(run: Run) -> list[Path]:
     """Return the files of RUN an evaluation reads (ingest, split, truth, forecasts, models)."""
     paths = [run.ttm, run.trips, run.moves, run.demos, run.split_path, run.truth_ttm]
-    paths += [run.truth_trips, run.truth_dir / TRUE_PATHS]  # the drivers' true paths
+    paths += [run.truth_trips, run.truth_paths]  # the drivers' true paths
     paths += sorted(run.forecast_root.glob("*/forecast.npz"))
     for name in (MODEL, CONFIG):  # every trained VIN
         paths += sorted(run.vin_root.glob(f"*/{name}"))

@@ -31,11 +31,6 @@ class CityRun(Run):
         return self.truth_dir / "city.npz"
 
     @property
-    def truth_paths(self) -> Path:
-        """Return the path of the cells each driver drove, with entry times."""
-        return self.truth_dir / "paths.parquet"
-
-    @property
     def truth_summary(self) -> Path:
         """Return the path of the generation summary (config, counts, ingest stages, report)."""
         return self.truth_dir / "scenario.json"
