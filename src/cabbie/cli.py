@@ -423,6 +423,39 @@ def train_cmd(
     console.print(table)
 
 
+@app.command("maxent")
+def maxent_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
+    epochs: Annotated[int | None, typer.Option(help="Epochs (default: MaxEntConfig's).")] = None,
+    seed: Annotated[int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")] = 0,
+    split: Annotated[
+        str,
+        typer.Option(help="days (the run's split.json) or vehicles (taxis split by id)."),
+    ] = "days",
+) -> None:
+    """Fit the MaxEnt IRL baseline (Ziebart et al. 2008) to the drivers; write RUN/maxent/<name>/
+    (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it)."""
+    from cabbie.maxent.train import train_maxent
+
+    with _bars() as tick:
+        m = train_maxent(run, epochs=epochs, seed=seed, split=split, progress=tick)
+    table = Table(title="MaxEnt IRL: imitation of the drivers (Dijkstra on learned costs)")
+    for col in ("split", "epoch kept", "top-1", "top-2", "log-likelihood", "s / epoch"):
+        table.add_column(col, justify="left" if col == "split" else "right")
+    for role in ("val", "test"):
+        r = m[role]
+        table.add_row(
+            role,
+            str(m["epoch"]),
+            f"{100 * r['top1']:.1f}%",
+            f"{100 * r['top2']:.1f}%",
+            f"{r['loglik']:.3f}",
+            f"{m['seconds_per_epoch']:.1f}",
+        )
+    console.print(table)
+    console.print(f"wrote {run / 'maxent'} (weights.npz, config.json, log.csv, metrics.json)")
+
+
 @app.command()
 def evaluate(
     run: Annotated[Path, typer.Option("--run", help="Run directory with trained VINs.")],

@@ -23,6 +23,8 @@ from cabbie.run import RunError, write_npz
 EPOCH_DAY = np.datetime64("1970-01-01", "D")
 #: Local hours counted as peak in reports and metrics (the paper's morning and evening rush).
 PEAK_HOURS = ((8.0, 10.0), (17.0, 19.0))
+#: The traverse time assumed for a move no map gives a time for (planning clock, filling).
+TYPICAL_S = 120.0
 
 
 def slot_of(
@@ -134,3 +136,30 @@ def direction_medians(ttm: npt.NDArray[np.floating]) -> npt.NDArray[np.float64]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a direction with no data stays NaN
         return np.asarray(np.nanmedian(flat, axis=1))
+
+
+def fill_blanks(
+    ttm: npt.NDArray[np.floating],
+    fit_days: np.ndarray,
+    allowed: np.ndarray,
+    *,
+    typical_s: float = TYPICAL_S,
+) -> npt.NDArray[np.float64]:
+    """Return ``ttm`` [day, slot, 8, R, C] with blank entries filled one way, as every router,
+    score and time-reward VIN sees them.
+
+    Blank entries (no GPS move observed in that slot) get, in order: the median of the same
+    (slot, direction, cell) over the fitting days; the median of that direction over all
+    fitting data (``typical_s`` where no direction has any). Moves outside ``allowed[8, R, C]``
+    (out of or into a cell no driver ever visited) become inf.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
+        hist = np.nanmedian(ttm[fit_days], axis=0)  # [slot, 8, R, C]
+    typical = direction_medians(ttm[fit_days])  # [8]
+    typical = np.nan_to_num(
+        typical, nan=float(np.nanmedian(typical)) if np.isfinite(typical).any() else typical_s
+    )
+    out = np.where(np.isfinite(ttm), ttm, hist[None]).astype(np.float64)
+    out = np.where(np.isfinite(out), out, typical[None, None, :, None, None])
+    return np.where(allowed[None, None], out, np.inf)

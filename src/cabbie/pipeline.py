@@ -17,6 +17,7 @@ from typing import Any
 
 from cabbie.evaluation.job import evaluate, evaluate_done
 from cabbie.forecast.job import forecast_done, run_forecast
+from cabbie.maxent.train import maxent_done, model_name, train_maxent
 from cabbie.progress import Progress
 from cabbie.run import Run, fingerprint
 from cabbie.simulate.city import CityConfig
@@ -41,6 +42,8 @@ class PipelineConfig:
     city_seed: int = 0
     forecast_epochs: int | None = None  # None: the preset's
     vin_epochs: int | None = None
+    maxent: bool = True  # the MaxEnt IRL baseline (seed 0), after the VINs
+    maxent_epochs: int | None = None  # None: MaxEntConfig's
 
 
 PIPELINES = {
@@ -103,6 +106,13 @@ def run_pipeline(
                     out, kind, resume=True, progress=progress, **vin
                 ),
             )
+    if cfg.maxent:
+        me: dict[str, Any] = {"epochs": cfg.maxent_epochs, "seed": 0}
+        stage(
+            f"train {model_name(0)}",
+            maxent_done(out, **me),
+            lambda: train_maxent(out, progress=progress, **me),
+        )
     t = time.perf_counter()
     if evaluate_done(out):
         say("evaluate: done before with the same settings and inputs, kept")

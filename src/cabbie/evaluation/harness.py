@@ -37,6 +37,10 @@ LABELS = {
     "dijkstra-true-map": "Dijkstra (true departure map)",
     "driver": "Driver (recorded)",
     "driver-true": "Driver (true path)",
+    "simple-vin-cost": "Simple-VIN (cost planner)",
+    "lstm-vin-cost": "LSTM-VIN (cost planner)",
+    "gp-vin-cost": "GS-VIN (cost planner)",
+    "ha-vin-cost": "HA-VIN (cost planner)",
 }
 #: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
 DRIVER_TRUE = "driver-true"

@@ -22,6 +22,8 @@ from torch import nn
 
 from cabbie.grid import DIRECTION_STEPS, Grid
 from cabbie.maps import direction_medians
+from cabbie.maxent.model import METHOD as MAXENT
+from cabbie.maxent.train import trained_costs
 from cabbie.routing.fill import fill_blanks
 from cabbie.routing.graph import times_to
 from cabbie.routing.td import td_plan
@@ -249,6 +251,24 @@ class VINRouter:
         return top_actions(self.model, self.rewards, s.day, s.slot, s.row, s.col, s.dest, k=k)
 
 
+@dataclass(frozen=True)
+class MaxEntRouter:
+    """MaxEnt IRL (Ziebart et al. 2008): the cheapest route under the learned move costs of the
+    departure slot's current map (``maxent``; planned once at departure, no re-planning); its
+    ranking is move cost + cost to go on those costs."""
+
+    name: str
+    costs: np.ndarray  # [day, slot, 8, R, C] learned costs (nats), inf = no move
+    allowed: np.ndarray  # [8, R, C]
+    method: str = MAXENT
+
+    def plan(self, queries: Queries) -> list[np.ndarray]:
+        return StaticDijkstra(self.method, self.costs, self.allowed).plan(queries)
+
+    def rank(self, states: States, k: int) -> np.ndarray:
+        return dijkstra_ranks(self.costs, self.allowed, states, k)
+
+
 # --- the registry -----------------------------------------------------------------------------
 
 RouterFactory = Callable[[Setting], list[Router]]
@@ -284,6 +304,12 @@ def true_map_dijkstra_routers(s: Setting) -> list[Router]:
     return [StaticDijkstra("dijkstra-true-map", s.score, s.allowed)] if s.has_truth else []
 
 
+def maxent_routers(s: Setting) -> list[Router]:
+    """Every trained MaxEnt IRL baseline of the run (RUN/maxent/<name>); none if untrained."""
+    costs = trained_costs(s.run, s.split)
+    return [MaxEntRouter(name, c, s.allowed) for name, c in costs.items()]
+
+
 def vin_routers(s: Setting) -> list[Router]:
     """Every trained VIN of the run (RUN/vin/<name>), seeds grouped by method."""
     out: list[Router] = []
@@ -309,6 +335,7 @@ ROUTERS: dict[str, RouterFactory] = {
     "dijkstra": dijkstra_routers,
     "dijkstra-predicted": predicted_dijkstra_routers,
     "dijkstra-true-map": true_map_dijkstra_routers,
+    MAXENT: maxent_routers,
     "vin": vin_routers,
 }
 

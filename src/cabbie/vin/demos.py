@@ -69,6 +69,13 @@ class Demonstrations:
         """Return (day, slot, row, col, dest) of the demonstrations ``idx``."""
         return self.day[idx], self.slot[idx], self.row[idx], self.col[idx], self.dest[idx]
 
+    def move_counts(self, role: str, rows: int, cols: int) -> np.ndarray:
+        """Return [8, rows, cols]: how many demonstrations of ``role`` took each move."""
+        i = self.of_role(role)
+        out = np.zeros((8, rows, cols))
+        np.add.at(out, (self.action[i], self.row[i], self.col[i]), 1.0)
+        return out
+
     def of_role(self, role: str) -> np.ndarray:
         """Return the indices of the demonstrations of ``role``."""
         return np.flatnonzero(self.role == role)
@@ -134,6 +141,7 @@ def load_vin_data(
     trips = pq.read_table(run.trips, columns=["trip_id", "vehicle_id", "day"])
     demos = pq.read_table(run.demos)
     roles = run_roles(run, maps, trips, split)
+    demonstrated = demonstrations(demos, trips, maps, roles)
     rewards = load_rewards(
         run,
         maps,
@@ -143,5 +151,6 @@ def load_vin_data(
         passable=passable_cells(demos, maps),
         forecast=forecast,
         cfg=cfg or VINConfig(),
+        fit_moves=demonstrated.move_counts("fit", maps.grid.rows, maps.grid.cols),
     )
-    return rewards, demonstrations(demos, trips, maps, roles), roles
+    return rewards, demonstrated, roles

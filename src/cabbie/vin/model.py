@@ -25,6 +25,20 @@ from torch import nn
 
 from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
+from cabbie.maps import TYPICAL_S
+
+#: The planners a VIN can be built on (``VINConfig.planner``).
+PLANNERS = ("learned", "cost")
+#: The cost planner's value of a cell the destination cannot be reached from (in typical
+#: moves): far beyond any path's cost, finite so that gradients stay finite.
+UNREACHABLE = 1e4
+#: The cost planner's input channels: 8 move times (in typical moves), 8 "observed now" flags,
+#: 8 per-move log demonstration counts and 8 per-move observed shares of the fitting days,
+#: then the destination layer.
+COST_FEATURES = 3
+COST_CHANNELS = 8 * (1 + COST_FEATURES) + 1
+#: The cost planner's most Bellman backups (it stops earlier when its values converge).
+COST_K = 200
 
 
 @dataclass(frozen=True)
@@ -43,7 +57,10 @@ class VINConfig:
     dest_reward: float = 10.0  # the destination layer's value at the destination cell
     blank: float = -5.0  # the reward of a blank entry or a move off the map (eq. 12: [-1, 0])
     #: The traverse time assumed for a move that no map gives a time for (planning clock, filling).
-    typical_s: float = 120.0
+    typical_s: float = TYPICAL_S
+    #: "learned": the paper's VIN (learned reward and transition convolutions on eq. 12
+    #: rewards). "cost": value iteration on learned positive move costs (:class:`CostVIN`).
+    planner: str = "learned"
 
 
 class _Reward(nn.Module):
@@ -193,13 +210,100 @@ class DoubleVIN(nn.Module):
         return _mask(q, allowed)
 
 
+class CostVIN(nn.Module):
+    """Value iteration on learned move costs: exactly Dijkstra on the map at initialisation.
+
+        The inputs (``vin.rewards``, planner "cost") are the filled traverse times in typical moves
+        (``typical_s``), so costs add up along a path, and per-move features. A move's cost is its
+        time times a learned factor ``exp(3 tanh(z / 3))``, ``z`` a 3x3 convolution of the features
+        (zero at initialisation: factor 1), so costs stay positive and no route can gain by a loop.
+        A double model first mixes current and predicted times, ``w t_cur + (1 - w) t_pred`` with a
+        learned ``w`` per direction (0.5 at first). Values start at "unreachable" (-UNREACHABLE)
+        except 0 at the destination, which is absorbing, and each iteration is one Bellman backup
+        over the 8 fixed neighbour moves: after K iterations V is minus the cost of the cheapest
+        route of at most K moves (Bellman-Ford); the iteration stops early once V stops changing,
+    so a generous K costs nothing where routes are short. The logits are
+        Q times a learned inverse temperature, which sharpens the imitation loss without changing
+        any route.
+    """
+
+    shift: torch.Tensor  # [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a
+
+    def __init__(self, cfg: VINConfig, *, double: bool) -> None:
+        super().__init__()
+        self.cfg, self.two_maps = cfg, double
+        self.features = nn.Conv2d(8 * COST_FEATURES, 8, 3, padding=1, padding_mode="replicate")
+        with torch.no_grad():
+            self.features.weight.zero_()
+            if self.features.bias is not None:
+                self.features.bias.zero_()
+        self.mix = nn.Parameter(torch.zeros(1, 8, 1, 1))
+        self.log_temp = nn.Parameter(torch.zeros(()))
+        shift = torch.zeros(8, 1, 3, 3)
+        for a, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+            shift[a, 0, 1 + dr, 1 + dc] = 1.0
+        self.register_buffer("shift", shift)
+
+    def costs(self, r_cur: torch.Tensor, r_pred: torch.Tensor | None) -> torch.Tensor:
+        """Return the positive move costs [b, 8, R, C] of the inputs."""
+        t = r_cur[:, :8]
+        if self.two_maps:
+            if r_pred is None:
+                raise ValueError("a double model needs the predicted map")
+            w = torch.sigmoid(self.mix)
+            t = w * t + (1 - w) * r_pred[:, :8]
+        z = self.features(_features(r_cur))
+        return t * torch.exp(3.0 * torch.tanh(z / 3.0))
+
+    def values(
+        self, cost: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (Q [b, 8, R, C], V [b, 1, R, C]) after at most K Bellman backups (fewer when
+        V stops changing: then it is exact)."""
+        v = torch.full_like(goal, -UNREACHABLE, dtype=cost.dtype).masked_fill(goal, 0.0)
+        q = -cost
+        for _ in range(self.cfg.k):
+            ahead = nn.functional.conv2d(
+                nn.functional.pad(v, (1, 1, 1, 1), value=-UNREACHABLE), self.shift
+            )
+            q = -cost + ahead
+            if allowed is not None:
+                q = q.masked_fill(~allowed, -UNREACHABLE)
+            # Held at -UNREACHABLE where the destination is out of reach (else such cells sink
+            # by a move's cost per backup and the values never converge).
+            v_next = _clamp_goal(torch.amax(q, dim=1, keepdim=True).clamp_min(-UNREACHABLE), goal)
+            if torch.equal(v_next, v):
+                break  # converged: every further backup is the identity
+            v = v_next
+        return q, v
+
+    def forward(
+        self,
+        r_cur: torch.Tensor,
+        r_pred: torch.Tensor | None = None,
+        allowed: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Return the logits [b, 8, R, C] (-inf where not allowed)."""
+        goal = r_cur[:, -1:] > 0
+        q, _ = self.values(self.costs(r_cur, r_pred), goal, allowed)
+        return _mask(q * torch.exp(self.log_temp), allowed)
+
+
+def _features(r: torch.Tensor) -> torch.Tensor:
+    """Return the per-move feature channels of a cost planner's input (after the 8 times)."""
+    return r[:, 8 : 8 * (1 + COST_FEATURES)]
+
+
 def make_model(kind: str, cfg: VINConfig) -> nn.Module:
-    """Return a SimpleVIN ('simple') or DoubleVIN ('double')."""
-    if kind == "simple":
-        return SimpleVIN(cfg)
-    if kind == "double":
-        return DoubleVIN(cfg)
-    raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
+    """Return a SimpleVIN ('simple') or DoubleVIN ('double'), or with ``cfg.planner`` "cost" a
+    single or double :class:`CostVIN`."""
+    if kind not in ("simple", "double"):
+        raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
+    if cfg.planner not in PLANNERS:
+        raise CabbieError(f"planner {cfg.planner!r}: choose one of {', '.join(PLANNERS)}")
+    if cfg.planner == "cost":
+        return CostVIN(cfg, double=kind == "double")
+    return SimpleVIN(cfg) if kind == "simple" else DoubleVIN(cfg)
 
 
 def action_mask(passable: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,7 @@ from cabbie.db import connect
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
-from cabbie.maps import TrafficMaps
+from cabbie.maps import TrafficMaps, fill_blanks
 from cabbie.run import Run, RunError
 from cabbie.vin.model import VINConfig, action_mask
 
@@ -75,6 +75,11 @@ class RewardMaps:
     dest_reward: float  # the destination layer's value at the destination cell
     known_s: np.ndarray  # [day, slot, 8, R, C] the current maps in seconds (NaN: no data)
     fit_days: np.ndarray  # the days whose statistics the rewards were fitted on
+    #: Planner "cost" only: [day, slot, 8, R, C] 1 where the current map observed the move.
+    observed: torch.Tensor | None = None
+    #: Planner "cost" only: [16, R, C] per-move log(1 + fitting demonstrations) and the share
+    #: of fitting slots whose map observed the move (what the roads look like).
+    static: torch.Tensor | None = None
 
     @property
     def key_shape(self) -> tuple[int, int, int]:
@@ -105,7 +110,10 @@ def model_inputs(
     r, c = rewards.grid.cell(dest)
     goal[torch.arange(len(day)), 0, torch.from_numpy(r), torch.from_numpy(c)] = rewards.dest_reward
     d, s = torch.from_numpy(day), torch.from_numpy(slot)
-    cur = torch.cat([rewards.current[d, s], goal], dim=1)
+    parts = [rewards.current[d, s]]
+    if rewards.observed is not None and rewards.static is not None:
+        parts += [rewards.observed[d, s], rewards.static.expand(len(day), -1, -1, -1)]
+    cur = torch.cat([*parts, goal], dim=1)
     pred = None
     if rewards.predicted is not None:
         pred = torch.cat([rewards.predicted[d, s], goal], dim=1)
@@ -122,6 +130,7 @@ def load_rewards(
     passable: np.ndarray,
     forecast: str | None,
     cfg: VINConfig,
+    fit_moves: np.ndarray | None = None,
 ) -> RewardMaps:
     """Return the reward maps of RUN (with the named forecast as the predicted map, if any).
 
@@ -131,6 +140,8 @@ def load_rewards(
     slot's own map built from the trips ``fit_trips`` (of the fit taxis) only, and the
     "predicted" map the same slot's mean over all days of those maps, a historical prior.
     ``passable[R, C]``: the cells a demonstration visits (the others are blocked).
+    Planner "learned": eq. (12) rewards (:class:`RewardTransform`). Planner "cost": the filled
+    times (:func:`cost_inputs`; ``fit_moves[8, R, C]``: the fitting demonstrations per move).
     """
     if split == "days":
         known = np.full_like(maps.ttm, np.nan)
@@ -143,17 +154,55 @@ def load_rewards(
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
                 pred = np.broadcast_to(np.nanmean(known, axis=0), known.shape)
+    allowed = action_mask(torch.from_numpy(passable))
+    if cfg.planner == "cost":
+        return cost_inputs(known, pred, maps, fit_days, allowed, cfg, fit_moves)
     rt = RewardTransform(blank=cfg.blank, upper_quantile=0.99).fit(
         known if split == "vehicles" else maps.ttm, fit_days
     )
     return RewardMaps(
         current=torch.from_numpy(rt.transform(known, maps.grid)),
         predicted=torch.from_numpy(rt.transform(pred, maps.grid)) if pred is not None else None,
-        allowed=action_mask(torch.from_numpy(passable)),
+        allowed=allowed,
         grid=maps.grid,
         dest_reward=cfg.dest_reward,
         known_s=known,
         fit_days=fit_days,
+    )
+
+
+def cost_inputs(
+    known: np.ndarray,
+    pred: np.ndarray | None,
+    maps: TrafficMaps,
+    fit_days: np.ndarray,
+    allowed: torch.Tensor,
+    cfg: VINConfig,
+    fit_moves: np.ndarray | None,
+) -> RewardMaps:
+    """Return a cost planner's inputs: the maps filled as every router sees them
+    (``maps.fill_blanks``) in typical moves (``cfg.typical_s``; 0 where a move is not allowed:
+    it is masked), the "observed now" flags and the static per-move features."""
+    ok = allowed.numpy()
+
+    def times(ttm: np.ndarray) -> torch.Tensor:
+        filled = fill_blanks(ttm, fit_days, ok, typical_s=cfg.typical_s)
+        t = np.where(np.isfinite(filled), filled / cfg.typical_s, 0.0)
+        return torch.from_numpy(t.astype(np.float32))
+
+    moves = np.zeros((8, *ok.shape[1:])) if fit_moves is None else fit_moves
+    seen = np.isfinite(known[fit_days]).mean(axis=(0, 1))
+    static = np.concatenate([np.log1p(moves), seen]).astype(np.float32)
+    return RewardMaps(
+        current=times(known),
+        predicted=times(pred) if pred is not None else None,
+        allowed=allowed,
+        grid=maps.grid,
+        dest_reward=cfg.dest_reward,
+        known_s=known,
+        fit_days=fit_days,
+        observed=torch.from_numpy(np.isfinite(known).astype(np.float32)),
+        static=torch.from_numpy(static),
     )
 
 

@@ -37,7 +37,7 @@ from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import Run, RunError, fingerprint, write_json
 from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
-from cabbie.vin.model import VINConfig, gather_logits, make_model
+from cabbie.vin.model import COST_K, PLANNERS, VINConfig, gather_logits, make_model
 from cabbie.vin.plots import FIG5, fig5_longest_trip
 from cabbie.vin.rewards import RewardMaps, model_inputs
 from cabbie.vin.route import route_success
@@ -128,14 +128,19 @@ def make_job(
     seed: int = 0,
     split: str = "days",
     score_routes: bool = True,
+    planner: str = "learned",
 ) -> Job:
     """Return the training job of these settings (see :func:`train`)."""
     if preset not in PRESETS:
         raise CabbieError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
     if kind not in ("simple", "double"):
         raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
+    if planner not in PLANNERS:
+        raise CabbieError(f"--planner {planner!r}: choose one of {', '.join(PLANNERS)}")
     cfg = replace(PRESETS[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
+    if planner == "cost":  # K: at most; the cost planner stops when its values converge
+        cfg = replace(cfg, vin=replace(cfg.vin, planner=planner, k=COST_K))
     return Job(
         run=run if isinstance(run, Run) else Run(run),
         kind=kind,
@@ -143,14 +148,16 @@ def make_job(
         split=split,
         cfg=cfg,
         preset=preset,
-        name=name or vin_name(kind, forecast, seed),
+        name=name or vin_name(kind, forecast, seed, planner),
         score_routes=score_routes,
     )
 
 
-def vin_name(kind: str, forecast: str, seed: int = 0) -> str:
-    """Return the model's directory name: simple-vin or <forecast>-vin, '-s<seed>' past seed 0."""
+def vin_name(kind: str, forecast: str, seed: int = 0, planner: str = "learned") -> str:
+    """Return the model's directory name: simple-vin or <forecast>-vin, '-cost' for the cost
+    planner, '-s<seed>' past seed 0."""
     base = f"{forecast}-vin" if kind == "double" else "simple-vin"
+    base = base if planner == "learned" else f"{base}-{planner}"
     return base if seed == 0 else f"{base}-s{seed}"
 
 
@@ -364,6 +371,19 @@ def fit_epochs(
     """Train from ``fit.start`` to the last epoch; keep the best validation epoch's weights."""
     cfg, fit_idx, val_idx = job.cfg, demos.of_role("fit"), demos.of_role("val")
     fp = job.fingerprint(resume=True)
+    if fit.start == 0 and not fit.log:  # the start is a candidate: training may only improve it
+        val = accuracy(fit.model, rewards, demos, val_idx)
+        fit.log.append(
+            {
+                "epoch": -1,
+                "loss": float("nan"),
+                "val_top1": val["top1"],
+                "val_top2": val["top2"],
+                "seconds": 0.0,
+            }
+        )
+        fit.best = val["top1"]
+        fit.best_state = {k: v.clone() for k, v in fit.model.state_dict().items()}
     for epoch in range(fit.start, cfg.epochs):
         t0 = time.perf_counter()
         task = f"{job.name} epoch {epoch + 1}/{cfg.epochs}"
@@ -458,10 +478,12 @@ def train(
     seed: int = 0,
     split: str = "days",
     score_routes: bool = True,
+    planner: str = "learned",
 ) -> dict[str, Any]:
     """Train a VIN on RUN's demonstrations; write RUN/vin/<name>/ and return its metrics.
 
-    ``forecast`` names the predicted map of a double model (a simple one ignores it).
+    ``forecast`` names the predicted map of a double model (a simple one ignores it);
+    ``planner``: "learned" (the paper's VIN) or "cost" (``vin.model.CostVIN``).
     """
     job = make_job(
         run,
@@ -473,6 +495,7 @@ def train(
         seed=seed,
         split=split,
         score_routes=score_routes,
+        planner=planner,
     )
     job.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(job.cfg.seed)
