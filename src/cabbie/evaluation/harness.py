@@ -37,6 +37,7 @@ LABELS = {
     "dijkstra-true-map": "Dijkstra (true departure map)",
     "driver": "Driver (recorded)",
     "driver-true": "Driver (true path)",
+    "maxent-irl": "MaxEnt IRL",
     "simple-vin-cost": "Simple-VIN (cost planner)",
     "lstm-vin-cost": "LSTM-VIN (cost planner)",
     "gp-vin-cost": "GS-VIN (cost planner)",

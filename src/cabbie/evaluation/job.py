@@ -36,6 +36,7 @@ from cabbie.evaluation.scoring import (
     regret_stats,
     revisits,
 )
+from cabbie.maxent.train import model_files
 from cabbie.progress import Progress
 from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Router, States, make_routers
 from cabbie.run import Run, fingerprint
@@ -180,6 +181,7 @@ def evaluate_inputs(run: Run) -> list[Path]:
     paths += sorted(run.forecast_root.glob("*/forecast.npz"))
     for name in (MODEL, CONFIG):  # every trained VIN
         paths += sorted(run.vin_root.glob(f"*/{name}"))
+    paths += model_files(run)  # every trained MaxEnt IRL baseline
     return [p for p in paths if p.exists()]
 
 
