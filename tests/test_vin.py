@@ -243,7 +243,9 @@ def test_train_resumes_from_its_checkpoint(small_city: Path) -> None:
     log1 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()
     second = train(small_city, "simple", epochs=2, resume=True, name="resume-check")
     log2 = (small_city / "vin" / "resume-check" / "log.csv").read_text().splitlines()
-    assert len(log1) == 2 and len(log2) == 3 and log2[1] == log1[1]  # epoch 0 kept, 1 added
+    # header, the start (epoch -1, a candidate), epoch 0; resumed: those kept, epoch 1 added
+    assert len(log1) == 3 and len(log2) == 4 and log2[:3] == log1
+    assert log1[1].startswith("-1,nan,")
     assert first["config"]["epochs"] == 1 and second["config"]["epochs"] == 2
     # The best epoch's weights are kept: validation top-1 never drops by resuming.
     assert second["val"]["top1"] >= first["val"]["top1"]
