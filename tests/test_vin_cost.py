@@ -18,7 +18,7 @@ from cabbie.vin.train import logits_for
 
 ROWS, COLS = 9, 11
 GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=ROWS, cols=COLS)
-CFG = VINConfig(planner="cost", k=200)
+CFG = VINConfig(planner="cost", k=200, shape=(ROWS, COLS))
 
 
 def _world(seed: int) -> tuple[np.ndarray, np.ndarray]:

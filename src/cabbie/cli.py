@@ -383,6 +383,13 @@ def train_cmd(
         str,
         typer.Option(help="days (the run's split.json) or vehicles (taxis split by id)."),
     ] = "days",
+    planner: Annotated[
+        str,
+        typer.Option(
+            help="learned (the paper's VIN) or cost (value iteration on learned move costs: "
+            "exactly Dijkstra on the current map before training; name gets -cost)."
+        ),
+    ] = "learned",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
     from cabbie.vin.train import load_vin_metrics, train
@@ -398,6 +405,7 @@ def train_cmd(
             progress=tick,
             seed=seed,
             split=split,
+            planner=planner,
         )
     table = Table(title="value iteration networks: imitation of the drivers")
     for col in (

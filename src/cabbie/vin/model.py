@@ -61,6 +61,8 @@ class VINConfig:
     #: "learned": the paper's VIN (learned reward and transition convolutions on eq. 12
     #: rewards). "cost": value iteration on learned positive move costs (:class:`CostVIN`).
     planner: str = "learned"
+    #: The cost planner's grid (rows, cols): it learns a cost factor per move of it (None: not).
+    shape: tuple[int, int] | None = None
 
 
 class _Reward(nn.Module):
@@ -238,6 +240,10 @@ class CostVIN(nn.Module):
             if self.features.bias is not None:
                 self.features.bias.zero_()
         self.mix = nn.Parameter(torch.zeros(1, 8, 1, 1))
+        rows, cols = cfg.shape if cfg.shape is not None else (1, 1)
+        self.prior = nn.Parameter(
+            torch.zeros(1, 8, rows, cols), requires_grad=cfg.shape is not None
+        )
         self.log_temp = nn.Parameter(torch.zeros(()))
         shift = torch.zeros(8, 1, 3, 3)
         for a, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
@@ -252,7 +258,7 @@ class CostVIN(nn.Module):
                 raise ValueError("a double model needs the predicted map")
             w = torch.sigmoid(self.mix)
             t = w * t + (1 - w) * r_pred[:, :8]
-        z = self.features(_features(r_cur))
+        z = self.features(_features(r_cur)) + self.prior
         return t * torch.exp(3.0 * torch.tanh(z / 3.0))
 
     def values(

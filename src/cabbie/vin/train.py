@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from cabbie.errors import CabbieError
+from cabbie.grid import Grid
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import Run, RunError, fingerprint, write_json
@@ -139,10 +140,12 @@ def make_job(
         raise CabbieError(f"--planner {planner!r}: choose one of {', '.join(PLANNERS)}")
     cfg = replace(PRESETS[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
+    the_run = run if isinstance(run, Run) else Run(run)
     if planner == "cost":  # K: at most; the cost planner stops when its values converge
-        cfg = replace(cfg, vin=replace(cfg.vin, planner=planner, k=COST_K))
+        shape = run_shape(the_run)
+        cfg = replace(cfg, vin=replace(cfg.vin, planner=planner, k=COST_K, shape=shape))
     return Job(
-        run=run if isinstance(run, Run) else Run(run),
+        run=the_run,
         kind=kind,
         forecast=forecast if kind == "double" else None,
         split=split,
@@ -151,6 +154,12 @@ def make_job(
         name=name or vin_name(kind, forecast, seed, planner),
         score_routes=score_routes,
     )
+
+
+def run_shape(run: Run) -> tuple[int, int]:
+    """Return RUN's grid (rows, cols) as its manifest records it."""
+    grid = Grid.from_dict(run.read_manifest()["grid"])
+    return grid.rows, grid.cols
 
 
 def vin_name(kind: str, forecast: str, seed: int = 0, planner: str = "learned") -> str:
