@@ -1,8 +1,10 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ from typer.testing import CliRunner
 
 from cabbie.cli import app
 from cabbie.forecast.job import run_forecast
+from cabbie.forecast.store import CheckpointError
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.maps import TrafficMaps
 from cabbie.routing.graph import times_to
@@ -21,7 +24,16 @@ from cabbie.vin.demos import Demonstrations, load_vin_data
 from cabbie.vin.model import VINConfig, action_mask, make_model, value_iteration
 from cabbie.vin.rewards import RewardMaps
 from cabbie.vin.route import plan_routes
-from cabbie.vin.train import accuracy, demo_batches, logits_for, train, train_done
+from cabbie.vin.train import (
+    CHECKPOINT_KEYS,
+    accuracy,
+    demo_batches,
+    load_vin,
+    logits_for,
+    resumable,
+    train,
+    train_done,
+)
 
 ROWS = COLS = 7
 GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=ROWS, cols=COLS)
@@ -293,3 +305,65 @@ def test_train_records_a_fingerprint_the_pipeline_can_check(small_city: Path) ->
     finally:
         demos.write_bytes(saved)
     assert train_done(small_city, "simple", score_routes=False, **kw)
+
+
+# --------------------------------------------------- checkpoints: no code runs, resume is exact
+
+
+class _Payload:
+    """Unpickling this creates ``marker``: what a crafted checkpoint does with a shell command."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_crafted_vin_checkpoint_or_model_is_refused_and_runs_no_code(
+    small_city: Path, tmp_path: Path
+) -> None:
+    marker = tmp_path / "ran"
+    out = small_city / "vin" / "simple-vin-s7"
+    out.mkdir(parents=True, exist_ok=True)
+    ck = out / "checkpoint.pt"
+    torch.save({k: _Payload(marker) for k in CHECKPOINT_KEYS}, ck)
+    with pytest.raises(CheckpointError, match=re.escape(str(ck))):
+        train(small_city, "simple", epochs=1, resume=True, seed=7)
+    args = ["train", "--run", str(small_city), "--model", "simple", "--seed", "7", "--resume"]
+    res = CliRunner().invoke(app, [*args, "--epochs", "1"])
+    assert res.exit_code == 2 and "not a model file" in res.output  # one line, no traceback
+    assert "Traceback" not in res.output
+    train(small_city, "simple", epochs=1, seed=7)  # a real model, then its weights crafted
+    torch.save({"w": _Payload(marker)}, out / "model.pt")
+    with pytest.raises(CheckpointError, match=re.escape(str(out / "model.pt"))):
+        load_vin(out)
+    assert not marker.exists()
+    shutil.rmtree(out)  # no model left for the evaluation tests to meet
+
+
+@pytest.mark.parametrize("planner", ["learned", "cost"])
+def test_a_resumed_training_ends_with_the_uninterrupted_weights_bit_for_bit(
+    small_city: Path, planner: str
+) -> None:
+    # The fast preset draws a random subsample of demonstrations every epoch: the generator's
+    # state must come back from the checkpoint, not be re-seeded.
+    kw: dict[str, Any] = {"preset": "fast", "planner": planner}
+    train(small_city, "simple", epochs=2, name=f"whole-{planner}", **kw)
+    train(small_city, "simple", epochs=1, name=f"parts-{planner}", **kw)
+    train(small_city, "simple", epochs=2, resume=True, name=f"parts-{planner}", **kw)
+    whole = torch.load(small_city / "vin" / f"whole-{planner}" / "model.pt", weights_only=True)
+    parts = torch.load(small_city / "vin" / f"parts-{planner}" / "model.pt", weights_only=True)
+    assert whole.keys() == parts.keys()
+    for k in whole:
+        assert torch.equal(whole[k], parts[k]), k
+    log = (small_city / "vin" / f"parts-{planner}" / "log.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in log[1:]] == ["-1", "0", "1"]
+
+
+def test_resuming_with_other_settings_is_refused(small_city: Path) -> None:
+    train(small_city, "simple", epochs=1, name="settings", seed=0)
+    with pytest.raises(RunError, match="other settings"):
+        train(small_city, "simple", epochs=2, resume=True, name="settings", seed=1)
+    assert not resumable(small_city, "simple", epochs=2, name="settings", seed=1)
+    assert resumable(small_city, "simple", epochs=2, name="settings", seed=0)

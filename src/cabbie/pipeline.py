@@ -22,7 +22,7 @@ from cabbie.progress import Progress
 from cabbie.run import Run, fingerprint
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
-from cabbie.vin.train import train, train_done, vin_name
+from cabbie.vin.train import resumable, train, train_done, vin_name
 
 Say = Callable[[str], None]
 
@@ -103,7 +103,7 @@ def run_pipeline(
                 f"train {vin_name(kind, fc, seed)}",
                 train_done(out, kind, **vin),
                 lambda kind=kind, vin=vin: train(  # type: ignore[misc]
-                    out, kind, resume=True, progress=progress, **vin
+                    out, kind, resume=resumable(out, kind, **vin), progress=progress, **vin
                 ),
             )
     if cfg.maxent:

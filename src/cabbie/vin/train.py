@@ -33,10 +33,11 @@ import torch
 from torch import nn
 
 from cabbie.errors import CabbieError
+from cabbie.forecast.store import READ_ERRORS, CheckpointError, load_torch, refused, save_torch
 from cabbie.grid import Grid
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
-from cabbie.run import Run, RunError, fingerprint, write_json
+from cabbie.run import Run, RunError, atomic_path, fingerprint, write_json
 from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
 from cabbie.vin.model import COST_K, PLANNERS, VINConfig, gather_logits, make_model
 from cabbie.vin.plots import FIG5, fig5_longest_trip
@@ -48,6 +49,17 @@ CONFIG = "config.json"
 METRICS = "metrics.json"
 LOG = "log.csv"
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_KEYS = (
+    "model",
+    "optim",
+    "epoch",
+    "best",
+    "best_state",
+    "log",
+    "fingerprint",
+    "rng",
+    "torch_rng",
+)
 LOG_FIELDS = ["epoch", "loss", "val_top1", "val_top2", "seconds"]
 
 
@@ -298,15 +310,20 @@ class Fit:
 
 
 def start_fit(job: Job, *, resume: bool) -> Fit:
-    """Return a fresh model and optimiser, or the checkpoint's if ``resume`` and it matches."""
+    """Return a fresh model and optimiser, or with ``resume`` the checkpoint's state (weights,
+    optimiser, random generators, best epoch, log: the run continues exactly as if never
+    stopped). RunError if the checkpoint was made with other settings or inputs."""
     model = make_model(job.kind, job.cfg.vin)
     fit = Fit(model, torch.optim.Adam(model.parameters(), lr=job.cfg.lr), rng=job_rng(job))
     ck = job.out / CHECKPOINT
     if not (resume and ck.exists()):
         return fit
-    state = torch.load(ck, weights_only=False)
-    if state.get("fingerprint", None) not in (None, job.fingerprint(resume=True)):
-        return fit  # made from other settings or inputs: start over
+    state = load_torch(ck, CHECKPOINT_KEYS)
+    if state["fingerprint"] != job.fingerprint(resume=True):
+        raise RunError(
+            f"{ck} was made with other settings or inputs than this training; "
+            "train without --resume to start over"
+        )
     model.load_state_dict(state["model"])
     fit.opt.load_state_dict(state["optim"])
     fit.start, fit.best, fit.best_state, fit.log = (
@@ -315,8 +332,22 @@ def start_fit(job: Job, *, resume: bool) -> Fit:
         state["best_state"],
         state["log"],
     )
-    fit.rng = np.random.default_rng(job.cfg.seed + fit.start)
+    fit.rng.bit_generator.state = json.loads(state["rng"])
+    torch.set_rng_state(state["torch_rng"])
     return fit
+
+
+def resumable(run: Path | Run, kind: str, **settings: Any) -> bool:
+    """Return whether RUN/vin/<name> holds a checkpoint these settings (those of :func:`train`)
+    can resume from: made with the same settings on the same inputs."""
+    job = make_job(run, kind, **settings)
+    ck = job.out / CHECKPOINT
+    if not ck.exists() or not all(p.exists() for p in job.inputs()):
+        return False
+    try:
+        return bool(load_torch(ck, CHECKPOINT_KEYS)["fingerprint"] == job.fingerprint(resume=True))
+    except CheckpointError:
+        return False
 
 
 def job_rng(job: Job) -> np.random.Generator:
@@ -353,9 +384,10 @@ def run_epoch(
 
 
 def save_checkpoint(fit: Fit, epoch: int, path: Path, fp: str) -> None:
-    """Write the training state after ``epoch`` (atomically)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(
+    """Write the training state after ``epoch`` (atomically; tensors, numbers and strings only,
+    so it loads with ``weights_only=True``)."""
+    save_torch(
+        path,
         {
             "model": fit.model.state_dict(),
             "optim": fit.opt.state_dict(),
@@ -364,10 +396,10 @@ def save_checkpoint(fit: Fit, epoch: int, path: Path, fp: str) -> None:
             "best_state": fit.best_state,
             "log": fit.log,
             "fingerprint": fp,
+            "rng": json.dumps(fit.rng.bit_generator.state),
+            "torch_rng": torch.get_rng_state(),
         },
-        tmp,
     )
-    tmp.replace(path)
 
 
 def fit_epochs(
@@ -447,10 +479,10 @@ def model_metrics(
 def save_outputs(job: Job, fit: Fit, metrics: dict[str, Any]) -> None:
     """Write model.pt, config.json, log.csv and metrics.json."""
     out = job.out
-    torch.save(fit.model.state_dict(), out / MODEL)
+    save_torch(out / MODEL, fit.model.state_dict())
     config = {"kind": job.kind, "forecast": job.forecast, "split": job.split, **asdict(job.cfg)}
     write_json(out / CONFIG, config)
-    with open(out / LOG, "w", newline="") as fh:
+    with atomic_path(out / LOG) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
         w.writeheader()
         w.writerows(fit.log)
@@ -554,7 +586,11 @@ def load_vin(model_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
     """Return the trained VIN of ``RUN/vin/<name>`` (in eval mode) and its config.json."""
     cfg = model_config(model_dir)
     model = make_model(str(cfg["kind"]), VINConfig(**cfg["vin"]))
-    model.load_state_dict(torch.load(model_dir / MODEL, weights_only=True))
+    path = model_dir / MODEL
+    try:
+        model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    except (*READ_ERRORS, KeyError, RuntimeError) as exc:
+        raise refused(path, exc) from exc
     model.eval()
     return model, cfg
 
