@@ -284,18 +284,22 @@ def test_vehicle_split_keeps_test_taxis_out_of_the_maps(
 def test_pipeline_runs_every_stage_then_resumes(tmp_path: Path) -> None:
     cfg = PipelineConfig(
         forecasts=("ha",),
-        vins=(("simple", "ha"), ("double", "ha")),
+        vins=(("simple", "ha", "learned"), ("double", "ha", "cost")),
         seeds=1,
         days=11,
         trips_per_day=200,
         grid=(10, 10),
         vin_epochs=1,
+        maxent_epochs=1,
     )
     said: list[str] = []
     results = run_pipeline(tmp_path, cfg, say=said.append)
-    assert {"simple-vin", "ha-vin", "dijkstra", "td-oracle"} <= set(results["methods"])
+    assert {"simple-vin", "ha-vin-cost", "maxent-irl", "dijkstra", "td-oracle"} <= set(
+        results["methods"]
+    )
     assert (tmp_path / "report" / "report.html").exists()
     assert not any("done before" in s for s in said)
     said.clear()
     run_pipeline(tmp_path, cfg, say=said.append)
-    assert sum("done before" in s for s in said) == 5  # city, forecast, two VINs, evaluate
+    # city, forecast, two VINs, MaxEnt IRL, evaluate
+    assert sum("done before" in s for s in said) == 6

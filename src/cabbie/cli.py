@@ -518,7 +518,9 @@ def _pipeline(out: Path, name: str, **overrides: Any) -> None:
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/demo"),
-    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = _DEMO.seeds,
+    seeds: Annotated[
+        int, typer.Option(min=1, help="Training seeds per cost-planner VIN (paper-faithful: 1).")
+    ] = _DEMO.seeds,
     city_seed: Annotated[
         int, typer.Option(help="Seed of the built-in city (0: the demo city; see docs/results.md).")
     ] = _DEMO.city_seed,
@@ -531,10 +533,12 @@ def demo(
 @app.command()
 def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/paper"),
-    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = _DEMO.seeds,
+    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = PIPELINES[
+        "paper"
+    ].seeds,
 ) -> None:
     """The paper's full settings (Table I forecaster, Table III VIN, 200 epochs): hours."""
-    _pipeline(out, "paper", seeds=seeds)
+    _pipeline(out, "paper", seeds=seeds, learned_seeds=seeds)
 
 
 def main() -> None:

@@ -33,9 +33,18 @@ class PipelineConfig:
 
     forecasts: tuple[str, ...] = ("ha", "gp", "lstm")
     forecast_preset: str = "default"
-    vins: tuple[tuple[str, str], ...] = (("simple", "lstm"), ("double", "lstm"), ("double", "gp"))
+    #: (model, forecast, planner): the paper-faithful VINs ("learned") and the cost planner's.
+    vins: tuple[tuple[str, str, str], ...] = (
+        ("simple", "lstm", "learned"),
+        ("double", "lstm", "learned"),
+        ("double", "gp", "learned"),
+        ("simple", "lstm", "cost"),
+        ("double", "lstm", "cost"),
+        ("double", "gp", "cost"),
+    )
     vin_preset: str = "demo"
-    seeds: int = 3
+    seeds: int = 2  # training seeds of the cost planner's models
+    learned_seeds: int = 1  # of the paper-faithful models
     days: int = 21
     trips_per_day: int = 2400
     grid: tuple[int, int] = (20, 20)
@@ -48,7 +57,7 @@ class PipelineConfig:
 
 PIPELINES = {
     "demo": PipelineConfig(),
-    "paper": PipelineConfig(forecast_preset="paper", vin_preset="paper"),
+    "paper": PipelineConfig(forecast_preset="paper", vin_preset="paper", seeds=3, learned_seeds=3),
 }
 
 
@@ -90,17 +99,18 @@ def run_pipeline(
                 out, name, resume=True, progress=progress, **fc_settings
             ),
         )
-    for seed in range(cfg.seeds):
-        for kind, fc in cfg.vins:
+    for kind, fc, planner in cfg.vins:
+        for seed in range(cfg.seeds if planner == "cost" else cfg.learned_seeds):
             vin: dict[str, Any] = {
                 "forecast": fc,
                 "preset": cfg.vin_preset,
                 "epochs": cfg.vin_epochs,
                 "seed": seed,
                 "score_routes": False,
+                "planner": planner,
             }
             stage(
-                f"train {vin_name(kind, fc, seed)}",
+                f"train {vin_name(kind, fc, seed, planner)}",
                 train_done(out, kind, **vin),
                 lambda kind=kind, vin=vin: train(  # type: ignore[misc]
                     out, kind, resume=resumable(out, kind, **vin), progress=progress, **vin

@@ -49,7 +49,8 @@ PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
     "dijkstra": (None, None, 100.0, 46.0),
     "gp-vin": (50.3, 72.8, 99.7, 61.6),
 }
-REFERENCE = "lstm-vin"
+#: The method every other is compared with (paired bootstrap): the first of these that ran.
+REFERENCES = ("lstm-vin-cost", "lstm-vin")
 PERIODS = ("all", "peak", "offpeak")
 METRICS = ("top1", "top2", "success", "saved", "td_saved", "regret")
 #: The distribution of each router's routes, per period (``summarize``).
@@ -235,11 +236,8 @@ def _results(run: Run, h: Harness, per: dict[str, list[PerCase]]) -> dict[str, A
                 sum(r.fallback_moves for r in runs) / max(sum(r.moves for r in runs), 1)
             ),
         }
-    ref = (
-        REFERENCE
-        if REFERENCE in per
-        else next((m for m in per if m.endswith("-vin") and m != "simple-vin"), None)
-    )
+    others = (m for m in per if m.endswith("-vin") and m != "simple-vin")
+    ref = next((m for m in REFERENCES if m in per), next(others, None))
     boot: dict[str, Any] = {}
     if ref is not None:
         boot = {other: _bootstrap(h, per[ref], per[other]) for other in per if other != ref}

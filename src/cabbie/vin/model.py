@@ -37,6 +37,8 @@ UNREACHABLE = 1e4
 #: then the destination layer.
 COST_FEATURES = 3
 COST_CHANNELS = 8 * (1 + COST_FEATURES) + 1
+#: The bounds of the cost planner's learned log cost factor (see ``_log_factor``).
+COST_FACTOR_UP, COST_FACTOR_DOWN = 3.0, 1.0
 #: The cost planner's most Bellman backups (it stops earlier when its values converge).
 COST_K = 200
 
@@ -215,18 +217,19 @@ class DoubleVIN(nn.Module):
 class CostVIN(nn.Module):
     """Value iteration on learned move costs: exactly Dijkstra on the map at initialisation.
 
-        The inputs (``vin.rewards``, planner "cost") are the filled traverse times in typical moves
-        (``typical_s``), so costs add up along a path, and per-move features. A move's cost is its
-        time times a learned factor ``exp(3 tanh(z / 3))``, ``z`` a 3x3 convolution of the features
-        (zero at initialisation: factor 1), so costs stay positive and no route can gain by a loop.
-        A double model first mixes current and predicted times, ``w t_cur + (1 - w) t_pred`` with a
-        learned ``w`` per direction (0.5 at first). Values start at "unreachable" (-UNREACHABLE)
-        except 0 at the destination, which is absorbing, and each iteration is one Bellman backup
-        over the 8 fixed neighbour moves: after K iterations V is minus the cost of the cheapest
-        route of at most K moves (Bellman-Ford); the iteration stops early once V stops changing,
-    so a generous K costs nothing where routes are short. The logits are
-        Q times a learned inverse temperature, which sharpens the imitation loss without changing
-        any route.
+    The inputs (``vin.rewards``, planner "cost") are the filled traverse times in typical moves
+    (``typical_s``), so costs add up along a path, and per-move features. A move's cost is its
+    time times a learned factor ``exp(f(z))`` (``_log_factor``: smooth, within [-1, 3]); ``z`` is
+    a 3x3 convolution of the features plus a learned prior per move of the grid (what the
+    demonstrations reveal about each road; ``VINConfig.shape``), both zero at initialisation
+    (factor 1). Costs stay positive, so no route gains by a loop. A double model first mixes
+    current and predicted times, ``w t_cur + (1 - w) t_pred``, with a learned ``w`` per direction
+    (0.5 at first). Values start at "unreachable" (-UNREACHABLE) except 0 at the destination,
+    which is absorbing; each iteration is one Bellman backup over the 8 fixed neighbour moves,
+    so after K iterations V is minus the cost of the cheapest route of at most K moves
+    (Bellman-Ford). The iteration stops once V stops changing, so a generous K costs nothing
+    where routes are short. The logits are Q times a learned inverse temperature, which sharpens
+    the imitation loss without changing any route.
     """
 
     shift: torch.Tensor  # [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a
@@ -259,7 +262,7 @@ class CostVIN(nn.Module):
             w = torch.sigmoid(self.mix)
             t = w * t + (1 - w) * r_pred[:, :8]
         z = self.features(_features(r_cur)) + self.prior
-        return t * torch.exp(3.0 * torch.tanh(z / 3.0))
+        return t * torch.exp(_log_factor(z))
 
     def values(
         self, cost: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None
@@ -293,6 +296,16 @@ class CostVIN(nn.Module):
         goal = r_cur[:, -1:] > 0
         q, _ = self.values(self.costs(r_cur, r_pred), goal, allowed)
         return _mask(q * torch.exp(self.log_temp), allowed)
+
+
+def _log_factor(z: torch.Tensor) -> torch.Tensor:
+    """Return the log of a move's learned cost factor: smooth, slope 1 at 0, within
+    [-COST_FACTOR_DOWN, COST_FACTOR_UP]. A move may look up to e^3 = 20x slower than its time (a
+    road the drivers shun) but only e^1 = 2.7x faster: cheaper moves lengthen the cheapest
+    routes in moves, and with them the backups value iteration needs to converge."""
+    up = COST_FACTOR_UP * torch.tanh(z / COST_FACTOR_UP)
+    down = COST_FACTOR_DOWN * torch.tanh(z / COST_FACTOR_DOWN)
+    return torch.where(z > 0, up, down)
 
 
 def _features(r: torch.Tensor) -> torch.Tensor:

@@ -73,6 +73,9 @@ class TrainConfig:
     lr: float = 1e-3
     max_train_demos: int | None = None  # subsample per epoch (the fast preset)
     seed: int = 0
+    #: The learning rate of the cost planner's per-move prior (a table, one entry per move of
+    #: the grid, each seen by few batches: it needs larger steps than the shared weights).
+    prior_lr: float = 0.03
 
 
 PRESETS = {
@@ -314,7 +317,7 @@ def start_fit(job: Job, *, resume: bool) -> Fit:
     optimiser, random generators, best epoch, log: the run continues exactly as if never
     stopped). RunError if the checkpoint was made with other settings or inputs."""
     model = make_model(job.kind, job.cfg.vin)
-    fit = Fit(model, torch.optim.Adam(model.parameters(), lr=job.cfg.lr), rng=job_rng(job))
+    fit = Fit(model, optimiser(model, job.cfg), rng=job_rng(job))
     ck = job.out / CHECKPOINT
     if not (resume and ck.exists()):
         return fit
@@ -335,6 +338,16 @@ def start_fit(job: Job, *, resume: bool) -> Fit:
     fit.rng.bit_generator.state = json.loads(state["rng"])
     torch.set_rng_state(state["torch_rng"])
     return fit
+
+
+def optimiser(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """Return Adam over the model's weights (the cost planner's prior at ``cfg.prior_lr``)."""
+    prior = [p for n, p in model.named_parameters() if n == "prior"]
+    rest = [p for n, p in model.named_parameters() if n != "prior"]
+    groups: list[dict[str, Any]] = [{"params": rest}]
+    if prior:
+        groups.append({"params": prior, "lr": cfg.prior_lr})
+    return torch.optim.Adam(groups, lr=cfg.lr)
 
 
 def resumable(run: Path | Run, kind: str, **settings: Any) -> bool:
