@@ -376,7 +376,9 @@ def train_cmd(
         str, typer.Option(help="Forecast for a double model's second reward (RUN/forecast/<name>).")
     ] = "ha",
     preset: Annotated[str, typer.Option(help="paper (Table III), fast or demo.")] = "fast",
-    epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
+    epochs: Annotated[
+        int | None, typer.Option(min=0, help="Override the preset's epochs (0: the start).")
+    ] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint.")] = False,
     seed: Annotated[int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")] = 0,
     split: Annotated[
@@ -468,7 +470,7 @@ def maxent_cmd(
 def evaluate(
     run: Annotated[Path, typer.Option("--run", help="Run directory with trained VINs.")],
     max_cases: Annotated[
-        int | None, typer.Option(help="Score at most this many test trips (random).")
+        int | None, typer.Option(min=1, help="Score at most this many test trips (random).")
     ] = None,
 ) -> None:
     """Score every router (routing.routers.ROUTERS) on the test trips; write RUN/report/

@@ -25,9 +25,12 @@ import numpy.typing as npt
 from scipy.ndimage import gaussian_filter
 from scipy.sparse.csgraph import connected_components
 
+from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.routing.graph import move_graph
 
+#: The smallest grid side a city is made on.
+MIN_GRID = 6
 ARTERIAL_KMH = 60.0
 LOCAL_KMH = 28.0
 
@@ -52,6 +55,27 @@ class CityConfig:
     garbage: float = 0.001  # share of fixes replaced by garbage ((0,0) or a far jump)
     incidents_per_day: float = 3.0
     peak_strength: float = 4.0  # congestion factor at the heart of a peak
+
+    def __post_init__(self) -> None:
+        """Refuse settings no city can be made of (CabbieError naming the option)."""
+        rows, cols = self.grid_size
+        checks = [
+            (self.days >= 1, f"--days {self.days}: need at least 1"),
+            (self.trips_per_day >= 1, f"--trips-per-day {self.trips_per_day}: need at least 1"),
+            (
+                min(rows, cols) >= MIN_GRID,
+                f"--grid {rows}x{cols}: need at least {MIN_GRID}x{MIN_GRID} (the city's rings, "
+                "radials and districts do not fit a smaller grid)",
+            ),
+            (
+                0.0 <= self.naive_share <= 1.0,
+                f"--naive-share {self.naive_share}: a share in [0, 1]",
+            ),
+            (self.slot_s > 0, f"slot {self.slot_s} s: must be positive"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise CabbieError(message)
 
     @property
     def n_slots(self) -> int:

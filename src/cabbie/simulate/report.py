@@ -48,14 +48,16 @@ def predictor_errors(truth: np.ndarray, peak: np.ndarray) -> dict[str, Any]:
     # Target: slot k+1 of day j (j >= HA_DAYS). Copy: slot k of the same day. HA: slot k+1 of
     # the previous HA_DAYS days.
     copy_err, ha_err = np.full(s, np.nan), np.full(s, np.nan)
-    for k in range(1, s):
+    for k in range(1, s if d > HA_DAYS else 1):  # too few days: no target has a history
         real = truth[HA_DAYS:, k]
         copy_err[k] = _rel(truth[HA_DAYS:, k - 1], real)
         ha = np.stack([truth[j - HA_DAYS : j, k].mean(axis=0) for j in range(HA_DAYS, d)])
         ha_err[k] = _rel(ha, real)
 
     def period(x: np.ndarray, m: np.ndarray) -> float:
-        return float(np.nanmean(x[m]))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # too few days: NaN, no target
+            return float(np.nanmean(x[m]))
 
     off = ~peak
     return {

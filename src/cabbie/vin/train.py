@@ -153,6 +153,8 @@ def make_job(
         raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
     if planner not in PLANNERS:
         raise CabbieError(f"--planner {planner!r}: choose one of {', '.join(PLANNERS)}")
+    if epochs is not None and epochs < 0:
+        raise CabbieError(f"--epochs {epochs}: need 0 (the start, untrained) or more")
     cfg = replace(PRESETS[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
     the_run = run if isinstance(run, Run) else Run(run)
