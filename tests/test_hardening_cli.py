@@ -42,10 +42,7 @@ def test_the_settings_are_checked_where_they_are_made() -> None:
 
 
 def test_a_tiny_city_of_two_days_still_gets_its_scenario_report(tmp_path: Path) -> None:
-    res = CliRunner().invoke(
-        app,
-        ["simulate", "city", "--out", str(tmp_path), "--grid", "6x6", "--days", "2"]
-        + ["--trips-per-day", "60"],
-    )
+    args = ["simulate", "city", "--out", str(tmp_path), "--grid", "6x6", "--days", "2"]
+    res = CliRunner().invoke(app, [*args, "--trips-per-day", "60"])
     assert res.exit_code == 0, res.output
     assert (tmp_path / "report" / "scenario.md").exists()
