@@ -7,7 +7,7 @@ import pytest
 
 from cabbie.evaluation.scoring import mean_std, paired_bootstrap, route_times
 from cabbie.grid import DIRECTION_STEPS
-from cabbie.routing.fill import fill_blanks
+from cabbie.maps import fill_blanks
 from cabbie.routing.graph import route_time, times_to
 from cabbie.routing.routers import (
     Queries,

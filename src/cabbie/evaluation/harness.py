@@ -18,8 +18,7 @@ import numpy as np
 
 from cabbie.evaluation.cases import Cases, load_cases, true_routes
 from cabbie.evaluation.scoring import Timed, never_seen, route_times
-from cabbie.maps import TrafficMaps
-from cabbie.routing.fill import fill_blanks
+from cabbie.maps import TrafficMaps, fill_blanks
 from cabbie.routing.routers import RecordedDriver, Router, Setting, States
 from cabbie.run import Run, RunError
 from cabbie.vin.demos import Demonstrations, load_vin_data

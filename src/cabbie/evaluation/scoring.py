@@ -1,6 +1,6 @@
 """How routes are timed and compared: route times, blocked moves, statistics over cases and seeds.
 
-Every route is timed on maps filled one way (``routing.fill.fill_blanks``), the same for every
+Every route is timed on maps filled one way (``maps.fill_blanks``), the same for every
 router.
 
 **Blocked moves.** A route that takes a blocked move is not a route: in the time-dependent

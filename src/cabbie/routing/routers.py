@@ -21,10 +21,9 @@ import numpy as np
 from torch import nn
 
 from cabbie.grid import DIRECTION_STEPS, Grid
-from cabbie.maps import direction_medians
+from cabbie.maps import direction_medians, fill_blanks
 from cabbie.maxent.model import METHOD as MAXENT
 from cabbie.maxent.train import trained_costs
-from cabbie.routing.fill import fill_blanks
 from cabbie.routing.graph import times_to
 from cabbie.routing.td import td_plan
 from cabbie.run import Run
