@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cabbie.grid import Grid
-from cabbie.run import RunError, write_npz
+from cabbie.run import FINGERPRINT_KEY, RunError, write_npz
 
 EPOCH_DAY = np.datetime64("1970-01-01", "D")
 #: Local hours counted as peak in reports and metrics (the paper's morning and evening rush).
@@ -59,10 +59,12 @@ class TrafficMaps:
     tz: str
     stat: str
 
-    def save(self, path: Path) -> None:
-        """Write the maps to ``path`` (.npz, atomically)."""
+    def save(self, path: Path, *, fingerprint: str = "") -> None:
+        """Write the maps to ``path`` (.npz, atomically), recording ``fingerprint`` if given."""
+        made = {FINGERPRINT_KEY: np.array(fingerprint)} if fingerprint else {}
         write_npz(
             path,
+            **made,
             ttm=self.ttm,
             count=self.count,
             day=self.day,

@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import re
+import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -29,6 +30,9 @@ TTM = "ttm.npz"
 DEMOS = "demos.parquet"
 SPLIT = "split.json"
 STAGE = "stage.json"
+#: The key under which an artifact records the fingerprint of the stage that made it (Parquet
+#: key-value metadata; an entry of an .npz), so a stage trusts only its own artifacts.
+FINGERPRINT_KEY = "cabbie_fingerprint"
 #: A name the user gives (forecast, model, preset) becomes a directory only if it matches this.
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
@@ -52,10 +56,33 @@ def atomic_path(path: Path) -> Iterator[Path]:
             tmp.unlink()
 
 
-def write_parquet(table: pa.Table, path: Path) -> None:
-    """Write ``table`` to ``path`` atomically."""
+def write_parquet(table: pa.Table, path: Path, *, fingerprint: str | None = None) -> None:
+    """Write ``table`` to ``path`` atomically, recording ``fingerprint`` in it if given."""
+    if fingerprint is not None:
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), **stamp(fingerprint)}
+        )
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
+
+
+def stamp(fp: str) -> dict[str, str]:
+    """Return the Parquet key-value metadata that records fingerprint ``fp`` in an artifact."""
+    return {FINGERPRINT_KEY: fp}
+
+
+def made_with(path: Path) -> str | None:
+    """Return the fingerprint recorded inside the artifact at ``path`` (Parquet or .npz); None if
+    it is missing, unreadable or records none (then no stage may trust it)."""
+    try:
+        if Path(path).suffix == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                return str(z[FINGERPRINT_KEY]) if FINGERPRINT_KEY in z.files else None
+        meta = pq.read_metadata(path).metadata or {}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, pa.ArrowException):
+        return None
+    fp = meta.get(FINGERPRINT_KEY.encode())
+    return fp.decode() if fp is not None else None
 
 
 def write_npz(path: Path, **arrays: Any) -> None:

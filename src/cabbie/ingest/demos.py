@@ -7,11 +7,15 @@ from pathlib import Path
 import duckdb
 
 from cabbie.db import literal, scalar
+from cabbie.ingest.sql import parquet_options
 from cabbie.run import atomic_path
 
 
-def write_demos(con: duckdb.DuckDBPyConnection, moves: Path, trips: Path, out: Path) -> int:
-    """Write demos.parquet (one row per driving decision) and return its row count.
+def write_demos(
+    con: duckdb.DuckDBPyConnection, moves: Path, trips: Path, out: Path, *, fingerprint: str = ""
+) -> int:
+    """Write demos.parquet (one row per driving decision, recording ``fingerprint``) and return
+    its row count.
 
     Columns: trip_id, step, day, slot, row, col, dest_row, dest_col, action. The destination is
     the trip's last cell; the action is the direction the driver left the cell in.
@@ -24,6 +28,6 @@ def write_demos(con: duckdb.DuckDBPyConnection, moves: Path, trips: Path, out: P
                 FROM read_parquet({literal(moves)}) m JOIN read_parquet({literal(trips)}) t
                     USING (trip_id)
                 ORDER BY m.trip_id, m.step
-            ) TO {literal(tmp)} (FORMAT parquet, COMPRESSION zstd)
+            ) TO {literal(tmp)} ({parquet_options(fingerprint)})
         """)
     return int(scalar(con, f"SELECT count(*) FROM read_parquet({literal(out)})"))

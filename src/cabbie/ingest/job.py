@@ -1,7 +1,11 @@
 """The ingest job: raw input -> RUN/ points, rejects, trips, moves, ttm.npz, demos, manifest.
 
 Stages (each skipped on a re-run when its inputs and settings are unchanged, so an interrupted
-ingest resumes at the first unfinished stage):
+ingest resumes at the first unfinished stage). Every artifact records the fingerprint it was made
+with (:func:`cabbie.run.made_with`) and the manifest is rewritten after each stage; a stage is
+kept only when the manifest's entry and each of its own artifacts carry this ingest's
+fingerprint, so a re-ingest with other settings, killed at any point, never leaves a mix that a
+later command trusts:
 
 1. ``clean``: DuckDB parses the input (:mod:`readers`), rejects what needs no ordering and sorts
    the rest by (vehicle, time) (:mod:`sql`); the sorted stream is read in batches of whole
@@ -16,7 +20,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -40,7 +44,7 @@ from cabbie.ingest.sink import ParquetSink
 from cabbie.ingest.sql import copy_sql_rejects, count_rows, data_bbox, merge_rejects, sorted_rows
 from cabbie.ingest.ttm import build_ttm
 from cabbie.progress import Progress
-from cabbie.run import Run, write_json
+from cabbie.run import Run, made_with, write_json
 
 
 @dataclass
@@ -91,21 +95,33 @@ def run_ingest(
     src = open_source(con, req.fmt, req.input, columns=req.columns, glob=req.glob)
     grid = grid or _data_grid(con, req)
     manifest = _manifest(req, src, grid)
-    stages = _reusable_stages(run, manifest["fingerprint"], force)
+    fp = manifest["fingerprint"]
+    old = {} if force else _recorded_stages(run)
     open_s = time.perf_counter() - t0
-    if not _done(stages, "clean", run.points, run.rejects, run.trips, run.moves):
-        stages = {
-            "clean": CleanStage(con, src, grid, req.cfg, run, progress, batch_rows).run_stage()
-        }
-        stages["clean"]["seconds"] += open_s
-    if not _done(stages, "ttm", run.ttm):
-        stages["ttm"] = _ttm_stage(con, run, grid, req.cfg)
-    if not _done(stages, "demos", run.demos):
-        stages["demos"] = _demos_stage(con, run)
+    stages: dict[str, Any] = {}
     manifest["stages"] = stages
-    write_json(run.manifest, manifest)
+    clean = CleanStage(con, src, grid, req.cfg, run, fp, progress, batch_rows, open_s=open_s)
+    runners: dict[str, Callable[[], dict[str, Any]]] = {
+        "clean": clean.run_stage,
+        "ttm": lambda: _ttm_stage(con, run, grid, req.cfg, fp),
+        "demos": lambda: _demos_stage(con, run, fp),
+    }
+    redo = False  # once a stage is redone, every later one is too (it reads what changed)
+    for name, files in stage_artifacts(run).items():
+        redo = redo or not _kept(old.get(name), fp, files)
+        stages[name] = {**runners[name](), "fingerprint": fp} if redo else old[name]
+        write_json(run.manifest, manifest)  # after each stage: it never claims more than is done
     con.close()
     return manifest
+
+
+def stage_artifacts(run: Run) -> dict[str, tuple[Path, ...]]:
+    """Return each ingest stage's artifacts, in the order the stages run."""
+    return {
+        "clean": (run.points, run.rejects, run.trips, run.moves),
+        "ttm": (run.ttm,),
+        "demos": (run.demos,),
+    }
 
 
 def _prepare_out(root: Path) -> None:
@@ -145,18 +161,21 @@ def _manifest(req: IngestRequest, src: Source, grid: Grid) -> dict[str, Any]:
     }
 
 
-def _reusable_stages(run: Run, fp: str, force: bool) -> dict[str, Any]:
-    """Return the stages of the previous manifest if it has fingerprint ``fp`` (else none)."""
+def _recorded_stages(run: Run) -> dict[str, Any]:
+    """Return the stage entries of the previous manifest (none if it is missing or damaged)."""
     try:
-        old: dict[str, Any] = json.loads(run.manifest.read_text())
-    except (OSError, ValueError):
+        stages = json.loads(run.manifest.read_text()).get("stages", {})
+    except (OSError, ValueError, AttributeError):
         return {}
-    stages: dict[str, Any] = old.get("stages", {})
-    return stages if old.get("fingerprint") == fp and not force else {}
+    return stages if isinstance(stages, dict) else {}
 
 
-def _done(stages: dict[str, Any], name: str, *files: Path) -> bool:
-    return bool(stages.get(name, {}).get("done")) and all(f.exists() for f in files)
+def _kept(entry: Any, fp: str, files: tuple[Path, ...]) -> bool:
+    """Return whether a stage may be skipped: its manifest entry and every one of its artifacts
+    record fingerprint ``fp`` (a file of another ingest, or of none, means redo)."""
+    if not isinstance(entry, dict) or not entry.get("done") or entry.get("fingerprint") != fp:
+        return False
+    return all(made_with(f) == fp for f in files)
 
 
 def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
@@ -169,11 +188,12 @@ def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
 
 
 def _ttm_stage(
-    con: duckdb.DuckDBPyConnection, run: Run, grid: Grid, cfg: IngestConfig
+    con: duckdb.DuckDBPyConnection, run: Run, grid: Grid, cfg: IngestConfig, fp: str
 ) -> dict[str, Any]:
+    """Write ttm.npz (recording ``fp``) and return the stage's manifest entry."""
     t = time.perf_counter()
     maps = build_ttm(con, run.moves, grid, cfg)
-    maps.save(run.ttm)
+    maps.save(run.ttm, fingerprint=fp)
     return {
         "done": True,
         "seconds": time.perf_counter() - t,
@@ -186,9 +206,10 @@ def _ttm_stage(
     }
 
 
-def _demos_stage(con: duckdb.DuckDBPyConnection, run: Run) -> dict[str, Any]:
+def _demos_stage(con: duckdb.DuckDBPyConnection, run: Run, fp: str) -> dict[str, Any]:
+    """Write demos.parquet (recording ``fp``) and return the stage's manifest entry."""
     t = time.perf_counter()
-    n = write_demos(con, run.moves, run.trips, run.demos)
+    n = write_demos(con, run.moves, run.trips, run.demos, fingerprint=fp)
     return {"done": True, "seconds": time.perf_counter() - t, "rows": n}
 
 
@@ -206,8 +227,10 @@ class CleanStage:
     grid: Grid
     cfg: IngestConfig
     run: Run
+    fingerprint: str  # recorded in each of the four tables
     progress: Progress | None
     batch_rows: int
+    open_s: float = 0.0  # the time spent opening the input, counted in this stage
     clock: Clock = field(default_factory=Clock)
     counts: Counts = field(default_factory=Counts)
 
@@ -221,7 +244,9 @@ class CleanStage:
             self.counts.rows_in = copy_sql_rejects(self.con, self.grid, self.src.files, sql_part)
         self._write_batches(clean_part, total)
         with self.clock("merge_rejects"):
-            rejected = merge_rejects(self.con, [sql_part, clean_part], self.run.rejects)
+            rejected = merge_rejects(
+                self.con, [sql_part, clean_part], self.run.rejects, fingerprint=self.fingerprint
+            )
             self.counts.rejected.update(rejected)
         if self.counts.rows_in != total:
             raise RuntimeError(
@@ -229,7 +254,7 @@ class CleanStage:
             )
         return {
             "done": True,
-            "seconds": time.perf_counter() - t_start,
+            "seconds": time.perf_counter() - t_start + self.open_s,
             "lines_skipped": self.src.lines_skipped,
             **self.counts.as_dict(),
             "timings_s": self.clock.totals(),
@@ -237,7 +262,7 @@ class CleanStage:
 
     def _write_batches(self, rejects_part: Path, total: int) -> None:
         """Process every batch and write its tables (the batch's rejects to ``rejects_part``)."""
-        files = pa.array(self.src.files, pa.string())
+        files, fp = pa.array(self.src.files, pa.string()), self.fingerprint
         outputs = {
             "points": (self.run.points, schema.POINTS_SCHEMA),
             "rejects": (rejects_part, schema.REJECTS_SCHEMA),
@@ -247,7 +272,9 @@ class CleanStage:
         with ExitStack() as stack:
             pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
             sinks = {
-                name: stack.enter_context(ParquetSink(path, sch, pool))
+                name: stack.enter_context(
+                    ParquetSink(path, sch, pool, fingerprint="" if name == "rejects" else fp)
+                )
                 for name, (path, sch) in outputs.items()
             }
             next_trip = 0

@@ -8,7 +8,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cabbie.run import atomic_path
+from cabbie.run import atomic_path, stamp
 
 
 class ParquetSink:
@@ -20,8 +20,12 @@ class ParquetSink:
     Text and dictionary columns are dictionary-encoded, floats byte-stream-split, all zstd.
     """
 
-    def __init__(self, path: Path, sch: pa.Schema, pool: ThreadPoolExecutor) -> None:
-        self.path, self.schema, self._pool = path, sch, pool
+    def __init__(
+        self, path: Path, sch: pa.Schema, pool: ThreadPoolExecutor, *, fingerprint: str = ""
+    ) -> None:
+        """``fingerprint`` is recorded in the file (what made it; see ``cabbie.run.made_with``)."""
+        meta = stamp(fingerprint) if fingerprint else {}
+        self.path, self.schema, self._pool = path, sch.with_metadata(meta), pool
         self._ctx = atomic_path(path)
         self._pending: list[Future[None]] = []
 

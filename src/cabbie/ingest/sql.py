@@ -12,7 +12,7 @@ import pyarrow as pa
 from cabbie.db import first_row, literal, scalar
 from cabbie.grid import Grid
 from cabbie.ingest import schema
-from cabbie.run import atomic_path
+from cabbie.run import FINGERPRINT_KEY, atomic_path
 
 
 def checked(grid: Grid) -> str:
@@ -78,15 +78,18 @@ def copy_sql_rejects(
     return count_rows(con, f"read_parquet({literal(path)})")
 
 
-def merge_rejects(con: duckdb.DuckDBPyConnection, parts: list[Path], out: Path) -> dict[str, int]:
-    """Concatenate the reject parts into ``out`` (atomically) and return counts by reason."""
+def merge_rejects(
+    con: duckdb.DuckDBPyConnection, parts: list[Path], out: Path, *, fingerprint: str = ""
+) -> dict[str, int]:
+    """Concatenate the reject parts into ``out`` (atomically, recording ``fingerprint``) and
+    return counts by reason."""
     union = " UNION ALL ".join(
         f"SELECT source, line, vehicle_id, ts::TIMESTAMPTZ AS ts, lon, lat, raw, reason "
         f"FROM read_parquet({literal(p)})"
         for p in parts
     )
     with atomic_path(out) as tmp:
-        con.sql(f"COPY ({union}) TO {literal(tmp)} (FORMAT parquet, COMPRESSION zstd)")
+        con.sql(f"COPY ({union}) TO {literal(tmp)} ({parquet_options(fingerprint)})")
     for p in parts:
         p.unlink()
     rows = con.sql(f"SELECT reason, count(*) FROM read_parquet({literal(out)}) GROUP BY 1")
@@ -110,3 +113,9 @@ def data_bbox(con: duckdb.DuckDBPyConnection) -> tuple[float, float, float, floa
     if row is None or row[0] is None:
         return None
     return (float(row[0]), float(row[1]), float(row[2]), float(row[3]))
+
+
+def parquet_options(fingerprint: str) -> str:
+    """Return the options of a DuckDB ``COPY ... TO`` Parquet that records ``fingerprint``."""
+    meta = f", KV_METADATA {{{FINGERPRINT_KEY}: {literal(fingerprint)}}}" if fingerprint else ""
+    return f"FORMAT parquet, COMPRESSION zstd{meta}"
