@@ -85,11 +85,33 @@ def test_window_weekday_and_hours_in_local_time() -> None:
         .astype(np.int64)
         .astype(float)
     )
-    not_weekday, outside = window_masks(local, cfg)
+    not_weekday, holiday, outside = window_masks(local, cfg)
     assert not_weekday.tolist() == [False, False, False, True]
+    assert not holiday.any()
     assert outside.tolist() == [False, True, True, False]
-    _, outside_all = window_masks(local, IngestConfig(weekdays_only=False, hours=(0, 24)))
+    _, _, outside_all = window_masks(local, IngestConfig(weekdays_only=False, hours=(0, 24)))
     assert not outside_all.any()
+    # A holiday drops the whole Friday, before the hours apply; the weekend stays "not_weekday".
+    on_holiday = IngestConfig(tz="Asia/Shanghai", hours=(8, 20), holidays=("2008-02-01",))
+    not_weekday, holiday, outside = window_masks(local, on_holiday)
+    assert holiday.tolist() == [True, True, True, False]
+    assert not_weekday.tolist() == [False, False, False, True]
+    assert not outside.any()
+
+
+@pytest.mark.parametrize(
+    ("holidays", "all_days", "message"),
+    [
+        (("2008-13-01",), False, "not a calendar date"),
+        (("26/05/2008",), False, "expected a date"),
+        (("2008-05-26",), True, "only weekday runs"),
+    ],
+)
+def test_bad_holidays_are_refused_by_name(
+    holidays: tuple[str, ...], all_days: bool, message: str
+) -> None:
+    with pytest.raises(ConfigError, match=f"--holidays.*{message}"):
+        IngestConfig(holidays=holidays, weekdays_only=not all_days)
 
 
 def test_time_zone_round_trip_with_dst() -> None:

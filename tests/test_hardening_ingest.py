@@ -21,7 +21,7 @@ from typer.testing import CliRunner
 from cabbie.cli import app
 from cabbie.db import connect, literal
 from cabbie.grid import Grid
-from cabbie.ingest import readers
+from cabbie.ingest import archives
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import open_source
@@ -118,7 +118,7 @@ def test_zip_member_beyond_the_ratio_is_refused(tmp_path: Path) -> None:
     with zipfile.ZipFile(z, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("ok.txt", TDRIVE)
         zf.writestr("big.txt", TDRIVE * 200_000)  # ~13 MB of one repeated pair of lines
-    with pytest.raises(InputError, match=r"bomb\.zip: member big\.txt .*200x"):
+    with pytest.raises(InputError, match=r"bomb\.zip!big\.txt: expands .*200x"):
         open_source(connect(), "tdrive", z)
 
 
@@ -128,10 +128,10 @@ def test_zip_member_beyond_the_size_limit_is_refused_while_streaming(
     z = tmp_path / "taxis.zip"
     with zipfile.ZipFile(z, "w", zipfile.ZIP_STORED) as zf:
         zf.writestr("1.txt", TDRIVE * 50)
-    monkeypatch.setattr(readers, "ZIP_MAX_MEMBER_BYTES", 1000)
-    with pytest.raises(InputError, match=r"taxis\.zip: member 1\.txt"):
+    monkeypatch.setattr(archives, "MAX_MEMBER_BYTES", 1000)
+    with pytest.raises(InputError, match=r"taxis\.zip!1\.txt: expands"):
         open_source(connect(), "tdrive", z)
-    monkeypatch.setattr(readers, "ZIP_MAX_MEMBER_BYTES", 10**6)
+    monkeypatch.setattr(archives, "MAX_MEMBER_BYTES", 10**6)
     con = connect()
     open_source(con, "tdrive", z)
     assert _count(con) == 100

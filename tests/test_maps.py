@@ -95,9 +95,11 @@ def test_save_load_round_trip(moves: Path, tmp_path: Path) -> None:
 
 def test_calendar_days_weekdays_only() -> None:
     fri = (np.datetime64("2024-03-08") - np.datetime64("1970-01-01")).astype(int)
-    days = calendar_days(int(fri), int(fri) + 3, weekdays_only=True)
+    days = calendar_days(int(fri), int(fri) + 3, IngestConfig())
     assert days.tolist() == [date(2024, 3, 8), date(2024, 3, 11)]
-    assert len(calendar_days(int(fri), int(fri) + 3, weekdays_only=False)) == 4
+    assert len(calendar_days(int(fri), int(fri) + 3, IngestConfig(weekdays_only=False))) == 4
+    holiday = IngestConfig(holidays=("2024-03-11",))
+    assert calendar_days(int(fri), int(fri) + 3, holiday).tolist() == [date(2024, 3, 8)]
 
 
 def test_reward_transform_range_blanks_and_training_days_only() -> None:

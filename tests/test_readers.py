@@ -79,12 +79,13 @@ def test_the_registry_names_every_format_with_its_time_zone() -> None:
         "tdrive": "Asia/Shanghai",
         "geolife": "Asia/Shanghai",
         "porto": "Europe/Lisbon",
+        "cabspotting": "America/Los_Angeles",
         "csv": "UTC",
         "parquet": "UTC",
     }
     assert all(r.name == name for name, r in READERS.items())
     assert reader_for("porto") is READERS["porto"]
-    with pytest.raises(InputError, match=r"'GPX'.*tdrive, geolife, porto, csv, parquet"):
+    with pytest.raises(InputError, match=r"'GPX'.*porto, cabspotting, csv, parquet"):
         reader_for("GPX")
 
 

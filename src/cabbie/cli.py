@@ -25,7 +25,8 @@ from typer.core import TyperGroup
 from cabbie.errors import CabbieError
 from cabbie.forecast.models import PRESETS, ForecastSettings
 from cabbie.forecast.registry import FORECASTERS, parse_models
-from cabbie.ingest.config import IngestConfig, parse_duration, parse_hours
+from cabbie.grid import PRESETS as BBOX_PRESETS
+from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import READERS, parse_columns, reader_for
 from cabbie.pipeline import PIPELINES, run_pipeline
@@ -101,7 +102,7 @@ def ingest(
     bbox: Annotated[
         str,
         typer.Option(
-            help="Preset (beijing-4th-ring, beijing-5th-ring, porto), "
+            help=f"Preset ({', '.join(BBOX_PRESETS)}), "
             "'minlon,minlat,maxlon,maxlat' "
             "or 'data' (the data's own 0.1-99.9% extent)."
         ),
@@ -111,6 +112,12 @@ def ingest(
         f"{h:g}" for h in _INGEST.hours
     ),
     all_days: Annotated[bool, typer.Option("--all-days", help="Keep weekends too.")] = False,
+    holidays: Annotated[
+        str,
+        typer.Option(
+            help="Local dates dropped from a weekday run, comma-separated (e.g. 2008-05-26)."
+        ),
+    ] = "",
     tz: Annotated[
         str | None,
         typer.Option(
@@ -158,6 +165,7 @@ def ingest(
         slot_s=parse_duration(slot),
         hours=parse_hours(hours),
         weekdays_only=not all_days,
+        holidays=parse_holidays(holidays),
         max_speed_kmh=max_speed,
         gap_s=parse_duration(gap),
         stay_s=parse_duration(stay),

@@ -31,6 +31,9 @@ PRESETS: dict[str, tuple[float, float, float, float]] = {
     "beijing-4th-ring": (116.27, 39.83, 116.49, 39.99),
     "beijing-5th-ring": (116.20, 39.75, 116.55, 40.03),
     "porto": (-8.70, 41.10, -8.55, 41.20),
+    # San Francisco, Ocean Beach to the Embarcadero and the county line to the Marina, chosen
+    # from Cabspotting (docs/results.md): 88.5% of its fixes; SFO and the Peninsula lie south.
+    "sf": (-122.52, 37.70, -122.38, 37.81),
 }
 
 _EARTH_RADIUS_M = 6_371_008.8

@@ -174,8 +174,9 @@ def reject_codes(f: Fixes, cfg: IngestConfig) -> tuple[npt.NDArray[np.int8], Int
     rows, and which of the kept rows are reached too fast from the previous kept row.
     """
     code = np.full(len(f.t), -1, dtype=np.int8)
-    not_weekday, outside_hours = window_masks(f.local, cfg)
+    not_weekday, holiday, outside_hours = window_masks(f.local, cfg)
     code[not_weekday] = _REASON_CODE[schema.NOT_WEEKDAY]
+    code[holiday] = _REASON_CODE[schema.HOLIDAY]
     code[outside_hours] = _REASON_CODE[schema.OUTSIDE_HOURS]
     alive = np.flatnonzero(code < 0)
     dup, conflict = duplicate_masks(f.vid[alive], f.t[alive], f.lon[alive], f.lat[alive])

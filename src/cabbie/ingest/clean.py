@@ -19,21 +19,27 @@ IntArray = npt.NDArray[np.int64]
 _DAY = 86400
 
 
-def window_masks(local_s: FloatArray, cfg: IngestConfig) -> tuple[BoolArray, BoolArray]:
-    """Return (not_weekday, outside_hours) masks from local epoch seconds."""
+def window_masks(local_s: FloatArray, cfg: IngestConfig) -> tuple[BoolArray, BoolArray, BoolArray]:
+    """Return (not_weekday, holiday, outside_hours) masks from local epoch seconds.
+
+    Each row is in at most one mask, in that order.
+    """
     day = np.floor(local_s / _DAY)
+    not_weekday = np.zeros(local_s.shape, bool)
+    holiday = np.zeros(local_s.shape, bool)
     if cfg.weekdays_only and len(day):
         # 1970-01-01 was a Thursday: (day + 3) % 7 gives Monday = 0 ... Sunday = 6. Look the
         # weekday up per calendar day (few) instead of a float modulo per fix (many).
         first = day.min()
         days = np.arange(first, day.max() + 1)
-        not_weekday = ((days + 3) % 7 >= 5)[(day - first).astype(np.int64)]
-    else:
-        not_weekday = np.zeros(local_s.shape, bool)
+        index = (day - first).astype(np.int64)
+        weekend = (days + 3) % 7 >= 5
+        not_weekday = weekend[index]
+        holiday = (np.isin(days, cfg.holiday_days) & ~weekend)[index]
     sod = local_s - day * _DAY
     lo, hi = cfg.hours
     outside = (sod < lo * 3600) | (sod >= hi * 3600)
-    return not_weekday, outside & ~not_weekday
+    return not_weekday, holiday, outside & ~not_weekday & ~holiday
 
 
 def duplicate_masks(

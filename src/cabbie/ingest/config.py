@@ -10,6 +10,9 @@ import re
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
+import numpy as np
+import numpy.typing as npt
+
 from cabbie.errors import CabbieError
 from cabbie.timezone import TimeZoneError, zone
 
@@ -50,6 +53,7 @@ class IngestConfig:
     occupied_only: bool = True
     ttm_stat: TtmStat = "mean"
     trim: float = 0.1  # share cut from each tail by ttm_stat="trimmed"
+    holidays: tuple[str, ...] = ()  # local dates (YYYY-MM-DD) dropped from weekday runs
 
     def __post_init__(self) -> None:
         try:
@@ -92,6 +96,27 @@ class IngestConfig:
                 f"least 2 cells) to {_MAX_MIN_CELLS}"
             )
 
+        self._check_holidays()
+
+    def _check_holidays(self) -> None:
+        if self.holidays and not self.weekdays_only:
+            raise ConfigError(
+                "--holidays: only weekday runs drop holidays; --all-days keeps every day"
+            )
+        for day in self.holidays:
+            if not (isinstance(day, str) and re.fullmatch(r"\d{4}-\d{2}-\d{2}", day)):
+                raise ConfigError(f"--holidays {day!r}: expected a date such as 2008-05-26")
+            try:
+                np.datetime64(day, "D")
+            except ValueError:
+                raise ConfigError(f"--holidays {day!r}: not a calendar date") from None
+
+    @property
+    def holiday_days(self) -> npt.NDArray[np.int64]:
+        """Return the holidays as day numbers (days since 1970-01-01), sorted."""
+        days = np.array(sorted(self.holidays), dtype="datetime64[D]")
+        return days.astype(np.int64)
+
     @property
     def first_slot_s(self) -> float:
         """Return when slot 0 starts: local seconds after midnight (the start of --hours)."""
@@ -105,12 +130,13 @@ class IngestConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> IngestConfig:
         """Rebuild settings from :meth:`to_dict` output (a manifest's ``config``)."""
-        return cls(**{**d, "hours": tuple(d["hours"])})
+        return cls(**{**d, "hours": tuple(d["hours"]), "holidays": tuple(d.get("holidays", ()))})
 
     def to_dict(self) -> dict[str, Any]:
         """Return the settings as a JSON-friendly dict."""
         d = asdict(self)
         d["hours"] = list(self.hours)
+        d["holidays"] = list(self.holidays)
         return d
 
     def fingerprint(self, *extra: Any) -> str:
@@ -144,3 +170,8 @@ def parse_duration(text: str) -> int:
         raise ConfigError(f"duration {text!r}: expected e.g. 20min, 1h or 90s")
     unit = {"s": 1, "sec": 1, "m": 60, "min": 60, "h": 3600, "hr": 3600, None: 60}[m[2]]
     return round(float(m[1]) * unit)
+
+
+def parse_holidays(text: str) -> tuple[str, ...]:
+    """Parse ``2008-05-26,2008-07-04`` into sorted unique dates (the config checks them)."""
+    return tuple(sorted({part.strip() for part in text.split(",") if part.strip()}))

@@ -1,4 +1,4 @@
-"""Readers: T-Drive, GeoLife, Porto, generic CSV / Parquet -> one canonical DuckDB view.
+"""Readers: T-Drive, GeoLife, Porto, Cabspotting, CSV / Parquet -> one canonical DuckDB view.
 
 Every format is one :class:`Reader` class in :data:`READERS` (name -> reader), which carries its
 name, its default time zone and how it registers a view ``src`` with the columns of
@@ -10,8 +10,8 @@ read at all raises :class:`schema.InputError` naming it.
 
 An input path is read literally (a file named ``a*.csv`` is that file, not a pattern); only
 ``glob=True`` (``--glob``) expands it, in Python, to the sorted matching files, each read as
-one input file (``fid``). Zip members are streamed and refused beyond
-:data:`ZIP_MAX_MEMBER_BYTES` expanded or :data:`ZIP_MAX_RATIO` times their compressed size.
+one input file (``fid``). Directories, zips, tars and gzip are opened by
+:mod:`cabbie.ingest.archives`, which refuses zip and gzip bombs.
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ from __future__ import annotations
 import glob as globbing
 import re
 import tempfile
-import zipfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -32,6 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cabbie.db import literal, scalar
+from cabbie.ingest.archives import text_files
 from cabbie.ingest.schema import InputError
 
 PORTO_INTERVAL_S = 15
@@ -40,14 +39,6 @@ GEOLIFE_HEADER_LINES = 6
 #: The one T-Drive header line (of the shared sample; the release has none), spaces ignored.
 TDRIVE_HEADER = "id,time,long,lat"
 _HEADER = literal(TDRIVE_HEADER)
-
-#: Zip bombs: a member is refused when it expands beyond this many bytes...
-ZIP_MAX_MEMBER_BYTES = 2 * 1024**3
-#: ... or, once past ZIP_RATIO_MIN_BYTES, beyond this many times its compressed size
-#: (text GPS logs compress about 5-20x; a run of one repeated byte, about 1000x).
-ZIP_MAX_RATIO = 200
-ZIP_RATIO_MIN_BYTES = 1024**2
-_ZIP_CHUNK = 1024**2
 
 
 @dataclass
@@ -133,66 +124,6 @@ def _duck_path(path: Path) -> str:
 # --------------------------------------------------------------------------- text line formats
 
 
-def _iter_text_files(paths: list[Path], suffix: str) -> Iterator[tuple[str, bytes]]:
-    """Yield (name, content) of the text files at ``paths``: files, directory trees or zips."""
-    for path in paths:
-        yield from _iter_text_path(path, suffix)
-
-
-def _iter_text_path(path: Path, suffix: str) -> Iterator[tuple[str, bytes]]:
-    if path.is_dir():
-        files = sorted(p for p in path.rglob(f"*{suffix}") if p.is_file())
-        if not files:
-            raise InputError(f"{path}: no *{suffix} files in this directory")
-        for p in files:
-            yield str(p), _read_bytes(p)
-    elif zipfile.is_zipfile(path):
-        try:
-            with zipfile.ZipFile(path) as zf:
-                names = sorted(n for n in zf.namelist() if n.endswith(suffix))
-                if not names:
-                    raise InputError(f"{path}: no *{suffix} files in this zip")
-                for n in names:
-                    yield f"{path}!{n}", _read_member(path, zf, zf.getinfo(n))
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise InputError(f"{path}: cannot read zip ({exc})") from exc
-    else:
-        yield str(path), _read_bytes(path)
-
-
-def _read_member(path: Path, zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> bytes:
-    """Return a zip member's content, read in chunks; refuse it past the zip-bomb limits.
-
-    The sizes in the zip's directory are checked first, and the bytes actually read as they
-    come (a crafted zip can understate them).
-    """
-    _check_member(path, info, info.file_size)
-    chunks, total = [], 0
-    with zf.open(info) as fh:
-        while chunk := fh.read(_ZIP_CHUNK):
-            total += len(chunk)
-            _check_member(path, info, total)
-            chunks.append(chunk)
-    return b"".join(chunks)
-
-
-def _check_member(path: Path, info: zipfile.ZipInfo, size: int) -> None:
-    ratio = size / max(info.compress_size, 1)
-    if size > ZIP_MAX_MEMBER_BYTES or (size > ZIP_RATIO_MIN_BYTES and ratio > ZIP_MAX_RATIO):
-        raise InputError(
-            f"{path}: member {info.filename} expands to over {size:,} bytes from "
-            f"{info.compress_size:,} (limits: {ZIP_MAX_MEMBER_BYTES:,} bytes, "
-            f"{ZIP_MAX_RATIO}x compression); refusing a possible zip bomb, unzip it yourself"
-        )
-
-
-def _read_bytes(p: Path) -> bytes:
-    try:
-        return p.read_bytes()
-    except OSError as exc:
-        raise InputError(f"{p}: cannot read ({exc.strerror})") from exc
-
-
 def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
     """Return (fid, line, text) for every line of every file, split by Arrow, not by Python."""
     texts = []
@@ -216,8 +147,10 @@ def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
     return table.filter(pa.array(~(last & empty)))
 
 
-def _register_lines(con: duckdb.DuckDBPyConnection, paths: list[Path], suffix: str) -> list[str]:
-    files = list(_iter_text_files(paths, suffix))
+def _register_lines(
+    con: duckdb.DuckDBPyConnection, paths: list[Path], suffixes: tuple[str, ...]
+) -> list[str]:
+    files = list(text_files(paths, suffixes))
     con.register("lines", _lines_table(files))
     return [name for name, _ in files]
 
@@ -242,7 +175,7 @@ class TDriveReader:
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
         """Register view ``src`` over the inputs at ``paths``."""
-        files = _register_lines(con, paths, ".txt")
+        files = _register_lines(con, paths, (".txt",))
         con.sql(f"""
             CREATE OR REPLACE TEMP VIEW tdrive_lines AS
             SELECT fid, line, text, string_split(text, ',') AS p, trim(text) = '' AS blank,
@@ -282,7 +215,7 @@ class GeoLifeReader:
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
         """Register view ``src`` over the inputs at ``paths``."""
-        files = _register_lines(con, paths, ".plt")
+        files = _register_lines(con, paths, (".plt",))
         # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
         users = [_geolife_user(name) for name in files]
         con.register(
@@ -323,6 +256,63 @@ def _geolife_user(name: str) -> str:
         if i > 0:
             return parts[i - 1]
     return Path(name).parent.name or "unknown"
+
+
+class CabspottingReader:
+    """Cabspotting (CRAWDAD epfl/mobility) San Francisco taxis: one ``new_<cab>.txt`` per cab.
+
+    Lines are ``lat lon occupancy unix_time`` separated by single spaces, the time in UTC
+    seconds and occupancy ``1`` (a fare on board) or ``0``; the cab id is the file name between
+    ``new_`` and ``.txt``. Files may be gzip-compressed (``.txt.gz``) and come as a directory, a
+    zip or a tar (``.tar.gz``); the lines may be in any order (cleaning sorts by time). Any line
+    that is not exactly such a fix is a row rejected as unparseable; blank lines are skipped.
+    """
+
+    name = "cabspotting"
+    default_tz = "America/Los_Angeles"
+    uses_columns = False
+
+    def register(
+        self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
+    ) -> Source:
+        """Register view ``src`` over the inputs at ``paths``."""
+        files = _register_lines(con, paths, (".txt", ".txt.gz"))
+        con.register(
+            "cab_ids",
+            pa.table(
+                {
+                    "fid": pa.array(range(len(files)), pa.int32()),
+                    "cab": pa.array([cab_id(name) for name in files], pa.string()),
+                }
+            ),
+        )
+        con.sql("""
+            CREATE OR REPLACE TEMP VIEW src AS
+            WITH f AS (
+                SELECT l.fid, l.line, l.text, string_split(trim(l.text), ' ') AS p, c.cab
+                FROM lines l JOIN cab_ids c USING (fid) WHERE trim(l.text) <> ''
+            ), g AS (
+                SELECT fid, line, text, cab, len(p) = 4 AS shape_ok,
+                       try_cast(p[1] AS DOUBLE) AS lat, try_cast(p[2] AS DOUBLE) AS lon,
+                       p[3] AS occ, try_cast(p[4] AS BIGINT)::DOUBLE AS t
+                FROM f
+            )
+            SELECT fid, line, cab AS vehicle, t, lon, lat,
+                   CASE WHEN ok THEN occ = '1' END AS occupied, NULL::VARCHAR AS trip_key,
+                   CASE WHEN ok THEN NULL ELSE text END AS raw,
+                   CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+            FROM (SELECT *, shape_ok AND occ IN ('0', '1') AND t IS NOT NULL AND lon IS NOT NULL
+                            AND lat IS NOT NULL AS ok FROM g)
+        """)
+        skipped = _count(con, "SELECT count(*) FROM lines WHERE trim(text) = ''")
+        return Source(self.name, files, lines_skipped=skipped)
+
+
+def cab_id(name: str) -> str:
+    """Return the cab id of a Cabspotting file name: ``.../new_abboip.txt.gz`` -> ``abboip``."""
+    base = re.split(r"[/\\!]", name)[-1]
+    base = re.sub(r"\.txt(\.gz)?$", "", base)
+    return base.removeprefix("new_") or base
 
 
 # --------------------------------------------------------------------------- CSV-like formats
@@ -768,5 +758,12 @@ def _occupied_expr(col: str, typ: str) -> str:
 #: with ``name``, ``default_tz`` and ``register``, and one entry here.
 READERS: dict[str, Reader] = {
     r.name: r
-    for r in (TDriveReader(), GeoLifeReader(), PortoReader(), CsvReader(), ParquetReader())
+    for r in (
+        TDriveReader(),
+        GeoLifeReader(),
+        PortoReader(),
+        CabspottingReader(),
+        CsvReader(),
+        ParquetReader(),
+    )
 }

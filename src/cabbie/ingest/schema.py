@@ -38,6 +38,7 @@ INVALID_TIME = "invalid_time"  # timestamp outside 1980..2100
 INVALID_COORDINATE = "invalid_coordinate"  # (0, 0), NaN or outside [-180, 180] x [-90, 90]
 OUTSIDE_BBOX = "outside_bbox"
 NOT_WEEKDAY = "not_weekday"  # weekends, unless --all-days
+HOLIDAY = "holiday"  # a weekday named by --holidays (weekday runs only)
 OUTSIDE_HOURS = "outside_hours"  # outside --hours (local time)
 DUPLICATE = "duplicate"  # same vehicle, time and position as an earlier fix
 TIME_CONFLICT = "time_conflict"  # same vehicle and time as an earlier fix but another position
@@ -51,6 +52,7 @@ REASONS = (
     INVALID_COORDINATE,
     OUTSIDE_BBOX,
     NOT_WEEKDAY,
+    HOLIDAY,
     OUTSIDE_HOURS,
     DUPLICATE,
     TIME_CONFLICT,

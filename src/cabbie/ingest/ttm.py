@@ -20,11 +20,12 @@ from cabbie.maps import EPOCH_DAY, TrafficMaps
 MAX_DAY_SPAN = 366
 
 
-def calendar_days(first: int, last: int, *, weekdays_only: bool) -> npt.NDArray[np.datetime64]:
-    """Return the local dates between day numbers ``first`` and ``last`` (days since 1970-01-01)."""
+def calendar_days(first: int, last: int, cfg: IngestConfig) -> npt.NDArray[np.datetime64]:
+    """Return the local dates between day numbers ``first`` and ``last`` (days since 1970-01-01)
+    that the maps hold: every day, or with ``cfg.weekdays_only`` the weekdays not in holidays."""
     days = np.arange(first, last + 1)
-    if weekdays_only:
-        days = days[(days + 3) % 7 < 5]
+    if cfg.weekdays_only:
+        days = days[((days + 3) % 7 < 5) & ~np.isin(days, cfg.holiday_days)]
     return EPOCH_DAY + days.astype("timedelta64[D]")
 
 
@@ -50,7 +51,7 @@ def build_ttm(
             f"{MAX_DAY_SPAN} days from the first to the last day with data: filter the input "
             "to one period (stray fixes far from the rest often have a wrong clock)"
         )
-    days = calendar_days(first, last, weekdays_only=cfg.weekdays_only)
+    days = calendar_days(first, last, cfg)
     day_index = np.full(max(last - first + 1, 0), -1, dtype=np.int64)
     day_index[(days - EPOCH_DAY).astype(np.int64) - first] = np.arange(len(days))
     shape = (len(days), cfg.n_slots, 8, grid.rows, grid.cols)
