@@ -1,0 +1,580 @@
+"""The route service: a trained run loaded once, then asked for routes, maps and what it knows.
+
+``load_service`` builds, once, what the evaluation gives its routers (``build_harness``: the
+filled current maps, the allowed moves, the fitting days) and the routers of every factory of
+``routing.routers.ROUTERS`` but the recorded driver (who has no route for a new trip). Planning
+is the routers' own: ``Router.plan`` on a ``Queries`` batch (numba Dijkstra, the VINs'
+vectorised read-out), one call per request or per batch. A route's ETA is timed here, on the
+predicted maps (the run's forecast, ``FORECASTS`` order; the current maps where it has none):
+each move takes the entry of the slot in which it starts, the rule the evaluation times routes
+with. The service holds no mutable state after loading, so requests may plan in parallel
+threads; torch's threads are bounded when it loads.
+
+Methods that plan with hindsight (the time-dependent oracle on the maps trips will meet,
+Dijkstra on the true departure map) are served for comparison, flagged, and never the default.
+The default is the best other method of the run's report (RUN/report/results.json): the highest
+success rate, then the lowest mean regret.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import date, datetime, timedelta
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import torch
+
+from cabbie.errors import CabbieError
+from cabbie.evaluation.harness import build_harness, label
+from cabbie.evaluation.scoring import reaches
+from cabbie.grid import DIRECTION_NAMES, Grid, direction_of
+from cabbie.maps import TrafficMaps, fill_blanks, slot_of
+from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Queries, Router
+from cabbie.run import Run, RunError
+from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
+from cabbie.simulate.files import CityRun
+from cabbie.timezone import zone
+from cabbie.vin.rewards import forecast_maps
+
+#: Methods that plan on what a trip will meet (hindsight): served for comparison only.
+HINDSIGHT = frozenset({ORACLE, "dijkstra-true-map"})
+#: The forecast the ETA is timed on: the first of these the run has.
+FORECASTS = ("lstm", "convlstm", "gp", "ha", "yesterday", "last")
+
+
+class FieldError(CabbieError):
+    """A request the run cannot answer; ``field`` names the part of the request at fault."""
+
+    def __init__(self, field: str, reason: str, *, status: int = 422) -> None:
+        super().__init__(f"{field}: {reason}")
+        self.field = field
+        self.reason = reason
+        self.status = status
+
+
+@dataclass(frozen=True)
+class Departure:
+    """A departure on the run's axes: day position, seconds after local midnight, slot."""
+
+    day: int
+    t0: float
+    slot: int
+    local: datetime
+
+
+@dataclass(frozen=True)
+class Method:
+    """A served method: its routers' names (seeds), its report line, hindsight or not."""
+
+    method: str
+    label: str
+    models: tuple[str, ...]
+    hindsight: bool
+    success: float | None
+    regret: float | None
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Routes timed move by move: padded [n, m] (direction -1 past a route's end)."""
+
+    direction: np.ndarray  # [n, m] direction index of each move
+    slot: np.ndarray  # [n, m] the slot it starts in
+    seconds: np.ndarray  # [n, m] its traverse time (inf: the map has no such move; NaN: pad)
+    eta: np.ndarray  # [n] seconds from departure to arrival (inf if a move has no time)
+
+
+def time_routes(
+    maps: np.ndarray,
+    paths: list[np.ndarray],
+    day: np.ndarray,
+    t0: np.ndarray,
+    *,
+    slot_start: float,
+    slot_s: float,
+) -> Timing:
+    """Return each route ``paths[i]`` from ``t0[i]`` timed on ``maps[day, slot, dir, row, col]``,
+    each move on the map of the slot in which it starts (``maps.slot_of``: clipped to the
+    maps' slots). Vectorised over routes: one step of every route at a time."""
+    n, cols, n_slots = len(paths), maps.shape[-1], maps.shape[1]
+    m = max((len(p) for p in paths), default=1) - 1
+    pad = np.full((n, m + 1), -1, dtype=np.int64)
+    for i, p in enumerate(paths):
+        pad[i, : len(p)] = p
+    direction = np.full((n, m), -1, dtype=np.int64)
+    slot = np.full((n, m), -1, dtype=np.int64)
+    seconds = np.full((n, m), np.nan)
+    clock = np.asarray(t0, dtype=np.float64).copy()
+    start = clock.copy()
+    for k in range(m):
+        act = np.flatnonzero(pad[:, k + 1] >= 0)
+        if not len(act):
+            break
+        (ra, ca), (rb, cb) = np.divmod(pad[act, k], cols), np.divmod(pad[act, k + 1], cols)
+        d = direction_of(np.clip(rb - ra, -1, 1), np.clip(cb - ca, -1, 1)).astype(np.int64)
+        s = slot_of(clock[act], first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
+        w = maps[day[act], s, d, ra, ca]
+        clock[act] += w
+        direction[act, k], slot[act, k], seconds[act, k] = d, s, w
+    return Timing(direction, slot, seconds, clock - start)
+
+
+def _number(x: float, digits: int = 1) -> float | None:
+    """Return ``x`` rounded for JSON, None where it is not finite (JSON has no inf or NaN)."""
+    return round(float(x), digits) if math.isfinite(x) else None
+
+
+def _clock(seconds: float) -> str:
+    """Return seconds after midnight as HH:MM."""
+    return f"{int(seconds // 3600):02d}:{int(seconds % 3600 // 60):02d}"
+
+
+@dataclass(frozen=True)
+class Service:
+    """A trained run, ready to answer: built by :func:`load_service`, read-only afterwards."""
+
+    run: Run
+    maps: TrafficMaps  # the run's GPS maps: its grid, days, slots and time zone
+    known: np.ndarray  # [day, slot, 8, R, C] filled current maps (what Dijkstra plans on)
+    predicted: np.ndarray  # [day, slot, 8, R, C] filled predicted maps (the ETA's)
+    eta_maps: str  # which maps ``predicted`` is
+    routers: dict[str, Router]  # by model name
+    methods: dict[str, Method]  # by method, in registry order
+    default: str
+    reason: str  # why ``default`` is the default
+    usable: np.ndarray  # [R, C] cells with an allowed move (a driver went there)
+    roads: dict[str, list[list[bool]]] | None  # the built-in city's layout, where the run has it
+    tz: ZoneInfo
+    day_index: dict[date, int]  # a local date -> its position on the maps' day axis
+
+    @property
+    def grid(self) -> Grid:
+        """Return the run's grid."""
+        return self.maps.grid
+
+    # --- checks: each names the request's field at fault -------------------------------------
+
+    def departure(self, when: datetime, field: str = "depart") -> Departure:
+        """Return ``when`` (aware, or naive in the run's zone) on the run's axes; FieldError if
+        it is not on one of the run's days or not within its hours."""
+        local = when.astimezone(self.tz) if when.tzinfo else when.replace(tzinfo=self.tz)
+        day = self.day_index.get(local.date())
+        if day is None:
+            first, last = self.maps.day[0], self.maps.day[-1]
+            raise FieldError(
+                field, f"{local.date()} is not a day of the run (its days: {first} .. {last})"
+            )
+        t0 = local.hour * 3600 + local.minute * 60 + local.second + local.microsecond / 1e6
+        lo = float(self.maps.slot_start[0])
+        hi = float(self.maps.slot_start[-1]) + self.maps.slot_s
+        if not lo <= t0 < hi:
+            raise FieldError(
+                field,
+                f"{local.time().isoformat('minutes')} ({self.maps.tz}) is outside the run's "
+                f"hours {_clock(lo)}-{_clock(hi)}",
+            )
+        return Departure(day, t0, int(self.maps.slot_of(t0)), local)
+
+    def nodes(self, lon: np.ndarray, lat: np.ndarray, fields: list[str]) -> np.ndarray:
+        """Return the node of each point; FieldError naming ``fields[i]`` (+ ``.lon`` or
+        ``.lat``) for the first point outside the bbox or in a cell no driver went to."""
+        g = self.grid
+        lon, lat = np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
+        bad_lon = (lon < g.min_lon) | (lon > g.max_lon)
+        bad_lat = (lat < g.min_lat) | (lat > g.max_lat)
+        bad = np.flatnonzero(bad_lon | bad_lat)
+        if len(bad):
+            i = int(bad[0])
+            axis, value, lo, hi = (
+                ("lon", lon[i], g.min_lon, g.max_lon)
+                if bad_lon[i]
+                else ("lat", lat[i], g.min_lat, g.max_lat)
+            )
+            raise FieldError(
+                f"{fields[i]}.{axis}", f"{value:g} is outside the run's bbox ({lo:g} .. {hi:g})"
+            )
+        r, c = g.cell_of(lon, lat)
+        off = np.flatnonzero(~self.usable[r, c])
+        if len(off):
+            i = int(off[0])
+            raise FieldError(
+                fields[i], f"cell (row {r[i]}, col {c[i]}) is never driven in this run: no route"
+            )
+        return g.node(r, c)
+
+    def router(self, name: str | None, field: str = "method") -> Router:
+        """Return the router of a method (its first model) or of a model's name; the default
+        method's when ``name`` is None; FieldError if there is none."""
+        name = self.default if name is None else name
+        if name in self.methods:
+            return self.routers[self.methods[name].models[0]]
+        if name in self.routers:
+            return self.routers[name]
+        raise FieldError(field, f"unknown method {name!r}; choose one of {', '.join(self.methods)}")
+
+    # --- answers ----------------------------------------------------------------------------
+
+    def route(self, req: RouteRequest) -> dict[str, Any]:
+        """Return the GeoJSON FeatureCollection answering ``POST /route``: the asked method's
+        route, then each compared method's, with ETA and moves on the predicted maps."""
+        dep = self.departure(req.depart)
+        ends = [req.origin, req.destination]
+        o, d = self.nodes(
+            np.array([p.lon for p in ends]),
+            np.array([p.lat for p in ends]),
+            ["origin", "destination"],
+        )
+        if o == d:
+            raise FieldError("destination", "in the same cell as the origin: nothing to route")
+        asked = [(self.router(req.method), "route")]
+        asked += [(self.router(m, f"compare[{i}]"), "compare") for i, m in enumerate(req.compare)]
+        q = Queries(
+            np.array([o]),
+            np.array([d]),
+            np.array([dep.day]),
+            np.array([dep.slot]),
+            np.array([dep.t0]),
+        )
+        features = [self._feature(r, role, r.plan(q)[0], q, dep) for r, role in asked]
+        return {
+            "type": "FeatureCollection",
+            "features": features,
+            "depart": dep.local.isoformat(),
+            "day": str(self.maps.day[dep.day]),
+            "slot": dep.slot,
+            "eta_maps": self.eta_maps,
+            "models": {r.method: r.name for r, _ in asked},
+            "origin": self._end(req.origin.lon, req.origin.lat, int(o)),
+            "destination": self._end(req.destination.lon, req.destination.lat, int(d)),
+        }
+
+    def routes(self, req: RoutesRequest) -> dict[str, Any]:
+        """Return the answer of ``POST /routes``: every pair planned in one ``Router.plan``
+        call, with its cells, arrival flag and ETA on the predicted maps."""
+        router = self.router(req.method)
+        q = self._batch_queries(req.pairs, req.depart)
+        paths = router.plan(q)
+        ok = reaches(paths, q.dest, self.grid.step_cap)
+        eta = self._timing(paths, q).eta
+        lon, lat = self.grid.cell_center(*self.grid.cell(np.arange(self.grid.n_cells)))
+        routes = []
+        for p, reached, e in zip(paths, ok.tolist(), eta.tolist(), strict=True):
+            r: dict[str, Any] = {
+                "cells": p.tolist(),
+                "reached": reached,
+                "eta_s": _number(e) if reached else None,
+            }
+            if req.geometry:
+                r["coordinates"] = [[round(lon[v], 6), round(lat[v], 6)] for v in p.tolist()]
+            routes.append(r)
+        return {
+            "method": router.method,
+            "model": router.name,
+            "eta_maps": self.eta_maps,
+            "cols": self.grid.cols,
+            "count": len(routes),
+            "routes": routes,
+        }
+
+    def traffic(self, day: date, slot: int, kind: str) -> dict[str, Any]:
+        """Return ``GET /maps/{date}/{slot}``: per cell its 8 traverse times (N .. NW, null: no
+        such move) and their mean, on the current or the predicted map, as GeoJSON polygons."""
+        i = self.day_index.get(day)
+        if i is None:
+            raise FieldError(
+                "date",
+                f"{day} is not a day of the run ({self.maps.day[0]} .. {self.maps.day[-1]})",
+                status=404,
+            )
+        n_slots = len(self.maps.slot_start)
+        if not 0 <= slot < n_slots:
+            raise FieldError(
+                "slot", f"{slot} is not a slot of the run (0 .. {n_slots - 1})", status=404
+            )
+        tt = (self.predicted if kind == "predicted" else self.known)[i, slot]  # [8, R, C]
+        g = self.grid
+        dlat, dlon = (g.max_lat - g.min_lat) / g.rows, (g.max_lon - g.min_lon) / g.cols
+        finite = np.isfinite(tt)
+        with np.errstate(invalid="ignore"):
+            mean = np.where(finite, tt, 0).sum(axis=0) / np.maximum(finite.sum(axis=0), 1)
+        features = []
+        for r in range(g.rows):
+            north = g.max_lat - r * dlat
+            for c in range(g.cols):
+                west = g.min_lon + c * dlon
+                ring = [
+                    [round(west, 6), round(north, 6)],
+                    [round(west + dlon, 6), round(north, 6)],
+                    [round(west + dlon, 6), round(north - dlat, 6)],
+                    [round(west, 6), round(north - dlat, 6)],
+                    [round(west, 6), round(north, 6)],
+                ]
+                secs = [_number(x) for x in tt[:, r, c].tolist()]
+                features.append(
+                    {
+                        "type": "Feature",
+                        "geometry": {"type": "Polygon", "coordinates": [ring]},
+                        "properties": {
+                            "row": r,
+                            "col": c,
+                            "seconds": secs,
+                            "mean_s": _number(mean[r, c]) if finite[:, r, c].any() else None,
+                        },
+                    }
+                )
+        return {
+            "type": "FeatureCollection",
+            "features": features,
+            "kind": kind,
+            "date": str(day),
+            "slot": slot,
+            "start": _clock(float(self.maps.slot_start[slot])),
+            "maps": self.eta_maps if kind == "predicted" else "current map (last complete slot)",
+            "directions": list(DIRECTION_NAMES),
+        }
+
+    def method_list(self) -> list[dict[str, Any]]:
+        """Return ``GET /methods``' entries, in the registry's order."""
+        return [
+            {
+                "method": m.method,
+                "label": m.label,
+                "models": list(m.models),
+                "hindsight": m.hindsight,
+                "default": m.method == self.default,
+                "success": m.success,
+                "regret": m.regret,
+            }
+            for m in self.methods.values()
+        ]
+
+    def info(self) -> dict[str, Any]:
+        """Return ``GET /info``: what the map page draws (grid, days, slots, methods, roads)."""
+        split = self.run.split_path
+        test: list[str] = []
+        if split.exists():
+            test = [str(self.maps.day[i]) for i in self.run.split(len(self.maps.day)).test]
+        return {
+            "run": str(self.run.root),
+            "grid": self.grid.to_dict(),
+            "cell_size_m": list(self.grid.cell_size_m),
+            "tz": self.maps.tz,
+            "days": [str(d) for d in self.maps.day],
+            "test_days": test,
+            "slot_s": self.maps.slot_s,
+            "slots": [_clock(float(s)) for s in self.maps.slot_start],
+            "default": self.default,
+            "methods": self.method_list(),
+            "eta_maps": self.eta_maps,
+            "usable": self.usable.tolist(),
+            "roads": self.roads,
+        }
+
+    # --- helpers ----------------------------------------------------------------------------
+
+    def _timing(self, paths: list[np.ndarray], q: Queries) -> Timing:
+        return time_routes(
+            self.predicted,
+            paths,
+            q.day,
+            q.t0,
+            slot_start=float(self.maps.slot_start[0]),
+            slot_s=float(self.maps.slot_s),
+        )
+
+    def _batch_queries(self, pairs: list[Pair], depart: datetime | None) -> Queries:
+        n = len(pairs)
+        day, slot, t0 = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n)
+        cache: dict[datetime, Departure] = {}
+        for i, p in enumerate(pairs):
+            when = p.depart or depart
+            if when is None:
+                raise FieldError(f"pairs[{i}].depart", "missing, and the batch has no depart")
+            if when not in cache:
+                cache[when] = self.departure(when, f"pairs[{i}].depart" if p.depart else "depart")
+            dep = cache[when]
+            day[i], slot[i], t0[i] = dep.day, dep.slot, dep.t0
+        lon = np.array([[p.origin.lon, p.destination.lon] for p in pairs]).ravel()
+        lat = np.array([[p.origin.lat, p.destination.lat] for p in pairs]).ravel()
+        fields = [f"pairs[{i}].{end}" for i in range(n) for end in ("origin", "destination")]
+        nodes = self.nodes(lon, lat, fields).reshape(n, 2)
+        same = np.flatnonzero(nodes[:, 0] == nodes[:, 1])
+        if len(same):
+            raise FieldError(
+                f"pairs[{int(same[0])}].destination",
+                "in the same cell as the origin: nothing to route",
+            )
+        return Queries(nodes[:, 0], nodes[:, 1], day, slot, t0)
+
+    def _feature(
+        self, router: Router, role: str, path: np.ndarray, q: Queries, dep: Departure
+    ) -> dict[str, Any]:
+        reached = bool(reaches([path], q.dest, self.grid.step_cap)[0])
+        t = self._timing([path], q)
+        n = len(path) - 1
+        r, c = self.grid.cell(path)
+        lon, lat = self.grid.cell_center(r, c)
+        moves = [
+            {
+                "cell": [int(r[k]), int(c[k])],
+                "direction": DIRECTION_NAMES[int(t.direction[0, k])],
+                "slot": int(t.slot[0, k]),
+                "seconds": _number(t.seconds[0, k]),
+            }
+            for k in range(n)
+        ]
+        eta = _number(t.eta[0]) if reached else None
+        coords = [
+            [round(x, 6), round(y, 6)] for x, y in zip(lon.tolist(), lat.tolist(), strict=True)
+        ]
+        if len(coords) == 1:
+            coords = coords * 2  # a LineString has two positions at least
+        return {
+            "type": "Feature",
+            "geometry": {"type": "LineString", "coordinates": coords},
+            "properties": {
+                "method": router.method,
+                "label": label(router.method),
+                "model": router.name,
+                "role": role,
+                "hindsight": router.method in HINDSIGHT,
+                "reached": reached,
+                "eta_s": eta,
+                "depart": dep.local.isoformat(),
+                "arrive": (dep.local + timedelta(seconds=eta)).isoformat()
+                if eta is not None
+                else None,
+                "moves": moves,
+            },
+        }
+
+    def _end(self, lon: float, lat: float, node: int) -> dict[str, Any]:
+        r, c = self.grid.cell(node)
+        return {"lon": lon, "lat": lat, "cell": [int(r), int(c)]}
+
+
+def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) -> Service:
+    """Return the service of a trained run: maps, routers and report read once.
+
+    ``threads``: torch's intra-op threads for the whole process (None: leave them); one per
+    request keeps parallel requests from fighting over two cores. ``warm``: plan one route with
+    every router now (numba compiles or loads its cache), so no request pays for it.
+    Raises ``RunError`` (a ``CabbieError``) when the run lacks what serving needs.
+    """
+    if threads is not None:
+        torch.set_num_threads(threads)
+    run = run_dir if isinstance(run_dir, Run) else Run(run_dir)
+    h = build_harness(run, max_cases=1)  # the evaluation's maps, filled the one way
+    setting = h.setting(run)
+    routers = [r for name, f in ROUTERS.items() if name != DRIVER for r in f(setting)]
+    if not routers:
+        raise RunError(f"{run.root}: no router to serve")
+    eta_maps, predicted = _predicted(run, h.maps, h.split, h.fit_days, h.allowed, h.known)
+    report = _report(run)
+    methods: dict[str, Method] = {}
+    for r in routers:
+        m = methods.get(r.method)
+        line = report.get(r.method, {})
+        methods[r.method] = Method(
+            method=r.method,
+            label=label(r.method),
+            models=(*m.models, r.name) if m else (r.name,),
+            hindsight=r.method in HINDSIGHT,
+            success=line.get("success"),
+            regret=line.get("regret"),
+        )
+    default, reason = _default(methods, has_report=bool(report))
+    service = Service(
+        run=run,
+        maps=h.maps,
+        known=h.known,
+        predicted=predicted,
+        eta_maps=eta_maps,
+        routers={r.name: r for r in routers},
+        methods=methods,
+        default=default,
+        reason=reason,
+        usable=np.asarray(h.allowed.any(axis=0), dtype=bool),
+        roads=_roads(run),
+        tz=zone(h.maps.tz),
+        day_index={d: i for i, d in enumerate(h.maps.day.tolist())},
+    )
+    if warm:
+        _warm(service)
+    return service
+
+
+def _predicted(
+    run: Run,
+    maps: TrafficMaps,
+    split: str,
+    fit_days: np.ndarray,
+    allowed: np.ndarray,
+    known: np.ndarray,
+) -> tuple[str, np.ndarray]:
+    """Return (name, filled maps) the ETA is timed on: the first forecast of ``FORECASTS`` the
+    run has (split of days only: a forecast is per day), else the current maps."""
+    if split == "days":
+        for name in FORECASTS:
+            if run.forecast_npz(name).exists():
+                pred = forecast_maps(run, name, fit_days)
+                if pred.shape == maps.ttm.shape:
+                    return f"{name} forecast", fill_blanks(pred, fit_days, allowed)
+    return "current map (no forecast)", known
+
+
+def _report(run: Run) -> dict[str, dict[str, float | None]]:
+    """Return per method of RUN/report/results.json its mean success and regret (all trips);
+    empty when the run has no report."""
+    if not run.results.exists():
+        return {}
+    out: dict[str, dict[str, float | None]] = {}
+    for method, m in run.read_results().get("methods", {}).items():
+        row = {}
+        for key in ("success", "regret"):
+            v = m.get("all", {}).get(key, {}).get("mean")
+            row[key] = float(v) if isinstance(v, int | float) and math.isfinite(v) else None
+        out[method] = row
+    return out
+
+
+def _default(methods: dict[str, Method], *, has_report: bool) -> tuple[str, str]:
+    """Return (method, why): the best non-hindsight method of the report (highest success, then
+    lowest regret); without a report the first trained one, else the first served one."""
+    fair = [m for m in methods.values() if not m.hindsight]
+    ranked = [m for m in fair if m.success is not None]
+    if ranked:
+        best = max(
+            ranked, key=lambda m: (m.success, -(m.regret if m.regret is not None else math.inf))
+        )
+        return best.method, "the best method of the run's report (success, then regret)"
+    pick = next(iter(fair or methods.values()))
+    why = "no report: run `cabbie evaluate`" if not has_report else "no method has a report line"
+    return pick.method, f"the first served method ({why})"
+
+
+def _roads(run: Run) -> dict[str, list[list[bool]]] | None:
+    """Return the built-in city's layout (arterial and passable cells), or None."""
+    path = CityRun(run.root).truth_city
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return {"arterial": z["arterial"].tolist(), "passable": z["passable"].tolist()}
+
+
+def _warm(service: Service) -> None:
+    """Plan one short route with every router (compiles numba code on the first run)."""
+    cells = np.flatnonzero(service.usable.ravel())
+    if len(cells) < 2:
+        raise RunError(f"{service.run.root}: fewer than two driven cells; nothing to route")
+    t0 = float(service.maps.slot_start[0])
+    one = np.array([0])
+    q = Queries(cells[:1], cells[-1:], one, one, np.array([t0]))
+    for r in service.routers.values():
+        service._timing(r.plan(q), q)
+
+
+__all__ = ["FieldError", "Service", "load_service", "time_routes"]
