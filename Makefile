@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/ingest.py
 	$(BIN)/python bench/forecast.py
 	$(BIN)/python bench/vin.py
+	$(BIN)/python bench/serve.py
 
 clean:
 	rm -rf $(VENV) runs

@@ -18,6 +18,7 @@ RATIO_LINES = {
     "ingest.py": rf"^ratio ingest / baseline: {NUMBER}x$",
     "forecast.py": rf"^paper / default seconds per epoch: {NUMBER}x$",
     "vin.py": rf"^training steps/s .*: grouped {NUMBER}, per-state {NUMBER} -> {NUMBER}x",
+    "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
 }
 
 

@@ -1,0 +1,304 @@
+"""Serving: a bounded load test of `cabbie serve` on loopback, against in-process planning.
+
+Usage: python bench/serve.py [--run RUN] [--requests 5000] [--concurrency 1,8,32]
+                             [--batches 50] [--batch-size 1000] [--method M] [--smoke]
+
+On RUN (default: a fresh built-in city, 20x20, 10 days, with an `ha` forecast, a one-epoch
+MaxEnt IRL and an untrained Simple-VIN, evaluated so the report names the default method):
+- starts a real server (`cabbie serve`, uvicorn, one process, torch threads 1) on 127.0.0.1;
+- sends ``--requests`` POST /route requests (random origin and destination among the driven
+  cells, random departure on a test day) at each concurrency over keep-alive connections (a
+  raw HTTP/1.1 client on asyncio, so the client costs little of the two cores); prints p50 /
+  p99 latency, requests/s and errors (anything but 200, or a broken connection);
+- sends ``--batches`` POST /routes batches of ``--batch-size`` pairs, one at a time; prints
+  routes/s, p50 / p99 per batch and errors;
+- the baseline, in the same run: the same requests answered in process by the same service
+  (``Service.route`` / ``Service.routes`` on the parsed request: planning, timing and GeoJSON
+  without HTTP), one at a time; the ratios say what HTTP, JSON and queueing cost.
+The client shares the machine with the server: on two cores, concurrency above two measures
+queueing as much as the server.
+
+``--smoke``: a 10x10 city, 200 requests at concurrency 1 and 4, 3 batches of 100 (seconds;
+for the test that keeps this script working, not a measurement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from dataclasses import dataclass
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+
+from cabbie.evaluation.job import evaluate
+from cabbie.forecast.job import run_forecast
+from cabbie.maxent.train import train_maxent
+from cabbie.run import HISTORY_DAYS, Run
+from cabbie.serve.schemas import RouteRequest, RoutesRequest
+from cabbie.serve.service import Service, load_service
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
+from cabbie.vin.train import train
+
+#: The fewest days the day split accepts: m history days + 1 fit, 2 validation and 3 test days.
+CITY_DAYS = HISTORY_DAYS + 6
+#: The goal of issue 14 on the two-core machine.
+GOAL_P50_MS, GOAL_P99_MS, GOAL_BATCH_RPS = 10.0, 50.0, 5000.0
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """What one bench run measures."""
+
+    city: CityConfig
+    requests: int
+    concurrency: tuple[int, ...]
+    batches: int
+    batch_size: int
+    baseline: int  # requests answered in process for the baseline
+
+
+FULL = Sizes(CityConfig(days=CITY_DAYS, trips_per_day=1500, grid_size=(20, 20)),
+             5000, (1, 8, 32), 50, 1000, 2000)  # fmt: skip
+SMOKE = Sizes(CityConfig(days=CITY_DAYS, trips_per_day=250, grid_size=(10, 10)),
+              200, (1, 4), 3, 100, 100)  # fmt: skip
+
+
+def make_run(out: Path, city: CityConfig) -> Path:
+    """Return a fresh trained and evaluated built-in city in ``out``."""
+    simulate_city(city, out, report=False)
+    run_forecast(out, "ha", folds=2)
+    train(out, "simple", preset="demo", epochs=0, score_routes=False)
+    train_maxent(out, epochs=1)
+    evaluate(out, max_cases=200)
+    return out
+
+
+def requests(s: Service, n: int, rng: np.random.Generator) -> list[dict[str, object]]:
+    """Return ``n`` route requests: random driven cells, random times on the test days."""
+    rows, cols = np.nonzero(s.usable)
+    test = [s.maps.day[i] for i in s.run.split(len(s.maps.day)).test]
+    first, last = float(s.maps.slot_start[0]), float(s.maps.slot_start[-1]) + s.maps.slot_s
+    out = []
+    while len(out) < n:
+        a, b = rng.choice(len(rows), 2, replace=False)
+        t = int(rng.uniform(first, last - 60))
+        lon, lat = s.grid.cell_center(rows[[a, b]], cols[[a, b]])
+        day = date.fromisoformat(str(test[rng.integers(len(test))]))
+        out.append(
+            {
+                "origin": {"lon": float(lon[0]), "lat": float(lat[0])},
+                "destination": {"lon": float(lon[1]), "lat": float(lat[1])},
+                "depart": f"{day}T{t // 3600:02d}:{t % 3600 // 60:02d}:{t % 60:02d}",
+            }
+        )
+    return out
+
+
+def stats(lat_s: list[float]) -> tuple[float, float]:
+    """Return (p50, p99) in milliseconds."""
+    a = np.array(lat_s) * 1000
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+# --- a small keep-alive HTTP/1.1 client -------------------------------------------------------
+
+
+async def _post(
+    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, path: bytes, body: bytes
+) -> int:
+    """Send one POST on an open connection; return the status once the body has arrived."""
+    writer.write(
+        b"POST " + path + b" HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\n"
+        b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body
+    )
+    await writer.drain()
+    head = await reader.readuntil(b"\r\n\r\n")
+    status = int(head.split(b" ", 2)[1])
+    length = 0
+    for line in head.split(b"\r\n")[1:]:
+        if line.lower().startswith(b"content-length:"):
+            length = int(line.split(b":", 1)[1])
+    await reader.readexactly(length)
+    return status
+
+
+async def _load(
+    port: int, path: bytes, bodies: list[bytes], concurrency: int
+) -> tuple[list[float], int, float]:
+    """Send every body over ``concurrency`` connections; return (latencies, errors, wall)."""
+    latencies: list[float] = []
+    errors = 0
+    queue = iter(range(len(bodies)))
+
+    async def worker() -> None:
+        nonlocal errors
+        reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=2**24)
+        try:
+            for i in queue:
+                t = time.perf_counter()
+                try:
+                    status = await _post(reader, writer, path, bodies[i])
+                except (OSError, asyncio.IncompleteReadError, ValueError):
+                    errors += 1
+                    writer.close()
+                    reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=2**24)
+                    continue
+                latencies.append(time.perf_counter() - t)
+                errors += status != 200
+        finally:
+            writer.close()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(worker() for _ in range(concurrency)))
+    return latencies, errors, time.perf_counter() - t0
+
+
+# --- the server ---------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    """Return a free loopback port (closed again: the server binds it next)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_server(run: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
+    """Start `cabbie serve` on ``port``; return the process once /health answers."""
+    cmd = [sys.executable, "-c", "from cabbie.cli import main; main()", "serve"]
+    cmd += ["--run", str(run), "--port", str(port), "--threads", "1"]
+    with log.open("wb") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"cabbie serve exited {proc.returncode}:\n{log.read_text()}")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
+                if r.status == 200:
+                    return proc
+        except OSError:
+            time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("cabbie serve did not answer /health within 600 s")
+
+
+def stop_server(proc: subprocess.Popen[bytes]) -> None:
+    """Stop the server (SIGINT: uvicorn's clean shutdown; killed after 10 s)."""
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--run", type=Path, help="a trained run (default: a fresh built-in city)")
+    ap.add_argument("--requests", type=int, help="POST /route requests per concurrency")
+    ap.add_argument("--concurrency", help="comma-separated, e.g. 1,8,32")
+    ap.add_argument("--batches", type=int, help="POST /routes batches")
+    ap.add_argument("--batch-size", type=int, help="pairs per batch (at most 10,000)")
+    ap.add_argument("--method", help="the method asked for (default: the run's default)")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
+    args = ap.parse_args()
+    sz = SMOKE if args.smoke else FULL
+    n = args.requests or sz.requests
+    levels = tuple(int(c) for c in args.concurrency.split(",")) if args.concurrency else None
+    levels = levels or sz.concurrency
+    n_batches, batch_size = args.batches or sz.batches, args.batch_size or sz.batch_size
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory(prefix="cabbie-bench-serve-") as tmp:
+        if args.run is None:
+            t = time.perf_counter()
+            run = make_run(Path(tmp) / "city", sz.city)
+            print(f"built a {sz.city.grid_size} city run in {time.perf_counter() - t:.0f} s")
+        else:
+            run = args.run
+        service = load_service(Run(run), threads=1)
+        method = args.method or service.default
+        reqs = [r | {"method": method} for r in requests(service, n, rng)]
+        bodies = [json.dumps(r).encode() for r in reqs]
+        pairs = requests(service, n_batches * batch_size, rng)
+        batches = [
+            json.dumps(
+                {
+                    "pairs": [{**p, "depart": None} for p in pairs[i : i + batch_size]],
+                    "depart": pairs[i]["depart"],
+                    "method": method,
+                }
+            ).encode()
+            for i in range(0, len(pairs), batch_size)
+        ]
+        g = service.grid
+        print(
+            f"run {run}: grid {g.rows}x{g.cols}, method {method} "
+            f"({service.routers[service.methods[method].models[0]].name}), "
+            f"{len(service.routers)} models loaded; {os.cpu_count()} CPUs"
+        )
+
+        # Baseline: the same service in this process, one request at a time, no HTTP.
+        base = []
+        for b in bodies[: sz.baseline]:
+            t = time.perf_counter()
+            service.route(RouteRequest.model_validate_json(b))
+            base.append(time.perf_counter() - t)
+        b50, b99 = stats(base)
+        print(
+            f"in-process /route ({len(base)}): p50 {b50:.2f} ms, p99 {b99:.2f} ms, "
+            f"{len(base) / sum(base):.0f} req/s"
+        )
+        k = min(5, len(batches))
+        t = time.perf_counter()
+        for b in batches[:k]:
+            service.routes(RoutesRequest.model_validate_json(b))
+        base_rps = k * batch_size / (time.perf_counter() - t)
+        print(f"in-process /routes ({k} x {batch_size}): {base_rps:.0f} routes/s")
+
+        port = free_port()
+        proc = start_server(Path(run), port, Path(tmp) / "server.log")
+        try:
+            asyncio.run(_load(port, b"/route", bodies[: min(200, n)], 4))  # warm up
+            p50_at: dict[int, float] = {}
+            for c in levels:
+                lat, errors, wall = asyncio.run(_load(port, b"/route", bodies, c))
+                p50, p99 = stats(lat)
+                p50_at[c] = p50
+                print(
+                    f"/route concurrency {c:>2}: {n} requests, p50 {p50:.2f} ms, "
+                    f"p99 {p99:.2f} ms, {n / wall:.0f} req/s, errors {errors}"
+                )
+            lat, errors, wall = asyncio.run(_load(port, b"/routes", batches, 1))
+            p50, p99 = stats(lat)
+            rps = n_batches * batch_size / wall
+            print(
+                f"/routes: {n_batches} batches of {batch_size}, p50 {p50:.0f} ms, "
+                f"p99 {p99:.0f} ms per batch, {rps:.0f} routes/s, errors {errors}"
+            )
+        finally:
+            stop_server(proc)
+    c = 8 if 8 in p50_at else levels[-1]
+    print(f"ratio http / in-process p50 at concurrency {c}: {p50_at[c] / b50:.2f}x")
+    print(f"ratio http / in-process routes/s in batches: {rps / base_rps:.2f}x")
+    if not args.smoke:
+        print(
+            f"goal (concurrency 8: p50 < {GOAL_P50_MS:g} ms, p99 < {GOAL_P99_MS:g} ms; batches "
+            f">= {GOAL_BATCH_RPS:g} routes/s): see the lines above"
+        )
+
+
+if __name__ == "__main__":
+    main()
