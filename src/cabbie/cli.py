@@ -551,6 +551,28 @@ def reproduce(
     _pipeline(out, "paper", seeds=seeds, learned_seeds=seeds)
 
 
+@app.command()
+def serve(
+    run: Annotated[Path, typer.Option("--run", help="Run directory with trained routers.")],
+    host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free one).")] = 8000,
+    threads: Annotated[int, typer.Option(min=1, help="Torch threads of the process.")] = 1,
+) -> None:
+    """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
+    OpenAPI at /docs) and the map page at /. Models load once, before the server listens."""
+    import uvicorn
+
+    from cabbie.serve.app import create_app
+    from cabbie.serve.service import load_service
+
+    service = load_service(run, threads=threads)
+    err.print(
+        f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
+        f"{service.default}); Ctrl-C stops"
+    )
+    uvicorn.run(create_app(service), host=host, port=port, log_level="warning")
+
+
 def main() -> None:
     """Entry point of the console script."""
     app()
