@@ -11,11 +11,17 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
+from cabbie.cli import app
+from cabbie.forecast.job import run_forecast
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.maxent.train import train_maxent
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
+from cabbie.vin.train import train
+from fuzz.damage import COMMANDS, OPTIONAL, args_for, damaged_copy, outcome
 
 TABLES = ("points", "rejects", "trips", "moves", "demos")
 SLOT_60, SLOT_20 = 3600, 1200
@@ -141,3 +147,40 @@ def test_the_interrupted_settings_resume_to_their_own_uninterrupted_run(
                 run_ingest(_request(city, out, SLOT_20))
         run_ingest(_request(city, out, SLOT_20))
         assert _content(out) == want, f"kill after write {k}"
+
+
+# --- item 10: damaged artifacts ------------------------------------------------------------------
+
+#: Each (command, artifact, damage) case: an artifact the command reads, damaged three ways.
+DAMAGE_CASES = [
+    (command, artifact, damage)
+    for command, (_, artifacts) in COMMANDS.items()
+    for artifact in artifacts
+    for damage in ("missing", "truncated", "foreign")
+    if not (damage == "missing" and artifact in OPTIONAL)
+]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny run holding every artifact a command reads (untrained models: only files count)."""
+    run = tmp_path_factory.mktemp("trained") / "run"
+    simulate_city(CityConfig(days=11, trips_per_day=60, grid_size=(6, 6)), run, report=False)
+    run_forecast(run, "ha")
+    train(run, "double", forecast="ha", epochs=0, score_routes=False)
+    train_maxent(run, epochs=1)
+    return run
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("command", "artifact", "damage"), DAMAGE_CASES)
+def test_a_damaged_artifact_is_one_line_naming_it(
+    trained: Path, tmp_path: Path, command: str, artifact: str, damage: str
+) -> None:
+    """A truncated ttm.npz or forecast.npz, a run without demos.parquet, a Parquet file of
+    other columns...: exit 2 and one line naming the file (on 71cf04a, 53 of these 105 cases
+    were a traceback)."""
+    run = damaged_copy(trained, tmp_path / "run", artifact, damage)
+    assert run is not None, f"the fixture run lacks {artifact}"
+    res = CliRunner().invoke(app, args_for(COMMANDS[command][0], run))
+    assert outcome(res.exit_code, res.output, res.exception, artifact) == "clear", res.output

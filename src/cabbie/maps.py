@@ -17,8 +17,9 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from cabbie.errors import CabbieError
 from cabbie.grid import Grid
-from cabbie.run import FINGERPRINT_KEY, RunError, write_npz
+from cabbie.run import FINGERPRINT_KEY, READ_ERRORS, damaged, read_npz, write_npz
 
 EPOCH_DAY = np.datetime64("1970-01-01", "D")
 #: Local hours counted as peak in reports and metrics (the paper's morning and evening rush).
@@ -44,6 +45,10 @@ def peak_mask(slot_start: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
     """Return which slots (seconds after local midnight) start inside the peak hours."""
     h = np.asarray(slot_start) / 3600
     return np.any([(h >= a) & (h < b) for a, b in PEAK_HOURS], axis=0)
+
+
+#: The arrays of a maps file (ttm.npz), besides the fingerprint of what made it.
+_KEYS = ("ttm", "count", "day", "slot_start", "grid", "slot_s", "tz", "stat")
 
 
 @dataclass
@@ -77,11 +82,11 @@ class TrafficMaps:
 
     @classmethod
     def load(cls, path: Path) -> TrafficMaps:
-        """Read maps written by :meth:`save`."""
-        if not Path(path).exists():
-            raise RunError(f"{path}: no traverse-time maps; run `cabbie ingest` first")
-        with np.load(path, allow_pickle=False) as z:
-            return cls(
+        """Return the maps written by :meth:`save`; ArtifactError naming ``path`` if it is missing,
+        damaged or its arrays do not fit together."""
+        z = read_npz(path, _KEYS, made_by="cabbie ingest")
+        try:
+            maps = cls(
                 ttm=z["ttm"],
                 count=z["count"],
                 day=z["day"],
@@ -91,6 +96,13 @@ class TrafficMaps:
                 tz=str(z["tz"]),
                 stat=str(z["stat"]),
             )
+        except (*READ_ERRORS, CabbieError) as exc:
+            raise damaged(path, exc, "cabbie ingest") from None
+        shape = (len(maps.day), len(maps.slot_start), 8, maps.grid.rows, maps.grid.cols)
+        if maps.ttm.shape != shape or maps.count.shape != shape:
+            why = ValueError(f"maps of shape {maps.ttm.shape}, axes say {shape}")
+            raise damaged(path, why, "cabbie ingest")
+        return maps
 
     def slot_of(self, seconds_of_day: npt.ArrayLike) -> npt.NDArray[np.int64]:
         """Return the slot index of each local time of day (seconds after midnight), clipped."""

@@ -9,6 +9,7 @@ import json
 import os
 import re
 import zipfile
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -39,6 +40,95 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 class RunError(CabbieError):
     """A run directory that lacks what a command needs."""
+
+
+class ArtifactError(RunError):
+    """An artifact of a run that is missing, damaged or not what cabbie writes there."""
+
+
+#: What reading a damaged or foreign file raises (each becomes an ArtifactError naming it).
+READ_ERRORS = (
+    OSError,
+    EOFError,
+    ValueError,
+    KeyError,
+    IndexError,
+    TypeError,
+    AttributeError,
+    zipfile.BadZipFile,
+    zlib.error,
+    pa.ArrowException,
+)
+
+
+def damaged(path: Path, exc: BaseException, made_by: str) -> ArtifactError:
+    """Return the one-line error for ``path``, which could not be read (``exc`` says why)."""
+    why = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+    return ArtifactError(f"{path}: damaged or not written by cabbie ({why}); re-run `{made_by}`")
+
+
+def _missing(path: Path, made_by: str) -> ArtifactError:
+    return ArtifactError(f"{path}: missing; run `{made_by}` first")
+
+
+def read_npz(path: Path, keys: tuple[str, ...], *, made_by: str) -> dict[str, np.ndarray]:
+    """Return the arrays ``keys`` of the .npz at ``path`` (no pickled objects accepted).
+
+    ArtifactError naming the file if it is missing (``made_by``: the command that writes it),
+    truncated, not an .npz, or lacks one of ``keys``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise _missing(path, made_by)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            lacking = [k for k in keys if k not in z.files]
+            if lacking:
+                raise KeyError(f"no {', '.join(lacking)}")
+            return {k: z[k] for k in keys}
+    except READ_ERRORS as exc:
+        raise damaged(path, exc, made_by) from None
+
+
+def read_json(path: Path, keys: tuple[str, ...] = (), *, made_by: str) -> dict[str, Any]:
+    """Return the JSON object at ``path``, which must hold ``keys``; ArtifactError naming the file
+    if it is missing (``made_by``: the command that writes it), damaged or another shape."""
+    path = Path(path)
+    if not path.is_file():
+        raise _missing(path, made_by)
+    try:
+        data = json.loads(path.read_text())
+        lacking = [k for k in keys if k not in data]
+        if not isinstance(data, dict) or lacking:
+            raise KeyError(f"no {', '.join(lacking) or 'object'}")
+        return data
+    except READ_ERRORS as exc:
+        raise damaged(path, exc, made_by) from None
+
+
+def read_parquet(
+    path: Path,
+    columns: list[str] | None = None,
+    *,
+    made_by: str = "cabbie ingest",
+    filters: Any = None,
+) -> pa.Table:
+    """Return the table at ``path`` (only ``columns``, if given, each of which it must hold).
+
+    ArtifactError naming the file if it is missing (``made_by``: the command that writes it),
+    truncated, not Parquet, or lacks a column.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise _missing(path, made_by)
+    try:
+        have = set(pq.read_schema(path).names)
+        lacking = [c for c in columns or [] if c not in have]
+        if lacking:
+            raise KeyError(f"no column {', '.join(lacking)}")
+        return pq.read_table(path, columns=columns, filters=filters)
+    except READ_ERRORS as exc:
+        raise damaged(path, exc, made_by) from None
 
 
 @contextmanager
@@ -109,7 +199,17 @@ def read_manifest(run: Path) -> dict[str, Any]:
         data: dict[str, Any] = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise RunError(f"{path}: line {exc.lineno}: not valid JSON ({exc.msg})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise damaged(path, exc, "cabbie ingest") from None
+    if not isinstance(data, dict) or not all(isinstance(data.get(k), dict) for k in _HEAD):
+        raise ArtifactError(
+            f"{path}: not a cabbie manifest (no {' or '.join(_HEAD)}); re-run `cabbie ingest`"
+        )
     return data
+
+
+#: What every manifest holds from its first write on.
+_HEAD = ("config", "grid")
 
 
 def fingerprint(settings: Any, *inputs: Path) -> str:

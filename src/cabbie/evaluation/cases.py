@@ -20,13 +20,15 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.maps import TrafficMaps
 from cabbie.routing.routers import Queries
-from cabbie.run import Run
+from cabbie.run import Run, read_parquet
 from cabbie.timezone import seconds_of_day
+
+#: The command that writes RUN/truth (the simulator's own files).
+SIMULATE = "cabbie simulate city"
 
 
 @dataclass
@@ -75,7 +77,7 @@ def load_cases(
 
     ``trip_role``: per row of trips.parquet. At most ``max_cases``, drawn at random (``seed``).
     """
-    trips = pq.read_table(run.trips)
+    trips = read_parquet(run.trips)
     grid = maps.grid
     day = maps.day_positions(trips["day"])
     origin = grid.node(trips["origin_row"].to_numpy(), trips["origin_col"].to_numpy())
@@ -104,9 +106,9 @@ def load_cases(
 
 def driver_routes(moves_path: Path, trip_ids: np.ndarray, grid: Grid) -> list[np.ndarray]:
     """Return each trip's recorded node sequence: the cells it left, then the cell it reached."""
-    moves = pq.read_table(
+    moves = read_parquet(
         moves_path,
-        columns=["trip_id", "step", "row", "col", "direction"],
+        ["trip_id", "step", "row", "col", "direction"],
         filters=pc.field("trip_id").isin(trip_ids.tolist()),
     ).sort_by([("trip_id", "ascending"), ("step", "ascending")])
     tid = moves["trip_id"].to_numpy()
@@ -132,14 +134,16 @@ def true_routes(run: Run, cases: Cases, grid: Grid) -> list[np.ndarray] | None:
     path_file = run.truth_paths
     if not run.truth_trips.exists() or not path_file.exists():
         return None
-    sim = pq.read_table(run.truth_trips, columns=["day_index", "vehicle_id", "depart", "arrive"])
+    sim = read_parquet(
+        run.truth_trips, ["day_index", "vehicle_id", "depart", "arrive"], made_by=SIMULATE
+    )
     row = simulated_trip(cases, sim)
     day_index = sim["day_index"].to_numpy().astype(np.int64)
     # A path's ``trip`` counts the trips of its day: rows of one day are contiguous, in order.
     first = np.zeros(int(day_index.max()) + 1 if len(day_index) else 0, dtype=np.int64)
     days, at = np.unique(day_index, return_index=True)
     first[days] = at
-    paths = pq.read_table(path_file, columns=["day_index", "trip", "node"])
+    paths = read_parquet(path_file, ["day_index", "trip", "node"], made_by=SIMULATE)
     key = paths["day_index"].to_numpy().astype(np.int64) * (len(sim) + 1) + paths[
         "trip"
     ].to_numpy().astype(np.int64)

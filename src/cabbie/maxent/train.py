@@ -489,6 +489,8 @@ def read_config(model_dir: Path) -> dict[str, Any]:
         raise MaxEntError(f"{path}: missing; train the model with `cabbie maxent`") from None
     except json.JSONDecodeError as exc:
         raise MaxEntError(f"{path}: line {exc.lineno}: not valid JSON") from None
+    except UnicodeDecodeError:
+        raise MaxEntError(f"{path}: not text (a damaged file?)") from None
     return cfg
 
 

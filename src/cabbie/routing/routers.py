@@ -26,7 +26,7 @@ from cabbie.maxent.model import METHOD as MAXENT
 from cabbie.maxent.train import trained_costs
 from cabbie.routing.graph import times_to
 from cabbie.routing.td import td_plan
-from cabbie.run import Run
+from cabbie.run import Run, read_npz
 from cabbie.vin.demos import load_vin_data
 from cabbie.vin.model import VINConfig
 from cabbie.vin.rewards import RewardMaps
@@ -293,8 +293,8 @@ def predicted_dijkstra_routers(s: Setting) -> list[Router]:
     path = s.run.forecast_npz("lstm")
     if s.split != "days" or not path.exists():
         return []
-    with np.load(path) as z:
-        pred = fill_blanks(z["pred"], s.fit_days, s.allowed)
+    made_by = f"cabbie forecast --run {s.run.root} --model lstm"
+    pred = fill_blanks(read_npz(path, ("pred",), made_by=made_by)["pred"], s.fit_days, s.allowed)
     return [StaticDijkstra("dijkstra-predicted", pred, s.allowed)]
 
 

@@ -17,11 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from cabbie.errors import CabbieError
 from cabbie.maps import TrafficMaps
-from cabbie.run import Run, read_split
+from cabbie.run import Run, read_parquet, read_split
 from cabbie.vin.model import VINConfig
 from cabbie.vin.rewards import RewardMaps, load_rewards
 
@@ -29,6 +28,9 @@ SPLITS = ("days", "vehicles")
 HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
 VEHICLE_RULE = "crc32(vehicle_id) % 5: 0 test, 1 val, else fit"
 ROLES = ("fit", "val", "test")
+
+#: The columns of demos.parquet that the demonstrations are made of.
+DEMO_COLUMNS = ["trip_id", "day", "slot", "row", "col", "dest_row", "dest_col", "action"]
 
 
 @dataclass(frozen=True)
@@ -138,8 +140,8 @@ def load_vin_data(
 ) -> tuple[RewardMaps, Demonstrations, Roles]:
     """Return RUN's model inputs (with the named forecast, if any), demonstrations and roles."""
     maps = TrafficMaps.load(run.ttm)
-    trips = pq.read_table(run.trips, columns=["trip_id", "vehicle_id", "day"])
-    demos = pq.read_table(run.demos)
+    trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
+    demos = read_parquet(run.demos, DEMO_COLUMNS)
     roles = run_roles(run, maps, trips, split)
     demonstrated = demonstrations(demos, trips, maps, roles)
     rewards = load_rewards(

@@ -15,7 +15,7 @@ from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import TrafficMaps, fill_blanks
-from cabbie.run import Run, RunError
+from cabbie.run import Run, RunError, read_npz
 from cabbie.vin.model import VINConfig, action_mask
 
 
@@ -209,13 +209,10 @@ def cost_inputs(
 def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
     """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split."""
     path = run.forecast_npz(forecast)
-    if not path.exists():
-        raise RunError(
-            f"{path} missing: run `cabbie forecast --run {run.root} --model {forecast}` first, "
-            "or train a simple model"
-        )
-    with np.load(path) as z:
-        pred, role = z["pred"], z["role"].astype(str)
+    z = read_npz(
+        path, ("pred", "role"), made_by=f"cabbie forecast --run {run.root} --model {forecast}"
+    )
+    pred, role = z["pred"], z["role"].astype(str)
     if not np.array_equal(np.flatnonzero(role == "fit"), fit_days):
         raise RunError(f"{path} was made on another split of days than {run.split_path}")
     return np.asarray(pred)

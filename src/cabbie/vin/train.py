@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 from torch import nn
 
@@ -37,7 +36,15 @@ from cabbie.forecast.store import READ_ERRORS, CheckpointError, load_torch, refu
 from cabbie.grid import Grid
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
-from cabbie.run import Run, RunError, atomic_path, fingerprint, write_json
+from cabbie.run import (
+    Run,
+    RunError,
+    atomic_path,
+    fingerprint,
+    read_json,
+    read_parquet,
+    write_json,
+)
 from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
 from cabbie.vin.model import COST_K, PLANNERS, VINConfig, gather_logits, make_model
 from cabbie.vin.plots import FIG5, fig5_longest_trip
@@ -323,8 +330,8 @@ def start_fit(job: Job, *, resume: bool) -> Fit:
     ck = job.out / CHECKPOINT
     if not (resume and ck.exists()):
         return fit
-    state = load_torch(ck, CHECKPOINT_KEYS)
-    if state["fingerprint"] != job.fingerprint(resume=True):
+    state = matching_checkpoint(job)
+    if state is None:
         raise RunError(
             f"{ck} was made with other settings or inputs than this training; "
             "train without --resume to start over"
@@ -356,13 +363,23 @@ def resumable(run: Path | Run, kind: str, **settings: Any) -> bool:
     """Return whether RUN/vin/<name> holds a checkpoint these settings (those of :func:`train`)
     can resume from: made with the same settings on the same inputs."""
     job = make_job(run, kind, **settings)
-    ck = job.out / CHECKPOINT
-    if not ck.exists() or not all(p.exists() for p in job.inputs()):
+    if not all(p.exists() for p in job.inputs()):
         return False
     try:
-        return bool(load_torch(ck, CHECKPOINT_KEYS)["fingerprint"] == job.fingerprint(resume=True))
+        return matching_checkpoint(job) is not None
     except CheckpointError:
         return False
+
+
+def matching_checkpoint(job: Job) -> dict[str, Any] | None:
+    """Return the state in RUN/vin/<name>/checkpoint.pt if it was made with this job's settings
+    and inputs; None if there is none or it was made otherwise. CheckpointError if it cannot
+    be read safely (the one place that loads a checkpoint and compares its fingerprint)."""
+    ck = job.out / CHECKPOINT
+    if not ck.exists():
+        return None
+    state = load_torch(ck, CHECKPOINT_KEYS)
+    return state if state["fingerprint"] == job.fingerprint(resume=True) else None
 
 
 def job_rng(job: Job) -> np.random.Generator:
@@ -472,7 +489,7 @@ def model_metrics(
     routes: dict[str, Any] = {"val_routes": None, "test_routes": None}
     if job.score_routes:  # a quick check; `cabbie evaluate` scores routes in full
         maps = TrafficMaps.load(job.run.ttm)
-        trips = pq.read_table(job.run.trips)
+        trips = read_parquet(job.run.trips)
         for role in ("val", "test"):
             routes[f"{role}_routes"] = route_success(
                 model, rewards, maps, trips, roles.trip, role=role, typical_s=job.cfg.vin.typical_s
@@ -507,7 +524,7 @@ def save_outputs(job: Job, fit: Fit, metrics: dict[str, Any]) -> None:
 def draw_figure(job: Job, model: nn.Module, rewards: RewardMaps, roles: Roles) -> None:
     """Fig. 5 for the longest test trip."""
     maps = TrafficMaps.load(job.run.ttm)
-    trips = pq.read_table(job.run.trips)
+    trips = read_parquet(job.run.trips)
     fig5_longest_trip(
         job.out / FIG5, model, rewards, maps, trips, roles.trip, typical_s=job.cfg.vin.typical_s
     )
@@ -592,15 +609,18 @@ def discover_vins(run: Path | Run) -> dict[str, list[Path]]:
 
 
 def model_config(model_dir: Path) -> dict[str, Any]:
-    """Return RUN/vin/<name>/config.json."""
-    cfg: dict[str, Any] = json.loads((model_dir / CONFIG).read_text())
-    return cfg
+    """Return RUN/vin/<name>/config.json; ArtifactError naming it if missing or damaged."""
+    made_by = f"cabbie train --run {model_dir.parent.parent}"
+    return read_json(model_dir / CONFIG, ("kind", "vin"), made_by=made_by)
 
 
 def load_vin(model_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
     """Return the trained VIN of ``RUN/vin/<name>`` (in eval mode) and its config.json."""
     cfg = model_config(model_dir)
-    model = make_model(str(cfg["kind"]), VINConfig(**cfg["vin"]))
+    try:
+        model = make_model(str(cfg["kind"]), VINConfig(**cfg["vin"]))
+    except (*READ_ERRORS, CabbieError) as exc:
+        raise refused(model_dir / CONFIG, exc) from exc
     path = model_dir / MODEL
     try:
         model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
@@ -631,4 +651,5 @@ def load_vin_metrics(run: Path | Run) -> dict[str, dict[str, Any]]:
     """Return RUN/vin/*/metrics.json by model name."""
     r = run if isinstance(run, Run) else Run(run)
     found = sorted(r.vin_root.glob(f"*/{METRICS}"))
-    return {p.parent.name: json.loads(p.read_text()) for p in found}
+    made_by = f"cabbie train --run {r.root}"
+    return {p.parent.name: read_json(p, made_by=made_by) for p in found}
