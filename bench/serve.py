@@ -90,7 +90,7 @@ def requests(s: Service, n: int, rng: np.random.Generator) -> list[dict[str, obj
     rows, cols = np.nonzero(s.usable)
     test = [s.maps.day[i] for i in s.run.split(len(s.maps.day)).test]
     first, last = float(s.maps.slot_start[0]), float(s.maps.slot_start[-1]) + s.maps.slot_s
-    out = []
+    out: list[dict[str, object]] = []
     while len(out) < n:
         a, b = rng.choice(len(rows), 2, replace=False)
         t = int(rng.uniform(first, last - 60))

@@ -259,7 +259,7 @@ def test_routes_batch_equals_one_router_plan_and_single_routes(
     cells = usable_cells(served)
     rng = np.random.default_rng(0)
     pick = [rng.choice(len(cells), 2, replace=False) for _ in range(40)]
-    pairs = [
+    pairs: list[dict[str, Any]] = [
         {"origin": centre(served, *cells[a]), "destination": centre(served, *cells[b])}
         for a, b in pick
     ]
