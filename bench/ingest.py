@@ -11,6 +11,13 @@ Prints, for the same Parquet file in the same run:
   memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
   sort spills to disk beyond its memory limit).
 Times are the best of --repeat runs; this machine is noisy, so read ratios, not absolutes.
+
+``--cabspotting PATH`` (the San Francisco taxis' directory of ``new_<cab>.txt.gz``, e.g.
+../shared/data/cabspotting-sf/cabspottingdata): the whole ``cabbie ingest --format cabspotting
+--bbox sf`` process (time, peak memory, fixes/s), the share of it spent decompressing and
+parsing the text (reading the files into the view of fixes), and the baseline of DuckDB merely
+reading the same files (``read_csv`` of the gzip text into four typed columns); the ratio says
+what cabbie costs on top of reading.
 ``--smoke``: 40,000 fixes, one repeat, a fresh temporary directory (seconds; for the test that
 keeps this script working, not a measurement).
 """
@@ -29,6 +36,7 @@ from pathlib import Path
 from cabbie.db import connect, literal
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.ingest.readers import open_source
 from cabbie.run import Run
 from cabbie.simulate.sample import write_sample
 
@@ -77,10 +85,18 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "cabbie-bench")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
+    ap.add_argument("--cabspotting", type=Path, help="bench the SF taxis' text files instead")
     ap.add_argument("--child", nargs=2, type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--cab-child", nargs=2, type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(*args.child)
+        return
+    if args.cab_child:
+        _cab_child(*args.cab_child)
+        return
+    if args.cabspotting:
+        _bench_cabspotting(args.cabspotting, args.repeat, args.dir)
         return
     if args.smoke:
         with tempfile.TemporaryDirectory(prefix="cabbie-bench-smoke-") as tmp:
@@ -128,6 +144,72 @@ def _bench(n_fixes: int, repeat: int, work: Path) -> None:
     print(f"peak memory ratio N / (N/4): {ratio:.2f}x for 4x the fixes")
     points_mb = Run(out).points.stat().st_size / 1e6
     print(f"output points.parquet for N: {points_mb:.0f} MB")
+
+
+def _cab_child(raw: Path, out: Path) -> None:
+    """One whole ingest process of the Cabspotting files (for its time and peak memory)."""
+    t = time.perf_counter()
+    req = IngestRequest(
+        "cabspotting", raw, out, bbox="sf", cfg=IngestConfig(tz="America/Los_Angeles")
+    )
+    m = run_ingest(req, force=True)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rows = m["stages"]["clean"]["rows_in"]
+    print(json.dumps({"seconds": time.perf_counter() - t, "peak_mb": peak_mb, "rows": rows}))
+
+
+def _cab_parse_once(raw: Path) -> float:
+    """Return the seconds to decompress and parse the files into cabbie's view of fixes."""
+    con = connect()
+    t = time.perf_counter()
+    open_source(con, "cabspotting", raw)
+    con.sql("CREATE TEMP TABLE fixes AS SELECT * FROM src")
+    return time.perf_counter() - t
+
+
+def _cab_baseline_once(raw: Path) -> tuple[float, int]:
+    """Return (seconds, rows) of DuckDB alone reading the gzip text into typed columns."""
+    con = connect()
+    t = time.perf_counter()
+    files = sorted(str(p) for p in raw.glob("*.txt*"))
+    rows = con.sql(
+        f"SELECT count(*), sum(t) FROM read_csv({files!r}, delim=' ', header=false, "
+        "columns={'lat': 'DOUBLE', 'lon': 'DOUBLE', 'occ': 'INTEGER', 't': 'BIGINT'})"
+    ).fetchone()
+    assert rows is not None and rows[0] > 0
+    return time.perf_counter() - t, int(rows[0])
+
+
+def _bench_cabspotting(raw: Path, repeat: int, work: Path) -> None:
+    if not raw.is_dir():
+        sys.exit(f"{raw}: not a directory of new_<cab>.txt[.gz] files")
+    work.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for _ in range(repeat):
+        res = subprocess.run(
+            [sys.executable, __file__, "--cab-child", str(raw), str(work / "sf")],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    best = min(runs, key=lambda r: r["seconds"])
+    parse_s = min(_cab_parse_once(raw) for _ in range(repeat))
+    base = min(_cab_baseline_once(raw) for _ in range(repeat))
+    rows = best["rows"]
+    assert base[1] == rows, f"DuckDB read {base[1]:,} rows, the ingest {rows:,}"
+    print(f"Cabspotting: {rows:,} fixes in {len(list(raw.glob('*.txt*')))} files")
+    print(
+        f"ingest process (text.gz -> run): {best['seconds']:.2f} s = "
+        f"{rows / best['seconds'] / 1e6:.2f} M fixes/s (goal: >= 2.5 M fixes/s); "
+        f"peak RSS {best['peak_mb']:.0f} MB"
+    )
+    print(
+        f"  of which decompress + parse into the view of fixes: {parse_s:.2f} s "
+        f"({parse_s / best['seconds']:.0%})"
+    )
+    print(f"baseline (DuckDB read_csv of the same files): {base[0]:.2f} s")
+    print(f"ratio ingest / baseline: {best['seconds'] / base[0]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
+from cabbie.cli import app
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 
@@ -86,3 +89,86 @@ def test_tdrive_vins_against_dijkstra_by_taxi(shared_data: Path, tmp_path: Path)
     r = json.loads((tmp_path / "report" / "results.json").read_text())["methods"]
     assert r["simple-vin"]["all"]["top1"]["mean"] > r["dijkstra"]["all"]["top1"]["mean"] + 0.05
     assert r["simple-vin"]["all"]["success"]["mean"] > 0.95
+
+
+# ------------------------------------------------------------------ San Francisco (Cabspotting)
+
+CABS = "cabspotting-sf/cabspottingdata"
+
+
+def _some_cabs(shared_data: Path, dest: Path, start: int, n: int) -> Path:
+    """Link ``n`` of the shared cab files (sorted by name, from ``start``) into ``dest``."""
+    files = sorted((shared_data / CABS).glob("new_*.txt.gz"))[start : start + n]
+    dest.mkdir(parents=True)
+    for f in files:
+        (dest / f.name).symlink_to(f)
+    return dest
+
+
+def _gz_lines(folder: Path) -> int:
+    return sum(sum(1 for ln in gzip.open(p, "rt") if ln.strip()) for p in folder.glob("*.txt.gz"))
+
+
+def test_cabspotting_cabs_accounting_and_coverage(shared_data: Path, tmp_path: Path) -> None:
+    cabs = _some_cabs(shared_data, tmp_path / "cabs", 0, 12)
+    cfg = IngestConfig(tz="America/Los_Angeles", holidays=("2008-05-26",))
+    m = run_ingest(IngestRequest("cabspotting", cabs, tmp_path / "run", bbox="sf", cfg=cfg))
+    c = _check_accounting(tmp_path / "run", m)
+    assert c["rows_in"] == _gz_lines(cabs) and c["lines_skipped"] == 0
+    # README: ~45% of fixes occupied, SF plus SFO and the Peninsula; weekends and the holiday
+    # and the hours outside 08-20 are rejected with their own reasons.
+    rej = c["rejected"]
+    assert 0.03 < rej["outside_bbox"] / c["rows_in"] < 0.3
+    assert rej["holiday"] > 0 and rej["not_weekday"] > 0 and rej["outside_hours"] > 0
+    ttm = m["stages"]["ttm"]
+    assert ttm["days"] == 15 and ttm["slots"] == 36
+    reasons = set(pq.read_table(tmp_path / "run" / "rejects.parquet")["reason"].to_pylist())
+    assert reasons <= {"outside_bbox", "not_weekday", "holiday", "outside_hours", "speed_jump"}
+
+
+@pytest.mark.slow
+def test_cabspotting_slice_end_to_end_with_held_out_cabs(shared_data: Path, tmp_path: Path) -> None:
+    train_cabs = _some_cabs(shared_data, tmp_path / "cabs", 0, 20)
+    held_out = _some_cabs(shared_data, tmp_path / "held-out", 20, 6)
+    run = tmp_path / "sf"
+
+    def cli(*args: object) -> str:
+        res = CliRunner().invoke(app, [str(a) for a in args])
+        assert res.exit_code == 0, res.output
+        return str(res.output)
+
+    cli(
+        "ingest",
+        train_cabs,
+        "--format",
+        "cabspotting",
+        "--out",
+        run,
+        "--bbox",
+        "sf",
+        "--holidays",
+        "2008-05-26",
+    )
+    cli("forecast", "--run", run, "--model", "ha")
+    cli(
+        "train",
+        "--run",
+        run,
+        "--model",
+        "simple",
+        "--forecast",
+        "ha",
+        "--preset",
+        "fast",
+        "--epochs",
+        "1",
+    )
+    cli("evaluate", "--run", run, "--max-cases", 300)
+    out = cli("evaluate", "--run", run, "--test-input", held_out, "--max-cases", 300)
+    own = json.loads((run / "report" / "results.json").read_text())
+    ext = json.loads((run / "external" / "held-out" / "report" / "results.json").read_text())
+    assert "external" in out and own["truth"] is False
+    assert ext["cases"] == 300 and ext["external"]["on_test_days"] >= ext["cases"]
+    for r in (own, ext):
+        dij = r["methods"]["dijkstra"]["all"]
+        assert dij["success"] > 0.9 and 0 < r["methods"]["simple-vin"]["all"]["top1"] < 1

@@ -480,14 +480,41 @@ def evaluate(
     max_cases: Annotated[
         int | None, typer.Option(min=1, help="Score at most this many test trips (random).")
     ] = None,
+    test_input: Annotated[
+        Path | None,
+        typer.Option(
+            help="Score RUN's models on the trips of these fixes instead (other vehicles): "
+            "ingested with RUN's settings into RUN/external/<name>/, report there; RUN's maps "
+            "and models are only read."
+        ),
+    ] = None,
+    fmt: Annotated[
+        str | None,
+        typer.Option("--format", help="Format of --test-input (default: RUN's own)."),
+    ] = None,
+    name: Annotated[
+        str | None,
+        typer.Option(help="Name of --test-input under RUN/external/ (default: its file name)."),
+    ] = None,
+    glob: Annotated[
+        bool, typer.Option("--glob", help="--test-input is a pattern (as for ingest).")
+    ] = False,
 ) -> None:
     """Score every router (routing.routers.ROUTERS) on the test trips; write RUN/report/
     (report.md, report.html, results.json)."""
+    from cabbie.evaluation.external import ingest_external
     from cabbie.evaluation.job import evaluate as run_evaluate
+    from cabbie.run import Run
 
+    if test_input is None and (fmt or name or glob):
+        raise RunError("--format, --name and --glob describe --test-input: give it too")
+    ext = None
+    if test_input is not None:
+        ext = ingest_external(Run(run), test_input, name=name, fmt=fmt, glob=glob)
+        console.print(f"external input ingested into [bold]{ext.root}[/]")
     with _bars() as tick:
-        results = run_evaluate(run, max_cases=max_cases, progress=tick)
-    _print_results(results, run)
+        results = run_evaluate(run, max_cases=max_cases, progress=tick, cases_from=ext)
+    _print_results(results, ext.root if ext else run)
 
 
 def _print_results(results: dict[str, Any], run: Path) -> None:

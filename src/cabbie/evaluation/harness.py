@@ -20,8 +20,15 @@ from cabbie.evaluation.cases import Cases, load_cases, true_routes
 from cabbie.evaluation.scoring import Timed, never_seen, route_times
 from cabbie.maps import TrafficMaps, fill_blanks
 from cabbie.routing.routers import RecordedDriver, Router, Setting, States
-from cabbie.run import Run, RunError
-from cabbie.vin.demos import Demonstrations, load_vin_data
+from cabbie.run import Run, RunError, read_parquet
+from cabbie.vin.demos import (
+    DEMO_COLUMNS,
+    Demonstrations,
+    Roles,
+    demonstrations,
+    load_vin_data,
+    run_roles,
+)
 from cabbie.vin.train import trained_split
 
 LABELS = {
@@ -171,12 +178,21 @@ class Harness:
         )
 
 
-def build_harness(run: Run, max_cases: int | None = None) -> Harness:
+def build_harness(
+    run: Run, max_cases: int | None = None, *, cases_from: Run | None = None
+) -> Harness:
     """Return the harness of RUN: its test trips (at most ``max_cases``) under the split its
-    trained VINs share, and the maps to plan and score them on."""
+    trained VINs share, and the maps to plan and score them on.
+
+    ``cases_from``: take the test trips and demonstrations from this other run instead (fixes
+    of other vehicles ingested with RUN's settings, see ``evaluation.external``).
+    """
     split = trained_split(run)
     maps = TrafficMaps.load(run.ttm)
     rewards, demos, roles = load_vin_data(run, None, split=split)
+    trip_role = roles.trip
+    if cases_from is not None:
+        demos, trip_role = external_demos(run, cases_from, split, maps)
     allowed = rewards.allowed.numpy()
     gps = fill_blanks(maps.ttm, rewards.fit_days, allowed)
     known = fill_blanks(rewards.known_s, rewards.fit_days, allowed)
@@ -184,9 +200,9 @@ def build_harness(run: Run, max_cases: int | None = None) -> Harness:
     if run.has_truth:
         truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day).astype(np.float64)
     score, blocked = scoring_maps(gps, maps.ttm, truth)
-    cases = load_cases(run, maps, roles.trip, max_cases=max_cases)
+    cases = load_cases(cases_from or run, maps, trip_role, max_cases=max_cases)
     if not len(cases):
-        raise RunError(f"{run.root}: no test trips to evaluate on")
+        raise RunError(f"{(cases_from or run).root}: no test trips to evaluate on")
     return Harness(
         maps=maps,
         cases=cases,
@@ -202,6 +218,23 @@ def build_harness(run: Run, max_cases: int | None = None) -> Harness:
         split=split,
         true_paths=true_routes(run, cases, maps.grid) if truth is not None else None,
     )
+
+
+def external_demos(
+    run: Run, ext: Run, split: str, maps: TrafficMaps
+) -> tuple[Demonstrations, np.ndarray]:
+    """Return (demonstrations, role per trip) of ``ext``'s trips under RUN's split.
+
+    A trip is "test" when it is on one of RUN's test days (``split == "days"``), or on any day
+    of RUN's maps (``split == "vehicles"``: every external vehicle is unseen); "none" otherwise.
+    """
+    trips = read_parquet(ext.trips, ["trip_id", "vehicle_id", "day"])
+    if split == "vehicles":
+        trip_role = np.where(maps.day_positions(trips["day"]) >= 0, "test", "none")
+    else:
+        trip_role = run_roles(run, maps, trips, "days").trip
+    roles = Roles(split, trip_role, np.array([], dtype=np.int64))
+    return demonstrations(read_parquet(ext.demos, DEMO_COLUMNS), trips, maps, roles), trip_role
 
 
 def scoring_maps(

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from cabbie.evaluation.external import external_days
 from cabbie.evaluation.harness import Harness, PerCase, build_harness, label
 from cabbie.evaluation.report import write_report
 from cabbie.evaluation.scoring import (
@@ -200,18 +201,29 @@ def evaluate_done(run: Path | Run, *, max_cases: int | None = None) -> bool:
 
 
 def evaluate(
-    run: Path | Run, *, max_cases: int | None = None, progress: Progress | None = None
+    run: Path | Run,
+    *,
+    max_cases: int | None = None,
+    progress: Progress | None = None,
+    cases_from: Run | None = None,
 ) -> dict[str, Any]:
-    """Score every router of RUN; write RUN/report/ (results.json, report.md/html, figures)."""
+    """Score every router of RUN; write RUN/report/ (results.json, report.md/html, figures).
+
+    ``cases_from``: score on the trips of this external run instead (``evaluation.external``);
+    the report then goes to its report/ folder and RUN's is left alone.
+    """
     r = run if isinstance(run, Run) else Run(run)
-    h = build_harness(r, max_cases)
+    h = build_harness(r, max_cases, cases_from=cases_from)
     fp = evaluate_fingerprint(r, max_cases)  # after the harness: it may write split.json
-    r.clear_done(r.report_dir)
+    out = cases_from or r
+    out.clear_done(out.report_dir)
     routers = with_harness_routers(make_routers(h.setting(r)), h)
     per = score_all(h, routers, progress)
     results = _results(r, h, per)
-    write_report(r, h, results, per)
-    r.mark_done(r.report_dir, fp, cases=len(h.cases), routers=[x.name for x in routers])
+    if cases_from is not None:
+        results["external"] = {"run": str(cases_from.root), **external_days(r, cases_from)}
+    write_report(r, h, results, per, out=out.report_dir)
+    out.mark_done(out.report_dir, fp, cases=len(h.cases), routers=[x.name for x in routers])
     return results
 
 

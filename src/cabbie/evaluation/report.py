@@ -7,6 +7,7 @@ import html
 import math
 import shutil
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -191,11 +192,16 @@ def to_html(blocks: list[Block], title: str) -> str:
 
 
 def write_report(
-    run: Run, h: Harness, results: dict[str, Any], per: dict[str, list[PerCase]]
+    run: Run,
+    h: Harness,
+    results: dict[str, Any],
+    per: dict[str, list[PerCase]],
+    *,
+    out: Path | None = None,
 ) -> list[Block]:
-    """Write RUN/report/results.json, routes.parquet, report.md, report.html and figures;
-    return the blocks."""
-    out = run.report_dir
+    """Write results.json, routes.parquet, report.md, report.html and figures into ``out``
+    (default RUN/report); return the blocks."""
+    out = out or run.report_dir
     out.mkdir(parents=True, exist_ok=True)
     write_parquet(routes_table(h, per), out / ROUTES)
     figs = {
@@ -211,7 +217,7 @@ def write_report(
             shutil.copyfile(src, out / name)
             figs[name] = name
     results["figures"] = [v for v in figs.values() if v]
-    write_json(run.results, results)
+    write_json(out / run.results.name, results)
     blocks = report_blocks(run, results, figs)
     (out / "report.md").write_text(to_markdown(blocks))
     (out / "report.html").write_text(to_html(blocks, f"cabbie evaluation: {run.root}"))
@@ -262,6 +268,7 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
             f"{r['step_cap']} moves. Mean ± standard deviation over the training seeds of each "
             "model (a single seed shows no ±).",
         ),
+        *_external_blocks(r),
         ("h2", "Table IV: our numbers beside the paper's (Beijing taxis)"),
         ("table", main_table(r)),
         (
@@ -352,6 +359,23 @@ def _distribution_note(results: dict[str, Any]) -> str:
             f"{tp['unmapped']:,} not (counted as failures)."
         )
     return note
+
+
+def _external_blocks(r: dict[str, Any]) -> list[Block]:
+    """Return the note on an external evaluation's trips (``evaluation.external``), if any."""
+    ext = r.get("external")
+    if not ext:
+        return []
+    return [
+        (
+            "p",
+            f"External input {ext['run']}: other vehicles' fixes ingested with this run's "
+            f"settings; its maps are not used (routes are planned and timed on the run's). Of "
+            f"its {ext['trips']:,} trips, {ext['on_test_days']:,} fall on the run's test days, "
+            f"{ext['on_other_days_of_the_run']:,} on the run's other days and "
+            f"{ext['on_days_without_maps']:,} on days the run has no maps for (left out).",
+        )
+    ]
 
 
 def _prediction_blocks(run: Run) -> list[Block]:

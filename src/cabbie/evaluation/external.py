@@ -1,0 +1,82 @@
+"""``cabbie evaluate --test-input``: score RUN's trained routers on trips of other fixes.
+
+The fixes (other vehicles, e.g. held-out cabs) are ingested with RUN's own settings (its format
+unless told otherwise, time zone, hours, days, holidays, cleaning settings and exactly its grid)
+into RUN/external/<name>/, a run of its own: points, rejects, trips, moves, demos and maps. Its
+maps are not used: every router plans, and every route is timed, on RUN's maps and forecasts,
+so nothing of RUN is read differently or written. The test cases and demonstrations are the
+external trips on RUN's test days, or on every day of RUN's maps when its VINs were trained
+on a split by vehicles (then every external vehicle is unseen). Trips on days RUN holds no
+maps for have no forecast and no map to be timed on: they are counted in the report and left
+out. The report goes to RUN/external/<name>/report/, in the layout of RUN/report/.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from cabbie.grid import Grid
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.maps import TrafficMaps
+from cabbie.progress import Progress
+from cabbie.run import Run, RunError, read_parquet
+from cabbie.vin.demos import run_roles
+
+
+def external_name(path: Path) -> str:
+    """Return the default name of an external input: its file or directory name, sanitised."""
+    stem = path.name
+    for suffix in (".gz", ".tar", ".tgz", ".zip", ".parquet", ".csv", ".txt"):
+        stem = stem.removesuffix(suffix)
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", stem).strip(".-") or "external"
+
+
+def ingest_external(
+    run: Run,
+    path: Path,
+    *,
+    name: str | None = None,
+    fmt: str | None = None,
+    glob: bool = False,
+    progress: Progress | None = None,
+) -> Run:
+    """Ingest the fixes at ``path`` with RUN's settings into RUN/external/<name>; return that run.
+
+    Resumes like any ingest (a stage is kept only when its fingerprint matches).
+    """
+    manifest = run.read_manifest()
+    grid = Grid.from_dict(manifest["grid"])
+    req = IngestRequest(
+        fmt=fmt or manifest["format"],
+        input=path,
+        out=run.external_dir(name or external_name(path)),
+        bbox=",".join(repr(v) for v in (grid.min_lon, grid.min_lat, grid.max_lon, grid.max_lat)),
+        size=f"{grid.rows}x{grid.cols}",
+        columns=manifest.get("columns") or {},
+        cfg=IngestConfig.from_dict(manifest["config"]),
+        glob=glob,
+    )
+    if req.out.resolve() == run.root.resolve():
+        raise RunError(f"{req.out}: an external input cannot be written over its run")
+    run_ingest(req, progress=progress)
+    ext = Run(req.out)
+    if TrafficMaps.load(ext.ttm).grid != grid:  # pragma: no cover - the request pins the grid
+        raise RunError(f"{ext.ttm}: grid differs from {run.ttm}'s")
+    return ext
+
+
+def external_days(run: Run, ext: Run) -> dict[str, int]:
+    """Return how many external trips fall on RUN's test days, other days of RUN's maps, and
+    days RUN has no maps for (left out)."""
+    maps = TrafficMaps.load(run.ttm)
+    trips = read_parquet(ext.trips, ["trip_id", "vehicle_id", "day"])
+    pos = maps.day_positions(trips["day"])
+    role = run_roles(run, maps, trips, "days").trip
+    return {
+        "trips": len(pos),
+        "on_test_days": int((role == "test").sum()),
+        "on_other_days_of_the_run": int(((pos >= 0) & (role != "test")).sum()),
+        "on_days_without_maps": int((pos < 0).sum()),
+    }
