@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +19,7 @@ from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SC
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import Grid, direction_of
 from cabbie.maps import TrafficMaps
-from cabbie.pipeline import PipelineConfig, run_pipeline
+from cabbie.pipeline import PIPELINES, PipelineConfig, run_pipeline
 from cabbie.routing.routers import ROUTERS, Queries, States
 from cabbie.run import Run
 from cabbie.simulate.city import CityConfig
@@ -303,3 +303,25 @@ def test_pipeline_runs_every_stage_then_resumes(tmp_path: Path) -> None:
     run_pipeline(tmp_path, cfg, say=said.append)
     # city, forecast, two VINs, MaxEnt IRL, evaluate
     assert sum("done before" in s for s in said) == 6
+
+
+def test_the_real_data_pipeline_runs_on_an_ingested_run_and_refuses_anything_else(
+    city: Path, tmp_path: Path
+) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report", "forecast"))
+    cfg = replace(
+        PIPELINES["real"],
+        forecasts=("ha",),
+        vins=(("double", "ha", "cost"),),
+        seeds=1,
+        learned_seeds=1,
+        vin_epochs=1,
+        maxent=False,
+    )
+    said: list[str] = []
+    results = run_pipeline(run, cfg, say=said.append)
+    assert not any("city" in s for s in said)  # nothing simulated: the run's own maps are used
+    assert {"ha-vin-cost", "dijkstra", "td-oracle"} <= set(results["methods"])
+    res = CliRunner().invoke(app, ["experiment", "--run", str(tmp_path / "nothing-here")])
+    assert res.exit_code == 2 and "manifest" in res.output.lower()

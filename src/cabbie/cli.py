@@ -568,6 +568,22 @@ def demo(
 
 
 @app.command()
+def experiment(
+    run: Annotated[Path, typer.Option("--run", help="An ingested run (`cabbie ingest`).")],
+    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = PIPELINES[
+        "real"
+    ].seeds,
+    maxent: Annotated[
+        bool, typer.Option("--maxent/--no-maxent", help="Fit the MaxEnt IRL baseline too.")
+    ] = True,
+) -> None:
+    """The main job on a run of your own data: every forecaster -> VINs (learned and cost
+    planners, SEEDS each) -> MaxEnt IRL -> evaluation -> report. Resumable: stages done with
+    the same settings are kept."""
+    _pipeline(run, "real", seeds=seeds, learned_seeds=seeds, maxent=maxent)
+
+
+@app.command()
 def reproduce(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/paper"),
     seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = PIPELINES[

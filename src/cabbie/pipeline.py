@@ -53,11 +53,29 @@ class PipelineConfig:
     vin_epochs: int | None = None
     maxent: bool = True  # the MaxEnt IRL baseline (seed 0), after the VINs
     maxent_epochs: int | None = None  # None: MaxEntConfig's
+    city: bool = True  # make the built-in city first; False: OUT is a run ingested by the user
 
 
 PIPELINES = {
     "demo": PipelineConfig(),
     "paper": PipelineConfig(forecast_preset="paper", vin_preset="paper", seeds=3, learned_seeds=3),
+    # An ingested run of real data (`cabbie experiment`): every forecaster, the VINs on the
+    # forecasts that matter, 3 seeds each, the demo's small presets.
+    "real": PipelineConfig(
+        forecasts=("last", "yesterday", "ha", "gp", "lstm", "convlstm"),
+        vins=(
+            ("simple", "lstm", "learned"),
+            ("double", "lstm", "learned"),
+            ("double", "gp", "learned"),
+            ("simple", "lstm", "cost"),
+            ("double", "lstm", "cost"),
+            ("double", "gp", "cost"),
+            ("double", "ha", "cost"),
+        ),
+        seeds=3,
+        learned_seeds=3,
+        city=False,
+    ),
 }
 
 
@@ -89,7 +107,10 @@ def run_pipeline(
         simulate_city(city, out, progress=progress)
         run.mark_done(run.truth_dir, city_fp, stage="city")
 
-    stage("built-in city + ingest", run.stage_done(run.truth_dir, city_fp), make_city)
+    if cfg.city:
+        stage("built-in city + ingest", run.stage_done(run.truth_dir, city_fp), make_city)
+    else:
+        run.read_manifest()  # an ingested run, or a clear error
     fc_settings: dict[str, Any] = {"preset": cfg.forecast_preset, "epochs": cfg.forecast_epochs}
     for name in cfg.forecasts:
         stage(
