@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench fuzz clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests bench
 	$(BIN)/ruff format --check src tests bench
 	$(BIN)/mypy
+
+# The property-based suite of tests/fuzz with 10x the examples `make test` runs (new draws each run).
+fuzz: $(STAMP)
+	CABBIE_FUZZ=long $(BIN)/pytest -q tests/fuzz
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py

@@ -230,7 +230,8 @@ def match_trips(
     n_cells = visits_per_trip(visits, n_raw)
     good = n_cells >= min_cells
     new_id = np.where(good, first_trip + np.cumsum(good) - 1, -1)
-    trip_id = np.where(trip_no >= 0, new_id[np.maximum(trip_no, 0)], -1)
+    # A fix in no trip reads the -1 appended past the ids (a batch may hold no trip at all).
+    trip_id = np.append(new_id, -1)[np.where(trip_no >= 0, trip_no, len(new_id))]
     return Matched(visits, n_cells, good, new_id, trip_id)
 
 

@@ -168,6 +168,8 @@ def make_job(
         raise MaxEntError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
     if epochs is not None and epochs < 1:
         raise MaxEntError(f"--epochs {epochs}: need at least 1")
+    if not 0 <= seed < 2**32:  # what numpy's and torch's generators accept
+        raise MaxEntError(f"--seed {seed}: need 0 .. {2**32 - 1}")
     base = replace(cfg or MaxEntConfig(), seed=seed)
     base = base if epochs is None else replace(base, epochs=epochs)
     r = run if isinstance(run, Run) else Run(run)

@@ -72,6 +72,7 @@ class CityConfig:
                 f"--naive-share {self.naive_share}: a share in [0, 1]",
             ),
             (self.slot_s > 0, f"slot {self.slot_s} s: must be positive"),
+            (0 <= self.seed < 2**32, f"--seed {self.seed}: need 0 .. {2**32 - 1}"),
         ]
         for ok, message in checks:
             if not ok:

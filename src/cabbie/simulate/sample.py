@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from cabbie.errors import CabbieError
 from cabbie.grid import PRESETS
 from cabbie.timezone import local_to_utc
 
@@ -131,7 +132,13 @@ def _reflect(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def write_sample(path: Path, n_fixes: int, *, seed: int = 0, **kwargs: object) -> int:
-    """Write a generated sample of about ``n_fixes`` rows to a Parquet file; return its rows."""
+    """Write a generated sample of about ``n_fixes`` rows to a Parquet file; return its rows.
+
+    CabbieError for a seed numpy's generator refuses or a count below 1 (nothing is written)."""
+    if not 0 <= seed < 2**32:
+        raise CabbieError(f"--seed {seed}: need 0 .. {2**32 - 1}")
+    if n_fixes < 1:
+        raise CabbieError(f"--fixes {n_fixes}: need at least 1")
     path.parent.mkdir(parents=True, exist_ok=True)
     writer: pq.ParquetWriter | None = None
     rows = 0

@@ -162,6 +162,8 @@ def make_job(
         raise CabbieError(f"--planner {planner!r}: choose one of {', '.join(PLANNERS)}")
     if epochs is not None and epochs < 0:
         raise CabbieError(f"--epochs {epochs}: need 0 (the start, untrained) or more")
+    if not 0 <= seed < 2**32:  # what numpy's and torch's generators accept
+        raise CabbieError(f"--seed {seed}: need 0 .. {2**32 - 1}")
     cfg = replace(PRESETS[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
     the_run = run if isinstance(run, Run) else Run(run)
