@@ -25,9 +25,10 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check src tests bench
 	$(BIN)/mypy
 
-# The property-based suite of tests/fuzz with 10x the examples `make test` runs (new draws each run).
+# tests/fuzz with 10x the examples `make test` runs (new draws each run), and the SIGKILL tests
+# of ingest, forecast and train at 3 seeded points each (minutes).
 fuzz: $(STAMP)
-	CABBIE_FUZZ=long $(BIN)/pytest -q tests/fuzz
+	CABBIE_FUZZ=long CABBIE_CRASH_KILLS=3 $(BIN)/pytest -q tests/fuzz tests/test_crash_safety.py
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py

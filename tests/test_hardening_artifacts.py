@@ -14,10 +14,12 @@ import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
-from cabbie.forecast.job import run_forecast
+from cabbie.forecast.job import forecast_resumable, run_forecast
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
+from cabbie.maps import TrafficMaps
 from cabbie.maxent.train import train_maxent
+from cabbie.run import RunError
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.vin.train import train
@@ -184,3 +186,23 @@ def test_a_damaged_artifact_is_one_line_naming_it(
     assert run is not None, f"the fixture run lacks {artifact}"
     res = CliRunner().invoke(app, args_for(COMMANDS[command][0], run))
     assert outcome(res.exit_code, res.output, res.exception, artifact) == "clear", res.output
+
+
+# --- forecast checkpoints: only this forecast's are resumed -------------------------------------
+
+
+@pytest.mark.slow
+def test_a_forecast_never_resumes_checkpoints_of_other_inputs(tmp_path: Path) -> None:
+    """After a re-ingest that changes the maps, `forecast --resume` refuses the checkpoints the
+    old maps left (on 71cf04a it continued from them silently); the pipeline starts over."""
+    run = tmp_path / "run"
+    simulate_city(CityConfig(days=11, trips_per_day=60, grid_size=(6, 6)), run, report=False)
+    settings: dict[str, Any] = {"preset": "fast", "folds": 2, "epochs": 1}
+    run_forecast(run, "lstm", **settings)
+    assert forecast_resumable(run, "lstm", **settings)
+    maps = TrafficMaps.load(run / "ttm.npz")
+    maps.ttm *= 2  # the same shape, other times: what another ingest would leave
+    maps.save(run / "ttm.npz")
+    assert not forecast_resumable(run, "lstm", **settings)
+    with pytest.raises(RunError, match="other settings or inputs"):
+        run_forecast(run, "lstm", resume=True, **settings)

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from cabbie.evaluation.job import evaluate, evaluate_done
-from cabbie.forecast.job import forecast_done, run_forecast
+from cabbie.forecast.job import forecast_done, forecast_resumable, run_forecast
 from cabbie.maxent.train import maxent_done, model_name, train_maxent
 from cabbie.progress import Progress
 from cabbie.run import Run, fingerprint
@@ -117,7 +117,11 @@ def run_pipeline(
             f"forecast {name}",
             forecast_done(out, name, **fc_settings),
             lambda name=name: run_forecast(  # type: ignore[misc]
-                out, name, resume=True, progress=progress, **fc_settings
+                out,
+                name,
+                resume=forecast_resumable(out, name, **fc_settings),
+                progress=progress,
+                **fc_settings,
             ),
         )
     for kind, fc, planner in cfg.vins:

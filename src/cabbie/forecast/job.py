@@ -34,6 +34,8 @@ from cabbie.run import HISTORY_DAYS, STAGE, Run, RunError, Split, fingerprint, w
 AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}
 METRICS = "metrics.json"
 PARAMS = "params.json"
+#: The fingerprint the folder's checkpoints were made with: only those may be resumed from.
+CHECKPOINTS = "checkpoints.json"
 FIG6 = "fig6.png"
 TABLE = "table.md"
 
@@ -62,6 +64,8 @@ def run_forecast(
     split = r.split(len(maps.day), m=settings.m)
     out.mkdir(parents=True, exist_ok=True)
     (out / STAGE).unlink(missing_ok=True)  # a re-run is not done until it has finished
+    fp = stage_fingerprint(r, name, settings)
+    _claim_checkpoints(out, fp, resume=resume)
     pred, fold_of, final = _forecast(maps.ttm, split, name, settings, out, resume, progress)
     write_npz(
         r.forecast_npz(name),
@@ -84,7 +88,7 @@ def run_forecast(
     write_json(out / PARAMS, final.state())
     write_json(out / METRICS, metrics)
     fig6(out / FIG6, maps, pred, split, name)
-    r.mark_done(out, stage_fingerprint(r, name, settings), model=name)
+    r.mark_done(out, fp, model=name)
     write_table(run)
     return metrics
 
@@ -106,6 +110,52 @@ def forecast_done(
     if not (r.ttm.exists() and r.split_path.exists()):
         return False
     return r.stage_done(out, stage_fingerprint(r, name, settings))
+
+
+def forecast_resumable(
+    run: Path,
+    name: str,
+    *,
+    preset: str = "default",
+    m: int = HISTORY_DAYS,
+    folds: int = 3,
+    epochs: int | None = None,
+) -> bool:
+    """Return whether RUN/forecast/<name>'s checkpoints were made with exactly these settings
+    and inputs, so that a resume continues this forecast (and not another one)."""
+    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)
+    r = Run(run)
+    out = r.forecast_dir(check_model(name))
+    if not (r.ttm.exists() and r.split_path.exists()):
+        return False
+    return _checkpoints_made_with(out) == stage_fingerprint(r, name, settings)
+
+
+def _checkpoints_made_with(out: Path) -> str | None:
+    """Return the fingerprint recorded for ``out``'s checkpoints (None: unknown)."""
+    try:
+        fp = json.loads((out / CHECKPOINTS).read_text()).get("fingerprint")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return str(fp) if fp is not None else None
+
+
+def _claim_checkpoints(out: Path, fp: str, *, resume: bool) -> None:
+    """Make ``out``'s checkpoints this forecast's (fingerprint ``fp``) before any is written.
+
+    With ``resume`` the checkpoints there must have been made with ``fp`` (RunError otherwise:
+    continuing another forecast's training would silently mix the two); without, they go.
+    """
+    stale = sorted(out.glob("checkpoint*.pt"))
+    if resume and stale and _checkpoints_made_with(out) != fp:
+        raise RunError(
+            f"{out}: its checkpoints were made with other settings or inputs than this "
+            "forecast; run without --resume to start over"
+        )
+    if not resume:
+        for path in stale:
+            path.unlink()
+    write_json(out / CHECKPOINTS, {"fingerprint": fp})
 
 
 def stage_fingerprint(r: Run, name: str, settings: ForecastSettings) -> str:
