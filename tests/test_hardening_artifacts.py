@@ -114,7 +114,7 @@ def test_an_interrupted_reingest_with_new_settings_never_leaves_a_run_the_old_co
 ) -> None:
     """--slot 60min, then --slot 20min killed after each of its artifact writes in turn, then
     --slot 60min again: the run equals an uninterrupted 60min ingest at every kill point (on
-    71cf04a the last command kept ttm.npz of the 20min ingest at 4 of the points)."""
+    71cf04a, 7 of its 8 kill points left a mixed run: tests/fuzz/survey.py)."""
     n = _renames_of_one_ingest(city, tmp_path / "count", monkeypatch)
     assert n >= 8  # 4 clean tables, 2 reject parts merged, ttm, demos, manifest
     want = _content(clean_runs[SLOT_60])
@@ -180,8 +180,8 @@ def test_a_damaged_artifact_is_one_line_naming_it(
     trained: Path, tmp_path: Path, command: str, artifact: str, damage: str
 ) -> None:
     """A truncated ttm.npz or forecast.npz, a run without demos.parquet, a Parquet file of
-    other columns...: exit 2 and one line naming the file (on 71cf04a, 53 of these 105 cases
-    were a traceback)."""
+    other columns...: exit 2 and one line naming the file (on 71cf04a, 28 of 81 such cases
+    were a traceback and 21 more an unclear refusal: tests/fuzz/survey.py)."""
     run = damaged_copy(trained, tmp_path / "run", artifact, damage)
     assert run is not None, f"the fixture run lacks {artifact}"
     res = CliRunner().invoke(app, args_for(COMMANDS[command][0], run))
