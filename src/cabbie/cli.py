@@ -270,9 +270,9 @@ def _print_scenario(rep: dict[str, Any], out: Path) -> None:
     console.print(table)
     console.print(
         f"headroom ({h['cases']} peak trips): Dijkstra on the departure map is "
-        f"{100 * h['dijkstra_departure_map_slower_mean']:.1f}% slower than the time-dependent "
-        f"optimum; experienced drivers {100 * h['experienced_driver_slower_mean']:.1f}%, naive "
-        f"{100 * h['naive_driver_slower_mean']:.1f}%"
+        f"{_share(h['dijkstra_departure_map_slower_mean'])} slower than the time-dependent "
+        f"optimum; experienced drivers {_share(h['experienced_driver_slower_mean'])}, naive "
+        f"{_share(h['naive_driver_slower_mean'])}"
     )
     full = rep["gps_vs_truth"][-1]
     console.print(
@@ -280,6 +280,11 @@ def _print_scenario(rep: dict[str, Any], out: Path) -> None:
         f"error {100 * full['rel_error_mean']:.1f}% (median "
         f"{100 * full['rel_error_median']:.1f}%); report: {out / 'report' / 'scenario.md'}"
     )
+
+
+def _share(x: float | None) -> str:
+    """Return ``x`` as a percentage; '-' where the city has no such driver (--naive-share 0)."""
+    return "-" if x is None else f"{100 * x:.1f}%"
 
 
 _FORECAST = ForecastSettings()  # the forecast command's defaults

@@ -34,3 +34,10 @@ def test_a_seed_no_generator_takes_is_one_line(tmp_path: Path, args: list[str]) 
     res = CliRunner().invoke(app, [a.replace("RUN", str(tmp_path / "run")) for a in args])
     v = judge(res)
     assert v.outcome == "clear" and ("--seed" in v.why or "--fixes" in v.why), v.why
+
+
+def test_a_city_without_naive_drivers_prints_its_scenario(tmp_path: Path) -> None:
+    """--naive-share 0: no naive driver to compare (the summary was a TypeError on None)."""
+    args = ["simulate", "city", "--out", str(tmp_path), "--days", "2", "--trips-per-day", "5"]
+    v = judge(CliRunner().invoke(app, [*args, "--naive-share", "0"]))
+    assert v.outcome == "ok", v.why
