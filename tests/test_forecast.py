@@ -18,7 +18,7 @@ from cabbie.cli import app
 from cabbie.errors import CabbieError
 from cabbie.forecast.data import Scaler
 from cabbie.forecast.job import forecast_done, run_forecast
-from cabbie.forecast.metrics import scores
+from cabbie.forecast.metrics import paired, scores
 from cabbie.forecast.models import PRESETS, Baseline, ForecastSettings, GPForecaster, Hooks
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
 from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster, parse_models
@@ -377,3 +377,22 @@ def test_cli_refuses_a_crafted_checkpoint_in_one_line(fresh_run: Path) -> None:
     assert json.loads(Run(fresh_run).split_path.read_text())["m"] == HISTORY_DAYS
     assert not any(p.suffix == ".joblib" for p in fresh_run.rglob("*"))
     assert os.listdir(folder) == ["checkpoint-fold0.pt"]
+
+
+def test_paired_comparison_against_a_baseline() -> None:
+    rng = np.random.default_rng(0)
+    real = rng.uniform(30, 120, size=(3, 6, 8, 4, 4))
+    real[0, 0] = np.nan  # an unobserved map is not scored
+    slot_start = 28800 + 1200 * np.arange(6)
+    base = real + rng.normal(0, 20, size=real.shape)
+    half = real + (base - real) / 2  # half the error everywhere: a quarter of the MSE
+    p = paired(half, base, real, slot_start)
+    assert p["all"]["mse_ratio"] == pytest.approx(0.25)
+    assert p["all"]["lo"] == pytest.approx(0.25) and p["all"]["hi"] == pytest.approx(0.25)
+    assert p["all"]["wins"] == 1.0 and p["all"]["maps"] == 3 * 6 - 1
+    noisy = real + rng.normal(0, 20, size=real.shape)  # as good as the baseline, not the same
+    q = paired(noisy, base, real, slot_start)
+    assert q["all"]["lo"] < 1 < q["all"]["hi"] and 0 < q["all"]["wins"] < 1
+    assert q["peak"]["maps"] + q["offpeak"]["maps"] == q["all"]["maps"]
+    same = paired(base, base, real, slot_start)
+    assert same["all"]["mse_ratio"] == 1.0 and same["all"]["wins"] == 0.0

@@ -23,13 +23,23 @@ from typing import Any
 
 import numpy as np
 
-from cabbie.forecast.metrics import report
+from cabbie.forecast.metrics import paired, report
 from cabbie.forecast.models import Forecaster, ForecastSettings, Hooks
 from cabbie.forecast.plots import fig6
 from cabbie.forecast.registry import FORECASTERS, check_model, make_forecaster
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
-from cabbie.run import HISTORY_DAYS, STAGE, Run, RunError, Split, fingerprint, write_json, write_npz
+from cabbie.run import (
+    HISTORY_DAYS,
+    STAGE,
+    Run,
+    RunError,
+    Split,
+    fingerprint,
+    read_npz,
+    write_json,
+    write_npz,
+)
 
 AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}
 METRICS = "metrics.json"
@@ -299,6 +309,43 @@ def table_rows(run: Path) -> list[list[str]]:
     return rows
 
 
+#: The forecast every other is compared with, entry by entry (the paper's strongest baseline).
+BASELINE = "ha"
+
+
+def against_baseline(r: Run) -> str:
+    """Return the Markdown table of every forecast's MSE against :data:`BASELINE`'s on the test
+    days (``metrics.paired``), or "" when the run has no baseline forecast."""
+    if not r.forecast_npz(BASELINE).exists():
+        return ""
+    maps = TrafficMaps.load(r.ttm)
+    preds = {
+        name: read_npz(r.forecast_npz(name), ("pred", "role"), made_by="cabbie forecast")
+        for name in FORECASTERS
+        if r.forecast_npz(name).exists()
+    }
+    base = preds.pop(BASELINE)
+    test = base["role"] == "test"
+    rows = []
+    for name, z in preds.items():
+        p = paired(z["pred"][test], base["pred"][test], maps.ttm[test], maps.slot_start)
+        rows.append(
+            f"| {name} | "
+            + " | ".join(
+                f"{p[k]['mse_ratio']:.3f} [{p[k]['lo']:.3f}, {p[k]['hi']:.3f}]"
+                for k in ("all", "peak", "offpeak")
+            )
+            + f" | {100 * p['all']['wins']:.0f}% of {p['all']['maps']} |"
+        )
+    return (
+        f"\n## Against {BASELINE} (the historical average), on the same entries\n\n"
+        "| model | MSE / HA's, all [95% CI] | peak | off-peak | test maps where lower |\n"
+        "|---|---|---|---|---|\n" + "\n".join(rows) + "\n\n"
+        "Below 1: the model's squared error is smaller than HA's. Entries where both forecast "
+        "and the GPS observed the slot; the interval resamples whole test maps (day, slot).\n"
+    )
+
+
 def write_table(run: Path) -> str:
     """Write RUN/forecast/table.md (the paper's Table II and more) and return it."""
     lines = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
@@ -309,6 +356,7 @@ def write_table(run: Path) -> str:
         + "\n\n"
         + TABLE_NOTE
         + "\n"
+        + against_baseline(Run(run))
     )
     (forecast_root(run) / TABLE).write_text(text)
     return text

@@ -54,3 +54,54 @@ def report(pred: np.ndarray, real: np.ndarray, slot_start: np.ndarray) -> dict[s
         "offpeak": scores(pred[:, ~peak], real[:, ~peak]),
         "by_slot": [scores(pred[:, s], real[:, s]) for s in range(pred.shape[1])],
     }
+
+
+def paired(
+    pred: np.ndarray,
+    base: np.ndarray,
+    real: np.ndarray,
+    slot_start: np.ndarray,
+    *,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """Return the model against a baseline on the same entries, for all / peak / off-peak.
+
+    ``pred``, ``base``, ``real``: [day, slot, dir, row, col] over the scored days. Scored where all
+    three are finite and the real time is positive. Per period: ``mse_ratio``, the model's MSE
+    over the baseline's; ``lo`` / ``hi``, its 95% bootstrap interval, resampling the (day,
+    slot) maps (entries of one map are not independent); ``wins``, the share of maps where the
+    model's MSE is the lower; ``maps`` scored.
+    """
+    ok = np.isfinite(pred) & np.isfinite(base) & np.isfinite(real) & (real > 0)
+    r = np.where(ok, real, 0.0).astype(np.float64)
+
+    def sse(x: np.ndarray) -> np.ndarray:
+        return np.where(ok, (np.where(ok, x, 0.0) - r) ** 2, 0.0).sum(axis=(2, 3, 4))
+
+    sm, sb, n = sse(pred), sse(base), ok.sum(axis=(2, 3, 4))
+    peak = peak_mask(slot_start)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for period, cols in (("all", np.ones_like(peak)), ("peak", peak), ("offpeak", ~peak)):
+        m, b, k = sm[:, cols].ravel(), sb[:, cols].ravel(), n[:, cols].ravel()
+        m, b, k = m[k > 0], b[k > 0], k[k > 0]
+        if not len(k) or not b.sum():
+            out[period] = {
+                "mse_ratio": float("nan"),
+                "lo": float("nan"),
+                "hi": float("nan"),
+                "wins": float("nan"),
+                "maps": 0,
+            }
+            continue
+        idx = rng.integers(0, len(k), size=(n_boot, len(k)))
+        boot = m[idx].sum(axis=1) / np.maximum(b[idx].sum(axis=1), 1e-12)
+        out[period] = {
+            "mse_ratio": float(m.sum() / b.sum()),
+            "lo": float(np.quantile(boot, 0.025)),
+            "hi": float(np.quantile(boot, 0.975)),
+            "wins": float(np.mean(m < b)),
+            "maps": len(k),
+        }
+    return out
