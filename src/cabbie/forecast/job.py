@@ -159,8 +159,8 @@ def _claim_checkpoints(out: Path, fp: str, *, resume: bool) -> None:
     stale = sorted(out.glob("checkpoint*.pt"))
     if resume and stale and _checkpoints_made_with(out) != fp:
         raise RunError(
-            f"{out}: its checkpoints were made with other settings or inputs than this "
-            "forecast; run without --resume to start over"
+            f"{stale[0]}: made with other settings or inputs than this forecast (or not by "
+            "cabbie); run without --resume to start over"
         )
     if not resume:
         for path in stale:
