@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench fuzz clean
+.PHONY: demo test lint bench fuzz sf clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,19 @@ lint: $(STAMP)
 # of ingest, forecast and train at 3 seeded points each (minutes).
 fuzz: $(STAMP)
 	CABBIE_FUZZ=long CABBIE_CRASH_KILLS=3 $(BIN)/pytest -q tests/fuzz tests/test_crash_safety.py
+
+# San Francisco (Cabspotting, ../shared/data): every 9th cab (name order, from the 5th) is held
+# out; the run is ingested from the others, the held-out cabs are scored with --test-input.
+CABS ?= ../shared/data/cabspotting-sf/cabspottingdata
+sf: $(STAMP)
+	rm -rf runs/sf-input && mkdir -p runs/sf-input/train runs/sf-input/held-out
+	i=0; for f in $$(LC_ALL=C ls -d $(CABS)/new_*.txt*); do \
+	  if [ $$((i % 9)) -eq 4 ]; then d=held-out; else d=train; fi; \
+	  ln -s "$$(realpath $$f)" runs/sf-input/$$d/; i=$$((i + 1)); done
+	$(BIN)/cabbie ingest runs/sf-input/train --format cabspotting --out runs/sf --bbox sf \
+	  --holidays 2008-05-26
+	$(BIN)/cabbie experiment --run runs/sf
+	$(BIN)/cabbie evaluate --run runs/sf --test-input runs/sf-input/held-out
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py

@@ -171,4 +171,5 @@ def test_cabspotting_slice_end_to_end_with_held_out_cabs(shared_data: Path, tmp_
     assert ext["cases"] == 300 and ext["external"]["on_test_days"] >= ext["cases"]
     for r in (own, ext):
         dij = r["methods"]["dijkstra"]["all"]
-        assert dij["success"] > 0.9 and 0 < r["methods"]["simple-vin"]["all"]["top1"] < 1
+        top1 = r["methods"]["simple-vin"]["all"]["top1"]["mean"]
+        assert dij["success"]["mean"] > 0.9 and 0 < top1 < 1
