@@ -133,18 +133,19 @@ def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
             line = content.count(b"\n", 0, nul) + 1
             raise InputError(f"{name}: line {line}: binary content (NUL byte); not a text file")
         # Undecodable bytes become U+FFFD, so that line fails to parse and is rejected alone.
-        texts.append(content.decode("utf-8", errors="replace"))
+        text = content.decode("utf-8", errors="replace")
+        # A final newline ends the last line; it does not start an empty one.
+        texts.append(text[:-1] if text.endswith("\n") else text)
     lists = pc.split_pattern(pa.array(texts, pa.large_string()), "\n")
-    fid = pc.list_parent_indices(lists)
+    fid_np = pc.list_parent_indices(lists).to_numpy()
     offsets = lists.offsets.to_numpy()
     values = pc.utf8_rtrim(pc.list_flatten(lists), characters="\r")
-    fid_np = fid.to_numpy()
     line = np.arange(len(values)) - offsets[fid_np] + 1
     table = pa.table({"fid": pa.array(fid_np, pa.int32()), "line": line, "text": values})
-    # A final newline leaves one empty trailing "line" per file: not a line, drop it.
-    last = line == (offsets[1:] - offsets[:-1])[fid_np]
-    empty = pc.equal(pc.utf8_length(values), 0).to_numpy(zero_copy_only=False)
-    return table.filter(pa.array(~(last & empty)))
+    empty_file = np.array([not content for _, content in files], dtype=bool)
+    if empty_file.any():  # an empty file holds no line at all (Arrow splits "" into [""])
+        table = table.filter(pa.array(~empty_file[fid_np]))
+    return table
 
 
 def _register_lines(
