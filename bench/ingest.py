@@ -175,8 +175,8 @@ def _cab_baseline_once(raw: Path) -> tuple[float, int]:
     rows = con.sql(
         f"SELECT count(*), sum(t) FROM read_csv({files!r}, delim=' ', header=false, "
         "columns={'lat': 'DOUBLE', 'lon': 'DOUBLE', 'occ': 'INTEGER', 't': 'BIGINT'})"
-    ).fetchone()
-    assert rows is not None and rows[0] > 0
+    ).fetchall()[0]
+    assert rows[0] > 0
     return time.perf_counter() - t, int(rows[0])
 
 

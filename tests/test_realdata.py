@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import gzip
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
@@ -173,3 +175,26 @@ def test_cabspotting_slice_end_to_end_with_held_out_cabs(shared_data: Path, tmp_
         dij = r["methods"]["dijkstra"]["all"]
         top1 = r["methods"]["simple-vin"]["all"]["top1"]["mean"]
         assert dij["success"]["mean"] > 0.9 and 0 < top1 < 1
+
+
+@pytest.mark.slow
+def test_the_cabspotting_ingest_bench_runs(shared_data: Path, tmp_path: Path) -> None:
+    cabs = _some_cabs(shared_data, tmp_path / "cabs", 0, 3)
+    bench = Path(__file__).resolve().parents[1] / "bench" / "ingest.py"
+    res = subprocess.run(
+        [
+            sys.executable,
+            str(bench),
+            "--cabspotting",
+            str(cabs),
+            "--repeat",
+            "1",
+            "--dir",
+            str(tmp_path / "work"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr
+    assert "ratio ingest / baseline" in res.stdout and "decompress + parse" in res.stdout
