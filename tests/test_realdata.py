@@ -172,9 +172,14 @@ def test_cabspotting_slice_end_to_end_with_held_out_cabs(shared_data: Path, tmp_
     assert "external" in out and own["truth"] is False
     assert ext["cases"] == 300 and ext["external"]["on_test_days"] >= ext["cases"]
     for r in (own, ext):
-        dij = r["methods"]["dijkstra"]["all"]
-        top1 = r["methods"]["simple-vin"]["all"]["top1"]["mean"]
-        assert dij["success"]["mean"] > 0.9 and 0 < top1 < 1
+        m = r["methods"]
+        # 20 cabs leave sparse maps: a move never seen in them is blocked, so even the oracle
+        # misses some cases (93-94% here, 100% on all 381 cabs). One epoch already imitates the
+        # drivers better than Dijkstra read as a policy.
+        assert m["td-oracle"]["all"]["success"]["mean"] > 0.85
+        assert m["driver"]["all"]["success"]["mean"] > 0.85
+        vin, dij = m["simple-vin"]["all"]["top1"]["mean"], m["dijkstra"]["all"]["top1"]["mean"]
+        assert 0.3 < dij < vin < 0.9
 
 
 @pytest.mark.slow
