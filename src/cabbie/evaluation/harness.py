@@ -48,6 +48,9 @@ LABELS = {
     "lstm-vin-cost": "LSTM-VIN (cost planner)",
     "gp-vin-cost": "GS-VIN (cost planner)",
     "ha-vin-cost": "HA-VIN (cost planner)",
+    "last-vin-cost": "Last-map VIN (cost planner)",
+    "yesterday-vin-cost": "Yesterday VIN (cost planner)",
+    "convlstm-vin-cost": "ConvLSTM-VIN (cost planner)",
 }
 #: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
 DRIVER_TRUE = "driver-true"
