@@ -64,16 +64,8 @@ PIPELINES = {
     "real": PipelineConfig(
         forecasts=("last", "yesterday", "ha", "gp", "lstm", "convlstm"),
         vins=(
-            ("simple", "lstm", "learned"),
-            ("double", "lstm", "learned"),
-            ("double", "gp", "learned"),
-            ("simple", "lstm", "cost"),
-            ("double", "lstm", "cost"),
-            ("double", "gp", "cost"),
-            ("double", "ha", "cost"),
-            ("double", "last", "cost"),
-            ("double", "yesterday", "cost"),
-            ("double", "convlstm", "cost"),
+            *PipelineConfig.vins,  # the demo's, then the cost planner on every other forecast
+            *(("double", fc, "cost") for fc in ("ha", "last", "yesterday", "convlstm")),
         ),
         seeds=3,
         learned_seeds=3,

@@ -156,6 +156,14 @@ def _register_lines(
     return [name for name, _ in files]
 
 
+def _register_per_file(
+    con: duckdb.DuckDBPyConnection, table: str, column: str, values: list[str]
+) -> None:
+    """Register ``table`` (fid, ``column``): one value per input file, in file order."""
+    fid = pa.array(range(len(values)), pa.int32())
+    con.register(table, pa.table({"fid": fid, column: pa.array(values, pa.string())}))
+
+
 def _count(con: duckdb.DuckDBPyConnection, sql: str) -> int:
     return int(scalar(con, sql) or 0)
 
@@ -219,10 +227,7 @@ class GeoLifeReader:
         files = _register_lines(con, paths, (".plt",))
         # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
         users = [_geolife_user(name) for name in files]
-        con.register(
-            "geolife_users",
-            pa.table({"fid": pa.array(range(len(files)), pa.int32()), "user": pa.array(users)}),
-        )
+        _register_per_file(con, "geolife_users", "user", users)
         con.sql(f"""
             CREATE OR REPLACE TEMP VIEW src AS
             WITH f AS (
@@ -278,15 +283,7 @@ class CabspottingReader:
     ) -> Source:
         """Register view ``src`` over the inputs at ``paths``."""
         files = _register_lines(con, paths, (".txt", ".txt.gz"))
-        con.register(
-            "cab_ids",
-            pa.table(
-                {
-                    "fid": pa.array(range(len(files)), pa.int32()),
-                    "cab": pa.array([cab_id(name) for name in files], pa.string()),
-                }
-            ),
-        )
+        _register_per_file(con, "cab_ids", "cab", [cab_id(name) for name in files])
         con.sql("""
             CREATE OR REPLACE TEMP VIEW src AS
             WITH f AS (
