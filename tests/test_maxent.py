@@ -25,7 +25,10 @@ from cabbie.maxent.train import (
     train_maxent,
     trained_costs,
 )
-from cabbie.maxent.values import (
+from cabbie.routing.graph import static_route, times_to
+from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, States
+from cabbie.run import Run
+from cabbie.vin.values import (
     BIG,
     goal_mask,
     iterate_values,
@@ -33,9 +36,6 @@ from cabbie.maxent.values import (
     soft_backup,
     soft_values,
 )
-from cabbie.routing.graph import static_route, times_to
-from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, States
-from cabbie.run import Run
 
 ROWS, COLS = 5, 7
 START, GOAL = (2, 0), (2, 6)

@@ -11,14 +11,24 @@ from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.maps import TYPICAL_S
 from cabbie.routing.graph import static_route, times_to
 from cabbie.vin.demos import Demonstrations
-from cabbie.vin.model import COST_FEATURES, VINConfig, action_mask, make_model
+from cabbie.vin.model import (
+    COST_FEATURES,
+    SOFT_MARGIN,
+    SOFT_TEMPERATURE,
+    VINConfig,
+    action_mask,
+    make_model,
+)
 from cabbie.vin.rewards import RewardMaps, model_inputs
 from cabbie.vin.route import Routes, plan_routes
 from cabbie.vin.train import logits_for
+from cabbie.vin.values import BIG, goal_mask, iterate_values, policy
 
 ROWS, COLS = 9, 11
 GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=ROWS, cols=COLS)
 CFG = VINConfig(planner="cost", k=200, shape=(ROWS, COLS))
+#: Both planners on learned costs: hard backups in training ("cost") and soft ("soft").
+CFGS = {p: VINConfig(planner=p, k=200, shape=(ROWS, COLS)) for p in ("cost", "soft")}
 
 
 def _world(seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -80,13 +90,14 @@ def test_values_at_initialisation_are_minus_the_dijkstra_times(kind: str) -> Non
     np.testing.assert_allclose(-v[:, 0].reshape(3, -1).numpy()[reach], want[reach], rtol=1e-5)
 
 
-def test_routes_at_initialisation_are_dijkstras_routes() -> None:
+@pytest.mark.parametrize("planner", sorted(CFGS))
+def test_routes_at_initialisation_are_dijkstras_routes(planner: str) -> None:
     tt, allowed = _world(1)
     rewards = _inputs(tt, allowed)
     rng = np.random.default_rng(3)
     nodes = np.flatnonzero(allowed.any(axis=0).ravel())
     o, d = rng.choice(nodes, 60), rng.choice(nodes, 60)
-    routes = _plan(make_model("simple", CFG), rewards, tt, o, d)
+    routes = _plan(make_model("simple", CFGS[planner]), rewards, tt, o, d)
     assert routes.success.all()
     for path, a, b in zip(routes.nodes, o, d, strict=True):
         assert path == static_route(tt, int(a), int(b))
@@ -119,11 +130,12 @@ def test_a_paper_vin_at_its_initialisation_is_not_dijkstra() -> None:
     assert np.mean(same) < 0.9
 
 
-def test_learned_costs_stay_positive_so_routes_cannot_loop() -> None:
+@pytest.mark.parametrize("planner", sorted(CFGS))
+def test_learned_costs_stay_positive_so_routes_cannot_loop(planner: str) -> None:
     tt, allowed = _world(2)
     rewards = _inputs(tt, allowed)
     rewards.static.uniform_(0, 5)  # type: ignore[union-attr]
-    model = make_model("simple", CFG)
+    model = make_model("simple", CFGS[planner])
     with torch.no_grad():
         model.features.weight.normal_(0, 10.0)  # an extreme learned prior
     cur, _ = model_inputs(
@@ -140,9 +152,11 @@ def test_learned_costs_stay_positive_so_routes_cannot_loop() -> None:
         assert len(set(path)) == len(path)
 
 
-def test_imitation_moves_the_cost_planner_toward_the_drivers() -> None:
+@pytest.mark.parametrize("planner", sorted(CFGS))
+def test_imitation_moves_the_cost_planner_toward_the_drivers(planner: str) -> None:
     """Drivers avoid a corridor that looks fast on the map (its cells carry a feature the
-    planner can see): a few steps of training make the planner avoid it too."""
+    planner can see): a few steps of training make the planner avoid it too, whether it learns
+    through hard backups or through the soft (MaxEnt) route likelihood."""
     tt, allowed = _world(3)
     tt = np.where(np.isfinite(tt), 150.0 + tt / 3.0, np.inf)  # no ties between routes
     tt[:, 8, :] = np.where(np.isfinite(tt[:, 8, :]), 40.0, np.inf)  # a fast-looking bottom row
@@ -153,9 +167,10 @@ def test_imitation_moves_the_cost_planner_toward_the_drivers() -> None:
     avoid = tt.copy()
     avoid[:, 8, :] = np.where(np.isfinite(avoid[:, 8, :]), 2000.0, np.inf)
     demos = _demos(avoid, allowed, dests=[GRID.node(8, 10), GRID.node(7, 0)])
-    model = make_model("simple", CFG)
+    model = make_model("simple", CFGS[planner])
     opt = torch.optim.Adam(model.parameters(), lr=0.005)
     idx = np.arange(len(demos))
+    model.train()
     for _ in range(200):
         loss = torch.nn.functional.cross_entropy(
             logits_for(model, rewards, demos, idx), torch.from_numpy(demos.action)
@@ -164,7 +179,7 @@ def test_imitation_moves_the_cost_planner_toward_the_drivers() -> None:
         loss.backward()
         opt.step()
     o, d = np.array([GRID.node(8, 0)]), np.array([GRID.node(8, 10)])
-    before = _plan(make_model("simple", CFG), rewards, tt, o, d).nodes[0]
+    before = _plan(make_model("simple", CFGS[planner]), rewards, tt, o, d).nodes[0]
     after = _plan(model, rewards, tt, o, d).nodes[0]
     rows_before = {divmod(n, COLS)[0] for n in before}
     assert rows_before == {8}  # Dijkstra on the map takes the corridor
@@ -201,3 +216,33 @@ def _demos(tt: np.ndarray, allowed: np.ndarray, dests: list[int]) -> Demonstrati
         action=np.array(act, dtype=np.int64),
         role=np.full(n, "fit"),
     )
+
+
+def test_the_soft_planner_learns_through_the_maxent_route_model() -> None:
+    """In training mode the soft planner's move probabilities are the MaxEnt route model's
+    soft policy of its costs (at the start: times in units of SOFT_TEMPERATURE typical moves),
+    which is not the hard planner's argmax; in eval mode it ranks like the hard planner."""
+    tt, allowed = _world(4)
+    rewards = _inputs(tt, allowed)
+    dests = [GRID.node(8, 10), GRID.node(0, 0)]
+    demos = _demos(tt, allowed, dests=dests)
+    idx = np.arange(len(demos))
+    soft = make_model("simple", CFGS["soft"]).train()
+    with torch.no_grad():
+        got = torch.softmax(logits_for(soft, rewards, demos, idx), dim=1).numpy()
+    t = np.where(allowed, tt / TYPICAL_S, 0.0)
+    nats = np.maximum(t / SOFT_TEMPERATURE, np.log(8.0) + SOFT_MARGIN)
+    cost = torch.from_numpy(np.where(allowed, nats, BIG)[None].repeat(2, 0).astype(np.float32))
+    goal = goal_mask(torch.tensor(dests), ROWS, COLS)
+    v, _ = iterate_values(cost, goal, temperature=1.0, iters=200, tol=1e-6)
+    pi = policy(cost, v, goal, 1.0).numpy()
+    which = np.array([dests.index(int(g)) for g in demos.dest])
+    want = pi[which, :, demos.row, demos.col]
+    np.testing.assert_allclose(got, want, atol=2e-3)
+    assert float(want.max(axis=1).mean()) < 0.99  # soft: not a one-hot argmax
+    hard = make_model("simple", CFGS["cost"]).eval()
+    soft.eval()
+    with torch.no_grad():
+        a_soft = logits_for(soft, rewards, demos, idx).argmax(dim=1)
+        a_hard = logits_for(hard, rewards, demos, idx).argmax(dim=1)
+    assert bool((a_soft == a_hard).float().mean() > 0.99)

@@ -401,8 +401,9 @@ def train_cmd(
     planner: Annotated[
         str,
         typer.Option(
-            help="learned (the paper's VIN) or cost (value iteration on learned move costs: "
-            "exactly Dijkstra on the current map before training; name gets -cost)."
+            help="learned (the paper's VIN), cost (value iteration on learned move costs: "
+            "exactly Dijkstra on the current map before training; name gets -cost) or soft "
+            "(the same costs trained by the MaxEnt route likelihood; name gets -soft)."
         ),
     ] = "learned",
 ) -> None:

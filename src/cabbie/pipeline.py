@@ -120,7 +120,7 @@ def run_pipeline(
             ),
         )
     for kind, fc, planner in cfg.vins:
-        for seed in range(cfg.seeds if planner == "cost" else cfg.learned_seeds):
+        for seed in range(cfg.seeds if planner != "learned" else cfg.learned_seeds):
             vin: dict[str, Any] = {
                 "forecast": fc,
                 "preset": cfg.vin_preset,

@@ -44,20 +44,21 @@ LABELS = {
     "driver": "Driver (recorded)",
     "driver-true": "Driver (true path)",
     "maxent-irl": "MaxEnt IRL",
-    "simple-vin-cost": "Simple-VIN (cost planner)",
-    "lstm-vin-cost": "LSTM-VIN (cost planner)",
-    "gp-vin-cost": "GS-VIN (cost planner)",
-    "ha-vin-cost": "HA-VIN (cost planner)",
-    "last-vin-cost": "Last-map VIN (cost planner)",
-    "yesterday-vin-cost": "Yesterday VIN (cost planner)",
-    "convlstm-vin-cost": "ConvLSTM-VIN (cost planner)",
+    "last-vin": "Last-map VIN",
+    "yesterday-vin": "Yesterday VIN",
 }
+#: The planners on learned costs, by the suffix of their VINs' names (``vin.train.vin_name``).
+PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner"}
 #: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
 DRIVER_TRUE = "driver-true"
 
 
 def label(method: str) -> str:
-    """Return the report's name of a method (the paper's where it has one)."""
+    """Return the report's name of a method (the paper's where it has one); a VIN on a
+    planner of learned costs gets the planner's name, e.g. "LSTM-VIN (soft planner)"."""
+    base, _, planner = method.rpartition("-")
+    if planner in PLANNER_LABELS and base in LABELS:
+        return f"{LABELS[base]} ({PLANNER_LABELS[planner]})"
     return LABELS.get(method, method)
 
 

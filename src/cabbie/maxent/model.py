@@ -17,7 +17,7 @@ routes like Dijkstra on the current map. ``log_scale`` learns the temperature (h
 drivers prefer the faster route), ``w_log`` bends the time scale, ``w_blank`` prices what the
 map does not show, ``w_dir`` the directions, and ``bias`` (Gaussian prior ``bias_sd``) the
 road structure the demonstrations reveal (a cheap-looking cell the drivers never cross).
-``min_cost > ln 8`` keeps the soft values finite (:mod:`cabbie.maxent.values`).
+``min_cost > ln 8`` keeps the soft values finite (:mod:`cabbie.vin.values`).
 
 Weights are stored as a plain .npz read with ``allow_pickle=False`` beside a JSON config:
 nothing loaded can run code.
@@ -37,8 +37,8 @@ from torch import nn
 from torch.nn import functional
 
 from cabbie.errors import CabbieError
-from cabbie.maxent.values import BIG
 from cabbie.run import write_npz
+from cabbie.vin.values import BIG
 
 #: The method's name in ROUTERS, results.json and RUN/maxent/<name>.
 METHOD = "maxent-irl"

@@ -4,7 +4,7 @@ The data are a VIN router's (``vin.demos.load_vin_data``): the current map of ea
 known when the slot begins, with blanks filled as every router sees them
 (``maps.fill_blanks``), the allowed moves, and the demonstrations with their roles under the
 run's split of days (RUN/split.json). A demonstration's likelihood is the soft policy
-(:mod:`cabbie.maxent.values`) of the learned costs (:mod:`cabbie.maxent.model`) of its
+(:mod:`cabbie.vin.values`) of the learned costs (:mod:`cabbie.maxent.model`) of its
 departure slot's current map, towards its destination. Training maximises the mean
 log-likelihood of the fitting days' demonstrations (plus the biases' prior) with Adam, in
 mini-batches of whole (day, slot, destination) groups (one soft value iteration per group, as
@@ -38,7 +38,11 @@ from cabbie.grid import Grid
 from cabbie.maps import fill_blanks
 from cabbie.maxent.model import METHOD, MaxEntConfig, MaxEntCost, MaxEntError, load_weights
 from cabbie.maxent.model import save_weights as save_model_weights
-from cabbie.maxent.values import (
+from cabbie.progress import Progress
+from cabbie.run import Run, RunError, fingerprint, safe_name, write_json
+from cabbie.vin.demos import SPLITS, Demonstrations, Roles, load_vin_data
+from cabbie.vin.train import grouped_batches, split_info
+from cabbie.vin.values import (
     BIG,
     action_logits,
     goal_mask,
@@ -46,10 +50,6 @@ from cabbie.maxent.values import (
     rank_actions,
     soft_values,
 )
-from cabbie.progress import Progress
-from cabbie.run import Run, RunError, fingerprint, safe_name, write_json
-from cabbie.vin.demos import SPLITS, Demonstrations, Roles, load_vin_data
-from cabbie.vin.train import grouped_batches, split_info
 
 ROOT = "maxent"  # RUN/maxent/<name>
 WEIGHTS = "weights.npz"

@@ -18,6 +18,7 @@ state that shares them (:func:`gather_logits`), which is what makes training fas
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -26,9 +27,18 @@ from torch import nn
 from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
 from cabbie.maps import TYPICAL_S
+from cabbie.vin.values import BIG, neighbour_values, soft_values
 
 #: The planners a VIN can be built on (``VINConfig.planner``).
-PLANNERS = ("learned", "cost")
+PLANNERS = ("learned", "cost", "soft")
+#: The planners on learned move costs (:class:`CostVIN`): their inputs are times, not rewards.
+COST_PLANNERS = ("cost", "soft")
+#: The soft planner's move cost at the start, in nats per typical move is 1 / SOFT_TEMPERATURE:
+#: how sharply the drivers are assumed to prefer the faster route before training (MaxEnt IRL's
+#: starting temperature too). Its cheapest move costs ln 8 + SOFT_MARGIN nats, which keeps the
+#: soft values finite (:mod:`cabbie.vin.values`).
+SOFT_TEMPERATURE = 0.1
+SOFT_MARGIN = 0.25
 #: The cost planner's value of a cell the destination cannot be reached from (in typical
 #: moves): far beyond any path's cost, finite so that gradients stay finite.
 UNREACHABLE = 1e4
@@ -61,7 +71,9 @@ class VINConfig:
     #: The traverse time assumed for a move that no map gives a time for (planning clock, filling).
     typical_s: float = TYPICAL_S
     #: "learned": the paper's VIN (learned reward and transition convolutions on eq. 12
-    #: rewards). "cost": value iteration on learned positive move costs (:class:`CostVIN`).
+    #: rewards). "cost": value iteration on learned positive move costs (:class:`CostVIN`),
+    #: trained through hard backups; "soft": the same costs trained through soft backups
+    #: (the MaxEnt route likelihood), routing by hard backups.
     planner: str = "learned"
     #: The cost planner's grid (rows, cols): it learns a cost factor per move of it (None: not).
     shape: tuple[int, int] | None = None
@@ -230,13 +242,22 @@ class CostVIN(nn.Module):
     (Bellman-Ford). The iteration stops once V stops changing, so a generous K costs nothing
     where routes are short. The logits are Q times a learned inverse temperature, which sharpens
     the imitation loss without changing any route.
+
+    ``soft=True`` (planner "soft") trains the same costs by maximum likelihood of the drivers'
+    moves under the MaxEnt route model (Ziebart et al. 2008): in training mode the logits are
+    ``-(c(s, a) + V(s + a))`` with V the *soft* minimum over all routes (log-sum-exp backups,
+    implicit fixed-point gradient, :func:`cabbie.vin.values.soft_values`), so every route near
+    the best one carries learning signal, where a hard max sends it along one. Costs are then in
+    nats, ``max(cost * exp(log_temp) / SOFT_TEMPERATURE, ln 8 + SOFT_MARGIN)``; in eval mode
+    (routing, ranking) the values are hard backups on those costs, so the route is the cheapest
+    under the learned costs, as for the hard planner.
     """
 
     shift: torch.Tensor  # [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a
 
-    def __init__(self, cfg: VINConfig, *, double: bool) -> None:
+    def __init__(self, cfg: VINConfig, *, double: bool, soft: bool = False) -> None:
         super().__init__()
-        self.cfg, self.two_maps = cfg, double
+        self.cfg, self.two_maps, self.soft = cfg, double, soft
         self.features = nn.Conv2d(8 * COST_FEATURES, 8, 3, padding=1, padding_mode="replicate")
         with torch.no_grad():
             self.features.weight.zero_()
@@ -294,8 +315,30 @@ class CostVIN(nn.Module):
     ) -> torch.Tensor:
         """Return the logits [b, 8, R, C] (-inf where not allowed)."""
         goal = r_cur[:, -1:] > 0
-        q, _ = self.values(self.costs(r_cur, r_pred), goal, allowed)
-        return _mask(q * torch.exp(self.log_temp), allowed)
+        cost = self.costs(r_cur, r_pred)
+        if not self.soft:
+            q, _ = self.values(cost, goal, allowed)
+            return _mask(q * torch.exp(self.log_temp), allowed)
+        nats = self.nats(cost)
+        if self.training:
+            return _mask(self.soft_q(nats, goal, allowed), allowed)
+        # Hard backups on the nats in typical moves (the same routes; values stay far from
+        # UNREACHABLE however sharp the learned temperature).
+        q, _ = self.values(nats * (SOFT_TEMPERATURE * torch.exp(-self.log_temp)), goal, allowed)
+        return _mask(q, allowed)
+
+    def nats(self, cost: torch.Tensor) -> torch.Tensor:
+        """Return the soft planner's move costs in nats (see the class doc)."""
+        floor = math.log(8.0) + SOFT_MARGIN
+        return (cost * torch.exp(self.log_temp) / SOFT_TEMPERATURE).clamp(min=floor)
+
+    def soft_q(
+        self, nats: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Return Q [b, 8, R, C] = -(move cost + soft value of the cell it leads to), nats."""
+        c = nats if allowed is None else nats.masked_fill(~allowed, BIG)
+        v = soft_values(c, goal[:, 0], iters=self.cfg.k, tol=1e-3)
+        return -(c + neighbour_values(v))
 
 
 def _log_factor(z: torch.Tensor) -> torch.Tensor:
@@ -314,14 +357,14 @@ def _features(r: torch.Tensor) -> torch.Tensor:
 
 
 def make_model(kind: str, cfg: VINConfig) -> nn.Module:
-    """Return a SimpleVIN ('simple') or DoubleVIN ('double'), or with ``cfg.planner`` "cost" a
-    single or double :class:`CostVIN`."""
+    """Return a SimpleVIN ('simple') or DoubleVIN ('double'), or with ``cfg.planner`` "cost" or
+    "soft" a single or double :class:`CostVIN`."""
     if kind not in ("simple", "double"):
         raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
     if cfg.planner not in PLANNERS:
         raise CabbieError(f"planner {cfg.planner!r}: choose one of {', '.join(PLANNERS)}")
-    if cfg.planner == "cost":
-        return CostVIN(cfg, double=kind == "double")
+    if cfg.planner in COST_PLANNERS:
+        return CostVIN(cfg, double=kind == "double", soft=cfg.planner == "soft")
     return SimpleVIN(cfg) if kind == "simple" else DoubleVIN(cfg)
 
 

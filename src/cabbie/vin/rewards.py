@@ -16,7 +16,7 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import TrafficMaps, fill_blanks
 from cabbie.run import Run, RunError, read_npz
-from cabbie.vin.model import VINConfig, action_mask
+from cabbie.vin.model import COST_PLANNERS, VINConfig, action_mask
 
 
 @dataclass
@@ -140,8 +140,9 @@ def load_rewards(
     slot's own map built from the trips ``fit_trips`` (of the fit taxis) only, and the
     "predicted" map the same slot's mean over all days of those maps, a historical prior.
     ``passable[R, C]``: the cells a demonstration visits (the others are blocked).
-    Planner "learned": eq. (12) rewards (:class:`RewardTransform`). Planner "cost": the filled
-    times (:func:`cost_inputs`; ``fit_moves[8, R, C]``: the fitting demonstrations per move).
+    Planner "learned": eq. (12) rewards (:class:`RewardTransform`). Planners "cost" and
+    "soft": the filled times (:func:`cost_inputs`; ``fit_moves[8, R, C]``: the fitting
+    demonstrations per move).
     """
     if split == "days":
         known = np.full_like(maps.ttm, np.nan)
@@ -155,7 +156,7 @@ def load_rewards(
                 warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
                 pred = np.broadcast_to(np.nanmean(known, axis=0), known.shape)
     allowed = action_mask(torch.from_numpy(passable))
-    if cfg.planner == "cost":
+    if cfg.planner in COST_PLANNERS:
         return cost_inputs(known, pred, maps, fit_days, allowed, cfg, fit_moves)
     rt = RewardTransform(blank=cfg.blank, upper_quantile=0.99).fit(
         known if split == "vehicles" else maps.ttm, fit_days

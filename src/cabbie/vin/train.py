@@ -46,7 +46,14 @@ from cabbie.run import (
     write_json,
 )
 from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
-from cabbie.vin.model import COST_K, PLANNERS, VINConfig, gather_logits, make_model
+from cabbie.vin.model import (
+    COST_K,
+    COST_PLANNERS,
+    PLANNERS,
+    VINConfig,
+    gather_logits,
+    make_model,
+)
 from cabbie.vin.plots import FIG5, fig5_longest_trip
 from cabbie.vin.rewards import RewardMaps, model_inputs
 from cabbie.vin.route import route_success
@@ -167,7 +174,7 @@ def make_job(
     cfg = replace(PRESETS[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
     the_run = run if isinstance(run, Run) else Run(run)
-    if planner == "cost":  # K: at most; the cost planner stops when its values converge
+    if planner in COST_PLANNERS:  # K: at most; the cost planner stops when values converge
         shape = run_shape(the_run)
         cfg = replace(cfg, vin=replace(cfg.vin, planner=planner, k=COST_K, shape=shape))
     return Job(
