@@ -13,7 +13,15 @@ import pytest
 from cabbie.evaluation.cases import Cases, cut_path, simulated_trip
 from cabbie.evaluation.harness import Harness, PerCase, scoring_maps
 from cabbie.evaluation.job import summarize
-from cabbie.evaluation.scoring import never_seen, regret_stats, revisits, route_times
+from cabbie.evaluation.scoring import (
+    CAUSES,
+    never_seen,
+    regret_causes,
+    regret_stats,
+    revisits,
+    route_causes,
+    route_times,
+)
 from cabbie.grid import Grid, direction_of
 from cabbie.maps import TrafficMaps
 
@@ -218,3 +226,42 @@ def test_a_gps_trip_finds_its_simulated_trip_and_true_path() -> None:
     assert cut_path(path, 4, 7).tolist() == [4, 5, 8, 7]  # first visit of 4, next visit of 7
     assert cut_path(path, 3, 1).tolist() == path.tolist()
     assert cut_path(path, 0, 1).tolist() == [] and cut_path(path, 7, 3).tolist() == []
+
+
+def test_regret_is_put_down_to_wandering_a_wrong_corridor_or_neither() -> None:
+    cols = 10
+    node = lambda r, c: r * cols + c  # noqa: E731
+    oracle = [node(0, c) for c in range(8)]  # straight along row 0
+    near = [node(0, 0), node(1, 1), node(1, 2), *(node(0, c) for c in range(3, 8))]
+    corridor = [
+        node(0, 0),
+        node(1, 1),
+        node(2, 2),
+        node(3, 3),
+        node(2, 4),
+        node(1, 5),
+        node(0, 6),
+        node(0, 7),
+    ]  # same length class, but 3 rows off the oracle's
+    wander = [
+        *oracle[:4],
+        node(1, 4),
+        node(2, 4),
+        node(2, 3),
+        node(1, 3),
+        node(0, 4),
+        *oracle[5:],
+    ]  # a loop: 13 cells against 8
+    causes = route_causes(
+        [np.array(p) for p in (near, corridor, wander, oracle, [])],
+        [np.array(oracle)] * 4 + [np.array([])],
+        cols,
+    )
+    assert causes.tolist() == ["near", "corridor", "wander", "near", ""]
+    regret = np.array([0.02, 0.30, 0.50, 0.0, np.nan])
+    parts = regret_causes(regret, causes)
+    assert parts["wander"] == pytest.approx(0.25) and parts["corridor"] == pytest.approx(0.25)
+    assert parts["regret_wander"] == pytest.approx(0.50 / 4)
+    assert parts["regret_corridor"] == pytest.approx(0.30 / 4)
+    total = sum(parts[f"regret_{c}"] for c in CAUSES)
+    assert total == pytest.approx(np.nanmean(regret))

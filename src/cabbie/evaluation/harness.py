@@ -79,6 +79,8 @@ class PerCase:
     moves: int
     hit1: np.ndarray | None = None
     hit2: np.ndarray | None = None
+    #: Per case, why its regret arose ("wander", "corridor", "near": ``scoring.route_causes``).
+    cause: np.ndarray | None = None
 
     @property
     def success(self) -> np.ndarray:

@@ -31,11 +31,14 @@ from cabbie.evaluation.external import external_days
 from cabbie.evaluation.harness import Harness, PerCase, build_harness, label
 from cabbie.evaluation.report import write_report
 from cabbie.evaluation.scoring import (
+    CAUSES,
     mean_std,
     paired_bootstrap,
     reaches,
+    regret_causes,
     regret_stats,
     revisits,
+    route_causes,
 )
 from cabbie.maxent.train import model_files
 from cabbie.progress import Progress
@@ -63,6 +66,8 @@ DISTRIBUTION = (
     "regret_p90",
     "regret_p99",
     "regret_over_25",
+    *CAUSES,
+    *(f"regret_{c}" for c in CAUSES),
 )
 
 __all__ = ["evaluate", "evaluate_done", "label"]  # label: the CLI's table uses it
@@ -100,11 +105,13 @@ def score_router(h: Harness, router: Router, states: States) -> PerCase:
     return r
 
 
-def relate(r: PerCase, oracle: PerCase, driver: PerCase) -> None:
-    """Fill in time-dependent saved time against the driver and regret against the oracle."""
+def relate(r: PerCase, oracle: PerCase, driver: PerCase, cols: int) -> None:
+    """Fill in time-dependent saved time against the driver, regret against the oracle and
+    the cause of that regret (``scoring.route_causes`` on a grid of ``cols`` columns)."""
     with np.errstate(all="ignore"):
         r.td_saved = (driver.td_seconds - r.td_seconds) / driver.td_seconds
         r.regret = (r.td_seconds - oracle.td_seconds) / oracle.td_seconds
+    r.cause = route_causes(r.routes, oracle.routes, cols)
 
 
 def period_masks(h: Harness) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -122,6 +129,7 @@ def summarize(h: Harness, r: PerCase) -> dict[str, dict[str, float]]:
     """Return the router's metrics over all cases, peak and off-peak departures: ``METRICS``,
     ``DISTRIBUTION`` and the number of cases."""
     out = {}
+    cause = r.cause if r.cause is not None else np.full(len(r.ok), "")
     for period, (m, dm) in period_masks(h).items():
         ok = r.ok & m
 
@@ -141,6 +149,7 @@ def summarize(h: Harness, r: PerCase) -> dict[str, dict[str, float]]:
             "saved": mean(r.saved),
             "td_saved": mean(r.td_saved),
             **regret_stats(r.regret[ok]),
+            **regret_causes(r.regret[ok], cause[ok]),
             "top1": share(r.hit1, dm),
             "top2": share(r.hit2, dm),
         }
@@ -172,7 +181,7 @@ def score_all(
     oracle, driver = per[ORACLE][0], per[DRIVER][0]
     for runs in per.values():
         for r in runs:
-            relate(r, oracle, driver)
+            relate(r, oracle, driver, h.maps.grid.cols)
     return per
 
 

@@ -15,6 +15,7 @@ import pyarrow as pa
 
 from cabbie.evaluation.figures import fig4_maps, fig7_routes, regret_bars
 from cabbie.evaluation.harness import Harness, PerCase, label
+from cabbie.evaluation.scoring import CAUSES, CORRIDOR_CELLS, WANDER_MOVES, WANDER_SHARE
 from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
 from cabbie.run import Run, RunError, write_json, write_parquet
 from cabbie.vin.plots import FIG5
@@ -112,6 +113,29 @@ def distribution_table(results: dict[str, Any], period: str) -> tuple[list[str],
         [m["label"], str(m["seeds"])] + [pct(m[period][k], std=False) for k in DIST_COLUMNS]
         for m in results["methods"].values()
     ]
+    return header, rows
+
+
+#: The report's words for the causes of regret (``scoring.CAUSES``).
+CAUSE_NAMES = {"wander": "wanders", "corridor": "wrong corridor", "near": "near the oracle's"}
+
+
+def causes_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Return every method's regret decomposition over all trips: the blocked share, then per
+    cause (wandering, a wrong corridor, near the oracle's route) its share of the scored
+    routes and its part of the mean regret (means over seeds)."""
+    header = ["method", "blocked (fails)", "mean regret"]
+    for c in CAUSES:
+        header += [f"{CAUSE_NAMES[c]}: routes", f"{CAUSE_NAMES[c]}: regret"]
+    rows = []
+    for m in results["methods"].values():
+        p = m["all"]
+        if "wander" not in p:  # results of an older evaluation
+            continue
+        row = [m["label"], pct(p["blocked"], std=False), pct(p["regret"], std=False)]
+        for c in CAUSES:
+            row += [pct(p[c], std=False), pct(p[f"regret_{c}"], std=False)]
+        rows.append(row)
     return header, rows
 
 
@@ -306,6 +330,19 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
     ]
     for period, name in periods:
         blocks += [("p", f"{name}:"), ("table", distribution_table(r, period))]
+    blocks += [
+        ("h2", "Where the regret goes"),
+        (
+            "p",
+            "All trips. A route that takes a blocked move fails (first column); the regret of "
+            "the others is put down to one cause each: it wanders (more moves than the "
+            f"oracle's route by {WANDER_SHARE:.0%} plus {WANDER_MOVES}), else it takes a wrong "
+            f"corridor (a cell more than {CORRIDOR_CELLS} cell from every cell of the oracle's "
+            "route), else it stays near the oracle's route. Per cause: its share of the "
+            "scored routes and its part of the mean regret (the parts add up to the mean).",
+        ),
+        ("table", causes_table(r)),
+    ]
     if r["bootstrap"]:
         ref = r["methods"][r["reference"]]["label"]
         blocks += [

@@ -35,6 +35,15 @@ from cabbie.maps import slot_of
 
 #: A route's regret counts as large above this (share of routes > 25% slower than the oracle).
 LARGE_REGRET = 0.25
+#: A route *wanders* when it takes more moves than the oracle's route by this share plus
+#: ``WANDER_MOVES`` (a detour near the destination, a loop round a block).
+WANDER_SHARE, WANDER_MOVES = 0.2, 2
+#: A route that does not wander takes a *wrong corridor* when one of its cells lies farther
+#: than this many cells (Chebyshev) from every cell of the oracle's route; else it is *near*
+#: the oracle's (the same corridor, other cells or timing).
+CORRIDOR_CELLS = 1
+#: The causes a successful route's regret is put down to (``route_causes``), in report order.
+CAUSES = ("wander", "corridor", "near")
 
 
 @dataclass
@@ -129,6 +138,39 @@ def reaches(paths: list[np.ndarray], dest: np.ndarray, cap: int) -> np.ndarray:
 def revisits(paths: list[np.ndarray]) -> np.ndarray:
     """Return per route whether it enters some cell more than once."""
     return np.array([len(np.unique(p)) < len(p) for p in paths], dtype=bool)
+
+
+def route_causes(
+    paths: list[np.ndarray], oracle: list[np.ndarray], cols: int
+) -> np.ndarray:
+    """Return per case the cause of a route's regret against the oracle's route: "wander",
+    "corridor" or "near" (see ``CAUSES``; "" where either route is empty)."""
+    out = np.full(len(paths), "", dtype=object)
+    for i, (p, o) in enumerate(zip(paths, oracle, strict=True)):
+        if not len(p) or not len(o):
+            continue
+        if len(p) > len(o) * (1 + WANDER_SHARE) + WANDER_MOVES:
+            out[i] = "wander"
+            continue
+        pr, pc = np.divmod(np.asarray(p), cols)
+        orr, oc = np.divmod(np.asarray(o), cols)
+        gap = np.maximum(np.abs(pr[:, None] - orr[None]), np.abs(pc[:, None] - oc[None]))
+        out[i] = "corridor" if int(gap.min(axis=1).max()) > CORRIDOR_CELLS else "near"
+    return out.astype(str)
+
+
+def regret_causes(regret: np.ndarray, cause: np.ndarray) -> dict[str, float]:
+    """Return, over the routes scored (finite regret), each cause's share of routes
+    (``<cause>``) and its part of the mean regret (``regret_<cause>``: the causes' parts add
+    up to the mean); NaN for each when no route was scored."""
+    ok = np.isfinite(regret)
+    n = int(ok.sum())
+    out: dict[str, float] = {}
+    for c in CAUSES:
+        sel = ok & (cause == c)
+        out[c] = float(sel.sum() / n) if n else float("nan")
+        out[f"regret_{c}"] = float(regret[sel].sum() / n) if n else float("nan")
+    return out
 
 
 def regret_stats(regret: np.ndarray) -> dict[str, float]:
