@@ -13,18 +13,20 @@ import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.errors import CabbieError
 from cabbie.evaluation.harness import label
 from cabbie.evaluation.job import evaluate, evaluate_done
 from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import Grid, direction_of
-from cabbie.maps import TrafficMaps
+from cabbie.maps import TYPICAL_S, TrafficMaps
 from cabbie.pipeline import PIPELINES, PipelineConfig, run_pipeline
 from cabbie.routing.routers import ROUTERS, Queries, States
 from cabbie.run import Run
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.vin.demos import load_vin_data
+from cabbie.vin.rewards import BLOCKED_MOVES, current_maps
 from cabbie.vin.train import train
 
 pytestmark = pytest.mark.slow
@@ -325,3 +327,40 @@ def test_the_real_data_pipeline_runs_on_an_ingested_run_and_refuses_anything_els
     assert {"ha-vin-cost", "dijkstra", "td-oracle"} <= set(results["methods"])
     res = CliRunner().invoke(app, ["experiment", "--run", str(tmp_path / "nothing-here")])
     assert res.exit_code == 2 and "manifest" in res.output.lower()
+
+
+def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path) -> None:
+    """``--current own|true``: the VIN is given the departure slot's own GPS map, or the last
+    slot's true map (blocked moves expensive), named and labelled as such and scored with the
+    rest; ``last`` stays the last complete slot's GPS map."""
+    run = tmp_path / "run"
+    shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report"))
+    r = Run(run)
+    maps = TrafficMaps.load(r.ttm)
+    last, own = current_maps(r, maps, "last"), current_maps(r, maps, "own")
+    np.testing.assert_array_equal(last[:, 1:], maps.ttm[:, :-1])
+    assert np.isnan(last[:, 0]).all()
+    np.testing.assert_array_equal(own, maps.ttm)
+    true = current_maps(r, maps, "true")
+    truth = TrafficMaps.load(r.truth_ttm).on_days(maps.day)[:, :-1]
+    seen = np.isfinite(truth)
+    np.testing.assert_array_equal(true[:, 1:][seen], truth[seen])
+    assert (~seen).any() and (true[:, 1:][~seen] == BLOCKED_MOVES * TYPICAL_S).all()
+    for current in ("own", "true"):
+        train(run, "simple", preset="demo", epochs=0, planner="soft", current=current)
+    assert sorted(p.name for p in (run / "vin").iterdir()) == [
+        "simple-vin-soft-now-own",
+        "simple-vin-soft-now-true",
+    ]
+    res = evaluate(run, max_cases=40)["methods"]
+    assert res["simple-vin-soft-now-true"]["label"] == (
+        "Simple-VIN (soft planner, true last-slot map as current map)"
+    )
+    # The untrained soft planner is Dijkstra on its current map: with the true one it avoids
+    # the moves the truth blocks, which the GPS map's Dijkstra does not.
+    assert (
+        res["simple-vin-soft-now-true"]["all"]["blocked"]["mean"]
+        < (res["dijkstra"]["all"]["blocked"]["mean"])
+    )
+    with pytest.raises(CabbieError, match="--current"):
+        train(run, "simple", preset="demo", epochs=0, current="tomorrow")

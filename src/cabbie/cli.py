@@ -406,6 +406,14 @@ def train_cmd(
             "(the same costs trained by the MaxEnt route likelihood; name gets -soft)."
         ),
     ] = "learned",
+    current: Annotated[
+        str,
+        typer.Option(
+            help="The current map it is given: last (the last complete slot's GPS map), or an "
+            "information ceiling: own (the departure slot's own GPS map) or true (the last "
+            "slot's true map, built-in city); name gets -now-<current>."
+        ),
+    ] = "last",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
     from cabbie.vin.train import load_vin_metrics, train
@@ -422,6 +430,7 @@ def train_cmd(
             seed=seed,
             split=split,
             planner=planner,
+            current=current,
         )
     table = Table(title="value iteration networks: imitation of the drivers")
     for col in (

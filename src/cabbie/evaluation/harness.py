@@ -49,6 +49,8 @@ LABELS = {
 }
 #: The planners on learned costs, by the suffix of their VINs' names (``vin.train.vin_name``).
 PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner"}
+#: The information ceilings' current maps (``vin.model.CURRENT_MAPS``), by their name suffix.
+CURRENT_LABELS = {"own": "departure slot's own GPS map", "true": "true last-slot map"}
 #: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
 DRIVER_TRUE = "driver-true"
 
@@ -56,10 +58,14 @@ DRIVER_TRUE = "driver-true"
 def label(method: str) -> str:
     """Return the report's name of a method (the paper's where it has one); a VIN on a
     planner of learned costs gets the planner's name, e.g. "LSTM-VIN (soft planner)"."""
-    base, _, planner = method.rpartition("-")
-    if planner in PLANNER_LABELS and base in LABELS:
-        return f"{LABELS[base]} ({PLANNER_LABELS[planner]})"
-    return LABELS.get(method, method)
+    base, now, current = method.partition("-now-")
+    notes = [f"{CURRENT_LABELS.get(current, current)} as current map"] if now else []
+    vin, _, planner = base.rpartition("-")
+    if planner in PLANNER_LABELS and vin in LABELS:
+        base, notes = vin, [PLANNER_LABELS[planner], *notes]
+    if base not in LABELS:
+        return method
+    return LABELS[base] + (f" ({', '.join(notes)})" if notes else "")
 
 
 @dataclass

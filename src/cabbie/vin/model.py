@@ -39,6 +39,11 @@ COST_PLANNERS = ("cost", "soft")
 #: soft values finite (:mod:`cabbie.vin.values`).
 SOFT_TEMPERATURE = 0.1
 SOFT_MARGIN = 0.25
+#: What a VIN is told about the traffic now (``VINConfig.current``): "last", the last complete
+#: slot's GPS map (what a router can know); the information ceilings "own", the departure
+#: slot's own GPS map (built from the very trips imitated), and "true", the last complete
+#: slot's true map (the built-in city only).
+CURRENT_MAPS = ("last", "own", "true")
 #: The cost planner's value of a cell the destination cannot be reached from (in typical
 #: moves): far beyond any path's cost, finite so that gradients stay finite.
 UNREACHABLE = 1e4
@@ -77,6 +82,8 @@ class VINConfig:
     planner: str = "learned"
     #: The cost planner's grid (rows, cols): it learns a cost factor per move of it (None: not).
     shape: tuple[int, int] | None = None
+    #: The current map it is given (``CURRENT_MAPS``): "last" but for information ceilings.
+    current: str = "last"
 
 
 class _Reward(nn.Module):

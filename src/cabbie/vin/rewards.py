@@ -14,9 +14,12 @@ from cabbie.db import connect
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
-from cabbie.maps import TrafficMaps, fill_blanks
+from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
 from cabbie.run import Run, RunError, read_npz
-from cabbie.vin.model import COST_PLANNERS, VINConfig, action_mask
+from cabbie.vin.model import COST_PLANNERS, CURRENT_MAPS, VINConfig, action_mask
+
+#: A move the true current map blocks (a river) costs this many typical moves there.
+BLOCKED_MOVES = 50.0
 
 
 @dataclass
@@ -145,8 +148,7 @@ def load_rewards(
     demonstrations per move).
     """
     if split == "days":
-        known = np.full_like(maps.ttm, np.nan)
-        known[:, 1:] = maps.ttm[:, :-1]
+        known = current_maps(run, maps, cfg.current)
         pred = forecast_maps(run, forecast, fit_days) if forecast else None
     else:
         known = fit_vehicle_maps(run, fit_trips, maps)
@@ -170,6 +172,29 @@ def load_rewards(
         known_s=known,
         fit_days=fit_days,
     )
+
+
+def current_maps(run: Run, maps: TrafficMaps, which: str) -> np.ndarray:
+    """Return the current map of every (day, slot) in seconds (NaN: no entry) under the split
+    of days: "last", the last complete slot's GPS map (slot 0 has none); "own", the slot's own
+    GPS map; "true", the last complete slot's true map (RUN/truth), a move the truth blocks
+    costing ``BLOCKED_MOVES`` typical moves (GPS where the truth has no day). RunError for
+    "true" on a run without truth."""
+    if which not in CURRENT_MAPS:
+        raise RunError(f"current map {which!r}: choose one of {', '.join(CURRENT_MAPS)}")
+    if which == "own":
+        return maps.ttm.astype(np.float64)
+    src = maps.ttm
+    if which == "true":
+        if not run.has_truth:
+            raise RunError(f"{run.root} has no true maps (RUN/truth): --current true needs them")
+        truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day)
+        covered = np.asarray(np.isfinite(truth).any(axis=(1, 2, 3, 4)))
+        blocked = np.where(np.isfinite(truth), truth, BLOCKED_MOVES * TYPICAL_S)
+        src = np.where(covered[:, None, None, None, None], blocked, maps.ttm)
+    known = np.full(src.shape, np.nan)
+    known[:, 1:] = src[:, :-1]
+    return known
 
 
 def cost_inputs(

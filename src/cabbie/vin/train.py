@@ -49,6 +49,7 @@ from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
 from cabbie.vin.model import (
     COST_K,
     COST_PLANNERS,
+    CURRENT_MAPS,
     PLANNERS,
     VINConfig,
     gather_logits,
@@ -120,11 +121,15 @@ class Job:
 
     def settings(self) -> dict[str, Any]:
         """Return every setting the model depends on (the fingerprint's settings part)."""
+        config = asdict(self.cfg)
+        if config["vin"]["current"] == "last":
+            # Added after models were trained on the last map: theirs stay valid.
+            del config["vin"]["current"]
         return {
             "kind": self.kind,
             "forecast": self.forecast,
             "split": self.split,
-            "config": asdict(self.cfg),
+            "config": config,
             "score_routes": self.score_routes,
         }
 
@@ -135,6 +140,8 @@ class Job:
         paths += [r.split_path] if self.split == "days" else [r.moves, r.manifest]
         if self.forecast is not None and self.split == "days":
             paths.append(r.forecast_npz(self.forecast))
+        if self.cfg.vin.current == "true":
+            paths.append(r.truth_ttm)
         return paths
 
     def fingerprint(self, *, resume: bool = False) -> str:
@@ -159,6 +166,7 @@ def make_job(
     split: str = "days",
     score_routes: bool = True,
     planner: str = "learned",
+    current: str = "last",
 ) -> Job:
     """Return the training job of these settings (see :func:`train`)."""
     if preset not in PRESETS:
@@ -169,10 +177,15 @@ def make_job(
         raise CabbieError(f"--planner {planner!r}: choose one of {', '.join(PLANNERS)}")
     if epochs is not None and epochs < 0:
         raise CabbieError(f"--epochs {epochs}: need 0 (the start, untrained) or more")
+    if current not in CURRENT_MAPS:
+        raise CabbieError(f"--current {current!r}: choose one of {', '.join(CURRENT_MAPS)}")
+    if current != "last" and split != "days":
+        raise CabbieError(f"--current {current}: only with --split days")
     if not 0 <= seed < 2**32:  # what numpy's and torch's generators accept
         raise CabbieError(f"--seed {seed}: need 0 .. {2**32 - 1}")
     cfg = replace(PRESETS[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
+    cfg = replace(cfg, vin=replace(cfg.vin, current=current))
     the_run = run if isinstance(run, Run) else Run(run)
     if planner in COST_PLANNERS:  # K: at most; the cost planner stops when values converge
         shape = run_shape(the_run)
@@ -184,7 +197,7 @@ def make_job(
         split=split,
         cfg=cfg,
         preset=preset,
-        name=name or vin_name(kind, forecast, seed, planner),
+        name=name or vin_name(kind, forecast, seed, planner, current),
         score_routes=score_routes,
     )
 
@@ -195,11 +208,15 @@ def run_shape(run: Run) -> tuple[int, int]:
     return grid.rows, grid.cols
 
 
-def vin_name(kind: str, forecast: str, seed: int = 0, planner: str = "learned") -> str:
-    """Return the model's directory name: simple-vin or <forecast>-vin, '-cost' for the cost
-    planner, '-s<seed>' past seed 0."""
+def vin_name(
+    kind: str, forecast: str, seed: int = 0, planner: str = "learned", current: str = "last"
+) -> str:
+    """Return the model's directory name: simple-vin or <forecast>-vin, '-cost' / '-soft' for
+    the planners on learned costs, '-now-<current>' for an information ceiling's current map,
+    '-s<seed>' past seed 0."""
     base = f"{forecast}-vin" if kind == "double" else "simple-vin"
     base = base if planner == "learned" else f"{base}-{planner}"
+    base = base if current == "last" else f"{base}-now-{current}"
     return base if seed == 0 else f"{base}-s{seed}"
 
 
@@ -561,11 +578,14 @@ def train(
     split: str = "days",
     score_routes: bool = True,
     planner: str = "learned",
+    current: str = "last",
 ) -> dict[str, Any]:
     """Train a VIN on RUN's demonstrations; write RUN/vin/<name>/ and return its metrics.
 
     ``forecast`` names the predicted map of a double model (a simple one ignores it);
-    ``planner``: "learned" (the paper's VIN) or "cost" (``vin.model.CostVIN``).
+    ``planner``: "learned" (the paper's VIN), "cost" or "soft" (``vin.model.CostVIN``);
+    ``current``: the current map it is given (``vin.model.CURRENT_MAPS``; "last" but for
+    information ceilings).
     """
     job = make_job(
         run,
@@ -578,6 +598,7 @@ def train(
         split=split,
         score_routes=score_routes,
         planner=planner,
+        current=current,
     )
     job.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(job.cfg.seed)
