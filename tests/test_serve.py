@@ -168,6 +168,59 @@ def test_time_routes_times_each_move_in_the_slot_it_starts_in() -> None:
     assert t.slot[0].tolist() == [0, 1] and t.eta.tolist() == [750.0]
 
 
+def test_time_routes_clips_slots_and_reads_slot_0_after_a_blocked_move() -> None:
+    maps = np.full((2, 3, 8, 1, 4), 10.0)
+    e = DIRECTION_NAMES.index("E")
+    maps[1, :, e] = [[[100.0, 200.0, 300.0, 400.0]]] * 3  # day 1: per cell
+    maps[1, 2, e, 0, 1] = 900.0  # the last slot
+    maps[0, 0, e, 0, 1] = np.inf  # day 0: a blocked move out of cell 1
+    path = np.array([0, 1, 2, 3])
+    # Slots of 1,000 s from 2,000 s. Before the first slot, every move reads slot 0.
+    t = time_routes(maps, [path], np.array([1]), np.array([-5000.0]), slot_start=2000.0,
+                    slot_s=1000.0)  # fmt: skip
+    assert t.slot[0].tolist() == [0, 0, 0] and t.eta.tolist() == [600.0]
+    # From 4,900 s (slot 2) the clock passes the last slot's end (5,000 s): clipped to slot 2.
+    t = time_routes(maps, [path], np.array([1]), np.array([4900.0]), slot_start=2000.0,
+                    slot_s=1000.0)  # fmt: skip
+    assert t.slot[0].tolist() == [2, 2, 2] and t.eta.tolist() == [1300.0]
+    # A blocked move makes the clock infinite: the moves after it read slot 0, the ETA is inf.
+    t = time_routes(maps, [path, path[:2]], np.array([0, 0]), np.array([2000.0, 2000.0]),
+                    slot_start=2000.0, slot_s=1000.0)  # fmt: skip
+    assert t.seconds[0].tolist() == [10.0, np.inf, 10.0] and t.slot[0].tolist() == [0, 0, 0]
+    assert t.eta.tolist() == [np.inf, 10.0]
+    assert t.direction[1].tolist() == [e, -1, -1] and np.isnan(t.seconds[1, 1:]).all()
+
+
+def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
+    client: TestClient, served: Service, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import asyncio
+
+    on_loop: list[bool] = []
+    plain = Service.route
+
+    def route(self: Service, req: Any) -> dict[str, Any]:
+        try:
+            asyncio.get_running_loop()
+            on_loop.append(True)
+        except RuntimeError:  # a worker thread has no event loop
+            on_loop.append(False)
+        return plain(self, req)
+
+    monkeypatch.setattr(Service, "route", route)
+    assert served.inline == {"dijkstra", "dijkstra-true-map", "td-oracle", "maxent-irl"}
+    asked = [
+        ("dijkstra", []),
+        ("maxent-irl", ["td-oracle"]),
+        ("simple-vin", []),
+        ("dijkstra", ["simple-vin"]),
+    ]
+    for method, compare in asked:
+        res = client.post("/route", json=body(served, method=method, compare=compare))
+        assert res.status_code == 200, res.text
+    assert on_loop == [True, True, False, False]
+
+
 def test_default_method_is_the_best_fair_method_of_the_report(
     client: TestClient, served: Service
 ) -> None:

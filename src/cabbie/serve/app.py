@@ -10,8 +10,15 @@
 Every bad request gets a 4xx JSON body ``{"message": "<field>: <what is wrong>", "detail":
 [...]}``: 400 for a body that is not JSON, 422 for a field that fails validation or that the run
 cannot answer (a point outside its bbox, a time outside its days and hours, an unknown method),
-404 for a map date or slot the run does not have. Planning endpoints are plain functions, run in
-the server's thread pool; the service is read-only, so they plan in parallel.
+404 for a map date or slot the run does not have.
+
+Where planning runs: ``POST /route`` with methods that plan in compiled code (Dijkstra, the
+oracle, MaxEnt IRL: ``Service.plans_inline``) is answered on the event loop itself, because
+handing a request of a fraction of a millisecond to a worker thread and back costs about as much
+as planning it, and on two cores the pool's threads fight over the GIL (measured in
+bench/serve.py). A VIN's torch read-out (milliseconds, GIL released in its kernels) and
+``POST /routes`` batches run in the server's thread pool, so they neither block the loop nor each
+other; the service is read-only, so they plan in parallel.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.concurrency import run_in_threadpool
 
 from cabbie import __version__
 from cabbie.serve.schemas import (
@@ -137,10 +145,12 @@ def create_app(service: Service) -> FastAPI:
         return JSONResponse(service.traffic(day, slot, kind))
 
     @app.post("/route", response_model=RouteAnswer, responses=_ERRORS)
-    def route(req: RouteRequest) -> JSONResponse:
+    async def route(req: RouteRequest) -> JSONResponse:
         """Plan one trip with ``method`` (default: the report's best) and each of ``compare``;
         return a GeoJSON FeatureCollection with each route's moves and ETA."""
-        return JSONResponse(service.route(req))
+        if service.plans_inline(req):
+            return JSONResponse(service.route(req))
+        return JSONResponse(await run_in_threadpool(service.route, req))
 
     @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS)
     def routes(req: RoutesRequest) -> JSONResponse:

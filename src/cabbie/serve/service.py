@@ -24,6 +24,7 @@ from datetime import date, datetime, timedelta
 from typing import Any
 from zoneinfo import ZoneInfo
 
+import numba
 import numpy as np
 import torch
 
@@ -31,8 +32,17 @@ from cabbie.errors import CabbieError
 from cabbie.evaluation.harness import build_harness, label
 from cabbie.evaluation.scoring import reaches
 from cabbie.grid import DIRECTION_NAMES, Grid, direction_of
-from cabbie.maps import TrafficMaps, fill_blanks, slot_of
-from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Queries, Router
+from cabbie.maps import TrafficMaps, fill_blanks
+from cabbie.routing.routers import (
+    DRIVER,
+    ORACLE,
+    ROUTERS,
+    MaxEntRouter,
+    Queries,
+    Router,
+    StaticDijkstra,
+    TimeDependentOracle,
+)
 from cabbie.run import Run, RunError
 from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
 from cabbie.simulate.files import CityRun
@@ -41,6 +51,10 @@ from cabbie.vin.rewards import forecast_maps
 
 #: Methods that plan on what a trip will meet (hindsight): served for comparison only.
 HINDSIGHT = frozenset({ORACLE, "dijkstra-true-map"})
+#: Routers whose plan is compiled code (numba Dijkstra) taking a fraction of a millisecond: the
+#: server plans their requests on its event loop. Any other (the VINs' torch read-out) goes to
+#: a worker thread.
+INLINE_ROUTERS = (StaticDijkstra, TimeDependentOracle, MaxEntRouter)
 #: The forecast the ETA is timed on: the first of these the run has.
 FORECASTS = ("lstm", "convlstm", "gp", "ha", "yesterday", "last")
 
@@ -98,28 +112,59 @@ def time_routes(
 ) -> Timing:
     """Return each route ``paths[i]`` from ``t0[i]`` timed on ``maps[day, slot, dir, row, col]``,
     each move on the map of the slot in which it starts (``maps.slot_of``: clipped to the
-    maps' slots). Vectorised over routes: one step of every route at a time."""
-    n, cols, n_slots = len(paths), maps.shape[-1], maps.shape[1]
+    maps' slots; a clock that is not finite reads slot 0). Compiled with numba: one loop over
+    the moves of every route (a numpy step per move cost ~0.3 ms for one route of a /route)."""
+    n = len(paths)
     m = max((len(p) for p in paths), default=1) - 1
     pad = np.full((n, m + 1), -1, dtype=np.int64)
     for i, p in enumerate(paths):
         pad[i, : len(p)] = p
-    direction = np.full((n, m), -1, dtype=np.int64)
-    slot = np.full((n, m), -1, dtype=np.int64)
-    seconds = np.full((n, m), np.nan)
-    clock = np.asarray(t0, dtype=np.float64).copy()
-    start = clock.copy()
-    for k in range(m):
-        act = np.flatnonzero(pad[:, k + 1] >= 0)
-        if not len(act):
-            break
-        (ra, ca), (rb, cb) = np.divmod(pad[act, k], cols), np.divmod(pad[act, k + 1], cols)
-        d = direction_of(np.clip(rb - ra, -1, 1), np.clip(cb - ca, -1, 1)).astype(np.int64)
-        s = slot_of(clock[act], first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
-        w = maps[day[act], s, d, ra, ca]
-        clock[act] += w
-        direction[act, k], slot[act, k], seconds[act, k] = d, s, w
-    return Timing(direction, slot, seconds, clock - start)
+    direction = np.full((n, max(m, 0)), -1, dtype=np.int64)
+    slot = np.full((n, max(m, 0)), -1, dtype=np.int64)
+    seconds = np.full((n, max(m, 0)), np.nan)
+    eta = np.zeros(n)
+    _time_moves(
+        maps,
+        pad,
+        np.asarray(day, dtype=np.int64),
+        np.asarray(t0, dtype=np.float64),
+        float(slot_start),
+        float(slot_s),
+        _DIRECTION_TABLE,
+        direction,
+        slot,
+        seconds,
+        eta,
+    )
+    return Timing(direction, slot, seconds, eta)
+
+
+#: ``grid.direction_of`` as a table: ``[d_row + 1, d_col + 1]`` -> direction (-1: no move).
+_DIRECTION_TABLE = np.array(
+    [[direction_of(dr, dc) for dc in (-1, 0, 1)] for dr in (-1, 0, 1)], dtype=np.int64
+)
+
+
+@numba.njit(cache=True)
+def _time_moves(  # type: ignore[no-untyped-def]
+    maps, pad, day, t0, slot_start, slot_s, table, direction, slot, seconds, eta
+):
+    n_slots, cols = maps.shape[1], maps.shape[4]
+    for i in range(pad.shape[0]):
+        clock = t0[i]
+        for k in range(pad.shape[1] - 1):
+            b = pad[i, k + 1]
+            if b < 0:
+                break
+            a = pad[i, k]
+            ra, ca, rb, cb = a // cols, a % cols, b // cols, b % cols
+            d = table[min(max(rb - ra, -1), 1) + 1, min(max(cb - ca, -1), 1) + 1]
+            s = (clock - slot_start) // slot_s
+            s = min(max(s, 0.0), n_slots - 1.0) if np.isfinite(s) else 0.0
+            w = maps[day[i], int(s), d, ra, ca]
+            clock += w
+            direction[i, k], slot[i, k], seconds[i, k] = d, int(s), w
+        eta[i] = clock - t0[i]
 
 
 def _number(x: float, digits: int = 1) -> float | None:
@@ -149,6 +194,9 @@ class Service:
     roads: dict[str, list[list[bool]]] | None  # the built-in city's layout, where the run has it
     tz: ZoneInfo
     day_index: dict[date, int]  # a local date -> its position on the maps' day axis
+    inline: frozenset[str]  # model names whose plan is compiled code of well under 1 ms
+    centres: tuple[tuple[float, float], ...]  # per node its centre (lon, lat), rounded to 1e-6
+    cells: tuple[tuple[int, int], ...]  # per node its (row, col)
 
     @property
     def grid(self) -> Grid:
@@ -215,6 +263,20 @@ class Service:
             return self.routers[name]
         raise FieldError(field, f"unknown method {name!r}; choose one of {', '.join(self.methods)}")
 
+    def plans_inline(self, req: RouteRequest) -> bool:
+        """Return whether every method ``req`` asks for plans in compiled code (Dijkstra, the
+        oracle, MaxEnt IRL: a fraction of a millisecond, GIL held), so that the server may
+        answer on its event loop instead of handing the request to a worker thread; False
+        when one is a torch model (a VIN: milliseconds, GIL released in its kernels). An
+        unknown name counts as inline: it fails at once, with its field named."""
+        for name in (req.method, *req.compare):
+            try:
+                if self.router(name).name not in self.inline:
+                    return False
+            except FieldError:
+                pass
+        return True
+
     # --- answers ----------------------------------------------------------------------------
 
     def route(self, req: RouteRequest) -> dict[str, Any]:
@@ -259,7 +321,6 @@ class Service:
         paths = router.plan(q)
         ok = reaches(paths, q.dest, self.grid.step_cap)
         eta = self._timing(paths, q).eta
-        lon, lat = self.grid.cell_center(*self.grid.cell(np.arange(self.grid.n_cells)))
         routes = []
         for p, reached, e in zip(paths, ok.tolist(), eta.tolist(), strict=True):
             r: dict[str, Any] = {
@@ -268,7 +329,7 @@ class Service:
                 "eta_s": _number(e) if reached else None,
             }
             if req.geometry:
-                r["coordinates"] = [[round(lon[v], 6), round(lat[v], 6)] for v in p.tolist()]
+                r["coordinates"] = [list(self.centres[v]) for v in p.tolist()]
             routes.append(r)
         return {
             "method": router.method,
@@ -414,22 +475,25 @@ class Service:
     ) -> dict[str, Any]:
         reached = bool(reaches([path], q.dest, self.grid.step_cap)[0])
         t = self._timing([path], q)
-        n = len(path) - 1
-        r, c = self.grid.cell(path)
-        lon, lat = self.grid.cell_center(r, c)
+        nodes = path.tolist()
+        n = len(nodes) - 1
         moves = [
             {
-                "cell": [int(r[k]), int(c[k])],
-                "direction": DIRECTION_NAMES[int(t.direction[0, k])],
-                "slot": int(t.slot[0, k]),
-                "seconds": _number(t.seconds[0, k]),
+                "cell": list(self.cells[v]),
+                "direction": DIRECTION_NAMES[d],
+                "slot": s,
+                "seconds": _number(w),
             }
-            for k in range(n)
+            for v, d, s, w in zip(
+                nodes[:n],
+                t.direction[0, :n].tolist(),
+                t.slot[0, :n].tolist(),
+                t.seconds[0, :n].tolist(),
+                strict=True,
+            )
         ]
         eta = _number(t.eta[0]) if reached else None
-        coords = [
-            [round(x, 6), round(y, 6)] for x, y in zip(lon.tolist(), lat.tolist(), strict=True)
-        ]
+        coords = [list(self.centres[v]) for v in nodes]
         if len(coords) == 1:
             coords = coords * 2  # a LineString has two positions at least
         return {
@@ -501,10 +565,25 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
         roads=_roads(run),
         tz=zone(h.maps.tz),
         day_index={d: i for i, d in enumerate(h.maps.day.tolist())},
+        inline=frozenset(r.name for r in routers if isinstance(r, INLINE_ROUTERS)),
+        **_node_tables(h.maps.grid),
     )
     if warm:
         _warm(service)
     return service
+
+
+def _node_tables(g: Grid) -> dict[str, Any]:
+    """Return per node its centre (lon, lat; rounded to 1e-6, as answers give it) and its
+    (row, col): looked up per move instead of computed per request."""
+    rows, cols = g.cell(np.arange(g.n_cells))
+    lon, lat = g.cell_center(rows, cols)
+    return {
+        "centres": tuple(
+            (round(x, 6), round(y, 6)) for x, y in zip(lon.tolist(), lat.tolist(), strict=True)
+        ),
+        "cells": tuple(zip(rows.tolist(), cols.tolist(), strict=True)),
+    }
 
 
 def _predicted(
