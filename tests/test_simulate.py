@@ -7,6 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 from scipy.sparse.csgraph import connected_components
 
+from cabbie.errors import CabbieError
 from cabbie.maps import TrafficMaps
 from cabbie.routing.graph import move_graph
 from cabbie.simulate.city import CityConfig, build_city, congestion, day_factors, true_maps
@@ -131,3 +132,27 @@ def test_experienced_drivers_beat_naive_and_dijkstra(tmp_path: Path) -> None:
     h = headroom(tmp_path, TrafficMaps.load(tmp_path / "truth" / "ttm.npz"))
     assert h["experienced_driver_slower_mean"] < h["naive_driver_slower_mean"]
     assert h["experienced_driver_slower_mean"] < h["dijkstra_departure_map_slower_mean"]
+
+
+def test_regimes_set_how_much_the_traffic_moves() -> None:
+    """calm < default < volatile in congestion and in how much it changes from one slot to
+    the next (what a current map misses); "default" is the demo city exactly."""
+    base = {"days": 4, "grid_size": (12, 12), "seed": 1}
+    assert CityConfig.with_regime("default", **base) == CityConfig(**base)  # type: ignore[arg-type]
+    level, change = {}, {}
+    for regime in ("calm", "default", "volatile"):
+        cfg = CityConfig.with_regime(regime, **base)
+        city = build_city(cfg)
+        days = day_factors(cfg, city, np.random.default_rng(0))
+        tt = true_maps(cfg, city, days, np.random.default_rng(1)).astype(np.float64)
+        log_cong = np.log(tt / city.free[None, None])
+        level[regime] = float(np.nanmean(log_cong))
+        change[regime] = float(np.nanmean(np.abs(np.diff(log_cong, axis=1))))
+    assert level["calm"] < level["default"] < level["volatile"]
+    assert change["calm"] < change["default"] < change["volatile"]
+    slow = build_city(CityConfig.with_regime("volatile", **base)).free
+    free = build_city(CityConfig(**base)).free  # type: ignore[arg-type]
+    ok = np.isfinite(free)
+    np.testing.assert_allclose(slow[ok], 1.5 * free[ok])
+    with pytest.raises(CabbieError, match="--regime"):
+        CityConfig.with_regime("stormy", **base)

@@ -219,6 +219,9 @@ def simulate_city_cmd(
     naive_share: Annotated[
         float, typer.Option(help="Share of drivers routing on current traffic only.")
     ] = 0.2,
+    regime: Annotated[
+        str, typer.Option(help="Traffic: calm, default (the demo city) or volatile.")
+    ] = "default",
     no_report: Annotated[
         bool, typer.Option("--no-report", help="Skip the scenario report.")
     ] = False,
@@ -231,6 +234,7 @@ def simulate_city_cmd(
         grid=grid,
         seed=seed,
         naive_share=naive_share,
+        regime=regime,
         report=not no_report,
     )
 
@@ -241,7 +245,7 @@ def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
     from cabbie.simulate.scenario import simulate_city
 
     grid = parse_size(str(kwargs.pop("grid", "20x20")))
-    cfg = CityConfig(grid_size=grid, **kwargs)  # type: ignore[arg-type]
+    cfg = CityConfig.with_regime(str(kwargs.pop("regime", "default")), grid_size=grid, **kwargs)
     if cfg.days < 1 or cfg.trips_per_day < 1:
         raise CabbieError(f"--days {cfg.days} and --trips-per-day {cfg.trips_per_day} must be >= 1")
     with _bars() as tick:
@@ -576,10 +580,17 @@ def demo(
     city_seed: Annotated[
         int, typer.Option(help="Seed of the built-in city (0: the demo city; see docs/results.md).")
     ] = _DEMO.city_seed,
+    regime: Annotated[
+        str,
+        typer.Option(
+            help="The city's traffic: calm, default (the demo city) or volatile "
+            "(stronger, faster congestion waves, more incidents, longer trips)."
+        ),
+    ] = _DEMO.regime,
 ) -> None:
     """The main job on built-in data, small presets: city -> ingest -> forecasts -> VINs ->
     evaluation -> report (stages already done in OUT with the same settings are kept)."""
-    _pipeline(out, "demo", seeds=seeds, city_seed=city_seed)
+    _pipeline(out, "demo", seeds=seeds, city_seed=city_seed, regime=regime)
 
 
 @app.command()

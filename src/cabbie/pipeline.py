@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,7 @@ class PipelineConfig:
     trips_per_day: int = 2400
     grid: tuple[int, int] = (20, 20)
     city_seed: int = 0
+    regime: str = "default"  # the built-in city's traffic (simulate.city.REGIMES)
     forecast_epochs: int | None = None  # None: the preset's
     vin_epochs: int | None = None
     maxent: bool = True  # the MaxEnt IRL baseline (seed 0), after the VINs
@@ -93,10 +94,14 @@ def run_pipeline(
         fn()
         say(f"{name}: {time.perf_counter() - t:.0f} s")
 
-    city = CityConfig(
-        days=cfg.days, trips_per_day=cfg.trips_per_day, grid_size=cfg.grid, seed=cfg.city_seed
+    city = CityConfig.with_regime(
+        cfg.regime,
+        days=cfg.days,
+        trips_per_day=cfg.trips_per_day,
+        grid_size=cfg.grid,
+        seed=cfg.city_seed,
     )
-    city_fp = fingerprint({"city": asdict(city)})
+    city_fp = fingerprint({"city": city.settings()})
 
     def make_city() -> None:
         simulate_city(city, out, progress=progress)

@@ -14,11 +14,17 @@ Traffic (the truth, per day and slot): ``tt = free * (1 + congestion)`` where co
 - slot-to-slot noise, smooth in space and correlated in time (AR(1));
 - incidents: a blocked or slowed 3x3 area for 20-60 min, which no history predicts.
 The *pattern* (no day factors, no noise, no incidents) is what an experienced driver knows.
+
+Regimes (``CityConfig.regime``, ``REGIMES``) set how much of this there is: "calm" (weak
+peaks, slow waves, few incidents, little noise), "default" (the demo city), "volatile" (strong
+peaks whose hot ring spreads twice as fast, twice the incidents, more noise and day-to-day
+variation, and slower streets, so a trip spans more slots and what the map shows at departure
+is further from what the trip meets).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -29,6 +35,29 @@ from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.routing.graph import move_graph
 
+#: The traffic knobs of each regime (``CityConfig.regime``): CityConfig fields -> value.
+#: "default" is the demo city exactly (the fields' defaults).
+REGIMES: dict[str, dict[str, float]] = {
+    "calm": {
+        "peak_strength": 2.0,
+        "wave_speed": 0.7,
+        "incidents_per_day": 1.0,
+        "noise_sd": 0.06,
+        "demand_sd": 0.06,
+        "shift_sd_h": 0.1,
+        "trip_scale": 1.0,
+    },
+    "default": {},
+    "volatile": {
+        "peak_strength": 6.0,
+        "wave_speed": 2.0,
+        "incidents_per_day": 6.0,
+        "noise_sd": 0.2,
+        "demand_sd": 0.2,
+        "shift_sd_h": 0.35,
+        "trip_scale": 1.5,
+    },
+}
 #: The smallest grid side a city is made on.
 MIN_GRID = 6
 ARTERIAL_KMH = 60.0
@@ -55,6 +84,14 @@ class CityConfig:
     garbage: float = 0.001  # share of fixes replaced by garbage ((0,0) or a far jump)
     incidents_per_day: float = 3.0
     peak_strength: float = 4.0  # congestion factor at the heart of a peak
+    #: How fast a peak's hot ring spreads outward (1: over 1.2 h in the morning).
+    wave_speed: float = 1.0
+    noise_sd: float = 0.12  # slot-to-slot noise: sigma of the AR(1) log congestion
+    demand_sd: float = 0.12  # day-to-day demand level (lognormal sigma)
+    shift_sd_h: float = 0.2  # day-to-day shift of the peaks' timing, hours
+    trip_scale: float = 1.0  # free-flow times x this (> 1: trips span more slots)
+    #: The regime the knobs above came from (``REGIMES``; set by :meth:`with_regime`).
+    regime: str = "default"
 
     def __post_init__(self) -> None:
         """Refuse settings no city can be made of (CabbieError naming the option)."""
@@ -72,11 +109,34 @@ class CityConfig:
                 f"--naive-share {self.naive_share}: a share in [0, 1]",
             ),
             (self.slot_s > 0, f"slot {self.slot_s} s: must be positive"),
+            (
+                self.regime in REGIMES,
+                f"--regime {self.regime!r}: choose one of {', '.join(REGIMES)}",
+            ),
+            (self.wave_speed > 0 and self.trip_scale > 0, "wave speed and trip scale: > 0"),
             (0 <= self.seed < 2**32, f"--seed {self.seed}: need 0 .. {2**32 - 1}"),
         ]
         for ok, message in checks:
             if not ok:
                 raise CabbieError(message)
+
+    @classmethod
+    def with_regime(cls, regime: str, **settings: object) -> CityConfig:
+        """Return the config of ``settings`` with the traffic knobs of ``regime``
+        (CabbieError naming an unknown one)."""
+        if regime not in REGIMES:
+            raise CabbieError(f"--regime {regime!r}: choose one of {', '.join(REGIMES)}")
+        return cls(**{**settings, **REGIMES[regime], "regime": regime})  # type: ignore[arg-type]
+
+    def settings(self) -> dict[str, object]:
+        """Return every setting (the fingerprint of a city), less the regime knobs where they
+        are the default city's: they came later, and a city made before them stays valid."""
+        out = asdict(self)
+        if self.regime == "default":
+            for k in ("wave_speed", "noise_sd", "demand_sd", "shift_sd_h", "trip_scale", "regime"):
+                if out[k] == getattr(CityConfig, k):
+                    del out[k]
+        return out
 
     @property
     def n_slots(self) -> int:
@@ -131,7 +191,7 @@ def build_city(cfg: CityConfig) -> City:
 
     free = _free_flow(grid, passable, arterial, art_rows, art_cols)
     passable = _largest_component(free, passable)
-    free = _free_flow(grid, passable, arterial, art_rows, art_cols)
+    free = _free_flow(grid, passable, arterial, art_rows, art_cols) * cfg.trip_scale
 
     centres = [(0.5, 0.72), (0.45, 0.28), (0.3, 0.5)]  # east CBD, financial street, centre-north
     cent = [(f * (rows - 1), g * (cols - 1)) for f, g in centres]
@@ -235,9 +295,9 @@ def day_factors(cfg: CityConfig, city: City, rng: np.random.Generator) -> list[D
             )
         out.append(
             DayFactors(
-                float(rng.lognormal(0, 0.12)),
+                float(rng.lognormal(0, cfg.demand_sd)),
                 bool(rng.random() < 0.25),
-                float(rng.normal(0, 0.2)),
+                float(rng.normal(0, cfg.shift_sd_h)),
                 inc,
             )
         )
@@ -258,8 +318,8 @@ def congestion(
     evening = _ramp(t, 16.9, 17.6, 19.2)
     midday = 0.2 * np.exp(-(((t - 13.0) / 1.8) ** 2))
     # Ring radius (in 20x20-grid cells from the nearest district centre) grows with the peak.
-    front_m = 0.5 + 3.5 * np.clip((t - 8.0) / 1.2, 0, 1)
-    front_e = 0.5 + 4.0 * np.clip((t - 16.9) / 1.5, 0, 1)
+    front_m = 0.5 + 3.5 * np.clip((t - 8.0) * cfg.wave_speed / 1.2, 0, 1)
+    front_e = 0.5 + 4.0 * np.clip((t - 16.9) * cfg.wave_speed / 1.5, 0, 1)
     d = city.centre_dist
     zone_m = np.exp(-(((d - front_m) / 1.3) ** 2)) + 0.4 * np.exp(-((d / 1.5) ** 2))
     zone_e = np.exp(-(((d - front_e) / 1.5) ** 2)) + 0.4 * np.exp(-((d / 1.5) ** 2))
@@ -307,7 +367,7 @@ def true_maps(
         level = f.demand * (1.3 if f.rain else 1.0)
         for s, h in enumerate(hours):
             eps = gaussian_filter(rng.normal(0, 1, (8, rows, cols)), sigma=(0, 1, 1)) * 2.5
-            noise = 0.7 * noise + np.sqrt(1 - 0.49) * 0.12 * eps
+            noise = 0.7 * noise + np.sqrt(1 - 0.49) * cfg.noise_sd * eps
             cong = level * congestion(cfg, city, h, shift_h=f.shift_h) * np.exp(noise)
             for rr, cc, s0, n, factor in f.incidents:
                 if s0 <= s < s0 + n:
