@@ -140,9 +140,7 @@ def revisits(paths: list[np.ndarray]) -> np.ndarray:
     return np.array([len(np.unique(p)) < len(p) for p in paths], dtype=bool)
 
 
-def route_causes(
-    paths: list[np.ndarray], oracle: list[np.ndarray], cols: int
-) -> np.ndarray:
+def route_causes(paths: list[np.ndarray], oracle: list[np.ndarray], cols: int) -> np.ndarray:
     """Return per case the cause of a route's regret against the oracle's route: "wander",
     "corridor" or "near" (see ``CAUSES``; "" where either route is empty)."""
     out = np.full(len(paths), "", dtype=object)
