@@ -9,7 +9,9 @@ MaxEnt IRL and an untrained Simple-VIN, evaluated so the report names the defaul
 - sends ``--requests`` POST /route requests (random origin and destination among the driven
   cells, random departure on a test day) at each concurrency over keep-alive connections (a
   raw HTTP/1.1 client on asyncio, so the client costs little of the two cores); prints p50 /
-  p99 latency, requests/s and errors (anything but 200, or a broken connection);
+  p99 latency (end to end, measured by the client), requests/s, errors (anything but 200, or
+  a broken connection) and the CPU time per request of the server and of the client (Linux:
+  from /proc; what the two cores are spent on);
 - sends ``--batches`` POST /routes batches of ``--batch-size`` pairs, one at a time; prints
   routes/s, p50 / p99 per batch and errors;
 - the baseline, in the same run: the same requests answered in process by the same service
@@ -28,6 +30,7 @@ import argparse
 import asyncio
 import json
 import os
+import resource
 import signal
 import socket
 import subprocess
@@ -195,6 +198,21 @@ def start_server(run: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
     raise SystemExit("cabbie serve did not answer /health within 600 s")
 
 
+def cpu_s(pid: int) -> float:
+    """Return the CPU seconds (user + system) process ``pid`` has used; NaN without /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def own_cpu_s() -> float:
+    """Return the CPU seconds (user + system) this process has used."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def stop_server(proc: subprocess.Popen[bytes]) -> None:
     """Stop the server (SIGINT: uvicorn's clean shutdown; killed after 10 s)."""
     proc.send_signal(signal.SIGINT)
@@ -274,12 +292,15 @@ def main() -> None:
             asyncio.run(_load(port, b"/route", bodies[: min(200, n)], 4))  # warm up
             p50_at: dict[int, float] = {}
             for c in levels:
+                server, client = cpu_s(proc.pid), own_cpu_s()
                 lat, errors, wall = asyncio.run(_load(port, b"/route", bodies, c))
+                server, client = cpu_s(proc.pid) - server, own_cpu_s() - client
                 p50, p99 = stats(lat)
                 p50_at[c] = p50
                 print(
                     f"/route concurrency {c:>2}: {n} requests, p50 {p50:.2f} ms, "
-                    f"p99 {p99:.2f} ms, {n / wall:.0f} req/s, errors {errors}"
+                    f"p99 {p99:.2f} ms, {n / wall:.0f} req/s, errors {errors}; CPU per "
+                    f"request: server {server / n * 1000:.2f} ms, client {client / n * 1000:.2f} ms"
                 )
             lat, errors, wall = asyncio.run(_load(port, b"/routes", batches, 1))
             p50, p99 = stats(lat)
