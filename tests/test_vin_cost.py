@@ -13,7 +13,8 @@ from cabbie.routing.graph import static_route, times_to
 from cabbie.vin.demos import Demonstrations
 from cabbie.vin.model import (
     COST_FEATURES,
-    SOFT_MARGIN,
+    SOFT_EPS,
+    SOFT_FLOOR,
     SOFT_TEMPERATURE,
     VINConfig,
     action_mask,
@@ -231,7 +232,7 @@ def test_the_soft_planner_learns_through_the_maxent_route_model() -> None:
     with torch.no_grad():
         got = torch.softmax(logits_for(soft, rewards, demos, idx), dim=1).numpy()
     t = np.where(allowed, tt / TYPICAL_S, 0.0)
-    nats = np.maximum(t / SOFT_TEMPERATURE, np.log(8.0) + SOFT_MARGIN)
+    nats = np.maximum(t / SOFT_TEMPERATURE, SOFT_FLOOR + SOFT_EPS)
     cost = torch.from_numpy(np.where(allowed, nats, BIG)[None].repeat(2, 0).astype(np.float32))
     goal = goal_mask(torch.tensor(dests), ROWS, COLS)
     v, _ = iterate_values(cost, goal, temperature=1.0, iters=200, tol=1e-6)

@@ -38,13 +38,12 @@ from torch.nn import functional
 
 from cabbie.errors import CabbieError
 from cabbie.run import write_npz
-from cabbie.vin.values import BIG
+from cabbie.vin.values import BIG, inverse_softplus
 
 #: The method's name in ROUTERS, results.json and RUN/maxent/<name>.
 METHOD = "maxent-irl"
 LABEL = "MaxEnt IRL"
 _EPS = 1e-2  # the smallest argument of the inverse softplus (nats)
-_LINEAR = 20.0  # softplus(x) = x beyond this, in float32 (torch's softplus threshold too)
 
 
 class MaxEntError(CabbieError):
@@ -100,13 +99,6 @@ class MaxEntConfig:
             return cls(**d)
         except TypeError as exc:
             raise MaxEntError(f"not a maxent config ({exc})") from None
-
-
-def inverse_softplus(y: torch.Tensor) -> torch.Tensor:
-    """Return x with softplus(x) = y (y > 0), computed stably (x = y where they agree in
-    float32, without the denormal numbers of exp(-y) for a large y)."""
-    small = y.clamp(max=_LINEAR)
-    return torch.where(y < _LINEAR, small + torch.log(-torch.expm1(-small)), y)
 
 
 class MaxEntCost(nn.Module):

@@ -27,7 +27,7 @@ from torch import nn
 from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
 from cabbie.maps import TYPICAL_S
-from cabbie.vin.values import BIG, neighbour_values, soft_values
+from cabbie.vin.values import BIG, inverse_softplus, neighbour_values, soft_values
 
 #: The planners a VIN can be built on (``VINConfig.planner``).
 PLANNERS = ("learned", "cost", "soft")
@@ -39,6 +39,8 @@ COST_PLANNERS = ("cost", "soft")
 #: soft values finite (:mod:`cabbie.vin.values`).
 SOFT_TEMPERATURE = 0.1
 SOFT_MARGIN = 0.25
+SOFT_FLOOR = math.log(8.0) + SOFT_MARGIN
+SOFT_EPS = 1e-2  # nats: the smallest argument of the inverse softplus
 #: What a VIN is told about the traffic now (``VINConfig.current``): "last", the last complete
 #: slot's GPS map (what a router can know); the information ceilings "own", the departure
 #: slot's own GPS map (built from the very trips imitated), and "true", the last complete
@@ -254,10 +256,15 @@ class CostVIN(nn.Module):
     moves under the MaxEnt route model (Ziebart et al. 2008): in training mode the logits are
     ``-(c(s, a) + V(s + a))`` with V the *soft* minimum over all routes (log-sum-exp backups,
     implicit fixed-point gradient, :func:`cabbie.vin.values.soft_values`), so every route near
-    the best one carries learning signal, where a hard max sends it along one. Costs are then in
-    nats, ``max(cost * exp(log_temp) / SOFT_TEMPERATURE, ln 8 + SOFT_MARGIN)``; in eval mode
-    (routing, ranking) the values are hard backups on those costs, so the route is the cheapest
-    under the learned costs, as for the hard planner.
+    the best one carries learning signal, where a hard max sends it along one. Costs are in nats,
+    MaxEnt IRL's form (``maxent.model``): ``floor + softplus(isp(t / SOFT_TEMPERATURE - floor)
+    + z)`` with ``floor = ln 8 + SOFT_MARGIN`` (soft values stay finite), ``isp`` the inverse
+    softplus and ``z`` the convolution of the features and the log times of the maps (so it may
+    bend the time scale: the drivers trust a GPS time less than its face value) plus the
+    per-move prior; at initialisation (z = 0) the cost is the time in units of
+    ``SOFT_TEMPERATURE`` typical moves. In eval mode (routing, ranking) the values are hard
+    backups on those costs, so the route is the cheapest under the learned costs, as for the
+    hard planner.
     """
 
     shift: torch.Tensor  # [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a
@@ -265,7 +272,9 @@ class CostVIN(nn.Module):
     def __init__(self, cfg: VINConfig, *, double: bool, soft: bool = False) -> None:
         super().__init__()
         self.cfg, self.two_maps, self.soft = cfg, double, soft
-        self.features = nn.Conv2d(8 * COST_FEATURES, 8, 3, padding=1, padding_mode="replicate")
+        # The soft planner also sees the log times of its maps (it may bend the time scale).
+        n_in = 8 * COST_FEATURES + (8 * (1 + double) if soft else 0)
+        self.features = nn.Conv2d(n_in, 8, 3, padding=1, padding_mode="replicate")
         with torch.no_grad():
             self.features.weight.zero_()
             if self.features.bias is not None:
@@ -289,8 +298,15 @@ class CostVIN(nn.Module):
                 raise ValueError("a double model needs the predicted map")
             w = torch.sigmoid(self.mix)
             t = w * t + (1 - w) * r_pred[:, :8]
-        z = self.features(_features(r_cur)) + self.prior
-        return t * torch.exp(_log_factor(z))
+        if not self.soft:
+            z = self.features(_features(r_cur)) + self.prior
+            return t * torch.exp(_log_factor(z))
+        logs = [_log_time(r_cur)] + (
+            [_log_time(r_pred)] if self.two_maps and r_pred is not None else []
+        )
+        z = self.features(torch.cat([_features(r_cur), *logs], dim=1)) + self.prior
+        base = (t * torch.exp(self.log_temp) / SOFT_TEMPERATURE - SOFT_FLOOR).clamp(min=SOFT_EPS)
+        return SOFT_FLOOR + nn.functional.softplus(inverse_softplus(base) + z)
 
     def values(
         self, cost: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None
@@ -326,18 +342,13 @@ class CostVIN(nn.Module):
         if not self.soft:
             q, _ = self.values(cost, goal, allowed)
             return _mask(q * torch.exp(self.log_temp), allowed)
-        nats = self.nats(cost)
+        nats = cost
         if self.training:
             return _mask(self.soft_q(nats, goal, allowed), allowed)
         # Hard backups on the nats in typical moves (the same routes; values stay far from
         # UNREACHABLE however sharp the learned temperature).
-        q, _ = self.values(nats * (SOFT_TEMPERATURE * torch.exp(-self.log_temp)), goal, allowed)
+        q, _ = self.values(nats * SOFT_TEMPERATURE, goal, allowed)
         return _mask(q, allowed)
-
-    def nats(self, cost: torch.Tensor) -> torch.Tensor:
-        """Return the soft planner's move costs in nats (see the class doc)."""
-        floor = math.log(8.0) + SOFT_MARGIN
-        return (cost * torch.exp(self.log_temp) / SOFT_TEMPERATURE).clamp(min=floor)
 
     def soft_q(
         self, nats: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None
@@ -356,6 +367,11 @@ def _log_factor(z: torch.Tensor) -> torch.Tensor:
     up = COST_FACTOR_UP * torch.tanh(z / COST_FACTOR_UP)
     down = COST_FACTOR_DOWN * torch.tanh(z / COST_FACTOR_DOWN)
     return torch.where(z > 0, up, down)
+
+
+def _log_time(r: torch.Tensor) -> torch.Tensor:
+    """Return the log of the 8 move times of an input (in typical moves; 0 where masked)."""
+    return torch.log(r[:, :8].clamp(min=0.05))
 
 
 def _features(r: torch.Tensor) -> torch.Tensor:

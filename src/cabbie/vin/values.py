@@ -35,6 +35,15 @@ from cabbie.grid import DIRECTION_OFFSETS, DIRECTION_STEPS
 BIG = 1e6
 #: Exponents below -UNDERFLOW count as 0 (float32 would go denormal, which is slow, then 0).
 UNDERFLOW = 80.0
+#: softplus(x) = x beyond this, in float32 (torch's softplus threshold too).
+_LINEAR = 20.0
+
+
+def inverse_softplus(y: torch.Tensor) -> torch.Tensor:
+    """Return x with softplus(x) = y (y > 0), computed stably (x = y where they agree in
+    float32, without the denormal numbers of exp(-y) for a large y)."""
+    small = y.clamp(max=_LINEAR)
+    return torch.where(y < _LINEAR, small + torch.log(-torch.expm1(-small)), y)
 
 
 def neighbour_values(v: torch.Tensor) -> torch.Tensor:
