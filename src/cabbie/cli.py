@@ -575,7 +575,7 @@ def _pipeline(out: Path, name: str, **overrides: Any) -> None:
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Run directory.")] = Path("runs/demo"),
     seeds: Annotated[
-        int, typer.Option(min=1, help="Training seeds per cost-planner VIN (paper-faithful: 1).")
+        int, typer.Option(min=1, help="Training seeds per soft-planner VIN (paper-faithful: 1).")
     ] = _DEMO.seeds,
     city_seed: Annotated[
         int, typer.Option(help="Seed of the built-in city (0: the demo city; see docs/results.md).")

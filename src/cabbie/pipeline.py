@@ -33,17 +33,18 @@ class PipelineConfig:
 
     forecasts: tuple[str, ...] = ("ha", "gp", "lstm")
     forecast_preset: str = "default"
-    #: (model, forecast, planner): the paper-faithful VINs ("learned") and the cost planner's.
+    #: (model, forecast, planner): the paper-faithful VINs ("learned") and the best planner's
+    #: ("soft"; the hard "cost" planner stays one `cabbie train --planner cost` away).
     vins: tuple[tuple[str, str, str], ...] = (
         ("simple", "lstm", "learned"),
         ("double", "lstm", "learned"),
         ("double", "gp", "learned"),
-        ("simple", "lstm", "cost"),
-        ("double", "lstm", "cost"),
-        ("double", "gp", "cost"),
+        ("simple", "lstm", "soft"),
+        ("double", "lstm", "soft"),
+        ("double", "gp", "soft"),
     )
     vin_preset: str = "demo"
-    seeds: int = 2  # training seeds of the cost planner's models
+    seeds: int = 1  # training seeds of the soft planner's models
     learned_seeds: int = 1  # of the paper-faithful models
     days: int = 21
     trips_per_day: int = 2400
@@ -66,7 +67,7 @@ PIPELINES = {
         forecasts=("last", "yesterday", "ha", "gp", "lstm", "convlstm"),
         vins=(
             *PipelineConfig.vins,  # the demo's, then the cost planner on every other forecast
-            *(("double", fc, "cost") for fc in ("ha", "last", "yesterday", "convlstm")),
+            *(("double", fc, "soft") for fc in ("ha", "last", "yesterday", "convlstm")),
         ),
         seeds=3,
         learned_seeds=3,

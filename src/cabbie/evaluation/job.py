@@ -54,7 +54,7 @@ PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
     "gp-vin": (50.3, 72.8, 99.7, 61.6),
 }
 #: The method every other is compared with (paired bootstrap): the first of these that ran.
-REFERENCES = ("lstm-vin-cost", "lstm-vin")
+REFERENCES = ("lstm-vin-soft", "lstm-vin-cost", "lstm-vin")
 PERIODS = ("all", "peak", "offpeak")
 METRICS = ("top1", "top2", "success", "saved", "td_saved", "regret")
 #: The distribution of each router's routes, per period (``summarize``).

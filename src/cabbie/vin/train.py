@@ -99,6 +99,15 @@ PRESETS = {
     # `make demo`: three seeds of three models in a few minutes on two cores.
     "demo": TrainConfig(vin=VINConfig(k=20), epochs=3, batch=256, lr=3e-3, max_train_demos=12_000),
 }
+#: The soft planner's presets: an epoch of soft backups (implicit gradient, no unrolled
+#: iterations) costs a third of a hard one, so the same time buys more demonstrations; its
+#: per-move prior takes larger steps. Chosen on the demo city seed (validation top-1, and the
+#: regret of 2,000 of its test trips), never on the unseen seeds (docs/results.md).
+SOFT_PRESETS = {
+    "paper": PRESETS["paper"],
+    "fast": replace(PRESETS["fast"], epochs=6, prior_lr=0.05),
+    "demo": replace(PRESETS["demo"], epochs=5, max_train_demos=30_000, prior_lr=0.05),
+}
 
 
 @dataclass(frozen=True)
@@ -183,7 +192,7 @@ def make_job(
         raise CabbieError(f"--current {current}: only with --split days")
     if not 0 <= seed < 2**32:  # what numpy's and torch's generators accept
         raise CabbieError(f"--seed {seed}: need 0 .. {2**32 - 1}")
-    cfg = replace(PRESETS[preset], seed=seed)
+    cfg = replace((SOFT_PRESETS if planner == "soft" else PRESETS)[preset], seed=seed)
     cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
     cfg = replace(cfg, vin=replace(cfg.vin, current=current))
     the_run = run if isinstance(run, Run) else Run(run)
