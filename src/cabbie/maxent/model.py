@@ -38,7 +38,7 @@ from torch.nn import functional
 
 from cabbie.errors import CabbieError
 from cabbie.run import write_npz
-from cabbie.vin.values import BIG, inverse_softplus
+from cabbie.vin.values import BIG, above_floor
 
 #: The method's name in ROUTERS, results.json and RUN/maxent/<name>.
 METHOD = "maxent-irl"
@@ -125,7 +125,7 @@ class MaxEntCost(nn.Module):
         ts = torch.where(ok, t, torch.full_like(t, self.typical_s)).clamp(min=1.0)
         base = ts / self.scale_s * torch.exp(self.log_scale)
         z = (
-            inverse_softplus((base - self.min_cost).clamp(min=_EPS))
+            above_floor(base, self.min_cost, _EPS)
             + self.w_log * torch.log(ts / self.typical_s)
             + self.w_blank * blank
             + self.w_dir.view(8, 1, 1)

@@ -27,7 +27,7 @@ from torch import nn
 from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
 from cabbie.maps import TYPICAL_S
-from cabbie.vin.values import BIG, inverse_softplus, neighbour_values, soft_values
+from cabbie.vin.values import BIG, above_floor, neighbour_values, soft_values
 
 #: The planners a VIN can be built on (``VINConfig.planner``).
 PLANNERS = ("learned", "cost", "soft")
@@ -252,19 +252,18 @@ class CostVIN(nn.Module):
     where routes are short. The logits are Q times a learned inverse temperature, which sharpens
     the imitation loss without changing any route.
 
-    ``soft=True`` (planner "soft") trains the same costs by maximum likelihood of the drivers'
-    moves under the MaxEnt route model (Ziebart et al. 2008): in training mode the logits are
-    ``-(c(s, a) + V(s + a))`` with V the *soft* minimum over all routes (log-sum-exp backups,
-    implicit fixed-point gradient, :func:`cabbie.vin.values.soft_values`), so every route near
-    the best one carries learning signal, where a hard max sends it along one. Costs are in nats,
-    MaxEnt IRL's form (``maxent.model``): ``floor + softplus(isp(t / SOFT_TEMPERATURE - floor)
-    + z)`` with ``floor = ln 8 + SOFT_MARGIN`` (soft values stay finite), ``isp`` the inverse
-    softplus and ``z`` the convolution of the features and the log times of the maps (so it may
-    bend the time scale: the drivers trust a GPS time less than its face value) plus the
-    per-move prior; at initialisation (z = 0) the cost is the time in units of
-    ``SOFT_TEMPERATURE`` typical moves. In eval mode (routing, ranking) the values are hard
-    backups on those costs, so the route is the cheapest under the learned costs, as for the
-    hard planner.
+    ``soft=True`` (planner "soft") trains the same costs by maximum likelihood of the drivers' moves
+    under the MaxEnt route model (Ziebart et al. 2008): in training mode the logits are ``-(c(s, a)
+    + V(s + a))`` with V the *soft* minimum over all routes (log-sum-exp backups, implicit
+    fixed-point gradient, :func:`cabbie.vin.values.soft_values`), so every route near the best one
+    carries learning signal, where a hard max sends it along one. Costs are in nats, MaxEnt IRL's
+    form (``maxent.model``): ``floor + softplus(isp(t e^log_temp / SOFT_TEMPERATURE - floor) + z)``
+    (``log_temp``: a learned temperature) with ``floor = ln 8 + SOFT_MARGIN`` (soft values stay
+    finite), ``isp`` the inverse softplus and ``z`` the convolution of the features and the log
+    times of the maps (so it may bend the time scale: the drivers trust a GPS time less than its
+    face value) plus the per-move prior; at initialisation (z = 0) the cost is the time in units of
+    ``SOFT_TEMPERATURE`` typical moves. In eval mode (routing, ranking) the values are hard backups
+    on those costs, so the route is the cheapest under the learned costs, as for the hard planner.
     """
 
     shift: torch.Tensor  # [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a
@@ -305,8 +304,8 @@ class CostVIN(nn.Module):
             [_log_time(r_pred)] if self.two_maps and r_pred is not None else []
         )
         z = self.features(torch.cat([_features(r_cur), *logs], dim=1)) + self.prior
-        base = (t * torch.exp(self.log_temp) / SOFT_TEMPERATURE - SOFT_FLOOR).clamp(min=SOFT_EPS)
-        return SOFT_FLOOR + nn.functional.softplus(inverse_softplus(base) + z)
+        base = t * torch.exp(self.log_temp) / SOFT_TEMPERATURE
+        return SOFT_FLOOR + nn.functional.softplus(above_floor(base, SOFT_FLOOR, SOFT_EPS) + z)
 
     def values(
         self, cost: torch.Tensor, goal: torch.Tensor, allowed: torch.Tensor | None
@@ -342,12 +341,11 @@ class CostVIN(nn.Module):
         if not self.soft:
             q, _ = self.values(cost, goal, allowed)
             return _mask(q * torch.exp(self.log_temp), allowed)
-        nats = cost
         if self.training:
-            return _mask(self.soft_q(nats, goal, allowed), allowed)
+            return _mask(self.soft_q(cost, goal, allowed), allowed)
         # Hard backups on the nats in typical moves (the same routes; values stay far from
         # UNREACHABLE however sharp the learned temperature).
-        q, _ = self.values(nats * SOFT_TEMPERATURE, goal, allowed)
+        q, _ = self.values(cost * SOFT_TEMPERATURE, goal, allowed)
         return _mask(q, allowed)
 
     def soft_q(

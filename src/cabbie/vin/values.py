@@ -46,6 +46,13 @@ def inverse_softplus(y: torch.Tensor) -> torch.Tensor:
     return torch.where(y < _LINEAR, small + torch.log(-torch.expm1(-small)), y)
 
 
+def above_floor(base: torch.Tensor, floor: float, eps: float) -> torch.Tensor:
+    """Return ``inverse_softplus(max(base - floor, eps))``: a cost ``base`` as the argument of
+    ``floor + softplus(.)`` (the learned cost form of MaxEnt IRL and the soft planner; it gives
+    back ``max(base, floor + eps)`` before anything is added)."""
+    return inverse_softplus((base - floor).clamp(min=eps))
+
+
 def neighbour_values(v: torch.Tensor) -> torch.Tensor:
     """Return [G, 8, R, C]: the value ``v[G, R, C]`` of the neighbour in each direction
     (``BIG`` off the map)."""
