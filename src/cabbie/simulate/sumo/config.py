@@ -1,0 +1,94 @@
+"""The settings of a SUMO scenario (``cabbie simulate sumo``), validated at the boundary."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from cabbie.errors import CabbieError
+
+#: The built-in city's place and time zone: the same grid settings apply to both.
+BBOX = "beijing-4th-ring"
+TZ = "Asia/Shanghai"
+SPIDER = "spider"
+
+
+@dataclass(frozen=True)
+class SumoConfig:
+    """Shape of a SUMO scenario (deterministic for a seed, up to SUMO's own version)."""
+
+    days: int = 15
+    seed: int = 0
+    net: str = SPIDER  # "spider" or a path to a .net.xml / .osm file
+    bbox: str = BBOX  # where the spider (or a net without projection) is placed; the grid's box
+    grid_size: tuple[int, int] = (20, 20)
+    start_date: str = "2026-03-02"  # a Monday; only weekdays are simulated
+    hours: tuple[float, float] = (8.0, 20.0)
+    slot_s: int = 1200
+    warmup_s: float = 1800.0  # simulated before hours[0], so the roads are loaded at the start
+    micro: bool = False  # microscopic simulation instead of the mesoscopic default
+    background_per_day: int = 24000  # background vehicles on an average day
+    fares_per_day: int = 2400  # taxi fares (occupied trips) on an average day
+    fares_per_taxi: int = 8  # fleet size = fares_per_day / this
+    # The spider: arms, rings, ring spacing (m); every 3rd arm and rings 3 and 6 are arterials.
+    spider_arms: int = 12
+    spider_rings: int = 8
+    spider_spacing_m: float = 1050.0
+    morning_share: float = 0.3  # of the day's trips: inbound around 08:30
+    evening_share: float = 0.3  # outbound around 18:00
+    demand_sd: float = 0.1  # day-to-day demand level (lognormal sigma)
+    shift_sd_h: float = 0.2  # day-to-day shift of the peaks' timing, hours
+    incidents_per_day: float = 3.0  # Poisson mean; an incident lasts 20-60 min
+    incident_speed: float = 1.5  # m/s on the closed stretch (a capacity drop)
+    replan_s: float = 300.0  # taxis re-plan this often on what they know and see
+    fix_interval_s: float = 30.0
+    gps_noise_m: float = 15.0
+    dropout: float = 0.02  # share of fixes lost
+    garbage: float = 0.001  # share of fixes replaced by garbage ((0,0) or a far jump)
+
+    def __post_init__(self) -> None:
+        """Refuse settings no scenario can be made of (CabbieError naming the option)."""
+        h0, h1 = self.hours
+        checks = [
+            (self.days >= 1, f"--days {self.days}: need at least 1"),
+            (0 <= self.seed < 2**31, f"--seed {self.seed}: need 0 .. {2**31 - 1}"),
+            (0 <= h0 < h1 <= 24, f"hours {h0}-{h1}: need 0 <= start < end <= 24"),
+            (self.slot_s > 0, f"slot {self.slot_s} s: must be positive"),
+            (self.background_per_day >= 0, "--background: need >= 0 vehicles a day"),
+            (self.fares_per_day >= 1, f"--fares {self.fares_per_day}: need at least 1 a day"),
+            (self.fares_per_taxi >= 1, "fares per taxi: need at least 1"),
+            (
+                self.spider_arms >= 3 and self.spider_rings >= 2,
+                f"spider {self.spider_arms} arms x {self.spider_rings} rings: need >= 3 x 2",
+            ),
+            (self.morning_share + self.evening_share <= 1, "peak shares: must add up to <= 1"),
+            (self.replan_s > 0 and self.fix_interval_s > 0, "re-plan and fix intervals: > 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise CabbieError(message)
+
+    @property
+    def begin_s(self) -> float:
+        """Return the simulation's start, seconds after local midnight (warm-up included)."""
+        return max(0.0, self.hours[0] * 3600 - self.warmup_s)
+
+    @property
+    def end_s(self) -> float:
+        """Return the simulation's end, seconds after local midnight."""
+        return self.hours[1] * 3600
+
+    @property
+    def n_slots(self) -> int:
+        """Return the number of slots of a day's hours."""
+        return round((self.hours[1] - self.hours[0]) * 3600 / self.slot_s)
+
+    @property
+    def fleet(self) -> int:
+        """Return the number of taxis."""
+        return max(1, self.fares_per_day // self.fares_per_taxi)
+
+    def settings(self) -> dict[str, object]:
+        """Return every setting but the number of days (the fingerprint of one day's run)."""
+        out = asdict(self)
+        del out["days"]
+        return out
