@@ -259,6 +259,47 @@ def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
         _print_scenario(summary["report"], out)
 
 
+@simulate_app.command("sumo")
+def simulate_sumo_cmd(
+    out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
+    net: Annotated[
+        str, typer.Option(help="'spider' (a ring-and-radial city) or a .net.xml / .osm file.")
+    ] = "spider",
+    days: Annotated[int, typer.Option(help="Weekdays to simulate (08-20).")] = 15,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    micro: Annotated[bool, typer.Option("--micro", help="Microscopic, not mesoscopic.")] = False,
+    background: Annotated[int, typer.Option(help="Background vehicles a day.")] = 24000,
+    fares: Annotated[int, typer.Option(help="Taxi fares (the demonstrations) a day.")] = 2400,
+    grid: Annotated[str, typer.Option(help="ROWSxCOLS over the built-in city's bbox.")] = "20x20",
+) -> None:
+    """Simulate a SUMO city (needs the `sumo` extra): taxi GPS and true maps, ingested into RUN;
+    days already simulated in RUN with the same settings are kept."""
+    from cabbie.grid import parse_size
+    from cabbie.simulate.sumo.tools import require_sumo
+
+    require_sumo()
+    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.scenario import simulate_sumo
+
+    cfg = SumoConfig(
+        days=days,
+        seed=seed,
+        net=net,
+        micro=micro,
+        background_per_day=background,
+        fares_per_day=fares,
+        grid_size=parse_size(grid),
+    )
+    with _bars() as tick:
+        s = simulate_sumo(cfg, out, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))
+    console.print(
+        f"simulated {s['fares']:,} taxi fares ({s['fixes']:,} GPS fixes) among "
+        f"{s['background_vehicles']:,} background vehicles over {days} weekdays, {s['model']}: "
+        f"{s['vehicle_updates_per_s']:,.0f} vehicle-updates/s; truth in {out / 'truth'}"
+    )
+    print_summary(read_manifest(out), console)
+
+
 def _print_scenario(rep: dict[str, Any], out: Path) -> None:
     p, h = rep["predictors"], rep["headroom"]
     table = Table(title="scenario: is the prediction question real?")
