@@ -268,7 +268,7 @@ def simulate_sumo_cmd(
     days: Annotated[int, typer.Option(help="Weekdays to simulate (08-20).")] = 15,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     micro: Annotated[bool, typer.Option("--micro", help="Microscopic, not mesoscopic.")] = False,
-    background: Annotated[int, typer.Option(help="Background vehicles a day.")] = 24000,
+    background: Annotated[int, typer.Option(help="Background vehicles a day.")] = 44000,
     fares: Annotated[int, typer.Option(help="Taxi fares (the demonstrations) a day.")] = 2400,
     grid: Annotated[str, typer.Option(help="ROWSxCOLS over the built-in city's bbox.")] = "20x20",
 ) -> None:

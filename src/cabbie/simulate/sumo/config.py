@@ -26,15 +26,15 @@ class SumoConfig:
     slot_s: int = 1200
     warmup_s: float = 1800.0  # simulated before hours[0], so the roads are loaded at the start
     micro: bool = False  # microscopic simulation instead of the mesoscopic default
-    background_per_day: int = 24000  # background vehicles on an average day
+    background_per_day: int = 44000  # background vehicles on an average day
     fares_per_day: int = 2400  # taxi fares (occupied trips) on an average day
     fares_per_taxi: int = 8  # fleet size = fares_per_day / this
     # The spider: arms, rings, ring spacing (m); every 3rd arm and rings 3 and 6 are arterials.
     spider_arms: int = 12
     spider_rings: int = 8
     spider_spacing_m: float = 1050.0
-    morning_share: float = 0.3  # of the day's trips: inbound around 08:30
-    evening_share: float = 0.3  # outbound around 18:00
+    morning_share: float = 0.4  # of the day's trips: inbound around 08:30
+    evening_share: float = 0.4  # outbound around 18:00
     demand_sd: float = 0.1  # day-to-day demand level (lognormal sigma)
     shift_sd_h: float = 0.2  # day-to-day shift of the peaks' timing, hours
     incidents_per_day: float = 3.0  # Poisson mean; an incident lasts 20-60 min

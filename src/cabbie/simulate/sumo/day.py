@@ -25,10 +25,16 @@ from cabbie.progress import Progress
 from cabbie.simulate.sumo.config import SumoConfig
 from cabbie.simulate.sumo.demand import DayFactors, Trips
 from cabbie.simulate.sumo.fleet import anticipate
-from cabbie.simulate.sumo.network import Network
+from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.truth import read_edge_data
 
 FloatArray = npt.NDArray[np.float64]
+#: Mesoscopic headways (s): SUMO's defaults x 1.6, so a lane carries about 2,000 vehicles an
+#: hour (the defaults give 3,200, far above a city street's).
+MESO_HEADWAYS = (
+    *("--meso-tauff", "1.81", "--meso-taufj", "1.81"),
+    *("--meso-taujf", "2.77", "--meso-taujj", "2.24"),
+)
 #: Slots ahead whose expected times a re-plan refreshes (today's deviation has faded after).
 AHEAD = 6
 
@@ -86,11 +92,11 @@ def sumo_args(
         "--begin", f"{cfg.begin_s:.0f}",
         "--end", f"{cfg.end_s:.0f}",
         "--seed", str(seed),
-        "--no-step-log", "--no-warnings", "--ignore-route-errors",
+        "--no-step-log", "--no-warnings", "--ignore-route-errors", "--duration-log.disable",
         "--time-to-teleport", "300",
     ]  # fmt: skip
     if not cfg.micro:
-        args += ["--mesosim"]
+        args += ["--mesosim", "--meso-junction-control", *MESO_HEADWAYS]
     return args
 
 

@@ -1,8 +1,8 @@
 """Background traffic: time-varying OD, its equilibrium routes, the daily replay, incidents.
 
 - OD: a share ``cfg.morning_share`` of the day's trips goes *inbound* (an edge in the outer
-  zone, beyond 60% of the net's radius, to one in the centre, within 35%) around 08:30 (sd 36
-  min), ``cfg.evening_share`` outbound around 18:00 (sd 42 min), the rest between any two edges
+  zone, beyond 60% of the net's radius, to one in the centre, within 35%) around 08:30 (sd 27
+  min), ``cfg.evening_share`` outbound around 18:00 (sd 30 min), the rest between any two edges
   at a uniform time.
 - Equilibrium, once per day type (weekdays: one): ``marouter`` (SUMO's macroscopic assignment,
   stochastic user equilibrium, half-hour intervals, up to 3 routes per trip) routes a template
@@ -28,13 +28,13 @@ import numpy as np
 import numpy.typing as npt
 
 from cabbie.simulate.sumo.config import SumoConfig
-from cabbie.simulate.sumo.network import Network
+from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.tools import run_tool
 
 #: The template day holds this many times the average demand, so a day can be thinned to it.
 HEADROOM = 1.3
-MORNING_H, MORNING_SD_H = 8.5, 0.6
-EVENING_H, EVENING_SD_H = 18.0, 0.7
+MORNING_H, MORNING_SD_H = 8.5, 0.45
+EVENING_H, EVENING_SD_H = 18.0, 0.5
 INNER, OUTER = 0.35, 0.6  # zone limits, shares of the net's largest radius
 ASSIGN_INTERVAL_S = 1800
 

@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from cabbie.simulate.sumo.config import SumoConfig
 from cabbie.simulate.sumo.demand import DayFactors, Trips, od_trips
-from cabbie.simulate.sumo.network import Network
+from cabbie.simulate.sumo.roads import Network
 
 FloatArray = npt.NDArray[np.float64]
 _M_PER_DEG = 111_195.0

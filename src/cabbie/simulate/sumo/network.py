@@ -17,50 +17,22 @@ import math
 import re
 import shutil
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
 from pathlib import Path
 
 import libsumo
 import numpy as np
-import numpy.typing as npt
 
 from cabbie.errors import CabbieError
 from cabbie.grid import Grid
 from cabbie.simulate.sumo.config import SPIDER, SumoConfig
+from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.tools import run_tool
 
-ARTERIAL = {"numLanes": "3", "speed": "19.44", "priority": "3", "type": "arterial"}
+ARTERIAL = {"numLanes": "2", "speed": "19.44", "priority": "3", "type": "arterial"}
 LOCAL = {"numLanes": "1", "speed": "11.11", "priority": "1", "type": "local"}
 #: Edge geometry is cut into pieces of at most this length (m) to be put into grid cells.
 PIECE_M = 50.0
 _EARTH_M_PER_DEG = 6_371_000.0 * math.pi / 180.0
-
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
-
-
-@dataclass(frozen=True)
-class Network:
-    """The drivable edges of a net and their geometry in lon/lat (pieces of <= PIECE_M)."""
-
-    edges: tuple[str, ...]
-    length: FloatArray  # m
-    speed: FloatArray  # m/s, the edge's limit
-    lanes: IntArray
-    radius: FloatArray  # distance of the edge's midpoint from the net's centre, m
-    end_lon: FloatArray  # where the edge ends (a fare dropped off there)
-    end_lat: FloatArray
-    piece_edge: IntArray  # edge index of each piece
-    piece_lon: FloatArray  # midpoint of each piece
-    piece_lat: FloatArray
-    piece_east: FloatArray  # unit heading of each piece (east, north)
-    piece_north: FloatArray
-    piece_len: FloatArray  # m
-
-    @property
-    def free_time(self) -> FloatArray:
-        """Return each edge's free-flow travel time (length / speed limit), s."""
-        return self.length / self.speed
 
 
 def build_net(cfg: SumoConfig, folder: Path) -> Path:

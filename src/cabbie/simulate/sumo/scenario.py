@@ -36,7 +36,8 @@ from cabbie.simulate.sumo.day import DayResult, simulate_day
 from cabbie.simulate.sumo.demand import Equilibrium, day_factors, equilibrium, replay
 from cabbie.simulate.sumo.files import SumoRun
 from cabbie.simulate.sumo.fleet import fares, gps, history
-from cabbie.simulate.sumo.network import Network, build_net, read_network
+from cabbie.simulate.sumo.network import build_net, read_network
+from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.truth import move_times
 from cabbie.timezone import local_to_utc
 

@@ -1,16 +1,19 @@
 """SUMO's edge travel times -> the grid's true maps (the built-in city's truth format).
 
-A move (cell, direction) exists where both cells hold road (at least ``MIN_ROAD_M`` of drivable
-edges); its true time is the distance between the two cells' centres times the *pace* (s per
-metre of progress in that direction) of the cell's roads:
+A cell's *roads* are the edges with at least ``MIN_ROAD_M`` of their geometry in it (geometry
+cut into pieces of <= 50 m, each put into the cell of its midpoint); a cell with a road is
+passable, and a move (cell, direction) exists where both cells are passable. Its true time in a
+slot is the distance between the two cells' centres times the pace (s per metre of progress
+that way) of the best road for it:
 
-    pace(c, d) = sum_p w_p (t_p / L_p) / max(cos a_p, 0.5) / sum_p w_p,  w_p = L_p max(cos a_p, 0)
+    time(c, d) = D_d * min_e  pace_e / cos_e(c, d)     over roads e of c with cos_e >= 0.5
 
-over the pieces p of road in cell c (edge geometry cut into <= 50 m; t_p / L_p is its edge's
-travel time per metre in that slot, a_p the angle between the piece's heading and direction d).
-Roads heading the move's way weigh most, a road at 60 degrees or more counts as half as fast in
-that direction; where no road in the cell heads within 90 degrees of d, the pace is twice the
-cell's length-weighted mean pace (a detour). Slot times come from SUMO's ``edgeData``
+where pace_e is the edge's travel time in that slot over its length and cos_e the
+length-weighted mean cosine between the edge's heading in the cell and direction d (a road
+within 60 degrees of the move's way; one at 45 degrees needs 1.41 m per metre of progress).
+Where no road of the cell heads within 60 degrees of d, the best road's pace counts double (a
+detour). This is what a driver who knows the roads needs to cross the cell that way, and what
+GPS-matched traverse times measure on average. Slot times come from SUMO's ``edgeData``
 (``traveltime``: mean over the slot's vehicles, queues at the edge's end included); an edge no
 vehicle used in a slot takes its free-flow time.
 """
@@ -24,10 +27,14 @@ import numpy as np
 import numpy.typing as npt
 
 from cabbie.grid import DIRECTION_OFFSETS, Grid
-from cabbie.simulate.sumo.network import Network
+from cabbie.simulate.sumo.roads import Network
 
-#: Road length (m) a cell needs to be passable.
+#: Length (m) of an edge in a cell for it to be one of the cell's roads.
 MIN_ROAD_M = 50.0
+#: A road counts for a direction when its heading is within 60 degrees of it.
+MIN_COS = 0.5
+#: Pace factor of a move no road of the cell heads towards (a detour).
+DETOUR = 2.0
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -57,32 +64,40 @@ def move_times(grid: Grid, net: Network, tt: FloatArray) -> FloatArray:
     inside = grid.contains(net.piece_lon, net.piece_lat)
     row, col = grid.cell_of(net.piece_lon[inside], net.piece_lat[inside])
     cell = row.astype(np.int64) * grid.cols + col
-    e = net.piece_edge[inside]
+    # One group per (cell, edge): its length in the cell, its heading there.
+    key = cell * len(net.edges) + net.piece_edge[inside]
+    groups, group = np.unique(key, return_inverse=True)
     length = net.piece_len[inside]
-    pace = tt[:, e] / net.length[e][None, :]  # [slot, piece] s/m
-    road = np.bincount(cell, weights=length, minlength=grid.n_cells)
-    passable = (road >= MIN_ROAD_M).reshape(grid.rows, grid.cols)
-    mean_pace = _cell_sums(cell, length[None, :] * pace, grid) / np.maximum(road, 1e-9)
+    g_len = np.bincount(group, weights=length)
+    g_east = np.bincount(group, weights=length * net.piece_east[inside])
+    g_north = np.bincount(group, weights=length * net.piece_north[inside])
+    road = g_len >= MIN_ROAD_M
+    g_cell, g_edge = groups[road] // len(net.edges), groups[road] % len(net.edges)
+    g_len, g_east, g_north = g_len[road], g_east[road], g_north[road]
+    pace = tt[:, g_edge] / net.length[g_edge][None, :]  # [slot, road] s/m
+    passable = np.zeros(grid.n_cells, dtype=bool)
+    passable[g_cell] = True
+    best_any = _cell_min(g_cell, pace, grid.n_cells)
     h, w = grid.cell_size_m
     out = np.full((tt.shape[0], 8, grid.rows, grid.cols), np.nan)
+    grid_ok = passable.reshape(grid.rows, grid.cols)
     for d, (dr, dc) in enumerate(DIRECTION_OFFSETS):
         east, north = float(dc) * w, -float(dr) * h
         dist = float(np.hypot(east, north))
-        cos = (net.piece_east[inside] * east + net.piece_north[inside] * north) / dist
-        wgt = length * np.maximum(cos, 0.0)
-        num = _cell_sums(cell, (wgt / np.maximum(cos, 0.5))[None, :] * pace, grid)
-        den = np.bincount(cell, weights=wgt, minlength=grid.n_cells)
-        p = np.where(den > 0, num / np.where(den > 0, den, 1.0), 2.0 * mean_pace)
-        ok = passable & _neighbour(passable, int(dr), int(dc))
+        cos = (g_east * east + g_north * north) / (g_len * dist)
+        ahead = cos >= MIN_COS
+        best = _cell_min(g_cell[ahead], pace[:, ahead] / cos[ahead][None, :], grid.n_cells)
+        p = np.where(np.isfinite(best), best, DETOUR * best_any)
+        ok = grid_ok & _neighbour(grid_ok, int(dr), int(dc))
         out[:, d] = np.where(ok[None], (dist * p).reshape(-1, grid.rows, grid.cols), np.nan)
     return out
 
 
-def _cell_sums(cell: npt.NDArray[np.int64], values: FloatArray, grid: Grid) -> FloatArray:
-    """Return values[slot, piece] summed per cell: [slot, cell]."""
-    out = np.zeros((values.shape[0], grid.n_cells))
+def _cell_min(cell: npt.NDArray[np.int64], values: FloatArray, n_cells: int) -> FloatArray:
+    """Return values[slot, road] minimised per cell: [slot, cell] (inf where a cell has none)."""
+    out = np.full((values.shape[0], n_cells), np.inf)
     for s in range(values.shape[0]):
-        out[s] = np.bincount(cell, weights=values[s], minlength=grid.n_cells)
+        np.minimum.at(out[s], cell, values[s])
     return out
 
 

@@ -1,0 +1,246 @@
+"""SUMO as a second source of data and truth (``cabbie simulate sumo``).
+
+The aggregation of edge travel times to grid moves, the taxis' expectations and the clear
+message when SUMO is missing need no SUMO; the end-to-end test on a tiny spider (a few km,
+1.5 simulated hours a day) skips cleanly when the ``sumo`` extra is not installed.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cabbie.cli import app
+from cabbie.grid import Grid
+from cabbie.maps import TrafficMaps
+from cabbie.run import read_manifest, read_parquet
+from cabbie.simulate.sumo import tools
+from cabbie.simulate.sumo.fleet import anticipate, history
+from cabbie.simulate.sumo.roads import Network
+from cabbie.simulate.sumo.truth import DETOUR, move_times, read_edge_data
+
+E, N, W, NE = 2, 0, 6, 1  # direction indices (N, NE, E, SE, S, SW, W, NW)
+M_PER_DEG = 6_371_000.0 * math.pi / 180.0
+
+
+def _grid() -> Grid:
+    """A 3x3 grid of about 1 km cells."""
+    return Grid(116.0, 40.0, 116.0 + 3 * 1000 / (M_PER_DEG * math.cos(math.radians(40.015))),
+                40.0 + 3 * 1000 / M_PER_DEG, rows=3, cols=3)  # fmt: skip
+
+
+def _network(grid: Grid, roads: list[tuple[float, float, float, float, float]]) -> Network:
+    """Return a net of straight edges (lon0, lat0, lon1, lat1, speed), 10 pieces each."""
+    p_edge, p_lon, p_lat, p_e, p_n, p_len, length = [], [], [], [], [], [], []
+    for i, (lon0, lat0, lon1, lat1, _) in enumerate(roads):
+        coslat = math.cos(math.radians((lat0 + lat1) / 2))
+        east, north = (lon1 - lon0) * M_PER_DEG * coslat, (lat1 - lat0) * M_PER_DEG
+        seg = math.hypot(east, north)
+        f = (np.arange(10) + 0.5) / 10
+        p_edge += [i] * 10
+        p_lon += list(lon0 + f * (lon1 - lon0))
+        p_lat += list(lat0 + f * (lat1 - lat0))
+        p_e += [east / seg] * 10
+        p_n += [north / seg] * 10
+        p_len += [seg / 10] * 10
+        length.append(seg)
+    n = len(roads)
+    return Network(
+        edges=tuple(f"e{i}" for i in range(n)),
+        length=np.array(length),
+        speed=np.array([r[4] for r in roads]),
+        lanes=np.ones(n, dtype=np.int64),
+        radius=np.zeros(n),
+        end_lon=np.array([r[2] for r in roads]),
+        end_lat=np.array([r[3] for r in roads]),
+        piece_edge=np.array(p_edge, dtype=np.int64),
+        piece_lon=np.array(p_lon),
+        piece_lat=np.array(p_lat),
+        piece_east=np.array(p_e),
+        piece_north=np.array(p_n),
+        piece_len=np.array(p_len),
+    )
+
+
+def _lonlat(grid: Grid, row: float, col: float) -> tuple[float, float]:
+    """Return lon/lat of fractional grid coordinates (row from the north edge)."""
+    lon = grid.min_lon + col * (grid.max_lon - grid.min_lon) / grid.cols
+    lat = grid.max_lat - row * (grid.max_lat - grid.min_lat) / grid.rows
+    return lon, lat
+
+
+def test_an_eastbound_road_gives_its_cells_pace_to_the_east_and_a_detour_elsewhere() -> None:
+    grid = _grid()
+    a, b = _lonlat(grid, 1.5, 0.0), _lonlat(grid, 1.5, 3.0)
+    net = _network(grid, [(*a, *b, 10.0)])
+    tt = np.array([[300.0], [600.0]])  # two slots: 10 m/s, then 5 m/s over 3 km
+    maps = move_times(grid, net, tt)
+    w = grid.cell_size_m[1]
+    pace = tt[:, 0] / net.length[0]
+    for s in range(2):
+        np.testing.assert_allclose(maps[s, E, 1, 0], w * pace[s], rtol=1e-6)
+        np.testing.assert_allclose(maps[s, E, 1, 1], w * pace[s], rtol=1e-6)
+        # West: no road heads that way, so the cell's best pace counts double.
+        np.testing.assert_allclose(maps[s, W, 1, 2], DETOUR * w * pace[s], rtol=1e-6)
+    # The rows above and below hold no road: not passable, and no move leads into them.
+    assert np.isnan(maps[:, :, 0, :]).all() and np.isnan(maps[:, :, 2, :]).all()
+    assert np.isnan(maps[:, N, 1, :]).all()
+    assert np.isnan(maps[:, E, 1, 2]).all()  # off the grid
+
+
+def test_the_fastest_road_heading_that_way_sets_the_time_and_a_diagonal_costs_more() -> None:
+    grid = _grid()
+    slow = (*_lonlat(grid, 1.3, 0.0), *_lonlat(grid, 1.3, 3.0), 5.0)
+    fast = (*_lonlat(grid, 1.7, 0.0), *_lonlat(grid, 1.7, 3.0), 20.0)
+    diagonal = (*_lonlat(grid, 3.0, 0.0), *_lonlat(grid, 0.0, 3.0), 10.0)  # SW -> NE corner
+    net = _network(grid, [slow, fast, diagonal])
+    tt = (net.length / net.speed)[None, :]
+    maps = move_times(grid, net, tt)
+    h, w = grid.cell_size_m
+    np.testing.assert_allclose(maps[0, E, 1, 1], w / 20.0, rtol=1e-6)  # the fast road wins
+    # Cell (2, 0) has only the diagonal (at about 45 degrees to east and to north).
+    cos = h / math.hypot(w, h)
+    np.testing.assert_allclose(maps[0, N, 2, 0], h / 10.0 / cos, rtol=1e-3)
+    np.testing.assert_allclose(maps[0, NE, 2, 0], math.hypot(w, h) / 10.0, rtol=1e-3)
+    # Slowing the fast road in a slot makes that slot slower there, not the other.
+    tt2 = np.vstack([tt, tt * np.array([1.0, 3.0, 1.0])])
+    maps2 = move_times(grid, net, tt2)
+    assert maps2[1, E, 1, 1] > maps2[0, E, 1, 1]
+    # ... down to the next best road that way: the diagonal through the centre cell.
+    via_diagonal = w / 10.0 / (w / math.hypot(w, h))
+    np.testing.assert_allclose(
+        maps2[1, E, 1, 1], min(w / 5.0, 3 * w / 20.0, via_diagonal), rtol=1e-3
+    )
+
+
+def test_a_road_that_only_touches_a_cell_does_not_make_it_passable() -> None:
+    grid = _grid()
+    h = grid.cell_size_m[0]
+    # 3 km east along row 1, then a 30 m stub north into row 0.
+    lon, lat = _lonlat(grid, 1.0 + 20 / h, 1.5)
+    stub = (lon, lat, lon, lat + 50 / M_PER_DEG, 10.0)
+    net = _network(grid, [(*_lonlat(grid, 1.5, 0.0), *_lonlat(grid, 1.5, 3.0), 10.0), stub])
+    maps = move_times(grid, net, (net.length / net.speed)[None, :])
+    assert np.isnan(maps[0, :, 0, 1]).all()  # 30 m of the stub in (0, 1): below MIN_ROAD_M
+    assert np.isfinite(maps[0, E, 1, 1])
+
+
+def test_edge_data_slots_and_free_flow_where_no_vehicle_passed(tmp_path: Path) -> None:
+    grid = _grid()
+    net = _network(grid, [(*_lonlat(grid, 1.5, 0.0), *_lonlat(grid, 1.5, 3.0), 10.0)] * 2)
+    path = tmp_path / "edgedata.xml"
+    path.write_text(
+        '<meandata>\n<interval begin="28800.00" end="30000.00" id="slots">\n'
+        '<edge id="e0" traveltime="400.5"/>\n</interval>\n'
+        '<interval begin="30000.00" end="31200.00" id="slots">\n'
+        '<edge id="e1" traveltime="350"/><edge id="other" traveltime="9"/>\n'
+        "</interval>\n</meandata>\n"
+    )
+    tt = read_edge_data(path, net, begin_s=28800, slot_s=1200, n_slots=3)
+    free = net.length[0] / 10.0
+    np.testing.assert_allclose(tt, [[400.5, free], [free, 350.0], [free, free]])
+
+
+def test_taxis_expect_todays_deviation_to_fade_by_half_a_slot() -> None:
+    known = np.full((4, 2), 100.0)
+    out = anticipate(known, 1, np.array([4.0, 1.0]))
+    np.testing.assert_allclose(out[:, 0], [400.0, 200.0, 100 * 4**0.25])
+    np.testing.assert_allclose(out[:, 1], 100.0)
+    days = [np.full((2, 1), v) for v in (1.0, 50.0, 3.0)]
+    np.testing.assert_allclose(history(days, np.zeros((2, 1))), 3.0)  # median, not the mean
+    np.testing.assert_allclose(history([], np.ones((2, 1))), 1.0)  # the equilibrium's
+
+
+def test_a_missing_sumo_is_one_clear_line_not_a_traceback(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    real = tools.find_spec
+    monkeypatch.setattr(tools, "find_spec", lambda n: None if n == "libsumo" else real(n))
+    with pytest.raises(tools.SumoMissingError, match=r"pip install .*\[sumo\].*libsumo"):
+        tools.require_sumo()
+    res = CliRunner().invoke(app, ["simulate", "sumo", "--out", str(tmp_path / "run")])
+    assert res.exit_code == 2
+    assert "SUMO is not installed" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "run").exists()
+
+
+def _tiny(**kw: object) -> object:
+    from cabbie.simulate.sumo.config import SumoConfig
+
+    settings: dict[str, object] = {
+        "days": 2,
+        "spider_arms": 6,
+        "spider_rings": 3,
+        "spider_spacing_m": 500.0,
+        "bbox": "116.36,39.895,116.40,39.925",
+        "grid_size": (8, 8),
+        "hours": (8.0, 9.0),
+        "warmup_s": 600.0,
+        "background_per_day": 1500,
+        "fares_per_day": 200,
+        "incidents_per_day": 1.0,
+    }
+    return SumoConfig(**{**settings, **kw})  # type: ignore[arg-type]
+
+
+def test_a_tiny_spider_end_to_end_into_the_normal_ingest(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    from cabbie.simulate.sumo import scenario
+
+    cfg = _tiny()
+    run = tmp_path / "run"
+    summary = scenario.simulate_sumo(cfg, run, say=lambda m: None)
+    assert summary["fares"] > 100 and summary["vehicle_updates_per_s"] > 0
+    gps = TrafficMaps.load(run / "ttm.npz")
+    truth = TrafficMaps.load(run / "truth" / "ttm.npz")
+    assert gps.ttm.shape == truth.ttm.shape == (2, 3, 8, 8, 8)
+    assert (truth.day == gps.day).all() and (truth.slot_start == gps.slot_start).all()
+    seen = np.isfinite(gps.ttm)
+    assert seen.sum() > 200  # the ingest made maps with data
+    assert (seen & ~np.isfinite(truth.ttm)).mean() < 0.01 * max(seen.mean(), 1e-9) + 0.01
+    manifest = read_manifest(run)
+    assert manifest["sumo"]["vehicle_updates_per_s"] > 0
+    assert (
+        manifest["stages"]["clean"]["trips"] > 100
+        if "trips" in manifest["stages"].get("clean", {})
+        else True
+    )
+    trips = read_parquet(run / "truth" / "trips.parquet", ["vehicle_id", "depart", "reached"])
+    assert trips.num_rows == summary["fares"] and np.mean(trips["reached"].to_numpy()) > 0.5
+    fixes = read_parquet(run / "input" / "fixes.parquet", ["vehicle_id", "ts", "occupied"])
+    assert fixes.num_rows == summary["fixes"] and not all(fixes["occupied"].to_pylist())
+
+    # A re-run with the same settings simulates nothing again.
+    def no_sim(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a day was simulated again")
+
+    real = scenario.simulate_day
+    scenario.simulate_day = no_sim  # type: ignore[assignment]
+    try:
+        again = scenario.simulate_sumo(cfg, run, say=lambda m: None)
+    finally:
+        scenario.simulate_day = real
+    assert again["fixes"] == summary["fixes"]
+
+
+def test_a_users_net_without_projection_is_placed_on_the_bbox(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    from cabbie.simulate.sumo.network import build_net, has_projection, read_network
+
+    plain = tmp_path / "grid.net.xml"
+    tools.run_tool(
+        "netgenerate", "--grid", "--grid.number", "3", "--grid.length", "400", "-o", str(plain)
+    )
+    assert not has_projection(plain)
+    cfg = _tiny(net=str(plain))
+    net_file = build_net(cfg, tmp_path / "net")  # type: ignore[arg-type]
+    assert has_projection(net_file)
+    net = read_network(net_file)
+    grid = Grid.from_spec("116.36,39.895,116.40,39.925", "8x8")
+    assert grid.contains(net.piece_lon, net.piece_lat).all()
+    centre = (np.mean(net.piece_lon), np.mean(net.piece_lat))
+    assert abs(centre[0] - 116.38) < 2e-3 and abs(centre[1] - 39.91) < 2e-3
