@@ -3,8 +3,10 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra); `make demo` does not.
+SUMO_STAMP := $(VENV)/.installed-sumo
 
-.PHONY: demo test lint bench fuzz sf clean
+.PHONY: demo test lint bench fuzz sf sumo-demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -12,10 +14,14 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
+$(SUMO_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo]'
+	touch $(SUMO_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/cabbie demo --out runs/demo
 
-test: $(STAMP)
+test: $(SUMO_STAMP)
 	$(BIN)/ruff check src tests bench
 	$(BIN)/mypy
 	$(BIN)/pytest -q
@@ -42,6 +48,20 @@ sf: $(STAMP)
 	  --holidays 2008-05-26
 	$(BIN)/cabbie experiment --run runs/sf
 	$(BIN)/cabbie evaluate --run runs/sf --test-input runs/sf-input/held-out
+
+# A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
+# sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report. The
+# closed loop (`cabbie loop`, issue 15's second half) is not built yet, so it ends there.
+SUMO_RUN ?= runs/sumo-demo
+sumo-demo: $(SUMO_STAMP)
+	$(BIN)/cabbie simulate sumo --out $(SUMO_RUN) --days 12 --background 36000 --fares 2000
+	$(BIN)/cabbie forecast --run $(SUMO_RUN) --model ha,lstm
+	$(BIN)/cabbie train --run $(SUMO_RUN) --model double --forecast lstm --planner soft \
+	  --preset demo
+	$(BIN)/cabbie maxent --run $(SUMO_RUN)
+	$(BIN)/cabbie evaluate --run $(SUMO_RUN)
+	@echo "sumo-demo: report in $(SUMO_RUN)/report/report.html; it ends after the evaluation:" \
+	  "the closed loop (cabbie loop) is not built yet"
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py
