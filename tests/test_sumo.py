@@ -244,3 +244,34 @@ def test_a_users_net_without_projection_is_placed_on_the_bbox(tmp_path: Path) ->
     assert grid.contains(net.piece_lon, net.piece_lat).all()
     centre = (np.mean(net.piece_lon), np.mean(net.piece_lat))
     assert abs(centre[0] - 116.38) < 2e-3 and abs(centre[1] - 39.91) < 2e-3
+
+
+def test_a_net_with_its_own_projection_sets_the_grid_to_its_bounds(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    from cabbie.simulate.sumo.network import build_net, grid_bbox, read_network
+
+    spider = _tiny()
+    projected = build_net(spider, tmp_path / "spider")  # type: ignore[arg-type]
+    assert grid_bbox(spider, read_network(projected)) == spider.bbox  # type: ignore[attr-defined]
+    users = _tiny(net=str(projected))
+    net = read_network(build_net(users, tmp_path / "users"))  # type: ignore[arg-type]
+    box = Grid.from_spec(grid_bbox(users, net), "8x8")  # type: ignore[arg-type]
+    assert box.contains(net.piece_lon, net.piece_lat).all()
+    assert (
+        Grid.from_spec(spider.bbox, "8x8")
+        .contains(  # type: ignore[attr-defined]
+            [box.min_lon, box.max_lon], [box.min_lat, box.max_lat]
+        )
+        .all()
+    )
+
+
+def test_the_microscopic_model_runs_the_same_scenario(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    from cabbie.simulate.sumo import scenario
+
+    summary = scenario.simulate_sumo(
+        _tiny(days=1, micro=True), tmp_path / "run", say=lambda m: None
+    )
+    assert summary["model"] == "microscopic" and summary["fares"] > 50
+    assert np.isfinite(TrafficMaps.load(tmp_path / "run" / "ttm.npz").ttm).sum() > 50

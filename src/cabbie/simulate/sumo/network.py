@@ -70,6 +70,19 @@ def build_net(cfg: SumoConfig, folder: Path) -> Path:
     return out
 
 
+def grid_bbox(cfg: SumoConfig, net: Network) -> str:
+    """Return the grid's bbox: ``cfg.bbox`` where the net was placed there (the spider, a
+    .net.xml without projection), else the lon/lat bounds of a net with its own projection."""
+    src = Path(cfg.net)
+    if cfg.net == SPIDER or (src.name.endswith(".net.xml") and not has_projection(src)):
+        return cfg.bbox
+    pad = 1e-4
+    return (
+        f"{net.piece_lon.min() - pad:.6f},{net.piece_lat.min() - pad:.6f},"
+        f"{net.piece_lon.max() + pad:.6f},{net.piece_lat.max() + pad:.6f}"
+    )
+
+
 def _spider(cfg: SumoConfig, folder: Path, out: Path) -> None:
     plain = folder / "plain"
     run_tool(

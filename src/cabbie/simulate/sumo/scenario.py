@@ -36,7 +36,7 @@ from cabbie.simulate.sumo.day import DayResult, simulate_day
 from cabbie.simulate.sumo.demand import Equilibrium, day_factors, equilibrium, replay
 from cabbie.simulate.sumo.files import SumoRun
 from cabbie.simulate.sumo.fleet import fares, gps, history
-from cabbie.simulate.sumo.network import build_net, read_network
+from cabbie.simulate.sumo.network import build_net, grid_bbox, read_network
 from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.truth import move_times
 from cabbie.timezone import local_to_utc
@@ -75,6 +75,7 @@ def simulate_sumo(
         build_net(cfg, files.net_dir)
         files.mark_done(files.net_dir, base, stage="net")
     net = read_network(net_file)
+    bbox = grid_bbox(cfg, net)
     eq = equilibrium(
         cfg, net_file, net, files.equilibrium_dir, np.random.default_rng([cfg.seed, 1])
     )
@@ -86,7 +87,7 @@ def simulate_sumo(
         stats.append(read_json(files.day_dir(d) / "stage.json", made_by=MADE_BY))
         if progress:
             progress("sumo days", d + 1, cfg.days)
-    summary = _write_outputs(cfg, files, net, days, stats)
+    summary = _write_outputs(cfg, files, net, days, stats, bbox)
     summary["seconds"] = time.perf_counter() - t0
     say(
         f"sumo: {cfg.days} days, {summary['vehicle_seconds']:,.0f} vehicle-seconds in "
@@ -98,7 +99,7 @@ def simulate_sumo(
             "parquet",
             files.input_fixes,
             files.root,
-            bbox=cfg.bbox,
+            bbox=bbox,
             size=f"{rows}x{cols}",
             cfg=IngestConfig(tz=TZ, slot_s=cfg.slot_s, hours=cfg.hours),
         ),
@@ -184,9 +185,10 @@ def _write_outputs(
     net: Network,
     days: list[DayResult],
     stats: list[dict[str, Any]],
+    bbox: str,
 ) -> dict[str, Any]:
     """Write RUN/input/fixes.parquet, RUN/truth/ttm.npz and trips.parquet; return the summary."""
-    grid = Grid.from_spec(cfg.bbox, f"{cfg.grid_size[0]}x{cfg.grid_size[1]}")
+    grid = Grid.from_spec(bbox, f"{cfg.grid_size[0]}x{cfg.grid_size[1]}")
     dates = weekdays(cfg.start_date, cfg.days)
     fixes, trips = [], []
     first_trip = 0
@@ -221,6 +223,7 @@ def _write_outputs(
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()},
         "model": "microscopic" if cfg.micro else "mesoscopic",
         "edges": len(net.edges),
+        "bbox": bbox,
         "days": [str(x) for x in dates],
         "fixes": len(fix_table),
         "fares": len(trip_table),
