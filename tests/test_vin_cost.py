@@ -247,3 +247,27 @@ def test_the_soft_planner_learns_through_the_maxent_route_model() -> None:
         a_soft = logits_for(soft, rewards, demos, idx).argmax(dim=1)
         a_hard = logits_for(hard, rewards, demos, idx).argmax(dim=1)
     assert bool((a_soft == a_hard).float().mean() > 0.99)
+
+
+def test_soft_costs_keep_ranking_moves_by_time_however_low_the_learned_term() -> None:
+    """However far the learned term pushes costs down (an extreme negative bias), moves of
+    different times keep different costs (faster: cheaper), so hard routes never fall back on
+    breaking exact ties by direction index; the learned term still lowers every cost."""
+    tt, allowed = _world(2)
+    rewards = _inputs(tt, allowed)
+    model = make_model("simple", CFGS["soft"])
+    cur, _ = model_inputs(
+        rewards, np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.array([0])
+    )
+    ok = torch.from_numpy(allowed)
+    with torch.no_grad():
+        start = model.costs(cur, None)[0][ok]
+        model.features.bias.fill_(-50.0)
+        low = model.costs(cur, None)[0][ok]
+    times = cur[0, :8][ok]
+    assert bool((low < start).all())
+    order = torch.argsort(times)
+    faster, slower = times[order][:-1], times[order][1:]
+    distinct = slower > faster * 1.01
+    assert bool(distinct.any())
+    assert bool((low[order][1:][distinct] > low[order][:-1][distinct]).all())

@@ -41,6 +41,11 @@ SOFT_TEMPERATURE = 0.1
 SOFT_MARGIN = 0.25
 SOFT_FLOOR = math.log(8.0) + SOFT_MARGIN
 SOFT_EPS = 1e-2  # nats: the smallest argument of the inverse softplus
+#: How far (in nats, smoothly) the soft planner's learned term may push a move's cost below its
+#: time: without a bound, half the moves sank to exactly the floor, where they all tie (hard
+#: routes then break ties by direction index) and their gradient vanishes (validation top-1
+#: fell during training; docs/results.md). Chosen on the demo city seed (2, 4 and 8 alike).
+SOFT_Z_DOWN = 4.0
 #: What a VIN is told about the traffic now (``VINConfig.current``): "last", the last complete
 #: slot's GPS map (what a router can know); the information ceilings "own", the departure
 #: slot's own GPS map (built from the very trips imitated), and "true", the last complete
@@ -261,7 +266,8 @@ class CostVIN(nn.Module):
     (``log_temp``: a learned temperature) with ``floor = ln 8 + SOFT_MARGIN`` (soft values stay
     finite), ``isp`` the inverse softplus and ``z`` the convolution of the features and the log
     times of the maps (so it may bend the time scale: the drivers trust a GPS time less than its
-    face value) plus the per-move prior; at initialisation (z = 0) the cost is the time in units of
+    face value) plus the per-move prior, smoothly bounded below by ``-SOFT_Z_DOWN`` (so costs
+    never tie at the floor); at initialisation (z = 0) the cost is the time in units of
     ``SOFT_TEMPERATURE`` typical moves. In eval mode (routing, ranking) the values are hard backups
     on those costs, so the route is the cheapest under the learned costs, as for the hard planner.
     """
@@ -303,7 +309,7 @@ class CostVIN(nn.Module):
         logs = [_log_time(r_cur)] + (
             [_log_time(r_pred)] if self.two_maps and r_pred is not None else []
         )
-        z = self.features(torch.cat([_features(r_cur), *logs], dim=1)) + self.prior
+        z = _bounded_below(self.features(torch.cat([_features(r_cur), *logs], dim=1)) + self.prior)
         base = t * torch.exp(self.log_temp) / SOFT_TEMPERATURE
         return SOFT_FLOOR + nn.functional.softplus(above_floor(base, SOFT_FLOOR, SOFT_EPS) + z)
 
@@ -365,6 +371,12 @@ def _log_factor(z: torch.Tensor) -> torch.Tensor:
     up = COST_FACTOR_UP * torch.tanh(z / COST_FACTOR_UP)
     down = COST_FACTOR_DOWN * torch.tanh(z / COST_FACTOR_DOWN)
     return torch.where(z > 0, up, down)
+
+
+def _bounded_below(z: torch.Tensor) -> torch.Tensor:
+    """Return z, smoothly bounded below by -SOFT_Z_DOWN (slope 1 at 0): a move's soft cost then
+    always grows with its time, so no two moves of different times tie."""
+    return torch.where(z < 0, SOFT_Z_DOWN * torch.tanh(z / SOFT_Z_DOWN), z)
 
 
 def _log_time(r: torch.Tensor) -> torch.Tensor:

@@ -51,6 +51,7 @@ from cabbie.vin.model import (
     COST_PLANNERS,
     CURRENT_MAPS,
     PLANNERS,
+    SOFT_Z_DOWN,
     VINConfig,
     gather_logits,
     make_model,
@@ -106,7 +107,7 @@ PRESETS = {
 SOFT_PRESETS = {
     "paper": PRESETS["paper"],
     "fast": replace(PRESETS["fast"], epochs=6, prior_lr=0.05),
-    "demo": replace(PRESETS["demo"], epochs=5, max_train_demos=30_000, prior_lr=0.05),
+    "demo": replace(PRESETS["demo"], epochs=3, max_train_demos=30_000, prior_lr=0.05),
 }
 
 
@@ -134,13 +135,17 @@ class Job:
         if config["vin"]["current"] == "last":
             # Added after models were trained on the last map: theirs stay valid.
             del config["vin"]["current"]
-        return {
+        out: dict[str, Any] = {
             "kind": self.kind,
             "forecast": self.forecast,
             "split": self.split,
             "config": config,
             "score_routes": self.score_routes,
         }
+        if self.cfg.vin.planner == "soft":
+            # The soft cost form's lower bound: soft models trained before it are stale.
+            out["soft_z_down"] = SOFT_Z_DOWN
+        return out
 
     def inputs(self) -> list[Path]:
         """Return the run's files the model is made from."""
