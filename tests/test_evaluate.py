@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -22,12 +23,12 @@ from cabbie.grid import Grid, direction_of
 from cabbie.maps import TYPICAL_S, TrafficMaps
 from cabbie.pipeline import PIPELINES, PipelineConfig, run_pipeline
 from cabbie.routing.routers import ROUTERS, Queries, States
-from cabbie.run import Run
+from cabbie.run import Run, RunError
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.vin.demos import load_vin_data
 from cabbie.vin.rewards import BLOCKED_MOVES, current_maps
-from cabbie.vin.train import train
+from cabbie.vin.train import load_vin, train
 
 pytestmark = pytest.mark.slow
 
@@ -364,3 +365,10 @@ def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path)
     )
     with pytest.raises(CabbieError, match="--current"):
         train(run, "simple", preset="demo", epochs=0, current="tomorrow")
+    # A soft model of an older cost form is refused, by name, not silently re-read.
+    model_dir = run / "vin" / "simple-vin-soft-now-own"
+    config = json.loads((model_dir / "config.json").read_text())
+    del config["soft_z_down"]
+    (model_dir / "config.json").write_text(json.dumps(config))
+    with pytest.raises(RunError, match=re.escape(f"{model_dir}: a soft-planner model of an older")):
+        load_vin(model_dir)

@@ -553,6 +553,8 @@ def save_outputs(job: Job, fit: Fit, metrics: dict[str, Any]) -> None:
     out = job.out
     save_torch(out / MODEL, fit.model.state_dict())
     config = {"kind": job.kind, "forecast": job.forecast, "split": job.split, **asdict(job.cfg)}
+    if job.cfg.vin.planner == "soft":
+        config["soft_z_down"] = SOFT_Z_DOWN  # the cost form it was trained with
     write_json(out / CONFIG, config)
     with atomic_path(out / LOG) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
@@ -661,6 +663,12 @@ def model_config(model_dir: Path) -> dict[str, Any]:
 def load_vin(model_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
     """Return the trained VIN of ``RUN/vin/<name>`` (in eval mode) and its config.json."""
     cfg = model_config(model_dir)
+    if cfg["vin"].get("planner") == "soft" and cfg.get("soft_z_down") != SOFT_Z_DOWN:
+        raise RunError(
+            f"{model_dir}: a soft-planner model of an older cost form (soft_z_down "
+            f"{cfg.get('soft_z_down')}, now {SOFT_Z_DOWN}): its weights would mean other costs; "
+            f"retrain it (cabbie train --run {model_dir.parent.parent} --planner soft ...)"
+        )
     try:
         model = make_model(str(cfg["kind"]), VINConfig(**cfg["vin"]))
     except (*READ_ERRORS, CabbieError) as exc:
