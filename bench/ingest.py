@@ -36,7 +36,6 @@ from pathlib import Path
 from cabbie.db import connect, literal
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
-from cabbie.ingest.readers import open_source
 from cabbie.run import Run
 from cabbie.simulate.sample import write_sample
 
@@ -154,17 +153,19 @@ def _cab_child(raw: Path, out: Path) -> None:
     )
     m = run_ingest(req, force=True)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    rows = m["stages"]["clean"]["rows_in"]
-    print(json.dumps({"seconds": time.perf_counter() - t, "peak_mb": peak_mb, "rows": rows}))
-
-
-def _cab_parse_once(raw: Path) -> float:
-    """Return the seconds to decompress and parse the files into cabbie's view of fixes."""
-    con = connect()
-    t = time.perf_counter()
-    open_source(con, "cabspotting", raw)
-    con.sql("CREATE TEMP TABLE fixes AS SELECT * FROM src")
-    return time.perf_counter() - t
+    clean = m["stages"]["clean"]
+    read_s = clean.get("timings_s", {}).get("read", float("nan"))
+    print(
+        json.dumps(
+            {
+                "seconds": time.perf_counter() - t,
+                "peak_mb": peak_mb,
+                "rows": clean["rows_in"],
+                "read_s": read_s,
+                "timings_s": clean.get("timings_s", {}),
+            }
+        )
+    )
 
 
 def _cab_baseline_once(raw: Path) -> tuple[float, int]:
@@ -180,36 +181,54 @@ def _cab_baseline_once(raw: Path) -> tuple[float, int]:
     return time.perf_counter() - t, int(rows[0])
 
 
+def _cab_process(raw: Path, out: Path) -> dict:
+    """Run one ingest in a fresh process; add its wall time from start to exit (imports too)."""
+    t = time.perf_counter()
+    res = subprocess.run(
+        [sys.executable, __file__, "--cab-child", str(raw), str(out)],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    data: dict = json.loads(res.stdout.strip().splitlines()[-1])
+    data["process_s"] = time.perf_counter() - t
+    return data
+
+
 def _bench_cabspotting(raw: Path, repeat: int, work: Path) -> None:
     if not raw.is_dir():
         sys.exit(f"{raw}: not a directory of new_<cab>.txt[.gz] files")
     work.mkdir(parents=True, exist_ok=True)
-    runs = []
-    for _ in range(repeat):
-        res = subprocess.run(
-            [sys.executable, __file__, "--cab-child", str(raw), str(work / "sf")],
-            check=True,
-            capture_output=True,
-            text=True,
-        )
-        runs.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    runs, bases = [], []
+    for _ in range(repeat):  # interleaved, so both see the same load on this shared machine
+        runs.append(_cab_process(raw, work / "sf"))
+        bases.append(_cab_baseline_once(raw))
     best = min(runs, key=lambda r: r["seconds"])
-    parse_s = min(_cab_parse_once(raw) for _ in range(repeat))
-    base = min(_cab_baseline_once(raw) for _ in range(repeat))
+    base = min(bases)
     rows = best["rows"]
     assert base[1] == rows, f"DuckDB read {base[1]:,} rows, the ingest {rows:,}"
-    print(f"Cabspotting: {rows:,} fixes in {len(list(raw.glob('*.txt*')))} files")
     print(
-        f"ingest process (text.gz -> run): {best['seconds']:.2f} s = "
+        f"Cabspotting: {rows:,} fixes in {len(list(raw.glob('*.txt*')))} files (best of {repeat})"
+    )
+    print(
+        f"ingest (text.gz -> run): {best['seconds']:.2f} s = "
         f"{rows / best['seconds'] / 1e6:.2f} M fixes/s (goal: >= 2.5 M fixes/s); "
         f"peak RSS {best['peak_mb']:.0f} MB"
     )
     print(
-        f"  of which decompress + parse into the view of fixes: {parse_s:.2f} s "
-        f"({parse_s / best['seconds']:.0%})"
+        f"  whole process, interpreter start and imports included: {best['process_s']:.2f} s "
+        f"= {rows / best['process_s'] / 1e6:.2f} M fixes/s"
     )
+    print(
+        f"  of which decompress + parse into the view of fixes: {best['read_s']:.2f} s "
+        f"({best['read_s'] / best['seconds']:.0%} of the ingest)"
+    )
+    print(f"  clean-stage steps (s): {best['timings_s']}")
     print(f"baseline (DuckDB read_csv of the same files): {base[0]:.2f} s")
     print(f"ratio ingest / baseline: {best['seconds'] / base[0]:.2f}x")
+    if len(runs) > 1:
+        every = ", ".join(f"{r['seconds']:.2f}" for r in runs)
+        print(f"  every ingest (s): {every}")
 
 
 if __name__ == "__main__":

@@ -34,8 +34,23 @@ def text_files(paths: list[Path], suffixes: tuple[str, ...]) -> Iterator[tuple[s
     A path given as a file is read whatever its name; inside directories and archives only the
     names with those suffixes are. Names of members are ``archive!member``.
     """
+    for name, data in stored_files(paths, suffixes):
+        yield name, expand(name, data)
+
+
+def stored_files(paths: list[Path], suffixes: tuple[str, ...]) -> Iterator[tuple[str, bytes]]:
+    """Yield what :func:`text_files` yields, but a ``.gz`` file's content still compressed.
+
+    ``expand(name, data)`` then gives the text; a reader may run that on several files at once
+    (zlib releases the GIL).
+    """
     for path in paths:
         yield from _one_path(path, suffixes)
+
+
+def expand(name: str, data: bytes) -> bytes:
+    """Return the text of a stored file: ``data`` gunzipped if ``name`` ends in ``.gz``."""
+    return gunzip(name, data) if name.endswith(".gz") else data
 
 
 def _one_path(path: Path, suffixes: tuple[str, ...]) -> Iterator[tuple[str, bytes]]:
@@ -45,13 +60,13 @@ def _one_path(path: Path, suffixes: tuple[str, ...]) -> Iterator[tuple[str, byte
         if not files:
             raise InputError(f"{path}: no {wanted} files in this directory")
         for p in files:
-            yield str(p), _maybe_gunzip(str(p), _read_bytes(p))
+            yield str(p), _read_bytes(p)
     elif path.name.endswith(TAR_SUFFIXES):
         yield from _tar_members(path, suffixes, wanted)
     elif zipfile.is_zipfile(path):
         yield from _zip_members(path, suffixes, wanted)
     else:
-        yield str(path), _maybe_gunzip(str(path), _read_bytes(path))
+        yield str(path), _read_bytes(path)
 
 
 def _zip_members(path: Path, suffixes: tuple[str, ...], wanted: str) -> Iterator[tuple[str, bytes]]:
@@ -68,7 +83,7 @@ def _zip_members(path: Path, suffixes: tuple[str, ...], wanted: str) -> Iterator
                 check_size(name, info.compress_size, info.file_size)
                 with zf.open(info) as fh:
                     data = _read_stream(name, fh, info.compress_size)
-                yield name, _maybe_gunzip(name, data)
+                yield name, data
     except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
         raise InputError(f"{path}: cannot read zip ({exc})") from exc
 
@@ -90,8 +105,7 @@ def _tar_members(path: Path, suffixes: tuple[str, ...], wanted: str) -> Iterator
         raise InputError(f"{path}: cannot read tar archive ({exc})") from exc
     if not found:
         raise InputError(f"{path}: no {wanted} files in this archive")
-    for name, data in sorted(found):
-        yield name, _maybe_gunzip(name, data)
+    yield from sorted(found)
 
 
 def _read_stream(name: str, fh: IO[bytes], compressed: int) -> bytes:
@@ -102,10 +116,6 @@ def _read_stream(name: str, fh: IO[bytes], compressed: int) -> bytes:
         check_size(name, compressed, total)
         chunks.append(chunk)
     return b"".join(chunks)
-
-
-def _maybe_gunzip(name: str, data: bytes) -> bytes:
-    return gunzip(name, data) if name.endswith(".gz") else data
 
 
 def gunzip(name: str, data: bytes) -> bytes:

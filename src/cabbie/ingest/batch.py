@@ -148,13 +148,7 @@ def process_vehicles(
 
 def batch_fixes(cand: pa.Table, src: Source, grid: Grid, cfg: IngestConfig) -> Fixes:
     """Return the batch's columns as arrays, with vehicle numbers, UTC and local times, metres."""
-    n = len(cand)
-    veh = cand.column("vehicle")
-    vid = np.zeros(n, dtype=np.int64)
-    if n > 1:
-        vid[1:] = np.cumsum(
-            pc.not_equal(veh.slice(1), veh.slice(0, n - 1)).to_numpy(zero_copy_only=False)
-        )
+    vid = vehicle_numbers(cand.column("vehicle"))
     t = cand.column("t").to_numpy(zero_copy_only=False).astype(np.float64)
     if src.time_is_local:
         local = t
@@ -165,6 +159,24 @@ def batch_fixes(cand: pa.Table, src: Source, grid: Grid, cfg: IngestConfig) -> F
     lat = cand.column("lat").to_numpy(zero_copy_only=False)
     x, y = local_metres(lon, lat, lat0=(grid.min_lat + grid.max_lat) / 2)
     return Fixes(vid, t, local, lon, lat, x, y)
+
+
+def vehicle_numbers(veh: pa.ChunkedArray) -> IntArray:
+    """Return 0, 1, ... per row of a column sorted by vehicle: the vehicle's number in the batch.
+
+    A dictionary column (:mod:`byvehicle`'s, whose dictionary has no repeats) is compared by
+    its indices, text by value.
+    """
+    n = len(veh)
+    vid = np.zeros(n, dtype=np.int64)
+    if n > 1:
+        if pa.types.is_dictionary(veh.type):
+            idx = veh.combine_chunks().indices.to_numpy()
+            change = idx[1:] != idx[:-1]
+        else:
+            change = pc.not_equal(veh.slice(1), veh.slice(0, n - 1)).to_numpy(zero_copy_only=False)
+        vid[1:] = np.cumsum(change)
+    return vid
 
 
 def reject_codes(f: Fixes, cfg: IngestConfig) -> tuple[npt.NDArray[np.int8], IntArray, BoolArray]:

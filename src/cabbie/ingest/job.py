@@ -30,12 +30,19 @@ from typing import Any
 import duckdb
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from cabbie import __version__
 from cabbie.db import connect
 from cabbie.grid import Grid, parse_size
 from cabbie.ingest import schema
 from cabbie.ingest.batch import Counts, process_vehicles, whole_vehicles
+from cabbie.ingest.byvehicle import (
+    VehicleStream,
+    sorted_candidates,
+    sql_reasons,
+    sql_rejects_table,
+)
 from cabbie.ingest.clock import Clock
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.demos import write_demos
@@ -92,7 +99,10 @@ def run_ingest(
     con = connect(run.root / ".duckdb_tmp")
     t0 = time.perf_counter()
     grid = Grid.from_spec(req.bbox, req.size) if req.bbox != "data" else None  # fail fast
-    src = open_source(con, req.fmt, req.input, columns=req.columns, glob=req.glob)
+    # A reader that streams by vehicle needs no view ``src``; only --bbox data queries it.
+    view = req.bbox == "data"
+    src = open_source(con, req.fmt, req.input, columns=req.columns, glob=req.glob, view=view)
+    read_s = time.perf_counter() - t0  # reading the input into ``src`` (unless it streams)
     grid = grid or _data_grid(con, req)
     manifest = _manifest(req, src, grid)
     fp = manifest["fingerprint"]
@@ -100,7 +110,9 @@ def run_ingest(
     open_s = time.perf_counter() - t0
     stages: dict[str, Any] = {}
     manifest["stages"] = stages
-    clean = CleanStage(con, src, grid, req.cfg, run, fp, progress, batch_rows, open_s=open_s)
+    clean = CleanStage(
+        con, src, grid, req.cfg, run, fp, progress, batch_rows, open_s=open_s, read_s=read_s
+    )
     runners: dict[str, Callable[[], dict[str, Any]]] = {
         "clean": clean.run_stage,
         "ttm": lambda: _ttm_stage(con, run, grid, req.cfg, fp),
@@ -121,6 +133,25 @@ def stage_artifacts(run: Run) -> dict[str, tuple[Path, ...]]:
         "clean": (run.points, run.rejects, run.trips, run.moves),
         "ttm": (run.ttm,),
         "demos": (run.demos,),
+    }
+
+
+#: Batches of the by-vehicle path: smaller than DuckDB's, since fresh memory is what costs on
+#: this machine (a quarter of the rows per batch: 15% faster, 150 MB less peak memory).
+BY_VEHICLE_BATCH_ROWS = 250_000
+
+#: The rejects' text columns, built as dictionary arrays (:func:`tables.coded`).
+REJECTS_CODED = ("source", "vehicle_id", "reason")
+
+
+def reason_counts(rejects: pa.Table) -> dict[str, int]:
+    """Return the number of rejected rows by reason."""
+    counts = pc.value_counts(rejects.column("reason"))
+    return {
+        str(r): int(n)
+        for r, n in zip(
+            counts.field("values").to_pylist(), counts.field("counts").to_pylist(), strict=True
+        )
     }
 
 
@@ -231,23 +262,15 @@ class CleanStage:
     progress: Progress | None
     batch_rows: int
     open_s: float = 0.0  # the time spent opening the input, counted in this stage
+    read_s: float = 0.0  # of which reading the input into ``src`` (recorded as step "read")
     clock: Clock = field(default_factory=Clock)
     counts: Counts = field(default_factory=Counts)
 
     def run_stage(self) -> dict[str, Any]:
         """Run the stage and return its manifest entry."""
         t_start = time.perf_counter()
-        total = count_rows(self.con, "src")
-        root = self.run.root
-        sql_part, clean_part = root / ".rejects-sql.parquet", root / ".rejects-clean.parquet"
-        with self.clock("sql_rejects"):
-            self.counts.rows_in = copy_sql_rejects(self.con, self.grid, self.src.files, sql_part)
-        self._write_batches(clean_part, total)
-        with self.clock("merge_rejects"):
-            rejected = merge_rejects(
-                self.con, [sql_part, clean_part], self.run.rejects, fingerprint=self.fingerprint
-            )
-            self.counts.rejected.update(rejected)
+        stream = self.src.by_vehicle
+        total = self._by_vehicle(stream) if stream is not None else self._sorted_in_duckdb()
         if self.counts.rows_in != total:
             raise RuntimeError(
                 f"internal accounting error: streamed {self.counts.rows_in} of {total} rows"
@@ -255,17 +278,86 @@ class CleanStage:
         return {
             "done": True,
             "seconds": time.perf_counter() - t_start + self.open_s,
-            "lines_skipped": self.src.lines_skipped,
+            "lines_skipped": stream.lines_skipped if stream is not None else self.src.lines_skipped,
             **self.counts.as_dict(),
-            "timings_s": self.clock.totals(),
+            "timings_s": self._timings(),
         }
 
-    def _write_batches(self, rejects_part: Path, total: int) -> None:
-        """Process every batch and write its tables (the batch's rejects to ``rejects_part``)."""
+    def _timings(self) -> dict[str, float]:
+        """Return the step timings; "read" adds the opening's reading of the input, and
+        "read_cpu" is the CPU time of the stream's decompressing and parsing on other threads."""
+        totals = self.clock.totals()
+        totals["read"] = round(totals.get("read", 0.0) + self.read_s, 3)
+        if self.src.by_vehicle is not None:
+            totals["read_cpu"] = round(self.src.by_vehicle.scan_cpu_s, 3)
+        return totals
+
+    def _sorted_in_duckdb(self) -> int:
+        """Any input: SQL rejects from DuckDB, the rest sorted by DuckDB and streamed through
+        the batches, the two reject parts merged. Returns the number of input rows."""
+        total = count_rows(self.con, "src")
+        root = self.run.root
+        sql_part, clean_part = root / ".rejects-sql.parquet", root / ".rejects-clean.parquet"
+        with self.clock("sql_rejects"):
+            self.counts.rows_in = copy_sql_rejects(self.con, self.grid, self.src.files, sql_part)
+        batches = ((None, b) for b in self._batches())
+        self._write_batches(batches, clean_part, lambda: total, final_rejects=False)
+        with self.clock("merge_rejects"):
+            rejected = merge_rejects(
+                self.con, [sql_part, clean_part], self.run.rejects, fingerprint=self.fingerprint
+            )
+            self.counts.rejected.update(rejected)
+        return total
+
+    def _by_vehicle(self, stream: VehicleStream) -> int:
+        """Files that hold whole vehicles, read in vehicle order as the batches need them: per
+        batch, the row checks in numpy, their rejects (in file order), then the rest sorted by
+        time alone. The artifacts are those of :meth:`_sorted_in_duckdb` but for the rejects'
+        order (each batch's SQL rejects come before its others). Returns the rows read."""
+        done = [0]
+        weight = sum(stream.weight) or 1
+
+        def total() -> int:  # the rows read so far, scaled to every file's stored size
+            return max(self.counts.rows_in, round(stream.rows * weight / max(done[0], 1)))
+
+        self._write_batches(self._vehicle_batches(stream, done), self.run.rejects, total)
+        return stream.rows
+
+    def _vehicle_batches(
+        self, stream: VehicleStream, done: list[int]
+    ) -> Iterator[tuple[pa.Table | None, pa.Table]]:
+        """Yield (SQL rejects, sorted candidates) of each batch of ``stream``; ``done[0]``
+        counts the stored bytes read."""
+        files = pa.array(self.src.files, pa.string())
+        parts = stream.batches(min(self.batch_rows, BY_VEHICLE_BATCH_ROWS))
+        while True:
+            with self.clock("read"):  # parsing ahead (on other cores) and waiting for it
+                batch = next(parts, None)
+            if batch is None:
+                return
+            with self.clock("sql_rejects"):
+                codes = [sql_reasons(p.rows, self.grid) for p in batch]
+                rejects = sql_rejects_table(batch, codes, files, stream.names)
+            with self.clock("sort"):
+                cand = sorted_candidates(batch, codes, stream.names)
+            done[0] += sum(stream.weight[p.fid] for p in batch)
+            yield rejects, cand
+
+    def _write_batches(
+        self,
+        batches: Iterator[tuple[pa.Table | None, pa.Table]],
+        rejects_path: Path,
+        total: Callable[[], int],
+        *,
+        final_rejects: bool = True,
+    ) -> None:
+        """Process every (rejects, candidates) batch and write its tables (the rejects given
+        and the batch's own to ``rejects_path``); count the rejects by reason unless they go
+        to a part (``final_rejects`` False: a part that merge_rejects counts and stamps)."""
         files, fp = pa.array(self.src.files, pa.string()), self.fingerprint
         outputs = {
             "points": (self.run.points, schema.POINTS_SCHEMA),
-            "rejects": (rejects_part, schema.REJECTS_SCHEMA),
+            "rejects": (rejects_path, schema.REJECTS_SCHEMA),
             "trips": (self.run.trips, schema.TRIPS_SCHEMA),
             "moves": (self.run.moves, schema.MOVES_SCHEMA),
         }
@@ -273,24 +365,37 @@ class CleanStage:
             pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
             sinks = {
                 name: stack.enter_context(
-                    ParquetSink(path, sch, pool, fingerprint="" if name == "rejects" else fp)
+                    ParquetSink(
+                        path,
+                        sch,
+                        pool,
+                        fingerprint=fp if name != "rejects" or final_rejects else "",
+                        dictionary=REJECTS_CODED if name == "rejects" else (),
+                    )
                 )
                 for name, (path, sch) in outputs.items()
             }
             next_trip = 0
-            for batch in self._batches():
+            for sql_rejects, batch in batches:
                 with self.clock("process"):
                     result = process_vehicles(
                         batch, self.src, self.grid, self.cfg, files, next_trip
                     )
                 next_trip += result.n_trips
+                rejects = [r for r in (sql_rejects, result.rejects) if r is not None]
                 with self.clock("write_wait"):
+                    for r in rejects:
+                        sinks["rejects"].write(r)
                     for name, table in result.tables().items():
-                        sinks[name].write(table)
-                self.counts.rows_in += len(batch)
+                        if name != "rejects":
+                            sinks[name].write(table)
+                self.counts.rows_in += len(batch) + (len(sql_rejects) if sql_rejects else 0)
                 self.counts.add(result)
+                if final_rejects:
+                    for r in rejects:
+                        self.counts.rejected.update(reason_counts(r))
                 if self.progress:
-                    self.progress("rows", self.counts.rows_in, total)
+                    self.progress("rows", self.counts.rows_in, total())
             self.clock.start("write_wait")  # the sinks finish their writes on leaving
         self.clock.stop()
 

@@ -16,12 +16,14 @@ one input file (``fid``). Directories, zips, tars and gzip are opened by
 
 from __future__ import annotations
 
+import dataclasses
 import glob as globbing
+import os
 import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import duckdb
 import numpy as np
@@ -30,8 +32,16 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cabbie.db import literal, scalar
-from cabbie.ingest.archives import text_files
+from cabbie.ingest.archives import expand, stored_files, text_files
+from cabbie.ingest.byvehicle import (
+    REASON_CODE,
+    FileRows,
+    VehicleStream,
+    group_vehicles,
+    register_src,
+)
 from cabbie.ingest.schema import InputError
+from cabbie.ingest.textscan import Scanned, scan_fixes
 
 PORTO_INTERVAL_S = 15
 _WS = "' ' || chr(9) || chr(13)"  # SQL for the characters trimmed from text fields
@@ -47,13 +57,15 @@ class Source:
 
     ``time_is_local``: ``src.t`` holds naive wall-clock epoch seconds in the local time zone
     (T-Drive) that cleaning converts to UTC. ``lines_skipped``: header and blank lines, which are
-    not data rows and so are not counted in ``rows_in``.
+    not data rows and so are not counted in ``rows_in``. ``by_vehicle``: ``src``'s rows held
+    grouped by vehicle (:mod:`byvehicle`), which spares the clean stage DuckDB's sort.
     """
 
     fmt: str
     files: list[str]
     time_is_local: bool = False
     lines_skipped: int = 0
+    by_vehicle: VehicleStream | None = None  # the rows grouped by vehicle, when the reader has them
 
 
 class Reader(Protocol):
@@ -74,6 +86,14 @@ class Reader(Protocol):
     ) -> Source: ...
 
 
+@runtime_checkable
+class VehicleReader(Reader, Protocol):
+    """A reader whose every input file holds whole vehicles (Cabspotting: one file per cab), so
+    it can stream them in vehicle order (``Source.by_vehicle``) without the view ``src``."""
+
+    def stream(self, con: duckdb.DuckDBPyConnection, paths: list[Path]) -> Source: ...
+
+
 def reader_for(fmt: str) -> Reader:
     """Return the reader of format ``fmt``, or raise InputError naming it and the choices."""
     try:
@@ -89,10 +109,13 @@ def open_source(
     *,
     columns: dict[str, str] | None = None,
     glob: bool = False,
+    view: bool = True,
 ) -> Source:
     """Register view ``src`` for the input at ``path`` and return its :class:`Source`.
 
     ``path`` is literal unless ``glob`` (then a pattern, ``**`` included, see :func:`input_paths`).
+    ``view=False``: a reader that can stream its rows by vehicle (:class:`VehicleReader`)
+    returns that stream instead, unread and without the view (the clean stage needs no more).
     """
     reader = reader_for(fmt)
     if columns and not reader.uses_columns:
@@ -100,7 +123,10 @@ def open_source(
         raise InputError(
             f"--columns is only for --format {takes}; --format {fmt} has fixed columns"
         )
-    return reader.register(con, input_paths(path, glob=glob), columns or {})
+    paths = input_paths(path, glob=glob)
+    if not view and isinstance(reader, VehicleReader):
+        return reader.stream(con, paths)
+    return reader.register(con, paths, columns or {})
 
 
 def input_paths(path: str | Path, *, glob: bool = False) -> list[Path]:
@@ -128,10 +154,7 @@ def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
     """Return (fid, line, text) for every line of every file, split by Arrow, not by Python."""
     texts = []
     for name, content in files:
-        nul = content.find(b"\0")
-        if nul >= 0:
-            line = content.count(b"\n", 0, nul) + 1
-            raise InputError(f"{name}: line {line}: binary content (NUL byte); not a text file")
+        _refuse_binary(name, content)
         # Undecodable bytes become U+FFFD, so that line fails to parse and is rejected alone.
         text = content.decode("utf-8", errors="replace")
         # A final newline ends the last line; it does not start an empty one.
@@ -146,6 +169,14 @@ def _lines_table(files: list[tuple[str, bytes]]) -> pa.Table:
     if empty_file.any():  # an empty file holds no line at all (Arrow splits "" into [""])
         table = table.filter(pa.array(~empty_file[fid_np]))
     return table
+
+
+def _refuse_binary(name: str, content: bytes) -> None:
+    """Raise InputError naming the file and line when ``content`` holds a NUL byte."""
+    nul = content.find(b"\0")
+    if nul >= 0:
+        line = content.count(b"\n", 0, nul) + 1
+        raise InputError(f"{name}: line {line}: binary content (NUL byte); not a text file")
 
 
 def _register_lines(
@@ -272,6 +303,10 @@ class CabspottingReader:
     ``new_`` and ``.txt``. Files may be gzip-compressed (``.txt.gz``) and come as a directory, a
     zip or a tar (``.tar.gz``); the lines may be in any order (cleaning sorts by time). Any line
     that is not exactly such a fix is a row rejected as unparseable; blank lines are skipped.
+
+    The files are decompressed and scanned on every core at once (:mod:`textscan`); the lines
+    the scanner does not take go through :data:`CABSPOTTING_SQL`, the definition of a fix. Each file
+    is one cab, so the rows are handed on grouped by cab (:mod:`byvehicle`).
     """
 
     name = "cabspotting"
@@ -281,29 +316,145 @@ class CabspottingReader:
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
-        """Register view ``src`` over the inputs at ``paths``."""
-        files = _register_lines(con, paths, (".txt", ".txt.gz"))
-        _register_per_file(con, "cab_ids", "cab", [cab_id(name) for name in files])
-        con.sql("""
-            CREATE OR REPLACE TEMP VIEW src AS
-            WITH f AS (
-                SELECT l.fid, l.line, l.text, string_split(trim(l.text), ' ') AS p, c.cab
-                FROM lines l JOIN cab_ids c USING (fid) WHERE trim(l.text) <> ''
-            ), g AS (
-                SELECT fid, line, text, cab, len(p) = 4 AS shape_ok,
-                       try_cast(p[1] AS DOUBLE) AS lat, try_cast(p[2] AS DOUBLE) AS lon,
-                       p[3] AS occ, try_cast(p[4] AS BIGINT)::DOUBLE AS t
-                FROM f
-            )
-            SELECT fid, line, cab AS vehicle, t, lon, lat,
-                   CASE WHEN ok THEN occ = '1' END AS occupied, NULL::VARCHAR AS trip_key,
-                   CASE WHEN ok THEN NULL ELSE text END AS raw,
-                   CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
-            FROM (SELECT *, shape_ok AND occ IN ('0', '1') AND t IS NOT NULL AND lon IS NOT NULL
-                            AND lat IS NOT NULL AS ok FROM g)
-        """)
-        skipped = _count(con, "SELECT count(*) FROM lines WHERE trim(text) = ''")
-        return Source(self.name, files, lines_skipped=skipped)
+        """Register view ``src`` over the inputs at ``paths`` (reading them all now)."""
+        src = self.stream(con, paths)
+        assert src.by_vehicle is not None
+        register_src(con, src.by_vehicle)
+        return dataclasses.replace(src, lines_skipped=src.by_vehicle.lines_skipped)
+
+    def stream(self, con: duckdb.DuckDBPyConnection, paths: list[Path]) -> Source:
+        """Return the inputs at ``paths`` as a stream by cab, read when the clean stage pulls
+        it (no view ``src``; its ``lines_skipped`` is the stream's, once read)."""
+        stored = list(stored_files(paths, (".txt", ".txt.gz")))
+        files = [name for name, _ in stored]
+        cabs = [cab_id(name) for name in files]
+        _register_per_file(con, "cab_ids", "cab", cabs)
+        names, vehicle_of = group_vehicles(cabs)
+
+        def scan(fid: int) -> _Scan:
+            name, content = stored[fid]
+            stored[fid] = (name, b"")  # each file is read once: drop its bytes
+            return _scan_one(name, content)
+
+        stream = VehicleStream(
+            names,
+            vehicle_of,
+            [len(content) for _, content in stored],
+            scan=scan,
+            finish=lambda fid, scanned: _cab_file_rows(con, fid, scanned),
+            workers=max(1, len(os.sched_getaffinity(0))),
+        )
+        return Source(self.name, files, by_vehicle=stream)
+
+
+#: A Cabspotting fix, in SQL over ``lines`` (fid, line, text) and ``cab_ids``: the definition
+#: that the scanner's fast path must (and is tested to) agree with.
+CABSPOTTING_SQL = """
+    WITH f AS (
+        SELECT l.fid, l.line, l.text, string_split(trim(l.text), ' ') AS p, c.cab
+        FROM lines l JOIN cab_ids c USING (fid) WHERE trim(l.text) <> ''
+    ), g AS (
+        SELECT fid, line, text, cab, len(p) = 4 AS shape_ok,
+               try_cast(p[1] AS DOUBLE) AS lat, try_cast(p[2] AS DOUBLE) AS lon,
+               p[3] AS occ, try_cast(p[4] AS BIGINT)::DOUBLE AS t
+        FROM f
+    )
+    SELECT fid, line, cab AS vehicle, t, lon, lat,
+           CASE WHEN ok THEN occ = '1' END AS occupied, NULL::VARCHAR AS trip_key,
+           CASE WHEN ok THEN NULL ELSE text END AS raw,
+           CASE WHEN ok THEN NULL ELSE 'unparseable' END AS reason
+    FROM (SELECT *, shape_ok AND occ IN ('0', '1') AND t IS NOT NULL AND lon IS NOT NULL
+                    AND lat IS NOT NULL AS ok FROM g)
+"""
+
+_Scan = tuple[Scanned, list[str]]  # a file's scan, the text of the lines it left
+
+
+def _scan_one(name: str, content: bytes) -> _Scan:
+    """Decompress and scan one file (on a worker thread: zlib and the scanner release the GIL)."""
+    text = expand(name, content)
+    _refuse_binary(name, text)
+    s = scan_fixes(text)
+    other = [
+        text[a:b].decode("utf-8", errors="replace")  # as _lines_table decodes a whole file
+        for a, b in zip(s.other_start.tolist(), s.other_end.tolist(), strict=True)
+    ]
+    return s, other
+
+
+def _cab_file_rows(con: duckdb.DuckDBPyConnection, fid: int, scanned: _Scan) -> FileRows:
+    """Return one file's rows in line order: the scanned fixes and the SQL's rows of the
+    lines the scanner left."""
+    s, texts = scanned
+    n = len(s.line)
+    fast = FileRows(
+        line=s.line,
+        t=s.t,
+        lon=s.lon,
+        lat=s.lat,
+        occupied=s.occupied.view(np.int8),  # False/True are bytes 0/1
+        null={},
+        raw=[],
+        reason=np.full(n, -1, dtype=np.int8),
+    )
+    if not texts:
+        return fast
+    con.register(
+        "lines",
+        pa.table(
+            {
+                "fid": pa.array(np.full(len(texts), fid, dtype=np.int32)),
+                "line": s.other_line,
+                "text": pa.array(texts, pa.string()),
+            }
+        ),
+    )
+    slow = _file_rows_of(con.sql(f"{CABSPOTTING_SQL} ORDER BY line").to_arrow_table())
+    order = np.argsort(np.concatenate((fast.line, slow.line)), kind="stable")
+    null = {k: np.concatenate((np.zeros(n, bool), slow.null[k]))[order] for k in slow.null}
+    raw = [None] * n + slow.raw
+    return FileRows(
+        line=np.concatenate((fast.line, slow.line))[order],
+        t=np.concatenate((fast.t, slow.t))[order],
+        lon=np.concatenate((fast.lon, slow.lon))[order],
+        lat=np.concatenate((fast.lat, slow.lat))[order],
+        occupied=np.concatenate((fast.occupied, slow.occupied))[order],
+        null=null,
+        raw=[raw[i] for i in order.tolist()],
+        reason=np.concatenate((fast.reason, slow.reason))[order],
+        skipped=_count(con, "SELECT count(*) FROM lines WHERE trim(text) = ''"),
+    )
+
+
+def _file_rows_of(rows: pa.Table) -> FileRows:
+    """Return rows in the columns of ``src`` (one file's, in line order) as a FileRows."""
+
+    def floats(name: str) -> tuple[np.ndarray, np.ndarray]:
+        col = rows.column(name)
+        return col.to_numpy(zero_copy_only=False).astype(np.float64), col.is_null().to_numpy(
+            zero_copy_only=False
+        )
+
+    t, t_null = floats("t")
+    lon, lon_null = floats("lon")
+    lat, lat_null = floats("lat")
+    occ = rows.column("occupied")
+    occupied = np.where(
+        occ.is_null().to_numpy(zero_copy_only=False),
+        -1,
+        pc.fill_null(occ, False).to_numpy(zero_copy_only=False),
+    ).astype(np.int8)
+    reasons = rows.column("reason").to_pylist()
+    return FileRows(
+        line=rows.column("line").to_numpy().astype(np.int64),
+        t=t,
+        lon=lon,
+        lat=lat,
+        occupied=occupied,
+        null={"t": t_null, "lon": lon_null, "lat": lat_null},
+        raw=rows.column("raw").to_pylist(),
+        reason=np.array([-1 if r is None else REASON_CODE[r] for r in reasons], dtype=np.int8),
+    )
 
 
 def cab_id(name: str) -> str:

@@ -21,11 +21,26 @@ class ParquetSink:
     """
 
     def __init__(
-        self, path: Path, sch: pa.Schema, pool: ThreadPoolExecutor, *, fingerprint: str = ""
+        self,
+        path: Path,
+        sch: pa.Schema,
+        pool: ThreadPoolExecutor,
+        *,
+        fingerprint: str = "",
+        dictionary: tuple[str, ...] = (),
     ) -> None:
-        """``fingerprint`` is recorded in the file (what made it; see ``cabbie.run.made_with``)."""
-        meta = stamp(fingerprint) if fingerprint else {}
-        self.path, self.schema, self._pool = path, sch.with_metadata(meta), pool
+        """``fingerprint`` is recorded in the file (what made it; see ``cabbie.run.made_with``).
+
+        ``dictionary``: text columns that arrive as dictionary arrays and are written as they
+        are (Parquet stores them dictionary-encoded either way; decoding millions of repeated
+        file names first cost seconds). The file then keeps no Arrow schema, so every reader
+        sees the plain text of ``sch``.
+        """
+        self._meta = stamp(fingerprint) if fingerprint else {}
+        text = pa.dictionary(pa.int32(), pa.string())
+        fields = [f.with_type(text) if f.name in dictionary else f for f in sch]
+        self.path, self._pool, self._plain = path, pool, bool(dictionary)
+        self.schema = pa.schema(fields) if self._plain else sch.with_metadata(self._meta)
         self._ctx = atomic_path(path)
         self._pending: list[Future[None]] = []
 
@@ -38,7 +53,12 @@ class ParquetSink:
         ]
         floats = {f.name: "BYTE_STREAM_SPLIT" for f in self.schema if pa.types.is_floating(f.type)}
         self._writer = pq.ParquetWriter(
-            tmp, self.schema, compression="zstd", use_dictionary=strings, column_encoding=floats
+            tmp,
+            self.schema,
+            compression="zstd",
+            use_dictionary=strings,
+            column_encoding=floats,
+            store_schema=not self._plain,
         )
         return self
 
@@ -56,5 +76,7 @@ class ParquetSink:
             for f in self._pending:
                 f.result()
         finally:
+            if self._plain and self._meta:  # without a stored schema, the schema's metadata
+                self._writer.add_key_value_metadata(self._meta)  # is not written: add it
             self._writer.close()
             self._ctx.__exit__(*exc)  # type: ignore[arg-type]

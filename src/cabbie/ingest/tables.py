@@ -77,19 +77,27 @@ def rejects_table(
     vehicle number, ``files`` per file id.
     """
     rej = np.flatnonzero(code >= 0)
-    take = pa.array(rej)
+    fid = cand.column("fid").to_numpy().astype(np.int32, copy=False)
     return pa.table(
         {
-            "source": files.take(cand.column("fid").take(take)),
-            "line": cand.column("line").take(take),
-            "vehicle_id": names.take(pa.array(vid[rej])),
+            "source": coded(fid[rej], files),
+            "line": cand.column("line").to_numpy()[rej],
+            "vehicle_id": coded(vid[rej], names),
             "ts": _ms(t[rej]),
             "lon": lon[rej],
             "lat": lat[rej],
             "raw": pa.nulls(len(rej), pa.string()),
-            "reason": pa.array(np.asarray(schema.REASONS, dtype=object)[code[rej]], pa.string()),
+            "reason": coded(code[rej], REASON_TEXT),
         }
     )
+
+
+REASON_TEXT = pa.array(schema.REASONS, pa.string())
+
+
+def coded(index: npt.NDArray[np.integer], texts: pa.Array) -> pa.DictionaryArray:
+    """Return ``texts[index]`` as a dictionary array (written as such by the rejects' sink)."""
+    return pa.DictionaryArray.from_arrays(pa.array(index.astype(np.int32, copy=False)), texts)
 
 
 def moves_table(mv: Moves, good: BoolArray, new_id: IntArray, cfg: IngestConfig) -> pa.Table:
