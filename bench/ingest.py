@@ -13,11 +13,13 @@ Prints, for the same Parquet file in the same run:
 Times are the best of --repeat runs; this machine is noisy, so read ratios, not absolutes.
 
 ``--cabspotting PATH`` (the San Francisco taxis' directory of ``new_<cab>.txt.gz``, e.g.
-../shared/data/cabspotting-sf/cabspottingdata): the whole ``cabbie ingest --format cabspotting
---bbox sf`` process (time, peak memory, fixes/s), the share of it spent decompressing and
-parsing the text (reading the files into the view of fixes), and the baseline of DuckDB merely
-reading the same files (``read_csv`` of the gzip text into four typed columns); the ratio says
-what cabbie costs on top of reading.
+runs/sf-input/train): the whole ``cabbie ingest --format cabspotting --bbox sf`` in a fresh
+process (ingest time, fixes/s, peak memory, and the process's wall time with interpreter start
+and imports), the CPU time spent decompressing and parsing the text (on the reader's threads,
+which run beside the cleaning) as a share of the ingest's CPU and wall time, the clean stage's
+step timings, and the baseline of DuckDB merely reading the same files (``read_csv`` of the
+gzip text into four typed columns), measured alternately with the ingest; the ratio says what
+cabbie costs on top of reading.
 ``--smoke``: 40,000 fixes, one repeat, a fresh temporary directory (seconds; for the test that
 keeps this script working, not a measurement).
 """
@@ -151,18 +153,24 @@ def _cab_child(raw: Path, out: Path) -> None:
     req = IngestRequest(
         "cabspotting", raw, out, bbox="sf", cfg=IngestConfig(tz="America/Los_Angeles")
     )
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    cpu0 = usage.ru_utime + usage.ru_stime
     m = run_ingest(req, force=True)
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     clean = m["stages"]["clean"]
-    read_s = clean.get("timings_s", {}).get("read", float("nan"))
+    timings = clean.get("timings_s", {})
     print(
         json.dumps(
             {
                 "seconds": time.perf_counter() - t,
-                "peak_mb": peak_mb,
+                "cpu_s": usage.ru_utime + usage.ru_stime - cpu0,
+                "peak_mb": usage.ru_maxrss / 1024,
                 "rows": clean["rows_in"],
-                "read_s": read_s,
-                "timings_s": clean.get("timings_s", {}),
+                # CPU seconds of decompressing and parsing on the reader's threads (the
+                # stream), else the wall seconds of reading the input into ``src``
+                "read_cpu_s": timings.get("read_cpu", float("nan")),
+                "read_s": timings.get("read", float("nan")),
+                "timings_s": timings,
             }
         )
     )
@@ -220,9 +228,12 @@ def _bench_cabspotting(raw: Path, repeat: int, work: Path) -> None:
         f"= {rows / best['process_s'] / 1e6:.2f} M fixes/s"
     )
     print(
-        f"  of which decompress + parse into the view of fixes: {best['read_s']:.2f} s "
-        f"({best['read_s'] / best['seconds']:.0%} of the ingest)"
+        f"  CPU time of the ingest: {best['cpu_s']:.2f} s; of which decompress + parse (on the "
+        f"reader's threads, beside the cleaning): {best['read_cpu_s']:.2f} s "
+        f"({best['read_cpu_s'] / best['cpu_s']:.0%} of the CPU time, "
+        f"{best['read_cpu_s'] / best['seconds']:.0%} of the ingest's wall time)"
     )
+    print(f"  waiting for parsed files (wall): {best['read_s']:.2f} s")
     print(f"  clean-stage steps (s): {best['timings_s']}")
     print(f"baseline (DuckDB read_csv of the same files): {base[0]:.2f} s")
     print(f"ratio ingest / baseline: {best['seconds'] / base[0]:.2f}x")

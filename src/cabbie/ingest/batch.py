@@ -19,6 +19,7 @@ import pyarrow.compute as pc
 
 from cabbie.grid import Grid, local_metres
 from cabbie.ingest import schema
+from cabbie.ingest.byvehicle import Part
 from cabbie.ingest.clean import (
     duplicate_masks,
     fast_after_removal,
@@ -185,11 +186,7 @@ def reject_codes(f: Fixes, cfg: IngestConfig) -> tuple[npt.NDArray[np.int8], Int
     Returns each row's reject code (an index into ``schema.REASONS``, -1 when kept), the kept
     rows, and which of the kept rows are reached too fast from the previous kept row.
     """
-    code = np.full(len(f.t), -1, dtype=np.int8)
-    not_weekday, holiday, outside_hours = window_masks(f.local, cfg)
-    code[not_weekday] = _REASON_CODE[schema.NOT_WEEKDAY]
-    code[holiday] = _REASON_CODE[schema.HOLIDAY]
-    code[outside_hours] = _REASON_CODE[schema.OUTSIDE_HOURS]
+    code = window_codes(f.local, cfg)
     alive = np.flatnonzero(code < 0)
     dup, conflict = duplicate_masks(f.vid[alive], f.t[alive], f.lon[alive], f.lat[alive])
     code[alive[dup]] = _REASON_CODE[schema.DUPLICATE]
@@ -202,6 +199,34 @@ def reject_codes(f: Fixes, cfg: IngestConfig) -> tuple[npt.NDArray[np.int8], Int
     kept_alive = np.flatnonzero(~spikes)  # positions within ``alive``
     fast = fast_after_removal(fast, kept_alive, av, at, ax, ay, cfg.max_speed_kmh)
     return code, alive[kept_alive], fast
+
+
+def window_codes(local: FloatArray, cfg: IngestConfig) -> npt.NDArray[np.int8]:
+    """Return each row's time-window reject code (-1: inside) from local epoch seconds."""
+    code = np.full(len(local), -1, dtype=np.int8)
+    not_weekday, holiday, outside_hours = window_masks(local, cfg)
+    code[not_weekday] = _REASON_CODE[schema.NOT_WEEKDAY]
+    code[holiday] = _REASON_CODE[schema.HOLIDAY]
+    code[outside_hours] = _REASON_CODE[schema.OUTSIDE_HOURS]
+    return code
+
+
+def add_window_codes(
+    parts: list[Part], codes: list[npt.NDArray[np.int8]], src: Source, cfg: IngestConfig
+) -> None:
+    """Give the rows of ``parts`` that passed the row checks (``codes`` -1) their time-window
+    code, in place. The window needs no order and is the first step of :func:`reject_codes`,
+    so applying it before the sort leaves every later step, and its result, as it was."""
+    alive = [np.flatnonzero(c < 0) for c in codes]
+    t: FloatArray = np.concatenate(
+        [p.rows.t[a] for p, a in zip(parts, alive, strict=True)] or [np.zeros(0)]
+    )
+    local: FloatArray = t if src.time_is_local else t + utc_offsets(t, cfg.tz)
+    window = window_codes(local, cfg)
+    at = 0
+    for c, a in zip(codes, alive, strict=True):
+        c[a] = window[at : at + len(a)]
+        at += len(a)
 
 
 def source_trips(cand: pa.Table, keep: IntArray) -> tuple[BoolArray | None, IntArray | None]:

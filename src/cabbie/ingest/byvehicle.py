@@ -231,12 +231,13 @@ def sql_reasons(p: FileRows, grid: Grid) -> Int8Array:
     return code
 
 
-def sql_rejects_table(
+def row_rejects_table(
     parts: list[Part], codes: list[Int8Array], files: pa.Array, names: list[str]
 ) -> pa.Table:
-    """Return the rows of ``parts`` that :func:`sql_reasons` rejected (``codes``), in file
-    order, as :func:`cabbie.ingest.sql.copy_sql_rejects` writes them (``schema.REJECTS_SCHEMA``,
-    the text columns coded as :func:`cabbie.ingest.tables.coded`)."""
+    """Return the rows of ``parts`` rejected by ``codes`` (:func:`sql_reasons` and the time
+    window), in file order, as :func:`cabbie.ingest.sql.copy_sql_rejects` and
+    :func:`cabbie.ingest.tables.rejects_table` write them (``schema.REJECTS_SCHEMA``, the text
+    columns coded as :func:`cabbie.ingest.tables.coded`)."""
     picked = [(parts[k], np.flatnonzero(codes[k] >= 0), codes[k]) for k in range(len(parts))]
     picked = sorted((x for x in picked if len(x[1])), key=lambda x: x[0].fid)
 
@@ -282,10 +283,10 @@ def _null(p: FileRows, name: str) -> BoolArray:
 
 
 def sorted_candidates(parts: list[Part], codes: list[Int8Array], names: list[str]) -> pa.Table:
-    """Return the rows of ``parts`` (whole vehicles, in vehicle then file order) that passed
-    :func:`sql_reasons`, sorted by (vehicle, t, fid, line): the table that
-    :func:`cabbie.ingest.sql.sorted_rows` streams. The sort is stable, so ties in time stay in
-    (fid, line) order."""
+    """Return the rows of ``parts`` (whole vehicles, in vehicle then file order) that ``codes``
+    keep, sorted by (vehicle, t, fid, line): the table that :func:`cabbie.ingest.sql.sorted_rows`
+    streams (less the rows outside the time window, when ``codes`` has them). The sort is
+    stable, so ties in time stay in (fid, line) order."""
     keeps = [np.flatnonzero(c < 0) for c in codes]
 
     def cat(get: Callable[[FileRows], np.ndarray]) -> np.ndarray:

@@ -36,12 +36,12 @@ from cabbie import __version__
 from cabbie.db import connect
 from cabbie.grid import Grid, parse_size
 from cabbie.ingest import schema
-from cabbie.ingest.batch import Counts, process_vehicles, whole_vehicles
+from cabbie.ingest.batch import Counts, add_window_codes, process_vehicles, whole_vehicles
 from cabbie.ingest.byvehicle import (
     VehicleStream,
+    row_rejects_table,
     sorted_candidates,
     sql_reasons,
-    sql_rejects_table,
 )
 from cabbie.ingest.clock import Clock
 from cabbie.ingest.config import IngestConfig
@@ -311,9 +311,10 @@ class CleanStage:
 
     def _by_vehicle(self, stream: VehicleStream) -> int:
         """Files that hold whole vehicles, read in vehicle order as the batches need them: per
-        batch, the row checks in numpy, their rejects (in file order), then the rest sorted by
-        time alone. The artifacts are those of :meth:`_sorted_in_duckdb` but for the rejects'
-        order (each batch's SQL rejects come before its others). Returns the rows read."""
+        batch, the row checks and the time window in numpy, their rejects (in file order), then
+        the rest sorted by time alone. The artifacts are those of :meth:`_sorted_in_duckdb` but
+        for the rejects' order (each batch's row rejects come before its others). Returns the
+        rows read."""
         done = [0]
         weight = sum(stream.weight) or 1
 
@@ -335,9 +336,10 @@ class CleanStage:
                 batch = next(parts, None)
             if batch is None:
                 return
-            with self.clock("sql_rejects"):
+            with self.clock("sql_rejects"):  # and the time window: no order needed either
                 codes = [sql_reasons(p.rows, self.grid) for p in batch]
-                rejects = sql_rejects_table(batch, codes, files, stream.names)
+                add_window_codes(batch, codes, self.src, self.cfg)
+                rejects = row_rejects_table(batch, codes, files, stream.names)
             with self.clock("sort"):
                 cand = sorted_candidates(batch, codes, stream.names)
             done[0] += sum(stream.weight[p.fid] for p in batch)
