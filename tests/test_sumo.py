@@ -275,3 +275,16 @@ def test_the_microscopic_model_runs_the_same_scenario(tmp_path: Path) -> None:
     )
     assert summary["model"] == "microscopic" and summary["fares"] > 50
     assert np.isfinite(TrafficMaps.load(tmp_path / "run" / "ttm.npz").ttm).sum() > 50
+
+
+def test_a_fix_sumo_had_no_position_for_does_not_spoil_the_others() -> None:
+    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.fleet import gps
+
+    cfg = SumoConfig(dropout=0.0, garbage=0.0)
+    lon, lat, kept = gps(
+        cfg, np.array([116.3, np.inf, 116.31]), np.array([39.9, np.inf, 39.91]),
+        np.random.default_rng(0),
+    )  # fmt: skip
+    assert np.isfinite(lon[[0, 2]]).all() and np.isfinite(lat[[0, 2]]).all() and kept.all()
+    assert abs(lon[0] - 116.3) < 1e-3 and abs(lat[2] - 39.91) < 1e-3

@@ -35,6 +35,7 @@ class SumoConfig:
     spider_spacing_m: float = 1050.0
     morning_share: float = 0.4  # of the day's trips: inbound around 08:30
     evening_share: float = 0.4  # outbound around 18:00
+    fare_peak_share: float = 0.25  # of the taxis' fares in each peak (more of them at midday)
     demand_sd: float = 0.1  # day-to-day demand level (lognormal sigma)
     shift_sd_h: float = 0.2  # day-to-day shift of the peaks' timing, hours
     incidents_per_day: float = 3.0  # Poisson mean; an incident lasts 20-60 min
@@ -61,6 +62,7 @@ class SumoConfig:
                 f"spider {self.spider_arms} arms x {self.spider_rings} rings: need >= 3 x 2",
             ),
             (self.morning_share + self.evening_share <= 1, "peak shares: must add up to <= 1"),
+            (0 <= self.fare_peak_share <= 0.5, "fare peak share: need 0 .. 0.5"),
             (self.replan_s > 0 and self.fix_interval_s > 0, "re-plan and fix intervals: > 0"),
         ]
         for ok, message in checks:

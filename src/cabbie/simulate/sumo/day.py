@@ -236,6 +236,8 @@ class _Day:
         """Record the position of every taxi on the road at time ``t``."""
         for v in self.active:
             x, y = libsumo.vehicle.getPosition(v)
+            if abs(x) > 1e8 or abs(y) > 1e8:  # SUMO has no position for it now: no fix
+                continue
             lon, lat = libsumo.simulation.convertGeo(x, y)
             self.samples.append((int(v[1:]), t, lon, lat, True))
 

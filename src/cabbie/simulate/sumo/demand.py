@@ -86,15 +86,22 @@ class DayFactors:
 
 
 def od_trips(
-    n: int, cfg: SumoConfig, net: Network, rng: np.random.Generator, *, shift_h: float = 0.0
+    n: int,
+    cfg: SumoConfig,
+    net: Network,
+    rng: np.random.Generator,
+    *,
+    shift_h: float = 0.0,
+    peaks: tuple[float, float] | None = None,
 ) -> Trips:
     """Return ``n`` trips of the weekday OD pattern (see the module), peaks shifted by
-    ``shift_h``."""
+    ``shift_h``; ``peaks``: the morning and evening shares (default the config's)."""
     r = net.radius / max(float(net.radius.max()), 1e-9)
     every = np.arange(len(net.edges))
     inner = every[r < INNER] if np.any(r < INNER) else every
     outer = every[r > OUTER] if np.any(r > OUTER) else every
-    n_m, n_e = round(cfg.morning_share * n), round(cfg.evening_share * n)
+    morning, evening = peaks or (cfg.morning_share, cfg.evening_share)
+    n_m, n_e = round(morning * n), round(evening * n)
     n_u = n - n_m - n_e
     depart = np.concatenate(
         [

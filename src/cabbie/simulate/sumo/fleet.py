@@ -1,9 +1,10 @@
 """The taxis: their fares, what they know, and their GPS.
 
-- Fares follow the background's OD pattern (``demand.od_trips``), ``cfg.fares_per_day`` x the
-  day's level a day; each fare is one SUMO vehicle of type ``taxi`` from the pickup edge to the
-  drop-off edge. Fares are put on taxis afterwards (``simulate.drivers.assign_vehicles``, the
-  built-in city's rule: a taxi is free 150 s after a drop-off); the empty drive between fares
+- Fares follow the background's OD pattern (``demand.od_trips``) with ``cfg.fare_peak_share``
+  in each peak (a quarter: taxis work all day), ``cfg.fares_per_day`` x the day's level a day;
+  each fare is one SUMO vehicle of type ``taxi`` from the pickup edge to the drop-off edge.
+  Fares are put on taxis afterwards (``simulate.drivers.assign_vehicles``, the built-in city's
+  rule: a taxi is free 150 s after a drop-off); the empty drive between fares
   is not simulated, a taxi reports two empty fixes where it dropped off.
 - What a taxi knows (:func:`history`, :func:`anticipate`): for every edge and slot, the median
   of the edge's slot times over all previous days (before the first day: the equilibrium's
@@ -36,7 +37,8 @@ RATIO = (0.25, 20.0)
 def fares(cfg: SumoConfig, net: Network, factors: DayFactors, rng: np.random.Generator) -> Trips:
     """Return one day's taxi fares (pickup and drop-off edges, departure times)."""
     n = max(1, round(cfg.fares_per_day * factors.level))
-    return od_trips(n, cfg, net, rng, shift_h=factors.shift_h)
+    peaks = (cfg.fare_peak_share, cfg.fare_peak_share)
+    return od_trips(n, cfg, net, rng, shift_h=factors.shift_h, peaks=peaks)
 
 
 def history(previous: list[FloatArray], prior: FloatArray) -> FloatArray:
@@ -63,7 +65,8 @@ def gps(
 ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
     """Return noisy (lon, lat) of the true positions and the mask of fixes kept (dropout);
     garbage fixes are (0, 0) or a jump 0.08 degrees east."""
-    lat0 = np.radians(float(np.mean(lat))) if len(lat) else 0.0
+    finite = lat[np.isfinite(lat)]
+    lat0 = np.radians(float(np.median(finite))) if len(finite) else 0.0
     lon = lon + rng.normal(0, cfg.gps_noise_m, len(lon)) / (_M_PER_DEG * np.cos(lat0))
     lat = lat + rng.normal(0, cfg.gps_noise_m, len(lat)) / _M_PER_DEG
     u = rng.random(len(lon))

@@ -103,6 +103,7 @@ def simulate_sumo(
             size=f"{rows}x{cols}",
             cfg=IngestConfig(tz=TZ, slot_s=cfg.slot_s, hours=cfg.hours),
         ),
+        force=True,  # RUN/input is inside RUN, so the ingest's own input check cannot see it
         progress=_renamed(progress, "ingest") if progress else None,
     )
     summary["ingest"] = manifest["stages"]
@@ -256,7 +257,7 @@ def _day_tables(
     vehicle = np.zeros(len(r.depart), dtype=np.int64)
     idx = np.flatnonzero(went)
     vehicle[idx] = assign_vehicles(r.depart[idx], end[idx] + 150.0, cfg.fleet) + 1
-    keep = went[r.sample_fare]
+    keep = went[r.sample_fare] & np.isfinite(r.sample_lon) & np.isfinite(r.sample_lat)
     lon, lat, kept = gps(cfg, r.sample_lon[keep], r.sample_lat[keep], rng)
     ts = np.round((utc0 + r.sample_t[keep][kept]) * 1000).astype(np.int64)
     ms = pa.timestamp("ms", tz="UTC")
@@ -269,9 +270,10 @@ def _day_tables(
             "occupied": r.sample_occupied[keep][kept],
         }
     )
-    first = _first_fix(r.sample_fare, r.sample_t, len(r.depart))
+    valid = np.isfinite(r.sample_lon) & np.isfinite(r.sample_lat)
+    first = _first_fix(r.sample_fare, r.sample_t, valid, len(r.depart))
     o_row, o_col = grid.cell_of(*_clip(grid, r.sample_lon[first], r.sample_lat[first]))
-    last = _last_fix(r.sample_fare, r.sample_t, r.sample_occupied, len(r.depart))
+    last = _last_fix(r.sample_fare, r.sample_t, r.sample_occupied & valid, len(r.depart))
     d_row, d_col = grid.cell_of(*_clip(grid, r.sample_lon[last], r.sample_lat[last]))
     n = len(idx)
     trips = pa.table(
@@ -292,17 +294,18 @@ def _day_tables(
     return fixes, trips
 
 
-def _first_fix(fare: np.ndarray, t: np.ndarray, n: int) -> np.ndarray:
-    """Return, per fare, the index of its earliest sample (0 where it has none)."""
-    order = np.lexsort((t, fare))
+def _first_fix(fare: np.ndarray, t: np.ndarray, valid: np.ndarray, n: int) -> np.ndarray:
+    """Return, per fare, the index of its earliest valid sample (0 where it has none)."""
+    sel = np.flatnonzero(valid)
+    order = sel[np.lexsort((t[sel], fare[sel]))]
     out = np.zeros(n, dtype=np.int64)
     out[fare[order][::-1]] = order[::-1]
     return out
 
 
-def _last_fix(fare: np.ndarray, t: np.ndarray, occupied: np.ndarray, n: int) -> np.ndarray:
-    """Return, per fare, the index of its latest occupied sample (0 where it has none)."""
-    sel = np.flatnonzero(occupied)
+def _last_fix(fare: np.ndarray, t: np.ndarray, chosen: np.ndarray, n: int) -> np.ndarray:
+    """Return, per fare, the index of its latest ``chosen`` sample (0 where it has none)."""
+    sel = np.flatnonzero(chosen)
     order = sel[np.lexsort((t[sel], fare[sel]))]
     out = np.zeros(n, dtype=np.int64)
     out[fare[order]] = order
