@@ -297,6 +297,13 @@ def simulate_sumo_cmd(
         f"{s['background_vehicles']:,} background vehicles over {days} weekdays, {s['model']}: "
         f"{s['vehicle_updates_per_s']:,.0f} vehicle-updates/s; truth in {out / 'truth'}"
     )
+    p, g = s["predictors"], s["gps_vs_truth"]
+    console.print(
+        f"true maps, peak / off-peak: slot-to-slot change {_share(p['slot_change_peak'])} / "
+        f"{_share(p['slot_change_offpeak'])}, error of the 4-day mean "
+        f"{_share(p['ha4_error_peak'])} / {_share(p['ha4_error_offpeak'])}; GPS maps cover "
+        f"{_share(g['coverage'])} of the true entries (median GPS / truth {g['ratio_median']:.2f})"
+    )
     print_summary(read_manifest(out), console)
 
 

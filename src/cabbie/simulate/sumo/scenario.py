@@ -26,10 +26,11 @@ import pyarrow as pa
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
-from cabbie.maps import TrafficMaps
+from cabbie.maps import TrafficMaps, peak_mask
 from cabbie.progress import Progress
 from cabbie.run import fingerprint, read_json, read_npz, write_json, write_npz, write_parquet
 from cabbie.simulate.drivers import assign_vehicles
+from cabbie.simulate.report import gps_vs_truth, predictor_errors
 from cabbie.simulate.scenario import weekdays
 from cabbie.simulate.sumo.config import SPIDER, TZ, SumoConfig
 from cabbie.simulate.sumo.day import DayResult, simulate_day
@@ -107,10 +108,24 @@ def simulate_sumo(
         progress=_renamed(progress, "ingest") if progress else None,
     )
     summary["ingest"] = manifest["stages"]
+    summary.update(truth_report(files))
     write_json(files.truth_summary, summary)
     manifest["sumo"] = {k: v for k, v in summary.items() if k not in ("ingest", "per_day")}
     write_json(files.manifest, manifest)
     return summary
+
+
+def truth_report(files: SumoRun) -> dict[str, Any]:
+    """Return how the true maps move (the built-in city's scenario numbers: slot-to-slot change,
+    errors of copy-current and of the 4-day mean, peak and off-peak) and how the GPS-built maps
+    compare with them (coverage, relative error, median ratio GPS / truth)."""
+    truth = TrafficMaps.load(files.truth_ttm)
+    pred = predictor_errors(truth.ttm.astype(np.float64), peak_mask(truth.slot_start))
+    gps = TrafficMaps.load(files.ttm).on_days(truth.day)
+    both = np.isfinite(gps) & np.isfinite(truth.ttm)
+    vs = gps_vs_truth(files.root, truth, (8,))[0]
+    vs["ratio_median"] = float(np.median(gps[both] / truth.ttm[both])) if both.any() else None
+    return {"predictors": {k: v for k, v in pred.items() if k != "by_slot"}, "gps_vs_truth": vs}
 
 
 def _day(
