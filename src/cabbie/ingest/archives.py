@@ -14,7 +14,9 @@ import zipfile
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
+from typing import IO, cast
+
+from isal import isal_zlib
 
 from cabbie.ingest.schema import InputError
 
@@ -25,6 +27,7 @@ MAX_MEMBER_BYTES = 2 * 1024**3
 MAX_RATIO = 200
 RATIO_MIN_BYTES = 1024**2
 CHUNK = 1024**2
+_ISAL_ERROR = cast("type[Exception]", isal_zlib.error)  # its stub calls it an instance
 TAR_SUFFIXES = (".tar", ".tar.gz", ".tgz")
 
 
@@ -128,7 +131,8 @@ def gunzip(name: str, data: bytes) -> bytes:
     rest = data
     try:
         while rest:
-            d = zlib.decompressobj(wbits=31)
+            # ISA-L's inflate: the same bytes as zlib's at three times the speed, GIL released.
+            d = isal_zlib.decompressobj(wbits=31)
             buf = rest
             while not d.eof:
                 chunk = d.decompress(buf, CHUNK)
@@ -139,7 +143,7 @@ def gunzip(name: str, data: bytes) -> bytes:
                 if not buf and not chunk and not d.eof:
                     raise InputError(f"{name}: truncated gzip file (the stream ends early)")
             rest = d.unused_data
-    except zlib.error as exc:
+    except (zlib.error, _ISAL_ERROR) as exc:
         raise InputError(f"{name}: not a valid gzip file ({exc})") from exc
     return b"".join(out)
 
