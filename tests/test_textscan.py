@@ -124,10 +124,11 @@ def _cab(t0: int, lat: float, steps: int, seed: int) -> list[str]:
     return lines
 
 
-@pytest.mark.parametrize("batch_rows", [7, 1_000_000])
+@pytest.mark.parametrize(("batch_rows", "bbox"), [(7, "sf"), (1_000_000, "sf"), (7, "data")])
 def test_the_by_vehicle_path_writes_what_the_duckdb_sort_writes(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, batch_rows: int
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, batch_rows: int, bbox: str
 ) -> None:
+    """Streamed (``--bbox sf``) or read whole for the view ``src`` (``--bbox data``)."""
     bodies = {
         f"new_{cab}.txt.gz": "\n".join(_cab(T0 + 3600 * k, 37.76, 40, k)).encode()
         for k, cab in enumerate(("b", "a", "a-b", "c_d"))
@@ -137,7 +138,7 @@ def test_the_by_vehicle_path_writes_what_the_duckdb_sort_writes(
     cfg = IngestConfig(tz="America/Los_Angeles", holidays=("2008-05-28",))
 
     def ingest(out: str) -> Run:
-        req = IngestRequest("cabspotting", tmp_path / "cabs", tmp_path / out, bbox="sf", cfg=cfg)
+        req = IngestRequest("cabspotting", tmp_path / "cabs", tmp_path / out, bbox=bbox, cfg=cfg)
         run_ingest(req, batch_rows=batch_rows)
         return Run(tmp_path / out)
 
@@ -163,5 +164,7 @@ def test_the_by_vehicle_path_writes_what_the_duckdb_sort_writes(
         assert a == b, name
     reasons = {r for (r,) in con.sql(f"SELECT DISTINCT reason FROM '{fast.rejects}'").fetchall()}
     assert {"duplicate", "time_conflict", "unparseable", "invalid_coordinate"} <= reasons
+    m = fast.read_manifest()["stages"]["clean"]
+    assert m["rows_in"] == m["rows_kept"] + m["rows_rejected"] and m["lines_skipped"] == 5
     with np.load(fast.ttm) as x, np.load(slow.ttm) as y:
         assert all(np.array_equal(x[k], y[k], equal_nan=x[k].dtype.kind == "f") for k in x.files)
