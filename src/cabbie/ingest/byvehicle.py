@@ -84,6 +84,10 @@ class VehicleStream:
     scan: Callable[[int], Any]
     finish: Callable[[int, Any], FileRows]
     workers: int = 1
+    # Files read ahead: more than a batch's (a batch of 250,000 rows is about a dozen
+    # Cabspotting files), so the workers keep reading while the main thread cleans a batch
+    # instead of waiting for it to ask for the next. About 0.7 MB a Cabspotting file.
+    ahead: int = 32
     rows: int = 0  # rows read so far
     lines_skipped: int = 0  # blank lines read so far
     scan_cpu_s: float = 0.0  # CPU seconds spent in ``scan`` so far, on every thread
@@ -100,12 +104,11 @@ class VehicleStream:
             yield from self._cache
             return
         order = self.order
-        ahead = 2 * self.workers  # enough to keep the workers busy, few enough to stay small
         with ThreadPoolExecutor(max_workers=self.workers) as pool:
             queue: deque[tuple[int, Future[tuple[Any, float]]]] = deque()
             for fid in order:
                 queue.append((fid, pool.submit(self._scan, fid)))
-                if len(queue) > ahead:
+                if len(queue) > self.ahead:
                     yield self._finish(*queue.popleft())
             while queue:
                 yield self._finish(*queue.popleft())
