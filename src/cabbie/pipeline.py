@@ -34,14 +34,15 @@ class PipelineConfig:
     forecasts: tuple[str, ...] = ("ha", "gp", "lstm")
     forecast_preset: str = "default"
     #: (model, forecast, planner): the paper-faithful VINs ("learned") and the best planner's
-    #: ("soft"; the hard "cost" planner stays one `cabbie train --planner cost` away).
+    #: ("soft"; the hard "cost" planner stays one `cabbie train --planner cost` away). The demo
+    #: trains the soft planner on the LSTM forecast and on none (the Simple-VIN) only: a third
+    #: soft model would take it past 15 minutes (docs/results.md).
     vins: tuple[tuple[str, str, str], ...] = (
         ("simple", "lstm", "learned"),
         ("double", "lstm", "learned"),
         ("double", "gp", "learned"),
         ("simple", "lstm", "soft"),
         ("double", "lstm", "soft"),
-        ("double", "gp", "soft"),
     )
     vin_preset: str = "demo"
     seeds: int = 1  # training seeds of the soft planner's models
@@ -67,7 +68,7 @@ PIPELINES = {
         forecasts=("last", "yesterday", "ha", "gp", "lstm", "convlstm"),
         vins=(
             *PipelineConfig.vins,  # the demo's, then the cost planner on every other forecast
-            *(("double", fc, "soft") for fc in ("ha", "last", "yesterday", "convlstm")),
+            *(("double", fc, "soft") for fc in ("gp", "ha", "last", "yesterday", "convlstm")),
         ),
         seeds=3,
         learned_seeds=3,

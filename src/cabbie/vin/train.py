@@ -107,7 +107,7 @@ PRESETS = {
 SOFT_PRESETS = {
     "paper": PRESETS["paper"],
     "fast": replace(PRESETS["fast"], epochs=6, prior_lr=0.05),
-    "demo": replace(PRESETS["demo"], epochs=3, max_train_demos=30_000, prior_lr=0.05),
+    "demo": replace(PRESETS["demo"], epochs=5, max_train_demos=30_000, prior_lr=0.05),
 }
 
 
