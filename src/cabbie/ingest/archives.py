@@ -12,9 +12,10 @@ from __future__ import annotations
 import tarfile
 import zipfile
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from functools import partial
 from pathlib import Path
-from typing import IO, cast
+from typing import IO, NamedTuple, cast
 
 from isal import isal_zlib
 
@@ -37,15 +38,24 @@ def text_files(paths: list[Path], suffixes: tuple[str, ...]) -> Iterator[tuple[s
     A path given as a file is read whatever its name; inside directories and archives only the
     names with those suffixes are. Names of members are ``archive!member``.
     """
-    for name, data in stored_files(paths, suffixes):
-        yield name, expand(name, data)
+    for item in stored(paths, suffixes):
+        yield item.name, expand(item.name, item.read())
 
 
-def stored_files(paths: list[Path], suffixes: tuple[str, ...]) -> Iterator[tuple[str, bytes]]:
-    """Yield what :func:`text_files` yields, but a ``.gz`` file's content still compressed.
+class Stored(NamedTuple):
+    """One input file as stored: its name, its stored size and how to read its bytes."""
 
-    ``expand(name, data)`` then gives the text; a reader may run that on several files at once
-    (zlib releases the GIL).
+    name: str
+    size: int
+    read: Callable[[], bytes]  # the stored bytes (a .gz still compressed)
+
+
+def stored(paths: list[Path], suffixes: tuple[str, ...]) -> Iterator[Stored]:
+    """Yield the files of :func:`text_files`, unread where they are plain files.
+
+    A plain file is read when its ``read`` is called (a reader may do that, and ``expand``, on
+    several threads at once: file reads and ISA-L release the GIL), so a directory of many
+    files is never held whole; members of a zip or tar are read here, in archive order.
     """
     for path in paths:
         yield from _one_path(path, suffixes)
@@ -56,20 +66,33 @@ def expand(name: str, data: bytes) -> bytes:
     return gunzip(name, data) if name.endswith(".gz") else data
 
 
-def _one_path(path: Path, suffixes: tuple[str, ...]) -> Iterator[tuple[str, bytes]]:
+def _one_path(path: Path, suffixes: tuple[str, ...]) -> Iterator[Stored]:
     wanted = " or ".join(f"*{s}" for s in suffixes)
     if path.is_dir():
         files = sorted(p for p in path.rglob("*") if p.name.endswith(suffixes) and p.is_file())
         if not files:
             raise InputError(f"{path}: no {wanted} files in this directory")
         for p in files:
-            yield str(p), _read_bytes(p)
+            yield _plain(p)
     elif path.name.endswith(TAR_SUFFIXES):
-        yield from _tar_members(path, suffixes, wanted)
+        yield from _held(_tar_members(path, suffixes, wanted))
     elif zipfile.is_zipfile(path):
-        yield from _zip_members(path, suffixes, wanted)
+        yield from _held(_zip_members(path, suffixes, wanted))
     else:
-        yield str(path), _read_bytes(path)
+        yield _plain(path)
+
+
+def _plain(p: Path) -> Stored:
+    try:
+        size = p.stat().st_size
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read ({exc.strerror})") from exc
+    return Stored(str(p), size, partial(_read_bytes, p))
+
+
+def _held(members: Iterator[tuple[str, bytes]]) -> Iterator[Stored]:
+    for name, data in members:
+        yield Stored(name, len(data), partial(bytes, data))  # bytes(b) returns b itself
 
 
 def _zip_members(path: Path, suffixes: tuple[str, ...], wanted: str) -> Iterator[tuple[str, bytes]]:

@@ -32,7 +32,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from cabbie.db import literal, scalar
-from cabbie.ingest.archives import expand, stored_files, text_files
+from cabbie.ingest.archives import expand, stored, text_files
 from cabbie.ingest.byvehicle import (
     REASON_CODE,
     FileRows,
@@ -325,21 +325,21 @@ class CabspottingReader:
     def stream(self, con: duckdb.DuckDBPyConnection, paths: list[Path]) -> Source:
         """Return the inputs at ``paths`` as a stream by cab, read when the clean stage pulls
         it (no view ``src``; its ``lines_skipped`` is the stream's, once read)."""
-        stored = list(stored_files(paths, (".txt", ".txt.gz")))
-        files = [name for name, _ in stored]
+        inputs = list(stored(paths, (".txt", ".txt.gz")))
+        files = [item.name for item in inputs]
         cabs = [cab_id(name) for name in files]
         _register_per_file(con, "cab_ids", "cab", cabs)
         names, vehicle_of = group_vehicles(cabs)
 
-        def scan(fid: int) -> _Scan:
-            name, content = stored[fid]
-            stored[fid] = (name, b"")  # each file is read once: drop its bytes
-            return _scan_one(name, content)
+        def scan(fid: int) -> _Scan:  # on a worker thread
+            item = inputs[fid]
+            inputs[fid] = item._replace(read=bytes)  # each file is read once: let go of it
+            return _scan_one(item.name, item.read())
 
         stream = VehicleStream(
             names,
             vehicle_of,
-            [len(content) for _, content in stored],
+            [item.size for item in inputs],
             scan=scan,
             finish=lambda fid, scanned: _cab_file_rows(con, fid, scanned),
             workers=max(1, len(os.sched_getaffinity(0))),
