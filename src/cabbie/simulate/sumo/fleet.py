@@ -8,13 +8,15 @@
   is not simulated, a taxi reports two empty fixes where it dropped off.
 - What a taxi knows (:func:`history`, :func:`anticipate`): for every edge and slot, the median
   of the edge's slot times over all previous days (before the first day: the equilibrium's
-  times), scaled by what it sees now: every ``cfg.replan_s`` (and at departure) each edge's
+  times), scaled by what it sees now: every ``cfg.replan_s`` each edge's
   current travel time (SUMO's, from the vehicles on it now; 1 where it is empty) divided by its
   known time gives a ratio r, and the taxis expect ``known[k] * r ** (0.5 ** (k - now))`` in
   slot k, today's deviation fading by half a slot (the built-in city's experienced drivers).
-  These times are set as SUMO's global edge weights per slot (``edge.adaptTraveltime``) and
-  every taxi on the road is re-routed on them (``vehicle.rerouteTraveltime``, time-dependent:
-  an edge costs the weight of the slot the taxi is expected to enter it in).
+  These times are set as SUMO's global edge weights per slot (``edge.adaptTraveltime``); a
+  taxi is routed on them when it departs (``vehicle.rerouteTraveltime``) and every taxi on the
+  road is re-routed at each re-plan from its next edge on (``simulation.findRoute``,
+  ``vehicle.setRoute``; see :mod:`day`), time-dependent: an edge costs the weight of the slot
+  the taxi is expected to enter it in.
 - GPS: a fix every ``cfg.fix_interval_s`` of each fare, its position as SUMO has it (in the
   mesoscopic model, the vehicle's segment), with the built-in city's noise, dropout and garbage.
 """
