@@ -52,6 +52,7 @@ sf: $(STAMP)
 # A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
 # sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report. The
 # closed loop (`cabbie loop`, issue 15's second half) is not built yet, so it ends there.
+# About 20 min on one shared core (554 s of CPU time; docs/results.md).
 SUMO_RUN ?= runs/sumo-demo
 sumo-demo: $(SUMO_STAMP)
 	$(BIN)/cabbie simulate sumo --out $(SUMO_RUN) --days 12 --background 36000 --fares 2000
