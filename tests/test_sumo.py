@@ -288,3 +288,15 @@ def test_a_fix_sumo_had_no_position_for_does_not_spoil_the_others() -> None:
     )  # fmt: skip
     assert np.isfinite(lon[[0, 2]]).all() and np.isfinite(lat[[0, 2]]).all() and kept.all()
     assert abs(lon[0] - 116.3) < 1e-3 and abs(lat[2] - 39.91) < 1e-3
+
+
+def test_a_bad_net_is_refused_in_one_line(tmp_path: Path) -> None:
+    from cabbie.errors import CabbieError
+    from cabbie.simulate.sumo.config import SumoConfig
+
+    for net in (str(tmp_path / "missing.osm"), str(tmp_path)):
+        with pytest.raises(CabbieError, match="--net"):
+            SumoConfig(net=net)
+    (tmp_path / "city.txt").write_text("x")
+    with pytest.raises(CabbieError, match=r"\.net\.xml / \.osm"):
+        SumoConfig(net=str(tmp_path / "city.txt"))

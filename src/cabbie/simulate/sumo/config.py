@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from cabbie.errors import CabbieError
 
@@ -65,6 +66,14 @@ class SumoConfig:
             (0 <= self.fare_peak_share <= 0.5, "fare peak share: need 0 .. 0.5"),
             (self.replan_s > 0 and self.fix_interval_s > 0, "re-plan and fix intervals: > 0"),
         ]
+        if self.net != SPIDER:
+            checks.append(
+                (
+                    Path(self.net).is_file()
+                    and self.net.endswith((".net.xml", ".osm", ".osm.xml")),
+                    f"--net {self.net}: neither 'spider' nor an existing .net.xml / .osm file",
+                )
+            )
         for ok, message in checks:
             if not ok:
                 raise CabbieError(message)
