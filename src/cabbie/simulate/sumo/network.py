@@ -2,7 +2,7 @@
 
 The default net is made by ``netgenerate --spider`` (``cfg.spider_arms`` arms, ``spider_rings``
 rings ``spider_spacing_m`` apart, no centre node); every 3rd arm and rings 3 and 6 become
-arterials (3 lanes, 70 km/h, higher priority), the rest local streets (1 lane, 40 km/h), and
+arterials (2 lanes, 70 km/h, higher priority), the rest local streets (1 lane, 40 km/h), and
 ``netconvert`` rebuilds it with traffic lights where it guesses them. A net without a
 geo-projection (the spider, or a user's plain .net.xml) is *placed*: its centre on the centre of
 ``cfg.bbox`` with a transverse Mercator projection there, so SUMO's own conversion gives lon/lat.
