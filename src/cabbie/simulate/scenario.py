@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps
-from cabbie.progress import Progress
+from cabbie.progress import Progress, renamed
 from cabbie.run import atomic_path, write_json, write_npz, write_parquet
 from cabbie.simulate.city import CityConfig, build_city, day_factors, pattern_maps, true_maps
 from cabbie.simulate.drivers import DayTrips, assign_vehicles, drive_days, gps_fixes
@@ -182,19 +182,10 @@ def simulate_city(
             size=f"{rows}x{cols}",
             cfg=icfg,
         ),
-        progress=_renamed(progress, "ingest") if progress else None,
+        progress=renamed(progress, "ingest") if progress else None,
     )
     summary["ingest"] = manifest["stages"]
     if report:
         summary["report"] = scenario_report(run)
     write_json(files.truth_summary, summary)
     return summary
-
-
-def _renamed(progress: Progress, task: str) -> Progress:
-    """Return ``progress`` reporting every task under the name ``task`` (one bar per stage)."""
-
-    def tick(_task: str, done: int, total: int) -> None:
-        progress(task, done, total)
-
-    return tick

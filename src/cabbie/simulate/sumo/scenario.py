@@ -27,7 +27,7 @@ from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps, peak_mask
-from cabbie.progress import Progress
+from cabbie.progress import Progress, renamed
 from cabbie.run import fingerprint, read_json, read_npz, write_json, write_npz, write_parquet
 from cabbie.simulate.drivers import assign_vehicles
 from cabbie.simulate.report import gps_vs_truth, predictor_errors
@@ -105,7 +105,7 @@ def simulate_sumo(
             cfg=IngestConfig(tz=TZ, slot_s=cfg.slot_s, hours=cfg.hours),
         ),
         force=True,  # RUN/input is inside RUN, so the ingest's own input check cannot see it
-        progress=_renamed(progress, "ingest") if progress else None,
+        progress=renamed(progress, "ingest") if progress else None,
     )
     summary["ingest"] = manifest["stages"]
     summary.update(truth_report(files))
@@ -332,12 +332,3 @@ def _clip(grid: Grid, lon: np.ndarray, lat: np.ndarray) -> tuple[np.ndarray, np.
         np.clip(lon, grid.min_lon, grid.max_lon),
         np.clip(lat, grid.min_lat, grid.max_lat),
     )
-
-
-def _renamed(progress: Progress, task: str) -> Progress:
-    """Return ``progress`` reporting every task under the name ``task`` (one bar per stage)."""
-
-    def tick(_task: str, done: int, total: int) -> None:
-        progress(task, done, total)
-
-    return tick
