@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from datetime import datetime, timedelta
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -67,6 +69,61 @@ def test_duplicates_and_time_conflicts() -> None:
     dup, conflict = duplicate_masks(v, t, lon, lat)
     assert dup.tolist() == [False, True, False, False, False]
     assert conflict.tolist() == [False, False, True, False, False]
+
+
+def _window_by_calendar(local: np.ndarray, cfg: IngestConfig) -> list[str]:
+    """The window from Python's calendar, row by row: the definition window_masks must match."""
+    out = []
+    lo, hi = cfg.hours
+    holidays = set(cfg.holidays)
+    for s in local.tolist():
+        when = datetime(1970, 1, 1) + timedelta(seconds=s)
+        if cfg.weekdays_only and when.weekday() >= 5:
+            out.append("not_weekday")
+        elif cfg.weekdays_only and when.date().isoformat() in holidays:
+            out.append("holiday")
+        elif not lo * 3600 <= when.hour * 3600 + when.minute * 60 + when.second < hi * 3600:
+            out.append("outside_hours")
+        else:
+            out.append("inside")
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seconds=st.lists(
+        st.integers(-5 * 86400 * 365, 60 * 86400 * 365).map(float),
+        min_size=1,
+        max_size=40,
+    ),
+    hours=st.tuples(st.integers(0, 23), st.integers(1, 24)).filter(lambda h: h[0] < h[1]),
+    weekdays_only=st.booleans(),
+    holiday_offsets=st.lists(st.integers(0, 30), max_size=3),
+)
+def test_window_masks_match_the_calendar(
+    seconds: list[float],
+    hours: tuple[int, int],
+    weekdays_only: bool,
+    holiday_offsets: list[int],
+) -> None:
+    base = (datetime(1970, 1, 1) + timedelta(seconds=seconds[0])).date()
+    holidays = tuple(sorted({(base + timedelta(days=k)).isoformat() for k in holiday_offsets}))
+    holidays = holidays if weekdays_only else ()  # --all-days takes no holidays
+    cfg = IngestConfig(hours=hours, weekdays_only=weekdays_only, holidays=holidays)
+    local = np.array(seconds)
+    masks = window_masks(local, cfg)
+    got = [
+        next(
+            (
+                n
+                for n, m in zip(("not_weekday", "holiday", "outside_hours"), masks, strict=True)
+                if m[i]
+            ),
+            "inside",
+        )
+        for i in range(len(local))
+    ]
+    assert got == _window_by_calendar(local, cfg)
 
 
 def test_window_weekday_and_hours_in_local_time() -> None:
