@@ -328,6 +328,8 @@ def test_the_real_data_pipeline_runs_on_an_ingested_run_and_refuses_anything_els
     assert {"ha-vin-cost", "dijkstra", "td-oracle"} <= set(results["methods"])
     res = CliRunner().invoke(app, ["experiment", "--run", str(tmp_path / "nothing-here")])
     assert res.exit_code == 2 and "manifest" in res.output.lower()
+    res = CliRunner().invoke(app, ["experiment", "--run", str(run), "--preset", "quick"])
+    assert res.exit_code == 2 and "--preset 'quick'" in res.output and "fast, real" in res.output
 
 
 def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path) -> None:

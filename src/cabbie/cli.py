@@ -29,7 +29,7 @@ from cabbie.grid import PRESETS as BBOX_PRESETS
 from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import READERS, parse_columns, reader_for
-from cabbie.pipeline import PIPELINES, run_pipeline
+from cabbie.pipeline import EXPERIMENTS, PIPELINES, run_pipeline
 from cabbie.run import RunError, read_manifest
 from cabbie.summary import print_summary
 
@@ -508,6 +508,72 @@ def train_cmd(
     console.print(table)
 
 
+@app.command("loop")
+def loop_cmd(
+    run: Annotated[Path, typer.Option("--run", help="A run made by `cabbie simulate sumo`.")],
+    router: Annotated[
+        str, typer.Option(help="cabbie routers to drive: vin, maxent-irl, dijkstra, ... (a,b).")
+    ] = "vin,maxent-irl",
+    share: Annotated[str, typer.Option(help="Shares (%) of the traffic routed (a,b,...).")] = (
+        "1,5,20,50"
+    ),
+    days: Annotated[str, typer.Option(help="'test' (every test day) or N (the first N).")] = (
+        "test"
+    ),
+    seeds: Annotated[int, typer.Option(help="Seeds (vehicle choice, demand variation).")] = 3,
+    window: Annotated[str, typer.Option(help="Departures measured, local hours START-END.")] = (
+        "8-10"
+    ),
+) -> None:
+    """Drive cabbie's routes back into the SUMO city (needs the `sumo` extra): a share of the
+    traffic routed by each router, re-planned every slot, against SUMO's own routing on current
+    travel times, the equilibrium and free flow; RUN/loop/results.json and RUN/report/loop.*."""
+    from cabbie.simulate.sumo.tools import require_sumo
+
+    require_sumo()
+    from cabbie.simulate.sumo.loop_job import LoopConfig, parse_days, parse_window, run_loop
+    from cabbie.simulate.sumo.loop_report import write_loop_report
+
+    cfg = LoopConfig(
+        routers=tuple(r.strip() for r in router.split(",") if r.strip()),
+        shares=_floats(share, "--share"),
+        seeds=seeds,
+        days=parse_days(days),
+        **parse_window(window),
+    )
+    with _bars() as tick:
+        res = run_loop(run, cfg, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))
+    page = write_loop_report(run, res)
+    table = Table(title="closed loop: travel time saved against SUMO's own routing")
+    for col in ("strategy", "share", "trips", "mean (s)", "saved vs SUMO", "95% interval"):
+        table.add_column(col, justify="left" if col == "strategy" else "right")
+    for row in res["rows"]:
+        b = row.get("saved_vs_sumo") or {}
+        table.add_row(
+            row["strategy"],
+            f"{row['share']:g}%",
+            f"{row['trips']:,}",
+            f"{row['mean_s']:.0f}" if row["mean_s"] is not None else "-",
+            f"{b['pct']:+.1f}%" if b.get("pct") is not None else "-",
+            f"{b['lo']:+.0f} .. {b['hi']:+.0f} s" if b.get("lo") is not None else "-",
+        )
+    console.print(table)
+    console.print(
+        f"{res['simulated']} simulations run ({res['sim_wall_s']:.0f} s); report in {page}"
+    )
+
+
+def _floats(text: str, option: str) -> tuple[float, ...]:
+    """Return the comma-separated numbers of ``option``; CabbieError naming a bad one."""
+    out = []
+    for part in text.split(","):
+        try:
+            out.append(float(part))
+        except ValueError:
+            raise CabbieError(f"{option} {text}: {part!r} is not a number") from None
+    return tuple(out)
+
+
 @app.command("maxent")
 def maxent_cmd(
     run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
@@ -644,17 +710,27 @@ def demo(
 @app.command()
 def experiment(
     run: Annotated[Path, typer.Option("--run", help="An ingested run (`cabbie ingest`).")],
-    seeds: Annotated[int, typer.Option(min=1, help="Training seeds per VIN.")] = PIPELINES[
-        "real"
-    ].seeds,
+    preset: Annotated[
+        str,
+        typer.Option(
+            help="real: the forecasters' default presets, 10 VINs x 3 seeds (hours); fast: "
+            "their fast presets, 9 VINs x 1 seed (about half an hour)."
+        ),
+    ] = "real",
+    seeds: Annotated[
+        int | None, typer.Option(min=1, help="Training seeds per VIN (default: the preset's).")
+    ] = None,
     maxent: Annotated[
         bool, typer.Option("--maxent/--no-maxent", help="Fit the MaxEnt IRL baseline too.")
     ] = True,
 ) -> None:
-    """The main job on a run of your own data: every forecaster -> VINs (learned and cost
-    planners, SEEDS each) -> MaxEnt IRL -> evaluation -> report. Resumable: stages done with
-    the same settings are kept."""
-    _pipeline(run, "real", seeds=seeds, learned_seeds=seeds, maxent=maxent)
+    """The main job on a run of your own data: every forecaster -> VINs (the paper's and the
+    soft planner's, SEEDS each) -> MaxEnt IRL -> evaluation -> report. Resumable: stages done
+    with the same settings are kept."""
+    if preset not in EXPERIMENTS:
+        raise CabbieError(f"--preset {preset!r}: choose one of {', '.join(EXPERIMENTS)}")
+    n = PIPELINES[preset].seeds if seeds is None else seeds
+    _pipeline(run, preset, seeds=n, learned_seeds=n, maxent=maxent)
 
 
 @app.command()

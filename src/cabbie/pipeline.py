@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +75,23 @@ PIPELINES = {
         city=False,
     ),
 }
+# `cabbie experiment --preset fast` (`make sf`): the same forecasters on their fast preset, one
+# seed, 9 VINs (the paper's Simple- and LSTM-VIN, the soft planner with no forecast and with each
+# forecast): about half an hour on this 2-core machine (docs/results.md).
+PIPELINES["fast"] = replace(
+    PIPELINES["real"],
+    forecast_preset="fast",
+    vins=(
+        ("simple", "lstm", "learned"),
+        ("double", "lstm", "learned"),
+        ("simple", "lstm", "soft"),
+        *(("double", fc, "soft") for fc in PIPELINES["real"].forecasts),
+    ),
+    seeds=1,
+    learned_seeds=1,
+)
+#: The pipelines that `cabbie experiment --preset` runs on a user's own run.
+EXPERIMENTS = ("fast", "real")
 
 
 def run_pipeline(
