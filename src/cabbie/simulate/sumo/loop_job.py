@@ -1,0 +1,415 @@
+"""``cabbie loop``: the closed-loop sweep over strategies, shares, seeds and test days.
+
+RUN/loop/days/<day>/s<seed>/   the (day, seed)'s route files: background (seed 0: the scenario's
+                               own replay of that day; seed k: the same day's level, peak shift
+                               and incidents, the background's departures, routes and the fares
+                               drawn again), fares on fixed free-flow routes
+RUN/loop/sims/<key>.json       one simulation's chosen trips and their times, with the
+                               fingerprint of its settings and inputs (kept on a re-run)
+RUN/loop/results.json          per strategy and share: trips, mean travel time, savings against
+                               SUMO's own routing, the equilibrium and free flow, 95% intervals
+
+*Who is chosen*: a share P of the **background vehicles** departing in the window, a seeded
+random permutation per (day, seed) of which each share takes the first P% (a larger share holds
+the smaller one's trips). Background vehicles, not fares: they are 95% of the traffic, so their
+share is the share of the traffic that follows the same advice (what the sweep asks), and each
+has an equilibrium route to compare with; 50% of the fares would be 2.5% of the traffic. The
+``equilibrium`` strategy changes no route, so it is simulated once per (day, seed) and each
+share reads its own trips off it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cabbie.errors import CabbieError
+from cabbie.evaluation.scoring import paired_bootstrap
+from cabbie.progress import Progress
+from cabbie.run import Run, fingerprint, read_json, read_split, write_json
+from cabbie.simulate.sumo.config import SumoConfig
+from cabbie.simulate.sumo.demand import (
+    HEADROOM,
+    Equilibrium,
+    day_factors,
+    od_trips,
+    read_load,
+    read_routes,
+    replay,
+)
+from cabbie.simulate.sumo.files import SumoRun
+from cabbie.simulate.sumo.fleet import fares
+from cabbie.simulate.sumo.loop import (
+    BASELINES,
+    CURRENT_S,
+    EQUILIBRIUM,
+    SAMPLE_S,
+    SUMO,
+    LoopDay,
+    LoopResult,
+    Window,
+    simulate_loop,
+)
+from cabbie.simulate.sumo.loop_planners import grid_planner, loop_context, loop_routers
+from cabbie.simulate.sumo.loop_routes import (
+    CORRIDOR_SHARE,
+    OUTSIDE_PENALTY,
+    RoadGraph,
+    fastest_route,
+    read_graph,
+)
+from cabbie.simulate.sumo.network import read_network
+from cabbie.simulate.sumo.roads import Network
+
+Say = Callable[[str], None]
+MADE_BY = "cabbie loop"
+SHARES = (1.0, 5.0, 20.0, 50.0)
+#: Bump when a simulation's meaning changes (old results are then redone).
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The sweep: routers, shares (%), seeds, test days, and the window of the day (hours)."""
+
+    routers: tuple[str, ...] = ("vin",)
+    shares: tuple[float, ...] = SHARES
+    seeds: int = 3
+    days: int | None = None  # the first this many test days; None: all
+    start_h: float = 8.0
+    end_h: float = 10.0
+    drain_h: float = 0.5  # simulated after the last measured departure
+
+    def __post_init__(self) -> None:
+        """Refuse a sweep no loop can run (CabbieError naming the option)."""
+        for p in self.shares:
+            if not (0 < p <= 100):
+                raise CabbieError(f"--share {p:g}: need a percentage in (0, 100]")
+        if not self.shares:
+            raise CabbieError("--share: give at least one share")
+        if not self.routers:
+            raise CabbieError("--router: give at least one router")
+        if self.seeds < 1:
+            raise CabbieError(f"--seeds {self.seeds}: need at least 1")
+        if self.days is not None and self.days < 1:
+            raise CabbieError(f"--days {self.days}: need at least 1 test day")
+        if not (self.start_h < self.end_h and self.drain_h >= 0):
+            raise CabbieError(f"--window {self.start_h:g}-{self.end_h:g}: start before end")
+
+
+def parse_days(text: str) -> int | None:
+    """Return ``--days``: None for "test" (every test day), else the number of test days."""
+    if text == "test":
+        return None
+    if not text.isdigit():
+        raise CabbieError(f"--days {text}: 'test' or a number of test days")
+    return int(text)
+
+
+def parse_window(text: str) -> dict[str, float]:
+    """Return ``--window START-END`` (local hours) as LoopConfig's start_h and end_h."""
+    try:
+        start, end = (float(x) for x in text.split("-"))
+    except ValueError:
+        raise CabbieError(f"--window {text}: need START-END in hours, e.g. 8-10") from None
+    return {"start_h": start, "end_h": end}
+
+
+def run_loop(
+    path: Path, cfg: LoopConfig, *, progress: Progress | None = None, say: Say = print
+) -> dict[str, Any]:
+    """Run the sweep on RUN (resuming the simulations done); write RUN/loop/results.json and
+    return its content."""
+    t0 = time.perf_counter()
+    files, scfg = _scenario(path)
+    run = Run(path)
+    window = _window(scfg, cfg)
+    split = read_split(run.split_path) if run.split_path.exists() else None
+    if split is None or not split.test:
+        raise CabbieError(f"{run.split_path}: no test days; train models on RUN first")
+    days = list(split.test)[: cfg.days]
+    ctx = loop_context(run)
+    routers = loop_routers(ctx, list(cfg.routers))
+    net_file = files.net_dir / "net.net.xml"
+    net = read_network(net_file)
+    graph = read_graph(net_file, ctx.maps.grid, net)
+    eq = load_equilibrium(scfg, net, files.equilibrium_dir)
+    strategies = [*BASELINES, *routers]
+    jobs = [(d, k, s, p) for d in days for k in range(cfg.seeds) for s in strategies
+            for p in (cfg.shares if s != EQUILIBRIUM else (max(cfg.shares),))]  # fmt: skip
+    base = {"version": VERSION, "sumo": scfg.settings(), "window": asdict(window),
+            "sample_s": SAMPLE_S, "current_s": CURRENT_S, "corridor": CORRIDOR_SHARE,
+            "penalty": OUTSIDE_PENALTY}  # fmt: skip
+    sims: dict[tuple[int, int, str, float], dict[str, Any]] = {}
+    simulated, wall = 0, 0.0
+    for d, k in sorted({(j[0], j[1]) for j in jobs}):
+        day = loop_day(files, scfg, net, graph, eq, window, d, k)
+        perm = np.random.default_rng([k, d, 11]).permutation(len(day.candidates))
+        for _, _, s, p in [j for j in jobs if j[:2] == (d, k)]:
+            chosen = [day.candidates[i] for i in np.sort(perm[: _count(p, len(perm))])]
+            key = f"d{d:03d}-s{k}-{s}" + ("" if s == EQUILIBRIUM else f"-p{p:g}")
+            out = files.root / "loop" / "sims" / f"{key}.json"
+            inputs = [net_file, *(_router_inputs(run, s) if s not in BASELINES else [])]
+            fp = fingerprint({**base, "day": d, "seed": k, "strategy": s, "share": p}, *inputs)
+            done = read_json(out, made_by=MADE_BY) if out.exists() else None
+            if done is None or done.get("fingerprint") != fp:
+                planner = None if s in BASELINES else grid_planner(ctx, routers[s], d, net)
+                result = simulate_loop(day, s, chosen, planner)
+                done = _record(result, fp, len(day.candidates))
+                out.parent.mkdir(parents=True, exist_ok=True)
+                write_json(out, done)
+                simulated += 1
+                wall += result.wall_s
+                say(f"loop: {key}: {len(chosen)} trips in {result.wall_s:.0f} s")
+            sims[(d, k, s, p)] = done
+            if progress:
+                progress("loop", len(sims), len(jobs))
+    results = summarise(sims, cfg, days, list(routers), window)
+    results.update(simulated=simulated, sim_wall_s=wall, seconds=time.perf_counter() - t0)
+    results["gps_scale"] = ctx.gps_scale
+    write_json(files.root / "loop" / "results.json", results)
+    return results
+
+
+def _count(share: float, n: int) -> int:
+    """Return how many of ``n`` candidates a share (%) chooses (at least one)."""
+    return min(n, max(1, math.ceil(share / 100 * n)))
+
+
+def _scenario(path: Path) -> tuple[SumoRun, SumoConfig]:
+    """Return RUN's SUMO files and scenario settings; CabbieError if RUN has no scenario."""
+    files = SumoRun(path)
+    need = [files.net_dir / "net.net.xml", files.truth_summary, files.equilibrium_dir / "load.xml"]
+    missing = [p for p in need if not p.exists()]
+    if missing:
+        raise CabbieError(
+            f"{path}: no SUMO scenario ({missing[0]} is missing): make one with "
+            f"`cabbie simulate sumo --out {path}` first"
+        )
+    c = dict(read_json(files.truth_summary, ("config",), made_by="cabbie simulate sumo")["config"])
+    c = {k: tuple(v) if isinstance(v, list) else v for k, v in c.items()}
+    return files, SumoConfig(**c)
+
+
+def _window(scfg: SumoConfig, cfg: LoopConfig) -> Window:
+    """Return the simulated window (see :class:`loop.Window`); CabbieError if it is not within
+    the scenario's hours or does not start at a slot boundary."""
+    h0, h1 = scfg.hours
+    start, end = cfg.start_h * 3600, cfg.end_h * 3600
+    if not (h0 <= cfg.start_h and cfg.end_h <= h1):
+        raise CabbieError(f"--window {cfg.start_h:g}-{cfg.end_h:g}: need within {h0:g}-{h1:g}")
+    if (start - h0 * 3600) % scfg.slot_s:
+        raise CabbieError(f"--window start {cfg.start_h:g}: need a slot boundary")
+    stop = min(end + cfg.drain_h * 3600, scfg.end_s)
+    return Window(begin_s=max(scfg.begin_s, start - scfg.slot_s - 600), start_s=start,
+                  end_s=end, stop_s=stop)  # fmt: skip
+
+
+def load_equilibrium(cfg: SumoConfig, net: Network, folder: Path) -> Equilibrium:
+    """Return the scenario's equilibrium from its files (marouter is not run again): the
+    template trips redrawn with their seed (``demand.equilibrium``), marouter's routes and
+    loads read back."""
+    trips = od_trips(
+        round(HEADROOM * cfg.background_per_day), cfg, net, np.random.default_rng([cfg.seed, 1])
+    )
+    routes, probs = read_routes(folder / "equilibrium.rou.xml", len(trips))
+    return Equilibrium(trips, routes, probs, read_load(folder / "load.xml", net, cfg))
+
+
+def loop_day(
+    files: SumoRun,
+    cfg: SumoConfig,
+    net: Network,
+    graph: RoadGraph,
+    eq: Equilibrium,
+    window: Window,
+    d: int,
+    seed: int,
+) -> LoopDay:
+    """Return day ``d`` under ``seed`` (route files written; see the module)."""
+    folder = files.root / "loop" / "days" / f"{d:03d}" / f"s{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([cfg.seed, 2, d])  # the scenario's day: its factors first
+    factors = day_factors(cfg, net, rng)
+    if seed:
+        rng = np.random.default_rng([cfg.seed, 7, d, seed])
+    background, fare_file = folder / "background.rou.xml", folder / "fares.rou.xml"
+    replay(eq, factors, cfg, rng, background)
+    day_fares = fares(cfg, net, factors, rng)
+    with fare_file.open("w") as f:
+        f.write("<routes>\n")
+        for i in np.flatnonzero((day_fares.depart >= window.begin_s)
+                                & (day_fares.depart < window.stop_s)):  # fmt: skip
+            path = fastest_route(graph, net.free_time, int(day_fares.origin[i]),
+                                 int(day_fares.dest[i]))  # fmt: skip
+            if path is None or len(path) < 2:
+                continue
+            edges = " ".join(net.edges[e] for e in path)
+            f.write(f'  <vehicle id="f{i}" depart="{day_fares.depart[i]:.0f}" '
+                    f'departLane="best"><route edges="{edges}"/></vehicle>\n')  # fmt: skip
+        f.write("</routes>\n")
+    ids, depart, origin, dest = _candidates(background, net, window)
+    sumo_seed = int(np.random.default_rng([cfg.seed, 8, d, seed]).integers(2**31))
+    return LoopDay(cfg, files.net_dir / "net.net.xml", net, graph, (background, fare_file),
+                   factors, window, ids, depart, origin, dest, sumo_seed)  # fmt: skip
+
+
+def _candidates(
+    path: Path, net: Network, window: Window
+) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+    """Return the background vehicles departing in [start, end) of the window with a route of
+    at least two edges: ids, departures, first and last edge indices."""
+    index = {e: i for i, e in enumerate(net.edges)}
+    ids, dep, org, dst = [], [], [], []
+    for _, el in ET.iterparse(path, events=("end",)):
+        if el.tag != "vehicle":
+            continue
+        t = float(el.get("depart", "0"))
+        route = el.find("route")
+        edges = (route.get("edges", "") if route is not None else "").split()
+        if window.start_s <= t < window.end_s and len(edges) >= 2:
+            a, b = index.get(edges[0]), index.get(edges[-1])
+            if a is not None and b is not None:
+                ids.append(el.get("id", ""))
+                dep.append(t)
+                org.append(a)
+                dst.append(b)
+        el.clear()
+    return (tuple(ids), np.array(dep), np.array(org, dtype=np.int64),
+            np.array(dst, dtype=np.int64))  # fmt: skip
+
+
+def _router_inputs(run: Run, name: str) -> list[Path]:
+    """Return the files a cabbie strategy depends on: the run's maps and split, and its trained
+    model's folder (weights, config, stage.json: the forecast it was trained on)."""
+    folders = [run.vin_root / name, run.root / "maxent" / name]
+    model = [p for f in folders if f.is_dir() for p in sorted(f.iterdir())
+             if p.suffix in (".pt", ".npz", ".json") and p.name != "metrics.json"]  # fmt: skip
+    return [run.ttm, run.split_path, run.truth_ttm, *model]
+
+
+def _record(r: LoopResult, fp: str, candidates: int) -> dict[str, Any]:
+    """Return a simulation's result file: its trips' times (NaN as null) and costs."""
+
+    def nums(a: np.ndarray) -> list[float | None]:
+        return [float(x) if np.isfinite(x) else None for x in a]
+
+    return {
+        "fingerprint": fp,
+        "vehicles": r.vehicles,
+        "depart": nums(r.depart),
+        "arrive": nums(r.arrive),
+        "candidates": candidates,
+        "corridor": r.corridor,
+        "fallback": r.fallback,
+        "teleports": r.teleports,
+        "vehicle_seconds": r.vehicle_seconds,
+        "wall_s": r.wall_s,
+        "plan_s": r.plan_s,
+    }
+
+
+def trip_times(sim: dict[str, Any], stop_s: float) -> dict[str, float]:
+    """Return each chosen trip's travel time (s): arrival - departure; a trip still on the road
+    at the stop counts until the stop (a lower bound); one that never departed is NaN."""
+    dep = np.array([np.nan if x is None else x for x in sim["depart"]], dtype=np.float64)
+    arr = np.array([np.nan if x is None else x for x in sim["arrive"]], dtype=np.float64)
+    tt = np.where(np.isfinite(arr), arr, stop_s) - dep
+    return dict(zip(sim["vehicles"], tt, strict=True))
+
+
+def summarise(
+    sims: dict[tuple[int, int, str, float], dict[str, Any]],
+    cfg: LoopConfig,
+    days: list[int],
+    routers: list[str],
+    window: Window,
+) -> dict[str, Any]:
+    """Return results.json: per strategy and share the trips (pooled over days and seeds),
+    their mean travel time and the paired savings (baseline - strategy, s and %; positive:
+    the strategy is faster) with 95% bootstrap intervals over trips."""
+    table: list[dict[str, Any]] = []
+    for p in cfg.shares:
+        times = {s: _pooled(sims, s, p, days, cfg.seeds, window) for s in (*BASELINES, *routers)}
+        for s in (*BASELINES, *routers):
+            keys = sorted(times[SUMO])
+            mine = np.array([times[s].get(x, np.nan) for x in keys])
+            row: dict[str, Any] = {
+                "strategy": s,
+                "share": p,
+                "trips": int(np.isfinite(mine).sum()),
+                "mean_s": float(np.nanmean(mine)) if np.isfinite(mine).any() else None,
+                "unfinished": _unfinished(sims, s, p, days, cfg.seeds),
+            }
+            for against in BASELINES:
+                if against == s:
+                    continue
+                other = np.array([times[against].get(x, np.nan) for x in keys])
+                b = paired_bootstrap(other, mine)
+                ref = float(np.nanmean(other[np.isfinite(mine)])) if b["n"] else float("nan")
+                row[f"saved_vs_{against}"] = _nan_none({**b, "pct": 100 * b["diff"] / ref})
+            table.append(row)
+    return {
+        "config": asdict(cfg),
+        "days": days,
+        "window": asdict(window),
+        "strategies": [*BASELINES, *routers],
+        "rows": table,
+    }
+
+
+def _pooled(
+    sims: dict[tuple[int, int, str, float], dict[str, Any]],
+    strategy: str,
+    share: float,
+    days: list[int],
+    seeds: int,
+    window: Window,
+) -> dict[str, float]:
+    """Return the travel times of ``share``'s trips under ``strategy``, keyed day/seed/vehicle."""
+    out: dict[str, float] = {}
+    for d in days:
+        for k in range(seeds):
+            mine = sims[(d, k, SUMO, share)]["vehicles"]
+            key = (d, k, strategy, share if strategy != EQUILIBRIUM else max(sims_shares(sims)))
+            tt = trip_times(sims[key], window.stop_s)
+            out.update({f"{d}/{k}/{v}": tt[v] for v in mine})
+    return out
+
+
+def sims_shares(sims: dict[tuple[int, int, str, float], dict[str, Any]]) -> list[float]:
+    """Return the shares simulated (the equilibrium's is the largest)."""
+    return sorted({k[3] for k in sims})
+
+
+def _unfinished(
+    sims: dict[tuple[int, int, str, float], dict[str, Any]],
+    strategy: str,
+    share: float,
+    days: list[int],
+    seeds: int,
+) -> int:
+    """Return how many of the share's trips were still on the road at the stop."""
+    n = 0
+    for d in days:
+        for k in range(seeds):
+            mine = set(sims[(d, k, SUMO, share)]["vehicles"])
+            key = (d, k, strategy, share if strategy != EQUILIBRIUM else max(sims_shares(sims)))
+            s = sims[key]
+            n += sum(
+                v in mine and dep is not None and arr is None
+                for v, dep, arr in zip(s["vehicles"], s["depart"], s["arrive"], strict=True)
+            )
+    return n
+
+
+def _nan_none(d: dict[str, float]) -> dict[str, float | None]:
+    """Return ``d`` with NaN values as None (JSON null)."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
