@@ -1,0 +1,242 @@
+"""The closed loop (``cabbie loop``): grid routes -> road routes, the results' intervals, the
+bad-input errors, and a tiny SUMO city end to end (scenario -> ingest -> model -> loop, then a
+re-run that simulates nothing). The SUMO parts skip when the ``sumo`` extra is missing."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cabbie.cli import app
+from cabbie.grid import Grid
+
+pytest.importorskip("libsumo")
+pytest.importorskip("sumolib")
+
+from cabbie.simulate.sumo.loop import EQUILIBRIUM, FREE_FLOW, SUMO, Window  # noqa: E402
+from cabbie.simulate.sumo.loop_job import LoopConfig, summarise, trip_times  # noqa: E402
+from cabbie.simulate.sumo.loop_routes import (  # noqa: E402
+    corridor,
+    corridor_route,
+    fastest_route,
+    road_graph,
+)
+from cabbie.simulate.sumo.roads import Network  # noqa: E402
+
+M_PER_DEG = 6_371_000.0 * math.pi / 180.0
+
+
+def _grid() -> Grid:
+    """A 3x3 grid of about 1 km cells."""
+    return Grid(116.0, 40.0, 116.0 + 3 * 1000 / (M_PER_DEG * math.cos(math.radians(40.015))),
+                40.0 + 3 * 1000 / M_PER_DEG, rows=3, cols=3)  # fmt: skip
+
+
+def _at(grid: Grid, row: float, col: float) -> tuple[float, float]:
+    lon = grid.min_lon + col * (grid.max_lon - grid.min_lon) / grid.cols
+    lat = grid.max_lat - row * (grid.max_lat - grid.min_lat) / grid.rows
+    return lon, lat
+
+
+def _net(grid: Grid, segments: list[tuple[tuple[float, float], tuple[float, float]]]) -> Network:
+    """A net of straight edges between (row, col) points, 10 pieces each."""
+    cols: dict[str, list[float]] = {k: [] for k in ("edge", "lon", "lat", "e", "n", "len")}
+    length = []
+    ends = []
+    for i, (a, b) in enumerate(segments):
+        (lon0, lat0), (lon1, lat1) = _at(grid, *a), _at(grid, *b)
+        seg = 1000.0 * math.hypot(b[0] - a[0], b[1] - a[1])
+        f = (np.arange(10) + 0.5) / 10
+        cols["edge"] += [i] * 10
+        cols["lon"] += list(lon0 + f * (lon1 - lon0))
+        cols["lat"] += list(lat0 + f * (lat1 - lat0))
+        cols["e"] += [1.0] * 10
+        cols["n"] += [0.0] * 10
+        cols["len"] += [seg / 10] * 10
+        length.append(seg)
+        ends.append((lon1, lat1))
+    n = len(segments)
+    return Network(
+        edges=tuple(f"e{i}" for i in range(n)),
+        length=np.array(length),
+        speed=np.full(n, 10.0),
+        lanes=np.ones(n, dtype=np.int64),
+        radius=np.zeros(n),
+        end_lon=np.array([e[0] for e in ends]),
+        end_lat=np.array([e[1] for e in ends]),
+        piece_edge=np.array(cols["edge"], dtype=np.int64),
+        piece_lon=np.array(cols["lon"]),
+        piece_lat=np.array(cols["lat"]),
+        piece_east=np.array(cols["e"]),
+        piece_north=np.array(cols["n"]),
+        piece_len=np.array(cols["len"]),
+    )
+
+
+def _two_ways() -> tuple[Grid, Network, object]:
+    """From cell (1,0) to (1,2): a fast way through the north row, a slow one along row 1."""
+    grid = _grid()
+    segments = [
+        ((1.5, 0.1), (1.5, 0.9)),  # 0: start, in cell (1, 0)
+        ((1.5, 1.1), (1.5, 1.9)),  # 1: the middle row, cell (1, 1)
+        ((0.5, 0.1), (0.5, 1.9)),  # 2: the north row, cells (0, 0) and (0, 1)
+        ((1.5, 2.1), (1.5, 2.9)),  # 3: the end, cell (1, 2)
+    ]
+    net = _net(grid, segments)
+    g = road_graph(grid, net, [(0, 1), (1, 3), (0, 2), (2, 3)])
+    return grid, net, g
+
+
+def test_the_road_route_stays_in_the_grid_routes_corridor_even_when_slower() -> None:
+    grid, net, g = _two_ways()
+    tt = np.array([10.0, 500.0, 20.0, 10.0])  # the middle road is slow
+    assert fastest_route(g, tt, 0, 3) == [0, 2, 3]  # unrestricted: the north road
+    middle = [grid.node(1, 0), grid.node(1, 1), grid.node(1, 2)]
+    path, inside = corridor_route(g, tt, middle, 0, 3)
+    assert path == [0, 1, 3] and inside
+    north = [grid.node(1, 0), grid.node(0, 0), grid.node(0, 1), grid.node(1, 2)]
+    path, inside = corridor_route(g, np.array([10.0, 1.0, 500.0, 10.0]), north, 0, 3)
+    assert path == [0, 2, 3] and inside  # the corridor, not the faster middle road
+
+
+def test_no_road_in_the_corridor_falls_back_to_the_penalised_fastest_path() -> None:
+    grid, net, g = _two_ways()
+    south = [grid.node(1, 0), grid.node(2, 1), grid.node(1, 2)]  # no road runs there
+    assert not corridor(g, south)[[1, 2]].any()
+    path, inside = corridor_route(g, np.array([10.0, 50.0, 20.0, 10.0]), south, 0, 3)
+    assert path == [0, 2, 3] and not inside  # every way is outside: the fastest one
+    # The middle road is in this corridor but leads nowhere: the fallback leaves it.
+    dead_end = road_graph(grid, net, [(0, 1), (0, 2), (2, 3)])
+    middle = [grid.node(1, 0), grid.node(1, 1), grid.node(1, 2)]
+    assert corridor_route(dead_end, np.array([10.0, 1.0, 20.0, 10.0]), middle, 0, 3) == (
+        [0, 2, 3],
+        False,
+    )
+    disconnected = road_graph(grid, net, [(0, 1)])
+    assert corridor_route(disconnected, np.ones(4), south, 0, 3) == (None, False)
+
+
+def _sims() -> dict[tuple[int, int, str, float], dict[str, object]]:
+    """Two trips a, b; SUMO's routing takes 100 and 200 s, the cabbie router 90 and 150 s."""
+    times = {SUMO: (100, 200), "vin": (90, 150), EQUILIBRIUM: (120, 260), FREE_FLOW: (130, 250)}
+    out: dict[tuple[int, int, str, float], dict[str, object]] = {}
+    for s, (a, b) in times.items():
+        out[(9, 0, s, 50.0)] = {"vehicles": ["a", "b"], "depart": [0.0, 10.0],
+                                "arrive": [float(a), 10.0 + b]}  # fmt: skip
+    return out
+
+
+def test_results_pair_the_same_trips_and_give_the_saving_with_its_interval() -> None:
+    w = Window(0.0, 0.0, 100.0, 1000.0)
+    res = summarise(_sims(), LoopConfig(routers=("vin",), shares=(50.0,), seeds=1), [9], ["vin"], w)
+    row = next(r for r in res["rows"] if r["strategy"] == "vin")
+    assert row["trips"] == 2 and row["mean_s"] == pytest.approx(120.0)
+    s = row["saved_vs_sumo"]
+    assert s["diff"] == pytest.approx(30.0) and s["n"] == 2  # (10 + 50) / 2
+    assert s["lo"] <= 10.0 + 1e-9 and s["hi"] >= 50.0 - 1e-9
+    assert s["pct"] == pytest.approx(100 * 30 / 150)
+    assert row["saved_vs_equilibrium"]["diff"] == pytest.approx(70.0)
+    json.dumps(res)  # the schema is plain JSON
+    assert {"config", "days", "window", "strategies", "rows"} <= set(res)
+
+
+def test_a_trip_still_driving_at_the_stop_counts_until_the_stop() -> None:
+    sim = {"vehicles": ["a", "b", "c"], "depart": [0.0, 100.0, None], "arrive": [50.0, None, None]}
+    tt = trip_times(sim, 400.0)
+    assert tt["a"] == 50.0 and tt["b"] == 300.0 and math.isnan(tt["c"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--share", "0"], "--share 0: need a percentage in (0, 100]"),
+        (["--share", "150"], "--share 150"),
+        (["--share", "x"], "is not a number"),
+        (["--seeds", "0"], "--seeds 0"),
+        (["--days", "some"], "--days some"),
+    ],
+)
+def test_bad_options_are_one_line(tmp_path: Path, args: list[str], message: str) -> None:
+    res = CliRunner().invoke(app, ["loop", "--run", str(tmp_path), *args])
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
+
+
+def test_a_run_without_a_sumo_scenario_is_one_line(tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["loop", "--run", str(tmp_path)])
+    assert res.exit_code == 2 and "no SUMO scenario" in res.output
+    assert "cabbie simulate sumo" in res.output and "Traceback" not in res.output
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny SUMO city of 10 days (1 hour each) with its split of days."""
+    from cabbie.run import Run
+    from cabbie.simulate.sumo import scenario
+    from cabbie.simulate.sumo.config import SumoConfig
+
+    cfg = SumoConfig(days=10, spider_arms=6, spider_rings=3, spider_spacing_m=500.0,
+                     bbox="116.36,39.895,116.40,39.925", grid_size=(8, 8), hours=(8.0, 9.0),
+                     warmup_s=600.0, background_per_day=1500, fares_per_day=200,
+                     incidents_per_day=1.0)  # fmt: skip
+    run = tmp_path_factory.mktemp("loop") / "run"
+    scenario.simulate_sumo(cfg, run, say=lambda m: None)
+    Run(run).split(10)
+    return run
+
+
+def test_an_unknown_router_or_window_is_one_line(tiny_run: Path) -> None:
+    def loop(*args: str) -> str:
+        res = CliRunner().invoke(app, ["loop", "--run", str(tiny_run), "--window", "8-8.75", *args])
+        assert res.exit_code == 2 and "Traceback" not in res.output
+        return res.output
+
+    assert "--router nope: the loop drives one of" in loop("--router", "nope")
+    assert "hindsight" in loop("--router", "td-oracle")
+    assert "none trained" in loop("--router", "maxent-irl")
+    assert "--window 8-10: need within 8-9" in loop("--window", "8-10")
+
+
+def test_a_tiny_city_loop_end_to_end_then_resumed(tiny_run: Path) -> None:
+    from cabbie.maxent.train import train_maxent
+    from cabbie.simulate.sumo import loop_job
+
+    train_maxent(tiny_run, epochs=1)  # the quick model
+    args = ["loop", "--run", str(tiny_run), "--router", "maxent-irl,dijkstra",
+            "--share", "5,50", "--seeds", "2", "--days", "1", "--window", "8-8.75"]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    results = json.loads((tiny_run / "loop" / "results.json").read_text())
+    assert results["strategies"] == [SUMO, EQUILIBRIUM, FREE_FLOW, "maxent-irl", "dijkstra"]
+    # 2 seeds x (1 equilibrium + 2 shares x 4 strategies)
+    assert results["simulated"] == 18
+    rows = {(r["strategy"], r["share"]): r for r in results["rows"]}
+    assert rows[("maxent-irl", 50.0)]["trips"] > rows[("maxent-irl", 5.0)]["trips"] > 0
+    for (s, _), r in rows.items():
+        assert r["mean_s"] > 0
+        if s != SUMO:
+            b = r["saved_vs_sumo"]
+            assert b["lo"] <= b["diff"] <= b["hi"]
+    sims = sorted((tiny_run / "loop" / "sims").glob("*.json"))
+    routed = json.loads(next(p for p in sims if "dijkstra-p50" in p.name).read_text())
+    assert routed["corridor"] + routed["fallback"] > 0  # cabbie's routes were driven
+    report = tiny_run / "report"
+    assert (report / "loop.png").exists() is False and (report / "loop_saved.png").exists()
+    assert "Closed loop" in (report / "loop.md").read_text()
+    assert "<table>" in (report / "loop.html").read_text()
+
+    def no_sim(*a: object, **k: object) -> None:
+        raise AssertionError("a simulation ran again")
+
+    real = loop_job.simulate_loop
+    loop_job.simulate_loop = no_sim  # type: ignore[assignment]
+    try:
+        again = CliRunner().invoke(app, args)
+    finally:
+        loop_job.simulate_loop = real
+    assert again.exit_code == 0, again.output
+    assert json.loads((tiny_run / "loop" / "results.json").read_text())["simulated"] == 0
