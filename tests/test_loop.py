@@ -18,15 +18,16 @@ from cabbie.grid import Grid
 pytest.importorskip("libsumo")
 pytest.importorskip("sumolib")
 
-from cabbie.simulate.sumo.loop import EQUILIBRIUM, FREE_FLOW, SUMO, Window  # noqa: E402
-from cabbie.simulate.sumo.loop_job import LoopConfig, summarise, trip_times  # noqa: E402
-from cabbie.simulate.sumo.loop_routes import (  # noqa: E402
+from cabbie.simulate.sumo.loop import EQUILIBRIUM, FREE_FLOW, SUMO, Window
+from cabbie.simulate.sumo.loop_job import LoopConfig, summarise, trip_times
+from cabbie.simulate.sumo.loop_routes import (
+    RoadGraph,
     corridor,
     corridor_route,
     fastest_route,
     road_graph,
 )
-from cabbie.simulate.sumo.roads import Network  # noqa: E402
+from cabbie.simulate.sumo.roads import Network
 
 M_PER_DEG = 6_371_000.0 * math.pi / 180.0
 
@@ -78,7 +79,7 @@ def _net(grid: Grid, segments: list[tuple[tuple[float, float], tuple[float, floa
     )
 
 
-def _two_ways() -> tuple[Grid, Network, object]:
+def _two_ways() -> tuple[Grid, Network, RoadGraph]:
     """From cell (1,0) to (1,2): a fast way through the north row, a slow one along row 1."""
     grid = _grid()
     segments = [
@@ -93,7 +94,7 @@ def _two_ways() -> tuple[Grid, Network, object]:
 
 
 def test_the_road_route_stays_in_the_grid_routes_corridor_even_when_slower() -> None:
-    grid, net, g = _two_ways()
+    grid, _, g = _two_ways()
     tt = np.array([10.0, 500.0, 20.0, 10.0])  # the middle road is slow
     assert fastest_route(g, tt, 0, 3) == [0, 2, 3]  # unrestricted: the north road
     middle = [grid.node(1, 0), grid.node(1, 1), grid.node(1, 2)]
