@@ -50,9 +50,10 @@ sf: $(STAMP)
 	$(BIN)/cabbie evaluate --run runs/sf --test-input runs/sf-input/held-out
 
 # A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
-# sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report. The
-# closed loop (`cabbie loop`, issue 15's second half) is not built yet, so it ends there.
-# About 20 min on one shared core (554 s of CPU time; docs/results.md).
+# sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report ->
+# the closed loop (`cabbie loop`: both driven back into SUMO at 1-50% of the traffic against
+# SUMO's own routing, on the first test day, one seed) and its report. About 22 min on one
+# shared core, the loop 2-3 min of it (docs/results.md).
 SUMO_RUN ?= runs/sumo-demo
 sumo-demo: $(SUMO_STAMP)
 	$(BIN)/cabbie simulate sumo --out $(SUMO_RUN) --days 12 --background 36000 --fares 2000
@@ -61,8 +62,8 @@ sumo-demo: $(SUMO_STAMP)
 	  --preset demo
 	$(BIN)/cabbie maxent --run $(SUMO_RUN)
 	$(BIN)/cabbie evaluate --run $(SUMO_RUN)
-	@echo "sumo-demo: report in $(SUMO_RUN)/report/report.html; it ends after the evaluation:" \
-	  "the closed loop (cabbie loop) is not built yet"
+	$(BIN)/cabbie loop --run $(SUMO_RUN) --router vin,maxent-irl --days 1 --seeds 1
+	@echo "sumo-demo: reports in $(SUMO_RUN)/report/report.html and $(SUMO_RUN)/report/loop.html"
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py

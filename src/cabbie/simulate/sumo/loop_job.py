@@ -336,8 +336,11 @@ def summarise(
     their mean travel time and the paired savings (baseline - strategy, s and %; positive:
     the strategy is faster) with 95% bootstrap intervals over trips."""
     table: list[dict[str, Any]] = []
+    top = max(cfg.shares)  # the share the equilibrium was simulated with (it holds the others)
     for p in cfg.shares:
-        times = {s: _pooled(sims, s, p, days, cfg.seeds, window) for s in (*BASELINES, *routers)}
+        times = {
+            s: _pooled(sims, s, p, days, cfg.seeds, window, top) for s in (*BASELINES, *routers)
+        }
         for s in (*BASELINES, *routers):
             keys = sorted(times[SUMO])
             mine = np.array([times[s].get(x, np.nan) for x in keys])
@@ -346,7 +349,7 @@ def summarise(
                 "share": p,
                 "trips": int(np.isfinite(mine).sum()),
                 "mean_s": float(np.nanmean(mine)) if np.isfinite(mine).any() else None,
-                "unfinished": _unfinished(sims, s, p, days, cfg.seeds),
+                "unfinished": _unfinished(sims, s, p, days, cfg.seeds, top),
             }
             for against in BASELINES:
                 if against == s:
@@ -372,21 +375,17 @@ def _pooled(
     days: list[int],
     seeds: int,
     window: Window,
+    top: float,
 ) -> dict[str, float]:
     """Return the travel times of ``share``'s trips under ``strategy``, keyed day/seed/vehicle."""
     out: dict[str, float] = {}
     for d in days:
         for k in range(seeds):
             mine = sims[(d, k, SUMO, share)]["vehicles"]
-            key = (d, k, strategy, share if strategy != EQUILIBRIUM else max(sims_shares(sims)))
+            key = (d, k, strategy, share if strategy != EQUILIBRIUM else top)
             tt = trip_times(sims[key], window.stop_s)
             out.update({f"{d}/{k}/{v}": tt[v] for v in mine})
     return out
-
-
-def sims_shares(sims: dict[tuple[int, int, str, float], dict[str, Any]]) -> list[float]:
-    """Return the shares simulated (the equilibrium's is the largest)."""
-    return sorted({k[3] for k in sims})
 
 
 def _unfinished(
@@ -395,13 +394,14 @@ def _unfinished(
     share: float,
     days: list[int],
     seeds: int,
+    top: float,
 ) -> int:
     """Return how many of the share's trips were still on the road at the stop."""
     n = 0
     for d in days:
         for k in range(seeds):
             mine = set(sims[(d, k, SUMO, share)]["vehicles"])
-            key = (d, k, strategy, share if strategy != EQUILIBRIUM else max(sims_shares(sims)))
+            key = (d, k, strategy, share if strategy != EQUILIBRIUM else top)
             s = sims[key]
             n += sum(
                 v in mine and dep is not None and arr is None
