@@ -225,6 +225,8 @@ def test_a_tiny_city_loop_end_to_end_then_resumed(tiny_run: Path) -> None:
     sims = sorted((tiny_run / "loop" / "sims").glob("*.json"))
     routed = json.loads(next(p for p in sims if "dijkstra-p50" in p.name).read_text())
     assert routed["corridor"] + routed["fallback"] > 0  # cabbie's routes were driven
+    assert 0 < rows[("dijkstra", 50.0)]["corridor_length"] <= 1
+    assert rows[(SUMO, 50.0)]["in_corridor"] is None
     report = tiny_run / "report"
     assert (report / "loop.png").exists() is False and (report / "loop_saved.png").exists()
     assert "Closed loop" in (report / "loop.md").read_text()

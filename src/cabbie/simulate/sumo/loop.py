@@ -36,7 +36,7 @@ import numpy.typing as npt
 from cabbie.simulate.sumo.config import SumoConfig
 from cabbie.simulate.sumo.day import MESO_HEADWAYS
 from cabbie.simulate.sumo.demand import DayFactors
-from cabbie.simulate.sumo.loop_routes import RoadGraph, corridor_route, fastest_route
+from cabbie.simulate.sumo.loop_routes import RoadGraph, corridor, corridor_route, fastest_route
 from cabbie.simulate.sumo.roads import Network
 
 FloatArray = npt.NDArray[np.float64]
@@ -86,13 +86,16 @@ class LoopDay:
 @dataclass
 class LoopResult:
     """The chosen trips' departure and arrival (s; NaN: did not depart / arrive by the stop),
-    how often a cabbie road route stayed in its corridor, and the costs."""
+    how often a cabbie road route stayed in its corridor (else the penalised fallback), the
+    length of those routes and the part of it in the corridor, and the costs."""
 
     vehicles: list[str]
     depart: FloatArray
     arrive: FloatArray
     corridor: int = 0
     fallback: int = 0
+    route_m: float = 0.0
+    inside_m: float = 0.0
     teleports: int = 0
     vehicle_seconds: float = 0.0
     wall_s: float = 0.0
@@ -283,13 +286,14 @@ class _Loop:
         self, v: str, cells: np.ndarray, src: int, *, keep: int, current: list[str] | None = None
     ) -> None:
         """Give ``v`` the road route of grid route ``cells`` from edge ``src`` on."""
-        path, inside = corridor_route(
-            self.day.graph, self.edges.last, cells, src, int(self.dest[self.index[v]])
-        )
+        g, length = self.day.graph, self.day.net.length
+        path, inside = corridor_route(g, self.edges.last, cells, src, int(self.dest[self.index[v]]))
         if path is None:
             return
         self.result.corridor += inside
         self.result.fallback += not inside
+        self.result.route_m += float(length[path].sum())
+        self.result.inside_m += float(length[path][corridor(g, cells)[path]].sum())
         self.set_route(v, path, keep=keep, current=current)
 
     def set_route(

@@ -309,6 +309,8 @@ def _record(r: LoopResult, fp: str, candidates: int) -> dict[str, Any]:
         "candidates": candidates,
         "corridor": r.corridor,
         "fallback": r.fallback,
+        "route_m": r.route_m,
+        "inside_m": r.inside_m,
         "teleports": r.teleports,
         "vehicle_seconds": r.vehicle_seconds,
         "wall_s": r.wall_s,
@@ -350,6 +352,7 @@ def summarise(
                 "trips": int(np.isfinite(mine).sum()),
                 "mean_s": float(np.nanmean(mine)) if np.isfinite(mine).any() else None,
                 "unfinished": _unfinished(sims, s, p, days, cfg.seeds, top),
+                **_corridor(sims, s, p),
             }
             for against in BASELINES:
                 if against == s:
@@ -408,6 +411,22 @@ def _unfinished(
                 for v, dep, arr in zip(s["vehicles"], s["depart"], s["arrive"], strict=True)
             )
     return n
+
+
+def _corridor(
+    sims: dict[tuple[int, int, str, float], dict[str, Any]], strategy: str, share: float
+) -> dict[str, float | None]:
+    """Return the share of a cabbie strategy's road routes wholly in their grid route's corridor
+    and the share of their length in it (None for the baselines)."""
+    mine = [v for k, v in sims.items() if k[2] == strategy and k[3] == share]
+    routes = sum(int(v.get("corridor", 0)) + int(v.get("fallback", 0)) for v in mine)
+    metres = sum(float(v.get("route_m", 0.0)) for v in mine)
+    return {
+        "in_corridor": sum(int(v.get("corridor", 0)) for v in mine) / routes if routes else None,
+        "corridor_length": sum(float(v.get("inside_m", 0.0)) for v in mine) / metres
+        if metres
+        else None,
+    }
 
 
 def _nan_none(d: dict[str, float]) -> dict[str, float | None]:

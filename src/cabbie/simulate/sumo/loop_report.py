@@ -28,9 +28,11 @@ def strategy_label(s: str) -> str:
 
 def loop_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Return the table: per strategy and share, trips, mean time, savings with intervals."""
-    header = ["strategy", "share", "trips", "mean (s)", "unfinished"] + [
-        f"saved vs {b}" for b in BASELINES
-    ]
+    header = (
+        ["strategy", "share", "trips", "mean (s)", "unfinished"]
+        + [f"saved vs {b}" for b in BASELINES]
+        + ["in corridor (routes / km)"]
+    )
     rows = []
     for r in results["rows"]:
         cells = [
@@ -47,6 +49,8 @@ def loop_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
                 if not s or s.get("diff") is None
                 else f"{s['diff']:+.0f} s [{s['lo']:+.0f}, {s['hi']:+.0f}] ({s['pct']:+.1f}%)"
             )
+        inside, km = r.get("in_corridor"), r.get("corridor_length")
+        cells.append("-" if inside is None else f"{100 * inside:.0f}% / {100 * km:.0f}%")
         rows.append(cells)
     return header, rows
 
@@ -98,7 +102,9 @@ def loop_blocks(results: dict[str, Any]) -> list[Block]:
             "is routed by each strategy, the same trips under every one; everyone else keeps "
             "their equilibrium route. Saved = baseline's time - strategy's time, mean over the "
             "trips with a paired 95% bootstrap interval (positive: the strategy is faster). "
-            "A trip still driving at the end counts until then (unfinished).",
+            "A trip still driving at the end counts until then (unfinished). In corridor: the "
+            "share of a cabbie router's road routes that lie wholly in their grid route's "
+            "cells, and the share of their length that does (the rest: the penalised fallback).",
         ),
         ("table", loop_table(results)),
         ("img", (FIGURE, "travel time saved against SUMO's own routing, by share")),
