@@ -38,7 +38,10 @@ fuzz: $(STAMP)
 
 # San Francisco (Cabspotting, ../shared/data): every 9th cab (name order, from the 5th) is held
 # out; the run is ingested from the others, the held-out cabs are scored with --test-input.
+# SF_PRESET=fast (the default: 9 VINs x 1 seed, about 27 min on one core) or real (10 VINs x 3
+# seeds, the forecasters' default presets: hours).
 CABS ?= ../shared/data/cabspotting-sf/cabspottingdata
+SF_PRESET ?= fast
 sf: $(STAMP)
 	rm -rf runs/sf-input && mkdir -p runs/sf-input/train runs/sf-input/held-out
 	i=0; for f in $$(LC_ALL=C ls -d $(CABS)/new_*.txt*); do \
@@ -46,7 +49,7 @@ sf: $(STAMP)
 	  ln -s "$$(realpath $$f)" runs/sf-input/$$d/; i=$$((i + 1)); done
 	$(BIN)/cabbie ingest runs/sf-input/train --format cabspotting --out runs/sf --bbox sf \
 	  --holidays 2008-05-26
-	$(BIN)/cabbie experiment --run runs/sf
+	$(BIN)/cabbie experiment --run runs/sf --preset $(SF_PRESET)
 	$(BIN)/cabbie evaluate --run runs/sf --test-input runs/sf-input/held-out
 
 # A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
