@@ -60,6 +60,7 @@ def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> Non
         "driver-true",
         "dijkstra",
         "dijkstra-true-map",
+        "dijkstra-true-last",
         "ha-vin",
         "simple-vin",
     ]
@@ -100,6 +101,11 @@ def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> Non
     for name in ("td-oracle", "driver-true", "dijkstra-true-map"):
         assert m[name]["all"]["blocked"]["mean"] == 0 and m[name]["all"]["success"]["mean"] == 1
         assert m[name]["all"]["revisit"]["mean"] == 0 and m[name]["fallback_share"] == 0
+    # The last slot's true map knows where the truth blocks: fewer blocked moves and less
+    # regret than on the last slot's GPS map, more regret than on the departure slot's truth.
+    last, gps, dep = (m[k]["all"] for k in ("dijkstra-true-last", "dijkstra", "dijkstra-true-map"))
+    assert last["blocked"]["mean"] < gps["blocked"]["mean"]
+    assert dep["regret"]["mean"] <= last["regret"]["mean"] < gps["regret"]["mean"]
     # The drivers' true paths: every test trip maps to one, and they are no slower than the
     # GPS-matched routes (which cut corners a real car cannot).
     assert evaluated["true_paths"] == {"mapped": evaluated["cases"], "unmapped": 0}

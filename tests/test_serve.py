@@ -208,7 +208,13 @@ def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
         return plain(self, req)
 
     monkeypatch.setattr(Service, "route", route)
-    assert served.inline == {"dijkstra", "dijkstra-true-map", "td-oracle", "maxent-irl"}
+    assert served.inline == {
+        "dijkstra",
+        "dijkstra-true-map",
+        "dijkstra-true-last",
+        "td-oracle",
+        "maxent-irl",
+    }
     asked = [
         ("dijkstra", []),
         ("maxent-irl", ["td-oracle"]),

@@ -41,6 +41,7 @@ LABELS = {
     "dijkstra-predicted": "Dijkstra (LSTM forecast)",
     "td-oracle": "TD oracle",
     "dijkstra-true-map": "Dijkstra (true departure map)",
+    "dijkstra-true-last": "Dijkstra (true last-slot map)",
     "driver": "Driver (recorded)",
     "driver-true": "Driver (true path)",
     "maxent-irl": "MaxEnt IRL",

@@ -37,6 +37,8 @@ from cabbie.vin.train import discover_vins, load_vin, top_actions
 #: driver's own route. Their factories must stay in ROUTERS.
 ORACLE = "td-oracle"
 DRIVER = "driver"
+#: Dijkstra on the last complete slot's true map.
+TRUE_LAST = "dijkstra-true-last"
 
 
 @dataclass(frozen=True)
@@ -303,6 +305,17 @@ def true_map_dijkstra_routers(s: Setting) -> list[Router]:
     return [StaticDijkstra("dijkstra-true-map", s.score, s.allowed)] if s.has_truth else []
 
 
+def true_last_slot_dijkstra_routers(s: Setting) -> list[Router]:
+    """Dijkstra on the last complete slot's true map: what ``cabbie train --current true``
+    gives a VIN (its information ceiling's baseline); slot 0, which has no last slot, is
+    filled as the GPS maps are."""
+    if not s.has_truth:
+        return []
+    last = np.full(s.score.shape, np.nan)
+    last[:, 1:] = s.score[:, :-1]
+    return [StaticDijkstra(TRUE_LAST, fill_blanks(last, s.fit_days, s.allowed), s.allowed)]
+
+
 def maxent_routers(s: Setting) -> list[Router]:
     """Every trained MaxEnt IRL baseline of the run (RUN/maxent/<name>); none if untrained."""
     costs = trained_costs(s.run, s.split)
@@ -334,6 +347,7 @@ ROUTERS: dict[str, RouterFactory] = {
     "dijkstra": dijkstra_routers,
     "dijkstra-predicted": predicted_dijkstra_routers,
     "dijkstra-true-map": true_map_dijkstra_routers,
+    TRUE_LAST: true_last_slot_dijkstra_routers,
     MAXENT: maxent_routers,
     "vin": vin_routers,
 }
