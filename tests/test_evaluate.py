@@ -26,6 +26,7 @@ from cabbie.routing.routers import ROUTERS, Queries, States
 from cabbie.run import Run, RunError
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
+from cabbie.timezone import seconds_of_day
 from cabbie.vin.demos import load_vin_data
 from cabbie.vin.rewards import BLOCKED_MOVES, current_maps
 from cabbie.vin.train import load_vin, train
@@ -121,6 +122,21 @@ def test_every_router_is_scored_with_seeds_and_bootstrap(evaluated: dict) -> Non
     # ... and not by those that do not.
     assert m["driver"]["all"]["top1"]["n"] == 0 and m["td-oracle"]["all"]["top1"]["n"] == 0
     assert evaluated["truth"] and evaluated["cases"] == m["driver"]["all"]["cases"]["mean"]
+
+
+def test_dijkstra_on_the_true_last_slot_map_keeps_blocked_moves_blocked(
+    city: Path,
+    evaluated: dict,  # type: ignore[type-arg]
+) -> None:
+    """Only a departure in slot 0 (no last slot: the map there is filled as the GPS maps are)
+    may take a move the truth blocks."""
+    maps = TrafficMaps.load(Run(city).ttm)
+    routes = pq.read_table(city / "report" / "routes.parquet").to_pylist()
+    mine = [r for r in routes if r["method"] == "dijkstra-true-last"]
+    assert len(mine) == evaluated["cases"] and any(r["blocked"] for r in mine)
+    blocked_t = np.array([r["depart_utc"].timestamp() for r in mine if r["blocked"]])
+    slots = (seconds_of_day(blocked_t, maps.tz) - maps.slot_start[0]) // maps.slot_s
+    assert set(slots.astype(int).tolist()) == {0}
 
 
 def _md_row(md: str, label: str) -> list[str]:

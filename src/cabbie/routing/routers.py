@@ -307,13 +307,15 @@ def true_map_dijkstra_routers(s: Setting) -> list[Router]:
 
 def true_last_slot_dijkstra_routers(s: Setting) -> list[Router]:
     """Dijkstra on the last complete slot's true map: what ``cabbie train --current true``
-    gives a VIN (its information ceiling's baseline); slot 0, which has no last slot, is
-    filled as the GPS maps are."""
+    gives a VIN (its information ceiling's baseline). A move the truth blocks stays blocked
+    (``fill_blanks`` would time it); slot 0, which has no last slot, is filled as the GPS maps
+    are."""
     if not s.has_truth:
         return []
     last = np.full(s.score.shape, np.nan)
     last[:, 1:] = s.score[:, :-1]
-    return [StaticDijkstra(TRUE_LAST, fill_blanks(last, s.fit_days, s.allowed), s.allowed)]
+    filled = np.where(np.isinf(last), np.inf, fill_blanks(last, s.fit_days, s.allowed))
+    return [StaticDijkstra(TRUE_LAST, filled, s.allowed)]
 
 
 def maxent_routers(s: Setting) -> list[Router]:
