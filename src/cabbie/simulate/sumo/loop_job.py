@@ -32,6 +32,7 @@ import numpy as np
 
 from cabbie.errors import CabbieError
 from cabbie.evaluation.scoring import paired_bootstrap
+from cabbie.maxent.train import maxent_root
 from cabbie.progress import Progress
 from cabbie.run import Run, fingerprint, read_json, read_split, write_json
 from cabbie.simulate.sumo.config import SumoConfig
@@ -289,7 +290,7 @@ def _candidates(
 def _router_inputs(run: Run, name: str) -> list[Path]:
     """Return the files a cabbie strategy depends on: the run's maps and split, and its trained
     model's folder (weights, config, stage.json: the forecast it was trained on)."""
-    folders = [run.vin_root / name, run.root / "maxent" / name]
+    folders = [run.vin_root / name, maxent_root(run) / name]
     model = [p for f in folders if f.is_dir() for p in sorted(f.iterdir())
              if p.suffix in (".pt", ".npz", ".json") and p.name != "metrics.json"]  # fmt: skip
     return [run.ttm, run.split_path, run.truth_ttm, *model]

@@ -123,13 +123,14 @@ def grid_planner(ctx: LoopContext, router: Router, day: int, net: Network) -> Gr
         slot: int, tt: FloatArray, origin: np.ndarray, dest: np.ndarray, t0: np.ndarray
     ) -> list[np.ndarray]:
         current = loop_map(ctx.maps.grid, net, tt, ctx.gps_scale)
-        r = live.with_current(day, min(slot, ctx.known_s.shape[1] - 1), current)
+        slot = min(slot, ctx.known_s.shape[1] - 1)  # the drain may run past the last slot
+        r = live.with_current(day, slot, current)
         n = len(origin)
         q = Queries(
             origin=origin.astype(np.int64),
             dest=dest.astype(np.int64),
             day=np.full(n, day, dtype=np.int64),
-            slot=np.full(n, min(slot, ctx.known_s.shape[1] - 1), dtype=np.int64),
+            slot=np.full(n, slot, dtype=np.int64),
             t0=t0,
         )
         return r.plan(q)
