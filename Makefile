@@ -55,8 +55,9 @@ sf: $(STAMP)
 # A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
 # sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report ->
 # the closed loop (`cabbie loop`: both driven back into SUMO at 1-50% of the traffic against
-# SUMO's own routing, on the first test day, one seed) and its report. 28 min from scratch on
-# a core shared with two other jobs, the loop 3 min of it (docs/results.md).
+# SUMO's own routing, on the first test day, one seed) and its report. 8 min 28 s from scratch
+# on this 2-core machine with nothing else running (28 min on a core shared with two other
+# jobs; docs/results.md).
 SUMO_RUN ?= runs/sumo-demo
 sumo-demo: $(SUMO_STAMP)
 	$(BIN)/cabbie simulate sumo --out $(SUMO_RUN) --days 12 --background 36000 --fares 2000
