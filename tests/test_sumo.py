@@ -300,3 +300,68 @@ def test_a_bad_net_is_refused_in_one_line(tmp_path: Path) -> None:
     (tmp_path / "city.txt").write_text("x")
     with pytest.raises(CabbieError, match=r"\.net\.xml / \.osm"):
         SumoConfig(net=str(tmp_path / "city.txt"))
+
+
+def _osm_grid(path: Path, lon0: float, lat0: float, n: int, step_deg: float) -> None:
+    """Write an OSM file of an n x n street grid (two-way residential streets) from (lon0, lat0)."""
+    nodes, ways = [], []
+    node_id = {}
+    for i in range(n):
+        for j in range(n):
+            k = len(node_id) + 1
+            node_id[i, j] = k
+            lon, lat = lon0 + j * step_deg, lat0 + i * step_deg
+            nodes.append(f'<node id="{k}" version="1" lat="{lat:.7f}" lon="{lon:.7f}"/>')
+    way = 1000
+    for i in range(n):
+        for refs in ([node_id[i, j] for j in range(n)], [node_id[j, i] for j in range(n)]):
+            way += 1
+            nd = "".join(f'<nd ref="{r}"/>' for r in refs)
+            ways.append(f'<way id="{way}" version="1">{nd}<tag k="highway" v="residential"/></way>')
+    path.write_text(
+        '<?xml version="1.0" encoding="UTF-8"?>\n<osm version="0.6" generator="test">\n'
+        + "\n".join(nodes + ways)
+        + "\n</osm>\n"
+    )
+
+
+def test_an_osm_file_becomes_the_net_with_its_own_lon_lat(tmp_path: Path) -> None:
+    """``--net city.osm``: netconvert turns the streets into a net whose geometry comes back in
+    the OSM file's own lon/lat, and the grid is laid over it."""
+    pytest.importorskip("libsumo")
+    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.network import build_net, grid_bbox, read_network
+
+    osm = tmp_path / "city.osm"
+    _osm_grid(osm, 116.30, 39.90, n=4, step_deg=0.004)  # about 340 m x 445 m blocks
+    cfg = SumoConfig(net=str(osm))
+    net = read_network(build_net(cfg, tmp_path / "net"))
+    # 4 streets each way, 3 blocks long, both directions: 48 edges between 16 nodes, less
+    # those netconvert joins through the 4 corners (nodes of two streets only).
+    assert 40 <= len(net.edges) <= 48
+    assert np.allclose(net.length.sum(), 2 * (12 * 0.004 * 111_195 * np.cos(np.radians(39.906))
+                       + 12 * 0.004 * 111_195), rtol=0.05)  # fmt: skip
+    assert net.piece_lon.min() > 116.30 - 1e-3 and net.piece_lon.max() < 116.312 + 1e-3
+    assert net.piece_lat.min() > 39.90 - 1e-3 and net.piece_lat.max() < 39.912 + 1e-3
+    min_lon, min_lat, max_lon, max_lat = (float(x) for x in grid_bbox(cfg, net).split(","))
+    assert min_lon <= net.piece_lon.min() and net.piece_lon.max() <= max_lon
+    assert min_lat <= net.piece_lat.min() and net.piece_lat.max() <= max_lat
+
+
+def test_an_osm_city_runs_through_the_scenario_into_the_normal_ingest(tmp_path: Path) -> None:
+    pytest.importorskip("libsumo")
+    from cabbie.simulate.sumo import scenario
+
+    osm = tmp_path / "city.osm"
+    _osm_grid(osm, 116.30, 39.90, n=6, step_deg=0.004)
+    cfg = _tiny(net=str(osm), grid_size=(5, 5))
+    run = tmp_path / "run"
+    summary = scenario.simulate_sumo(cfg, run, say=lambda m: None)  # type: ignore[arg-type]
+    assert summary["fares"] > 50
+    gps = TrafficMaps.load(run / "ttm.npz")
+    truth = TrafficMaps.load(run / "truth" / "ttm.npz")
+    assert gps.ttm.shape == truth.ttm.shape == (2, 3, 8, 5, 5)
+    # The grid lies over the OSM streets' own lon/lat, and both maps have data.
+    assert 116.29 < gps.grid.min_lon < gps.grid.max_lon < 116.33
+    assert 39.89 < gps.grid.min_lat < gps.grid.max_lat < 39.93
+    assert np.isfinite(gps.ttm).sum() > 20 and np.isfinite(truth.ttm).mean() > 0.3
