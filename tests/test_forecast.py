@@ -26,6 +26,7 @@ from cabbie.forecast.store import CheckpointError
 from cabbie.run import HISTORY_DAYS, Run, RunError, SplitError, read_split, split_days
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
+from cabbie.vin.rewards import forecast_maps
 
 
 def test_split_is_by_whole_days_in_time_order() -> None:
@@ -165,6 +166,20 @@ def test_forecast_job_writes_out_of_sample_forecasts(city_run: Path) -> None:
     assert "| ha | gps |" in (city_run / "forecast" / "table.md").read_text()
 
 
+def test_folds_0_forecasts_the_test_days_only_and_feeds_no_vin(city_run: Path) -> None:
+    m = run_forecast(city_run, "lstm", preset="fast", epochs=2, folds=0)
+    z = np.load(city_run / "forecast" / "lstm" / "forecast.npz")
+    roles = np.array(z["role"].tolist())
+    test = roles == "test"
+    assert np.isfinite(z["pred"][test]).all() and np.isnan(z["pred"][~test]).all()
+    assert (z["fold"][test] == 0).all() and (z["fold"][~test] == -1).all()
+    assert m["vs_gps"]["all"]["n"] > 0 and m["model"]["epochs_run"] == 2
+    # the finished stage leaves no checkpoints behind (the paper's are 2.2 GB each)
+    assert not list((city_run / "forecast" / "lstm").glob("checkpoint*.pt"))
+    with pytest.raises(RunError, match=r"test days only \(--folds 0\).*--folds 3"):
+        forecast_maps(Run(city_run), "lstm", np.flatnonzero(roles == "fit"))
+
+
 def test_forecast_cli(city_run: Path) -> None:
     runner = CliRunner()
     res = runner.invoke(
@@ -208,7 +223,12 @@ def test_the_registry_names_every_forecaster_and_refuses_others() -> None:
 
 @pytest.mark.parametrize(
     ("settings", "bad"),
-    [({"folds": 0}, "--folds 0"), ({"m": -1}, "--m -1"), ({"epochs": 0}, "--epochs 0")],
+    [
+        ({"folds": 1}, "--folds 1"),
+        ({"folds": -1}, "--folds -1"),
+        ({"m": -1}, "--m -1"),
+        ({"epochs": 0}, "--epochs 0"),
+    ],
 )
 def test_settings_out_of_range_are_refused(settings: dict[str, int], bad: str) -> None:
     with pytest.raises(CabbieError, match=bad):

@@ -354,7 +354,11 @@ def forecast(
     ] = _FORECAST.preset,
     m: Annotated[int, typer.Option(help="Days of history per sample.")] = _FORECAST.m,
     folds: Annotated[
-        int, typer.Option(help="Folds for out-of-sample training-day forecasts.")
+        int,
+        typer.Option(
+            help="Folds for out-of-sample training-day forecasts; 0: the test days only "
+            "(Table II of a slow model; no VIN can train on it).",
+        ),
     ] = _FORECAST.folds,
     epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from checkpoints.")] = False,

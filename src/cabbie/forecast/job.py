@@ -12,7 +12,9 @@ RUN/forecast/table.md              Table II: every model forecast so far, side b
 Forecasts of training days are out-of-sample: the training days are cut into ``folds`` groups of
 consecutive days and each group is forecast by a model fitted without it, so the VIN never
 trains on forecasts that have seen their own targets. Test days are forecast by the model fitted
-on the fitting days (validation days for early stopping).
+on the fitting days (validation days for early stopping). ``folds = 0`` forecasts the test days
+only (Table II of an expensive model, e.g. the paper's preset): fold -1 and NaN on the training
+days, and no VIN may train on it (vin.rewards.forecast_maps refuses it).
 """
 
 from __future__ import annotations
@@ -99,6 +101,8 @@ def run_forecast(
     write_json(out / METRICS, metrics)
     fig6(out / FIG6, maps, pred, split, name)
     r.mark_done(out, fp, model=name)
+    for path in out.glob("checkpoint*.pt"):  # only an unfinished stage resumes from them
+        path.unlink()
     write_table(run)
     return metrics
 
@@ -198,7 +202,7 @@ def _forecast(
         hooks = Hooks(checkpoint=ck, resume=resume, progress=progress)
         return make_forecaster(name, settings, hooks).fit(ttm, fit, val)
 
-    train_folds = _folds(split.train, settings.folds)
+    train_folds = _folds(split.train, settings.folds) if settings.folds else []
     n_fits = len(train_folds) + 1
     for f, held in enumerate(train_folds):
         rest = [d for d in split.train if d not in held]

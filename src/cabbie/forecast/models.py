@@ -94,7 +94,7 @@ class ForecastSettings:
 
     ``m`` days of history per sample; ``preset`` names the neural hyperparameters (PRESETS),
     ``epochs`` overrides the preset's; ``folds`` groups of training days are each forecast
-    out of sample.
+    out of sample (0: the test days only, for Table II; such a forecast cannot feed a VIN).
     """
 
     m: int = HISTORY_DAYS
@@ -107,9 +107,14 @@ class ForecastSettings:
             raise ForecastSettingError(
                 f"--preset {self.preset!r}: choose one of {', '.join(PRESETS)}"
             )
-        for name, value in (("m", self.m), ("folds", self.folds), ("epochs", self.epochs)):
+        for name, value in (("m", self.m), ("epochs", self.epochs)):
             if value is not None and value < 1:
                 raise ForecastSettingError(f"--{name} {value}: must be at least 1")
+        if self.folds < 0 or self.folds == 1:
+            # One fold would hold out every training day and leave nothing to fit on.
+            raise ForecastSettingError(
+                f"--folds {self.folds}: must be 0 (the test days only) or at least 2"
+            )
 
     def presets(self) -> Presets:
         """Return the neural hyperparameters: the preset, with ``epochs`` if given."""

@@ -233,14 +233,19 @@ def cost_inputs(
 
 
 def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
-    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split."""
+    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split and
+    forecast the training days (out of sample)."""
     path = run.forecast_npz(forecast)
-    z = read_npz(
-        path, ("pred", "role"), made_by=f"cabbie forecast --run {run.root} --model {forecast}"
-    )
+    made_by = f"cabbie forecast --run {run.root} --model {forecast}"
+    z = read_npz(path, ("pred", "role", "fold"), made_by=made_by)
     pred, role = z["pred"], z["role"].astype(str)
     if not np.array_equal(np.flatnonzero(role == "fit"), fit_days):
         raise RunError(f"{path} was made on another split of days than {run.split_path}")
+    if (np.asarray(z["fold"])[np.isin(role, ("fit", "val"))] < 0).any():
+        raise RunError(
+            f"{path} forecasts the test days only (--folds 0), so a VIN has no forecast of its "
+            f"training days; run `{made_by} --folds 3`"
+        )
     return np.asarray(pred)
 
 
