@@ -355,8 +355,8 @@ def test_the_real_data_pipeline_runs_on_an_ingested_run_and_refuses_anything_els
 
 
 def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path) -> None:
-    """``--current own|true``: the VIN is given the departure slot's own GPS map, or the last
-    slot's true map (blocked moves expensive), named and labelled as such and scored with the
+    """``--current own|true|own-true``: the VIN is given the departure slot's own GPS map, the
+    last slot's true map (blocked moves expensive) or the departure slot's true map, named and labelled as such and scored with the
     rest; ``last`` stays the last complete slot's GPS map."""
     run = tmp_path / "run"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report"))
@@ -371,6 +371,8 @@ def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path)
     seen = np.isfinite(truth)
     np.testing.assert_array_equal(true[:, 1:][seen], truth[seen])
     assert (~seen).any() and (true[:, 1:][~seen] == BLOCKED_MOVES * TYPICAL_S).all()
+    # own-true: the departure slot's own true map (what the drivers see), blocked the same way
+    np.testing.assert_array_equal(current_maps(r, maps, "own-true")[:, :-1], true[:, 1:])
     for current in ("own", "true"):
         train(run, "simple", preset="demo", epochs=0, planner="soft", current=current)
     assert sorted(p.name for p in (run / "vin").iterdir()) == [

@@ -466,8 +466,9 @@ def train_cmd(
         str,
         typer.Option(
             help="The current map it is given: last (the last complete slot's GPS map), or an "
-            "information ceiling: own (the departure slot's own GPS map) or true (the last "
-            "slot's true map, built-in city); name gets -now-<current>."
+            "information ceiling: own (the departure slot's own GPS map), true (the last "
+            "slot's true map) or own-true (the departure slot's true map: what the drivers "
+            "see); the true ones need the built-in city; name gets -now-<current>."
         ),
     ] = "last",
 ) -> None:

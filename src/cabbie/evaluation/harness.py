@@ -51,7 +51,11 @@ LABELS = {
 #: The planners on learned costs, by the suffix of their VINs' names (``vin.train.vin_name``).
 PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner"}
 #: The information ceilings' current maps (``vin.model.CURRENT_MAPS``), by their name suffix.
-CURRENT_LABELS = {"own": "departure slot's own GPS map", "true": "true last-slot map"}
+CURRENT_LABELS = {
+    "own": "departure slot's own GPS map",
+    "true": "true last-slot map",
+    "own-true": "departure slot's true map",
+}
 #: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
 DRIVER_TRUE = "driver-true"
 

@@ -50,7 +50,9 @@ SOFT_Z_DOWN = 4.0
 #: slot's GPS map (what a router can know); the information ceilings "own", the departure
 #: slot's own GPS map (built from the very trips imitated), and "true", the last complete
 #: slot's true map (the built-in city only).
-CURRENT_MAPS = ("last", "own", "true")
+CURRENT_MAPS = ("last", "own", "true", "own-true")
+#: The current maps made from the true maps (RUN/truth: the built-in city only).
+TRUE_CURRENT_MAPS = ("true", "own-true")
 #: The cost planner's value of a cell the destination cannot be reached from (in typical
 #: moves): far beyond any path's cost, finite so that gradients stay finite.
 UNREACHABLE = 1e4

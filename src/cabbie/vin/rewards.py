@@ -16,7 +16,13 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
 from cabbie.run import Run, RunError, read_npz
-from cabbie.vin.model import COST_PLANNERS, CURRENT_MAPS, VINConfig, action_mask
+from cabbie.vin.model import (
+    COST_PLANNERS,
+    CURRENT_MAPS,
+    TRUE_CURRENT_MAPS,
+    VINConfig,
+    action_mask,
+)
 
 #: A move the true current map blocks (a river) costs this many typical moves there.
 BLOCKED_MOVES = 50.0
@@ -178,20 +184,23 @@ def current_maps(run: Run, maps: TrafficMaps, which: str) -> np.ndarray:
     """Return the current map of every (day, slot) in seconds (NaN: no entry) under the split
     of days: "last", the last complete slot's GPS map (slot 0 has none); "own", the slot's own
     GPS map; "true", the last complete slot's true map (RUN/truth), a move the truth blocks
-    costing ``BLOCKED_MOVES`` typical moves (GPS where the truth has no day). RunError for
-    "true" on a run without truth."""
+    costing ``BLOCKED_MOVES`` typical moves (GPS where the truth has no day); "own-true", the
+    slot's own true map, so blocked: what the drivers see. RunError for "true" and "own-true"
+    on a run without truth."""
     if which not in CURRENT_MAPS:
         raise RunError(f"current map {which!r}: choose one of {', '.join(CURRENT_MAPS)}")
     if which == "own":
         return maps.ttm.astype(np.float64)
     src = maps.ttm
-    if which == "true":
+    if which in TRUE_CURRENT_MAPS:
         if not run.has_truth:
-            raise RunError(f"{run.root} has no true maps (RUN/truth): --current true needs them")
+            raise RunError(f"{run.root} has no true maps (RUN/truth): --current {which} needs them")
         truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day)
         covered = np.asarray(np.isfinite(truth).any(axis=(1, 2, 3, 4)))
         blocked = np.where(np.isfinite(truth), truth, BLOCKED_MOVES * TYPICAL_S)
         src = np.where(covered[:, None, None, None, None], blocked, maps.ttm)
+        if which == "own-true":
+            return src.astype(np.float64)
     known = np.full(src.shape, np.nan)
     known[:, 1:] = src[:, :-1]
     return known

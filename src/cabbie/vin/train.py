@@ -52,6 +52,7 @@ from cabbie.vin.model import (
     CURRENT_MAPS,
     PLANNERS,
     SOFT_Z_DOWN,
+    TRUE_CURRENT_MAPS,
     VINConfig,
     gather_logits,
     make_model,
@@ -154,7 +155,7 @@ class Job:
         paths += [r.split_path] if self.split == "days" else [r.moves, r.manifest]
         if self.forecast is not None and self.split == "days":
             paths.append(r.forecast_npz(self.forecast))
-        if self.cfg.vin.current == "true":
+        if self.cfg.vin.current in TRUE_CURRENT_MAPS:
             paths.append(r.truth_ttm)
         return paths
 
