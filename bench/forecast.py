@@ -7,7 +7,9 @@ On the maps of RUN (default: a fresh built-in city, 21 days, 20x20), for the ``p
 parameter count, peak resident memory of a process that builds and trains it, and seconds per
 epoch, measured over ``--steps`` mini-batches and scaled to the epoch's number of batches (a
 full paper-preset epoch takes minutes on 2 cores). The baseline measured in the same run is the
-default preset, so the printed ratio is what the paper's size costs. GP: fit and predict time.
+default preset, so the printed ratio is what the paper's size costs; the paper preset again
+without transparent huge pages (``THP_MEM_ALLOC_ENABLE=0``) gives the ratio those save. GP: fit
+and predict time.
 
 ``--smoke``: a 10-day 10x10 city, one step, the paper preset's layers at 1/20 of their width and
 a GP on 100 points (seconds; for the test that keeps this script working, not a measurement).
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -111,14 +114,24 @@ def main() -> None:
 
 def _bench(run: Path, steps: int, *, smoke: bool) -> None:
     rows = {}
-    for preset in ("default", "paper"):
+    # cabbie turns on transparent huge pages for torch's allocator (cabbie/__init__.py); the
+    # last child runs the paper preset without them, the baseline of that claim.
+    for key, preset, thp in (
+        ("default", "default", "1"),
+        ("paper", "paper", "1"),
+        ("4k", "paper", "0"),
+    ):
         cmd = [sys.executable, __file__, "--run", str(run), "--child", preset, str(steps)]
-        res = subprocess.run([*cmd, "--smoke"] if smoke else cmd, capture_output=True, text=True)
+        env = {**os.environ, "THP_MEM_ALLOC_ENABLE": thp}
+        res = subprocess.run(
+            [*cmd, "--smoke"] if smoke else cmd, capture_output=True, text=True, env=env
+        )
         if res.returncode:
             sys.exit(f"the {preset} preset's process failed:\n{res.stderr}")
-        rows[preset] = json.loads(res.stdout.strip().splitlines()[-1])
-    for r in rows.values():
+        rows[key] = json.loads(res.stdout.strip().splitlines()[-1])
+    for key, r in rows.items():
         label = f"{r['preset']}/{SMOKE_SHRINK}" if smoke and r["preset"] == "paper" else r["preset"]
+        label += ", 4 KiB pages" if key == "4k" else ""
         print(
             f"lstm {label:>7}: {r['parameters']:>12,} parameters, "
             f"peak {r['peak_mb']:7.0f} MB,"
@@ -127,6 +140,8 @@ def _bench(run: Path, steps: int, *, smoke: bool) -> None:
         )
     ratio = rows["paper"]["seconds_per_epoch"] / rows["default"]["seconds_per_epoch"]
     print(f"paper / default seconds per epoch: {ratio:.1f}x")
+    thp = rows["4k"]["seconds_per_step"] / rows["paper"]["seconds_per_step"]
+    print(f"paper preset, 4 KiB pages / huge pages seconds per step: {thp:.2f}x")
 
     maps = TrafficMaps.load(Run(run).ttm)
     split = Run(run).split(len(maps.day))
