@@ -48,8 +48,9 @@ SOFT_EPS = 1e-2  # nats: the smallest argument of the inverse softplus
 SOFT_Z_DOWN = 4.0
 #: What a VIN is told about the traffic now (``VINConfig.current``): "last", the last complete
 #: slot's GPS map (what a router can know); the information ceilings "own", the departure
-#: slot's own GPS map (built from the very trips imitated), and "true", the last complete
-#: slot's true map (the built-in city only).
+#: slot's own GPS map (built from the very trips imitated), "true", the last complete slot's
+#: true map, and "own-true", the departure slot's true map (what the simulated drivers see;
+#: the true ones need the built-in city).
 CURRENT_MAPS = ("last", "own", "true", "own-true")
 #: The current maps made from the true maps (RUN/truth: the built-in city only).
 TRUE_CURRENT_MAPS = ("true", "own-true")
