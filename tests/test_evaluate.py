@@ -356,8 +356,9 @@ def test_the_real_data_pipeline_runs_on_an_ingested_run_and_refuses_anything_els
 
 def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path) -> None:
     """``--current own|true|own-true``: the VIN is given the departure slot's own GPS map, the
-    last slot's true map (blocked moves expensive) or the departure slot's true map, named and labelled as such and scored with the
-    rest; ``last`` stays the last complete slot's GPS map."""
+    last slot's true map (blocked moves expensive) or the departure slot's true map, named and
+    labelled as such and scored with the rest; ``last`` stays the last complete slot's GPS
+    map."""
     run = tmp_path / "run"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report"))
     r = Run(run)
