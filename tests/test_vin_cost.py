@@ -30,8 +30,6 @@ GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=ROWS, cols=COLS)
 CFG = VINConfig(planner="cost", k=200, shape=(ROWS, COLS))
 #: Both planners on learned costs: hard backups in training ("cost") and soft ("soft").
 CFGS = {p: VINConfig(planner=p, k=200, shape=(ROWS, COLS)) for p in ("cost", "soft")}
-#: ... and the soft planner whose learned term has a hidden layer (``cost_hidden``).
-CFGS["soft-hidden"] = VINConfig(planner="soft", k=200, shape=(ROWS, COLS), cost_hidden=16)
 
 
 def _world(seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -140,8 +138,7 @@ def test_learned_costs_stay_positive_so_routes_cannot_loop(planner: str) -> None
     rewards.static.uniform_(0, 5)  # type: ignore[union-attr]
     model = make_model("simple", CFGS[planner])
     with torch.no_grad():
-        for w in model.features.parameters():
-            w.normal_(0, 10.0)  # an extreme learned term
+        model.features.weight.normal_(0, 10.0)  # an extreme learned prior
     cur, _ = model_inputs(
         rewards, np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.array([0])
     )
@@ -171,7 +168,6 @@ def test_imitation_moves_the_cost_planner_toward_the_drivers(planner: str) -> No
     avoid = tt.copy()
     avoid[:, 8, :] = np.where(np.isfinite(avoid[:, 8, :]), 2000.0, np.inf)
     demos = _demos(avoid, allowed, dests=[GRID.node(8, 10), GRID.node(7, 0)])
-    torch.manual_seed(0)  # the hidden layer's first convolution starts random
     model = make_model("simple", CFGS[planner])
     opt = torch.optim.Adam(model.parameters(), lr=0.005)
     idx = np.arange(len(demos))

@@ -94,9 +94,6 @@ class VINConfig:
     shape: tuple[int, int] | None = None
     #: The current map it is given (``CURRENT_MAPS``): "last" but for information ceilings.
     current: str = "last"
-    #: The cost planners' learned term: 0, a 3x3 convolution of the features; N, through N
-    #: hidden channels and a ReLU (``_feature_net``).
-    cost_hidden: int = 0
 
 
 class _Reward(nn.Module):
@@ -285,7 +282,11 @@ class CostVIN(nn.Module):
         self.cfg, self.two_maps, self.soft = cfg, double, soft
         # The soft planner also sees the log times of its maps (it may bend the time scale).
         n_in = 8 * COST_FEATURES + (8 * (1 + double) if soft else 0)
-        self.features = _feature_net(n_in, cfg.cost_hidden)
+        self.features = nn.Conv2d(n_in, 8, 3, padding=1, padding_mode="replicate")
+        with torch.no_grad():
+            self.features.weight.zero_()
+            if self.features.bias is not None:
+                self.features.bias.zero_()
         self.mix = nn.Parameter(torch.zeros(1, 8, 1, 1))
         rows, cols = cfg.shape if cfg.shape is not None else (1, 1)
         self.prior = nn.Parameter(
@@ -363,19 +364,6 @@ class CostVIN(nn.Module):
         c = nats if allowed is None else nats.masked_fill(~allowed, BIG)
         v = soft_values(c, goal[:, 0], iters=self.cfg.k, tol=1e-3)
         return -(c + neighbour_values(v))
-
-
-def _feature_net(n_in: int, hidden: int) -> nn.Module:
-    """Return the cost planner's learned term z of its input features: a 3x3 convolution to the 8
-    moves, or (``hidden`` > 0) to that many channels, a ReLU and a 1x1 convolution to the 8
-    moves. Its last layer starts at zero, so z = 0: the planner starts as Dijkstra."""
-    first = nn.Conv2d(n_in, hidden or 8, 3, padding=1, padding_mode="replicate")
-    last = nn.Conv2d(hidden, 8, 1) if hidden else first
-    with torch.no_grad():
-        last.weight.zero_()
-        if last.bias is not None:
-            last.bias.zero_()
-    return nn.Sequential(first, nn.ReLU(), last) if hidden else first
 
 
 def _log_factor(z: torch.Tensor) -> torch.Tensor:

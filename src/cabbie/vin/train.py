@@ -133,10 +133,9 @@ class Job:
     def settings(self) -> dict[str, Any]:
         """Return every setting the model depends on (the fingerprint's settings part)."""
         config = asdict(self.cfg)
-        # Added after models were trained without them: at their defaults theirs stay valid.
-        for key, default in (("current", "last"), ("cost_hidden", 0)):
-            if config["vin"][key] == default:
-                del config["vin"][key]
+        if config["vin"]["current"] == "last":
+            # Added after models were trained on the last map: theirs stay valid.
+            del config["vin"]["current"]
         out: dict[str, Any] = {
             "kind": self.kind,
             "forecast": self.forecast,
