@@ -258,10 +258,14 @@ def row_rejects_table(
     with np.errstate(invalid="ignore"):  # the SQL's CASE WHEN t BETWEEN -1e11 AND 1e11
         no_ts = cat(lambda p: _null(p, "t"), bool) | ~(np.abs(t) <= 1e11)
     ms = np.round(np.where(no_ts, 0, t) * 1000).astype(np.int64)
-    raw: list[str | None] = []
-    for p, rej, _ in picked:
-        raw += [p.rows.raw[i] for i in rej.tolist()] if p.rows.raw else [None] * len(rej)
     sizes = [len(rej) for _, rej, _ in picked]
+    # No raw text kept (every line well-formed): an all-null column, not a list of Nones.
+    raw = pa.nulls(sum(sizes), pa.string())
+    if any(p.rows.raw for p, _, _ in picked):
+        text: list[str | None] = []
+        for p, rej, _ in picked:
+            text += [p.rows.raw[i] for i in rej.tolist()] if p.rows.raw else [None] * len(rej)
+        raw = pa.array(text, pa.string())
     return pa.table(
         {
             "source": coded(np.repeat([p.fid for p, _, _ in picked], sizes), files),
@@ -272,7 +276,7 @@ def row_rejects_table(
             "ts": pa.array(ms, pa.timestamp("ms", tz="UTC"), mask=no_ts),
             "lon": nullable("lon"),
             "lat": nullable("lat"),
-            "raw": pa.array(raw, pa.string()),
+            "raw": raw,
             "reason": coded(
                 np.concatenate([c[rej] for _, rej, c in picked] or [np.zeros(0, np.int8)]),
                 REASON_TEXT,
