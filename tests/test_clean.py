@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cabbie.grid import haversine_m, local_metres
+from cabbie.ingest.batch import hourly_window_codes, window_codes
 from cabbie.ingest.clean import (
     duplicate_masks,
     fast_after_removal,
@@ -17,6 +18,7 @@ from cabbie.ingest.clean import (
     window_masks,
 )
 from cabbie.ingest.config import ConfigError, IngestConfig, parse_duration, parse_hours
+from cabbie.ingest.readers import Source
 from cabbie.ingest.trips import segment_trips
 from cabbie.timezone import local_to_utc, utc_offsets
 
@@ -124,6 +126,39 @@ def test_window_masks_match_the_calendar(
         for i in range(len(local))
     ]
     assert got == _window_by_calendar(local, cfg)
+
+
+@settings(deadline=None, max_examples=60)
+@given(
+    seconds=st.lists(
+        st.floats(1.1e9, 1.3e9, allow_nan=False),  # 2004-2011: DST changes every year
+        min_size=1,
+        max_size=60,
+    ),
+    tz=st.sampled_from(["America/Los_Angeles", "Asia/Shanghai", "UTC", "Europe/Berlin"]),
+    hours=st.tuples(st.integers(0, 23), st.integers(1, 24)).filter(lambda h: h[0] < h[1]),
+    weekdays_only=st.booleans(),
+    time_is_local=st.booleans(),
+)
+def test_the_hourly_window_table_gives_every_row_its_own_code(
+    seconds: list[float], tz: str, hours: tuple[int, int], weekdays_only: bool, time_is_local: bool
+) -> None:
+    """The per-hour table (the fast path) equals the window of each row's own local time."""
+    cfg = IngestConfig(hours=hours, weekdays_only=weekdays_only, tz=tz)
+    t = np.array(seconds)
+    src = Source("csv", [], time_is_local=time_is_local)
+    local = t if time_is_local else t + utc_offsets(t, tz)
+    got = hourly_window_codes(t, src, cfg)
+    assert got is not None
+    np.testing.assert_array_equal(got, window_codes(local, cfg))
+
+
+def test_the_hourly_window_table_declines_what_it_cannot_do_exactly() -> None:
+    t = np.array([1.2e9, 1.2e9 + 5000])
+    src = Source("csv", [])
+    assert hourly_window_codes(t, src, IngestConfig(tz="Asia/Kolkata")) is None  # +5:30
+    assert hourly_window_codes(t, src, IngestConfig(hours=(8.5, 20.0), slot_s=1800)) is None
+    assert hourly_window_codes(np.array([0.0, 4e8]), src, IngestConfig()) is None  # 12 years
 
 
 def test_window_weekday_and_hours_in_local_time() -> None:

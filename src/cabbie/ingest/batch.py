@@ -211,6 +211,32 @@ def window_codes(local: FloatArray, cfg: IngestConfig) -> npt.NDArray[np.int8]:
     return code
 
 
+#: The widest span of hours :func:`hourly_window_codes` makes a table for (11 years).
+MAX_TABLE_HOURS = 100_000
+
+
+def hourly_window_codes(
+    t: FloatArray, src: Source, cfg: IngestConfig
+) -> npt.NDArray[np.int8] | None:
+    """Return :func:`window_codes` of the epoch seconds ``t`` (finite; local or UTC as ``src``
+    says) by one lookup per row in a table of codes per hour, or None where that would not be
+    exact: the window's hours not whole, a UTC offset in the span not a whole number of hours
+    (the offset is constant within a UTC hour: :func:`cabbie.timezone.utc_offsets`), or a
+    span of hours too wide. Then every row's local time lies in one local hour as its hour's
+    start does, so the whole hour shares one code, and a table of them is exact."""
+    if not len(t) or not all(float(h).is_integer() for h in cfg.hours):
+        return None
+    hours = np.floor(t / 3600.0).astype(np.int64)
+    first, last = int(hours.min()), int(hours.max())
+    if last - first >= MAX_TABLE_HOURS:
+        return None
+    starts = np.arange(first, last + 1, dtype=np.float64) * 3600.0
+    offsets = np.zeros(len(starts), np.int64) if src.time_is_local else utc_offsets(starts, cfg.tz)
+    if (offsets % 3600).any():
+        return None
+    return window_codes(starts + offsets, cfg)[hours - first]
+
+
 def add_window_codes(
     parts: list[Part], codes: list[npt.NDArray[np.int8]], src: Source, cfg: IngestConfig
 ) -> None:
@@ -221,8 +247,10 @@ def add_window_codes(
     t: FloatArray = np.concatenate(
         [p.rows.t[a] for p, a in zip(parts, alive, strict=True)] or [np.zeros(0)]
     )
-    local: FloatArray = t if src.time_is_local else t + utc_offsets(t, cfg.tz)
-    window = window_codes(local, cfg)
+    window = hourly_window_codes(t, src, cfg)
+    if window is None:
+        local: FloatArray = t if src.time_is_local else t + utc_offsets(t, cfg.tz)
+        window = window_codes(local, cfg)
     at = 0
     for c, a in zip(codes, alive, strict=True):
         c[a] = window[at : at + len(a)]
