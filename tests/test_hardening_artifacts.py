@@ -198,7 +198,16 @@ def test_a_forecast_never_resumes_checkpoints_of_other_inputs(tmp_path: Path) ->
     run = tmp_path / "run"
     simulate_city(CityConfig(days=11, trips_per_day=60, grid_size=(6, 6)), run, report=False)
     settings: dict[str, Any] = {"preset": "fast", "folds": 2, "epochs": 1}
-    run_forecast(run, "lstm", **settings)
+
+    class CutShortError(Exception):
+        pass
+
+    def stop(*_: object) -> None:  # after the first epoch's checkpoint: a forecast cut short
+        raise CutShortError
+
+    with pytest.raises(CutShortError):
+        run_forecast(run, "lstm", progress=stop, **settings)
+    assert list((run / "forecast" / "lstm").glob("checkpoint*.pt"))
     assert forecast_resumable(run, "lstm", **settings)
     maps = TrafficMaps.load(run / "ttm.npz")
     maps.ttm *= 2  # the same shape, other times: what another ingest would leave
