@@ -101,7 +101,7 @@ def run_forecast(
     write_json(out / METRICS, metrics)
     fig6(out / FIG6, maps, pred, split, name)
     r.mark_done(out, fp, model=name)
-    for path in out.glob("checkpoint*.pt"):  # only an unfinished stage resumes from them
+    for path in _checkpoint_files(out):  # only an unfinished stage resumes from them
         path.unlink()
     write_table(run)
     return metrics
@@ -154,13 +154,18 @@ def _checkpoints_made_with(out: Path) -> str | None:
     return str(fp) if fp is not None else None
 
 
+def _checkpoint_files(out: Path) -> list[Path]:
+    """Return the training checkpoints in ``out`` (one per fold, and the test days' fit)."""
+    return sorted(out.glob("checkpoint*.pt"))
+
+
 def _claim_checkpoints(out: Path, fp: str, *, resume: bool) -> None:
     """Make ``out``'s checkpoints this forecast's (fingerprint ``fp``) before any is written.
 
     With ``resume`` the checkpoints there must have been made with ``fp`` (RunError otherwise:
     continuing another forecast's training would silently mix the two); without, they go.
     """
-    stale = sorted(out.glob("checkpoint*.pt"))
+    stale = _checkpoint_files(out)
     if resume and stale and _checkpoints_made_with(out) != fp:
         raise RunError(
             f"{stale[0]}: made with other settings or inputs than this forecast (or not by "
