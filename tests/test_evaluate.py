@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from cabbie.cli import app
 from cabbie.errors import CabbieError
-from cabbie.evaluation.harness import label
+from cabbie.routing.labels import label
 from cabbie.evaluation.job import evaluate, evaluate_done
 from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
 from cabbie.forecast.job import run_forecast

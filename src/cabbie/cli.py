@@ -656,8 +656,8 @@ def evaluate(
 
 
 def _print_results(results: dict[str, Any], run: Path) -> None:
-    from cabbie.evaluation.job import label
     from cabbie.evaluation.report import COLUMNS, MAIN_ROWS, pct
+    from cabbie.routing.labels import label
 
     table = Table(title=f"Table IV: ours (paper), {results['cases']:,} test trips")
     keys = ("top1", "top2", "success", "saved")

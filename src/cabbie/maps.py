@@ -177,3 +177,9 @@ def fill_blanks(
     out = np.where(np.isfinite(ttm), ttm, hist[None]).astype(np.float64)
     out = np.where(np.isfinite(out), out, typical[None, None, :, None, None])
     return np.where(allowed[None, None], out, np.inf)
+
+
+def never_seen(ttm: np.ndarray) -> np.ndarray:
+    """Return mask[dir, row, col]: True where ``ttm[day, slot, dir, row, col]`` has no finite
+    entry on any day and slot (a move no GPS trace ever made)."""
+    return ~np.isfinite(ttm).any(axis=(0, 1))

@@ -89,7 +89,7 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
     plt = _plt()
     grid = h.maps.grid
     fig, ax = plt.subplots(figsize=(7, 6.5))
-    im = ax.imshow(_mean_over_moves(h.known[c.day[i], c.slot[i]]), cmap="magma_r")
+    im = ax.imshow(_mean_over_moves(h.known.current[c.day[i], c.slot[i]]), cmap="magma_r")
     fig.colorbar(im, ax=ax, shrink=0.8, label="current map: mean traverse time (s)")
     styles = {
         "driver": ("k", "--"),

@@ -17,60 +17,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from cabbie.evaluation.cases import Cases, load_cases, true_routes
-from cabbie.evaluation.scoring import Timed, never_seen, route_times
-from cabbie.maps import TrafficMaps, fill_blanks
-from cabbie.routing.routers import RecordedDriver, Router, Setting, States
-from cabbie.run import Run, RunError, read_parquet
-from cabbie.vin.demos import (
-    DEMO_COLUMNS,
-    Demonstrations,
-    Roles,
-    demonstrations,
-    load_vin_data,
-    run_roles,
+from cabbie.evaluation.scoring import Timed, route_times
+from cabbie.known import DEMO_COLUMNS, Known, Roles, build_known, run_roles
+from cabbie.maps import TrafficMaps
+from cabbie.routing.routers import (
+    RecordedDriver,
+    Router,
+    Setting,
+    States,
+    scoring_maps,
+    truth_maps,
 )
+from cabbie.run import Run, RunError, read_parquet
+from cabbie.vin.demos import Demonstrations, demonstrations, load_demonstrations
 from cabbie.vin.train import trained_split
 
-LABELS = {
-    "lstm-vin": "LSTM-VIN",
-    "simple-vin": "Simple-VIN",
-    "dijkstra": "Dijkstra",
-    "gp-vin": "GS-VIN",
-    "ha-vin": "HA-VIN",
-    "convlstm-vin": "ConvLSTM-VIN",
-    "dijkstra-predicted": "Dijkstra (LSTM forecast)",
-    "td-oracle": "TD oracle",
-    "dijkstra-true-map": "Dijkstra (true departure map)",
-    "dijkstra-true-last": "Dijkstra (true last-slot map)",
-    "driver": "Driver (recorded)",
-    "driver-true": "Driver (true path)",
-    "maxent-irl": "MaxEnt IRL",
-    "last-vin": "Last-map VIN",
-    "yesterday-vin": "Yesterday VIN",
-}
-#: The planners on learned costs, by the suffix of their VINs' names (``vin.train.vin_name``).
-PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner"}
-#: The information ceilings' current maps (``vin.model.CURRENT_MAPS``), by their name suffix.
-CURRENT_LABELS = {
-    "own": "departure slot's own GPS map",
-    "true": "true last-slot map",
-    "own-true": "departure slot's true map",
-}
 #: The driver's true driven path (RUN/truth/paths.parquet), scored beside the recorded one.
 DRIVER_TRUE = "driver-true"
-
-
-def label(method: str) -> str:
-    """Return the report's name of a method (the paper's where it has one); a VIN on a
-    planner of learned costs gets the planner's name, e.g. "LSTM-VIN (soft planner)"."""
-    base, now, current = method.partition("-now-")
-    notes = [f"{CURRENT_LABELS.get(current, current)} as current map"] if now else []
-    vin, _, planner = base.rpartition("-")
-    if planner in PLANNER_LABELS and vin in LABELS:
-        base, notes = vin, [PLANNER_LABELS[planner], *notes]
-    if base not in LABELS:
-        return method
-    return LABELS[base] + (f" ({', '.join(notes)})" if notes else "")
 
 
 @dataclass
@@ -92,6 +55,7 @@ class PerCase:
     hit2: np.ndarray | None = None
     #: Per case, why its regret arose ("wander", "corridor", "near": ``scoring.route_causes``).
     cause: np.ndarray | None = None
+    uses_truth: bool = False  # the router reads the truth or the trips it is scored on
 
     @property
     def success(self) -> np.ndarray:
@@ -108,19 +72,20 @@ class Harness:
     demos: Demonstrations  # every demonstration of the run; ``test_demos`` are scored
     test_demos: np.ndarray
     gps: np.ndarray  # filled GPS maps of each slot: the eq. (14) map
-    known: np.ndarray  # filled current maps (known at the start of a slot)
+    known: Known  # what the test trips may know at departure (handed to every router)
     score: np.ndarray  # the maps the oracle plans on: the truth, else gps (inf: blocked)
     truth: np.ndarray | None  # the true maps (NaN: no true entry), where the run has them
     blocked: np.ndarray  # [day, slot, 8, R, C] bool: the moves TD scoring blocks
-    allowed: np.ndarray  # [8, R, C] the usable moves
-    fit_days: np.ndarray
-    split: str
     true_paths: list[np.ndarray] | None = None  # the drivers' true paths (empty: not mapped)
 
     @property
     def cap(self) -> int:
         """Return the most moves a successful route may take (``Grid.step_cap``)."""
         return self.maps.grid.step_cap
+
+    @property
+    def split(self) -> str:
+        return self.known.split
 
     @property
     def has_truth(self) -> bool:
@@ -179,18 +144,12 @@ class Harness:
         return States(*self.demos.states(self.test_demos))
 
     def setting(self, run: Run) -> Setting:
-        """Return what the routers of RUN may know."""
+        """Return what the routers of RUN are built from."""
         return Setting(
             run=run,
-            grid=self.maps.grid,
-            split=self.split,
             known=self.known,
             score=self.score,
             has_truth=self.has_truth,
-            allowed=self.allowed,
-            fit_days=self.fit_days,
-            slot_start=float(self.maps.slot_start[0]),
-            slot_s=float(self.maps.slot_s),
             recorded=self.cases.driver,
         )
 
@@ -206,16 +165,15 @@ def build_harness(
     """
     split = trained_split(run)
     maps = TrafficMaps.load(run.ttm)
-    rewards, demos, roles = load_vin_data(run, None, split=split)
-    trip_role = roles.trip
+    known = build_known(run, split, maps=maps)
+    trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
+    trip_role = run_roles(run, maps, trips, split).trip
     if cases_from is not None:
         demos, trip_role = external_demos(run, cases_from, split, maps)
-    allowed = rewards.allowed.numpy()
-    gps = fill_blanks(maps.ttm, rewards.fit_days, allowed)
-    known = fill_blanks(rewards.known_s, rewards.fit_days, allowed)
-    truth = None
-    if run.has_truth:
-        truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day).astype(np.float64)
+    else:
+        demos = load_demonstrations(run, maps, Roles(split, trip_role, known.fit_days))
+    gps = known.filled(maps.ttm)
+    truth = truth_maps(run, maps)
     score, blocked = scoring_maps(gps, maps.ttm, truth)
     cases = load_cases(cases_from or run, maps, trip_role, max_cases=max_cases)
     if not len(cases):
@@ -230,9 +188,6 @@ def build_harness(
         score=score,
         truth=truth,
         blocked=blocked,
-        allowed=allowed,
-        fit_days=rewards.fit_days,
-        split=split,
         true_paths=true_routes(run, cases, maps.grid) if truth is not None else None,
     )
 
@@ -252,22 +207,3 @@ def external_demos(
         trip_role = run_roles(run, maps, trips, "days").trip
     roles = Roles(split, trip_role, np.array([], dtype=np.int64))
     return demonstrations(read_parquet(ext.demos, DEMO_COLUMNS), trips, maps, roles), trip_role
-
-
-def scoring_maps(
-    gps: np.ndarray, ttm: np.ndarray, truth: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Return (score, blocked): the maps the oracle plans on (inf where blocked) and the mask
-    [day, slot, 8, R, C] of the moves TD scoring blocks (the module's rule).
-
-    ``gps``: the filled GPS maps; ``ttm``: the raw GPS maps (NaN: no data); ``truth``: the true
-    maps (NaN: no true entry), or None.
-    """
-    if truth is None:
-        blocked = np.broadcast_to(never_seen(ttm)[None, None], gps.shape)
-        return np.where(blocked, np.inf, gps), blocked
-    # The oracle plans on the truth alone: a cell the truth blocks is no shortcut for it
-    # (GPS lines cut across blocked cells; their filled entries are optimistic).
-    covered = np.isfinite(truth).any(axis=(1, 2, 3, 4))  # days the truth has
-    blocked = ~np.isfinite(truth) & covered[:, None, None, None, None]
-    return np.where(np.isfinite(truth), truth, np.inf), blocked

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from cabbie.evaluation.external import external_days
-from cabbie.evaluation.harness import Harness, PerCase, build_harness, label
+from cabbie.evaluation.harness import Harness, PerCase, build_harness
 from cabbie.evaluation.report import write_report
 from cabbie.evaluation.scoring import (
     CAUSES,
@@ -42,9 +42,10 @@ from cabbie.evaluation.scoring import (
 )
 from cabbie.maxent.train import model_files
 from cabbie.progress import Progress
+from cabbie.routing.labels import label
 from cabbie.routing.routers import DRIVER, ORACLE, ROUTERS, Router, States, make_routers
 from cabbie.run import Run, fingerprint
-from cabbie.vin.train import CONFIG, MODEL, discover_vins
+from cabbie.vin.train import CONFIG, INPUTS, MODEL, discover_vins
 
 # Table IV of the paper: top-1, top-2, success rate, saved time rate (%).
 PAPER: dict[str, tuple[float | None, float | None, float, float]] = {
@@ -77,7 +78,7 @@ def score_router(h: Harness, router: Router, states: States) -> PerCase:
     """Plan the cases with ``router`` and rank the test states; return its timed routes (ratios
     to the oracle and driver: see ``relate``)."""
     c = h.cases
-    paths = router.plan(c.queries)
+    paths = router.plan(c.queries, h.known)
     ok = reaches(paths, c.dest, h.cap)
     t14 = h.times(paths, ok, departure_map=True).seconds
     td = h.times(paths, ok, departure_map=False)
@@ -96,8 +97,9 @@ def score_router(h: Harness, router: Router, states: States) -> PerCase:
         td_seconds=td.seconds,
         fallback_moves=td.fallback_moves,
         moves=td.moves,
+        uses_truth=router.uses_truth,
     )
-    top = router.rank(states, 2)
+    top = router.rank(states, h.known, 2)
     if top is not None:
         action = h.demos.action[h.test_demos]
         r.hit1 = top[:, 0] == action
@@ -190,7 +192,7 @@ def evaluate_inputs(run: Run) -> list[Path]:
     paths = [run.ttm, run.trips, run.moves, run.demos, run.split_path, run.truth_ttm]
     paths += [run.truth_trips, run.truth_paths]  # the drivers' true paths
     paths += sorted(run.forecast_root.glob("*/forecast.npz"))
-    for name in (MODEL, CONFIG):  # every trained VIN
+    for name in (MODEL, CONFIG, INPUTS):  # every trained VIN
         paths += sorted(run.vin_root.glob(f"*/{name}"))
     paths += model_files(run)  # every trained MaxEnt IRL baseline
     return [p for p in paths if p.exists()]
@@ -243,6 +245,8 @@ def _results(run: Run, h: Harness, per: dict[str, list[PerCase]]) -> dict[str, A
         seeds = [summarize(h, r) for r in runs]
         methods[method] = {
             "label": label(method),
+            # Reads the truth or the trips it is scored on (``Router.uses_truth``): not deployable.
+            "hindsight": any(r.uses_truth for r in runs),
             "models": [d.name for d in trained.get(method, [])],  # RUN/vin/<name> folders
             "seeds": len(runs),
             "per_seed": seeds,

@@ -14,9 +14,10 @@ import numpy as np
 import pyarrow as pa
 
 from cabbie.evaluation.figures import fig4_maps, fig7_routes, regret_bars
-from cabbie.evaluation.harness import Harness, PerCase, label
+from cabbie.evaluation.harness import Harness, PerCase
 from cabbie.evaluation.scoring import CAUSES, CORRIDOR_CELLS, WANDER_MOVES, WANDER_SHARE
 from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
+from cabbie.routing.labels import label
 from cabbie.run import Run, RunError, write_json, write_parquet
 from cabbie.vin.plots import FIG5
 

@@ -30,8 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cabbie.grid import direction_of
-from cabbie.maps import slot_of
+from cabbie.graph import grid_graph, time_routes
 
 #: A route's regret counts as large above this (share of routes > 25% slower than the oracle).
 LARGE_REGRET = 0.25
@@ -56,12 +55,6 @@ class Timed:
     moves: int
 
 
-def never_seen(ttm: np.ndarray) -> np.ndarray:
-    """Return mask[dir, row, col]: True where ``ttm[day, slot, dir, row, col]`` has no finite
-    entry on any day and slot (a move no GPS trace ever made)."""
-    return ~np.isfinite(ttm).any(axis=(0, 1))
-
-
 def route_times(
     primary: np.ndarray,
     paths: list[np.ndarray],
@@ -75,56 +68,26 @@ def route_times(
     backup: np.ndarray | None = None,
     blocked: np.ndarray | None = None,
 ) -> Timed:
-    """Time every route ``paths[i]`` from ``t0[i]`` on ``primary[day, slot, dir, row, col]``.
-
-    Each move takes the entry of the slot in which it starts (time-dependent), or of
-    ``fixed_slot[i]`` for every move (the paper's "TTM invariant assumption"). A move where
-    ``blocked[day, slot, dir, row, col]`` is True stops its route: the route is flagged and its
-    time is NaN. Elsewhere, where ``primary`` is not finite the entry of ``backup`` is used and
-    counted. Routes with ``ok[i]`` false get NaN (and are never flagged). Vectorised over
-    routes, one step of all routes at a time. Returns the ``Timed`` routes.
-    """
-    n_slots, cols = primary.shape[1], primary.shape[-1]
-    pad = _padded(paths, ok)
-    clock = t0.astype(np.float64).copy()
-    hit = np.zeros(len(paths), dtype=bool)
-    fallback = moves = 0
-    for k in range(pad.shape[1] - 1):
-        a, b = pad[:, k], pad[:, k + 1]
-        act = np.flatnonzero((a >= 0) & (b >= 0) & ~hit)
-        if not len(act):
-            break
-        (ra, ca), (rb, cb) = np.divmod(a[act], cols), np.divmod(b[act], cols)
-        d = direction_of(np.clip(rb - ra, -1, 1), np.clip(cb - ca, -1, 1))
-        if fixed_slot is not None:
-            s = fixed_slot[act]
-        else:
-            # A route that took a move with no time (inf) has no slot left: read slot 0's map.
-            s = slot_of(clock[act], first_s=slot_start, slot_s=slot_s, n_slots=n_slots)
-        where = (day[act], s, d, ra, ca)
-        if blocked is not None:
-            stop = blocked[where]
-            hit[act[stop]] = True
-            act, where = act[~stop], tuple(x[~stop] for x in where)
-        w = primary[where]
-        if backup is not None:
-            miss = ~np.isfinite(w)
-            fallback += int(miss.sum())
-            w = np.where(miss, backup[where], w)
-        moves += len(act)
-        clock[act] += w
-    sec = np.where(ok & ~hit, clock - t0, np.nan)
-    return Timed(sec, hit, fallback, moves)
-
-
-def _padded(paths: list[np.ndarray], ok: np.ndarray) -> np.ndarray:
-    """Return [n, longest] node sequences of the ``ok`` routes, -1 after a route's end."""
-    length = max((len(p) for p in paths), default=0)
-    pad = np.full((len(paths), max(length, 1)), -1, dtype=np.int64)
-    for i, p in enumerate(paths):
-        if ok[i]:
-            pad[i, : len(p)] = p
-    return pad
+    """Time every route ``paths[i]`` from ``t0[i]`` on ``primary[day, slot, dir, row, col]``
+    (``graph.time_routes``, the one timing rule): each move on the slot in which it starts, or
+    on ``fixed_slot[i]`` (eq. 14); a move where ``blocked`` is True stops its route (flagged,
+    NaN); elsewhere a move ``primary`` has no time for takes ``backup``'s (counted). Routes with
+    ``ok[i]`` false get NaN and are never flagged. Returns the ``Timed`` routes."""
+    g = grid_graph(*primary.shape[-2:])
+    t = time_routes(
+        g,
+        primary,
+        paths,
+        day,
+        t0,
+        slot_start=slot_start,
+        slot_s=slot_s,
+        fixed_slot=fixed_slot,
+        backup=backup,
+        blocked=blocked,
+        ok=ok,
+    )
+    return Timed(t.eta, t.blocked, int(t.fallback.sum()), t.moves)
 
 
 def reaches(paths: list[np.ndarray], dest: np.ndarray, cap: int) -> np.ndarray:

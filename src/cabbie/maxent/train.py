@@ -1,6 +1,6 @@
 """``cabbie maxent``: fit the MaxEnt IRL baseline to the drivers' demonstrations.
 
-The data are a VIN router's (``vin.demos.load_vin_data``): the current map of each (day, slot),
+The data are what is known at departure (``cabbie.known``): the current map of each (day, slot),
 known when the slot begins, with blanks filled as every router sees them
 (``maps.fill_blanks``), the allowed moves, and the demonstrations with their roles under the
 run's split of days (RUN/split.json). A demonstration's likelihood is the soft policy
@@ -32,15 +32,17 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 from torch.nn import functional
 
 from cabbie.grid import Grid
-from cabbie.maps import fill_blanks
+from cabbie.known import SPLITS, Roles, build_known, run_roles
+from cabbie.maps import TrafficMaps, fill_blanks
 from cabbie.maxent.model import METHOD, MaxEntConfig, MaxEntCost, MaxEntError, load_weights
 from cabbie.maxent.model import save_weights as save_model_weights
 from cabbie.progress import Progress
-from cabbie.run import Run, RunError, fingerprint, safe_name, write_json
-from cabbie.vin.demos import SPLITS, Demonstrations, Roles, load_vin_data
+from cabbie.run import Run, RunError, fingerprint, read_parquet, safe_name, write_json
+from cabbie.vin.demos import Demonstrations, load_demonstrations
 from cabbie.vin.train import grouped_batches, split_info
 from cabbie.vin.values import (
     BIG,
@@ -106,10 +108,13 @@ def make_data(
 
 
 def load_data(run: Run, split: str) -> tuple[MaxEntData, Roles]:
-    """Return RUN's data under ``split`` (what a VIN router knows) and the trips' roles."""
-    rewards, demos, roles = load_vin_data(run, None, split=split)
-    allowed = rewards.allowed.numpy()
-    return make_data(rewards.known_s, rewards.fit_days, allowed, demos, rewards.grid), roles
+    """Return RUN's data under ``split`` (what is known at departure) and the trips' roles."""
+    maps = TrafficMaps.load(run.ttm)
+    known = build_known(run, split, maps=maps)
+    trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
+    roles = run_roles(run, maps, trips, split)
+    demos = load_demonstrations(run, maps, roles)
+    return make_data(known.current_raw, known.fit_days, known.allowed, demos, known.grid), roles
 
 
 # --- the job: settings, inputs, fingerprint ---------------------------------------------------
@@ -179,13 +184,13 @@ def make_job(
 # --- likelihood, ranking, training -------------------------------------------------------------
 
 
-def cost_maps(model: MaxEntCost, data: MaxEntData) -> np.ndarray:
-    """Return the learned costs [day, slot, 8, R, C] of every current map (nats; inf: no move)."""
-    days = data.times.shape[0]
-    out = np.empty(tuple(data.times.shape), dtype=np.float64)
+def cost_maps(model: nn.Module, times: torch.Tensor, blank: torch.Tensor) -> np.ndarray:
+    """Return the learned costs [day, slot, 8, R, C] of the filled current maps ``times`` with
+    their ``blank`` flags (nats; inf: no move)."""
+    out = np.empty(tuple(times.shape), dtype=np.float64)
     with torch.no_grad():
-        for d in range(int(days)):
-            c = model(data.times[d], data.blank[d]).double().numpy()
+        for d in range(int(times.shape[0])):
+            c = model(times[d], blank[d]).double().numpy()
             out[d] = np.where(c < BIG / 2, c, np.inf)
     return out
 
@@ -244,7 +249,7 @@ def score(
         return {"top1": nan, "top2": nan, "loglik": nan, "n": 0, "vi_iters": 0}
     d = data.demos
     day, slot, row, col, dest = d.states(idx)
-    top = rank_actions(cost_maps(model, data), day, slot, row, col, dest, 2)
+    top = rank_actions(cost_maps(model, data.times, data.blank), day, slot, row, col, dest, 2)
     hit1 = top[:, 0] == d.action[idx]
     hit2 = hit1 | (top[:, 1] == d.action[idx])
     some = draw_groups(data, idx, cfg.max_eval_demos, np.random.default_rng(cfg.seed + 2))
@@ -509,21 +514,17 @@ def load_model(model_dir: Path) -> tuple[MaxEntCost, dict[str, Any]]:
     return model, info
 
 
-def trained_costs(run: Path | Run, split: str) -> dict[str, np.ndarray]:
-    """Return, per trained model of RUN (name), its learned cost maps [day, slot, 8, R, C]
-    (inf: no move); RunError if a model was trained on another split than ``split``."""
+def trained_models(run: Path | Run, split: str) -> dict[str, MaxEntCost]:
+    """Return every trained model of RUN by name; RunError if one was trained on another split
+    than ``split``."""
     r = run if isinstance(run, Run) else Run(run)
-    dirs = discover_maxent(r)
-    if not dirs:
-        return {}
-    data, _ = load_data(r, split)
     out = {}
-    for d in dirs:
+    for d in discover_maxent(r):
         model, info = load_model(d)
         if info.get("split") != split:
             raise RunError(
                 f"{d} was trained on the '{info.get('split')}' split, the evaluation uses "
                 f"'{split}'; retrain it with `cabbie maxent --run {r.root} --split {split}`"
             )
-        out[d.name] = cost_maps(model, data)
+        out[d.name] = model
     return out

@@ -1,37 +1,46 @@
-"""Routers: every routing method the evaluation scores, behind one interface, in one registry.
+"""Routers: every routing method, behind one interface, in one registry.
 
-A router gets ``Queries`` (trips to route) and returns one node sequence per query; a route that
-does not end at the query's destination (no path, or the step cap hit) is a failure. How long a
-route takes is not the router's business: the scorer times every route on the same maps. A
-router may also rank the actions at decision ``States`` (its top-k choices, scored against the
-drivers' moves); one that has no notion of it returns None.
+A router gets ``Queries`` (trips to route) and a :class:`~cabbie.known.Known` (what may be known
+when they depart) and returns one node sequence per query; a route that does not end at the
+query's destination (no path, or the step cap hit) is a failure. How long a route takes is not
+the router's business: the scorer times every route on the same maps. A router may also rank
+the actions at decision ``States`` (its top-k choices, scored against the drivers' moves); one
+that has no notion of it returns None. Data comes in at call time, learned state lives in the
+router (scikit-learn's rule), so the loop can hand a router its own current maps.
 
-``ROUTERS`` maps a name to a factory: given the ``Setting`` (what any router may know), it
-returns the routers to score, none or several (one per trained seed, say). Adding a router is
-one class and one line in ``ROUTERS`` (docs/architecture.md, "Add a router").
+Each router declares what it is: ``uses_truth`` (it reads the truth, or the very trips it is
+scored on: the oracle, the true-map Dijkstras, the information ceilings, the recorded driver;
+never a default, never served unflagged, never driven in the loop) and ``plans`` ("compiled":
+a numba search of well under a millisecond; "torch": a model's forward pass).
+
+``ROUTERS`` maps a name to a factory: given the ``Setting`` (the run, what is known, and the
+scoring maps for the routers that read the truth), it returns the routers to score, none or
+several (one per trained seed, say). Adding a router is one class and one line in ``ROUTERS``
+(docs/architecture.md, "Add a router").
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Protocol
 
 import numpy as np
+import torch
 from torch import nn
 
-from cabbie.grid import DIRECTION_STEPS, Grid
-from cabbie.maps import direction_medians, fill_blanks
+from cabbie.graph import rank_actions, td_plan
+from cabbie.known import Known, current_maps
+from cabbie.maps import TrafficMaps, direction_medians, fill_blanks, never_seen
 from cabbie.maxent.model import METHOD as MAXENT
-from cabbie.maxent.train import trained_costs
-from cabbie.routing.graph import times_to
-from cabbie.routing.td import td_plan
-from cabbie.run import Run, read_npz
+from cabbie.maxent.train import cost_maps, trained_models
+from cabbie.run import Run
 from cabbie.vin.demos import load_vin_data
 from cabbie.vin.model import VINConfig
-from cabbie.vin.rewards import RewardMaps
+from cabbie.vin.rewards import InputFit, RewardMaps, reward_maps
 from cabbie.vin.route import plan_routes
-from cabbie.vin.train import discover_vins, load_vin, top_actions
+from cabbie.vin.train import discover_vins, load_inputs, load_vin, top_actions
 
 #: The methods the others are related to: regret against the oracle, saved time against the
 #: driver's own route. Their factories must stay in ROUTERS.
@@ -39,13 +48,17 @@ ORACLE = "td-oracle"
 DRIVER = "driver"
 #: Dijkstra on the last complete slot's true map.
 TRUE_LAST = "dijkstra-true-last"
+#: The forecast ``dijkstra-predicted`` plans on.
+PREDICTED_BY = "lstm"
+#: How a router plans (``Router.plans``).
+COMPILED, TORCH = "compiled", "torch"
 
 
 @dataclass(frozen=True)
 class Queries:
     """Trips to route: where and when each starts, and where it ends."""
 
-    origin: np.ndarray  # node (``Grid.node``)
+    origin: np.ndarray  # node
     dest: np.ndarray  # node
     day: np.ndarray  # departure day: position on the maps' day axis
     slot: np.ndarray  # departure slot
@@ -70,7 +83,7 @@ class States:
 
 
 class Router(Protocol):
-    """A routing method the evaluation scores."""
+    """A routing method: plans routes and ranks actions on what is known at departure."""
 
     @property
     def method(self) -> str:
@@ -82,11 +95,21 @@ class Router(Protocol):
         """This router's own name (a trained model's directory; else the method)."""
         ...
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
+    @property
+    def uses_truth(self) -> bool:
+        """Whether it reads the truth or the trips it is scored on (hindsight)."""
+        ...
+
+    @property
+    def plans(self) -> str:
+        """How it plans: ``COMPILED`` or ``TORCH``."""
+        ...
+
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
         """Return one node sequence per query, from its origin (to its destination, if found)."""
         ...
 
-    def rank(self, states: States, k: int) -> np.ndarray | None:
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray | None:
         """Return [n, k]: at each state the ``k`` best actions (direction indices), best first;
         None if the method does not rank actions."""
         ...
@@ -94,87 +117,92 @@ class Router(Protocol):
 
 @dataclass(frozen=True)
 class Setting:
-    """What every router may know: the harness hands the same one to each factory."""
+    """What the factories build routers from: the run (its trained models), what is known, and
+    for the routers that read the truth the maps trips meet."""
 
     run: Run
-    grid: Grid
-    split: str  # how trips were split: "days" or "vehicles"
-    known: np.ndarray  # [day, slot, 8, R, C] filled current maps (known when a slot begins)
-    score: np.ndarray  # the maps trips meet: the truth (inf: blocked) if the run has it, else GPS
+    known: Known
+    score: np.ndarray | None  # the truth (inf: blocked) if the run has it, else GPS; None: none
     has_truth: bool
-    allowed: np.ndarray  # [8, R, C] the usable moves
-    fit_days: np.ndarray  # the days fitting statistics come from (``fill_blanks``)
-    slot_start: float  # when slot 0 begins, seconds after local midnight
-    slot_s: float
     recorded: list[np.ndarray]  # the drivers' recorded routes of the queries to be planned
 
 
-def _exact(
-    maps: np.ndarray, which: np.ndarray, q: Queries, start_s: float, slot_s: float
-) -> list[np.ndarray]:
-    """Exact (sigma 0) time-dependent Dijkstra; on one-slot maps the static fastest route."""
-    return td_plan(
-        maps,
-        which,
-        start_s,
-        int(slot_s),
-        q.origin,
-        q.t0,
-        q.dest,
-        np.zeros(len(q), dtype=np.int64),
-        0.0,
-    )
+def static_plan(known: Known, maps: np.ndarray, q: Queries) -> list[np.ndarray]:
+    """Return the fastest route of each query on ``maps[day, slot]`` of its departure."""
+    d, s = maps.shape[:2]
+    flat = maps.reshape(d * s, 1, *maps.shape[2:])
+    return td_plan(known.graph, flat, q.day * s + q.slot, 0.0, 1e9, q.origin, q.t0, q.dest)
 
 
-def dijkstra_ranks(maps: np.ndarray, allowed: np.ndarray, states: States, k: int) -> np.ndarray:
-    """Return [n, k]: Dijkstra read as a policy on ``maps[day, slot]``, best actions first.
-
-    At a state the actions rank by (move time + shortest remaining time to the destination);
-    one shortest-path tree per (day, slot, destination); ties keep the direction order.
-    """
-    _, _, _, rows, cols = maps.shape
+def static_rank(known: Known, maps: np.ndarray, states: States, k: int) -> np.ndarray:
+    """Return [n, k]: shortest paths read as a policy on ``maps[day, slot]``, best first."""
     s = states
-    out = np.zeros((len(s), k), dtype=np.int64)
-    steps = np.array(DIRECTION_STEPS)
-    key = np.ravel_multi_index((s.day, s.slot), maps.shape[:2])
-    for g in np.unique(key):
-        sel = np.flatnonzero(key == g)
-        tt = maps[s.day[sel[0]], s.slot[sel[0]]]
-        dests, inv = np.unique(s.dest[sel], return_inverse=True)
-        to = times_to(tt, dests)  # [dest, node]
-        r, c = s.row[sel], s.col[sel]
-        nr, nc = r[:, None] + steps[None, :, 0], c[:, None] + steps[None, :, 1]
-        inside = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
-        nxt = np.where(inside, nr * cols + nc, 0)
-        q = tt[:, r, c].T + to[inv[:, None], nxt]
-        q = np.where(inside & allowed[:, r, c].T, q, np.inf)
-        out[sel] = np.argsort(q, axis=1, kind="stable")[:, :k]
-    return out
+    node = s.row * known.grid.cols + s.col
+    return rank_actions(known.graph, maps, s.day, s.slot, node, s.dest, k, known.allowed)
 
 
 @dataclass(frozen=True)
-class StaticDijkstra:
-    """Fastest route on one map per query, ``maps[day, slot]`` of the departure (no re-planning).
+class CurrentDijkstra:
+    """Fastest route on the current map of the departure slot (what is known; no re-planning)."""
 
-    ``maps``: the current maps (what is known when the trip departs) for ``dijkstra``, the
-    forecast maps for ``dijkstra-predicted``, the true maps for ``dijkstra-true-map``.
-    """
-
-    method: str
-    maps: np.ndarray  # [day, slot, 8, R, C], inf = no move
-    allowed: np.ndarray  # [8, R, C]
+    method: str = "dijkstra"
+    uses_truth: bool = False
+    plans: str = COMPILED
 
     @property
     def name(self) -> str:
         return self.method
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
-        d, s = self.maps.shape[:2]
-        flat = self.maps.reshape(d * s, 1, *self.maps.shape[2:])
-        return _exact(flat, queries.day * s + queries.slot, queries, 0.0, 1e9)
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        return static_plan(known, known.current, queries)
 
-    def rank(self, states: States, k: int) -> np.ndarray:
-        return dijkstra_ranks(self.maps, self.allowed, states, k)
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        return static_rank(known, known.current, states, k)
+
+
+@dataclass(frozen=True)
+class ForecastDijkstra:
+    """Fastest route on the forecast (``forecast``) of the departure slot."""
+
+    forecast: str
+    method: str = "dijkstra-predicted"
+    uses_truth: bool = False
+    plans: str = COMPILED
+
+    @property
+    def name(self) -> str:
+        return self.method
+
+    def maps(self, known: Known) -> np.ndarray:
+        fc = self.forecast
+        return known.memo(("filled", fc), lambda: known.filled(known.predicted(fc)))
+
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        return static_plan(known, self.maps(known), queries)
+
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        return static_rank(known, self.maps(known), states, k)
+
+
+@dataclass(frozen=True)
+class HindsightDijkstra:
+    """Fastest route on maps no trip has at departure (the true departure-slot or last-slot
+    map): the headroom the information costs."""
+
+    method: str
+    maps: np.ndarray  # [day, slot, 8, R, C], inf = no move
+    uses_truth: bool = True
+    plans: str = COMPILED
+
+    @property
+    def name(self) -> str:
+        return self.method
+
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        return static_plan(known, self.maps, queries)
+
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        return static_rank(known, self.maps, states, k)
 
 
 @dataclass(frozen=True)
@@ -182,18 +210,21 @@ class TimeDependentOracle:
     """Time-dependent fastest route on the maps the trip will meet (hindsight: the upper bound)."""
 
     maps: np.ndarray  # [day, slot, 8, R, C]
-    slot_start: float
-    slot_s: float
     method: str = ORACLE
+    uses_truth: bool = True
+    plans: str = COMPILED
 
     @property
     def name(self) -> str:
         return self.method
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
-        return _exact(self.maps, queries.day, queries, self.slot_start, self.slot_s)
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        q = queries
+        return td_plan(
+            known.graph, self.maps, q.day, known.first_slot_s, known.slot_s, q.origin, q.t0, q.dest
+        )
 
-    def rank(self, states: States, k: int) -> None:
+    def rank(self, states: States, known: Known, k: int) -> None:
         return None
 
 
@@ -203,71 +234,135 @@ class RecordedDriver:
 
     routes: list[np.ndarray]
     method: str = DRIVER
+    uses_truth: bool = True  # it is the very trip scored
+    plans: str = COMPILED
 
     @property
     def name(self) -> str:
         return self.method
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
         if len(queries) != len(self.routes):
             raise ValueError(f"{len(self.routes)} recorded routes for {len(queries)} queries")
         return self.routes
 
-    def rank(self, states: States, k: int) -> None:
+    def rank(self, states: States, known: Known, k: int) -> None:
         return None
 
 
 @dataclass(frozen=True)
 class VINRouter:
     """Routes read off a trained VIN step by step, re-planned every slot (``vin.route``); its
-    ranking is the order of its Q values."""
+    ranking is the order of its Q values. Its inputs are made from the ``Known`` it is handed
+    through the transform fitted at training (``inputs``); an information ceiling
+    (``own_current``: the current maps it was trained on instead of the last slot's) reads the
+    departure slot's own trips or the truth."""
 
     method: str
     name: str
     model: nn.Module
-    rewards: RewardMaps  # the model's inputs
-    clock_maps: np.ndarray  # [day, slot, 8, R, C]: the known maps the router advances time on
-    typical: np.ndarray  # [8]
-    slot_start: float
-    slot_s: float
+    cfg: VINConfig
+    inputs: InputFit
+    forecast: str | None  # the predicted map's forecaster (a DoubleVIN)
+    own_current: np.ndarray | None = None  # [day, slot, 8, R, C] a ceiling's current maps
+    plans: str = TORCH
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
+    @property
+    def uses_truth(self) -> bool:
+        return self.own_current is not None
+
+    def rewards(self, known: Known) -> RewardMaps:
+        """Return the model's inputs on ``known`` (made once per ``Known``)."""
+        return known.memo(
+            ("vin-inputs", self.name),
+            lambda: reward_maps(
+                known, self.cfg, self.inputs, forecast=self.forecast, current_raw=self.own_current
+            ),
+        )
+
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
         q = queries
+        typical = known.memo("typical", lambda: direction_medians(known.current))
         r = plan_routes(
             self.model,
-            self.rewards,
-            self.clock_maps,
+            self.rewards(known),
+            known.current,
             q.day,
             q.t0,
             q.origin,
             q.dest,
-            slot_s=self.slot_s,
-            first_slot_s=self.slot_start,
-            typical=self.typical,
+            slot_s=known.slot_s,
+            first_slot_s=known.first_slot_s,
+            typical=typical,
         )
         return [np.asarray(p, dtype=np.int64) for p in r.nodes]
 
-    def rank(self, states: States, k: int) -> np.ndarray:
-        s = states
-        return top_actions(self.model, self.rewards, s.day, s.slot, s.row, s.col, s.dest, k=k)
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        s, inputs = states, self.rewards(known)
+        return top_actions(self.model, inputs, s.day, s.slot, s.row, s.col, s.dest, k=k)
 
 
 @dataclass(frozen=True)
 class MaxEntRouter:
-    """MaxEnt IRL (Ziebart et al. 2008): the cheapest route under the learned move costs of the
-    departure slot's current map (``maxent``; planned once at departure, no re-planning); its
+    """MaxEnt IRL (Ziebart et al. 2008): the cheapest route under the costs its model learned
+    from the departure slot's current map (planned once at departure, no re-planning); its
     ranking is move cost + cost to go on those costs."""
 
     name: str
-    costs: np.ndarray  # [day, slot, 8, R, C] learned costs (nats), inf = no move
-    allowed: np.ndarray  # [8, R, C]
+    model: nn.Module
     method: str = MAXENT
+    uses_truth: bool = False
+    plans: str = TORCH  # the costs of a day's maps come from a torch model
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
-        return StaticDijkstra(self.method, self.costs, self.allowed).plan(queries)
+    def costs(self, known: Known, days: np.ndarray) -> np.ndarray:
+        """Return the learned costs [day, slot, 8, R, C] of ``known``'s current maps of
+        ``days`` (each made once per ``Known``; inf elsewhere and where there is no move)."""
+        out = np.full(known.current.shape, np.inf)
+        for d in np.unique(days).tolist():
+            out[d] = known.memo(
+                ("maxent", self.name, d), partial(maxent_costs, self.model, known, d)
+            )
+        return out
 
-    def rank(self, states: States, k: int) -> np.ndarray:
-        return dijkstra_ranks(self.costs, self.allowed, states, k)
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        return static_plan(known, self.costs(known, queries.day), queries)
+
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        return static_rank(known, self.costs(known, states.day), states, k)
+
+
+def maxent_costs(model: nn.Module, known: Known, day: int) -> np.ndarray:
+    """Return a MaxEnt model's costs [slot, 8, R, C] of day ``day``'s current maps of
+    ``known`` (inf: no move)."""
+    times = torch.from_numpy(known.current[day : day + 1].astype(np.float32))
+    blank = torch.from_numpy((~np.isfinite(known.current_raw[day : day + 1])).astype(np.float32))
+    return cost_maps(model, times, blank)[0]
+
+
+def truth_maps(run: Run, maps: TrafficMaps) -> np.ndarray | None:
+    """Return RUN's true maps on the days of ``maps`` (NaN: no true entry), or None."""
+    if not run.has_truth:
+        return None
+    return TrafficMaps.load(run.truth_ttm).on_days(maps.day).astype(np.float64)
+
+
+def scoring_maps(
+    gps: np.ndarray, ttm: np.ndarray, truth: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (score, blocked): the maps the oracle plans on (inf where blocked) and the mask
+    [day, slot, 8, R, C] of the moves TD scoring blocks (the module's rule).
+
+    ``gps``: the filled GPS maps; ``ttm``: the raw GPS maps (NaN: no data); ``truth``: the true
+    maps (NaN: no true entry), or None.
+    """
+    if truth is None:
+        blocked = np.broadcast_to(never_seen(ttm)[None, None], gps.shape)
+        return np.where(blocked, np.inf, gps), blocked
+    # The oracle plans on the truth alone: a cell the truth blocks is no shortcut for it
+    # (GPS lines cut across blocked cells; their filled entries are optimistic).
+    covered = np.isfinite(truth).any(axis=(1, 2, 3, 4))  # days the truth has
+    blocked = ~np.isfinite(truth) & covered[:, None, None, None, None]
+    return np.where(np.isfinite(truth), truth, np.inf), blocked
 
 
 # --- the registry -----------------------------------------------------------------------------
@@ -277,32 +372,31 @@ RouterFactory = Callable[[Setting], list[Router]]
 
 def oracle_routers(s: Setting) -> list[Router]:
     """The time-dependent oracle on the maps trips meet."""
-    return [TimeDependentOracle(s.score, s.slot_start, s.slot_s)]
+    return [] if s.score is None else [TimeDependentOracle(s.score)]
 
 
 def driver_routers(s: Setting) -> list[Router]:
     """The drivers' recorded routes."""
-    return [RecordedDriver(s.recorded)]
+    return [RecordedDriver(s.recorded)] if s.recorded else []
 
 
 def dijkstra_routers(s: Setting) -> list[Router]:
     """Dijkstra on the current map: the last complete slot's (what the VIN's current map has)."""
-    return [StaticDijkstra("dijkstra", s.known, s.allowed)]
+    return [CurrentDijkstra()]
 
 
 def predicted_dijkstra_routers(s: Setting) -> list[Router]:
     """Dijkstra on the LSTM forecast of the departure slot (split of days, if forecast)."""
-    path = s.run.forecast_npz("lstm")
-    if s.split != "days" or not path.exists():
+    if s.known.split != "days" or PREDICTED_BY not in s.known.forecasts:
         return []
-    made_by = f"cabbie forecast --run {s.run.root} --model lstm"
-    pred = fill_blanks(read_npz(path, ("pred",), made_by=made_by)["pred"], s.fit_days, s.allowed)
-    return [StaticDijkstra("dijkstra-predicted", pred, s.allowed)]
+    return [ForecastDijkstra(PREDICTED_BY)]
 
 
 def true_map_dijkstra_routers(s: Setting) -> list[Router]:
     """Dijkstra on the true map of the departure slot: the headroom the GPS map costs."""
-    return [StaticDijkstra("dijkstra-true-map", s.score, s.allowed)] if s.has_truth else []
+    if not s.has_truth or s.score is None:
+        return []
+    return [HindsightDijkstra("dijkstra-true-map", s.score)]
 
 
 def true_last_slot_dijkstra_routers(s: Setting) -> list[Router]:
@@ -310,35 +404,36 @@ def true_last_slot_dijkstra_routers(s: Setting) -> list[Router]:
     gives a VIN (its information ceiling's baseline). A move the truth blocks stays blocked
     (``fill_blanks`` would time it); slot 0, which has no last slot, is filled as the GPS maps
     are."""
-    if not s.has_truth:
+    if not s.has_truth or s.score is None:
         return []
     last = np.full(s.score.shape, np.nan)
     last[:, 1:] = s.score[:, :-1]
-    filled = np.where(np.isinf(last), np.inf, fill_blanks(last, s.fit_days, s.allowed))
-    return [StaticDijkstra(TRUE_LAST, filled, s.allowed)]
+    filled = np.where(np.isinf(last), np.inf, fill_blanks(last, s.known.fit_days, s.known.allowed))
+    return [HindsightDijkstra(TRUE_LAST, filled)]
 
 
 def maxent_routers(s: Setting) -> list[Router]:
     """Every trained MaxEnt IRL baseline of the run (RUN/maxent/<name>); none if untrained."""
-    costs = trained_costs(s.run, s.split)
-    return [MaxEntRouter(name, c, s.allowed) for name, c in costs.items()]
+    return [MaxEntRouter(name, m) for name, m in trained_models(s.run, s.known.split).items()]
 
 
 def vin_routers(s: Setting) -> list[Router]:
     """Every trained VIN of the run (RUN/vin/<name>), seeds grouped by method."""
     out: list[Router] = []
-    typical = direction_medians(s.known)
+    maps: TrafficMaps | None = None
     for method, dirs in discover_vins(s.run).items():
-        rewards: RewardMaps | None = None
         for d in dirs:
-            model, cfg = load_vin(d)
-            if rewards is None:
-                forecast = str(cfg["forecast"]) if cfg["kind"] == "double" else None
-                vin_cfg = VINConfig(**cfg["vin"])
-                rewards, _, _ = load_vin_data(s.run, forecast, split=s.split, cfg=vin_cfg)
-            out.append(
-                VINRouter(method, d.name, model, rewards, s.known, typical, s.slot_start, s.slot_s)
-            )
+            model, info = load_vin(d)
+            cfg = VINConfig(**info["vin"])
+            forecast = str(info["forecast"]) if info["kind"] == "double" else None
+            own = None
+            if cfg.current != "last":
+                maps = maps or TrafficMaps.load(s.run.ttm)
+                own = current_maps(s.run, maps, cfg.current)
+            inputs = load_inputs(d, cfg)
+            if inputs is None:  # trained before inputs.npz: the same fit, made again
+                inputs = load_vin_data(s.run, None, split=s.known.split, cfg=cfg)[4]
+            out.append(VINRouter(method, d.name, model, cfg, inputs, forecast, own))
     return out
 
 

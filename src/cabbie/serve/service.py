@@ -1,19 +1,19 @@
 """The route service: a trained run loaded once, then asked for routes, maps and what it knows.
 
-``load_service`` builds, once, what the evaluation gives its routers (``build_harness``: the
-filled current maps, the allowed moves, the fitting days) and the routers of every factory of
-``routing.routers.ROUTERS`` but the recorded driver (who has no route for a new trip). Planning
-is the routers' own: ``Router.plan`` on a ``Queries`` batch (numba Dijkstra, the VINs'
-vectorised read-out), one call per request or per batch. A route's ETA is timed here, on the
-predicted maps (the run's forecast, ``FORECASTS`` order; the current maps where it has none):
-each move takes the entry of the slot in which it starts, the rule the evaluation times routes
-with. The service holds no mutable state after loading, so requests may plan in parallel
-threads; torch's threads are bounded when it loads.
+``load_service`` builds, once, what is known at departure (``known.build_known``: the filled
+current maps, the forecasts, the allowed moves, the fitting days) and the routers of every
+factory of ``routing.routers.ROUTERS`` but the recorded driver (who has no route for a new
+trip). Planning is the routers' own: ``Router.plan(queries, known)`` on a ``Queries`` batch
+(numba Dijkstra, the VINs' vectorised read-out), one call per request or per batch. A route's
+ETA is timed here, on the predicted maps (the run's forecast, ``FORECASTS`` order; the current
+maps where it has none) by ``graph.time_routes``, the rule the evaluation times routes with.
+The service holds no mutable state after loading, so requests may plan in parallel threads;
+torch's threads are bounded when it loads.
 
-Methods that plan with hindsight (the time-dependent oracle on the maps trips will meet,
-Dijkstra on the true departure map) are served for comparison, flagged, and never the default.
-The default is the best other method of the run's report (RUN/report/results.json): the highest
-success rate, then the lowest mean regret.
+Methods that plan with hindsight (every router that declares ``uses_truth``: the oracle, the
+true-map Dijkstras, the information ceilings) are served for comparison, flagged, and never the
+default. The default is the best other method of the run's report (RUN/report/results.json):
+the highest success rate, then the lowest mean regret.
 """
 
 from __future__ import annotations
@@ -24,37 +24,32 @@ from datetime import date, datetime, timedelta
 from typing import Any
 from zoneinfo import ZoneInfo
 
-import numba
 import numpy as np
 import torch
 
 from cabbie.errors import CabbieError
-from cabbie.evaluation.harness import build_harness, label
 from cabbie.evaluation.scoring import reaches
-from cabbie.grid import DIRECTION_NAMES, Grid, direction_of
-from cabbie.maps import TrafficMaps, fill_blanks
+from cabbie.graph import Timing, time_routes
+from cabbie.grid import DIRECTION_NAMES, Grid
+from cabbie.known import Known, build_known
+from cabbie.maps import TrafficMaps
+from cabbie.routing.labels import label
 from cabbie.routing.routers import (
+    COMPILED,
     DRIVER,
-    ORACLE,
     ROUTERS,
-    MaxEntRouter,
     Queries,
     Router,
-    StaticDijkstra,
-    TimeDependentOracle,
+    Setting,
+    scoring_maps,
+    truth_maps,
 )
 from cabbie.run import Run, RunError
 from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
 from cabbie.simulate.files import CityRun
 from cabbie.timezone import zone
-from cabbie.vin.rewards import forecast_maps
+from cabbie.vin.train import trained_split
 
-#: Methods that plan on what a trip will meet (hindsight): served for comparison only.
-HINDSIGHT = frozenset({ORACLE, "dijkstra-true-map"})
-#: Routers whose plan is compiled code (numba Dijkstra) taking a fraction of a millisecond: the
-#: server plans their requests on its event loop. Any other (the VINs' torch read-out) goes to
-#: a worker thread.
-INLINE_ROUTERS = (StaticDijkstra, TimeDependentOracle, MaxEntRouter)
 #: The forecast the ETA is timed on: the first of these the run has.
 FORECASTS = ("lstm", "convlstm", "gp", "ha", "yesterday", "last")
 
@@ -91,82 +86,6 @@ class Method:
     regret: float | None
 
 
-@dataclass(frozen=True)
-class Timing:
-    """Routes timed move by move: padded [n, m] (direction -1 past a route's end)."""
-
-    direction: np.ndarray  # [n, m] direction index of each move
-    slot: np.ndarray  # [n, m] the slot it starts in
-    seconds: np.ndarray  # [n, m] its traverse time (inf: the map has no such move; NaN: pad)
-    eta: np.ndarray  # [n] seconds from departure to arrival (inf if a move has no time)
-
-
-def time_routes(
-    maps: np.ndarray,
-    paths: list[np.ndarray],
-    day: np.ndarray,
-    t0: np.ndarray,
-    *,
-    slot_start: float,
-    slot_s: float,
-) -> Timing:
-    """Return each route ``paths[i]`` from ``t0[i]`` timed on ``maps[day, slot, dir, row, col]``,
-    each move on the map of the slot in which it starts (``maps.slot_of``: clipped to the
-    maps' slots; a clock that is not finite reads slot 0). Compiled with numba: one loop over
-    the moves of every route (a numpy step per move cost ~0.3 ms for one route of a /route)."""
-    n = len(paths)
-    m = max((len(p) for p in paths), default=1) - 1
-    pad = np.full((n, m + 1), -1, dtype=np.int64)
-    for i, p in enumerate(paths):
-        pad[i, : len(p)] = p
-    direction = np.full((n, max(m, 0)), -1, dtype=np.int64)
-    slot = np.full((n, max(m, 0)), -1, dtype=np.int64)
-    seconds = np.full((n, max(m, 0)), np.nan)
-    eta = np.zeros(n)
-    _time_moves(
-        maps,
-        pad,
-        np.asarray(day, dtype=np.int64),
-        np.asarray(t0, dtype=np.float64),
-        float(slot_start),
-        float(slot_s),
-        _DIRECTION_TABLE,
-        direction,
-        slot,
-        seconds,
-        eta,
-    )
-    return Timing(direction, slot, seconds, eta)
-
-
-#: ``grid.direction_of`` as a table: ``[d_row + 1, d_col + 1]`` -> direction (-1: no move).
-_DIRECTION_TABLE = np.array(
-    [[direction_of(dr, dc) for dc in (-1, 0, 1)] for dr in (-1, 0, 1)], dtype=np.int64
-)
-
-
-@numba.njit(cache=True)
-def _time_moves(  # type: ignore[no-untyped-def]
-    maps, pad, day, t0, slot_start, slot_s, table, direction, slot, seconds, eta
-):
-    n_slots, cols = maps.shape[1], maps.shape[4]
-    for i in range(pad.shape[0]):
-        clock = t0[i]
-        for k in range(pad.shape[1] - 1):
-            b = pad[i, k + 1]
-            if b < 0:
-                break
-            a = pad[i, k]
-            ra, ca, rb, cb = a // cols, a % cols, b // cols, b % cols
-            d = table[min(max(rb - ra, -1), 1) + 1, min(max(cb - ca, -1), 1) + 1]
-            s = (clock - slot_start) // slot_s
-            s = min(max(s, 0.0), n_slots - 1.0) if np.isfinite(s) else 0.0
-            w = maps[day[i], int(s), d, ra, ca]
-            clock += w
-            direction[i, k], slot[i, k], seconds[i, k] = d, int(s), w
-        eta[i] = clock - t0[i]
-
-
 def _number(x: float, digits: int = 1) -> float | None:
     """Return ``x`` rounded for JSON, None where it is not finite (JSON has no inf or NaN)."""
     return round(float(x), digits) if math.isfinite(x) else None
@@ -183,7 +102,7 @@ class Service:
 
     run: Run
     maps: TrafficMaps  # the run's GPS maps: its grid, days, slots and time zone
-    known: np.ndarray  # [day, slot, 8, R, C] filled current maps (what Dijkstra plans on)
+    known: Known  # what a trip knows at departure: every router is handed it
     predicted: np.ndarray  # [day, slot, 8, R, C] filled predicted maps (the ETA's)
     eta_maps: str  # which maps ``predicted`` is
     routers: dict[str, Router]  # by model name
@@ -300,7 +219,7 @@ class Service:
             np.array([dep.slot]),
             np.array([dep.t0]),
         )
-        features = [self._feature(r, role, r.plan(q)[0], q, dep) for r, role in asked]
+        features = [self._feature(r, role, r.plan(q, self.known)[0], q, dep) for r, role in asked]
         return {
             "type": "FeatureCollection",
             "features": features,
@@ -318,7 +237,7 @@ class Service:
         call, with its cells, arrival flag and ETA on the predicted maps."""
         router = self.router(req.method)
         q = self._batch_queries(req.pairs, req.depart)
-        paths = router.plan(q)
+        paths = router.plan(q, self.known)
         ok = reaches(paths, q.dest, self.grid.step_cap)
         eta = self._timing(paths, q).eta
         routes = []
@@ -355,7 +274,7 @@ class Service:
             raise FieldError(
                 "slot", f"{slot} is not a slot of the run (0 .. {n_slots - 1})", status=404
             )
-        tt = (self.predicted if kind == "predicted" else self.known)[i, slot]  # [8, R, C]
+        tt = (self.predicted if kind == "predicted" else self.known.current)[i, slot]  # [8, R, C]
         g = self.grid
         dlat, dlon = (g.max_lat - g.min_lat) / g.rows, (g.max_lon - g.min_lon) / g.cols
         finite = np.isfinite(tt)
@@ -438,6 +357,7 @@ class Service:
 
     def _timing(self, paths: list[np.ndarray], q: Queries) -> Timing:
         return time_routes(
+            self.known.graph,
             self.predicted,
             paths,
             q.day,
@@ -486,7 +406,7 @@ class Service:
             }
             for v, d, s, w in zip(
                 nodes[:n],
-                t.direction[0, :n].tolist(),
+                (t.edge[0, :n] // self.grid.n_cells).tolist(),
                 t.slot[0, :n].tolist(),
                 t.seconds[0, :n].tolist(),
                 strict=True,
@@ -504,7 +424,7 @@ class Service:
                 "label": label(router.method),
                 "model": router.name,
                 "role": role,
-                "hindsight": router.method in HINDSIGHT,
+                "hindsight": router.uses_truth,
                 "reached": reached,
                 "eta_s": eta,
                 "depart": dep.local.isoformat(),
@@ -531,12 +451,15 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
     if threads is not None:
         torch.set_num_threads(threads)
     run = run_dir if isinstance(run_dir, Run) else Run(run_dir)
-    h = build_harness(run, max_cases=1)  # the evaluation's maps, filled the one way
-    setting = h.setting(run)
+    maps = TrafficMaps.load(run.ttm)
+    known = build_known(run, trained_split(run), maps=maps)
+    truth = truth_maps(run, maps)
+    score, _ = scoring_maps(known.filled(maps.ttm), maps.ttm, truth)
+    setting = Setting(run, known, score, truth is not None, recorded=[])
     routers = [r for name, f in ROUTERS.items() if name != DRIVER for r in f(setting)]
     if not routers:
         raise RunError(f"{run.root}: no router to serve")
-    eta_maps, predicted = _predicted(run, h.maps, h.split, h.fit_days, h.allowed, h.known)
+    eta_maps, predicted = _predicted(known)
     report = _report(run)
     methods: dict[str, Method] = {}
     for r in routers:
@@ -546,27 +469,27 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
             method=r.method,
             label=label(r.method),
             models=(*m.models, r.name) if m else (r.name,),
-            hindsight=r.method in HINDSIGHT,
+            hindsight=any(x.uses_truth for x in routers if x.method == r.method),
             success=line.get("success"),
             regret=line.get("regret"),
         )
     default, reason = _default(methods, has_report=bool(report))
     service = Service(
         run=run,
-        maps=h.maps,
-        known=h.known,
+        maps=maps,
+        known=known,
         predicted=predicted,
         eta_maps=eta_maps,
         routers={r.name: r for r in routers},
         methods=methods,
         default=default,
         reason=reason,
-        usable=np.asarray(h.allowed.any(axis=0), dtype=bool),
+        usable=np.asarray(known.allowed.any(axis=0), dtype=bool),
         roads=_roads(run),
-        tz=zone(h.maps.tz),
-        day_index={d: i for i, d in enumerate(h.maps.day.tolist())},
-        inline=frozenset(r.name for r in routers if isinstance(r, INLINE_ROUTERS)),
-        **_node_tables(h.maps.grid),
+        tz=zone(maps.tz),
+        day_index={d: i for i, d in enumerate(maps.day.tolist())},
+        inline=frozenset(r.name for r in routers if r.plans == COMPILED),
+        **_node_tables(maps.grid),
     )
     if warm:
         _warm(service)
@@ -586,23 +509,14 @@ def _node_tables(g: Grid) -> dict[str, Any]:
     }
 
 
-def _predicted(
-    run: Run,
-    maps: TrafficMaps,
-    split: str,
-    fit_days: np.ndarray,
-    allowed: np.ndarray,
-    known: np.ndarray,
-) -> tuple[str, np.ndarray]:
+def _predicted(known: Known) -> tuple[str, np.ndarray]:
     """Return (name, filled maps) the ETA is timed on: the first forecast of ``FORECASTS`` the
     run has (split of days only: a forecast is per day), else the current maps."""
-    if split == "days":
+    if known.split == "days":
         for name in FORECASTS:
-            if run.forecast_npz(name).exists():
-                pred = forecast_maps(run, name, fit_days)
-                if pred.shape == maps.ttm.shape:
-                    return f"{name} forecast", fill_blanks(pred, fit_days, allowed)
-    return "current map (no forecast)", known
+            if name in known.forecasts:
+                return f"{name} forecast", known.filled(known.forecasts[name])
+    return "current map (no forecast)", known.current
 
 
 def _report(run: Run) -> dict[str, dict[str, float | None]]:
@@ -653,7 +567,7 @@ def _warm(service: Service) -> None:
     one = np.array([0])
     q = Queries(cells[:1], cells[-1:], one, one, np.array([t0]))
     for r in service.routers.values():
-        service._timing(r.plan(q), q)
+        service._timing(r.plan(q, service.known), q)
 
 
-__all__ = ["FieldError", "Service", "load_service", "time_routes"]
+__all__ = ["FieldError", "Service", "load_service"]

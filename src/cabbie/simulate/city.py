@@ -32,8 +32,8 @@ from scipy.ndimage import gaussian_filter
 from scipy.sparse.csgraph import connected_components
 
 from cabbie.errors import CabbieError
+from cabbie.graph import grid_graph
 from cabbie.grid import DIRECTION_OFFSETS, Grid
-from cabbie.routing.graph import move_graph
 
 #: The traffic knobs of each regime (``CityConfig.regime``): CityConfig fields -> value.
 #: "default" is the demo city exactly (the fields' defaults).
@@ -248,7 +248,7 @@ def _ring_step(
 def _largest_component(free: np.ndarray, passable: np.ndarray) -> np.ndarray:
     """Return ``passable`` reduced to its largest strongly connected part (no dead islands)."""
     _, labels = connected_components(
-        move_graph(np.where(np.isfinite(free), free, np.nan)), directed=True, connection="strong"
+        grid_graph(*free.shape[1:]).matrix(free), directed=True, connection="strong"
     )
     keep = labels == np.bincount(labels[passable.ravel()]).argmax()
     return passable & keep.reshape(passable.shape)

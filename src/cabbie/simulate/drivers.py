@@ -27,9 +27,9 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
+from cabbie.graph import grid_graph, td_plan
 from cabbie.grid import Grid, direction_of
 from cabbie.maps import slot_of
-from cabbie.routing.td import td_plan
 from cabbie.simulate.city import City, CityConfig
 
 _M_PER_DEG = 111_320.0
@@ -167,6 +167,7 @@ def drive_days(
                 for i, p in zip(
                     sel,
                     td_plan(
+                        grid_graph(*maps.shape[-2:]),
                         maps,
                         day[sel],
                         t_first,

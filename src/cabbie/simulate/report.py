@@ -25,10 +25,10 @@ import pyarrow.parquet as pq
 
 from cabbie.db import connect
 from cabbie.forecast.metrics import scores
+from cabbie.graph import grid_graph, shortest_path, td_plan, time_routes
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import PEAK_HOURS, TrafficMaps, peak_mask
-from cabbie.routing.graph import route_time, static_route, td_route
 from cabbie.run import write_json
 from cabbie.simulate.files import CityRun
 from cabbie.timezone import seconds_of_day
@@ -80,7 +80,6 @@ def headroom(run: Path, truth: TrafficMaps, n_cases: int = 300, seed: int = 0) -
     on the true maps, for peak-hour trips of the last days; and the drivers' own regret."""
     files = CityRun(run)
     trips = pq.read_table(files.truth_trips)
-    cols = truth.grid.cols
     t_dep = trips["depart"].cast("int64").to_numpy() / 1000
     sod = seconds_of_day(t_dep, truth.tz)
     # Departures inside the peak hours (peak_mask reads any seconds of day, not only slot starts).
@@ -94,23 +93,28 @@ def headroom(run: Path, truth: TrafficMaps, n_cases: int = 300, seed: int = 0) -
     p_day, p_trip, p_node = (paths[c].to_numpy() for c in ("day_index", "trip", "node"))
     first_of_day = {int(d): int(np.flatnonzero(day_idx == d)[0]) for d in np.unique(day_idx)}
 
-    def slot_of(t: float) -> int:
-        return int(truth.slot_of(t))
+    g = grid_graph(truth.grid.rows, truth.grid.cols)
+    start, slot_s = float(truth.slot_start[0]), float(truth.slot_s)
+
+    def took(maps: np.ndarray, path: list[int] | np.ndarray, t0: float) -> float:
+        one = [np.asarray(path)]
+        return float(
+            time_routes(g, maps[None], one, [0], [t0], slot_start=start, slot_s=slot_s).eta[0]
+        )
 
     regret_dij, regret_drv, naive = [], [], []
     for i in pick:
         di, t0 = int(day_idx[i]), float(sod[i])
         maps = np.where(np.isfinite(truth.ttm[di]), truth.ttm[di], np.inf)
         o, dst = int(trips["origin"][i].as_py()), int(trips["dest"][i].as_py())
-        _, t_opt = td_route(maps, slot_of, o, dst, t0)
-        dij = static_route(maps[slot_of(t0)], o, dst)
-        t_dij = route_time(maps, slot_of, dij, t0, cols)
+        one = np.zeros(1, dtype=np.int64)
+        best = td_plan(g, maps[None], one, start, slot_s, one + o, np.array([t0]), one + dst)
+        opt = took(maps, best[0], t0)
+        dij = shortest_path(g, maps[int(truth.slot_of(t0))], o, dst)
         local_trip = i - first_of_day[di]
         sel = (p_day == di) & (p_trip == local_trip)
-        t_drv = route_time(maps, slot_of, [int(v) for v in p_node[sel]], t0, cols)
-        opt = t_opt - t0
-        regret_dij.append((t_dij - t0 - opt) / opt)
-        regret_drv.append((t_drv - t0 - opt) / opt)
+        regret_dij.append((took(maps, dij, t0) - opt) / opt)
+        regret_drv.append((took(maps, p_node[sel], t0) - opt) / opt)
         naive.append(bool(trips["naive"][i].as_py()))
     rd, rv, nv = np.array(regret_dij), np.array(regret_drv), np.array(naive)
     return {

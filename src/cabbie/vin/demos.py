@@ -1,10 +1,6 @@
-"""What a VIN learns from: the split of trips into roles and the drivers' demonstrations.
-
-Two splits. ``days``: the run's one split of days (RUN/split.json, :meth:`cabbie.run.Run.split`,
-shared with the forecasts and the evaluation): trips of fitting days train, of validation days
-select the epoch, of test days are scored. ``vehicles``: taxis are split by a stable hash of
-their id (CRC-32 % 5: 0 test, 1 validation, else fit), for one-slot data such as the T-Drive
-sample; every day is a fitting day.
+"""What a VIN learns from: the drivers' demonstrations, with the roles of their trips under the
+split (``cabbie.known``: fit trips train, validation trips select the epoch, test trips are
+scored), and the model's inputs on what is known at departure.
 
 A demonstration is one move of a recorded trip: the state (day, slot, cell, destination) and the
 action the driver took there (demos.parquet, on a day the maps have).
@@ -12,39 +8,16 @@ action the driver took there (demos.parquet, on a day the maps have).
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 
-from cabbie.errors import CabbieError
+from cabbie.known import DEMO_COLUMNS, Known, Roles, build_known, current_maps, run_roles
 from cabbie.maps import TrafficMaps
-from cabbie.run import Run, read_parquet, read_split
+from cabbie.run import Run, read_parquet
 from cabbie.vin.model import VINConfig
-from cabbie.vin.rewards import RewardMaps, load_rewards
-
-SPLITS = ("days", "vehicles")
-HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
-VEHICLE_RULE = "crc32(vehicle_id) % 5: 0 test, 1 val, else fit"
-ROLES = ("fit", "val", "test")
-
-#: The columns of demos.parquet that the demonstrations are made of.
-DEMO_COLUMNS = ["trip_id", "day", "slot", "row", "col", "dest_row", "dest_col", "action"]
-
-
-@dataclass(frozen=True)
-class Roles:
-    """The role of every trip (fit / val / test, or none for a day without a role) and the days
-    whose statistics a model may be fitted on."""
-
-    split: str  # "days" or "vehicles"
-    trip: np.ndarray  # [row of trips.parquet] role
-    fit_days: np.ndarray  # positions on the maps' day axis
-
-    def counts(self) -> dict[str, int]:
-        """Return the number of trips of each role."""
-        return {r: int(np.sum(self.trip == r)) for r in ROLES}
+from cabbie.vin.rewards import InputFit, RewardMaps, fit_inputs, reward_maps
 
 
 @dataclass(frozen=True)
@@ -83,34 +56,6 @@ class Demonstrations:
         return np.flatnonzero(self.role == role)
 
 
-def vehicle_roles(vehicles: np.ndarray) -> np.ndarray:
-    """Return fit / val / test per vehicle id, from a stable hash of the id (CRC-32)."""
-    h = np.array([zlib.crc32(str(v).encode()) % HOLDOUT for v in vehicles])
-    return np.where(h == 0, "test", np.where(h == 1, "val", "fit"))
-
-
-def run_roles(run: Run, maps: TrafficMaps, trips: pa.Table, split: str) -> Roles:
-    """Return the roles of RUN's trips under ``split`` (see the module doc)."""
-    if split not in SPLITS:
-        raise CabbieError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
-    if split == "vehicles":
-        trip_role = vehicle_roles(trips["vehicle_id"].to_numpy(zero_copy_only=False))
-        return Roles(split, trip_role, np.arange(len(maps.day)))
-    days = read_split(run.split_path) if run.split_path.exists() else run.split(len(maps.day))
-    role = np.array(days.roles(len(maps.day)))
-    tday = maps.day_positions(trips["day"])
-    trip_role = np.where(tday >= 0, role[np.maximum(tday, 0)], "none")
-    return Roles(split, trip_role, np.array(days.fit, dtype=np.int64))
-
-
-def passable_cells(demos: pa.Table, maps: TrafficMaps) -> np.ndarray:
-    """Return [R, C]: the cells some demonstration leaves or ends in (the others are blocked)."""
-    visited = np.zeros((maps.grid.rows, maps.grid.cols), dtype=bool)
-    visited[demos["row"].to_numpy(), demos["col"].to_numpy()] = True
-    visited[demos["dest_row"].to_numpy(), demos["dest_col"].to_numpy()] = True
-    return visited
-
-
 def demonstrations(
     demos: pa.Table, trips: pa.Table, maps: TrafficMaps, roles: Roles
 ) -> Demonstrations:
@@ -135,24 +80,26 @@ def demonstrations(
     )
 
 
+def load_demonstrations(run: Run, maps: TrafficMaps, roles: Roles) -> Demonstrations:
+    """Return RUN's demonstrations on the days of ``maps`` with the trips' ``roles``."""
+    trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
+    return demonstrations(read_parquet(run.demos, DEMO_COLUMNS), trips, maps, roles)
+
+
 def load_vin_data(
     run: Run, forecast: str | None, *, split: str = "days", cfg: VINConfig | None = None
-) -> tuple[RewardMaps, Demonstrations, Roles]:
-    """Return RUN's model inputs (with the named forecast, if any), demonstrations and roles."""
+) -> tuple[RewardMaps, Demonstrations, Roles, Known, InputFit]:
+    """Return what training a VIN on RUN needs: its inputs (with the named forecast, if any),
+    the demonstrations, the trips' roles, what is known at departure and the fitted input
+    transform (to save with the model)."""
+    cfg = cfg or VINConfig()
     maps = TrafficMaps.load(run.ttm)
+    known = build_known(run, split, maps=maps)
     trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
-    demos = read_parquet(run.demos, DEMO_COLUMNS)
     roles = run_roles(run, maps, trips, split)
-    demonstrated = demonstrations(demos, trips, maps, roles)
-    rewards = load_rewards(
-        run,
-        maps,
-        split=split,
-        fit_days=roles.fit_days,
-        fit_trips=trips["trip_id"].to_numpy()[roles.trip == "fit"],
-        passable=passable_cells(demos, maps),
-        forecast=forecast,
-        cfg=cfg or VINConfig(),
-        fit_moves=demonstrated.move_counts("fit", maps.grid.rows, maps.grid.cols),
-    )
-    return rewards, demonstrated, roles
+    demonstrated = demonstrations(read_parquet(run.demos, DEMO_COLUMNS), trips, maps, roles)
+    cur = known.current_raw if cfg.current == "last" else current_maps(run, maps, cfg.current)
+    moves = demonstrated.move_counts("fit", maps.grid.rows, maps.grid.cols)
+    fit = fit_inputs(known, cfg, current_raw=cur, ttm=maps.ttm, fit_moves=moves)
+    rewards = reward_maps(known, cfg, fit, forecast=forecast, current_raw=cur)
+    return rewards, demonstrated, roles, known, fit

@@ -26,6 +26,7 @@ from torch import nn
 
 from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
+from cabbie.known import allowed_moves
 from cabbie.maps import TYPICAL_S
 from cabbie.vin.values import BIG, above_floor, neighbour_values, soft_values
 
@@ -46,14 +47,6 @@ SOFT_EPS = 1e-2  # nats: the smallest argument of the inverse softplus
 #: routes then break ties by direction index) and their gradient vanishes (validation top-1
 #: fell during training; docs/results.md). Chosen on the demo city seed (2, 4 and 8 alike).
 SOFT_Z_DOWN = 4.0
-#: What a VIN is told about the traffic now (``VINConfig.current``): "last", the last complete
-#: slot's GPS map (what a router can know); the information ceilings "own", the departure
-#: slot's own GPS map (built from the very trips imitated), "true", the last complete slot's
-#: true map, and "own-true", the departure slot's true map (what the simulated drivers see;
-#: the true ones need the built-in city).
-CURRENT_MAPS = ("last", "own", "true", "own-true")
-#: The current maps made from the true maps (RUN/truth: the built-in city only).
-TRUE_CURRENT_MAPS = ("true", "own-true")
 #: The cost planner's value of a cell the destination cannot be reached from (in typical
 #: moves): far beyond any path's cost, finite so that gradients stay finite.
 UNREACHABLE = 1e4
@@ -92,7 +85,7 @@ class VINConfig:
     planner: str = "learned"
     #: The cost planner's grid (rows, cols): it learns a cost factor per move of it (None: not).
     shape: tuple[int, int] | None = None
-    #: The current map it is given (``CURRENT_MAPS``): "last" but for information ceilings.
+    #: The current map it is given (``known.CURRENT_MAPS``): "last" but for information ceilings.
     current: str = "last"
 
 
@@ -406,15 +399,7 @@ def make_model(kind: str, cfg: VINConfig) -> nn.Module:
 
 def action_mask(passable: torch.Tensor) -> torch.Tensor:
     """Return allowed[8, R, C]: the move stays on the map and lands on a passable cell."""
-    rows, cols = passable.shape
-    out = torch.zeros(8, rows, cols, dtype=torch.bool)
-    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
-        r0, r1 = max(0, -dr), rows - max(0, dr)
-        c0, c1 = max(0, -dc), cols - max(0, dc)
-        out[d, r0:r1, c0:c1] = (
-            passable[r0 + dr : r1 + dr, c0 + dc : c1 + dc] & passable[r0:r1, c0:c1]
-        )
-    return out
+    return torch.from_numpy(allowed_moves(passable.numpy()))
 
 
 def gather_logits(

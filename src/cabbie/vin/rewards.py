@@ -3,29 +3,19 @@ a run (current and predicted) and the model inputs of (day, slot, destination) k
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
-from cabbie.db import connect
 from cabbie.grid import Grid
-from cabbie.ingest.config import IngestConfig
-from cabbie.ingest.ttm import build_ttm
-from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
-from cabbie.run import Run, RunError, read_npz
-from cabbie.vin.model import (
-    COST_PLANNERS,
-    CURRENT_MAPS,
-    TRUE_CURRENT_MAPS,
-    VINConfig,
-    action_mask,
-)
-
-#: A move the true current map blocks (a river) costs this many typical moves there.
-BLOCKED_MOVES = 50.0
+from cabbie.known import Known
+from cabbie.maps import fill_blanks
+from cabbie.run import RunError, read_npz, write_npz
+from cabbie.vin.model import COST_PLANNERS, VINConfig
 
 
 @dataclass
@@ -82,8 +72,6 @@ class RewardMaps:
     allowed: torch.Tensor  # [8, R, C] bool: the move stays on the map between passable cells
     grid: Grid
     dest_reward: float  # the destination layer's value at the destination cell
-    known_s: np.ndarray  # [day, slot, 8, R, C] the current maps in seconds (NaN: no data)
-    fit_days: np.ndarray  # the days whose statistics the rewards were fitted on
     #: Planner "cost" only: [day, slot, 8, R, C] 1 where the current map observed the move.
     observed: torch.Tensor | None = None
     #: Planner "cost" only: [16, R, C] per-move log(1 + fitting demonstrations) and the share
@@ -129,138 +117,101 @@ def model_inputs(
     return cur, pred
 
 
-def load_rewards(
-    run: Run,
-    maps: TrafficMaps,
-    *,
-    split: str,
-    fit_days: np.ndarray,
-    fit_trips: np.ndarray,
-    passable: np.ndarray,
-    forecast: str | None,
-    cfg: VINConfig,
-    fit_moves: np.ndarray | None = None,
-) -> RewardMaps:
-    """Return the reward maps of RUN (with the named forecast as the predicted map, if any).
+@dataclass(frozen=True)
+class InputFit:
+    """A VIN's fitted input transform, saved with the model (RUN/vin/<name>/inputs.npz) so that
+    every router built from it sees the inputs it was trained on: the eq. (12) scaler's min and
+    max (planner "learned"), or the cost planners' static per-move features [16, R, C]."""
 
-    ``split="days"``: the current map of slot s is that day's slot s - 1 (the last complete
-    one: the slot's own map is built from the very trips being imitated, and their future);
-    the predicted map is RUN/forecast/<forecast>. ``split="vehicles"``: the current map is the
-    slot's own map built from the trips ``fit_trips`` (of the fit taxis) only, and the
-    "predicted" map the same slot's mean over all days of those maps, a historical prior.
-    ``passable[R, C]``: the cells a demonstration visits (the others are blocked).
-    Planner "learned": eq. (12) rewards (:class:`RewardTransform`). Planners "cost" and
-    "soft": the filled times (:func:`cost_inputs`; ``fit_moves[8, R, C]``: the fitting
-    demonstrations per move).
-    """
-    if split == "days":
-        known = current_maps(run, maps, cfg.current)
-        pred = forecast_maps(run, forecast, fit_days) if forecast else None
-    else:
-        known = fit_vehicle_maps(run, fit_trips, maps)
-        pred = None
-        if forecast:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
-                pred = np.broadcast_to(np.nanmean(known, axis=0), known.shape)
-    allowed = action_mask(torch.from_numpy(passable))
+    reward_min: float = float("nan")
+    reward_max: float = float("nan")
+    static: np.ndarray | None = None
+
+    def save(self, path: Path) -> None:
+        """Write the fit to ``path`` (npz, no pickles), atomically."""
+        arrays: dict[str, Any] = {"reward_min": self.reward_min, "reward_max": self.reward_max}
+        if self.static is not None:
+            arrays["static"] = self.static
+        write_npz(path, **arrays)
+
+    @classmethod
+    def load(cls, path: Path, *, static: bool, made_by: str) -> InputFit:
+        """Return the fit saved at ``path`` (with static features: a cost planner's);
+        ArtifactError naming it if missing or damaged."""
+        keys = ("reward_min", "reward_max", *(("static",) if static else ()))
+        z = read_npz(path, keys, made_by=made_by)
+        return cls(float(z["reward_min"]), float(z["reward_max"]), z.get("static"))
+
+
+def fit_inputs(
+    known: Known, cfg: VINConfig, *, current_raw: np.ndarray, ttm: np.ndarray, fit_moves: np.ndarray
+) -> InputFit:
+    """Return the input transform of a VIN trained on ``known``'s fitting days: eq. (12)'s
+    scaler fitted on the GPS maps ``ttm`` of the fitting days (the current maps under the
+    vehicle split), or the cost planners' static features from the fitting demonstrations per
+    move ``fit_moves[8, R, C]`` and how often the current maps ``current_raw`` observed each."""
     if cfg.planner in COST_PLANNERS:
-        return cost_inputs(known, pred, maps, fit_days, allowed, cfg, fit_moves)
-    rt = RewardTransform(blank=cfg.blank, upper_quantile=0.99).fit(
-        known if split == "vehicles" else maps.ttm, fit_days
-    )
+        seen = np.isfinite(current_raw[known.fit_days]).mean(axis=(0, 1))
+        return InputFit(static=np.concatenate([np.log1p(fit_moves), seen]).astype(np.float32))
+    src = current_raw if known.split == "vehicles" else ttm
+    rt = RewardTransform(blank=cfg.blank, upper_quantile=0.99).fit(src, known.fit_days)
+    assert rt.min_ is not None and rt.max_ is not None
+    return InputFit(reward_min=rt.min_, reward_max=rt.max_)
+
+
+def reward_maps(
+    known: Known,
+    cfg: VINConfig,
+    fit: InputFit,
+    *,
+    forecast: str | None,
+    current_raw: np.ndarray | None = None,
+) -> RewardMaps:
+    """Return a VIN's inputs on ``known`` through its fitted transform: the current maps
+    (``current_raw``, else ``known.current_raw``; seconds, NaN: none) and, for a double model,
+    the forecast ``forecast`` (``Known.predicted``). Planner "learned": eq. (12) rewards;
+    "cost" and "soft": the filled times (:func:`cost_inputs`)."""
+    cur = known.current_raw if current_raw is None else current_raw
+    pred = known.predicted(forecast) if forecast else None
+    allowed = torch.from_numpy(known.allowed)
+    if cfg.planner in COST_PLANNERS:
+        if fit.static is None:
+            raise RunError("a cost planner's input fit has no static features")
+        return cost_inputs(cur, pred, known, allowed, cfg, fit.static)
+    rt = RewardTransform(cfg.blank, 0.99, max_=fit.reward_max, min_=fit.reward_min)
     return RewardMaps(
-        current=torch.from_numpy(rt.transform(known, maps.grid)),
-        predicted=torch.from_numpy(rt.transform(pred, maps.grid)) if pred is not None else None,
+        current=torch.from_numpy(rt.transform(cur, known.grid)),
+        predicted=torch.from_numpy(rt.transform(pred, known.grid)) if pred is not None else None,
         allowed=allowed,
-        grid=maps.grid,
+        grid=known.grid,
         dest_reward=cfg.dest_reward,
-        known_s=known,
-        fit_days=fit_days,
     )
-
-
-def current_maps(run: Run, maps: TrafficMaps, which: str) -> np.ndarray:
-    """Return the current map of every (day, slot) in seconds (NaN: no entry) under the split
-    of days: "last", the last complete slot's GPS map (slot 0 has none); "own", the slot's own
-    GPS map; "true", the last complete slot's true map (RUN/truth), a move the truth blocks
-    costing ``BLOCKED_MOVES`` typical moves (GPS where the truth has no day); "own-true", the
-    slot's own true map, so blocked: what the drivers see. RunError for "true" and "own-true"
-    on a run without truth."""
-    if which not in CURRENT_MAPS:
-        raise RunError(f"current map {which!r}: choose one of {', '.join(CURRENT_MAPS)}")
-    if which == "own":
-        return maps.ttm.astype(np.float64)
-    src = maps.ttm
-    if which in TRUE_CURRENT_MAPS:
-        if not run.has_truth:
-            raise RunError(f"{run.root} has no true maps (RUN/truth): --current {which} needs them")
-        truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day)
-        covered = np.asarray(np.isfinite(truth).any(axis=(1, 2, 3, 4)))
-        blocked = np.where(np.isfinite(truth), truth, BLOCKED_MOVES * TYPICAL_S)
-        src = np.where(covered[:, None, None, None, None], blocked, maps.ttm)
-        if which == "own-true":
-            return src.astype(np.float64)
-    known = np.full(src.shape, np.nan)
-    known[:, 1:] = src[:, :-1]
-    return known
 
 
 def cost_inputs(
-    known: np.ndarray,
+    current_raw: np.ndarray,
     pred: np.ndarray | None,
-    maps: TrafficMaps,
-    fit_days: np.ndarray,
+    known: Known,
     allowed: torch.Tensor,
     cfg: VINConfig,
-    fit_moves: np.ndarray | None,
+    static: np.ndarray,
 ) -> RewardMaps:
     """Return a cost planner's inputs: the maps filled as every router sees them
     (``maps.fill_blanks``) in typical moves (``cfg.typical_s``; 0 where a move is not allowed:
-    it is masked), the "observed now" flags and the static per-move features."""
-    ok = allowed.numpy()
+    it is masked), the "observed now" flags and the fitted static per-move features."""
+    ok = known.allowed
 
     def times(ttm: np.ndarray) -> torch.Tensor:
-        filled = fill_blanks(ttm, fit_days, ok, typical_s=cfg.typical_s)
+        filled = fill_blanks(ttm, known.fit_days, ok, typical_s=cfg.typical_s)
         t = np.where(np.isfinite(filled), filled / cfg.typical_s, 0.0)
         return torch.from_numpy(t.astype(np.float32))
 
-    moves = np.zeros((8, *ok.shape[1:])) if fit_moves is None else fit_moves
-    seen = np.isfinite(known[fit_days]).mean(axis=(0, 1))
-    static = np.concatenate([np.log1p(moves), seen]).astype(np.float32)
     return RewardMaps(
-        current=times(known),
+        current=times(current_raw),
         predicted=times(pred) if pred is not None else None,
         allowed=allowed,
-        grid=maps.grid,
+        grid=known.grid,
         dest_reward=cfg.dest_reward,
-        known_s=known,
-        fit_days=fit_days,
-        observed=torch.from_numpy(np.isfinite(known).astype(np.float32)),
+        observed=torch.from_numpy(np.isfinite(current_raw).astype(np.float32)),
         static=torch.from_numpy(static),
     )
-
-
-def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
-    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split and
-    forecast the training days (out of sample)."""
-    path = run.forecast_npz(forecast)
-    made_by = f"cabbie forecast --run {run.root} --model {forecast}"
-    z = read_npz(path, ("pred", "role", "fold"), made_by=made_by)
-    pred, role = z["pred"], z["role"].astype(str)
-    if not np.array_equal(np.flatnonzero(role == "fit"), fit_days):
-        raise RunError(f"{path} was made on another split of days than {run.split_path}")
-    if (np.asarray(z["fold"])[np.isin(role, ("fit", "val"))] < 0).any():
-        raise RunError(
-            f"{path} forecasts the test days only (--folds 0), so a VIN has no forecast of its "
-            f"training days; run `{made_by} --folds 3`"
-        )
-    return np.asarray(pred)
-
-
-def fit_vehicle_maps(run: Run, fit_trips: np.ndarray, maps: TrafficMaps) -> np.ndarray:
-    """Return the TTM built from the moves of ``fit_trips`` only, on ``maps``' day axis."""
-    cfg = IngestConfig.from_dict(run.read_manifest()["config"])
-    ids = ",".join(str(int(i)) for i in fit_trips) or "NULL"
-    sub = build_ttm(connect(), run.moves, maps.grid, cfg, where=f"trip_id IN ({ids})")
-    return sub.on_days(maps.day)

@@ -34,6 +34,7 @@ from torch import nn
 from cabbie.errors import CabbieError
 from cabbie.forecast.store import READ_ERRORS, CheckpointError, load_torch, refused, save_torch
 from cabbie.grid import Grid
+from cabbie.known import CURRENT_MAPS, TRUE_CURRENT_MAPS, VEHICLE_RULE, Roles
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import (
@@ -45,24 +46,24 @@ from cabbie.run import (
     read_parquet,
     write_json,
 )
-from cabbie.vin.demos import VEHICLE_RULE, Demonstrations, Roles, load_vin_data
+from cabbie.vin.demos import Demonstrations, load_vin_data
 from cabbie.vin.model import (
     COST_K,
     COST_PLANNERS,
-    CURRENT_MAPS,
     PLANNERS,
     SOFT_Z_DOWN,
-    TRUE_CURRENT_MAPS,
     VINConfig,
     gather_logits,
     make_model,
 )
 from cabbie.vin.plots import FIG5, fig5_longest_trip
-from cabbie.vin.rewards import RewardMaps, model_inputs
+from cabbie.vin.rewards import InputFit, RewardMaps, model_inputs
 from cabbie.vin.route import route_success
 
 MODEL = "model.pt"
 CONFIG = "config.json"
+#: The fitted input transform (``vin.rewards.InputFit``), saved with the weights.
+INPUTS = "inputs.npz"
 METRICS = "metrics.json"
 LOG = "log.csv"
 CHECKPOINT = "checkpoint.pt"
@@ -549,10 +550,11 @@ def model_metrics(
     }
 
 
-def save_outputs(job: Job, fit: Fit, metrics: dict[str, Any]) -> None:
-    """Write model.pt, config.json, log.csv and metrics.json."""
+def save_outputs(job: Job, fit: Fit, inputs: InputFit, metrics: dict[str, Any]) -> None:
+    """Write model.pt, inputs.npz, config.json, log.csv and metrics.json."""
     out = job.out
     save_torch(out / MODEL, fit.model.state_dict())
+    inputs.save(out / INPUTS)
     config = {"kind": job.kind, "forecast": job.forecast, "split": job.split, **asdict(job.cfg)}
     if job.cfg.vin.planner == "soft":
         config["soft_z_down"] = SOFT_Z_DOWN  # the cost form it was trained with
@@ -619,7 +621,9 @@ def train(
     )
     job.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(job.cfg.seed)
-    rewards, demos, roles = load_vin_data(job.run, job.forecast, split=split, cfg=job.cfg.vin)
+    rewards, demos, roles, _, inputs = load_vin_data(
+        job.run, job.forecast, split=split, cfg=job.cfg.vin
+    )
     if not len(demos.of_role("fit")):
         raise RunError(f"{job.run.root}: no training demonstrations in the '{split}' split")
     fp = job.fingerprint()
@@ -627,7 +631,7 @@ def train(
     fit = start_fit(job, resume=resume)
     fit_epochs(job, fit, rewards, demos, progress)
     metrics = model_metrics(job, fit.model, rewards, demos, roles)
-    save_outputs(job, fit, metrics)
+    save_outputs(job, fit, inputs, metrics)
     draw_figure(job, fit.model, rewards, roles)
     job.run.mark_done(job.out, fp, name=job.name, split=split_info(roles))
     return metrics
@@ -681,6 +685,16 @@ def load_vin(model_dir: Path) -> tuple[nn.Module, dict[str, Any]]:
         raise refused(path, exc) from exc
     model.eval()
     return model, cfg
+
+
+def load_inputs(model_dir: Path, cfg: VINConfig) -> InputFit | None:
+    """Return the input transform saved with the VIN of ``RUN/vin/<name>`` (None for a model
+    trained before inputs.npz was written); ArtifactError naming the file if damaged."""
+    path = model_dir / INPUTS
+    if not path.exists():
+        return None
+    made_by = f"cabbie train --run {model_dir.parent.parent}"
+    return InputFit.load(path, static=cfg.planner in COST_PLANNERS, made_by=made_by)
 
 
 def trained_split(run: Path | Run) -> str:

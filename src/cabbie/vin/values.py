@@ -14,8 +14,8 @@ Gradients (:func:`soft_values`) come from the fixed point, not from the unrolled
 expected visits of each cell from the states whose values the loss reads: Ziebart's "forward
 pass") and returns ``lam * pi``. Memory is one value map per group, whatever the iterations.
 
-Hard values (:func:`costs_to_go`, :func:`rank_actions`) are shortest paths (SciPy Dijkstra)
-on the same cost maps: what a router following the learned costs does.
+Hard values (:func:`rank_actions`) are shortest paths (``cabbie.graph``) on the same cost
+maps: what a router following the learned costs does.
 """
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 from torch.nn import functional
 
+from cabbie.graph import grid_graph
+from cabbie.graph import rank_actions as rank_actions_on
 from cabbie.grid import DIRECTION_OFFSETS, DIRECTION_STEPS
 
 #: The value of a cell the destination cannot be reached from, and the cost of a move that is
@@ -192,24 +192,6 @@ def action_logits(
 # --- hard values: what a router on the learned costs does -------------------------------------
 
 
-def move_graph(cost: np.ndarray) -> csr_matrix:
-    """Return the sparse graph [node, node] of a cost map ``cost[8, R, C]`` (no edge where the
-    cost is not finite or not below ``BIG``)."""
-    _, rows, cols = cost.shape
-    d, r, c = np.nonzero(np.isfinite(cost) & (cost < BIG / 2))
-    nr, nc = r + DIRECTION_OFFSETS[d, 0], c + DIRECTION_OFFSETS[d, 1]
-    ok = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
-    n = rows * cols
-    w = cost[d, r, c][ok].astype(np.float64)
-    return csr_matrix((w, ((r * cols + c)[ok], (nr * cols + nc)[ok])), shape=(n, n))
-
-
-def costs_to_go(cost: np.ndarray, dests: np.ndarray) -> np.ndarray:
-    """Return [k, node]: the cheapest route cost from every node to ``dests[k]`` (inf: none)."""
-    out: np.ndarray = dijkstra(move_graph(cost).T.tocsr(), directed=True, indices=dests)
-    return out.reshape(len(dests), -1)
-
-
 def rank_actions(
     costs: np.ndarray,
     day: np.ndarray,
@@ -220,21 +202,9 @@ def rank_actions(
     k: int,
 ) -> np.ndarray:
     """Return [n, k]: at each state the ``k`` actions of least (move cost + cost to go) on
-    ``costs[day, slot]`` ([day, slot, 8, R, C]), best first; ties keep the direction order."""
-    _, _, _, rows, cols = costs.shape
-    out = np.zeros((len(day), k), dtype=np.int64)
-    steps = DIRECTION_OFFSETS.astype(np.int64)
-    key = np.ravel_multi_index((day, slot), costs.shape[:2])
-    for g in np.unique(key):
-        sel = np.flatnonzero(key == g)
-        cmap = costs[day[sel[0]], slot[sel[0]]]
-        dests, inv = np.unique(dest[sel], return_inverse=True)
-        to = costs_to_go(cmap, dests)
-        r, c = row[sel], col[sel]
-        nr, nc = r[:, None] + steps[None, :, 0], c[:, None] + steps[None, :, 1]
-        inside = (nr >= 0) & (nr < rows) & (nc >= 0) & (nc < cols)
-        nxt = np.where(inside, nr * cols + nc, 0)
-        move = cmap[:, r, c].T
-        q = np.where(inside & (move < BIG / 2), move + to[inv[:, None], nxt], np.inf)
-        out[sel] = np.argsort(q, axis=1, kind="stable")[:, :k]
-    return out
+    ``costs[day, slot]`` ([day, slot, 8, R, C]; ``BIG`` or more: no move), best first; ties
+    keep the direction order (``graph.rank_actions`` on the grid)."""
+    rows, cols = costs.shape[-2:]
+    usable = np.where(costs < BIG / 2, costs, np.inf)
+    node = row * cols + col
+    return rank_actions_on(grid_graph(rows, cols), usable, day, slot, node, dest, k)

@@ -17,48 +17,37 @@ scenario's future).
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from cabbie.errors import CabbieError
 from cabbie.grid import Grid
-from cabbie.maps import TrafficMaps, fill_blanks
-from cabbie.maxent.train import discover_maxent, load_model
-from cabbie.routing.routers import (
-    ROUTERS,
-    MaxEntRouter,
-    Queries,
-    Router,
-    Setting,
-    StaticDijkstra,
-    VINRouter,
-)
+from cabbie.known import Known, build_known
+from cabbie.maps import TrafficMaps
+from cabbie.routing.routers import ROUTERS, Queries, Router, Setting, scoring_maps
 from cabbie.run import Run
 from cabbie.simulate.sumo.loop import FloatArray, GridPlanner
 from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.truth import move_times
-from cabbie.vin.demos import load_vin_data
-from cabbie.vin.model import COST_PLANNERS, VINConfig
-from cabbie.vin.rewards import RewardMaps, RewardTransform, cost_inputs
-from cabbie.vin.train import discover_vins, load_vin, trained_split
-from cabbie.vin.values import BIG
+from cabbie.vin.train import discover_vins, trained_split
 
-#: The router factories that plan on a current map (or a forecast) and may drive in the loop;
-#: the oracle, the true-map Dijkstra and the recorded driver need what no driver has.
-LOOP_ROUTERS = ("vin", "maxent-irl", "dijkstra", "dijkstra-predicted")
+#: The factories the loop never drives: the recorded driver has no route for a new trip.
+NOT_DRIVEN = ("driver",)
 
 
 @dataclass(frozen=True)
 class LoopContext:
-    """What the routers of a run know, and the run's maps (the routers' days and slots)."""
+    """What the routers of a run know, the run's maps (the routers' days and slots) and the
+    factories' inputs."""
 
     setting: Setting
     maps: TrafficMaps
-    known_s: np.ndarray  # [day, slot, 8, R, C] the run's current maps (s, NaN: blank)
     gps_scale: float  # median GPS / truth of the fitting days' moves
+
+    @property
+    def known(self) -> Known:
+        return self.setting.known
 
 
 def loop_context(run: Run) -> LoopContext:
@@ -67,44 +56,33 @@ def loop_context(run: Run) -> LoopContext:
     if split != "days":
         raise CabbieError(f"{run.root}: the loop needs models trained on the split of days")
     maps = TrafficMaps.load(run.ttm)
-    rewards, _, _ = load_vin_data(run, None, split=split)
-    allowed = rewards.allowed.numpy()
-    known = fill_blanks(rewards.known_s, rewards.fit_days, allowed)
-    setting = Setting(
-        run=run,
-        grid=maps.grid,
-        split=split,
-        known=known,
-        score=known,
-        has_truth=False,
-        allowed=allowed,
-        fit_days=rewards.fit_days,
-        slot_start=float(maps.slot_start[0]),
-        slot_s=float(maps.slot_s),
-        recorded=[],
-    )
+    known = build_known(run, split, maps=maps)
     truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day)
-    gps, tru = maps.ttm[rewards.fit_days], truth[rewards.fit_days]
+    # The truth is handed over so that the routers that read it are built, and refused for
+    # what they declare (``loop_routers``), not for their names.
+    score, _ = scoring_maps(known.filled(maps.ttm), maps.ttm, truth.astype(np.float64))
+    setting = Setting(run=run, known=known, score=score, has_truth=True, recorded=[])
+    gps, tru = maps.ttm[known.fit_days], truth[known.fit_days]
     both = np.isfinite(gps) & np.isfinite(tru) & (tru > 0)
     scale = float(np.median(gps[both] / tru[both])) if both.any() else 1.0
-    return LoopContext(setting, maps, rewards.known_s, scale)
+    return LoopContext(setting, maps, scale)
 
 
 def loop_routers(ctx: LoopContext, names: list[str]) -> dict[str, Router]:
-    """Return the run's routers of the factories ``names`` by router name (a factory's first
-    router per method: one seed drives); CabbieError for a name the loop cannot drive or a
-    router the run has not trained."""
+    """Return the run's routers of the factories ``names`` by method (a factory's first router
+    per method: one seed drives); CabbieError for a name the loop cannot drive, a router that
+    reads the truth (``Router.uses_truth``: no driver has it) or one the run has not trained."""
     out: dict[str, Router] = {}
+    drivable = [n for n in ROUTERS if n not in NOT_DRIVEN]
     for name in names:
-        if name not in LOOP_ROUTERS:
-            raise CabbieError(
-                f"--router {name}: the loop drives one of {', '.join(LOOP_ROUTERS)}"
-                + ("" if name not in ROUTERS else " (the others need hindsight or records)")
-            )
+        if name not in drivable:
+            raise CabbieError(f"--router {name}: the loop drives one of {', '.join(drivable)}")
         found = ROUTERS[name](ctx.setting)
-        if not found:
-            raise CabbieError(f"--router {name}: {ctx.setting.run.root} has none trained")
-        for r in found:
+        honest = [r for r in found if not r.uses_truth]
+        if not honest:
+            why = "reads the truth (hindsight)" if found else "has none trained"
+            raise CabbieError(f"--router {name}: {ctx.setting.run.root} {why}")
+        for r in honest:
             out.setdefault(r.method, r)
     return out
 
@@ -116,15 +94,16 @@ def loop_map(grid: Grid, net: Network, tt: FloatArray, scale: float) -> np.ndarr
 
 def grid_planner(ctx: LoopContext, router: Router, day: int, net: Network) -> GridPlanner:
     """Return the loop's planner of ``router`` on day ``day`` (a position on the run's maps):
-    each call plans on the loop map of the last slot's edge times."""
-    live = _Live(ctx, router)
+    each call hands the router what it knows with the loop map of the last slot's edge times
+    as day ``day``'s current map from that slot on (``Known.with_current``)."""
+    n_slots = ctx.known.current.shape[1]
 
     def plan(
         slot: int, tt: FloatArray, origin: np.ndarray, dest: np.ndarray, t0: np.ndarray
     ) -> list[np.ndarray]:
         current = loop_map(ctx.maps.grid, net, tt, ctx.gps_scale)
-        slot = min(slot, ctx.known_s.shape[1] - 1)  # the drain may run past the last slot
-        r = live.with_current(day, slot, current)
+        slot = min(slot, n_slots - 1)  # the drain may run past the last slot
+        known = ctx.known.with_current(day, slot, current)
         n = len(origin)
         q = Queries(
             origin=origin.astype(np.int64),
@@ -133,61 +112,6 @@ def grid_planner(ctx: LoopContext, router: Router, day: int, net: Network) -> Gr
             slot=np.full(n, slot, dtype=np.int64),
             t0=t0,
         )
-        return r.plan(q)
+        return router.plan(q, known)
 
     return plan
-
-
-class _Live:
-    """One router and what it needs to be remade on another current map."""
-
-    def __init__(self, ctx: LoopContext, router: Router) -> None:
-        self.ctx, self.router = ctx, router
-        self.vin_cfg: VINConfig | None = None
-        self.transform: RewardTransform | None = None
-        self.maxent: torch.nn.Module | None = None
-        s = ctx.setting
-        if isinstance(router, VINRouter):
-            dirs = {d.name: d for ds in discover_vins(s.run).values() for d in ds}
-            _, cfg = load_vin(dirs[router.name])
-            self.vin_cfg = VINConfig(**cfg["vin"])
-            if self.vin_cfg.planner not in COST_PLANNERS:
-                self.transform = RewardTransform(blank=self.vin_cfg.blank, upper_quantile=0.99)
-                self.transform.fit(ctx.maps.ttm, s.fit_days)  # as ``vin.rewards.load_rewards``
-        elif isinstance(router, MaxEntRouter):
-            dirs = {d.name: d for d in discover_maxent(s.run)}
-            self.maxent, _ = load_model(dirs[router.name])
-
-    def with_current(self, day: int, slot: int, current: np.ndarray) -> Router:
-        """Return the router planning on ``current`` [8, R, C] as day ``day``'s map from
-        ``slot`` on."""
-        s, r = self.ctx.setting, self.router
-        known_s = self.ctx.known_s.copy()
-        known_s[day, slot:] = current[None]
-        filled = fill_blanks(known_s, s.fit_days, s.allowed)
-        if isinstance(r, StaticDijkstra) and r.method == "dijkstra":
-            return replace(r, maps=filled)
-        if isinstance(r, VINRouter):
-            return replace(r, rewards=self.rewards(r, known_s), clock_maps=filled)
-        if isinstance(r, MaxEntRouter) and self.maxent is not None:
-            costs = r.costs.copy()
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                c = self.maxent(
-                    torch.from_numpy(filled[day].astype(np.float32)),
-                    torch.from_numpy((~np.isfinite(known_s[day])).astype(np.float32)),
-                )
-            c_np = c.double().numpy()
-            costs[day] = np.where(c_np < BIG / 2, c_np, np.inf)
-            return replace(r, costs=costs)
-        return r  # the forecast's Dijkstra: no current map
-
-    def rewards(self, r: VINRouter, known_s: np.ndarray) -> RewardMaps:
-        """Return the VIN's inputs with ``known_s`` as its current maps."""
-        s, cfg = self.ctx.setting, self.vin_cfg
-        assert cfg is not None
-        if self.transform is not None:
-            cur = torch.from_numpy(self.transform.transform(known_s, s.grid))
-            return replace(r.rewards, current=cur, known_s=known_s)
-        new = cost_inputs(known_s, None, self.ctx.maps, s.fit_days, r.rewards.allowed, cfg, None)
-        return replace(r.rewards, current=new.current, observed=new.observed, known_s=known_s)

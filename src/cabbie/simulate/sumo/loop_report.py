@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from cabbie.evaluation.harness import label
 from cabbie.evaluation.report import Block, to_html, to_markdown
+from cabbie.routing.labels import label
 from cabbie.run import Run
 from cabbie.simulate.sumo.loop import BASELINES, EQUILIBRIUM, FREE_FLOW, SUMO
 

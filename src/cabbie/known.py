@@ -1,0 +1,260 @@
+"""What may be known at departure: the current maps (raw and filled), the forecasts, the allowed
+moves and the fitting days of a run under its split, built once by :func:`build_known`.
+
+Routers take a :class:`Known` at call time (``plan(queries, known)``), so the evaluation, the
+service and the closed loop hand over what a trip may know and never reach inside a router;
+the loop hands one whose current map is its own simulation's (:meth:`Known.with_current`).
+
+Two splits. ``days``: the run's one split of days (RUN/split.json, :meth:`cabbie.run.Run.split`,
+shared with the forecasts and the evaluation): trips of fitting days train, of validation days
+select the epoch, of test days are scored; the current map of slot s is that day's map of slot
+s - 1 (the last complete one). ``vehicles``: taxis are split by a stable hash of their id
+(CRC-32 % 5: 0 test, 1 validation, else fit), for one-slot data such as the T-Drive sample;
+every day is a fitting day, the current map is the slot's own map made from the fit taxis'
+moves only, and the one "forecast" is the mean over days of those maps (a historical prior).
+
+Neither the truth nor the maps of the slot being driven are in a ``Known``: routers that read
+them (the oracle, the true-map Dijkstras, the information ceilings) load them themselves and say
+so (``Router.uses_truth``).
+"""
+
+from __future__ import annotations
+
+import warnings
+import zlib
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field, replace
+from typing import Any, TypeVar, cast
+
+import numpy as np
+import pyarrow as pa
+
+from cabbie.db import connect
+from cabbie.errors import CabbieError
+from cabbie.graph import Graph, grid_graph
+from cabbie.grid import DIRECTION_OFFSETS, Grid
+from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.ttm import build_ttm
+from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
+from cabbie.run import Run, RunError, read_npz, read_parquet, read_split
+
+SPLITS = ("days", "vehicles")
+HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
+VEHICLE_RULE = "crc32(vehicle_id) % 5: 0 test, 1 val, else fit"
+ROLES = ("fit", "val", "test")
+#: The current maps a model may be given: "last" (what a trip knows) and the information
+#: ceilings, which read the slot's own trips or the truth.
+CURRENT_MAPS = ("last", "own", "true", "own-true")
+TRUE_CURRENT_MAPS = ("true", "own-true")
+#: A move the true current map blocks (a river) costs this many typical moves there.
+BLOCKED_MOVES = 50.0
+
+T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Roles:
+    """The role of every trip (fit / val / test, or none for a day without a role) and the days
+    whose statistics a model may be fitted on."""
+
+    split: str  # "days" or "vehicles"
+    trip: np.ndarray  # [row of trips.parquet] role
+    fit_days: np.ndarray  # positions on the maps' day axis
+
+    def counts(self) -> dict[str, int]:
+        """Return the number of trips of each role."""
+        return {r: int(np.sum(self.trip == r)) for r in ROLES}
+
+
+@dataclass(frozen=True, eq=False)
+class Known:
+    """What a trip may know when it departs, on the run's axes (days, slots, network)."""
+
+    grid: Grid
+    graph: Graph
+    split: str
+    day: np.ndarray  # the maps' dates
+    slot_start: np.ndarray  # seconds after local midnight of each slot's start
+    slot_s: float
+    tz: str
+    current_raw: np.ndarray  # [day, slot, 8, R, C] seconds known when the slot begins (NaN: none)
+    current: np.ndarray  # the same, filled (``maps.fill_blanks``; inf: no move)
+    allowed: np.ndarray  # [8, R, C] the usable moves (between cells some driver went to)
+    fit_days: np.ndarray  # the days fitting statistics come from
+    forecasts: dict[str, np.ndarray] = field(default_factory=dict)  # raw, by forecaster
+    #: Forecasters whose output exists but a router may not read (with the reason).
+    refused: dict[str, str] = field(default_factory=dict)
+    #: What routers derive from this knowledge (their inputs, filled forecasts), made once:
+    #: lives and dies with it, never copied into another Known.
+    _memo: dict[Hashable, Any] = field(default_factory=dict, init=False, repr=False)
+
+    @property
+    def first_slot_s(self) -> float:
+        return float(self.slot_start[0])
+
+    def predicted(self, name: str) -> np.ndarray:
+        """Return the raw predicted maps of forecaster ``name`` (seconds, NaN: none); under the
+        vehicle split the historical prior whatever the name. RunError if there is none."""
+        if self.split == "vehicles":
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed
+                return np.broadcast_to(np.nanmean(self.current_raw, axis=0), self.current.shape)
+        if name in self.forecasts:
+            return self.forecasts[name]
+        if name in self.refused:
+            raise RunError(self.refused[name])
+        raise RunError(f"no forecast {name!r} in this run: run `cabbie forecast --model {name}`")
+
+    def memo(self, key: Hashable, make: Callable[[], T]) -> T:
+        """Return what ``make`` returns, made once per ``key`` for this knowledge."""
+        if key not in self._memo:
+            self._memo[key] = make()
+        return cast(T, self._memo[key])
+
+    def filled(self, maps: np.ndarray) -> np.ndarray:
+        """Return ``maps`` filled the one way every router and score sees (``fill_blanks``)."""
+        return fill_blanks(maps, self.fit_days, self.allowed)
+
+    def with_current(self, day: int, slot: int, current: np.ndarray) -> Known:
+        """Return this knowledge with ``current`` [8, R, C] (seconds, NaN: none) as day
+        ``day``'s current map from slot ``slot`` on (the closed loop's own measurements)."""
+        raw = self.current_raw.copy()
+        raw[day, slot:] = current[None]
+        return replace(self, current_raw=raw, current=self.filled(raw))
+
+
+def vehicle_roles(vehicles: np.ndarray) -> np.ndarray:
+    """Return fit / val / test per vehicle id, from a stable hash of the id (CRC-32)."""
+    h = np.array([zlib.crc32(str(v).encode()) % HOLDOUT for v in vehicles])
+    return np.where(h == 0, "test", np.where(h == 1, "val", "fit"))
+
+
+def run_roles(run: Run, maps: TrafficMaps, trips: pa.Table, split: str) -> Roles:
+    """Return the roles of RUN's trips under ``split`` (see the module doc)."""
+    if split not in SPLITS:
+        raise CabbieError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
+    if split == "vehicles":
+        trip_role = vehicle_roles(trips["vehicle_id"].to_numpy(zero_copy_only=False))
+        return Roles(split, trip_role, np.arange(len(maps.day)))
+    days = read_split(run.split_path) if run.split_path.exists() else run.split(len(maps.day))
+    role = np.array(days.roles(len(maps.day)))
+    tday = maps.day_positions(trips["day"])
+    trip_role = np.where(tday >= 0, role[np.maximum(tday, 0)], "none")
+    return Roles(split, trip_role, np.array(days.fit, dtype=np.int64))
+
+
+def passable_cells(demos: pa.Table, maps: TrafficMaps) -> np.ndarray:
+    """Return [R, C]: the cells some demonstration leaves or ends in (the others are blocked)."""
+    visited = np.zeros((maps.grid.rows, maps.grid.cols), dtype=bool)
+    visited[demos["row"].to_numpy(), demos["col"].to_numpy()] = True
+    visited[demos["dest_row"].to_numpy(), demos["dest_col"].to_numpy()] = True
+    return visited
+
+
+def allowed_moves(passable: np.ndarray) -> np.ndarray:
+    """Return allowed[8, R, C]: the move stays on the map and joins two passable cells."""
+    rows, cols = passable.shape
+    out = np.zeros((8, rows, cols), dtype=bool)
+    for d, (dr, dc) in enumerate(DIRECTION_OFFSETS.tolist()):
+        r0, r1 = max(0, -dr), rows - max(0, dr)
+        c0, c1 = max(0, -dc), cols - max(0, dc)
+        out[d, r0:r1, c0:c1] = (
+            passable[r0 + dr : r1 + dr, c0 + dc : c1 + dc] & passable[r0:r1, c0:c1]
+        )
+    return out
+
+
+def current_maps(run: Run, maps: TrafficMaps, which: str) -> np.ndarray:
+    """Return the current map of every (day, slot) in seconds (NaN: no entry) under the split
+    of days: "last", the last complete slot's GPS map (slot 0 has none); "own", the slot's own
+    GPS map; "true", the last complete slot's true map (RUN/truth), a move the truth blocks
+    costing ``BLOCKED_MOVES`` typical moves (GPS where the truth has no day); "own-true", the
+    slot's own true map, so blocked: what the drivers see. All but "last" are information
+    ceilings. RunError for "true" and "own-true" on a run without truth."""
+    if which not in CURRENT_MAPS:
+        raise RunError(f"current map {which!r}: choose one of {', '.join(CURRENT_MAPS)}")
+    if which == "own":
+        return maps.ttm.astype(np.float64)
+    src = maps.ttm
+    if which in TRUE_CURRENT_MAPS:
+        if not run.has_truth:
+            raise RunError(f"{run.root} has no true maps (RUN/truth): --current {which} needs them")
+        truth = TrafficMaps.load(run.truth_ttm).on_days(maps.day)
+        covered = np.asarray(np.isfinite(truth).any(axis=(1, 2, 3, 4)))
+        blocked = np.where(np.isfinite(truth), truth, BLOCKED_MOVES * TYPICAL_S)
+        src = np.where(covered[:, None, None, None, None], blocked, maps.ttm)
+        if which == "own-true":
+            return src.astype(np.float64)
+    known = np.full(src.shape, np.nan)
+    known[:, 1:] = src[:, :-1]
+    return known
+
+
+def fit_vehicle_maps(run: Run, fit_trips: np.ndarray, maps: TrafficMaps) -> np.ndarray:
+    """Return the TTM built from the moves of ``fit_trips`` only, on ``maps``' day axis."""
+    cfg = IngestConfig.from_dict(run.read_manifest()["config"])
+    ids = ",".join(str(int(i)) for i in fit_trips) or "NULL"
+    sub = build_ttm(connect(), run.moves, maps.grid, cfg, where=f"trip_id IN ({ids})")
+    return sub.on_days(maps.day)
+
+
+def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
+    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split and
+    forecast the training days (out of sample)."""
+    path = run.forecast_npz(forecast)
+    made_by = f"cabbie forecast --run {run.root} --model {forecast}"
+    z = read_npz(path, ("pred", "role", "fold"), made_by=made_by)
+    pred, role = z["pred"], z["role"].astype(str)
+    if not np.array_equal(np.flatnonzero(role == "fit"), fit_days):
+        raise RunError(f"{path} was made on another split of days than {run.split_path}")
+    if (np.asarray(z["fold"])[np.isin(role, ("fit", "val"))] < 0).any():
+        raise RunError(
+            f"{path} forecasts the test days only (--folds 0), so a VIN has no forecast of its "
+            f"training days; run `{made_by} --folds 3`"
+        )
+    return np.asarray(pred)
+
+
+#: The columns of demos.parquet that passable cells and demonstrations are read from.
+DEMO_COLUMNS = ["trip_id", "day", "slot", "row", "col", "dest_row", "dest_col", "action"]
+
+
+def build_known(run: Run, split: str = "days", *, maps: TrafficMaps | None = None) -> Known:
+    """Return what RUN's trips may know at departure under ``split`` (see the module doc)."""
+    maps = maps or TrafficMaps.load(run.ttm)
+    trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
+    roles = run_roles(run, maps, trips, split)
+    allowed = allowed_moves(passable_cells(read_parquet(run.demos, DEMO_COLUMNS), maps))
+    if split == "days":
+        raw = current_maps(run, maps, "last")
+    else:
+        raw = fit_vehicle_maps(run, trips["trip_id"].to_numpy()[roles.trip == "fit"], maps)
+    forecasts, refused = {}, {}
+    if split == "days":
+        for path in sorted(run.forecast_root.glob("*/forecast.npz")):
+            name = path.parent.name
+            try:
+                pred = forecast_maps(run, name, roles.fit_days)
+            except RunError as exc:
+                refused[name] = str(exc)
+                continue
+            if pred.shape != maps.ttm.shape:
+                refused[name] = f"{path}: maps of shape {pred.shape}, not {maps.ttm.shape}"
+                continue
+            forecasts[name] = pred
+    grid = maps.grid
+    return Known(
+        grid=grid,
+        graph=grid_graph(grid.rows, grid.cols),
+        split=split,
+        day=maps.day,
+        slot_start=maps.slot_start,
+        slot_s=float(maps.slot_s),
+        tz=maps.tz,
+        current_raw=raw,
+        current=fill_blanks(raw, roles.fit_days, allowed),
+        allowed=allowed,
+        fit_days=roles.fit_days,
+        forecasts=forecasts,
+        refused=refused,
+    )
