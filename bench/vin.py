@@ -109,7 +109,7 @@ def _fresh_city(root: Path, cfg: CityConfig) -> Path:
 def _bench(run: Path, sizes: Sizes) -> None:
     torch.manual_seed(0)
     cfg = VINConfig(k=sizes.k)
-    rewards, demos, _roles = load_vin_data(Run(run), "ha", cfg=cfg)
+    rewards, demos, _roles, _, _ = load_vin_data(Run(run), "ha", cfg=cfg)
     rng = np.random.default_rng(0)
     batches = demo_batches(rewards, demos, demos.of_role("fit"), 64, rng)[: sizes.batches]
     model = make_model("double", cfg)

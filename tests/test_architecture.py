@@ -164,3 +164,48 @@ def test_the_checks_catch_a_cycle_and_an_upward_import() -> None:
             test_every_module_has_a_layer_and_imports_point_down()
     finally:
         globals()["_graph"] = globals_graph
+
+
+#: What the command line and the ingest must not pay for at import: `cabbie --help` starts in
+#: well under a second, and `cabbie ingest` loads no model stack.
+HEAVY = ("torch", "sklearn", "matplotlib")
+
+
+def _static_closure(module: str) -> set[str]:
+    """Return every top-level package imported at module level by ``module`` and, transitively,
+    by the cabbie modules it imports at module level (their parent packages included)."""
+    mods = _modules()
+    seen: set[str] = set()
+    third: set[str] = set()
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in mods:
+            continue
+        seen.add(name)
+        parts = name.split(".")
+        todo += [".".join(parts[:i]) for i in range(1, len(parts))]  # parent __init__ files
+        for node in mods[name].body:
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                targets = [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            else:
+                continue
+            for t in targets:
+                if t.startswith("cabbie"):
+                    todo.append(t)
+                else:
+                    third.add(t.split(".")[0])
+    return third
+
+
+@pytest.mark.parametrize("module", ["cabbie.cli", "cabbie.ingest.job"])
+def test_the_cli_and_the_ingest_import_no_model_stack(module: str) -> None:
+    heavy = sorted(set(HEAVY) & _static_closure(module))
+    assert not heavy, f"{module} imports {', '.join(heavy)} at module level (defer it in cli.py)"
+
+
+def test_the_closure_check_sees_heavy_imports() -> None:
+    assert "torch" in _static_closure("cabbie.vin.model")
+    assert "torch" in _static_closure("cabbie.evaluation.job")  # through cabbie modules

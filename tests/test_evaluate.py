@@ -15,20 +15,20 @@ from typer.testing import CliRunner
 
 from cabbie.cli import app
 from cabbie.errors import CabbieError
-from cabbie.routing.labels import label
 from cabbie.evaluation.job import evaluate, evaluate_done
 from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import Grid, direction_of
+from cabbie.known import BLOCKED_MOVES, current_maps
 from cabbie.maps import TYPICAL_S, TrafficMaps
 from cabbie.pipeline import PIPELINES, PipelineConfig, run_pipeline
+from cabbie.routing.labels import label
 from cabbie.routing.routers import ROUTERS, Queries, States
 from cabbie.run import Run, RunError
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.timezone import seconds_of_day
 from cabbie.vin.demos import load_vin_data
-from cabbie.vin.rewards import BLOCKED_MOVES, current_maps
 from cabbie.vin.train import load_vin, train
 
 pytestmark = pytest.mark.slow
@@ -262,7 +262,7 @@ def test_add_a_router_as_the_architecture_notes_say(
         and "| straight |" in (run / "report" / "report.md").read_text()
     )
     # Its top-1 is the share of test moves that head straight for the destination.
-    _, demos, _ = load_vin_data(Run(run), None)
+    _, demos, _, _, _ = load_vin_data(Run(run), None)
     test = demos.of_role("test")
     dr, dc = TrafficMaps.load(run / "ttm.npz").grid.cell(demos.dest[test])
     straight = direction_of(np.sign(dr - demos.row[test]), np.sign(dc - demos.col[test]))
@@ -283,12 +283,12 @@ def test_vehicle_split_keeps_test_taxis_out_of_the_maps(
 ) -> None:
     run = tmp_path / "veh"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("vin", "report", "forecast"))
-    rewards, demos, roles = load_vin_data(Run(run), None, split="vehicles")
+    _, demos, roles, known, _ = load_vin_data(Run(run), None, split="vehicles")
     assert set(np.unique(demos.role)) == {"fit", "val", "test"}
     share = np.mean(roles.trip == "test")
     assert 0.1 < share < 0.3
     full = TrafficMaps.load(run / "ttm.npz").ttm
-    assert np.isfinite(rewards.known_s).sum() < np.isfinite(full).sum()
+    assert np.isfinite(known.current_raw).sum() < np.isfinite(full).sum()
     train(run, "simple", split="vehicles", preset="demo", epochs=1, score_routes=False)
     train(
         run, "double", forecast="ha", split="vehicles", preset="demo", epochs=1, score_routes=False

@@ -23,10 +23,10 @@ from cabbie.forecast.models import PRESETS, Baseline, ForecastSettings, GPForeca
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
 from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster, parse_models
 from cabbie.forecast.store import CheckpointError
+from cabbie.known import forecast_maps
 from cabbie.run import HISTORY_DAYS, Run, RunError, SplitError, read_split, split_days
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
-from cabbie.vin.rewards import forecast_maps
 
 
 def test_split_is_by_whole_days_in_time_order() -> None:

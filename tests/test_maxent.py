@@ -15,7 +15,10 @@ import torch
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.graph import grid_graph, shortest_path
+from cabbie.graph import times_to as graph_times_to
 from cabbie.grid import DIRECTION_STEPS, Grid, direction_of
+from cabbie.known import build_known
 from cabbie.maps import TrafficMaps
 from cabbie.maxent.model import MaxEntConfig, MaxEntCost, MaxEntError, load_weights, save_weights
 from cabbie.maxent.train import (
@@ -23,10 +26,8 @@ from cabbie.maxent.train import (
     make_job,
     maxent_done,
     train_maxent,
-    trained_costs,
 )
-from cabbie.routing.graph import static_route, times_to
-from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, States
+from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, Setting, States, maxent_routers
 from cabbie.run import Run
 from cabbie.vin.values import (
     BIG,
@@ -36,12 +37,23 @@ from cabbie.vin.values import (
     soft_backup,
     soft_values,
 )
+from conftest import make_known
 
 ROWS, COLS = 5, 7
 START, GOAL = (2, 0), (2, 6)
 CORRIDOR = {(2, c) for c in range(1, 6)}  # row 2: fast on the GPS map, never driven along
 NORTH = [(2, 0), (1, 1), (0, 2), (0, 3), (0, 4), (1, 5), (2, 6)]
 SLOT0_S = 8 * 3600
+
+
+def times_to(tt: np.ndarray, dests: object = None) -> np.ndarray:
+    """Shortest times to ``dests`` on one grid map ``tt[8, R, C]`` (``cabbie.graph``)."""
+    return graph_times_to(grid_graph(*tt.shape[-2:]), tt, dests)  # type: ignore[arg-type]
+
+
+def static_route(tt: np.ndarray, origin: int, dest: int) -> list[int]:
+    """The fastest node sequence on one grid map ``tt[8, R, C]`` (``cabbie.graph``)."""
+    return shortest_path(grid_graph(*tt.shape[-2:]), tt, origin, dest)
 
 
 def _map() -> np.ndarray:
@@ -102,8 +114,9 @@ def corridor(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:  # 
     return run, train_maxent(run, cfg=FAST)
 
 
-def _route(costs: np.ndarray, day: int = 4) -> list[tuple[int, int]]:
-    router = MaxEntRouter("maxent-irl", costs, np.isfinite(costs[0, 0]))
+def _route(run: Path, day: int = 4) -> list[tuple[int, int]]:
+    known = build_known(Run(run), "days")
+    (router,) = maxent_routers(Setting(Run(run), known, None, False, []))
     q = Queries(
         origin=np.array([START[0] * COLS + START[1]]),
         dest=np.array([GOAL[0] * COLS + GOAL[1]]),
@@ -111,7 +124,7 @@ def _route(costs: np.ndarray, day: int = 4) -> list[tuple[int, int]]:
         slot=np.array([1]),
         t0=np.array([SLOT0_S + 1300.0]),
     )
-    (nodes,) = router.plan(q)
+    (nodes,) = router.plan(q, known)
     return [divmod(int(n), COLS) for n in nodes]
 
 
@@ -120,7 +133,7 @@ def test_learned_costs_route_around_a_corridor_the_drivers_avoid(corridor: tuple
     raw = np.nan_to_num(_map(), nan=np.inf)
     plain = [divmod(n, COLS) for n in static_route(raw, START[0] * COLS, GOAL[0] * COLS + 6)]
     assert set(plain[1:-1]) <= CORRIDOR  # Dijkstra on the raw times takes the corridor ...
-    learned = _route(trained_costs(run, "days")["maxent-irl"])
+    learned = _route(run)
     assert learned == NORTH  # ... the learned costs drive like the drivers
     log = (run / "maxent" / "maxent-irl" / "log.csv").read_text().splitlines()
     start = dict(zip(log[0].split(","), log[1].split(","), strict=True))
@@ -233,7 +246,14 @@ def test_plans_always_end_at_the_destination_on_a_connected_map() -> None:
     rows, cols = 6, 8
     valid = Grid(0, 0, 1, 1, rows=rows, cols=cols).valid_moves()
     costs = np.where(valid, rng.uniform(2.3, 30.0, size=(2, 3, 8, rows, cols)), np.inf)
-    router = MaxEntRouter("maxent-irl", costs, valid)
+    costs = costs.astype(np.float32).astype(np.float64)  # what a model's float32 costs give
+
+    class Given(torch.nn.Module):  # a "model" whose costs are its inputs' current maps
+        def forward(self, times: torch.Tensor, blank: torch.Tensor) -> torch.Tensor:
+            return times
+
+    router = MaxEntRouter("maxent-irl", Given())
+    known = make_known(costs, allowed=valid)
     n = 200
     q = Queries(
         origin=rng.integers(0, rows * cols, n),
@@ -242,7 +262,7 @@ def test_plans_always_end_at_the_destination_on_a_connected_map() -> None:
         slot=rng.integers(0, 3, n),
         t0=np.full(n, SLOT0_S + 100.0),
     )
-    for o, d, path in zip(q.origin, q.dest, router.plan(q), strict=True):
+    for o, d, path in zip(q.origin, q.dest, router.plan(q, known), strict=True):
         assert path[0] == o and path[-1] == d
         (r, c) = np.divmod(path, cols)
         assert (np.maximum(np.abs(np.diff(r)), np.abs(np.diff(c))) == 1).all()
@@ -251,7 +271,7 @@ def test_plans_always_end_at_the_destination_on_a_connected_map() -> None:
     s = States(day=q.day, slot=q.slot, row=r, col=c, dest=q.dest)
     away = q.origin != q.dest
     want = rank_actions(costs, s.day, s.slot, s.row, s.col, s.dest, 2)
-    np.testing.assert_array_equal(router.rank(s, 2)[away], want[away])
+    np.testing.assert_array_equal(router.rank(s, known, 2)[away], want[away])
 
 
 def test_stage_fingerprint_registry_and_clear_errors(corridor: tuple) -> None:  # type: ignore[type-arg]

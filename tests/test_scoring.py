@@ -2,22 +2,42 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from itertools import pairwise
+
 import numpy as np
 import pytest
 
 from cabbie.evaluation.scoring import mean_std, paired_bootstrap, route_times
+from cabbie.graph import grid_graph
+from cabbie.graph import times_to as graph_times_to
 from cabbie.grid import DIRECTION_STEPS
 from cabbie.maps import fill_blanks
-from cabbie.routing.graph import route_time, times_to
 from cabbie.routing.routers import (
+    CurrentDijkstra,
     Queries,
     RecordedDriver,
     States,
-    StaticDijkstra,
     TimeDependentOracle,
 )
+from conftest import make_known
 
 R = C = 6
+
+
+def times_to(tt: np.ndarray, dests: list[int]) -> np.ndarray:
+    return graph_times_to(grid_graph(R, C), tt, dests)
+
+
+def route_time(
+    maps: np.ndarray, slot_of: Callable[[float], int], nodes: list[int], t0: float, cols: int
+) -> float:
+    """A plain reference: drive ``nodes`` from ``t0``, each move on its starting slot's map."""
+    t = t0
+    for a, b in pairwise(nodes):
+        (ra, ca), (rb, cb) = divmod(a, cols), divmod(b, cols)
+        t += float(maps[slot_of(t), DIRECTION_STEPS.index((rb - ra, cb - ca)), ra, ca])
+    return t
 
 
 def _maps(days: int = 2, slots: int = 3, seed: int = 0) -> np.ndarray:
@@ -127,7 +147,7 @@ def test_dijkstra_policy_ranks_its_own_route_first() -> None:
     n = len(rows)
     zero = np.zeros(n, dtype=np.int64)
     states = States(zero, zero, np.array(rows), np.array(cols), np.full(n, dest))
-    top = StaticDijkstra("dijkstra", maps, allowed).rank(states, 2)
+    top = CurrentDijkstra().rank(states, make_known(maps, allowed=allowed), 2)
     assert top.shape == (n, 2)
     assert (top[:, 0] == best).all() and (top[:, 1] == worst).all()
 
@@ -137,9 +157,9 @@ def test_static_dijkstra_is_optimal_on_its_map_and_the_oracle_on_changing_maps()
     maps[0, 1:] *= 3.0  # later slots are slow: planning on slot 0 underestimates
     origins, dests = [0, 7, 30, 12], [35, 28, 5, 23]
     cases = _queries(origins, dests, [0] * 4, [0.0] * 4)
-    allowed = np.ones((8, R, C), dtype=bool)
-    static = StaticDijkstra("dijkstra", maps, allowed).plan(cases)
-    oracle = TimeDependentOracle(maps, 0.0, 100.0).plan(cases)
+    known = make_known(maps, slot_s=100.0)
+    static = CurrentDijkstra().plan(cases, known)
+    oracle = TimeDependentOracle(maps).plan(cases, known)
     ok = np.ones(4, dtype=bool)
     kw = {"slot_start": 0.0, "slot_s": 100.0, "ok": ok}
     t_fixed = route_times(maps, static, cases.day, cases.t0, fixed_slot=cases.slot, **kw)
@@ -151,8 +171,8 @@ def test_static_dijkstra_is_optimal_on_its_map_and_the_oracle_on_changing_maps()
         [p[-1] == d for p, d in zip(oracle, dests, strict=True)]
     )
     recorded = [np.array([o, d]) for o, d in zip(origins, dests, strict=True)]
-    assert RecordedDriver(recorded).plan(cases) is recorded
-    assert TimeDependentOracle(maps, 0.0, 100.0).rank(States(*[np.zeros(1, int)] * 5), 2) is None
+    assert RecordedDriver(recorded).plan(cases, known) is recorded
+    assert TimeDependentOracle(maps).rank(States(*[np.zeros(1, int)] * 5), known, 2) is None
 
 
 def test_paired_bootstrap_and_mean_std() -> None:

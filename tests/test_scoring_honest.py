@@ -11,11 +11,10 @@ import pyarrow as pa
 import pytest
 
 from cabbie.evaluation.cases import Cases, cut_path, simulated_trip
-from cabbie.evaluation.harness import Harness, PerCase, scoring_maps
+from cabbie.evaluation.harness import Harness, PerCase
 from cabbie.evaluation.job import summarize
 from cabbie.evaluation.scoring import (
     CAUSES,
-    never_seen,
     regret_causes,
     regret_stats,
     revisits,
@@ -23,7 +22,9 @@ from cabbie.evaluation.scoring import (
     route_times,
 )
 from cabbie.grid import Grid, direction_of
-from cabbie.maps import TrafficMaps
+from cabbie.maps import TrafficMaps, never_seen
+from cabbie.routing.routers import scoring_maps
+from conftest import make_known
 
 R = C = 3
 EAST, SOUTH = int(direction_of(0, 1)), int(direction_of(1, 0))
@@ -72,13 +73,10 @@ def _harness(truth: np.ndarray | None, ttm: np.ndarray, paths: list[np.ndarray])
         demos=None,  # type: ignore[arg-type]  # times() never reads them
         test_demos=np.zeros(0, dtype=np.int64),
         gps=gps,
-        known=gps,
+        known=make_known(gps),
         score=score,
         truth=truth,
         blocked=blocked,
-        allowed=np.ones((8, R, C), dtype=bool),
-        fit_days=np.zeros(1, dtype=np.int64),
-        split="days",
     )
 
 

@@ -30,7 +30,7 @@ from cabbie.maxent.train import train_maxent
 from cabbie.routing.routers import DRIVER, Queries
 from cabbie.serve.app import create_app, field_name
 from cabbie.serve.schemas import MAX_BATCH
-from cabbie.serve.service import HINDSIGHT, Service, load_service, time_routes
+from cabbie.serve.service import Service, load_service
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.vin.train import train
@@ -136,7 +136,7 @@ def test_routes_are_the_routers_own_plans_timed_as_the_evaluation_times(
         res = client.post("/route", json=body(served, method=method))
         assert res.status_code == 200, res.text
         p = res.json()["features"][0]["properties"]
-        path = served.routers[served.methods[method].models[0]].plan(q)[0]
+        path = served.routers[served.methods[method].models[0]].plan(q, served.known)[0]
         cols = served.grid.cols
         assert [m["cell"] for m in p["moves"]] == [list(divmod(int(v), cols)) for v in path[:-1]]
         timed = route_times(
@@ -150,45 +150,6 @@ def test_routes_are_the_routers_own_plans_timed_as_the_evaluation_times(
         )
         if p["reached"]:
             assert p["eta_s"] == pytest.approx(float(timed.seconds[0]), abs=0.05)
-
-
-def test_time_routes_times_each_move_in_the_slot_it_starts_in() -> None:
-    maps = np.zeros((1, 3, 8, 1, 3))
-    e = DIRECTION_NAMES.index("E")
-    maps[0, 0, e] = 700.0  # slot 0 (starting at 0 s, 1,000 s long): 700 s a move east
-    maps[0, 1, e] = 50.0  # slot 1: 50 s
-    t = time_routes(maps, [np.array([0, 1, 2]), np.array([1])], np.zeros(2, int), np.zeros(2),
-                    slot_start=0.0, slot_s=1000.0)  # fmt: skip
-    # The first move starts at 0 (slot 0, 700 s), the second at 700 (slot 0 still: 700 s).
-    assert t.eta.tolist() == [1400.0, 0.0]
-    assert t.slot[0].tolist() == [0, 0] and t.direction[0].tolist() == [e, e]
-    # From 400 s the second move starts at 1,100 s, in slot 1 (50 s).
-    t = time_routes(maps, [np.array([0, 1, 2])], np.zeros(1, int), np.array([400.0]),
-                    slot_start=0.0, slot_s=1000.0)  # fmt: skip
-    assert t.slot[0].tolist() == [0, 1] and t.eta.tolist() == [750.0]
-
-
-def test_time_routes_clips_slots_and_reads_slot_0_after_a_blocked_move() -> None:
-    maps = np.full((2, 3, 8, 1, 4), 10.0)
-    e = DIRECTION_NAMES.index("E")
-    maps[1, :, e] = [[[100.0, 200.0, 300.0, 400.0]]] * 3  # day 1: per cell
-    maps[1, 2, e, 0, 1] = 900.0  # the last slot
-    maps[0, 0, e, 0, 1] = np.inf  # day 0: a blocked move out of cell 1
-    path = np.array([0, 1, 2, 3])
-    # Slots of 1,000 s from 2,000 s. Before the first slot, every move reads slot 0.
-    t = time_routes(maps, [path], np.array([1]), np.array([-5000.0]), slot_start=2000.0,
-                    slot_s=1000.0)  # fmt: skip
-    assert t.slot[0].tolist() == [0, 0, 0] and t.eta.tolist() == [600.0]
-    # From 4,900 s (slot 2) the clock passes the last slot's end (5,000 s): clipped to slot 2.
-    t = time_routes(maps, [path], np.array([1]), np.array([4900.0]), slot_start=2000.0,
-                    slot_s=1000.0)  # fmt: skip
-    assert t.slot[0].tolist() == [2, 2, 2] and t.eta.tolist() == [1300.0]
-    # A blocked move makes the clock infinite: the moves after it read slot 0, the ETA is inf.
-    t = time_routes(maps, [path, path[:2]], np.array([0, 0]), np.array([2000.0, 2000.0]),
-                    slot_start=2000.0, slot_s=1000.0)  # fmt: skip
-    assert t.seconds[0].tolist() == [10.0, np.inf, 10.0] and t.slot[0].tolist() == [0, 0, 0]
-    assert t.eta.tolist() == [np.inf, 10.0]
-    assert t.direction[1].tolist() == [e, -1, -1] and np.isnan(t.seconds[1, 1:]).all()
 
 
 def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
@@ -208,23 +169,20 @@ def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
         return plain(self, req)
 
     monkeypatch.setattr(Service, "route", route)
-    assert served.inline == {
-        "dijkstra",
-        "dijkstra-true-map",
-        "dijkstra-true-last",
-        "td-oracle",
-        "maxent-irl",
-    }
+    # What each router declares (``Router.plans``), never a list of classes: the numba searches
+    # plan inline; MaxEnt IRL (its costs come from a torch model) and the VINs on a thread.
+    assert served.inline == {"dijkstra", "dijkstra-true-map", "dijkstra-true-last", "td-oracle"}
     asked = [
         ("dijkstra", []),
-        ("maxent-irl", ["td-oracle"]),
+        ("dijkstra", ["td-oracle"]),
+        ("maxent-irl", []),
         ("simple-vin", []),
         ("dijkstra", ["simple-vin"]),
     ]
     for method, compare in asked:
         res = client.post("/route", json=body(served, method=method, compare=compare))
         assert res.status_code == 200, res.text
-    assert on_loop == [True, True, False, False]
+    assert on_loop == [True, True, False, False, False]
 
 
 def test_default_method_is_the_best_fair_method_of_the_report(
@@ -234,7 +192,7 @@ def test_default_method_is_the_best_fair_method_of_the_report(
     fair = {
         m: (v["all"]["success"]["mean"], -v["all"]["regret"]["mean"])
         for m, v in results.items()
-        if m in served.methods and m not in HINDSIGHT
+        if m in served.methods and not served.methods[m].hindsight
     }
     assert served.default == max(fair, key=lambda m: fair[m])
     listed = client.get("/methods").json()
@@ -243,7 +201,8 @@ def test_default_method_is_the_best_fair_method_of_the_report(
     assert DRIVER not in names and "driver-true" not in names  # no route for a new trip
     assert {"dijkstra", "maxent-irl", "simple-vin", "td-oracle"} <= set(names)
     flags = {m["method"]: m["hindsight"] for m in listed["methods"]}
-    assert flags["td-oracle"] and flags["dijkstra-true-map"] and not flags["dijkstra"]
+    assert flags["td-oracle"] and flags["dijkstra-true-map"] and flags["dijkstra-true-last"]
+    assert not flags["dijkstra"] and not flags["maxent-irl"] and not flags["simple-vin"]
     assert [m["default"] for m in listed["methods"]].count(True) == 1
 
 
@@ -340,7 +299,7 @@ def test_routes_batch_equals_one_router_plan_and_single_routes(
         np.array([served.maps.slot_of(t) for t in t0]),
         t0,
     )
-    plans = served.routers["dijkstra"].plan(q)
+    plans = served.routers["dijkstra"].plan(q, served.known)
     assert [r["cells"] for r in out["routes"]] == [p.tolist() for p in plans]
     for i in (0, 5, 17):
         one = client.post(
@@ -382,7 +341,7 @@ def test_maps_are_the_current_and_predicted_maps_per_cell(
     client: TestClient, served: Service
 ) -> None:
     day = served.day_index[date.fromisoformat(DAY)]
-    for kind, maps in (("current", served.known), ("predicted", served.predicted)):
+    for kind, maps in (("current", served.known.current), ("predicted", served.predicted)):
         res = client.get(f"/maps/{DAY}/4", params={"kind": kind})
         assert res.status_code == 200, res.text
         fc = res.json()
@@ -397,7 +356,7 @@ def test_maps_are_the_current_and_predicted_maps_per_cell(
         lon, lat = served.grid.cell_center(r, c)
         assert np.mean([p[0] for p in ring[:4]]) == pytest.approx(lon)
         assert np.mean([p[1] for p in ring[:4]]) == pytest.approx(lat)
-    assert not np.allclose(served.known, served.predicted)  # two different maps
+    assert not np.allclose(served.known.current, served.predicted)  # two different maps
     assert client.get("/maps/2026-03-14/4").status_code == 404
     res = client.get(f"/maps/{DAY}/36")
     assert res.status_code == 404 and res.json()["message"].startswith("slot:")

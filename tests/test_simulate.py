@@ -8,8 +8,8 @@ import pytest
 from scipy.sparse.csgraph import connected_components
 
 from cabbie.errors import CabbieError
+from cabbie.graph import grid_graph
 from cabbie.maps import TrafficMaps
-from cabbie.routing.graph import move_graph
 from cabbie.simulate.city import CityConfig, build_city, congestion, day_factors, true_maps
 from cabbie.simulate.report import headroom
 from cabbie.simulate.scenario import generate, simulate_city
@@ -22,7 +22,7 @@ def test_layout_has_roads_barriers_and_one_connected_network(size: tuple[int, in
     assert city.passable.shape == size and 0.05 < (~city.passable).mean() < 0.3
     river = round(0.62 * (rows - 1))
     assert (~city.passable[river]).sum() >= cols // 3 and city.passable[river].any()  # bridges
-    g = move_graph(np.where(np.isfinite(city.free), city.free, np.nan))
+    g = grid_graph(*city.free.shape[1:]).matrix(city.free)
     _n, labels = connected_components(g, directed=True, connection="strong")
     assert len(set(labels[city.passable.ravel()])) == 1  # every open cell reaches every other
     # Blocked cells have no moves; arterials are faster than local streets.

@@ -14,9 +14,10 @@ from typer.testing import CliRunner
 from cabbie.cli import app
 from cabbie.forecast.job import run_forecast
 from cabbie.forecast.store import CheckpointError
+from cabbie.graph import grid_graph
+from cabbie.graph import times_to as graph_times_to
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.maps import TrafficMaps
-from cabbie.routing.graph import times_to
 from cabbie.run import Run, RunError, read_split
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
@@ -37,6 +38,11 @@ from cabbie.vin.train import (
 
 ROWS = COLS = 7
 GRID = Grid(0.0, 0.0, 1.0, 1.0, rows=ROWS, cols=COLS)
+
+
+def times_to(tt: np.ndarray, dests: object = None) -> np.ndarray:
+    """Shortest times to ``dests`` on one grid map ``tt[8, R, C]`` (``cabbie.graph``)."""
+    return graph_times_to(grid_graph(*tt.shape[-2:]), tt, dests)  # type: ignore[arg-type]
 
 
 def _world(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -92,8 +98,6 @@ def _triads(
         allowed=allowed,
         grid=GRID,
         dest_reward=VINConfig.dest_reward,
-        known_s=tt[None, None],
-        fit_days=np.array([0]),
     )
     demos = Demonstrations(
         day=np.array(day),
@@ -268,7 +272,7 @@ def test_days_come_from_the_runs_split_not_a_forecast(small_city: Path, tmp_path
     run = tmp_path / "run"
     shutil.copytree(small_city, run, ignore=shutil.ignore_patterns("vin", "forecast"))
     Run(run).split_path.unlink(missing_ok=True)
-    _, demos, roles = load_vin_data(Run(run), None)  # a simple VIN needs no forecast
+    _, demos, roles, _, _ = load_vin_data(Run(run), None)  # a simple VIN needs no forecast
     split = read_split(Run(run).split_path)  # ... and writes the run's split when it has none
     maps = TrafficMaps.load(run / "ttm.npz")
     assert list(roles.fit_days) == list(split.fit)

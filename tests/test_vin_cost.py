@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 import torch
 
+from cabbie.graph import grid_graph, shortest_path
+from cabbie.graph import times_to as graph_times_to
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.maps import TYPICAL_S
-from cabbie.routing.graph import static_route, times_to
 from cabbie.vin.demos import Demonstrations
 from cabbie.vin.model import (
     COST_FEATURES,
@@ -32,6 +33,16 @@ CFG = VINConfig(planner="cost", k=200, shape=(ROWS, COLS))
 CFGS = {p: VINConfig(planner=p, k=200, shape=(ROWS, COLS)) for p in ("cost", "soft")}
 
 
+def times_to(tt: np.ndarray, dests: object = None) -> np.ndarray:
+    """Shortest times to ``dests`` on one grid map ``tt[8, R, C]`` (``cabbie.graph``)."""
+    return graph_times_to(grid_graph(*tt.shape[-2:]), tt, dests)  # type: ignore[arg-type]
+
+
+def static_route(tt: np.ndarray, origin: int, dest: int) -> list[int]:
+    """The fastest node sequence on one grid map ``tt[8, R, C]`` (``cabbie.graph``)."""
+    return shortest_path(grid_graph(*tt.shape[-2:]), tt, origin, dest)
+
+
 def _world(seed: int) -> tuple[np.ndarray, np.ndarray]:
     """A dense random map in seconds [8, R, C] (inf: not allowed) with a wall, and the mask."""
     rng = np.random.default_rng(seed)
@@ -51,8 +62,6 @@ def _inputs(tt: np.ndarray, allowed: np.ndarray) -> RewardMaps:
         allowed=torch.from_numpy(allowed),
         grid=GRID,
         dest_reward=CFG.dest_reward,
-        known_s=tt[None, None],
-        fit_days=np.array([0]),
         observed=torch.ones(1, 1, 8, ROWS, COLS),
         static=torch.zeros(8 * (COST_FEATURES - 1), ROWS, COLS),
     )
@@ -118,8 +127,6 @@ def test_a_paper_vin_at_its_initialisation_is_not_dijkstra() -> None:
         allowed=rewards.allowed,
         grid=GRID,
         dest_reward=10.0,
-        known_s=rewards.known_s,
-        fit_days=rewards.fit_days,
     )
     rng = np.random.default_rng(3)
     nodes = np.flatnonzero(allowed.any(axis=0).ravel())
