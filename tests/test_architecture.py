@@ -36,9 +36,10 @@ LAYERS: list[tuple[str, ...]] = [
     ("cabbie.summary",),
     ("cabbie.pipeline",),
     ("cabbie.serve",),
-    ("cabbie.cli",),
+    ("cabbie.cli", "cabbie.entry"),
 ]
-DEFERRED_OK = {"cabbie.cli"}
+#: cli.py defers heavy imports; entry.py defers cli itself, to catch Ctrl-C while it loads.
+DEFERRED_OK = {"cabbie.cli", "cabbie.entry"}
 
 
 def _module_name(path: Path) -> str:

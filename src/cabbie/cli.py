@@ -30,7 +30,7 @@ from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, p
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import READERS, parse_columns, reader_for
 from cabbie.pipeline import EXPERIMENTS, PIPELINES, run_pipeline
-from cabbie.run import RunError, read_manifest
+from cabbie.run import RunError, claim_run, read_manifest
 from cabbie.summary import print_summary
 
 console = Console()
@@ -66,6 +66,7 @@ def _minutes(seconds: float) -> str:
 
 
 app.add_typer(simulate_app, name="simulate")
+_FORCE_HELP = "Replace a run of another kind or other settings in OUT (refused without it)."
 
 
 def _ingest(req: IngestRequest, *, force: bool) -> None:
@@ -157,7 +158,10 @@ def ingest(
             "read every matching file. Without it, INPUT is one path read literally.",
         ),
     ] = False,
-    force: Annotated[bool, typer.Option("--force", help="Redo every stage.")] = False,
+    force: Annotated[
+        bool,
+        typer.Option("--force", help="Redo every stage (and ingest over a simulated city's run)."),
+    ] = False,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
     cfg = IngestConfig(
@@ -183,6 +187,7 @@ def ingest(
         cfg=cfg,
         glob=glob,
     )
+    claim_run(out, "ingest", None, force=force)
     _ingest(req, force=force)
 
 
@@ -225,10 +230,12 @@ def simulate_city_cmd(
     no_report: Annotated[
         bool, typer.Option("--no-report", help="Skip the scenario report.")
     ] = False,
+    force: Annotated[bool, typer.Option("--force", help=_FORCE_HELP)] = False,
 ) -> None:
     """Simulate the built-in city: GPS fixes and true maps, ingested into RUN, with a report."""
     _simulate_city(
         out,
+        force=force,
         days=days,
         trips_per_day=trips_per_day,
         grid=grid,
@@ -239,7 +246,9 @@ def simulate_city_cmd(
     )
 
 
-def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
+def _simulate_city(
+    out: Path, *, report: bool = True, force: bool = False, **kwargs: object
+) -> None:
     from cabbie.grid import parse_size
     from cabbie.simulate.city import CityConfig
     from cabbie.simulate.scenario import simulate_city
@@ -249,7 +258,7 @@ def _simulate_city(out: Path, *, report: bool = True, **kwargs: object) -> None:
     if cfg.days < 1 or cfg.trips_per_day < 1:
         raise CabbieError(f"--days {cfg.days} and --trips-per-day {cfg.trips_per_day} must be >= 1")
     with _bars() as tick:
-        summary = simulate_city(cfg, out, progress=tick, report=report)
+        summary = simulate_city(cfg, out, progress=tick, report=report, force=force)
     console.print(
         f"simulated {summary['trips']:,} trips, {summary['fixes']:,} GPS fixes over "
         f"{cfg.days} weekdays ({summary['seconds']:.1f} s); truth in {out / 'truth'}"
@@ -271,6 +280,7 @@ def simulate_sumo_cmd(
     background: Annotated[int, typer.Option(help="Background vehicles a day.")] = 44000,
     fares: Annotated[int, typer.Option(help="Taxi fares (the demonstrations) a day.")] = 2400,
     grid: Annotated[str, typer.Option(help="ROWSxCOLS over the built-in city's bbox.")] = "20x20",
+    force: Annotated[bool, typer.Option("--force", help=_FORCE_HELP)] = False,
 ) -> None:
     """Simulate a SUMO city (needs the `sumo` extra): taxi GPS and true maps, ingested into RUN;
     days already simulated in RUN with the same settings are kept."""
@@ -291,7 +301,9 @@ def simulate_sumo_cmd(
         grid_size=parse_size(grid),
     )
     with _bars() as tick:
-        s = simulate_sumo(cfg, out, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))
+        s = simulate_sumo(
+            cfg, out, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"), force=force
+        )
     console.print(
         f"simulated {s['fares']:,} taxi fares ({s['fixes']:,} GPS fixes) among "
         f"{s['background_vehicles']:,} background vehicles over {days} weekdays, {s['model']}: "
@@ -760,15 +772,19 @@ def serve(
     OpenAPI at /docs) and the map page at /. Models load once, before the server listens."""
     import uvicorn
 
-    from cabbie.serve.app import create_app
+    from cabbie.serve.app import create_app, listen
     from cabbie.serve.service import load_service
 
-    service = load_service(run, threads=threads)
-    err.print(
-        f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
-        f"{service.default}); Ctrl-C stops"
-    )
-    uvicorn.run(create_app(service), host=host, port=port, log_level="warning")
+    sock = listen(host, port)  # before loading: a port in use is refused at once
+    with sock:
+        service = load_service(run, threads=threads)
+        port = sock.getsockname()[1]
+        err.print(
+            f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
+            f"{service.default}); Ctrl-C stops"
+        )
+        config = uvicorn.Config(create_app(service), log_level="warning")
+        uvicorn.Server(config).run(sockets=[sock])
 
 
 def main() -> None:

@@ -172,6 +172,10 @@ class Grid:
         return (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
 
 
+#: The most cells a grid may have (256 x 256): a day of 36 slots of its maps is ~75 MB already.
+MAX_CELLS = 65_536
+
+
 def parse_size(size: str) -> tuple[int, int]:
     """Parse ``ROWSxCOLS`` (or a single number for a square grid) into (rows, cols)."""
     parts = size.lower().split("x")
@@ -183,6 +187,11 @@ def parse_size(size: str) -> tuple[int, int]:
         nums = nums * 2
     if len(nums) != 2 or min(nums) < 2:
         raise GridError(f"--grid {size!r} must look like 20x20 (rows x cols, each >= 2)")
+    if nums[0] * nums[1] > MAX_CELLS:
+        raise GridError(
+            f"--grid {size}: {nums[0] * nums[1]:,} cells; at most {MAX_CELLS:,} (the maps hold "
+            "8 traverse times per cell, slot and day)"
+        )
     return nums[0], nums[1]
 
 

@@ -84,7 +84,9 @@ class TrafficMaps:
     def load(cls, path: Path) -> TrafficMaps:
         """Return the maps written by :meth:`save`; ArtifactError naming ``path`` if it is missing,
         damaged or its arrays do not fit together."""
-        z = read_npz(path, _KEYS, made_by="cabbie ingest")
+        # The true maps are a simulator's (RUN/truth/), the others the ingest's.
+        made_by = "cabbie simulate" if Path(path).parent.name == "truth" else "cabbie ingest"
+        z = read_npz(path, _KEYS, made_by=made_by)
         try:
             maps = cls(
                 ttm=z["ttm"],
@@ -97,11 +99,11 @@ class TrafficMaps:
                 stat=str(z["stat"]),
             )
         except (*READ_ERRORS, CabbieError) as exc:
-            raise damaged(path, exc, "cabbie ingest") from None
+            raise damaged(path, exc, made_by) from None
         shape = (len(maps.day), len(maps.slot_start), 8, maps.grid.rows, maps.grid.cols)
         if maps.ttm.shape != shape or maps.count.shape != shape:
             why = ValueError(f"maps of shape {maps.ttm.shape}, axes say {shape}")
-            raise damaged(path, why, "cabbie ingest")
+            raise damaged(path, why, made_by)
         return maps
 
     def slot_of(self, seconds_of_day: npt.ArrayLike) -> npt.NDArray[np.int64]:

@@ -8,6 +8,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import zipfile
 import zlib
 from collections.abc import Iterator
@@ -64,6 +65,8 @@ READ_ERRORS = (
 def damaged(path: Path, exc: BaseException, made_by: str) -> ArtifactError:
     """Return the one-line error for ``path``, which could not be read (``exc`` says why)."""
     why = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+    if "weights_only" in str(exc):  # torch's refusal, whose advice is to run the pickled code
+        why = "it holds pickled Python objects, which cabbie never loads"
     return ArtifactError(f"{path}: damaged or not written by cabbie ({why}); re-run `{made_by}`")
 
 
@@ -430,7 +433,7 @@ class Run:
         want = split_days(n_days, m=m)
         path = self.split_path
         if path.exists():
-            have = read_split(path)
+            have = read_split(path, n_days)
             if have != want:
                 raise RunError(
                     f"{path} holds another split (m={have.m}, test days {list(have.test)}) than "
@@ -468,15 +471,88 @@ def safe_name(name: str, what: str) -> str:
     return name
 
 
-def read_split(path: Path) -> Split:
-    """Return the split recorded in ``path`` (split.json)."""
+def read_split(path: Path, n_days: int | None = None) -> Split:
+    """Return the split recorded in ``path`` (split.json); with ``n_days`` (the maps' days),
+    RunError unless it is a split of exactly that many days (a split.json left by another
+    command's run must not index these maps)."""
     try:
         d = json.loads(Path(path).read_text())
-        return Split(
+        split = Split(
             fit=tuple(int(x) for x in d["fit"]),
             val=tuple(int(x) for x in d["val"]),
             test=tuple(int(x) for x in d["test"]),
             m=int(d["m"]),
         )
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise RunError(f"{path}: not a split file ({exc})") from exc
+        recorded = int(d.get("n_days", -1))
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise RunError(f"{path}: not a split file ({exc})") from None
+    days = (*split.fit, *split.val, *split.test)
+    if n_days is not None and (
+        recorded not in (-1, n_days) or any(not 0 <= i < n_days for i in days)
+    ):
+        raise RunError(
+            f"{path}: a split of {recorded if recorded >= 0 else max(days) + 1} days, but the "
+            f"run's maps have {n_days}: it was made for other maps; use a new run directory"
+        )
+    return split
+
+
+#: RUN/.cabbie-run.json: which command made the run, with which settings (``claim_run``).
+RUN_KIND = ".cabbie-run.json"
+#: What each kind of run is made by (for the messages).
+MADE_BY = {
+    "city": "cabbie simulate city",
+    "sumo": "cabbie simulate sumo",
+    "ingest": "cabbie ingest",
+}
+
+
+def run_kind(root: Path) -> tuple[str | None, str | None]:
+    """Return (kind, fingerprint) of the run at ``root``: from its RUN/.cabbie-run.json, or
+    for a run made before that file, guessed from what it holds (fingerprint None); (None,
+    None) for a missing or empty directory, ("other", None) for one cabbie did not make."""
+    if not root.is_dir():
+        return None, None
+    try:
+        d = json.loads((root / RUN_KIND).read_text())
+        return str(d["kind"]), (str(d["fingerprint"]) if d.get("fingerprint") else None)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    if (root / "sumo").is_dir():
+        return "sumo", None
+    if (root / "truth" / "city.npz").exists():
+        return "city", None
+    if (root / MANIFEST).exists():
+        return "ingest", None
+    left = [p for p in root.iterdir() if p.name not in (".duckdb_tmp", RUN_KIND)]
+    return ("other", None) if left else (None, None)
+
+
+def claim_run(root: Path, kind: str, fp: str | None, *, force: bool = False) -> None:
+    """Make ``root`` a run of ``kind`` (made with settings fingerprint ``fp``), or refuse.
+
+    A command never overwrites another command's run: a non-empty run of another kind, or of
+    this kind made with other settings (both ``fp`` known and different), is refused with a
+    RunError unless ``force``; then it is emptied first (``ingest``: its stages are redone
+    instead, since its input may live inside the run). A file is always refused, and so is a
+    directory cabbie did not make, except by ``ingest``.
+    """
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise RunError(f"--out {root}: a file, not a run directory")
+    have, have_fp = run_kind(root)
+    if have == "other" and kind != "ingest":  # ingest may write next to its input, as always
+        raise RunError(f"--out {root}: not empty and not a cabbie run; choose a new directory")
+    made_by = MADE_BY.get(have or "")
+    other = made_by is not None and (have != kind or bool(fp and have_fp and fp != have_fp))
+    if other and not force:
+        what = "made with other settings" if have == kind else f"made by `{made_by}`"
+        raise RunError(
+            f"--out {root}: a run {what}; writing `{MADE_BY[kind]}` over it would mix the two "
+            "(use a new directory, or --force to replace it)"
+        )
+    if other and kind != "ingest":
+        for p in root.iterdir():
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    root.mkdir(parents=True, exist_ok=True)
+    write_json(root / RUN_KIND, {"kind": kind, "fingerprint": fp})

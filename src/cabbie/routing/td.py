@@ -65,7 +65,7 @@ def td_plan(
     return paths
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _td_dijkstra(  # type: ignore[no-untyped-def]
     flat, n_slots, rows, cols, slot_start, slot_s, which, start, t0, dest, seed, sigma, steps
 ):
@@ -107,7 +107,7 @@ def _td_dijkstra(  # type: ignore[no-untyped-def]
     return pred
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _mix(x):  # type: ignore[no-untyped-def]
     """splitmix64: a well-mixed 64-bit hash."""
     x = (x + np.uint64(0x9E3779B97F4A7C15)) & np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -116,7 +116,7 @@ def _mix(x):  # type: ignore[no-untyped-def]
     return x ^ (x >> np.uint64(31))
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _perception(seed, key, sigma):  # type: ignore[no-untyped-def]
     """Return exp(sigma * z), z standard normal, a fixed function of (seed, key)."""
     h1 = _mix(np.uint64(seed) ^ (np.uint64(key) * np.uint64(0x2545F4914F6CDD1D)))

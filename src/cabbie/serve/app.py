@@ -18,11 +18,17 @@ handing a request of a fraction of a millisecond to a worker thread and back cos
 as planning it, and on two cores the pool's threads fight over the GIL (measured in
 bench/serve.py). A VIN's torch read-out (milliseconds, GIL released in its kernels) and
 ``POST /routes`` batches run in the server's thread pool, so they neither block the loop nor each
-other; the service is read-only, so they plan in parallel.
+other; the service is read-only, so they plan in parallel. The compiled planners release the GIL.
+
+What a request may cost is bounded in ``serve.limits``: bodies are read and parsed there (413 too
+large, 408 too slow, 415 not JSON; a large one parsed on a worker thread), batches are admitted
+by the pairs in flight (503 with Retry-After when the queue is full), and no error message echoes
+more than a few dozen characters of what it was sent.
 """
 
 from __future__ import annotations
 
+import socket
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -30,11 +36,15 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from cabbie import __version__
+from cabbie.errors import CabbieError, shorten
+from cabbie.serve.limits import Admission, RequestError, parse, validation_errors
 from cabbie.serve.schemas import (
     ErrorAnswer,
     Kind,
@@ -49,7 +59,13 @@ from cabbie.serve.service import FieldError, Service
 STATIC = Path(__file__).resolve().parent / "static"
 _ERRORS: dict[int | str, dict[str, Any]] = {
     400: {"model": ErrorAnswer, "description": "the body is not JSON"},
+    408: {"model": ErrorAnswer, "description": "the body was not sent in time"},
+    413: {"model": ErrorAnswer, "description": "the body is too large"},
+    415: {"model": ErrorAnswer, "description": "the body is not application/json"},
     422: {"model": ErrorAnswer, "description": "a field the run cannot answer (named)"},
+}
+_BUSY: dict[int | str, dict[str, Any]] = {
+    503: {"model": ErrorAnswer, "description": "too many batches in flight: see Retry-After"},
 }
 
 
@@ -61,6 +77,7 @@ def field_name(loc: tuple[Any, ...] | list[Any]) -> str:
         parts = parts[1:]
     out = ""
     for p in parts:
+        p = p if isinstance(p, int) else shorten(str(p))  # an unknown key may be any size
         out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
     return out or "body"
 
@@ -74,18 +91,42 @@ def _invalid(exc: RequestValidationError) -> JSONResponse:
         where = field_name(e.get("loc", ()))
         if e.get("type") == "json_invalid":
             why = (e.get("ctx") or {}).get("error", "invalid JSON")
-            lines.append(f"body: malformed JSON ({why})")
+            lines.append(f"body: malformed JSON ({shorten(str(why))})")
         else:
-            lines.append(f"{where}: {e.get('msg', 'invalid')}")
+            lines.append(f"{where}: {shorten(str(e.get('msg', 'invalid')), 200)}")
     detail = [
-        {k: v for k, v in e.items() if k in ("loc", "msg", "type")}
-        | {"field": field_name(e["loc"])}
-        for e in errors
+        {
+            "loc": [p if isinstance(p, int) else shorten(str(p)) for p in e.get("loc", ())],
+            "msg": shorten(str(e.get("msg", "")), 200),
+            "type": e.get("type"),
+            "field": field_name(e.get("loc", ())),
+        }
+        for e in errors[:20]
     ]
     return JSONResponse(
         {"message": "; ".join(lines), "detail": jsonable_encoder(detail)},
         status_code=400 if malformed else 422,
     )
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """Return a socket listening on (host, port), for uvicorn to serve on; CabbieError naming
+    them if the port is in use or the address is not this machine's."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+        family, kind, proto, _, address = infos[0]
+        sock = socket.socket(family, kind, proto)
+    except (OSError, UnicodeError) as exc:
+        raise CabbieError(f"--host {host}: not an address to listen on ({exc})") from None
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(address)
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        why = exc.strerror or type(exc).__name__
+        raise CabbieError(f"--port {port}: cannot listen on {host}:{port} ({why})") from None
+    return sock
 
 
 def create_app(service: Service) -> FastAPI:
@@ -97,10 +138,22 @@ def create_app(service: Service) -> FastAPI:
         "predicted maps. The map page is at `/`.",
     )
     app.state.service = service
+    admission = app.state.admission = Admission()
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         return _invalid(exc)
+
+    @app.exception_handler(ValidationError)
+    async def invalid_body(request: Request, exc: ValidationError) -> JSONResponse:
+        return _invalid(RequestValidationError(validation_errors(exc)))
+
+    @app.exception_handler(RequestError)
+    async def refused(request: Request, exc: RequestError) -> JSONResponse:
+        detail = [{"field": "body", "msg": str(exc)}]
+        return JSONResponse(
+            {"message": str(exc), "detail": detail}, status_code=exc.status, headers=exc.headers
+        )
 
     @app.exception_handler(FieldError)
     async def field_error(request: Request, exc: FieldError) -> JSONResponse:
@@ -145,17 +198,47 @@ def create_app(service: Service) -> FastAPI:
         return JSONResponse(service.traffic(day, slot, kind))
 
     @app.post("/route", response_model=RouteAnswer, responses=_ERRORS)
-    async def route(req: RouteRequest) -> JSONResponse:
+    async def route(request: Request) -> JSONResponse:
         """Plan one trip with ``method`` (default: the report's best) and each of ``compare``;
         return a GeoJSON FeatureCollection with each route's moves and ETA."""
+        req = await parse(request, RouteRequest)
         if service.plans_inline(req):
             return JSONResponse(service.route(req))
         return JSONResponse(await run_in_threadpool(service.route, req))
 
-    @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS)
-    def routes(req: RoutesRequest) -> JSONResponse:
+    @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS | _BUSY)
+    async def routes(request: Request) -> JSONResponse:
         """Plan up to 10,000 trips (``MAX_BATCH``) in one batch with one method; return per
-        trip its cells, whether it reached the destination and its ETA."""
-        return JSONResponse(service.routes(req))
+        trip its cells, whether it reached the destination and its ETA. Batches beyond the
+        pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
+        req = await parse(request, RoutesRequest)
+        async with admission.admit(len(req.pairs)):
+            return await run_in_threadpool(lambda: JSONResponse(service.routes(req)))
 
+    _document_bodies(app, {"/route": RouteRequest, "/routes": RoutesRequest})
     return app
+
+
+def _document_bodies(app: FastAPI, bodies: dict[str, type[BaseModel]]) -> None:
+    """Give OpenAPI the request bodies the handlers read themselves (``limits.parse``)."""
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        spec = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+        for path, model in bodies.items():
+            js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            schemas.update(js.pop("$defs", {}))
+            schemas[model.__name__] = js
+            ref = {"$ref": f"#/components/schemas/{model.__name__}"}
+            spec["paths"][path]["post"]["requestBody"] = {
+                "required": True,
+                "content": {"application/json": {"schema": ref}},
+            }
+        app.openapi_schema = spec
+        return spec
+
+    app.openapi = openapi  # type: ignore[method-assign]

@@ -9,7 +9,7 @@ names the field.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -17,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field
 MAX_BATCH = 10_000
 #: The most methods one ``POST /route`` may compare with.
 MAX_COMPARE = 16
+#: The longest method or model name a request may hold (the run's are far shorter).
+MAX_NAME = 100
 
 Kind = Literal["current", "predicted"]
 
@@ -45,10 +47,13 @@ class RouteRequest(_Strict):
     )
     method: str | None = Field(
         default=None,
+        max_length=MAX_NAME,
         description="a method (GET /methods) or one trained model's name; default: the best "
         "method of the run's report",
     )
-    compare: list[str] = Field(default_factory=list, max_length=MAX_COMPARE)
+    compare: list[Annotated[str, Field(max_length=MAX_NAME)]] = Field(
+        default_factory=list, max_length=MAX_COMPARE
+    )
 
 
 class Pair(_Strict):
@@ -64,7 +69,7 @@ class RoutesRequest(_Strict):
 
     pairs: list[Pair] = Field(min_length=1, max_length=MAX_BATCH)
     depart: datetime | None = Field(default=None, description="for pairs without their own")
-    method: str | None = None
+    method: str | None = Field(default=None, max_length=MAX_NAME)
     geometry: bool = Field(default=False, description="add each route's [lon, lat] positions")
 
 

@@ -28,7 +28,7 @@ import numba
 import numpy as np
 import torch
 
-from cabbie.errors import CabbieError
+from cabbie.errors import CabbieError, shorten
 from cabbie.evaluation.harness import build_harness, label
 from cabbie.evaluation.scoring import reaches
 from cabbie.grid import DIRECTION_NAMES, Grid, direction_of
@@ -43,7 +43,7 @@ from cabbie.routing.routers import (
     StaticDijkstra,
     TimeDependentOracle,
 )
-from cabbie.run import Run, RunError
+from cabbie.run import Run, RunError, damaged, read_json, read_npz
 from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
 from cabbie.simulate.files import CityRun
 from cabbie.timezone import zone
@@ -55,6 +55,9 @@ HINDSIGHT = frozenset({ORACLE, "dijkstra-true-map"})
 #: server plans their requests on its event loop. Any other (the VINs' torch read-out) goes to
 #: a worker thread.
 INLINE_ROUTERS = (StaticDijkstra, TimeDependentOracle, MaxEntRouter)
+#: The most pairs of a batch planned in one ``Router.plan`` call: a batch is planned in chunks, so
+#: its memory (a VIN's read-out holds value maps per trip) is bounded whatever its size.
+PLAN_CHUNK = 1000
 #: The forecast the ETA is timed on: the first of these the run has.
 FORECASTS = ("lstm", "convlstm", "gp", "ha", "yesterday", "last")
 
@@ -145,7 +148,7 @@ _DIRECTION_TABLE = np.array(
 )
 
 
-@numba.njit(cache=True)
+@numba.njit(nogil=True, cache=True)
 def _time_moves(  # type: ignore[no-untyped-def]
     maps, pad, day, t0, slot_start, slot_s, table, direction, slot, seconds, eta
 ):
@@ -165,6 +168,18 @@ def _time_moves(  # type: ignore[no-untyped-def]
             clock += w
             direction[i, k], slot[i, k], seconds[i, k] = d, int(s), w
         eta[i] = clock - t0[i]
+
+
+def plan_chunked(router: Router, q: Queries, chunk: int = PLAN_CHUNK) -> list[np.ndarray]:
+    """Return ``router.plan(q)``, planned ``chunk`` queries at a time (each query is planned on
+    its own, so the routes are the same)."""
+    paths: list[np.ndarray] = []
+    for a in range(0, len(q), chunk):
+        part = slice(a, a + chunk)
+        paths += router.plan(
+            Queries(q.origin[part], q.dest[part], q.day[part], q.slot[part], q.t0[part])
+        )
+    return paths
 
 
 def _number(x: float, digits: int = 1) -> float | None:
@@ -208,7 +223,10 @@ class Service:
     def departure(self, when: datetime, field: str = "depart") -> Departure:
         """Return ``when`` (aware, or naive in the run's zone) on the run's axes; FieldError if
         it is not on one of the run's days or not within its hours."""
-        local = when.astimezone(self.tz) if when.tzinfo else when.replace(tzinfo=self.tz)
+        try:
+            local = when.astimezone(self.tz) if when.tzinfo else when.replace(tzinfo=self.tz)
+        except OverflowError:  # e.g. 9999-12-31T23:59:59Z is in year 10000 in the run's zone
+            raise FieldError(field, f"{when.isoformat()} is no time in {self.maps.tz}") from None
         day = self.day_index.get(local.date())
         if day is None:
             first, last = self.maps.day[0], self.maps.day[-1]
@@ -261,7 +279,9 @@ class Service:
             return self.routers[self.methods[name].models[0]]
         if name in self.routers:
             return self.routers[name]
-        raise FieldError(field, f"unknown method {name!r}; choose one of {', '.join(self.methods)}")
+        raise FieldError(
+            field, f"unknown method {shorten(name)!r}; choose one of {', '.join(self.methods)}"
+        )
 
     def plans_inline(self, req: RouteRequest) -> bool:
         """Return whether every method ``req`` asks for plans in compiled code (Dijkstra, the
@@ -314,11 +334,11 @@ class Service:
         }
 
     def routes(self, req: RoutesRequest) -> dict[str, Any]:
-        """Return the answer of ``POST /routes``: every pair planned in one ``Router.plan``
-        call, with its cells, arrival flag and ETA on the predicted maps."""
+        """Return the answer of ``POST /routes``: the pairs planned in ``Router.plan`` calls of
+        ``PLAN_CHUNK`` pairs, with their cells, arrival flags and ETAs on the predicted maps."""
         router = self.router(req.method)
         q = self._batch_queries(req.pairs, req.depart)
-        paths = router.plan(q)
+        paths = plan_chunked(router, q)
         ok = reaches(paths, q.dest, self.grid.step_cap)
         eta = self._timing(paths, q).eta
         routes = []
@@ -531,6 +551,8 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
     if threads is not None:
         torch.set_num_threads(threads)
     run = run_dir if isinstance(run_dir, Run) else Run(run_dir)
+    if not run.root.is_dir():
+        raise RunError(f"--run {run.root}: no such run directory")
     h = build_harness(run, max_cases=1)  # the evaluation's maps, filled the one way
     setting = h.setting(run)
     routers = [r for name, f in ROUTERS.items() if name != DRIVER for r in f(setting)]
@@ -562,7 +584,7 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
         default=default,
         reason=reason,
         usable=np.asarray(h.allowed.any(axis=0), dtype=bool),
-        roads=_roads(run),
+        roads=_roads(run, h.maps.grid),
         tz=zone(h.maps.tz),
         day_index={d: i for i, d in enumerate(h.maps.day.tolist())},
         inline=frozenset(r.name for r in routers if isinstance(r, INLINE_ROUTERS)),
@@ -610,13 +632,18 @@ def _report(run: Run) -> dict[str, dict[str, float | None]]:
     empty when the run has no report."""
     if not run.results.exists():
         return {}
+    made_by = f"cabbie evaluate --run {run.root}"
+    results = read_json(run.results, ("methods",), made_by=made_by)
     out: dict[str, dict[str, float | None]] = {}
-    for method, m in run.read_results().get("methods", {}).items():
-        row = {}
-        for key in ("success", "regret"):
-            v = m.get("all", {}).get(key, {}).get("mean")
-            row[key] = float(v) if isinstance(v, int | float) and math.isfinite(v) else None
-        out[method] = row
+    try:
+        for method, m in results["methods"].items():
+            row = {}
+            for key in ("success", "regret"):
+                v = m.get("all", {}).get(key, {}).get("mean")
+                row[key] = float(v) if isinstance(v, int | float) and math.isfinite(v) else None
+            out[str(method)] = row
+    except AttributeError as exc:  # a results.json of another shape
+        raise damaged(run.results, exc, made_by) from None
     return out
 
 
@@ -635,13 +662,17 @@ def _default(methods: dict[str, Method], *, has_report: bool) -> tuple[str, str]
     return pick.method, f"the first served method ({why})"
 
 
-def _roads(run: Run) -> dict[str, list[list[bool]]] | None:
+def _roads(run: Run, grid: Grid) -> dict[str, list[list[bool]]] | None:
     """Return the built-in city's layout (arterial and passable cells), or None."""
     path = CityRun(run.root).truth_city
     if not path.exists():
         return None
-    with np.load(path, allow_pickle=False) as z:
-        return {"arterial": z["arterial"].tolist(), "passable": z["passable"].tolist()}
+    z = read_npz(path, ("arterial", "passable"), made_by="cabbie simulate city")
+    shape = (grid.rows, grid.cols)
+    if z["arterial"].shape != shape or z["passable"].shape != shape:
+        why = ValueError(f"a layout of {z['passable'].shape}, the run's grid is {shape}")
+        raise damaged(path, why, "cabbie simulate city")
+    return {"arterial": z["arterial"].tolist(), "passable": z["passable"].tolist()}
 
 
 def _warm(service: Service) -> None:

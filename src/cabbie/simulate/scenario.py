@@ -24,7 +24,7 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress, renamed
-from cabbie.run import atomic_path, write_json, write_npz, write_parquet
+from cabbie.run import atomic_path, claim_run, fingerprint, write_json, write_npz, write_parquet
 from cabbie.simulate.city import CityConfig, build_city, day_factors, pattern_maps, true_maps
 from cabbie.simulate.drivers import DayTrips, assign_vehicles, drive_days, gps_fixes
 from cabbie.simulate.files import CityRun
@@ -166,10 +166,19 @@ def _path_table(di: int, trips: DayTrips, midnight_utc: float) -> pa.Table:
 
 
 def simulate_city(
-    cfg: CityConfig, run: Path, *, progress: Progress | None = None, report: bool = True
+    cfg: CityConfig,
+    run: Path,
+    *,
+    progress: Progress | None = None,
+    report: bool = True,
+    force: bool = False,
 ) -> dict[str, Any]:
-    """Generate the scenario, ingest its fixes into RUN and write the scenario report."""
+    """Generate the scenario, ingest its fixes into RUN and write the scenario report.
+
+    RUN must be new, empty or a built-in city of the same settings (``run.claim_run``); with
+    ``force`` any other cabbie run there is replaced."""
     files = CityRun(run)
+    claim_run(files.root, "city", fingerprint({"city": vars(cfg)}), force=force)
     summary = generate(cfg, run, progress)
     icfg = IngestConfig(tz=TZ, slot_s=cfg.slot_s, hours=cfg.hours)
     rows, cols = cfg.grid_size

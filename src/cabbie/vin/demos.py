@@ -96,7 +96,8 @@ def run_roles(run: Run, maps: TrafficMaps, trips: pa.Table, split: str) -> Roles
     if split == "vehicles":
         trip_role = vehicle_roles(trips["vehicle_id"].to_numpy(zero_copy_only=False))
         return Roles(split, trip_role, np.arange(len(maps.day)))
-    days = read_split(run.split_path) if run.split_path.exists() else run.split(len(maps.day))
+    n = len(maps.day)
+    days = read_split(run.split_path, n) if run.split_path.exists() else run.split(n)
     role = np.array(days.roles(len(maps.day)))
     tday = maps.day_positions(trips["day"])
     trip_role = np.where(tday >= 0, role[np.maximum(tday, 0)], "none")

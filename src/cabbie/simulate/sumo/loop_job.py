@@ -20,21 +20,30 @@ share reads its own trips off it.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from cabbie.errors import CabbieError
+from cabbie.errors import CabbieError, shorten
 from cabbie.evaluation.scoring import paired_bootstrap
 from cabbie.maxent.train import maxent_root
 from cabbie.progress import Progress
-from cabbie.run import Run, fingerprint, read_json, read_split, write_json
+from cabbie.run import (
+    READ_ERRORS,
+    Run,
+    damaged,
+    fingerprint,
+    read_json,
+    read_split,
+    write_json,
+)
 from cabbie.simulate.sumo.config import SumoConfig
 from cabbie.simulate.sumo.demand import (
     HEADROOM,
@@ -109,7 +118,9 @@ def parse_days(text: str) -> int | None:
     """Return ``--days``: None for "test" (every test day), else the number of test days."""
     if text == "test":
         return None
-    if not text.isdigit():
+    if not (text.isascii() and text.isdigit()):  # str.isdigit alone takes '²' and '٣'
+        raise CabbieError(f"--days {text}: 'test' or a number of test days")
+    if len(text) > 6:
         raise CabbieError(f"--days {text}: 'test' or a number of test days")
     return int(text)
 
@@ -132,16 +143,19 @@ def run_loop(
     files, scfg = _scenario(path)
     run = Run(path)
     window = _window(scfg, cfg)
-    split = read_split(run.split_path) if run.split_path.exists() else None
+    n_days = len(scfg_days(files))
+    split = read_split(run.split_path, n_days) if run.split_path.exists() else None
     if split is None or not split.test:
         raise CabbieError(f"{run.split_path}: no test days; train models on RUN first")
     days = list(split.test)[: cfg.days]
     ctx = loop_context(run)
     routers = loop_routers(ctx, list(cfg.routers))
     net_file = files.net_dir / "net.net.xml"
-    net = read_network(net_file)
-    graph = read_graph(net_file, ctx.maps.grid, net)
-    eq = load_equilibrium(scfg, net, files.equilibrium_dir)
+    remake = f"cabbie simulate sumo --out {files.root} --force"
+    net = scenario_file(net_file, remake, read_network, net_file)
+    graph = scenario_file(net_file, remake, read_graph, net_file, ctx.maps.grid, net)
+    eq_dir = files.equilibrium_dir
+    eq = scenario_file(eq_dir, remake, load_equilibrium, scfg, net, eq_dir)
     strategies = [*BASELINES, *routers]
     jobs = [(d, k, s, p) for d in days for k in range(cfg.seeds) for s in strategies
             for p in (cfg.shares if s != EQUILIBRIUM else (max(cfg.shares),))]  # fmt: skip
@@ -159,8 +173,8 @@ def run_loop(
             out = files.root / "loop" / "sims" / f"{key}.json"
             inputs = [net_file, *(_router_inputs(run, s) if s not in BASELINES else [])]
             fp = fingerprint({**base, "day": d, "seed": k, "strategy": s, "share": p}, *inputs)
-            done = read_json(out, made_by=MADE_BY) if out.exists() else None
-            if done is None or done.get("fingerprint") != fp:
+            done = cached(out, fp)
+            if done is None:
                 planner = None if s in BASELINES else grid_planner(ctx, routers[s], d, net)
                 result = simulate_loop(day, s, chosen, planner)
                 done = _record(result, fp, len(day.candidates))
@@ -179,6 +193,46 @@ def run_loop(
     return results
 
 
+#: What a cached simulation (RUN/loop/sims/<key>.json) holds: one without all of it is redone.
+_RECORD_KEYS = ("fingerprint", "vehicles", "depart", "arrive", "candidates")
+#: What reading a damaged SUMO file raises (libsumo's own errors are RuntimeErrors).
+_SCENARIO_ERRORS = (*READ_ERRORS, ET.ParseError, RuntimeError)
+T = TypeVar("T")
+
+
+def cached(path: Path, fp: str) -> dict[str, Any] | None:
+    """Return the cached simulation at ``path`` if it was made with fingerprint ``fp`` and is
+    whole; None (simulate it again) if it is missing, damaged, another shape or stale: a cache
+    entry never stops the run that would redo it."""
+    try:
+        done = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(done, dict) or done.get("fingerprint") != fp:
+        return None
+    lists = [done.get(k) for k in ("vehicles", "depart", "arrive")]
+    if any(k not in done for k in _RECORD_KEYS) or not all(isinstance(x, list) for x in lists):
+        return None
+    return done if len({len(x) for x in lists if isinstance(x, list)}) == 1 else None
+
+
+def scenario_file(path: Path, made_by: str, read: Callable[..., T], *args: Any) -> T:
+    """Return ``read(*args)``; ArtifactError naming ``path`` (a file or folder of the scenario)
+    if what it reads is damaged (truncated XML, a net SUMO cannot load)."""
+    try:
+        return read(*args)
+    except _SCENARIO_ERRORS as exc:
+        raise damaged(path, exc, made_by) from None
+
+
+def scfg_days(files: SumoRun) -> list[str]:
+    """Return the days the scenario simulated (its truth/scenario.json)."""
+    days = read_json(files.truth_summary, ("days",), made_by="cabbie simulate sumo")["days"]
+    if not isinstance(days, list):
+        raise damaged(files.truth_summary, TypeError("days is not a list"), "cabbie simulate sumo")
+    return days
+
+
 def _count(share: float, n: int) -> int:
     """Return how many of ``n`` candidates a share (%) chooses (at least one)."""
     return min(n, max(1, math.ceil(share / 100 * n)))
@@ -189,14 +243,24 @@ def _scenario(path: Path) -> tuple[SumoRun, SumoConfig]:
     files = SumoRun(path)
     need = [files.net_dir / "net.net.xml", files.truth_summary, files.equilibrium_dir / "load.xml"]
     missing = [p for p in need if not p.exists()]
+    if missing and files.truth_city.exists():  # a built-in city: never make SUMO's over it
+        raise CabbieError(
+            f"{path}: a built-in city (`cabbie simulate city`), not a SUMO scenario; make one "
+            "with `cabbie simulate sumo --out NEW_RUN` in a new directory"
+        )
     if missing:
         raise CabbieError(
             f"{path}: no SUMO scenario ({missing[0]} is missing): make one with "
             f"`cabbie simulate sumo --out {path}` first"
         )
-    c = dict(read_json(files.truth_summary, ("config",), made_by="cabbie simulate sumo")["config"])
-    c = {k: tuple(v) if isinstance(v, list) else v for k, v in c.items()}
-    return files, SumoConfig(**c)
+    made_by = "cabbie simulate sumo"
+    c = read_json(files.truth_summary, ("config",), made_by=made_by)["config"]
+    try:
+        c = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(c).items()}
+        return files, SumoConfig(**c)
+    except (TypeError, ValueError) as exc:  # an unknown key, a wrong type, a bad value
+        why = ValueError(f"its config does not fit this cabbie's SumoConfig: {shorten(str(exc))}")
+        raise damaged(files.truth_summary, why, made_by) from None
 
 
 def _window(scfg: SumoConfig, cfg: LoopConfig) -> Window:

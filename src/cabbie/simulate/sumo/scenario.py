@@ -28,7 +28,15 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps, peak_mask
 from cabbie.progress import Progress, renamed
-from cabbie.run import fingerprint, read_json, read_npz, write_json, write_npz, write_parquet
+from cabbie.run import (
+    claim_run,
+    fingerprint,
+    read_json,
+    read_npz,
+    write_json,
+    write_npz,
+    write_parquet,
+)
 from cabbie.simulate.drivers import assign_vehicles
 from cabbie.simulate.report import gps_vs_truth, predictor_errors
 from cabbie.simulate.scenario import weekdays
@@ -64,12 +72,16 @@ def simulate_sumo(
     *,
     progress: Progress | None = None,
     say: Say = print,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Simulate the scenario into RUN (resuming the days done), write RUN/input and RUN/truth,
-    ingest the fixes; return the summary (also in RUN/truth/scenario.json)."""
+    ingest the fixes; return the summary (also in RUN/truth/scenario.json). RUN must be new,
+    empty or a SUMO run of the same settings (``run.claim_run``); with ``force`` any other
+    cabbie run there is replaced."""
     files = SumoRun(run)
     t0 = time.perf_counter()
     base = fingerprint({"sumo": cfg.settings()}, *([] if cfg.net == SPIDER else [Path(cfg.net)]))
+    claim_run(files.root, "sumo", base, force=force)
     net_file = files.net_dir / "net.net.xml"
     if not files.stage_done(files.net_dir, base):
         files.clear_done(files.net_dir)

@@ -1,0 +1,159 @@
+"""What one request may cost the route service: body size, read time, batches in flight.
+
+- A body is read here, not by FastAPI: at most ``MAX_BODY_BYTES`` (413), within
+  ``READ_TIMEOUT_S`` (408), as JSON (415 for another Content-Type); one larger than
+  ``INLINE_PARSE_BYTES`` is parsed and validated on a worker thread, so a 10,000-pair batch
+  never stalls the event loop (and with it ``/health`` and every other request).
+- ``Admission``: at most ``ACTIVE_PAIRS`` batch pairs are planned at once; batches beyond that
+  wait (in arrival order, at most ``QUEUED_PAIRS`` pairs, at most ``QUEUE_WAIT_S``), and one that
+  finds the queue full, or waits too long, gets 503 with ``Retry-After``. With the service's
+  chunked planning (``service.PLAN_CHUNK``) the memory of the batches is bounded by
+  ``ACTIVE_PAIRS``, whatever the clients send.
+- No error message quotes more than ``errors.MAX_ECHO`` characters of what it was sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+from collections.abc import AsyncIterator
+from typing import Any, TypeVar
+
+from fastapi import Request
+from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from cabbie.errors import CabbieError, shorten
+
+#: The largest request body read (a 10,000-pair batch with a departure per pair is ~2 MB).
+MAX_BODY_BYTES = 8 * 2**20
+#: The longest a client may take to send its body.
+READ_TIMEOUT_S = 10.0
+#: Bodies up to this size are parsed on the event loop (a /route: well under a millisecond).
+INLINE_PARSE_BYTES = 64 * 2**10
+#: Batch pairs planned at once (one full batch, or several smaller ones).
+ACTIVE_PAIRS = 10_000
+#: Batch pairs that may wait for their turn (three full batches).
+QUEUED_PAIRS = 30_000
+#: The longest a batch waits for its turn before it gets 503.
+QUEUE_WAIT_S = 60.0
+#: What Retry-After says (seconds): about one full batch's planning.
+RETRY_AFTER_S = 2
+#: Content types read as JSON (a missing one is taken as JSON, as FastAPI does).
+JSON_TYPES = ("", "application/json")
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class RequestError(CabbieError):
+    """A request refused before its fields are read: too large, too slow, not JSON, or the
+    service too busy; ``status`` is its HTTP status, ``headers`` what the answer adds."""
+
+    def __init__(self, status: int, message: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.headers = headers or {}
+
+
+async def read_body(request: Request) -> bytes:
+    """Return the request's body; RequestError 415 (not JSON), 413 (too large, declared or
+    sent) or 408 (not sent within ``READ_TIMEOUT_S``)."""
+    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if kind not in JSON_TYPES and not kind.endswith("+json"):
+        raise RequestError(415, f"body: Content-Type {shorten(kind)!r}; send application/json")
+    declared = request.headers.get("content-length", "")
+    if declared.isascii() and declared.isdigit() and int(declared) > MAX_BODY_BYTES:
+        raise RequestError(413, f"body: {int(declared):,} bytes; at most {MAX_BODY_BYTES:,}")
+    chunks, size = [], 0
+    try:
+        async with asyncio.timeout(READ_TIMEOUT_S):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > MAX_BODY_BYTES:
+                    raise RequestError(413, f"body: more than {MAX_BODY_BYTES:,} bytes")
+                chunks.append(chunk)
+    except TimeoutError:
+        raise RequestError(408, f"body: not sent within {READ_TIMEOUT_S:g} s") from None
+    return b"".join(chunks)
+
+
+async def parse(request: Request, model: type[M]) -> M:
+    """Return the body read and validated as ``model`` (on a worker thread when it is large);
+    pydantic's ValidationError (the app answers it like FastAPI's own) if it is not one."""
+    body = await read_body(request)
+    if len(body) <= INLINE_PARSE_BYTES:
+        return model.model_validate_json(body)
+    return await run_in_threadpool(model.model_validate_json, body)
+
+
+def validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
+    """Return pydantic's errors with the place ("body", ...) FastAPI gives them."""
+    return [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
+
+
+class Admission:
+    """Batches in flight, counted in pairs (event-loop state: no lock needed)."""
+
+    def __init__(
+        self, active: int = ACTIVE_PAIRS, queued: int = QUEUED_PAIRS, wait_s: float = QUEUE_WAIT_S
+    ) -> None:
+        self.active_cap, self.queued_cap, self.wait_s = active, queued, wait_s
+        self.active = 0  # pairs being planned
+        self.waiting: collections.deque[tuple[int, asyncio.Future[None]]] = collections.deque()
+
+    @property
+    def queued(self) -> int:
+        """Return the pairs waiting for their turn."""
+        return sum(n for n, _ in self.waiting)
+
+    def _busy(self, why: str) -> RequestError:
+        return RequestError(
+            503,
+            f"busy: {why}; retry in {RETRY_AFTER_S} s",
+            {"Retry-After": str(RETRY_AFTER_S)},
+        )
+
+    def _fits(self, n: int) -> bool:
+        return self.active == 0 or self.active + n <= self.active_cap
+
+    def _wake(self) -> None:
+        """Let the batches at the head of the queue in, as long as they fit (arrival order)."""
+        while self.waiting and self._fits(self.waiting[0][0]):
+            n, fut = self.waiting.popleft()
+            if not fut.done():
+                self.active += n
+                fut.set_result(None)
+
+    @contextlib.asynccontextmanager
+    async def admit(self, n: int) -> AsyncIterator[None]:
+        """Hold ``n`` pairs while the block plans them: at once if they fit, else after
+        waiting their turn; RequestError 503 if the queue is full or the wait too long."""
+        if not self.waiting and self._fits(n):
+            self.active += n
+        else:
+            if self.queued + n > self.queued_cap:
+                raise self._busy(f"{self.active:,} pairs planning, {self.queued:,} waiting")
+            fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+            entry = (n, fut)
+            self.waiting.append(entry)
+            try:
+                await asyncio.wait_for(asyncio.shield(fut), self.wait_s)
+            except (TimeoutError, asyncio.CancelledError) as exc:
+                if fut.done():  # admitted just as the wait ended: give the pairs back
+                    self.active -= n
+                    self._wake()
+                else:
+                    self.waiting.remove(entry)
+                    fut.cancel()
+                if isinstance(exc, asyncio.CancelledError):
+                    raise
+                raise self._busy(f"waited {self.wait_s:g} s for a turn") from None
+        try:
+            yield
+        finally:
+            self.active -= n
+            self._wake()
+
+
+__all__ = ["Admission", "RequestError", "parse", "read_body", "validation_errors"]
