@@ -551,7 +551,9 @@ def claim_run(root: Path, kind: str, fp: str | None, *, force: bool = False) -> 
             f"--out {root}: a run {what}; writing `{MADE_BY[kind]}` over it would mix the two "
             "(use a new directory, or --force to replace it)"
         )
-    if other and kind != "ingest":
+    if kind == "ingest":  # its run is known by its manifest; it writes nothing before reading
+        return
+    if other:
         for p in root.iterdir():
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     root.mkdir(parents=True, exist_ok=True)

@@ -149,6 +149,8 @@ def gunzip(name: str, data: bytes) -> bytes:
 
     A damaged or truncated gzip stream raises InputError naming ``name``.
     """
+    if not data:  # gzip has a header even for no content: a 0-byte .gz is no gzip file
+        raise InputError(f"{name}: empty file (0 bytes), not a gzip file")
     out: list[bytes] = []
     total = 0
     rest = data

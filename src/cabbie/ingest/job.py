@@ -18,6 +18,7 @@ later command trusts:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Callable, Iterator
@@ -95,8 +96,28 @@ def run_ingest(
     ``progress`` is told ``("rows", done, total)`` after each batch of the clean stage.
     """
     run = Run(req.out)
+    existed = run.root.exists()
     _prepare_out(run.root)
-    con = connect(run.root / ".duckdb_tmp")
+    scratch = run.root / ".duckdb_tmp"
+    con = connect(scratch)
+    try:
+        return _run_stages(con, req, run, force, progress, batch_rows)
+    finally:
+        con.close()  # DuckDB removes its spill files; the empty folders go too
+        with contextlib.suppress(OSError):
+            scratch.rmdir()
+            if not existed:  # a refused ingest into a new directory leaves none behind
+                run.root.rmdir()
+
+
+def _run_stages(
+    con: duckdb.DuckDBPyConnection,
+    req: IngestRequest,
+    run: Run,
+    force: bool,
+    progress: Progress | None,
+    batch_rows: int,
+) -> dict[str, Any]:
     t0 = time.perf_counter()
     grid = Grid.from_spec(req.bbox, req.size) if req.bbox != "data" else None  # fail fast
     # A reader that streams by vehicle needs no view ``src``; only --bbox data queries it.
@@ -123,7 +144,6 @@ def run_ingest(
         redo = redo or not _kept(old.get(name), fp, files)
         stages[name] = {**runners[name](), "fingerprint": fp} if redo else old[name]
         write_json(run.manifest, manifest)  # after each stage: it never claims more than is done
-    con.close()
     return manifest
 
 

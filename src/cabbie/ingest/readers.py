@@ -356,7 +356,10 @@ CABSPOTTING_SQL = """
     ), g AS (
         SELECT fid, line, text, cab, len(p) = 4 AS shape_ok,
                try_cast(p[1] AS DOUBLE) AS lat, try_cast(p[2] AS DOUBLE) AS lon,
-               p[3] AS occ, try_cast(p[4] AS BIGINT)::DOUBLE AS t
+               p[3] AS occ,
+               -- integer seconds only: DuckDB's cast also takes 1.2e9, 0x10 and 1_000
+               CASE WHEN regexp_full_match(p[4], '[+-]?[0-9]+')
+                    THEN try_cast(p[4] AS BIGINT)::DOUBLE END AS t
         FROM f
     )
     SELECT fid, line, cab AS vehicle, t, lon, lat,

@@ -622,8 +622,10 @@ def _predicted(
         for name in FORECASTS:
             if run.forecast_npz(name).exists():
                 pred = forecast_maps(run, name, fit_days)
-                if pred.shape == maps.ttm.shape:
-                    return f"{name} forecast", fill_blanks(pred, fit_days, allowed)
+                if pred.shape != maps.ttm.shape:  # another run's forecast: never time on it
+                    why = ValueError(f"pred of shape {pred.shape}, the maps' is {maps.ttm.shape}")
+                    raise damaged(run.forecast_npz(name), why, f"cabbie forecast --model {name}")
+                return f"{name} forecast", fill_blanks(pred, fit_days, allowed)
     return "current map (no forecast)", known
 
 

@@ -24,6 +24,7 @@ import json
 import math
 import time
 import xml.etree.ElementTree as ET
+import xml.sax
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -75,7 +76,7 @@ from cabbie.simulate.sumo.loop_routes import (
     fastest_route,
     read_graph,
 )
-from cabbie.simulate.sumo.network import read_network
+from cabbie.simulate.sumo.network import SUMO_ERRORS, read_network
 from cabbie.simulate.sumo.roads import Network
 
 Say = Callable[[str], None]
@@ -195,8 +196,8 @@ def run_loop(
 
 #: What a cached simulation (RUN/loop/sims/<key>.json) holds: one without all of it is redone.
 _RECORD_KEYS = ("fingerprint", "vehicles", "depart", "arrive", "candidates")
-#: What reading a damaged SUMO file raises (libsumo's own errors are RuntimeErrors).
-_SCENARIO_ERRORS = (*READ_ERRORS, ET.ParseError, RuntimeError)
+#: What reading a damaged SUMO file raises (XML parsers', libsumo's).
+_SCENARIO_ERRORS = (*READ_ERRORS, ET.ParseError, xml.sax.SAXException, *SUMO_ERRORS)
 T = TypeVar("T")
 
 
@@ -257,10 +258,38 @@ def _scenario(path: Path) -> tuple[SumoRun, SumoConfig]:
     c = read_json(files.truth_summary, ("config",), made_by=made_by)["config"]
     try:
         c = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(c).items()}
+        _check_types(c)
         return files, SumoConfig(**c)
     except (TypeError, ValueError) as exc:  # an unknown key, a wrong type, a bad value
         why = ValueError(f"its config does not fit this cabbie's SumoConfig: {shorten(str(exc))}")
         raise damaged(files.truth_summary, why, made_by) from None
+
+
+def _check_types(config: dict[str, Any]) -> None:
+    """Raise TypeError naming the first setting whose value is not of its default's type (a
+    dataclass takes any value; a wrong one would fail much later, as a traceback)."""
+    defaults = asdict(SumoConfig())
+    for key, value in config.items():
+        want = defaults.get(key)
+        if want is None:
+            continue  # an unknown key: SumoConfig names it
+        if isinstance(want, tuple):
+            ok = isinstance(value, tuple) and len(value) == len(want)
+            ok = ok and all(_same_kind(v, w) for v, w in zip(value, want, strict=True))
+        else:
+            ok = _same_kind(value, want)
+        if not ok:
+            raise TypeError(f"{key}: {shorten(repr(value))} is not like {want!r}")
+
+
+def _same_kind(value: object, want: object) -> bool:
+    if isinstance(want, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(want, bool)
+    if isinstance(want, int | float):
+        return isinstance(value, float if type(want) is float else int) or (
+            isinstance(want, float) and isinstance(value, int)
+        )
+    return isinstance(value, type(want))
 
 
 def _window(scfg: SumoConfig, cfg: LoopConfig) -> Window:

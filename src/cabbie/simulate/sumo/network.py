@@ -174,6 +174,10 @@ def place(net: Path, grid: Grid) -> None:
     net.write_text(text[: m.start()] + loc + text[m.end() :])
 
 
+#: What libsumo raises for a net it cannot load (a truncated or foreign file).
+SUMO_ERRORS = (libsumo.TraCIException, libsumo.FatalTraCIError)
+
+
 def read_network(net: Path) -> Network:
     """Return the drivable (passenger) edges of ``net`` with their geometry in lon/lat, read
     through libsumo (SUMO's own projection)."""
