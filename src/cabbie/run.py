@@ -509,8 +509,9 @@ MADE_BY = {
 
 def run_kind(root: Path) -> tuple[str | None, str | None]:
     """Return (kind, fingerprint) of the run at ``root``: from its RUN/.cabbie-run.json, or
-    for a run made before that file, guessed from what it holds (fingerprint None); (None,
-    None) for a missing or empty directory, ("other", None) for one cabbie did not make."""
+    for a run made before that file, from what it holds (the fingerprint None where it records
+    none); (None, None) for a missing or empty directory, ("other", None) for one cabbie did
+    not make."""
     if not root.is_dir():
         return None, None
     try:
@@ -518,14 +519,24 @@ def run_kind(root: Path) -> tuple[str | None, str | None]:
         return str(d["kind"]), (str(d["fingerprint"]) if d.get("fingerprint") else None)
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    if (root / "sumo").is_dir():
-        return "sumo", None
-    if (root / "truth" / "city.npz").exists():
-        return "city", None
+    if (root / "sumo").is_dir():  # the settings are those its net was built with
+        return "sumo", _recorded(root / "sumo" / "net" / STAGE, lambda d: d["fingerprint"])
+    if (root / "truth" / "city.npz").exists():  # those of its scenario, as claim_run hashes them
+        return "city", _recorded(
+            root / "truth" / "scenario.json", lambda d: fingerprint({"city": d["config"]})
+        )
     if (root / MANIFEST).exists():
         return "ingest", None
     left = [p for p in root.iterdir() if p.name not in (".duckdb_tmp", RUN_KIND)]
     return ("other", None) if left else (None, None)
+
+
+def _recorded(path: Path, read: Any) -> str | None:
+    """Return ``read(the JSON at path)`` as a string; None where it cannot be read."""
+    try:
+        return str(read(json.loads(path.read_text())))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def claim_run(root: Path, kind: str, fp: str | None, *, force: bool = False) -> None:

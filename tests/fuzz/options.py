@@ -89,6 +89,29 @@ OPTIONS: dict[str, tuple[list[str], dict[str, st.SearchStrategy[str]]]] = {
         ["evaluate", "--run", "RUN"],
         {"--max-cases": junk | number},
     ),
+    # RUN is a built-in city, not a SUMO one: every option is checked before the run is read.
+    "loop": (
+        ["loop", "--run", "RUN"],
+        {
+            "--router": junk | st.sampled_from(["vin", "dijkstra,maxent-irl", ",", "td-oracle"]),
+            "--share": junk | number | st.sampled_from(["1,5", "0", "100", "1,,2", "50,150"]),
+            "--days": junk | number | st.sampled_from(["test", "²", "٣", "1²", "0", "99999999"]),
+            "--seeds": junk | small,
+            "--window": junk | st.sampled_from(["8-10", "10-8", "8-", "-", "8-8", "nan-inf"]),
+        },
+    ),
+    # Reaching the simulation means every option was accepted (it is tested elsewhere).
+    "sumo": (
+        ["simulate", "sumo", "--out", "OUT", "--days", "1"],
+        {
+            "--days": junk | small,
+            "--seed": junk | number,
+            "--net": junk | st.sampled_from(["spider", "RUN/ttm.npz", "x.net.xml", "../x.osm"]),
+            "--background": junk | number,
+            "--fares": junk | number,
+            "--grid": junk | grid | st.sampled_from(["100000x100000", "300x300", "2x2"]),
+        },
+    ),
 }
 
 

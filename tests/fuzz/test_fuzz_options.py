@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -44,6 +45,9 @@ def no_training(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
         raise ReachedTrainingError
 
     monkeypatch.setattr(cabbie.vin.train, "load_vin_data", reached)
+    if importlib.util.find_spec("libsumo") is not None:  # the sumo extra
+        sumo = importlib.import_module("cabbie.simulate.sumo.scenario")
+        monkeypatch.setattr(sumo, "simulate_sumo", reached)
     yield
 
 
