@@ -8,7 +8,7 @@ internal that is gone) and schemathesis would pull a second HTTP stack into the 
 
 from __future__ import annotations
 
-from datetime import UTC, datetime, timedelta
+from datetime import UTC, datetime, timedelta, timezone
 from typing import Any
 
 from hypothesis import strategies as st
@@ -34,7 +34,7 @@ def resolve(spec: dict[str, Any], node: Any) -> Any:
 def _iso(dt: datetime, tz: Any) -> str:
     if tz is None:
         return dt.isoformat()
-    zone = tz if tz is UTC else __import__("datetime").timezone(tz)
+    zone = tz if tz is UTC else timezone(tz)
     return dt.replace(tzinfo=zone).isoformat()
 
 

@@ -3,8 +3,8 @@ gets a 5xx, and every refusal has the documented shape (a short ``message`` and 
 
 Bodies are drawn from the schema of each POST endpoint (the schema ``/openapi.json`` serves, its
 references resolved; ``fuzz/openapi.py``), mixed with valid requests whose fields are replaced by
-any JSON, and with any JSON at all; the GET endpoints get drawn path and query values. The bad options of
-``cabbie serve`` are in test_fuzz_options.py's sense: exit 0 or one clear line.
+any JSON, and with any JSON at all; the GET endpoints get drawn path and query values. A bad
+option of ``cabbie serve`` is one clear line.
 """
 
 from __future__ import annotations
