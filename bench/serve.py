@@ -20,8 +20,15 @@ MaxEnt IRL and an untrained Simple-VIN, evaluated so the report names the defaul
 The client shares the machine with the server: on two cores, concurrency above two measures
 queueing as much as the server.
 
-``--smoke``: a 10x10 city, 200 requests at concurrency 1 and 4, 3 batches of 100 (seconds;
-for the test that keeps this script working, not a measurement).
+- the load test (issue 29): /health p50 / p99 / max, asked every 10 ms, first with nothing
+  else running (the baseline, same run) and then while one ``--load-pairs`` batch (default
+  10,000) of Dijkstra, of the oracle and of ``--method`` is planned; then the server's peak
+  memory (RSS, sampled every 20 ms from /proc) while 4 such batches of ``--method`` are sent
+  at once, and while 6 are (the admission queue holds 4: the others get 503 + Retry-After);
+  every status is counted (any 5xx but those 503s is an error).
+
+``--smoke``: a 10x10 city, 200 requests at concurrency 1 and 4, 3 batches of 100, load
+batches of 1,000 (seconds; for the test that keeps this script working, not a measurement).
 """
 
 from __future__ import annotations
@@ -58,6 +65,8 @@ from cabbie.vin.train import train
 CITY_DAYS = HISTORY_DAYS + 6
 #: The goal of issue 14 on the two-core machine.
 GOAL_P50_MS, GOAL_P99_MS, GOAL_BATCH_RPS = 10.0, 50.0, 5000.0
+#: The goal of issue 29: /health p99 while a 10,000-pair batch is planned.
+GOAL_HEALTH_P99_MS = 50.0
 
 
 @dataclass(frozen=True)
@@ -70,12 +79,13 @@ class Sizes:
     batches: int
     batch_size: int
     baseline: int  # requests answered in process for the baseline
+    load_pairs: int  # pairs of each batch of the load test
 
 
 FULL = Sizes(CityConfig(days=CITY_DAYS, trips_per_day=1500, grid_size=(20, 20)),
-             5000, (1, 8, 32), 50, 1000, 2000)  # fmt: skip
+             5000, (1, 8, 32), 50, 1000, 2000, 10_000)  # fmt: skip
 SMOKE = Sizes(CityConfig(days=CITY_DAYS, trips_per_day=250, grid_size=(10, 10)),
-              200, (1, 4), 3, 100, 100)  # fmt: skip
+              200, (1, 4), 3, 100, 100, 1000)  # fmt: skip
 
 
 def make_run(out: Path, city: CityConfig) -> Path:
@@ -168,6 +178,125 @@ async def _load(
     return latencies, errors, time.perf_counter() - t0
 
 
+async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, path: bytes) -> int:
+    """Send one GET on an open connection; return the status once the body has arrived."""
+    writer.write(b"GET " + path + b" HTTP/1.1\r\nHost: bench\r\n\r\n")
+    await writer.drain()
+    head = await reader.readuntil(b"\r\n\r\n")
+    length = next(
+        (
+            int(x.split(b":", 1)[1])
+            for x in head.split(b"\r\n")
+            if x.lower().startswith(b"content-length:")
+        ),
+        0,
+    )
+    await reader.readexactly(length)
+    return int(head.split(b" ", 2)[1])
+
+
+async def _batches_and_health(
+    port: int, bodies: list[bytes], pid: int
+) -> tuple[list[float], list[int], float, int]:
+    """Send ``bodies`` to /routes at once (one connection each) while /health is asked every
+    10 ms and the server's RSS sampled every 20 ms; return (/health latencies, batch statuses,
+    batch wall, peak RSS in bytes). No bodies: /health alone for 1 s (the baseline)."""
+    done = asyncio.Event()
+    peak = 0
+
+    async def batch(body: bytes) -> int:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=2**26)
+        try:
+            return await _post(reader, writer, b"/routes", body)
+        finally:
+            writer.close()
+
+    async def health() -> list[float]:
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        out: list[float] = []
+        try:
+            while not done.is_set():
+                t = time.perf_counter()
+                await _get(reader, writer, b"/health")
+                out.append(time.perf_counter() - t)
+                await asyncio.sleep(0.01)
+        finally:
+            writer.close()
+        return out
+
+    async def memory() -> None:
+        nonlocal peak
+        while not done.is_set():
+            peak = max(peak, rss(pid))
+            await asyncio.sleep(0.02)
+
+    watch = [asyncio.create_task(health()), asyncio.create_task(memory())]
+    t0 = time.perf_counter()
+    if bodies:
+        statuses = list(await asyncio.gather(*(batch(b) for b in bodies)))
+    else:
+        statuses = []
+        await asyncio.sleep(1.0)
+    wall = time.perf_counter() - t0
+    done.set()
+    lat = await watch[0]
+    await watch[1]
+    return lat, statuses, wall, peak
+
+
+def rss(pid: int) -> int:
+    """Return the resident memory of process ``pid`` in bytes (0 without /proc)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def load_test(port: int, pid: int, service: Service, method: str, n: int) -> bool:
+    """Run the load test (see the module doc); print its lines; return whether any request
+    got a 5xx other than the admission's 503."""
+    rng = np.random.default_rng(7)
+    pairs = requests(service, n, rng)
+
+    def body(m: str) -> bytes:
+        return json.dumps(
+            {"pairs": [{**p, "depart": None} for p in pairs], "depart": pairs[0]["depart"],
+             "method": m}
+        ).encode()  # fmt: skip
+
+    bad = False
+    lat, _, _, _ = asyncio.run(_batches_and_health(port, [], pid))
+    h50, h99 = stats(lat)
+    print(f"/health alone: p50 {h50:.1f} ms, p99 {h99:.1f} ms, max {max(lat) * 1000:.1f} ms")
+    for m in dict.fromkeys(["dijkstra", "td-oracle", method]):
+        if m not in service.methods:
+            continue
+        lat, st, wall, _ = asyncio.run(_batches_and_health(port, [body(m)], pid))
+        p50, p99 = stats(lat)
+        print(
+            f"/health during a {n:,}-pair {m} batch ({wall:.1f} s, status {st[0]}): p50 "
+            f"{p50:.1f} ms, p99 {p99:.1f} ms, max {max(lat) * 1000:.1f} ms, {len(lat)} asked; "
+            f"ratio p99 / alone {p99 / h99:.1f}x"
+        )
+        bad |= st[0] >= 500
+    for k in (4, 6):
+        before = rss(pid)
+        lat, st, wall, peak = asyncio.run(_batches_and_health(port, [body(method)] * k, pid))
+        counts = {s: st.count(s) for s in sorted(set(st))}
+        p50, p99 = stats(lat)
+        print(
+            f"{k} concurrent {n:,}-pair {method} batches ({wall:.1f} s): statuses {counts}; "
+            f"server RSS {before / 2**20:.0f} MB before, peak {peak / 2**20:.0f} MB "
+            f"(+{(peak - before) / 2**20:.0f} MB); /health p99 {p99:.1f} ms"
+        )
+        bad |= any(s >= 500 and s != 503 for s in st)
+    print(f"goal: /health p99 < {GOAL_HEALTH_P99_MS:g} ms during a batch; no 5xx but 503s")
+    return bad
+
+
 # --- the server ---------------------------------------------------------------------------------
 
 
@@ -231,6 +360,8 @@ def main() -> None:
     ap.add_argument("--batches", type=int, help="POST /routes batches")
     ap.add_argument("--batch-size", type=int, help="pairs per batch (at most 10,000)")
     ap.add_argument("--method", help="the method asked for (default: the run's default)")
+    ap.add_argument("--load-pairs", type=int, help="pairs of each load-test batch")
+    ap.add_argument("--no-load", action="store_true", help="skip the load test")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
     args = ap.parse_args()
     sz = SMOKE if args.smoke else FULL
@@ -309,6 +440,10 @@ def main() -> None:
                 f"/routes: {n_batches} batches of {batch_size}, p50 {p50:.0f} ms, "
                 f"p99 {p99:.0f} ms per batch, {rps:.0f} routes/s, errors {errors}"
             )
+            if not args.no_load:
+                n_load = args.load_pairs or sz.load_pairs
+                if load_test(port, proc.pid, service, method, n_load):
+                    print("load test: a 5xx other than 503")
         finally:
             stop_server(proc)
     c = 8 if 8 in p50_at else levels[-1]

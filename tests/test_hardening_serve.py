@@ -191,3 +191,25 @@ def test_a_port_in_use_is_refused_before_loading(
         port = str(s.getsockname()[1])
         v = serve_option_verdict(run, "--port", port)
     assert v.outcome == "clear" and f"--port {port}" in v.why, v.why
+
+
+def test_a_large_batch_is_validated_in_chunks_with_its_places_kept(
+    client: TestClient, served: Service
+) -> None:
+    from cabbie.serve.limits import INLINE_PARSE_BYTES, VALIDATE_CHUNK
+    from cabbie.serve.schemas import RoutesRequest
+
+    b = json.loads(http_cases(served)[12][2])
+    pair = {"origin": b["origin"], "destination": b["destination"]}
+    pairs = [pair] * 3000
+    body = {"pairs": pairs, "depart": b["depart"], "method": "dijkstra"}
+    assert len(json.dumps(body)) > INLINE_PARSE_BYTES and len(pairs) > 4 * VALIDATE_CHUNK
+    res = client.post("/routes", json=body)
+    assert res.status_code == 200 and res.json()["count"] == 3000
+    bad = [*pairs[:1234], {**pair, "origin": {"lon": "east", "lat": 1.0}}, *pairs[1235:]]
+    res = client.post("/routes", json=body | {"pairs": bad})
+    assert res.status_code == 422 and res.json()["message"].startswith("pairs[1234].origin.lon:")
+    from cabbie.serve import limits
+
+    whole = RoutesRequest.model_validate_json(json.dumps(body))
+    assert limits._validate_in_chunks(RoutesRequest, json.dumps(body).encode(), "pairs") == whole

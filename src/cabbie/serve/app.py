@@ -167,8 +167,9 @@ def create_app(service: Service) -> FastAPI:
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/health")
-    def health() -> dict[str, Any]:
-        """Return ok, the run and how many methods and models are loaded."""
+    async def health() -> dict[str, Any]:
+        """Return ok, the run and how many methods and models are loaded (answered on the event
+        loop: no worker thread, so a busy pool never delays it)."""
         return {
             "status": "ok",
             "run": str(service.run.root),
@@ -211,7 +212,7 @@ def create_app(service: Service) -> FastAPI:
         """Plan up to 10,000 trips (``MAX_BATCH``) in one batch with one method; return per
         trip its cells, whether it reached the destination and its ETA. Batches beyond the
         pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
-        req = await parse(request, RoutesRequest)
+        req = await parse(request, RoutesRequest, items="pairs")
         async with admission.admit(len(req.pairs)):
             return await run_in_threadpool(lambda: JSONResponse(service.routes(req)))
 

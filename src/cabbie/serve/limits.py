@@ -17,11 +17,14 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
+import json
 from collections.abc import AsyncIterator
 from typing import Any, TypeVar
 
 from fastapi import Request
-from pydantic import BaseModel, ValidationError
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from cabbie.errors import CabbieError, shorten
@@ -32,6 +35,8 @@ MAX_BODY_BYTES = 8 * 2**20
 READ_TIMEOUT_S = 10.0
 #: Bodies up to this size are parsed on the event loop (a /route: well under a millisecond).
 INLINE_PARSE_BYTES = 64 * 2**10
+#: Elements of a batch validated in one pydantic call (one call holds the GIL throughout).
+VALIDATE_CHUNK = 250
 #: Batch pairs planned at once (one full batch, or several smaller ones).
 ACTIVE_PAIRS = 10_000
 #: Batch pairs that may wait for their turn (three full batches).
@@ -78,18 +83,53 @@ async def read_body(request: Request) -> bytes:
     return b"".join(chunks)
 
 
-async def parse(request: Request, model: type[M]) -> M:
-    """Return the body read and validated as ``model`` (on a worker thread when it is large);
-    pydantic's ValidationError (the app answers it like FastAPI's own) if it is not one."""
+async def parse(request: Request, model: type[M], items: str | None = None) -> M:
+    """Return the body read and validated as ``model`` (on a worker thread when it is large;
+    its list field ``items`` validated ``VALIDATE_CHUNK`` elements at a time, so the thread
+    lets go of the GIL between them); pydantic's ValidationError, or FastAPI's
+    RequestValidationError, if it is not one (the app answers both alike)."""
     body = await read_body(request)
     if len(body) <= INLINE_PARSE_BYTES:
         return model.model_validate_json(body)
-    return await run_in_threadpool(model.model_validate_json, body)
+    if items is None:
+        return await run_in_threadpool(model.model_validate_json, body)
+    return await run_in_threadpool(_validate_in_chunks, model, body, items)
+
+
+def _validate_in_chunks(model: type[M], body: bytes, items: str) -> M:
+    """Validate ``body`` as ``model``, its list ``items`` in chunks: one pydantic call over
+    10,000 pairs holds the GIL for a few hundred milliseconds, and with it the event loop."""
+    try:
+        data = json.loads(body)
+    except ValueError:  # malformed: pydantic's own error names where
+        return model.model_validate_json(body)
+    values = data.get(items) if isinstance(data, dict) else None
+    field = model.model_fields[items]
+    limit = min((m.max_length for m in field.metadata if hasattr(m, "max_length")), default=None)
+    if not isinstance(values, list) or (limit is not None and len(values) > limit):
+        return model.model_validate_json(body)  # the limit or the shape is its own error
+    adapter = _adapter(model, items)  # list[Pair]
+    done: list[Any] = []
+    for a in range(0, len(values), VALIDATE_CHUNK):
+        try:
+            done += adapter.validate_python(values[a : a + VALIDATE_CHUNK])
+        except ValidationError as exc:
+            errors: list[dict[str, Any]] = [dict(e) for e in exc.errors(include_url=False)]
+            for e in errors:  # the place in the chunk -> the place in the batch
+                i, *rest = e["loc"]
+                e["loc"] = ("body", items, a + int(i), *rest)
+            raise RequestValidationError(errors) from None
+    return model.model_validate({**data, items: done})
 
 
 def validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
     """Return pydantic's errors with the place ("body", ...) FastAPI gives them."""
     return [{**e, "loc": ("body", *e["loc"])} for e in exc.errors(include_url=False)]
+
+
+@functools.cache
+def _adapter(model: type[BaseModel], items: str) -> TypeAdapter[Any]:
+    return TypeAdapter(model.model_fields[items].annotation)  # type: ignore[arg-type]
 
 
 class Admission:
