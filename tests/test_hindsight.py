@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_serve import build_served_run
 
 from cabbie.errors import CabbieError
 from cabbie.known import build_known
@@ -23,6 +22,7 @@ from cabbie.run import Run
 from cabbie.serve.service import load_service
 from cabbie.simulate.sumo.loop_planners import loop_context, loop_routers
 from cabbie.vin.train import train
+from test_serve import build_served_run
 
 pytestmark = pytest.mark.slow
 

@@ -36,7 +36,7 @@ from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
-from cabbie.run import Run, RunError, read_npz, read_parquet, read_split
+from cabbie.run import Run, RunError, damaged, read_npz, read_parquet, read_split
 
 SPLITS = ("days", "vehicles")
 HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
@@ -136,7 +136,8 @@ def run_roles(run: Run, maps: TrafficMaps, trips: pa.Table, split: str) -> Roles
     if split == "vehicles":
         trip_role = vehicle_roles(trips["vehicle_id"].to_numpy(zero_copy_only=False))
         return Roles(split, trip_role, np.arange(len(maps.day)))
-    days = read_split(run.split_path) if run.split_path.exists() else run.split(len(maps.day))
+    n = len(maps.day)
+    days = read_split(run.split_path, n) if run.split_path.exists() else run.split(n)
     role = np.array(days.roles(len(maps.day)))
     tday = maps.day_positions(trips["day"])
     trip_role = np.where(tday >= 0, role[np.maximum(tday, 0)], "none")
@@ -238,9 +239,9 @@ def build_known(run: Run, split: str = "days", *, maps: TrafficMaps | None = Non
             except RunError as exc:
                 refused[name] = str(exc)
                 continue
-            if pred.shape != maps.ttm.shape:
-                refused[name] = f"{path}: maps of shape {pred.shape}, not {maps.ttm.shape}"
-                continue
+            if pred.shape != maps.ttm.shape:  # another run's forecast: never plan on it
+                why = ValueError(f"pred of shape {pred.shape}, the maps' is {maps.ttm.shape}")
+                raise damaged(path, why, f"cabbie forecast --run {run.root} --model {name}")
             forecasts[name] = pred
     grid = maps.grid
     return Known(

@@ -27,7 +27,7 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import torch
 
-from cabbie.errors import CabbieError
+from cabbie.errors import CabbieError, shorten
 from cabbie.evaluation.scoring import reaches
 from cabbie.graph import Timing, time_routes
 from cabbie.grid import DIRECTION_NAMES, Grid
@@ -44,12 +44,15 @@ from cabbie.routing.routers import (
     scoring_maps,
     truth_maps,
 )
-from cabbie.run import Run, RunError
+from cabbie.run import Run, RunError, damaged, read_json, read_npz
 from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
 from cabbie.simulate.files import CityRun
 from cabbie.timezone import zone
 from cabbie.vin.train import trained_split
 
+#: The most pairs of a batch planned in one ``Router.plan`` call: a batch is planned in chunks, so
+#: its memory (a VIN's read-out holds value maps per trip) is bounded whatever its size.
+PLAN_CHUNK = 1000
 #: The forecast the ETA is timed on: the first of these the run has.
 FORECASTS = ("lstm", "convlstm", "gp", "ha", "yesterday", "last")
 
@@ -84,6 +87,20 @@ class Method:
     hindsight: bool
     success: float | None
     regret: float | None
+
+
+def plan_chunked(
+    router: Router, q: Queries, known: Known, chunk: int = PLAN_CHUNK
+) -> list[np.ndarray]:
+    """Return ``router.plan(q, known)``, planned ``chunk`` queries at a time (each query is
+    planned on its own, so the routes are the same)."""
+    paths: list[np.ndarray] = []
+    for a in range(0, len(q), chunk):
+        part = slice(a, a + chunk)
+        paths += router.plan(
+            Queries(q.origin[part], q.dest[part], q.day[part], q.slot[part], q.t0[part]), known
+        )
+    return paths
 
 
 def _number(x: float, digits: int = 1) -> float | None:
@@ -127,7 +144,10 @@ class Service:
     def departure(self, when: datetime, field: str = "depart") -> Departure:
         """Return ``when`` (aware, or naive in the run's zone) on the run's axes; FieldError if
         it is not on one of the run's days or not within its hours."""
-        local = when.astimezone(self.tz) if when.tzinfo else when.replace(tzinfo=self.tz)
+        try:
+            local = when.astimezone(self.tz) if when.tzinfo else when.replace(tzinfo=self.tz)
+        except OverflowError:  # e.g. 9999-12-31T23:59:59Z is in year 10000 in the run's zone
+            raise FieldError(field, f"{when.isoformat()} is no time in {self.maps.tz}") from None
         day = self.day_index.get(local.date())
         if day is None:
             first, last = self.maps.day[0], self.maps.day[-1]
@@ -180,7 +200,9 @@ class Service:
             return self.routers[self.methods[name].models[0]]
         if name in self.routers:
             return self.routers[name]
-        raise FieldError(field, f"unknown method {name!r}; choose one of {', '.join(self.methods)}")
+        raise FieldError(
+            field, f"unknown method {shorten(name)!r}; choose one of {', '.join(self.methods)}"
+        )
 
     def plans_inline(self, req: RouteRequest) -> bool:
         """Return whether every method ``req`` asks for plans in compiled code (Dijkstra, the
@@ -233,11 +255,11 @@ class Service:
         }
 
     def routes(self, req: RoutesRequest) -> dict[str, Any]:
-        """Return the answer of ``POST /routes``: every pair planned in one ``Router.plan``
-        call, with its cells, arrival flag and ETA on the predicted maps."""
+        """Return the answer of ``POST /routes``: the pairs planned in ``Router.plan`` calls of
+        ``PLAN_CHUNK`` pairs, with their cells, arrival flags and ETAs on the predicted maps."""
         router = self.router(req.method)
         q = self._batch_queries(req.pairs, req.depart)
-        paths = router.plan(q, self.known)
+        paths = plan_chunked(router, q, self.known)
         ok = reaches(paths, q.dest, self.grid.step_cap)
         eta = self._timing(paths, q).eta
         routes = []
@@ -451,6 +473,8 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
     if threads is not None:
         torch.set_num_threads(threads)
     run = run_dir if isinstance(run_dir, Run) else Run(run_dir)
+    if not run.root.is_dir():
+        raise RunError(f"--run {run.root}: no such run directory")
     maps = TrafficMaps.load(run.ttm)
     known = build_known(run, trained_split(run), maps=maps)
     truth = truth_maps(run, maps)
@@ -485,7 +509,7 @@ def load_service(run_dir: Any, *, threads: int | None = 1, warm: bool = True) ->
         default=default,
         reason=reason,
         usable=np.asarray(known.allowed.any(axis=0), dtype=bool),
-        roads=_roads(run),
+        roads=_roads(run, maps.grid),
         tz=zone(maps.tz),
         day_index={d: i for i, d in enumerate(maps.day.tolist())},
         inline=frozenset(r.name for r in routers if r.plans == COMPILED),
@@ -524,13 +548,18 @@ def _report(run: Run) -> dict[str, dict[str, float | None]]:
     empty when the run has no report."""
     if not run.results.exists():
         return {}
+    made_by = f"cabbie evaluate --run {run.root}"
+    results = read_json(run.results, ("methods",), made_by=made_by)
     out: dict[str, dict[str, float | None]] = {}
-    for method, m in run.read_results().get("methods", {}).items():
-        row = {}
-        for key in ("success", "regret"):
-            v = m.get("all", {}).get(key, {}).get("mean")
-            row[key] = float(v) if isinstance(v, int | float) and math.isfinite(v) else None
-        out[method] = row
+    try:
+        for method, m in results["methods"].items():
+            row = {}
+            for key in ("success", "regret"):
+                v = m.get("all", {}).get(key, {}).get("mean")
+                row[key] = float(v) if isinstance(v, int | float) and math.isfinite(v) else None
+            out[str(method)] = row
+    except AttributeError as exc:  # a results.json of another shape
+        raise damaged(run.results, exc, made_by) from None
     return out
 
 
@@ -549,13 +578,17 @@ def _default(methods: dict[str, Method], *, has_report: bool) -> tuple[str, str]
     return pick.method, f"the first served method ({why})"
 
 
-def _roads(run: Run) -> dict[str, list[list[bool]]] | None:
+def _roads(run: Run, grid: Grid) -> dict[str, list[list[bool]]] | None:
     """Return the built-in city's layout (arterial and passable cells), or None."""
     path = CityRun(run.root).truth_city
     if not path.exists():
         return None
-    with np.load(path, allow_pickle=False) as z:
-        return {"arterial": z["arterial"].tolist(), "passable": z["passable"].tolist()}
+    z = read_npz(path, ("arterial", "passable"), made_by="cabbie simulate city")
+    shape = (grid.rows, grid.cols)
+    if z["arterial"].shape != shape or z["passable"].shape != shape:
+        why = ValueError(f"a layout of {z['passable'].shape}, the run's grid is {shape}")
+        raise damaged(path, why, "cabbie simulate city")
+    return {"arterial": z["arterial"].tolist(), "passable": z["passable"].tolist()}
 
 
 def _warm(service: Service) -> None:
