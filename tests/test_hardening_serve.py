@@ -18,6 +18,7 @@ from fastapi.testclient import TestClient
 
 from cabbie import graph
 from cabbie.routing.routers import Queries
+from cabbie.serve import service as service_module
 from cabbie.serve.app import create_app
 from cabbie.serve.limits import Admission, RequestError
 from cabbie.serve.service import Service, load_service, plan_chunked
