@@ -32,8 +32,9 @@ import numpy as np
 import torch
 
 from cabbie.forecast.data import Scaler
-from cabbie.forecast.models import PRESETS, GPForecaster, Presets
+from cabbie.forecast.models import GPForecaster
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
+from cabbie.forecast.settings import PRESETS, Presets
 from cabbie.maps import TrafficMaps
 from cabbie.run import HISTORY_DAYS, Run
 from cabbie.simulate.city import CityConfig

@@ -18,12 +18,12 @@ from cabbie.errors import CabbieError
 from cabbie.evaluation.job import evaluate, evaluate_done
 from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
 from cabbie.forecast.job import run_forecast
-from cabbie.grid import Grid, direction_of
-from cabbie.known import BLOCKED_MOVES, current_maps
+from cabbie.grid import direction_of
+from cabbie.known import BLOCKED_MOVES, Known, current_maps
 from cabbie.maps import TYPICAL_S, TrafficMaps
 from cabbie.pipeline import PIPELINES, PipelineConfig, run_pipeline
 from cabbie.routing.labels import label
-from cabbie.routing.routers import ROUTERS, Queries, States
+from cabbie.routing.routers import COMPILED, ROUTERS, Queries, States
 from cabbie.run import Run, RunError
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
@@ -222,23 +222,24 @@ def test_evaluate_records_a_fingerprint(city: Path, evaluated: dict) -> None:  #
 class StraightLine:
     """The docs/architecture.md example: head straight for the destination, ignoring traffic."""
 
-    grid: Grid
     method: str = "straight"
     name: str = "straight"
+    uses_truth: bool = False  # True if it reads the truth or the scored trips
+    plans: str = COMPILED
 
-    def plan(self, queries: Queries) -> list[np.ndarray]:
-        routes = []
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        g, routes = known.grid, []
         for o, d in zip(queries.origin, queries.dest, strict=True):
-            (r, c), (dr, dc) = self.grid.cell(o), self.grid.cell(d)
+            (r, c), (dr, dc) = g.cell(o), g.cell(d)
             path = [int(o)]
             while (r, c) != (dr, dc):
                 r, c = r + np.sign(dr - r), c + np.sign(dc - c)
-                path.append(int(self.grid.node(r, c)))
+                path.append(int(g.node(r, c)))
             routes.append(np.array(path))
         return routes
 
-    def rank(self, states: States, k: int) -> np.ndarray:
-        dr, dc = self.grid.cell(states.dest)
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        dr, dc = known.grid.cell(states.dest)
         first = direction_of(np.sign(dr - states.row), np.sign(dc - states.col))
         return np.stack([(first + i) % 8 for i in range(k)], axis=1)  # then clockwise
 
@@ -251,7 +252,7 @@ def test_add_a_router_as_the_architecture_notes_say(
 ) -> None:
     run = tmp_path / "run"
     shutil.copytree(city, run, ignore=shutil.ignore_patterns("report"))
-    monkeypatch.setitem(ROUTERS, "straight", lambda s: [StraightLine(s.grid)])
+    monkeypatch.setitem(ROUTERS, "straight", lambda s: [StraightLine()])
     r = evaluate(run, max_cases=40)
     s = r["methods"]["straight"]
     assert list(r["methods"])[-1] == "straight" and s["seeds"] == 1

@@ -19,9 +19,10 @@ from cabbie.errors import CabbieError
 from cabbie.forecast.data import Scaler
 from cabbie.forecast.job import forecast_done, run_forecast
 from cabbie.forecast.metrics import paired, scores
-from cabbie.forecast.models import PRESETS, Baseline, ForecastSettings, GPForecaster, Hooks
+from cabbie.forecast.models import Baseline, GPForecaster, Hooks
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
-from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster, parse_models
+from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster
+from cabbie.forecast.settings import PRESETS, ForecastSettings, parse_models
 from cabbie.forecast.store import CheckpointError
 from cabbie.known import forecast_maps
 from cabbie.run import HISTORY_DAYS, Run, RunError, SplitError, read_split, split_days

@@ -23,8 +23,8 @@ from typer import _click
 from typer.core import TyperGroup
 
 from cabbie.errors import CabbieError
-from cabbie.forecast.models import PRESETS, ForecastSettings
-from cabbie.forecast.registry import FORECASTERS, parse_models
+from cabbie.forecast.registry import FORECASTERS
+from cabbie.forecast.settings import PRESETS, ForecastSettings, parse_models
 from cabbie.grid import PRESETS as BBOX_PRESETS
 from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest

@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 
 from cabbie.forecast.metrics import paired, report
-from cabbie.forecast.models import Forecaster, ForecastSettings, Hooks
+from cabbie.forecast.models import Forecaster, Hooks
 from cabbie.forecast.plots import fig6
 from cabbie.forecast.registry import FORECASTERS, check_model, make_forecaster
+from cabbie.forecast.settings import ForecastSettings
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import (

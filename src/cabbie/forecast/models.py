@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, Self
 
@@ -24,8 +24,8 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, Kernel, WhiteKernel
 
-from cabbie.errors import CabbieError
 from cabbie.forecast.data import Scaler, history, quiet
+from cabbie.forecast.settings import ForecastSettings
 from cabbie.forecast.store import read_arrays, read_config, save_model
 from cabbie.progress import Progress
 from cabbie.run import HISTORY_DAYS
@@ -34,92 +34,6 @@ FloatArray = npt.NDArray[np.float32]
 SCALER_KEYS = ("scaler_mean", "scaler_std", "scaler_climatology")
 #: Predictions are computed this many samples at a time (bounds the GP's kernel matrix).
 GP_CHUNK = 20_000
-
-
-class ForecastSettingError(CabbieError):
-    """A forecast setting out of its range (the message names the value and what is allowed)."""
-
-
-@dataclass
-class Presets:
-    """Hyperparameters of the neural forecasters."""
-
-    hidden: int = 256
-    fc: tuple[int, ...] = (1024, 1024)
-    layers: int = 2
-    optimizer: str = "adam"
-    lr: float = 1e-3
-    decay: float = 1.0  # learning rate multiplied by this after every epoch
-    batch: int = 32
-    epochs: int = 80
-    patience: int = 12
-    residual: bool = True  # predict the deviation from the m-day mean (HA) instead of the map
-    recent: int = 2  # also feed today's k most recent slots
-    conv_hidden: int = 16
-    seed: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> Presets:
-        """Return the presets that ``dataclasses.asdict`` wrote (as JSON)."""
-        return cls(**{**d, "fc": tuple(d["fc"])})
-
-
-PRESETS: dict[str, Presets] = {
-    # Table I of the paper: hidden 4000, FC 3500 / 3200 / 3200 (= 8XY for 20x20), lr 1 with
-    # decay 0.93 per epoch, plain SGD, 2 layers, 4 steps (m), batch 10, keep probability 1.
-    "paper": Presets(
-        hidden=4000,
-        fc=(3500, 3200),
-        layers=2,
-        optimizer="sgd",
-        lr=1.0,
-        decay=0.93,
-        batch=10,
-        epochs=50,
-        patience=50,
-        residual=False,
-        recent=0,
-    ),
-    # A demo-sized network with the improvements that make it beat history (see docs).
-    "default": Presets(),
-    # The tests' size: a few seconds.
-    "fast": Presets(hidden=64, fc=(256,), epochs=25, patience=6, batch=32, conv_hidden=8),
-}
-
-
-@dataclass(frozen=True)
-class ForecastSettings:
-    """The settings of a forecast stage (``cabbie forecast``'s options), checked on creation.
-
-    ``m`` days of history per sample; ``preset`` names the neural hyperparameters (PRESETS),
-    ``epochs`` overrides the preset's; ``folds`` groups of training days are each forecast
-    out of sample (0: the test days only, for Table II; such a forecast cannot feed a VIN).
-    """
-
-    m: int = HISTORY_DAYS
-    preset: str = "default"
-    epochs: int | None = None
-    folds: int = 3
-
-    def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise ForecastSettingError(
-                f"--preset {self.preset!r}: choose one of {', '.join(PRESETS)}"
-            )
-        for name, value in (("m", self.m), ("epochs", self.epochs)):
-            if value is not None and value < 1:
-                raise ForecastSettingError(f"--{name} {value}: must be at least 1")
-        if self.folds < 0 or self.folds == 1:
-            # One fold would hold out every training day and leave nothing to fit on.
-            raise ForecastSettingError(
-                f"--folds {self.folds}: must be 0 (the test days only) or at least 2"
-            )
-
-    def presets(self) -> Presets:
-        """Return the neural hyperparameters: the preset, with ``epochs`` if given."""
-        p = PRESETS[self.preset]
-        return p if self.epochs is None else replace(p, epochs=self.epochs)
 
 
 @dataclass(frozen=True)

@@ -24,14 +24,8 @@ import torch
 from torch import nn
 
 from cabbie.forecast.data import Scaler, history, recent
-from cabbie.forecast.models import (
-    SCALER_KEYS,
-    FloatArray,
-    ForecastSettings,
-    Hooks,
-    Presets,
-    fallback,
-)
+from cabbie.forecast.models import SCALER_KEYS, FloatArray, Hooks, fallback
+from cabbie.forecast.settings import ForecastSettings, Presets
 from cabbie.forecast.store import (
     CONFIG,
     WEIGHTS,

@@ -8,15 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cabbie.forecast.models import (
-    Baseline,
-    Forecaster,
-    ForecastSettingError,
-    ForecastSettings,
-    GPForecaster,
-    Hooks,
-)
+from cabbie.forecast.models import Baseline, Forecaster, GPForecaster, Hooks
 from cabbie.forecast.neural import NeuralForecaster
+from cabbie.forecast.settings import FORECASTER_NAMES, ForecastSettings, check_model
 from cabbie.forecast.store import CONFIG, CheckpointError, read_config
 
 FORECASTERS: dict[str, type[Forecaster]] = {
@@ -27,25 +21,8 @@ FORECASTERS: dict[str, type[Forecaster]] = {
     "lstm": NeuralForecaster,
     "convlstm": NeuralForecaster,
 }
-
-
-def check_model(name: str) -> str:
-    """Return ``name`` if it names a forecaster; else raise ForecastSettingError."""
-    if name not in FORECASTERS:
-        raise ForecastSettingError(
-            f"--model {name!r}: choose from {', '.join(FORECASTERS)} or 'all'"
-        )
-    return name
-
-
-def parse_models(spec: str) -> list[str]:
-    """Return the forecaster names of ``spec``: one name, a comma-separated list, or 'all'."""
-    if spec.strip() == "all":
-        return list(FORECASTERS)
-    names = [check_model(n.strip()) for n in spec.split(",") if n.strip()]
-    if not names:
-        raise ForecastSettingError(f"--model {spec!r}: name at least one forecaster")
-    return names
+if tuple(FORECASTERS) != FORECASTER_NAMES:  # the command line reads the names alone
+    raise ImportError("forecast.registry and forecast.settings list other forecasters")
 
 
 def make_forecaster(
