@@ -5,6 +5,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 # The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra); `make demo` does not.
 SUMO_STAMP := $(VENV)/.installed-sumo
+# The tests also need Apache Spark (the `spark` extra, for `cabbie ingest --engine spark`; pyspark
+# builds from its source package in about 2 minutes) and Java 17+ (.ci/run installs it).
+TEST_STAMP := $(VENV)/.installed-test
 
 .PHONY: demo test lint bench fuzz sf sumo-demo clean
 
@@ -18,10 +21,14 @@ $(SUMO_STAMP): $(STAMP)
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo]'
 	touch $(SUMO_STAMP)
 
+$(TEST_STAMP): $(SUMO_STAMP)
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo,spark]'
+	touch $(TEST_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/cabbie demo --out runs/demo
 
-test: $(SUMO_STAMP)
+test: $(TEST_STAMP)
 	$(BIN)/ruff check src tests bench
 	$(BIN)/mypy
 	$(BIN)/pytest -q

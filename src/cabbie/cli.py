@@ -68,22 +68,39 @@ def _minutes(seconds: float) -> str:
 app.add_typer(simulate_app, name="simulate")
 
 
-def _ingest(req: IngestRequest, *, force: bool) -> None:
+def _ingest(
+    req: IngestRequest, *, force: bool, engine: str = "duckdb", master: str | None = None
+) -> None:
+    if engine not in ("duckdb", "spark"):
+        raise CabbieError(f"--engine {engine!r}: choose duckdb or spark")
+    if master is not None and engine != "spark":
+        raise CabbieError("--master is for --engine spark")
     with Progress(
         TextColumn("[bold]ingest[/]"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("rows"),
+        TextColumn("{task.description}"),
         TimeElapsedColumn(),
         console=err,
         transient=True,
     ) as bar:
         task = bar.add_task("rows", total=None)
 
-        def tick(_what: str, done: int, total: int) -> None:  # ("rows", done, total)
-            bar.update(task, completed=done, total=total)
+        def tick(what: str, done: int, total: int) -> None:  # ("rows" or "tasks", done, total)
+            bar.update(task, completed=done, total=total, description=what)
 
-        manifest = run_ingest(req, force=force, progress=tick)
+        if engine == "spark":
+            try:  # the `spark` extra; importing it costs a second, so only here
+                from cabbie.ingest.spark import DEFAULT_MASTER, run_spark_ingest
+            except ImportError as exc:
+                raise CabbieError(
+                    f"--engine spark needs the spark extra ({exc}): pip install 'cabbie[spark]'"
+                ) from None
+            manifest = run_spark_ingest(
+                req, master=master or DEFAULT_MASTER, force=force, progress=tick
+            )
+        else:
+            manifest = run_ingest(req, force=force, progress=tick)
     print_summary(manifest, console)
     console.print(
         f"wrote [bold]{req.out}[/] (manifest.json, points, rejects, trips, moves, ttm.npz, demos)"
@@ -158,6 +175,21 @@ def ingest(
         ),
     ] = False,
     force: Annotated[bool, typer.Option("--force", help="Redo every stage.")] = False,
+    engine: Annotated[
+        str,
+        typer.Option(
+            help="duckdb (one machine) or spark (Apache Spark, the `spark` extra: the same "
+            "artifacts, computed on a cluster)."
+        ),
+    ] = "duckdb",
+    master: Annotated[
+        str | None,
+        typer.Option(
+            help="--engine spark: the Spark master, local[N] (N cores here; default local[*]) "
+            "or spark://HOST:PORT (a standalone cluster; input and --out on a filesystem "
+            "every worker sees)."
+        ),
+    ] = None,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
     cfg = IngestConfig(
@@ -183,7 +215,7 @@ def ingest(
         cfg=cfg,
         glob=glob,
     )
-    _ingest(req, force=force)
+    _ingest(req, force=force, engine=engine, master=master)
 
 
 @app.command()

@@ -50,6 +50,7 @@ from cabbie.ingest.readers import Source, input_paths, open_source
 from cabbie.ingest.sink import ParquetSink
 from cabbie.ingest.sql import copy_sql_rejects, count_rows, data_bbox, merge_rejects, sorted_rows
 from cabbie.ingest.ttm import build_ttm
+from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import Run, made_with, write_json
 
@@ -95,7 +96,7 @@ def run_ingest(
     ``progress`` is told ``("rows", done, total)`` after each batch of the clean stage.
     """
     run = Run(req.out)
-    _prepare_out(run.root)
+    prepare_out(run.root)
     con = connect(run.root / ".duckdb_tmp")
     t0 = time.perf_counter()
     grid = Grid.from_spec(req.bbox, req.size) if req.bbox != "data" else None  # fail fast
@@ -104,27 +105,41 @@ def run_ingest(
     src = open_source(con, req.fmt, req.input, columns=req.columns, glob=req.glob, view=view)
     read_s = time.perf_counter() - t0  # reading the input into ``src`` (unless it streams)
     grid = grid or _data_grid(con, req)
-    manifest = _manifest(req, src, grid)
+    manifest = manifest_head(req, src.files, grid)
     fp = manifest["fingerprint"]
-    old = {} if force else _recorded_stages(run)
     open_s = time.perf_counter() - t0
-    stages: dict[str, Any] = {}
-    manifest["stages"] = stages
     clean = CleanStage(
         con, src, grid, req.cfg, run, fp, progress, batch_rows, open_s=open_s, read_s=read_s
     )
     runners: dict[str, Callable[[], dict[str, Any]]] = {
         "clean": clean.run_stage,
-        "ttm": lambda: _ttm_stage(con, run, grid, req.cfg, fp),
+        "ttm": lambda: ttm_entry(build_ttm(con, run.moves, grid, req.cfg), run, fp),
         "demos": lambda: _demos_stage(con, run, fp),
     }
+    run_stages(run, manifest, runners, force=force)
+    con.close()
+    return manifest
+
+
+def run_stages(
+    run: Run,
+    manifest: dict[str, Any],
+    runners: dict[str, Callable[[], dict[str, Any]]],
+    *,
+    force: bool,
+) -> None:
+    """Run each stage of :func:`stage_artifacts` by ``runners`` (name -> manifest entry), or
+    keep its previous entry when it is done with this fingerprint; the manifest is rewritten
+    after each stage. Every engine's ingest goes through here (one resume rule)."""
+    fp = manifest["fingerprint"]
+    old = {} if force else _recorded_stages(run)
+    stages: dict[str, Any] = {}
+    manifest["stages"] = stages
     redo = False  # once a stage is redone, every later one is too (it reads what changed)
     for name, files in stage_artifacts(run).items():
         redo = redo or not _kept(old.get(name), fp, files)
         stages[name] = {**runners[name](), "fingerprint": fp} if redo else old[name]
         write_json(run.manifest, manifest)  # after each stage: it never claims more than is done
-    con.close()
-    return manifest
 
 
 def stage_artifacts(run: Run) -> dict[str, tuple[Path, ...]]:
@@ -155,7 +170,7 @@ def reason_counts(rejects: pa.Table) -> dict[str, int]:
     }
 
 
-def _prepare_out(root: Path) -> None:
+def prepare_out(root: Path) -> None:
     """Create the run directory and check it is writable, or raise InputError naming it."""
     try:
         root.mkdir(parents=True, exist_ok=True)
@@ -170,8 +185,9 @@ def _prepare_out(root: Path) -> None:
         ) from None
 
 
-def _manifest(req: IngestRequest, src: Source, grid: Grid) -> dict[str, Any]:
-    """Return the manifest's head: what was read, with which settings, and its fingerprint."""
+def manifest_head(req: IngestRequest, files: list[str], grid: Grid) -> dict[str, Any]:
+    """Return the manifest's head: what was read (``files``: the input files' names), with which
+    settings, and its fingerprint."""
     extra = [req.fmt, req.columns, grid.to_dict(), req.input_fingerprint()]
     fp = req.cfg.fingerprint(*extra, *(["glob"] if req.glob else []))
     return {
@@ -180,7 +196,7 @@ def _manifest(req: IngestRequest, src: Source, grid: Grid) -> dict[str, Any]:
         "format": req.fmt,
         "input": str(req.input),
         "glob": req.glob,
-        "files": len(src.files),
+        "files": len(files),
         "columns": req.columns,
         "config": req.cfg.to_dict(),
         "grid": grid.to_dict(),
@@ -218,12 +234,12 @@ def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
     return Grid.from_bbox(bbox, rows=rows, cols=cols)
 
 
-def _ttm_stage(
-    con: duckdb.DuckDBPyConnection, run: Run, grid: Grid, cfg: IngestConfig, fp: str
+def ttm_entry(
+    maps: TrafficMaps, run: Run, fp: str, *, since: float | None = None
 ) -> dict[str, Any]:
-    """Write ttm.npz (recording ``fp``) and return the stage's manifest entry."""
-    t = time.perf_counter()
-    maps = build_ttm(con, run.moves, grid, cfg)
+    """Write ``maps`` to ttm.npz (recording ``fp``) and return the ttm stage's manifest entry
+    (``seconds`` from ``since``, a ``perf_counter`` value; by default the saving alone)."""
+    t = time.perf_counter() if since is None else since
     maps.save(run.ttm, fingerprint=fp)
     return {
         "done": True,
@@ -301,7 +317,7 @@ class CleanStage:
         with self.clock("sql_rejects"):
             self.counts.rows_in = copy_sql_rejects(self.con, self.grid, self.src.files, sql_part)
         batches = ((None, b) for b in self._batches())
-        self._write_batches(batches, clean_part, lambda: total, final_rejects=False)
+        self.write_batches(batches, clean_part, lambda: total, final_rejects=False)
         with self.clock("merge_rejects"):
             rejected = merge_rejects(
                 self.con, [sql_part, clean_part], self.run.rejects, fingerprint=self.fingerprint
@@ -321,7 +337,7 @@ class CleanStage:
         def total() -> int:  # the rows read so far, scaled to every file's stored size
             return max(self.counts.rows_in, round(stream.rows * weight / max(done[0], 1)))
 
-        self._write_batches(self._vehicle_batches(stream, done), self.run.rejects, total)
+        self.write_batches(self._vehicle_batches(stream, done), self.run.rejects, total)
         return stream.rows
 
     def _vehicle_batches(
@@ -345,7 +361,7 @@ class CleanStage:
             done[0] += sum(stream.weight[p.fid] for p in batch)
             yield rejects, cand
 
-    def _write_batches(
+    def write_batches(
         self,
         batches: Iterator[tuple[pa.Table | None, pa.Table]],
         rejects_path: Path,

@@ -80,6 +80,9 @@ class Reader(Protocol):
     name: str
     default_tz: str
     uses_columns: bool
+    #: The file names read inside directories and archives (every file given is read); empty:
+    #: each input path is one file (its fid), read as it is.
+    suffixes: tuple[str, ...]
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
@@ -117,16 +120,22 @@ def open_source(
     ``view=False``: a reader that can stream its rows by vehicle (:class:`VehicleReader`)
     returns that stream instead, unread and without the view (the clean stage needs no more).
     """
+    reader = reader_taking(fmt, columns)
+    paths = input_paths(path, glob=glob)
+    if not view and isinstance(reader, VehicleReader):
+        return reader.stream(con, paths)
+    return reader.register(con, paths, columns or {})
+
+
+def reader_taking(fmt: str, columns: dict[str, str] | None) -> Reader:
+    """Return the reader of format ``fmt``, or raise InputError when it takes no ``columns``."""
     reader = reader_for(fmt)
     if columns and not reader.uses_columns:
         takes = ", ".join(name for name, r in READERS.items() if r.uses_columns)
         raise InputError(
             f"--columns is only for --format {takes}; --format {fmt} has fixed columns"
         )
-    paths = input_paths(path, glob=glob)
-    if not view and isinstance(reader, VehicleReader):
-        return reader.stream(con, paths)
-    return reader.register(con, paths, columns or {})
+    return reader
 
 
 def input_paths(path: str | Path, *, glob: bool = False) -> list[Path]:
@@ -210,12 +219,13 @@ class TDriveReader:
     name = "tdrive"
     default_tz = "Asia/Shanghai"
     uses_columns = False
+    suffixes: tuple[str, ...] = (".txt",)
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
         """Register view ``src`` over the inputs at ``paths``."""
-        files = _register_lines(con, paths, (".txt",))
+        files = _register_lines(con, paths, self.suffixes)
         con.sql(f"""
             CREATE OR REPLACE TEMP VIEW tdrive_lines AS
             SELECT fid, line, text, string_split(text, ',') AS p, trim(text) = '' AS blank,
@@ -250,12 +260,13 @@ class GeoLifeReader:
     name = "geolife"
     default_tz = "Asia/Shanghai"
     uses_columns = False
+    suffixes: tuple[str, ...] = (".plt",)
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
     ) -> Source:
         """Register view ``src`` over the inputs at ``paths``."""
-        files = _register_lines(con, paths, (".plt",))
+        files = _register_lines(con, paths, self.suffixes)
         # The user id is the directory above "Trajectory" (Data/<user>/Trajectory/<file>.plt).
         users = [_geolife_user(name) for name in files]
         _register_per_file(con, "geolife_users", "user", users)
@@ -312,6 +323,7 @@ class CabspottingReader:
     name = "cabspotting"
     default_tz = "America/Los_Angeles"
     uses_columns = False
+    suffixes: tuple[str, ...] = (".txt", ".txt.gz")
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
@@ -325,7 +337,7 @@ class CabspottingReader:
     def stream(self, con: duckdb.DuckDBPyConnection, paths: list[Path]) -> Source:
         """Return the inputs at ``paths`` as a stream by cab, read when the clean stage pulls
         it (no view ``src``; its ``lines_skipped`` is the stream's, once read)."""
-        inputs = list(stored(paths, (".txt", ".txt.gz")))
+        inputs = list(stored(paths, self.suffixes))
         files = [item.name for item in inputs]
         cabs = [cab_id(name) for name in files]
         _register_per_file(con, "cab_ids", "cab", cabs)
@@ -619,6 +631,7 @@ class PortoReader:
     name = "porto"
     default_tz = "Europe/Lisbon"
     uses_columns = False
+    suffixes: tuple[str, ...] = ()
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
@@ -709,6 +722,7 @@ class CsvReader:
     name = "csv"
     default_tz = "UTC"
     uses_columns = True
+    suffixes: tuple[str, ...] = ()
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]
@@ -724,6 +738,7 @@ class ParquetReader:
     name = "parquet"
     default_tz = "UTC"
     uses_columns = True
+    suffixes: tuple[str, ...] = ()
 
     def register(
         self, con: duckdb.DuckDBPyConnection, paths: list[Path], columns: dict[str, str]

@@ -40,10 +40,15 @@ def sorted_rows(
 
     Only these rows are sorted, and without the columns that only rejects need.
     """
-    return con.sql(f"""
+    return con.sql(f"{candidates(grid)} ORDER BY vehicle, t, fid, line").to_arrow_reader(batch_rows)
+
+
+def candidates(grid: Grid) -> str:
+    """SQL over ``src``: the rows that passed the SQL checks, in the columns cleaning reads."""
+    return f"""
         SELECT fid, line, vehicle, t, lon, lat, occupied, trip_key FROM ({checked(grid)})
-        WHERE reason IS NULL ORDER BY vehicle, t, fid, line
-    """).to_arrow_reader(batch_rows)
+        WHERE reason IS NULL
+    """
 
 
 def count_rows(con: duckdb.DuckDBPyConnection, relation: str) -> int:

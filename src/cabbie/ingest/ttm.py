@@ -41,7 +41,12 @@ def build_ttm(
 
     ``where``: an SQL condition on the moves' columns, to build maps from a subset of trips.
     """
-    rows = con.sql(_aggregate_sql(moves_path, cfg, where)).fetchnumpy()
+    relation = f"read_parquet({literal(moves_path)})"
+    return maps_from_rows(con.sql(aggregate_sql(relation, cfg, where)).fetchnumpy(), grid, cfg)
+
+
+def maps_from_rows(rows: dict[str, np.ndarray], grid: Grid, cfg: IngestConfig) -> TrafficMaps:
+    """Return the maps holding the rows of :func:`aggregate_sql` (columns in its order)."""
     day_no = rows["day_no"].astype(np.int64)
     first, last = (int(day_no.min()), int(day_no.max())) if len(day_no) else (0, -1)
     if last - first + 1 > MAX_DAY_SPAN:
@@ -73,10 +78,16 @@ def build_ttm(
     return TrafficMaps(ttm, count, days, slot_start, grid, cfg.slot_s, cfg.tz, cfg.ttm_stat)
 
 
-def _aggregate_sql(moves_path: Path, cfg: IngestConfig, where: str) -> str:
-    """SQL: (day_no, slot, direction, row, col, statistic, count) of the moves with a time."""
+def aggregate_sql(relation: str, cfg: IngestConfig, where: str = "true") -> str:
+    """SQL: (day_no, slot, direction, row, col, statistic, count) of the moves with a time.
+
+    ``relation``: the moves (``read_parquet(...)``, a table or a view), with at least their
+    day, slot, direction, row, col and traverse_s, and the columns ``where`` names. Every move
+    of a (day, slot, direction, row, col) must be in it: the Spark engine runs this on each
+    partition of the moves hashed by those keys (:mod:`cabbie.ingest.spark`).
+    """
     src = (
-        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM read_parquet({literal(moves_path)}) "
+        f"(SELECT *, (day - DATE '1970-01-01') AS day_no FROM {relation} "
         f"WHERE traverse_s IS NOT NULL AND NOT isnan(traverse_s) AND ({where}))"
     )
     keys = "day_no, slot, direction, row, col"
