@@ -194,9 +194,16 @@ def _size(path: Path) -> int:
 # --------------------------------------------------------------------------- the session
 
 
-def spark_session(master: str = DEFAULT_MASTER, *, app: str = "cabbie-ingest") -> SparkSession:
+def spark_session(
+    master: str = DEFAULT_MASTER,
+    *,
+    app: str = "cabbie-ingest",
+    conf: dict[str, str] | None = None,
+) -> SparkSession:
     """Return a Spark session on ``master`` whose Python workers run this interpreter and this
-    cabbie (executors started from elsewhere need both at the same paths), or SparkError."""
+    cabbie (executors started from elsewhere need both at the same paths), or SparkError.
+
+    ``conf``: more Spark settings (``spark.executor.memory``, ...)."""
     here = str(Path(cabbie.__file__).resolve().parents[1])
     os.environ.setdefault("PYSPARK_PYTHON", sys.executable)
     path = os.environ.get("PYTHONPATH", "")
@@ -210,6 +217,8 @@ def spark_session(master: str = DEFAULT_MASTER, *, app: str = "cabbie-ingest") -
         .config("spark.sql.session.timeZone", "UTC")
         .config("spark.ui.showConsoleProgress", "false")
     )
+    for key, value in (conf or {}).items():
+        builder = builder.config(key, value)
     try:
         spark = builder.getOrCreate()
     except Exception as exc:  # no Java, a master that does not answer, a bad URL
@@ -301,7 +310,7 @@ def run_spark_ingest(
     grid = Grid.from_spec(req.bbox, req.size)
     run = Run(req.out)
     prepare_out(run.root)
-    own = spark is None
+    own = spark is None and SparkSession.getActiveSession() is None  # else keep it running
     session = spark or spark_session(master)
     try:
         engine = SparkIngest(session, req, grid, run, progress, partitions, batch_rows)
@@ -387,7 +396,8 @@ class SparkIngest:
     def _process(
         self, cands: DataFrame, n_cands: int, shard_stats: list[dict[str, Any]]
     ) -> list[dict[str, Any]]:
-        """Run the process stage over ``cands``; return each partition's summary, in order."""
+        """Run the process stage over ``cands``; return the summary of each partition that
+        has rows, in partition order."""
         local = {s["time_is_local"] for s in shard_stats}
         if len(local) > 1:
             raise schema.InputError(
@@ -406,9 +416,8 @@ class SparkIngest:
             lambda batches: _process_task(batches, job, files, time_is_local),
             from_arrow_schema(PART_ARROW),
         )
+        # Spark runs no Python for an empty partition: it has no summary and no parts.
         rows = sorted(out.collect(), key=lambda r: r["part"])
-        if [r["part"] for r in rows] != list(range(n)):
-            raise RuntimeError(f"internal error: {len(rows)} partition summaries for {n}")
         return [{"dir": r["dir"], **json.loads(r["counts"])} for r in rows]
 
     def _write_clean(
