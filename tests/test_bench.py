@@ -4,6 +4,7 @@ ratio against the baseline it measured in the same run, so none can rot unnotice
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,12 +20,15 @@ RATIO_LINES = {
     "forecast.py": rf"^paper / default seconds per epoch: {NUMBER}x$",
     "vin.py": rf"^training steps/s .*: grouped {NUMBER}, per-state {NUMBER} -> {NUMBER}x",
     "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
+    "spark.py": rf"^overhead spark local\[2\] / duckdb: {NUMBER}x$",
 }
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("script", sorted(RATIO_LINES))
 def test_bench_smoke_runs_and_prints_its_ratio(script: str, tmp_path: Path) -> None:
+    if script == "spark.py" and shutil.which("java") is None:
+        pytest.skip("no Java (Spark needs Java 17+)")
     res = subprocess.run(
         [sys.executable, str(BENCH / script), "--smoke"],
         capture_output=True,
