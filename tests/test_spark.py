@@ -105,21 +105,23 @@ def _both(req: IngestRequest, tmp: Path, spark: SparkSession, **kw: Any) -> dict
 
 @pytest.fixture(scope="module")
 def parquet_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Generated fixes in four Parquet files (a vehicle's rows in several of them)."""
+    """Generated fixes in four Parquet files of a hive-partitioned dataset (a vehicle's rows
+    in several of them)."""
     d = tmp_path_factory.mktemp("parquet")
     write_sample(d / "all.parquet", 60_000, seed=3, vehicles_per_day=15)
     table = pq.read_table(d / "all.parquet")
     (d / "all.parquet").unlink()
     step = -(-len(table) // 4)
     for i in range(4):
-        pq.write_table(table.slice(i * step, step), d / f"part-{i}.parquet")
+        (d / f"part={i}").mkdir()
+        pq.write_table(table.slice(i * step, step), d / f"part={i}" / "fixes.parquet")
     return d
 
 
 def test_parquet_files_equal_the_duckdb_engine(
     local: SparkSession, parquet_dir: Path, tmp_path: Path
 ) -> None:
-    req = IngestRequest("parquet", parquet_dir / "*.parquet", tmp_path, cfg=CFG, glob=True)
+    req = IngestRequest("parquet", parquet_dir / "**" / "*.parquet", tmp_path, cfg=CFG, glob=True)
     m = _both(req, tmp_path, local, partitions=5)  # 5 ranges of vehicles, numbers not text
     assert m["files"] == 4 and m["engine"]["master"] == "local[2]"
 
@@ -159,7 +161,7 @@ def _text_inputs(sample: Path, root: Path) -> tuple[Path, Path]:
 def test_tdrive_and_cabspotting_text_equal_the_duckdb_engine(
     local: SparkSession, parquet_dir: Path, tmp_path: Path
 ) -> None:
-    tdrive, cabs = _text_inputs(parquet_dir / "part-0.parquet", tmp_path)
+    tdrive, cabs = _text_inputs(parquet_dir / "part=0" / "fixes.parquet", tmp_path)
     # T-Drive: local wall-clock time, text vehicle ids, DuckDB's sort and reject merge.
     _both(IngestRequest("tdrive", tdrive, tmp_path / "t", cfg=CFG), tmp_path / "t", local)
     # Cabspotting: the by-vehicle path of the DuckDB engine (its rejects written as it goes).
@@ -173,7 +175,7 @@ def test_cli_engine_spark_and_its_errors(
     runner = CliRunner()
     base = [
         "ingest",
-        str(parquet_dir / "part-1.parquet"),
+        str(parquet_dir / "part=1" / "fixes.parquet"),
         "--format",
         "parquet",
         "--tz",
@@ -242,7 +244,7 @@ def test_standalone_cluster_equals_the_duckdb_engine_and_survives_a_lost_worker(
     spark = cluster.session()
     tracker = spark.sparkContext.statusTracker()
     assert spark.sparkContext.master == cluster.url
-    req = IngestRequest("parquet", parquet_dir / "*.parquet", tmp_path, cfg=CFG, glob=True)
+    req = IngestRequest("parquet", parquet_dir / "**" / "*.parquet", tmp_path, cfg=CFG, glob=True)
     _both(req, tmp_path / "ok", spark, partitions=7)
 
     # Kill worker 0 (and its executor) while the process stage (7 tasks) is under way.
