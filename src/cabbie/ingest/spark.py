@@ -308,6 +308,8 @@ def run_spark_ingest(
             "writes the one it finds to the run's manifest (grid)"
         )
     grid = Grid.from_spec(req.bbox, req.size)
+    reader_taking(req.fmt, req.columns)  # a bad format or input fails before Spark starts
+    input_paths(req.input, glob=req.glob)
     run = Run(req.out)
     prepare_out(run.root)
     own = spark is None and SparkSession.getActiveSession() is None  # else keep it running
