@@ -69,22 +69,39 @@ app.add_typer(simulate_app, name="simulate")
 _FORCE_HELP = "Replace a run of another kind or other settings in OUT (refused without it)."
 
 
-def _ingest(req: IngestRequest, *, force: bool) -> None:
+def _ingest(
+    req: IngestRequest, *, force: bool, engine: str = "duckdb", master: str | None = None
+) -> None:
+    if engine not in ("duckdb", "spark"):
+        raise CabbieError(f"--engine {engine!r}: choose duckdb or spark")
+    if master is not None and engine != "spark":
+        raise CabbieError("--master is for --engine spark")
     with Progress(
         TextColumn("[bold]ingest[/]"),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("rows"),
+        TextColumn("{task.description}"),
         TimeElapsedColumn(),
         console=err,
         transient=True,
     ) as bar:
         task = bar.add_task("rows", total=None)
 
-        def tick(_what: str, done: int, total: int) -> None:  # ("rows", done, total)
-            bar.update(task, completed=done, total=total)
+        def tick(what: str, done: int, total: int) -> None:  # ("rows" or "tasks", done, total)
+            bar.update(task, completed=done, total=total, description=what)
 
-        manifest = run_ingest(req, force=force, progress=tick)
+        if engine == "spark":
+            try:  # the `spark` extra; importing it costs a second, so only here
+                from cabbie.ingest.spark import DEFAULT_MASTER, run_spark_ingest
+            except ImportError as exc:
+                raise CabbieError(
+                    f"--engine spark needs the spark extra ({exc}): pip install 'cabbie[spark]'"
+                ) from None
+            manifest = run_spark_ingest(
+                req, master=master or DEFAULT_MASTER, force=force, progress=tick
+            )
+        else:
+            manifest = run_ingest(req, force=force, progress=tick)
     print_summary(manifest, console)
     console.print(
         f"wrote [bold]{req.out}[/] (manifest.json, points, rejects, trips, moves, ttm.npz, demos)"
@@ -158,10 +175,25 @@ def ingest(
             "read every matching file. Without it, INPUT is one path read literally.",
         ),
     ] = False,
-    force: Annotated[
+        force: Annotated[
         bool,
         typer.Option("--force", help="Redo every stage (and ingest over a simulated city's run)."),
     ] = False,
+    engine: Annotated[
+        str,
+        typer.Option(
+            help="duckdb (one machine) or spark (Apache Spark, the `spark` extra: the same "
+            "artifacts, computed on a cluster)."
+        ),
+    ] = "duckdb",
+    master: Annotated[
+        str | None,
+        typer.Option(
+            help="--engine spark: the Spark master, local[N] (N cores here; default local[*]) "
+            "or spark://HOST:PORT (a standalone cluster; input and --out on a filesystem "
+            "every worker sees)."
+        ),
+    ] = None,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
     cfg = IngestConfig(
@@ -188,7 +220,7 @@ def ingest(
         glob=glob,
     )
     claim_run(out, "ingest", None, force=force)
-    _ingest(req, force=force)
+    _ingest(req, force=force, engine=engine, master=master)
 
 
 @app.command()
