@@ -3,7 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra); `make demo` does not.
+# The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra) and the road network
+# readers and map matcher (the `roads` extra); `make demo` does not.
 SUMO_STAMP := $(VENV)/.installed-sumo
 
 .PHONY: demo test lint bench fuzz sf sumo-demo clean
@@ -15,7 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 $(SUMO_STAMP): $(STAMP)
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo,roads]'
 	touch $(SUMO_STAMP)
 
 demo: $(STAMP)

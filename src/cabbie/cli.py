@@ -579,6 +579,70 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
     return tuple(out)
 
 
+@app.command("roads")
+def roads_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
+    net: Annotated[
+        Path,
+        typer.Option(
+            "--net", help="OSM .osm/.pbf file, SUMO .net.xml, or the beijing-roads folder."
+        ),
+    ],
+    fmt: Annotated[
+        str | None,
+        typer.Option("--format", help="osm, sumo or beijing (default: from the name)."),
+    ] = None,
+) -> None:
+    """Read a road network into RUN/roads (nodes.parquet, edges.parquet): its largest strongly
+    connected component, with the source's own ids (needs the `roads` extra)."""
+    from cabbie.roads.job import build_roads
+
+    info = build_roads(run, net, fmt)
+    console.print(
+        f"road network: {info['nodes']:,} nodes, {info['edges']:,} edges, "
+        f"{info['length_km']:,.1f} km (largest strongly connected of {info['components']:,} "
+        f"components; {info['edges_dropped']:,} edges, {info['length_dropped_km']:.1f} km cut); "
+        f"{_share(info['trip_fixes_near_share'])} of the trip fixes lie within it; "
+        f"wrote {run / 'roads'}"
+    )
+
+
+@app.command("match")
+def match_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory with RUN/roads.")],
+    gps_error: Annotated[float, typer.Option(help="GPS error (sigma), m.")] = 20.0,
+    radius: Annotated[float, typer.Option(help="Candidate search radius, m.")] = 80.0,
+    candidates: Annotated[int, typer.Option(help="Candidate edges per fix.")] = 8,
+    delta: Annotated[
+        float, typer.Option(help="Longest path between two consecutive fixes, m.")
+    ] = 4000.0,
+) -> None:
+    """Map-match every trip onto RUN/roads (HMM, fastmm): traversals.parquet, match_rejects,
+    edge maps etm.npz and edge-level demos.parquet; accuracy against a simulator's truth."""
+    from cabbie.roads.job import run_match
+    from cabbie.roads.matching import MatchConfig
+
+    cfg = MatchConfig(gps_error_m=gps_error, radius_m=radius, candidates=candidates, delta_m=delta)
+    with _bars() as tick:
+        s = run_match(run, cfg, progress=tick)
+    by = s["trips_by_status"]
+    rate = f"{s['fixes_per_s']:,.0f} fixes/s" if s.get("fixes_per_s") else "kept from before"
+    console.print(
+        f"matched {by['matched']:,} of {s['trips']:,} trips ({_share(s['matched_share'])}; "
+        f"rejected: {by['too_sparse']:,} too sparse, {by['off_network']:,} off the network, "
+        f"{by['broken_path']:,} broken paths), {s['traversals']:,} edge traversals; {rate}; "
+        f"edge maps cover {_share(s['etm_coverage'])} of [day, slot, edge]"
+    )
+    acc = s.get("accuracy")
+    if acc and acc.get("precision") is not None:
+        console.print(
+            f"against the simulator's routes ({acc['trips']:,} trips): precision "
+            f"{_share(acc['precision'])}, recall {_share(acc['recall'])}, exact "
+            f"{_share(acc['exact'])} (length-weighted)"
+        )
+    console.print(f"wrote {run / 'roads'}")
+
+
 @app.command("maxent")
 def maxent_cmd(
     run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],

@@ -369,6 +369,57 @@ class Run:
         """Return whether the run holds true maps (a simulated city)."""
         return self.truth_ttm.exists()
 
+    # road networks (cabbie roads, cabbie match)
+    @property
+    def roads_dir(self) -> Path:
+        """Return RUN/roads (the road network, its map matching and edge maps)."""
+        return self.root / "roads"
+
+    @property
+    def road_nodes(self) -> Path:
+        """Return the path of the road network's nodes."""
+        return self.roads_dir / "nodes.parquet"
+
+    @property
+    def road_edges(self) -> Path:
+        """Return the path of the road network's edges."""
+        return self.roads_dir / "edges.parquet"
+
+    @property
+    def traversals(self) -> Path:
+        """Return the path of the map-matched edge traversals of every trip."""
+        return self.roads_dir / "traversals.parquet"
+
+    @property
+    def match_rejects(self) -> Path:
+        """Return the path of the trips map matching rejected, with the reason."""
+        return self.roads_dir / "match_rejects.parquet"
+
+    @property
+    def match_dir(self) -> Path:
+        """Return RUN/roads/match (the matching stage's stage.json and matcher cache)."""
+        return self.roads_dir / "match"
+
+    @property
+    def etm(self) -> Path:
+        """Return the path of the GPS-built edge traverse-time maps [day, slot, edge]."""
+        return self.roads_dir / "etm.npz"
+
+    @property
+    def edge_demos(self) -> Path:
+        """Return the path of the edge-level demonstrations."""
+        return self.roads_dir / "demos.parquet"
+
+    @property
+    def truth_routes(self) -> Path:
+        """Return the path of each simulated fare's true edge sequence."""
+        return self.truth_dir / "routes.parquet"
+
+    @property
+    def truth_etm(self) -> Path:
+        """Return the path of the true edge maps [day, slot, edge] (a simulator's)."""
+        return self.truth_dir / "etm.npz"
+
     # later stages
     @property
     def forecast_root(self) -> Path:

@@ -61,7 +61,11 @@ class DayResult:
 def write_fares(path: Path, fares: Trips, net: Network) -> None:
     """Write the fares as SUMO trips of vehicle type ``taxi`` (ids ``f<index>``)."""
     with path.open("w") as f:
-        f.write('<routes>\n  <vType id="taxi" vClass="taxi"/>\n')
+        # Only the taxis carry SUMO's vehroute device: their driven edges are the matching's truth.
+        f.write(
+            '<routes>\n  <vType id="taxi" vClass="taxi">\n'
+            '    <param key="has.vehroute.device" value="true"/>\n  </vType>\n'
+        )
         for i in range(len(fares)):
             f.write(
                 f'  <trip id="f{i}" type="taxi" depart="{fares.depart[i]:.0f}" '
@@ -69,6 +73,11 @@ def write_fares(path: Path, fares: Trips, net: Network) -> None:
                 'departLane="best"/>\n'
             )
         f.write("</routes>\n")
+
+
+def vehroute_file(folder: Path) -> Path:
+    """Return where a day's taxi routes (SUMO's vehroute output) are written."""
+    return folder / "taxi-routes.xml"
 
 
 def write_edge_data(path: Path, out: Path, cfg: SumoConfig) -> None:
@@ -81,9 +90,15 @@ def write_edge_data(path: Path, out: Path, cfg: SumoConfig) -> None:
 
 
 def sumo_args(
-    cfg: SumoConfig, net_file: Path, routes: list[Path], extra: Path, seed: int
+    cfg: SumoConfig,
+    net_file: Path,
+    routes: list[Path],
+    extra: Path,
+    seed: int,
+    vehroutes: Path | None = None,
 ) -> list[str]:
-    """Return the sumo command line of a day."""
+    """Return the sumo command line of a day; with ``vehroutes``, the taxis' driven routes (with
+    each edge's exit time) go there."""
     args = [
         "sumo",
         "-n", str(net_file),
@@ -95,6 +110,9 @@ def sumo_args(
         "--no-step-log", "--no-warnings", "--ignore-route-errors", "--duration-log.disable",
         "--time-to-teleport", "300",
     ]  # fmt: skip
+    if vehroutes is not None:
+        args += ["--vehroute-output", str(vehroutes), "--vehroute-output.exit-times"]
+        args += ["--device.vehroute.probability", "0"]
     if not cfg.micro:
         args += ["--mesosim", "--meso-junction-control", *MESO_HEADWAYS]
     return args
@@ -121,9 +139,11 @@ def simulate_day(
         folder / "edgedata.add.xml",
         folder / "edgedata.xml",
     )
+    vehroutes = vehroute_file(folder)
     write_fares(fare_file, fares, net)
     write_edge_data(extra, edge_data, cfg)
-    libsumo.start(sumo_args(cfg, net_file, [folder / "background.rou.xml", fare_file], extra, seed))
+    routes = [folder / "background.rou.xml", fare_file]
+    libsumo.start(sumo_args(cfg, net_file, routes, extra, seed, vehroutes))
     try:
         sim = _Day(cfg, net, fares, factors, known)
         sim.run(progress)

@@ -5,7 +5,11 @@ RUN/input/fixes.parquet   the taxis' GPS fixes (vehicle_id, ts, lon, lat, occupi
 RUN/truth/ttm.npz         the true maps from SUMO's per-slot edge times (:mod:`truth`), same grid,
                           slots and format as the built-in city's
 RUN/truth/trips.parquet   every fare: taxi, pickup and drop-off cells, times, reached
+RUN/truth/routes.parquet  every arrived fare's driven SUMO edges with their exit times (UTC)
+RUN/truth/etm.npz         the true edge maps [day, slot, edge] (edgeData; free-flow where no
+                          vehicle passed), edges in the order of RUN/roads/edges.parquet
 RUN/truth/scenario.json   settings, counts, incidents, timings, vehicle-updates/s
+RUN/roads/                the net's road network (``cabbie roads``: nodes, edges)
 RUN/sumo/                 the net, the equilibrium, one folder per simulated day (kept: a re-run
                           with the same settings simulates only the days not done yet)
 RUN/...                   the normal ingest of RUN/input (points, trips, moves, ttm.npz, demos);
@@ -28,18 +32,19 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps, peak_mask
 from cabbie.progress import Progress, renamed
+from cabbie.roads.job import build_roads, write_truth_etm
 from cabbie.run import fingerprint, read_json, read_npz, write_json, write_npz, write_parquet
 from cabbie.simulate.drivers import assign_vehicles
 from cabbie.simulate.report import gps_vs_truth, predictor_errors
 from cabbie.simulate.scenario import weekdays
 from cabbie.simulate.sumo.config import SPIDER, TZ, SumoConfig
-from cabbie.simulate.sumo.day import DayResult, simulate_day
+from cabbie.simulate.sumo.day import DayResult, simulate_day, vehroute_file
 from cabbie.simulate.sumo.demand import Equilibrium, day_factors, equilibrium, replay
 from cabbie.simulate.sumo.files import SumoRun
 from cabbie.simulate.sumo.fleet import fares, gps, history
 from cabbie.simulate.sumo.network import build_net, grid_bbox, read_network
 from cabbie.simulate.sumo.roads import Network
-from cabbie.simulate.sumo.truth import move_times
+from cabbie.simulate.sumo.truth import move_times, read_vehroutes
 from cabbie.timezone import local_to_utc
 
 Say = Callable[[str], None]
@@ -108,6 +113,9 @@ def simulate_sumo(
         progress=renamed(progress, "ingest") if progress else None,
     )
     summary["ingest"] = manifest["stages"]
+    summary["roads"] = build_roads(files.root, net_file, "sumo")
+    write_truth_etm(files.root, np.stack([r.tt for r in days]), net.edges)
+    manifest = files.read_manifest()
     summary.update(truth_report(files))
     write_json(files.truth_summary, summary)
     manifest["sumo"] = {k: v for k, v in summary.items() if k not in ("ingest", "per_day")}
@@ -142,7 +150,11 @@ def _day(
     """Return day ``d``, simulated now or kept from an earlier run with the same settings."""
     folder = files.day_dir(d)
     fp = fingerprint({"base": base, "day": d})
-    if files.stage_done(folder, fp) and files.day_npz(d).exists():
+    if (
+        files.stage_done(folder, fp)
+        and files.day_npz(d).exists()
+        and vehroute_file(folder).exists()
+    ):
         return _load_day(files.day_npz(d))
     files.clear_done(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -206,14 +218,16 @@ def _write_outputs(
     """Write RUN/input/fixes.parquet, RUN/truth/ttm.npz and trips.parquet; return the summary."""
     grid = Grid.from_spec(bbox, f"{cfg.grid_size[0]}x{cfg.grid_size[1]}")
     dates = weekdays(cfg.start_date, cfg.days)
-    fixes, trips = [], []
+    fixes, trips, routes = [], [], []
     first_trip = 0
     for d, (day, result) in enumerate(zip(dates, days, strict=True)):
         midnight = float(np.datetime64(day, "s").astype(np.int64))
         utc0 = float(local_to_utc(np.array([midnight + 12 * 3600]), TZ)[0]) - 12 * 3600
-        f, t = _day_tables(cfg, grid, d, day, result, utc0, first_trip)
+        driven = read_vehroutes(vehroute_file(files.day_dir(d)))
+        f, t, r = _day_tables(cfg, grid, d, day, result, utc0, first_trip, driven)
         fixes.append(f)
         trips.append(t)
+        routes.append(r)
         first_trip += len(result.depart)
     files.input_dir.mkdir(parents=True, exist_ok=True)
     files.truth_dir.mkdir(parents=True, exist_ok=True)
@@ -221,6 +235,7 @@ def _write_outputs(
     write_parquet(fix_table, files.input_fixes)
     trip_table = pa.concat_tables(trips)
     write_parquet(trip_table, files.truth_trips)
+    write_parquet(pa.concat_tables(routes), files.truth_routes)
     truth = np.stack([move_times(grid, net, r.tt) for r in days])
     TrafficMaps(
         ttm=truth.astype(np.float32),
@@ -264,8 +279,10 @@ def _day_tables(
     r: DayResult,
     utc0: float,
     first_trip: int,
-) -> tuple[pa.Table, pa.Table]:
-    """Return one day's GPS fixes and fare table (fares that never left are dropped)."""
+    driven: list[tuple[int, float, float, list[str], list[float]]],
+) -> tuple[pa.Table, pa.Table, pa.Table]:
+    """Return one day's GPS fixes, fare table (fares that never left are dropped) and the
+    driven routes of the fares that arrived (``driven``: :func:`truth.read_vehroutes`)."""
     rng = np.random.default_rng([cfg.seed, 3, d])
     went = np.isfinite(r.depart)
     end = np.where(np.isfinite(r.arrive), r.arrive, cfg.end_s)
@@ -306,7 +323,35 @@ def _day_tables(
             "reached": np.isfinite(r.arrive[idx]),
         }
     )
-    return fixes, trips
+    return fixes, trips, _routes_table(driven, vehicle, first_trip, utc0)
+
+
+def _routes_table(
+    driven: list[tuple[int, float, float, list[str], list[float]]],
+    vehicle: np.ndarray,
+    first_trip: int,
+    utc0: float,
+) -> pa.Table:
+    """Return RUN/truth/routes.parquet's rows of one day: each arrived fare's taxi, times (UTC)
+    and driven edges with the time each was left."""
+    ms = pa.timestamp("ms", tz="UTC")
+
+    def utc(seconds: list[float]) -> np.ndarray:
+        return np.round((utc0 + np.asarray(seconds, dtype=np.float64)) * 1000).astype(np.int64)
+
+    return pa.table(
+        {
+            "sim_trip": pa.array([first_trip + f for f, *_ in driven], pa.int64()),
+            "vehicle_id": pa.array([int(vehicle[f]) for f, *_ in driven], pa.int64()),
+            "depart": pa.array(utc([x[1] for x in driven]), ms),
+            "arrive": pa.array(utc([x[2] for x in driven]), ms),
+            "edges": pa.array([x[3] for x in driven], pa.list_(pa.string())),
+            "exit_times": pa.ListArray.from_arrays(
+                pa.array(np.cumsum([0] + [len(x[4]) for x in driven]), pa.int32()),
+                pa.array(utc([t for x in driven for t in x[4]]), pa.int64()).cast(ms),
+            ),
+        }
+    )
 
 
 def _first_fix(fare: np.ndarray, t: np.ndarray, valid: np.ndarray, n: int) -> np.ndarray:

@@ -109,3 +109,26 @@ def _neighbour(passable: npt.NDArray[np.bool_], dr: int, dc: int) -> npt.NDArray
     c0, c1 = max(0, -dc), min(cols, cols - dc)
     out[r0:r1, c0:c1] = passable[r0 + dr : r1 + dr, c0 + dc : c1 + dc]
     return out
+
+
+def read_vehroutes(path: Path) -> list[tuple[int, float, float, list[str], list[float]]]:
+    """Return each fare's driven route from SUMO's vehroute output: (fare index, depart,
+    arrival, edges, exit times), seconds of the day. The route with exit times is the one
+    driven (SUMO keeps the passed edges in it when a vehicle is re-routed); a fare whose exit
+    times do not match its edges (one that never arrived) is left out."""
+    out: list[tuple[int, float, float, list[str], list[float]]] = []
+    vehicle: ET.Element | None = None
+    for event, el in ET.iterparse(path, events=("start", "end")):
+        if event == "start" and el.tag == "vehicle":
+            vehicle = el
+        elif event == "end" and el.tag == "route" and vehicle is not None and el.get("exitTimes"):
+            edges = el.get("edges", "").split()
+            exits = [float(x) for x in el.get("exitTimes", "").split()]
+            v_id, arrival = vehicle.get("id", ""), vehicle.get("arrival")
+            if v_id.startswith("f") and arrival is not None and len(exits) == len(edges) > 0:
+                out.append((int(v_id[1:]), float(vehicle.get("depart", "nan")), float(arrival),
+                            edges, exits))  # fmt: skip
+        elif event == "end" and el.tag == "vehicle":
+            vehicle = None
+            el.clear()
+    return out

@@ -1,0 +1,2 @@
+"""Road networks, GPS matched onto them, and traffic per road segment (``cabbie roads``,
+``cabbie match``)."""
