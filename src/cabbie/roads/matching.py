@@ -51,7 +51,12 @@ class MatchConfig:
     gps_error_m: float = 20.0  # sigma of the emission probability
     radius_m: float = 80.0  # candidate search radius around a fix
     candidates: int = 8  # candidate edges per fix
-    delta_m: float = 4000.0  # longest path between two consecutive fixes' candidates
+    # Transition cost: "fastest" (free-flow time on the edges' speed limits: drivers take
+    # arterials, which matters between sparse fixes) or "shortest" (distance).
+    transition: str = "fastest"
+    delta_m: float = 4000.0  # longest path between two consecutive fixes (shortest)
+    delta_s: float = 400.0  # longest free-flow time between two consecutive fixes (fastest)
+    reference_speed_mps: float = 10.0  # expected straight-line speed between fixes (fastest)
     # Backwards slack on one edge: a car waiting at a light has fixes that jitter back and forth
     # by the GPS error; without slack each jitter back reads as a loop round the block.
     reverse_tolerance_m: float = 50.0
@@ -65,6 +70,12 @@ class MatchConfig:
             (self.radius_m > 0, f"--radius {self.radius_m}: must be > 0 m"),
             (self.candidates >= 1, f"--candidates {self.candidates}: need >= 1"),
             (self.delta_m > 0, f"--delta {self.delta_m}: must be > 0 m"),
+            (self.delta_s > 0, f"--delta-time {self.delta_s}: must be > 0 s"),
+            (self.reference_speed_mps > 0, "reference speed: must be > 0 m/s"),
+            (
+                self.transition in ("fastest", "shortest"),
+                f"--transition {self.transition}: use fastest or shortest",
+            ),
             (self.min_fixes >= 2, f"min fixes {self.min_fixes}: need >= 2"),
             (0 <= self.max_unmatched < 1, "max unmatched share: need 0 .. 1"),
         ]
@@ -182,12 +193,20 @@ class Matcher:
             network.finalize()
             cache = cache_dir or Path(tempfile.mkdtemp(prefix="cabbie-ubodt-"))
             cache.mkdir(parents=True, exist_ok=True)
-            self.fmm = fastmm.FastMapMatch(
-                network,
-                fastmm.TransitionMode.SHORTEST,
-                max_distance_between_candidates=cfg.delta_m,
-                cache_dir=str(cache),
-            )
+            if cfg.transition == "fastest":
+                self.fmm = fastmm.FastMapMatch(
+                    network,
+                    fastmm.TransitionMode.FASTEST,
+                    max_time_between_candidates=cfg.delta_s,
+                    cache_dir=str(cache),
+                )
+            else:
+                self.fmm = fastmm.FastMapMatch(
+                    network,
+                    fastmm.TransitionMode.SHORTEST,
+                    max_distance_between_candidates=cfg.delta_m,
+                    cache_dir=str(cache),
+                )
         self.network = network  # fastmm keeps a reference; so must we
 
     def project(self, lon: FloatArray, lat: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -208,6 +227,7 @@ class Matcher:
             candidate_search_radius=cfg.radius_m,
             gps_error=cfg.gps_error_m,
             reverse_tolerance=cfg.reverse_tolerance_m,
+            reference_speed=cfg.reference_speed_mps if cfg.transition == "fastest" else None,
         )
         ok = [s for s in result.subtrajectories if s.error_code == fastmm.MatchErrorCode.SUCCESS]
         covered = [s.end_index - s.start_index + 1 for s in ok]
