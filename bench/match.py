@@ -8,7 +8,8 @@ sample of its trips (seeded) is matched by cabbie's matcher (fastmm) with the fi
 each interval; length-weighted precision and recall of the matched edges and the share of
 trips matched exactly are printed per interval (see ``cabbie.roads.accuracy``). The same sample
 at the run's own sampling is then matched by SUMO's ``sumolib.route.mapTrace`` (pure Python,
-on the same .net.xml), and the ratio of fixes/s is printed: fastmm / mapTrace. On a run
+on the same .net.xml), and the ratio of fixes per CPU second is printed: fastmm / mapTrace
+(CPU seconds of this process, so a shared machine slows neither side's figure). On a run
 without truth (Cabspotting) only fastmm's speed over all trips is printed.
 
 ``--smoke``: a tiny spider city simulated first, 30 trips (seconds; keeps the script working,
@@ -66,9 +67,9 @@ def _fastmm(
     matcher: Matcher, start: np.ndarray, lon: np.ndarray, lat: np.ndarray, t: np.ndarray,
     ids: np.ndarray,
 ) -> tuple[dict[int, list[str]], float, int]:  # fmt: skip
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     res = matcher.match_trips(start, lon, lat, t)
-    wall = time.perf_counter() - t0
+    wall = time.process_time() - t0
     tr = res.traversals
     got: dict[int, list[str]] = {}
     for k, (status, trip) in enumerate(zip(res.status, ids, strict=True)):
@@ -81,7 +82,7 @@ def _maptrace(
     net_file: Path, start: np.ndarray, lon: np.ndarray, lat: np.ndarray, ids: np.ndarray
 ) -> tuple[dict[int, list[str]], float]:
     net = sumolib.net.readNet(str(net_file))
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     got: dict[int, list[str]] = {}
     for k, trip in enumerate(ids):
         a, b = start[k], start[k + 1]
@@ -89,7 +90,7 @@ def _maptrace(
         edges = sumolib.route.mapTrace(trace, net, 80.0, fillGaps=5000.0, vClass="passenger")
         if edges:
             got[int(trip)] = [e.getID() for e in edges]
-    return got, time.perf_counter() - t0
+    return got, time.process_time() - t0
 
 
 def main() -> None:
@@ -116,7 +117,10 @@ def main() -> None:
     print(f"network: {net.n_edges:,} edges; matcher set up in {time.perf_counter() - t0:.1f} s")
     if not truth:
         _, wall, n = _fastmm(matcher, start, lon, lat, t, ids)
-        print(f"fastmm: {n:,} fixes of {len(ids):,} trips in {wall:.1f} s: {n / wall:,.0f} fixes/s")
+        print(
+            f"fastmm: {n:,} fixes of {len(ids):,} trips in {wall:.1f} CPU s: "
+            f"{n / wall:,.0f} fixes/s"
+        )
         return
     rows = _sample(ids, args.trips, truth)
     s_start, idx = _subset(start, rows)
@@ -136,7 +140,7 @@ def main() -> None:
         print(
             f"fastmm at {interval:.0f} s: {len(got)}/{len(rows)} trips matched, precision "
             f"{acc['precision']:.4f}, recall {acc['recall']:.4f}, exact {acc['exact']:.3f}; "
-            f"{n:,} fixes in {wall:.2f} s: {rate:,.0f} fixes/s"
+            f"{n:,} fixes in {wall:.2f} CPU s: {rate:,.0f} fixes/s"
         )
     net_file = Path(run.root) / "sumo" / "net" / "net.net.xml"
     got, wall = _maptrace(net_file, s_start, lon[idx], lat[idx], s_ids)
@@ -145,9 +149,9 @@ def main() -> None:
     print(
         f"sumolib mapTrace at the run's sampling: {len(got)}/{len(rows)} trips matched, "
         f"precision {acc['precision']:.4f}, recall {acc['recall']:.4f}, exact "
-        f"{acc['exact']:.3f}; {len(idx):,} fixes in {wall:.2f} s: {rate:,.0f} fixes/s"
+        f"{acc['exact']:.3f}; {len(idx):,} fixes in {wall:.2f} CPU s: {rate:,.0f} fixes/s"
     )
-    print(f"ratio fastmm / mapTrace fixes per second: {base_rate / rate:.1f}x")
+    print(f"ratio fastmm / mapTrace fixes per CPU second: {base_rate / rate:.1f}x")
 
 
 if __name__ == "__main__":

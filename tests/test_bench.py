@@ -19,7 +19,7 @@ RATIO_LINES = {
     "forecast.py": rf"^paper / default seconds per epoch: {NUMBER}x$",
     "vin.py": rf"^training steps/s .*: grouped {NUMBER}, per-state {NUMBER} -> {NUMBER}x",
     "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
-    "match.py": rf"^ratio fastmm / mapTrace fixes per second: {NUMBER}x$",
+    "match.py": rf"^ratio fastmm / mapTrace fixes per CPU second: {NUMBER}x$",
 }
 
 

@@ -610,19 +610,36 @@ def roads_cmd(
 @app.command("match")
 def match_cmd(
     run: Annotated[Path, typer.Option("--run", help="Run directory with RUN/roads.")],
-    gps_error: Annotated[float, typer.Option(help="GPS error (sigma), m.")] = 20.0,
-    radius: Annotated[float, typer.Option(help="Candidate search radius, m.")] = 80.0,
-    candidates: Annotated[int, typer.Option(help="Candidate edges per fix.")] = 8,
+    gps_error: Annotated[float | None, typer.Option(help="GPS error (sigma), m.")] = None,
+    radius: Annotated[float | None, typer.Option(help="Candidate search radius, m.")] = None,
+    candidates: Annotated[int | None, typer.Option(help="Candidate edges per fix.")] = None,
+    transition: Annotated[
+        str | None,
+        typer.Option(help="fastest (free-flow time on speed limits) or shortest (distance)."),
+    ] = None,
+    delta_time: Annotated[
+        float | None,
+        typer.Option(help="fastest: longest free-flow time between consecutive fixes, s."),
+    ] = None,
     delta: Annotated[
-        float, typer.Option(help="Longest path between two consecutive fixes, m.")
-    ] = 4000.0,
+        float | None, typer.Option(help="shortest: longest path between consecutive fixes, m.")
+    ] = None,
 ) -> None:
     """Map-match every trip onto RUN/roads (HMM, fastmm): traversals.parquet, match_rejects,
-    edge maps etm.npz and edge-level demos.parquet; accuracy against a simulator's truth."""
+    edge maps etm.npz and edge-level demos.parquet; accuracy against a simulator's truth.
+    Options left out take MatchConfig's defaults (docs/architecture.md, "Roads")."""
     from cabbie.roads.job import run_match
     from cabbie.roads.matching import MatchConfig
 
-    cfg = MatchConfig(gps_error_m=gps_error, radius_m=radius, candidates=candidates, delta_m=delta)
+    given = {
+        "gps_error_m": gps_error,
+        "radius_m": radius,
+        "candidates": candidates,
+        "transition": transition,
+        "delta_s": delta_time,
+        "delta_m": delta,
+    }
+    cfg = MatchConfig(**{k: v for k, v in given.items() if v is not None})  # type: ignore[arg-type]
     with _bars() as tick:
         s = run_match(run, cfg, progress=tick)
     by = s["trips_by_status"]

@@ -226,7 +226,7 @@ def run_match(
     n_fixes = np.diff(start)
     matcher = Matcher(net, cfg, run.match_dir / "ubodt")
     setup_s = time.perf_counter() - t0
-    match_s = 0.0
+    match_s = match_cpu_s = 0.0
     parts: list[Path] = []
     for k, a in enumerate(range(0, len(ids), CHUNK_TRIPS)):
         b = min(a + CHUNK_TRIPS, len(ids))
@@ -234,10 +234,11 @@ def run_match(
         status_part = run.match_dir / f"status-{k:05d}.parquet"
         parts.append(part)
         if made_with(part) != fp or made_with(status_part) != fp:
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             lo, hi = start[a], start[b]
             res = matcher.match_trips(start[a : b + 1] - lo, lon[lo:hi], lat[lo:hi], t[lo:hi])
             match_s += time.perf_counter() - t1
+            match_cpu_s += time.process_time() - c1
             trav, status = _tables(net, ids[a:b], n_fixes[a:b], res)
             write_parquet(trav, part, fingerprint=fp)
             write_parquet(status, status_part, fingerprint=fp)
@@ -251,7 +252,7 @@ def run_match(
     write_parquet(trav, run.traversals, fingerprint=fp)
     rejects = status.filter(pc.not_equal(status["status"], MATCHED))
     write_parquet(rejects, run.match_rejects, fingerprint=fp)
-    summary = _summary(status, trav, n_fixes, setup_s, match_s)
+    summary = _summary(status, trav, n_fixes, setup_s, match_s, match_cpu_s)
     summary.update(_maps(run, net, trav, fp))
     if run.truth_routes.exists():
         summary["accuracy"] = truth_accuracy(run, net, trav)
@@ -273,7 +274,12 @@ def _concat(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
 
 
 def _summary(
-    status: pa.Table, trav: pa.Table, n_fixes: np.ndarray, setup_s: float, match_s: float
+    status: pa.Table,
+    trav: pa.Table,
+    n_fixes: np.ndarray,
+    setup_s: float,
+    match_s: float,
+    cpu_s: float,
 ) -> dict[str, Any]:
     counts = Counter(status["status"].to_pylist())
     matched = pc.equal(status["status"], MATCHED).to_numpy(zero_copy_only=False)
@@ -289,6 +295,9 @@ def _summary(
         "setup_s": setup_s,
         "match_s": match_s,
         "fixes_per_s": fixes / match_s if match_s > 0 else None,
+        # Per core: fixes over the CPU time the matching took (the machine may be shared).
+        "match_cpu_s": cpu_s,
+        "fixes_per_cpu_s": fixes / cpu_s if cpu_s > 0 else None,
     }
 
 
