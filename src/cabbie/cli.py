@@ -648,7 +648,7 @@ def match_cmd(
         f"matched {by['matched']:,} of {s['trips']:,} trips ({_share(s['matched_share'])}; "
         f"rejected: {by['too_sparse']:,} too sparse, {by['off_network']:,} off the network, "
         f"{by['broken_path']:,} broken paths), {s['traversals']:,} edge traversals; {rate}; "
-        f"edge maps cover {_share(s['etm_coverage'])} of [day, slot, edge]"
+        f"edge maps cover {_share(s['etm_coverage'])} of the day-slot-edge entries"
     )
     acc = s.get("accuracy")
     if acc and acc.get("precision") is not None:

@@ -11,6 +11,15 @@ is *matched* when one piece explains all its fixes but at most ``max_unmatched``
 - ``off_network``: fewer than half of its fixes have a road within ``radius_m``;
 - ``broken_path``: the fixes near roads fall into several pieces no path joins.
 
+Before matching, a fix within ``2 gps_error_m`` of the next fix kept is dropped (Newson and
+Krumm's rule: a car standing still, its fixes jittering round it, would otherwise read as
+U-turns, since a fix behind the last on its edge is no path forward); the last fix of a standing
+run is kept, so the time stood is spent on the edge the car stood on. A dropped fix counts as
+explained by the edge of the next fix kept. A *spike* is dropped too and explains nothing: a
+fix reached and left by more than ``4 gps_error_m`` whose neighbours lie closer together than
+a third of the way through it (``d(prev, i) + d(i, next) > 3 d(prev, next) + 8 gps_error_m``);
+left in, one such fix pulls the path out and back along a kilometre of road.
+
 A matched trip becomes its *traversals*: the edges driven in order, each with the times it was
 entered and left (fastmm interpolates between fixes by the edges' free-flow times), the share of
 the edge driven (the first and last edges of a trip are driven in part) and the fixes it explains
@@ -28,6 +37,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import fastmm
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -125,6 +135,38 @@ class TripResult:
     traversals: Traversals
 
 
+@numba.njit(cache=True)
+def standing_weights(x: FloatArray, y: FloatArray, min_m: float) -> IntArray:
+    """Return, per fix, how many fixes it stands for: 0 for a fix dropped because the next fix
+    kept is within ``min_m`` of it (scanning from the last fix back), else 1 + the fixes
+    dropped just before it."""
+    n = len(x)
+    w = np.zeros(n, dtype=np.int64)
+    if n == 0:
+        return w
+    last = n - 1
+    w[last] = 1
+    for i in range(n - 2, -1, -1):
+        if (x[i] - x[last]) ** 2 + (y[i] - y[last]) ** 2 >= min_m * min_m:
+            last = i
+            w[i] = 1
+        else:
+            w[last] += 1
+    return w
+
+
+def spikes(x: FloatArray, y: FloatArray, sigma: float) -> npt.NDArray[np.bool_]:
+    """Return which fixes are spikes (see the module), among fixes in time order."""
+    out = np.zeros(len(x), dtype=bool)
+    if len(x) < 3:
+        return out
+    d1 = np.hypot(x[1:-1] - x[:-2], y[1:-1] - y[:-2])
+    d2 = np.hypot(x[2:] - x[1:-1], y[2:] - y[1:-1])
+    d13 = np.hypot(x[2:] - x[:-2], y[2:] - y[:-2])
+    out[1:-1] = (d1 > 4 * sigma) & (d2 > 4 * sigma) & (d1 + d2 > 3 * d13 + 8 * sigma)
+    return out
+
+
 @contextlib.contextmanager
 def _quiet() -> Iterator[None]:
     """Send fastmm's log lines (spdlog, on the process's stdout) to nowhere."""
@@ -208,6 +250,7 @@ class Matcher:
                     cache_dir=str(cache),
                 )
         self.network = network  # fastmm keeps a reference; so must we
+        standing_weights(np.zeros(2), np.zeros(2), 1.0)  # compiled here, not in the first trip
 
     def project(self, lon: FloatArray, lat: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Return fixes in the matcher's metres."""
@@ -218,9 +261,14 @@ class Matcher:
         n, cfg = len(x), self.cfg
         if n < cfg.min_fixes:
             return TOO_SPARSE, 0, Traversals.empty()
-        traj = fastmm.Trajectory.from_xyt_tuples(
-            list(map(tuple, np.column_stack([x, y, t]).tolist()))
-        )
+        clean = np.flatnonzero(~spikes(x, y, cfg.gps_error_m))
+        weight = np.zeros(n, dtype=np.int64)
+        weight[clean] = standing_weights(x[clean], y[clean], 2.0 * cfg.gps_error_m)
+        kept = np.flatnonzero(weight)
+        if len(kept) < 2:  # standing still all along: no edge driven to tell
+            return TOO_SPARSE, 0, Traversals.empty()
+        xyt = np.column_stack([x[kept], y[kept], t[kept]])
+        traj = fastmm.Trajectory.from_xyt_tuples(list(map(tuple, xyt.tolist())))
         result = self.fmm.match(
             traj,
             max_candidates=cfg.candidates,
@@ -229,28 +277,36 @@ class Matcher:
             reverse_tolerance=cfg.reverse_tolerance_m,
             reference_speed=cfg.reference_speed_mps if cfg.transition == "fastest" else None,
         )
+        w = weight[kept]
+        cum = np.r_[0, np.cumsum(w)]
+
+        def fixes_in(sub: fastmm.SubTrajectory) -> int:
+            return int(cum[sub.end_index + 1] - cum[sub.start_index])
+
         ok = [s for s in result.subtrajectories if s.error_code == fastmm.MatchErrorCode.SUCCESS]
-        covered = [s.end_index - s.start_index + 1 for s in ok]
+        covered = [fixes_in(s) for s in ok]
         best = int(np.argmax(covered)) if ok else -1
         matched = covered[best] if ok else 0
         if matched >= max(cfg.min_fixes, (1 - cfg.max_unmatched) * n):
-            return MATCHED, matched, self._traversals(ok[best])
+            return MATCHED, matched, self._traversals(ok[best], w)
         near = sum(covered) + sum(
-            s.end_index - s.start_index + 1
+            fixes_in(s)
             for s in result.subtrajectories
             if s.error_code == fastmm.MatchErrorCode.DISCONNECTED_LAYERS
         )
         return (OFF_NETWORK if near < n / 2 else BROKEN_PATH), matched, Traversals.empty()
 
-    def _traversals(self, sub: fastmm.SubTrajectory) -> Traversals:
-        """Return the edges of one matched piece, consecutive pieces of one edge joined."""
+    def _traversals(self, sub: fastmm.SubTrajectory, weight: IntArray) -> Traversals:
+        """Return the edges of one matched piece, consecutive pieces of one edge joined;
+        ``weight``: the fixes each kept fix stands for."""
         edge: list[int] = []
         t0: list[float] = []
         t1: list[float] = []
         driven: list[float] = []
         fixes: list[int] = []
-        for seg in sub.segments:
+        for j_seg, seg in enumerate(sub.segments):
             pieces = seg.edges
+            w0, w1 = weight[sub.start_index + j_seg], weight[sub.start_index + j_seg + 1]
             last = len(pieces) - 1
             for j, piece in enumerate(pieces):
                 e = int(piece.edge_id)
@@ -266,9 +322,9 @@ class Matcher:
                     t0.append(a)
                     t1.append(b)
                     driven.append(max(0.0, end - start))
-                    fixes.append(1 if j == 0 and not edge[:-1] else 0)
+                    fixes.append(int(w0) if j == 0 and not edge[:-1] else 0)
                 if j == last:
-                    fixes[-1] += 1
+                    fixes[-1] += int(w1)
         if not sub.segments:  # one fix alone: no path, nothing driven
             return Traversals.empty()
         return _drop_undriven(
