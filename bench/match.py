@@ -1,7 +1,8 @@
 """Map matching: accuracy on SUMO's true routes at several sampling intervals, and speed against a
 second matcher on the same traces.
 
-Usage: python bench/match.py --run RUN [--trips 300] [--intervals 30,60,120,300] [--smoke]
+Usage: python bench/match.py --run RUN [--trips 300] [--intervals 30,60,120,300]
+       [--transition fastest|shortest] [--no-second] [--smoke]
 
 RUN is a ``cabbie simulate sumo`` run (it holds RUN/roads and RUN/truth/routes.parquet). A
 sample of its trips (seeded) is matched by cabbie's matcher (fastmm) with the fixes thinned to
@@ -99,6 +100,8 @@ def main() -> None:
     ap.add_argument("--run", type=Path)
     ap.add_argument("--trips", type=int, default=300)
     ap.add_argument("--intervals", default="30,60,120,300")
+    ap.add_argument("--transition", default="fastest", help="fastest or shortest")
+    ap.add_argument("--no-second", action="store_true", help="skip mapTrace (no ratio printed)")
     ap.add_argument("--smoke", action="store_true")
     args = ap.parse_args()
     if args.smoke:
@@ -113,7 +116,7 @@ def main() -> None:
         truth = true_windows(pq.read_table(run.trips), pq.read_table(run.truth_routes))
     length = dict(zip(net.edge_id.tolist(), net.length.tolist(), strict=True))
     t0 = time.perf_counter()
-    matcher = Matcher(net, MatchConfig(), run.match_dir / "ubodt")
+    matcher = Matcher(net, MatchConfig(transition=args.transition), run.match_dir / "ubodt")
     print(f"network: {net.n_edges:,} edges; matcher set up in {time.perf_counter() - t0:.1f} s")
     if not truth:
         _, wall, n = _fastmm(matcher, start, lon, lat, t, ids)
@@ -142,6 +145,8 @@ def main() -> None:
             f"{acc['precision']:.4f}, recall {acc['recall']:.4f}, exact {acc['exact']:.3f}; "
             f"{n:,} fixes in {wall:.2f} CPU s: {rate:,.0f} fixes/s"
         )
+    if args.no_second:
+        return
     net_file = Path(run.root) / "sumo" / "net" / "net.net.xml"
     got, wall = _maptrace(net_file, s_start, lon[idx], lat[idx], s_ids)
     acc = accuracy(got, truth, length)

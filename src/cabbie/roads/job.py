@@ -55,7 +55,7 @@ from cabbie.run import (
 #: Trips matched per chunk (one part file each: the unit of resume).
 CHUNK_TRIPS = 5000
 #: Bumped when the matching or its outputs change meaning (part of the fingerprint).
-MATCH_VERSION = 5
+MATCH_VERSION = 6
 #: A fix is near the network if it lies inside the network's bounds padded by this (degrees,
 #: about 500 m).
 PAD_DEG = 0.005

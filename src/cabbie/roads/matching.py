@@ -61,9 +61,9 @@ class MatchConfig:
     gps_error_m: float = 20.0  # sigma of the emission probability
     radius_m: float = 80.0  # candidate search radius around a fix
     candidates: int = 8  # candidate edges per fix
-    # Transition cost: "fastest" (free-flow time on the edges' speed limits: drivers take
-    # arterials, which matters between sparse fixes) or "shortest" (distance).
-    transition: str = "fastest"
+    # Transition cost: "shortest" (distance; on the 4-day spider 97.5% precision at 30 s
+    # against 96.3% for "fastest", the free-flow time on the edges' speed limits).
+    transition: str = "shortest"
     delta_m: float = 4000.0  # longest path between two consecutive fixes (shortest)
     delta_s: float = 400.0  # longest free-flow time between two consecutive fixes (fastest)
     reference_speed_mps: float = 10.0  # expected straight-line speed between fixes (fastest)
