@@ -181,7 +181,7 @@ def test_a_noisy_drive_is_matched_to_the_streets_it_took(tmp_path: Path) -> None
     # Along the first row, up the fourth column, back west along the third row.
     route = [(0, 0), (0, 1), (0, 2), (0, 3), (1, 3), (2, 3), (2, 2), (2, 1)]
     lon, lat, t = _drive(osm, route, every_s=15, noise_m=8, seed=1)
-    far_lon, far_lat = np.full(3, 117.0), np.full(3, 40.5)
+    far_lon, far_lat = 117.0 + np.array([0.0, 0.005, 0.01]), np.full(3, 40.5)  # no road
     all_lon = np.concatenate([lon, [lon[0]], far_lon])
     all_lat = np.concatenate([lat, [lat[0]], far_lat])
     all_t = np.concatenate([t, [t[0]], t[:3]])
