@@ -100,7 +100,7 @@ def main() -> None:
     ap.add_argument("--run", type=Path)
     ap.add_argument("--trips", type=int, default=300)
     ap.add_argument("--intervals", default="30,60,120,300")
-    ap.add_argument("--transition", default="fastest", help="fastest or shortest")
+    ap.add_argument("--transition", help="shortest or fastest (default: MatchConfig's)")
     ap.add_argument("--no-second", action="store_true", help="skip mapTrace (no ratio printed)")
     ap.add_argument("--smoke", action="store_true")
     args = ap.parse_args()
@@ -116,7 +116,8 @@ def main() -> None:
         truth = true_windows(pq.read_table(run.trips), pq.read_table(run.truth_routes))
     length = dict(zip(net.edge_id.tolist(), net.length.tolist(), strict=True))
     t0 = time.perf_counter()
-    matcher = Matcher(net, MatchConfig(transition=args.transition), run.match_dir / "ubodt")
+    cfg = MatchConfig(transition=args.transition) if args.transition else MatchConfig()
+    matcher = Matcher(net, cfg, run.match_dir / "ubodt")
     print(f"network: {net.n_edges:,} edges; matcher set up in {time.perf_counter() - t0:.1f} s")
     if not truth:
         _, wall, n = _fastmm(matcher, start, lon, lat, t, ids)
