@@ -9,10 +9,12 @@ present.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
@@ -289,6 +291,18 @@ def test_a_sumo_city_is_matched_onto_its_own_net_against_sumos_routes(tmp_path: 
     assert s["etm_vs_truth"]["coverage"] > 0
     manifest = pq.read_metadata(run / "roads" / "traversals.parquet")
     assert manifest.num_rows == s["traversals"]
+    res = CliRunner().invoke(app, ["roads-geojson", "--run", str(run), "--routes", "5"])
+    assert res.exit_code == 0, res.output
+    geo = json.loads((run / "roads" / "edges.geojson").read_text())
+    assert len(geo["features"]) == edges.num_rows
+    props = [f["properties"] for f in geo["features"]]
+    assert any(p["gps_speed_mps"] for p in props) and all(p["true_speed_mps"] for p in props)
+    routes_geo = json.loads((run / "roads" / "routes.geojson").read_text())["features"]
+    first = trav.filter(pc.equal(trav["trip_id"], routes_geo[0]["properties"]["trip_id"]))
+    assert (
+        len(routes_geo) == 5
+        and routes_geo[0]["properties"]["edges"] == first["edge_id"].to_pylist()
+    )
 
 
 @pytest.mark.slow

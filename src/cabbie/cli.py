@@ -660,6 +660,24 @@ def match_cmd(
     console.print(f"wrote {run / 'roads'}")
 
 
+@app.command("roads-geojson")
+def roads_geojson_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory with RUN/roads.")],
+    routes: Annotated[
+        int, typer.Option(help="Matched routes to export (the first N trips).")
+    ] = 1000,
+) -> None:
+    """Export RUN/roads/edges.geojson (every edge with its speed limit and mean GPS / true
+    speed) and routes.geojson (matched routes) for QGIS or kepler.gl."""
+    from cabbie.roads.geojson import export_geojson
+
+    out = export_geojson(run, max_routes=routes)
+    console.print(
+        f"wrote {out['edges']} ({out['edge_features']:,} edges) and {out['routes']} "
+        f"({out['route_features']:,} routes)"
+    )
+
+
 @app.command("maxent")
 def maxent_cmd(
     run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
