@@ -336,6 +336,10 @@ def test_a_match_cut_short_resumes_and_a_far_network_is_refused(tmp_path: Path) 
         job.CHUNK_TRIPS = old
         Matcher.match_trips = real  # type: ignore[method-assign]
     assert done["trips"] > 20 and not list((run / "roads" / "match").glob("part-*"))
+    (run / "roads" / "edges.parquet").unlink()
+    res = CliRunner().invoke(app, ["match", "--run", str(run)])
+    assert res.exit_code == 2 and "run `cabbie roads` first" in res.output
+    assert "Traceback" not in res.output
     osm = tmp_path / "far.osm"
     _osm(osm)  # Beijing west of the spider's box: no fix near it
     res = CliRunner().invoke(app, ["roads", "--run", str(run), "--net", str(osm)])

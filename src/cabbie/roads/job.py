@@ -214,6 +214,10 @@ def run_match(
     edge maps and demonstrations; return the summary (also in the manifest)."""
     run = Run(run_dir)
     manifest = run.read_manifest()
+    for path, made_by in ((run.road_edges, "cabbie roads"), (run.points, "cabbie ingest"),
+                          (run.trips, "cabbie ingest"), (run.ttm, "cabbie ingest")):  # fmt: skip
+        if not path.is_file():
+            raise RunError(f"{path}: missing; run `{made_by}` first")
     settings = {"match": cfg.to_dict(), "fastmm": fastmm.__version__, "version": MATCH_VERSION}
     fp = fingerprint(settings, run.road_edges, run.points, run.trips)
     outputs = (run.traversals, run.match_rejects, run.etm, run.edge_demos)
