@@ -3,7 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra); `make demo` does not.
+# The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra) and the road network
+# readers and map matcher (the `roads` extra); `make demo` does not.
 SUMO_STAMP := $(VENV)/.installed-sumo
 # The tests also need Apache Spark (the `spark` extra, for `cabbie ingest --engine spark`; pyspark
 # builds from its source package in about 2 minutes) and Java 17+ (.ci/run installs it).
@@ -18,11 +19,11 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 $(SUMO_STAMP): $(STAMP)
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo,roads]'
 	touch $(SUMO_STAMP)
 
 $(TEST_STAMP): $(SUMO_STAMP)
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo,spark]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo,roads,spark]'
 	touch $(TEST_STAMP)
 
 demo: $(STAMP)

@@ -21,6 +21,7 @@ RATIO_LINES = {
     "vin.py": rf"^training steps/s .*: grouped {NUMBER}, per-state {NUMBER} -> {NUMBER}x",
     "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
     "spark.py": rf"^overhead spark local\[2\] / duckdb: {NUMBER}x$",
+    "match.py": rf"^ratio fastmm / mapTrace fixes per CPU second: {NUMBER}x$",
 }
 
 

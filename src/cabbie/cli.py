@@ -175,7 +175,7 @@ def ingest(
             "read every matching file. Without it, INPUT is one path read literally.",
         ),
     ] = False,
-        force: Annotated[
+    force: Annotated[
         bool,
         typer.Option("--force", help="Redo every stage (and ingest over a simulated city's run)."),
     ] = False,
@@ -621,6 +621,105 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
         except ValueError:
             raise CabbieError(f"{option} {text}: {part!r} is not a number") from None
     return tuple(out)
+
+
+@app.command("roads")
+def roads_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
+    net: Annotated[
+        Path,
+        typer.Option(
+            "--net", help="OSM .osm/.pbf file, SUMO .net.xml, or the beijing-roads folder."
+        ),
+    ],
+    fmt: Annotated[
+        str | None,
+        typer.Option("--format", help="osm, sumo or beijing (default: from the name)."),
+    ] = None,
+) -> None:
+    """Read a road network into RUN/roads (nodes.parquet, edges.parquet): its largest strongly
+    connected component, with the source's own ids (needs the `roads` extra)."""
+    from cabbie.roads.job import build_roads
+
+    info = build_roads(run, net, fmt)
+    console.print(
+        f"road network: {info['nodes']:,} nodes, {info['edges']:,} edges, "
+        f"{info['length_km']:,.1f} km (largest strongly connected of {info['components']:,} "
+        f"components; {info['edges_dropped']:,} edges, {info['length_dropped_km']:.1f} km cut); "
+        f"{_share(info['trip_fixes_near_share'])} of the trip fixes lie within it; "
+        f"wrote {run / 'roads'}"
+    )
+
+
+@app.command("match")
+def match_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory with RUN/roads.")],
+    gps_error: Annotated[float | None, typer.Option(help="GPS error (sigma), m.")] = None,
+    radius: Annotated[float | None, typer.Option(help="Candidate search radius, m.")] = None,
+    candidates: Annotated[int | None, typer.Option(help="Candidate edges per fix.")] = None,
+    transition: Annotated[
+        str | None,
+        typer.Option(help="fastest (free-flow time on speed limits) or shortest (distance)."),
+    ] = None,
+    delta_time: Annotated[
+        float | None,
+        typer.Option(help="fastest: longest free-flow time between consecutive fixes, s."),
+    ] = None,
+    delta: Annotated[
+        float | None, typer.Option(help="shortest: longest path between consecutive fixes, m.")
+    ] = None,
+) -> None:
+    """Map-match every trip onto RUN/roads (HMM, fastmm): traversals.parquet, match_rejects,
+    edge maps etm.npz and edge-level demos.parquet; accuracy against a simulator's truth.
+    Options left out take MatchConfig's defaults (docs/architecture.md, "Roads")."""
+    from cabbie.roads.job import run_match
+    from cabbie.roads.matching import MatchConfig
+
+    given = {
+        "gps_error_m": gps_error,
+        "radius_m": radius,
+        "candidates": candidates,
+        "transition": transition,
+        "delta_s": delta_time,
+        "delta_m": delta,
+    }
+    cfg = MatchConfig(**{k: v for k, v in given.items() if v is not None})  # type: ignore[arg-type]
+    with _bars() as tick:
+        s = run_match(run, cfg, progress=tick)
+    by = s["trips_by_status"]
+    rate = f"{s['fixes_per_s']:,.0f} fixes/s" if s.get("fixes_per_s") else "kept from before"
+    console.print(
+        f"matched {by['matched']:,} of {s['trips']:,} trips ({_share(s['matched_share'])}; "
+        f"rejected: {by['too_sparse']:,} too sparse, {by['off_network']:,} off the network, "
+        f"{by['broken_path']:,} broken paths), {s['traversals']:,} edge traversals; {rate}; "
+        f"edge maps cover {_share(s['etm_coverage'])} of the day-slot-edge entries"
+    )
+    acc = s.get("accuracy")
+    if acc and acc.get("precision") is not None:
+        console.print(
+            f"against the simulator's routes ({acc['trips']:,} trips): precision "
+            f"{_share(acc['precision'])}, recall {_share(acc['recall'])}, exact "
+            f"{_share(acc['exact'])} (length-weighted)"
+        )
+    console.print(f"wrote {run / 'roads'}")
+
+
+@app.command("roads-geojson")
+def roads_geojson_cmd(
+    run: Annotated[Path, typer.Option("--run", help="Run directory with RUN/roads.")],
+    routes: Annotated[
+        int, typer.Option(help="Matched routes to export (the first N trips).")
+    ] = 1000,
+) -> None:
+    """Export RUN/roads/edges.geojson (every edge with its speed limit and mean GPS / true
+    speed) and routes.geojson (matched routes) for QGIS or kepler.gl."""
+    from cabbie.roads.geojson import export_geojson
+
+    out = export_geojson(run, max_routes=routes)
+    console.print(
+        f"wrote {out['edges']} ({out['edge_features']:,} edges) and {out['routes']} "
+        f"({out['route_features']:,} routes)"
+    )
 
 
 @app.command("maxent")
