@@ -113,7 +113,7 @@ def run_ingest(
     )
     runners: dict[str, Callable[[], dict[str, Any]]] = {
         "clean": clean.run_stage,
-        "ttm": lambda: ttm_entry(build_ttm(con, run.moves, grid, req.cfg), run, fp),
+        "ttm": lambda: _ttm_stage(con, run, grid, req.cfg, fp),
         "demos": lambda: _demos_stage(con, run, fp),
     }
     run_stages(run, manifest, runners, force=force)
@@ -232,6 +232,14 @@ def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
         raise schema.InputError(f"{req.input}: no parseable fix to take a bbox from")
     rows, cols = parse_size(req.size)
     return Grid.from_bbox(bbox, rows=rows, cols=cols)
+
+
+def _ttm_stage(
+    con: duckdb.DuckDBPyConnection, run: Run, grid: Grid, cfg: IngestConfig, fp: str
+) -> dict[str, Any]:
+    """Write ttm.npz (recording ``fp``) and return the stage's manifest entry."""
+    t = time.perf_counter()
+    return ttm_entry(build_ttm(con, run.moves, grid, cfg), run, fp, since=t)
 
 
 def ttm_entry(
