@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import torch
 from typer.testing import CliRunner
 
 from cabbie.cli import app
@@ -399,3 +400,35 @@ def test_information_ceilings_see_other_current_maps(city: Path, tmp_path: Path)
     (model_dir / "config.json").write_text(json.dumps(config))
     with pytest.raises(RunError, match=re.escape(f"{model_dir}: a soft-planner model of an older")):
         load_vin(model_dir)
+
+
+def test_the_pipeline_runs_steps_side_by_side_after_what_they_need(tmp_path: Path) -> None:
+    """workers=2: each forecast and training in a one-thread process, a VIN only once its
+    forecast is done; the same models as the serial run on one torch thread; then resumes."""
+    cfg = PipelineConfig(
+        forecasts=("ha",),
+        vins=(("simple", "ha", "learned"), ("double", "ha", "soft")),
+        days=11,
+        trips_per_day=200,
+        grid=(10, 10),
+        vin_epochs=1,
+        maxent_epochs=1,
+        workers=2,
+    )
+    said: list[str] = []
+    results = run_pipeline(tmp_path / "side", cfg, say=said.append)
+    assert {"simple-vin", "ha-vin-soft", "maxent-irl", "dijkstra"} <= set(results["methods"])
+    ended = next(i for i, s in enumerate(said) if re.match(r"forecast ha: \d+ s", s))
+    assert ended < said.index("train ha-vin-soft: started"), said
+    assert sum("started" in s for s in said) == 4  # forecast, two VINs, MaxEnt IRL
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        serial = run_pipeline(tmp_path / "serial", replace(cfg, workers=1), say=lambda _: None)
+    finally:
+        torch.set_num_threads(before)
+    for method in ("simple-vin", "ha-vin-soft", "maxent-irl"):
+        assert serial["methods"][method]["all"] == results["methods"][method]["all"], method
+    said.clear()
+    run_pipeline(tmp_path / "side", cfg, say=said.append)
+    assert sum("done before" in s for s in said) == 6 and not any("started" in s for s in said)

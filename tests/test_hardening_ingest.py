@@ -315,7 +315,14 @@ def _parquet(path: Path, time_sql: str, vehicle_sql: str = "'v1'") -> None:
 def test_parquet_time_column_of_an_unusable_type(tmp_path: Path, time_sql: str) -> None:
     _parquet(tmp_path / "in.parquet", time_sql)
     code, output = _cli(
-        "ingest", tmp_path / "in.parquet", "--format", "parquet", "--out", tmp_path / "run"
+        "ingest",
+        tmp_path / "in.parquet",
+        "--format",
+        "parquet",
+        "--out",
+        tmp_path / "run",
+        "--tz",
+        "UTC",
     )
     _one_line_error(code, output, "in.parquet", "'ts' (for time)")
 
@@ -342,7 +349,14 @@ def test_parquet_integer_time_columns_are_epoch_seconds(tmp_path: Path, time_sql
 def test_parquet_vehicle_column_of_an_unusable_type(tmp_path: Path, vehicle_sql: str) -> None:
     _parquet(tmp_path / "in.parquet", "1202115600", vehicle_sql)
     code, output = _cli(
-        "ingest", tmp_path / "in.parquet", "--format", "parquet", "--out", tmp_path / "run"
+        "ingest",
+        tmp_path / "in.parquet",
+        "--format",
+        "parquet",
+        "--out",
+        tmp_path / "run",
+        "--tz",
+        "UTC",
     )
     _one_line_error(code, output, "'vehicle_id' (for vehicle)")
 

@@ -80,8 +80,16 @@ def test_the_registry_names_every_format_with_its_time_zone() -> None:
         "geolife": "Asia/Shanghai",
         "porto": "Europe/Lisbon",
         "cabspotting": "America/Los_Angeles",
-        "csv": "UTC",
-        "parquet": "UTC",
+        "csv": None,  # no city: --tz is required (readers.tz_for)
+        "parquet": None,
+    }
+    assert {name: r.default_bbox for name, r in READERS.items()} == {
+        "tdrive": "beijing-4th-ring",
+        "geolife": "beijing-4th-ring",
+        "porto": "porto",
+        "cabspotting": "sf",
+        "csv": None,  # no city: the data's own extent (readers.bbox_for)
+        "parquet": None,
     }
     assert all(r.name == name for name, r in READERS.items())
     assert reader_for("porto") is READERS["porto"]
@@ -95,6 +103,7 @@ def test_a_new_format_is_one_class_and_one_registry_entry(
     class OneFixReader:
         name = "onefix"
         default_tz = "Europe/Paris"
+        default_bbox = None
 
         def register(self, con, path: Path, columns: dict[str, str]) -> Source:  # type: ignore[no-untyped-def]
             con.sql(

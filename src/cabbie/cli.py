@@ -28,7 +28,7 @@ from cabbie.forecast.registry import FORECASTERS, parse_models
 from cabbie.grid import PRESETS as BBOX_PRESETS
 from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, parse_hours
 from cabbie.ingest.job import IngestRequest, run_ingest
-from cabbie.ingest.readers import READERS, parse_columns, reader_for
+from cabbie.ingest.readers import READERS, parse_columns, tz_for
 from cabbie.pipeline import EXPERIMENTS, PIPELINES, run_pipeline
 from cabbie.run import RunError, read_manifest
 from cabbie.summary import print_summary
@@ -104,9 +104,12 @@ def ingest(
         typer.Option(
             help=f"Preset ({', '.join(BBOX_PRESETS)}), "
             "'minlon,minlat,maxlon,maxlat' "
-            "or 'data' (the data's own 0.1-99.9% extent)."
+            "or 'data' (the data's own 0.1-99.9% extent); default: the format's city ("
+            + ", ".join(f"{n} {r.default_bbox}" for n, r in READERS.items() if r.default_bbox)
+            + "), else 'data'.",
+            show_default=False,
         ),
-    ] = "beijing-4th-ring",
+    ] = "",
     slot: Annotated[str, typer.Option(help="Slot length, e.g. 20min.")] = _minutes(_INGEST.slot_s),
     hours: Annotated[str, typer.Option(help="Local hours kept, START-END.")] = "-".join(
         f"{h:g}" for h in _INGEST.hours
@@ -121,9 +124,9 @@ def ingest(
     tz: Annotated[
         str | None,
         typer.Option(
-            help="Local time zone (IANA); default per format ("
-            + ", ".join(f"{name} {r.default_tz}" for name, r in READERS.items())
-            + ")."
+            help="Local time zone (IANA); default: the format's city ("
+            + ", ".join(f"{n} {r.default_tz}" for n, r in READERS.items() if r.default_tz)
+            + "); required for a format of no city (csv, parquet)."
         ),
     ] = None,
     columns: Annotated[
@@ -161,7 +164,7 @@ def ingest(
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
     cfg = IngestConfig(
-        tz=tz or reader_for(fmt).default_tz,
+        tz=tz_for(fmt, tz),
         slot_s=parse_duration(slot),
         hours=parse_hours(hours),
         weekdays_only=not all_days,
@@ -183,6 +186,8 @@ def ingest(
         cfg=cfg,
         glob=glob,
     )
+    if req.bbox == "data" and not bbox:
+        err.print(f"--format {fmt} implies no city: the grid covers the data's own extent")
     _ingest(req, force=force)
 
 
@@ -657,6 +662,7 @@ def evaluate(
 
 def _print_results(results: dict[str, Any], run: Path) -> None:
     from cabbie.evaluation.job import label
+    from cabbie.evaluation.kinds import KINDS, by_kind, method_kind, recommended
     from cabbie.evaluation.report import COLUMNS, MAIN_ROWS, pct
 
     table = Table(title=f"Table IV: ours (paper), {results['cases']:,} test trips")
@@ -673,11 +679,19 @@ def _print_results(results: dict[str, Any], run: Path) -> None:
         table.add_row(label(method), str(m["seeds"]) if m else "0", *cells)
     console.print(table)
     ext = Table(title="every method, all test trips (TD: timed on the slots each route meets)")
-    for col in ("method", *COLUMNS.values()):
-        ext.add_column(col, justify="left" if col == "method" else "right")
-    for m in results["methods"].values():
-        ext.add_row(m["label"], *(pct(m["all"][k]) for k in COLUMNS))
+    for col in ("method", "kind", *COLUMNS.values()):
+        ext.add_column(col, justify="left" if col in ("method", "kind") else "right")
+    for method, m in by_kind(results):
+        kind = KINDS[method_kind(method, m)]
+        ext.add_row(m["label"], kind, *(pct(m["all"][k]) for k in COLUMNS))
     console.print(ext)
+    best = recommended(results)
+    if best:
+        m = results["methods"][best]["all"]
+        console.print(
+            f"recommended: [bold]{results['methods'][best]['label']}[/] (TD regret "
+            f"{pct(m['regret'])}, success {pct(m['success'])}; hindsight methods excluded)"
+        )
     console.print(
         f"report: [bold]{run / 'report' / 'report.html'}[/] (and report.md, results.json)"
     )
@@ -688,6 +702,10 @@ def _pipeline(out: Path, name: str, **overrides: Any) -> None:
     with _bars() as tick:
         results = run_pipeline(out, cfg, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))
     _print_results(results, out)
+    console.print(
+        f"next: [bold]cabbie serve --run {out}[/] and open http://127.0.0.1:8000/ (the map "
+        "page: click an origin and a destination)"
+    )
 
 
 @app.command()
@@ -706,10 +724,28 @@ def demo(
             "(stronger, faster congestion waves, more incidents, longer trips)."
         ),
     ] = _DEMO.regime,
+    full: Annotated[
+        bool,
+        typer.Option(
+            "--full",
+            help="Add the ablations: the soft planner with no forecast, the HA and the GP "
+            "forecast (about twice the time).",
+        ),
+    ] = False,
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="Forecasts and trainings at a time, each in a one-thread process (1: one "
+            "after another in this process, torch's default threads).",
+        ),
+    ] = _DEMO.workers,
 ) -> None:
-    """The main job on built-in data, small presets: city -> ingest -> forecasts -> VINs ->
-    evaluation -> report (stages already done in OUT with the same settings are kept)."""
-    _pipeline(out, "demo", seeds=seeds, city_seed=city_seed, regime=regime)
+    """The main job on built-in data, small presets: city -> ingest -> forecasts -> the paper's
+    VINs and the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation -> report (stages already
+    done in OUT with the same settings are kept)."""
+    name = "demo-full" if full else "demo"
+    _pipeline(out, name, seeds=seeds, city_seed=city_seed, regime=regime, workers=workers)
 
 
 @app.command()

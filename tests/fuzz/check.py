@@ -13,6 +13,7 @@ from typing import Any
 import pyarrow.parquet as pq
 from typer.testing import CliRunner
 
+from cabbie.ingest.readers import READERS
 from fuzz.formats import BBOX_ARG, Written
 
 
@@ -58,6 +59,8 @@ def ingest(app: Any, w: Written, root: Path, *extra: str) -> Verdict:
     src, out = write_input(w, root), root / "run"
     args = ["ingest", str(src), "--format", w.fmt, "--out", str(out), "--bbox", BBOX_ARG]
     args += ["--grid", "4x4", *(["--columns", w.columns] if w.columns else []), *extra]
+    if READERS[w.fmt].default_tz is None and "--tz" not in extra:
+        args += ["--tz", "UTC"]  # csv, parquet: a format of no city needs its zone
     verdict = judge(CliRunner().invoke(app, args))
     if verdict.outcome != "ok":
         return verdict

@@ -1,7 +1,13 @@
-"""The evaluation report's figures (Matplotlib, Agg): maps, routes, regret by method."""
+"""The evaluation report's figures (Matplotlib, Agg): maps, routes, regret by method.
+
+Maps and routes are drawn on lon/lat axes (the grid's box, equal distances in both directions)
+with the outline of the city's area: the passable cells where the run has the truth, else the
+cells its GPS data ever moved through (for a real city, roughly its streets' extent).
+"""
 
 from __future__ import annotations
 
+import math
 import warnings
 from pathlib import Path
 from typing import Any
@@ -9,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from cabbie.evaluation.harness import Harness, PerCase
+from cabbie.evaluation.kinds import by_kind, method_kind
+from cabbie.grid import Grid
 
 
 def _plt() -> Any:
@@ -25,6 +33,39 @@ def _mean_over_moves(ttm: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # cells with no data: NaN, drawn white
         return np.nanmean(np.where(np.isfinite(ttm), ttm, np.nan), axis=-3)
+
+
+def _extent(grid: Grid) -> tuple[float, float, float, float]:
+    """Return the grid's box as imshow's extent (row 0 is the northern edge: origin upper)."""
+    return (grid.min_lon, grid.max_lon, grid.min_lat, grid.max_lat)
+
+
+def _area(h: Harness) -> tuple[np.ndarray, str]:
+    """Return the city's area as a [R, C] mask, and its name in the figures' words."""
+    if h.truth is not None:
+        return np.asarray(np.isfinite(h.truth).any(axis=(0, 1, 2))), "passable cells"
+    return np.asarray(h.allowed.any(axis=0)), "cells the GPS data moved through"
+
+
+def _geo(ax: Any, grid: Grid, area: np.ndarray, *, ticks: bool = True) -> None:
+    """Put ``ax`` on lon/lat axes (a degree of longitude as long as it is on the ground) and draw
+    the outline of ``area`` (a [R, C] mask of cells)."""
+    ax.set_xlim(grid.min_lon, grid.max_lon)
+    ax.set_ylim(grid.min_lat, grid.max_lat)
+    ax.set_aspect(1 / math.cos(math.radians((grid.min_lat + grid.max_lat) / 2)))
+    if area.any() and not area.all():
+        # Contours of the mask on a grid one cell wider, so the outline closes at the box's edge.
+        padded = np.pad(area.astype(float), 1)
+        rows, cols = np.arange(-1, grid.rows + 1), np.arange(-1, grid.cols + 1)
+        lon, lat = grid.cell_center(*np.meshgrid(rows, cols, indexing="ij"))
+        ax.contour(lon, lat, padded, levels=[0.5], colors="tab:cyan", linewidths=1.2)
+    if ticks:
+        ax.set_xlabel("lon")
+        ax.set_ylabel("lat")
+        ax.tick_params(labelsize=7)
+    else:
+        ax.set_xticks([])
+        ax.set_yticks([])
 
 
 def fig4_maps(path: Path, h: Harness) -> str:
@@ -52,15 +93,19 @@ def fig4_maps(path: Path, h: Harness) -> str:
         constrained_layout=True,
     )
     im = None
+    grid = h.maps.grid
+    area, area_name = _area(h)
     for j, s in enumerate(slots):
         for i, (name, data) in enumerate(rows):
-            im = axes[i, j].imshow(data[s], cmap="magma_r", vmin=0, vmax=vmax)
+            ax = axes[i, j]
+            im = ax.imshow(data[s], cmap="magma_r", vmin=0, vmax=vmax, extent=_extent(grid))
             start = int(h.maps.slot_start[s])
-            axes[i, j].set_title(f"{name} {start // 3600:02d}:{start % 3600 // 60:02d}")
-            axes[i, j].set_xticks([])
-            axes[i, j].set_yticks([])
+            ax.set_title(f"{name} {start // 3600:02d}:{start % 3600 // 60:02d}")
+            _geo(ax, grid, area, ticks=i == len(rows) - 1 and j == 0)
     fig.colorbar(im, ax=axes, shrink=0.7, label="mean traverse time of a cell's moves (s)")
-    fig.suptitle(f"Traverse-time maps, {h.maps.day[day]} (white: no data)")
+    fig.suptitle(
+        f"Traverse-time maps, {h.maps.day[day]} (white: no data; outline: the {area_name})"
+    )
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path.name
@@ -89,7 +134,10 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
     plt = _plt()
     grid = h.maps.grid
     fig, ax = plt.subplots(figsize=(7, 6.5))
-    im = ax.imshow(_mean_over_moves(h.known[c.day[i], c.slot[i]]), cmap="magma_r")
+    current = _mean_over_moves(h.known[c.day[i], c.slot[i]])
+    im = ax.imshow(current, cmap="magma_r", extent=_extent(grid))
+    area, area_name = _area(h)
+    _geo(ax, grid, area)
     fig.colorbar(im, ax=ax, shrink=0.8, label="current map: mean traverse time (s)")
     styles = {
         "driver": ("k", "--"),
@@ -104,23 +152,26 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
         color, ls = styles.get(method, (f"C{(k + 3) % 10}", "-"))
         off = 0.08 * (k - len(paths) / 2)  # small offsets so shared stretches stay visible
         td = per[method][0].td_seconds[i]
-        rows, cols = grid.cell(p)
+        lon, lat = grid.cell_center(*grid.cell(p))
         ax.plot(
-            cols + off,
-            rows + off,
+            lon + off * (grid.max_lon - grid.min_lon) / grid.cols,
+            lat - off * (grid.max_lat - grid.min_lat) / grid.rows,
             ls,
             color=color,
             lw=2,
             label=f"{method} ({td / 60:.1f} min)" if np.isfinite(td) else method,
         )
-    (o_row, o_col), (d_row, d_col) = grid.cell(c.origin[i]), grid.cell(c.dest[i])
-    ax.plot(o_col, o_row, "o", color="white", mec="k", ms=10)
-    ax.plot(d_col, d_row, "*", color="white", mec="k", ms=14)
+    (o_lon, o_lat), (d_lon, d_lat) = (
+        grid.cell_center(*grid.cell(x)) for x in (c.origin[i], c.dest[i])
+    )
+    ax.plot(o_lon, o_lat, "o", color="white", mec="k", ms=10)
+    ax.plot(d_lon, d_lat, "*", color="white", mec="k", ms=14)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.25, 1))
     t0 = int(c.t0[i])
     ax.set_title(
         f"trip {c.trip_id[i]}, {h.maps.day[c.day[i]]} {t0 // 3600:02d}:{t0 % 3600 // 60:02d} "
-        "(times: TD scoring)"
+        f"(times: TD scoring; outline: the {area_name})",
+        fontsize=9,
     )
     fig.savefig(path, dpi=80, bbox_inches="tight")
     plt.close(fig)
@@ -128,16 +179,23 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
 
 
 def regret_bars(path: Path, results: dict[str, Any]) -> str:
-    """Time-dependent regret against the oracle, peak and off-peak, mean ± std over seeds."""
+    """Time-dependent regret against the oracle, peak and off-peak, mean ± std over seeds: the
+    deployable routers first, then the hindsight ones (hatched) and the drivers' records."""
     plt = _plt()
-    methods = [m for m in results["methods"] if m != "td-oracle"]
-    x = np.arange(len(methods))
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(methods)), 4))
+    rows = [(m, r) for m, r in by_kind(results) if m != "td-oracle"]
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(rows)), 4))
+    hatch = ["//" if method_kind(m, r) == "hindsight" else "" for m, r in rows]
     for k, period in enumerate(("peak", "offpeak")):
-        mean = [100 * results["methods"][m][period]["regret"]["mean"] for m in methods]
-        std = [100 * results["methods"][m][period]["regret"]["std"] for m in methods]
-        ax.bar(x + (k - 0.5) * 0.38, mean, 0.38, yerr=std, label=period)
-    ax.set_xticks(x, [results["methods"][m]["label"] for m in methods], rotation=30, ha="right")
+        mean = [100 * r[period]["regret"]["mean"] for _, r in rows]
+        std = [100 * r[period]["regret"]["std"] for _, r in rows]
+        bars = ax.bar(x + (k - 0.5) * 0.38, mean, 0.38, yerr=std, label=period)
+        for bar, h in zip(bars, hatch, strict=True):
+            bar.set_hatch(h)
+    names = [
+        r["label"] + (" (hindsight)" if h else "") for (_, r), h in zip(rows, hatch, strict=True)
+    ]
+    ax.set_xticks(x, names, rotation=30, ha="right")
     ax.set_ylabel("regret vs time-dependent oracle (%)")
     ax.legend()
     fig.savefig(path, dpi=80, bbox_inches="tight")

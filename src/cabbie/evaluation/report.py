@@ -15,6 +15,7 @@ import pyarrow as pa
 
 from cabbie.evaluation.figures import fig4_maps, fig7_routes, regret_bars
 from cabbie.evaluation.harness import Harness, PerCase, label
+from cabbie.evaluation.kinds import KINDS, SUCCESS_SLACK, by_kind, method_kind, recommended
 from cabbie.evaluation.scoring import CAUSES, CORRIDOR_CELLS, WANDER_MOVES, WANDER_SHARE
 from cabbie.forecast.job import TABLE_HEADER, TABLE_NOTE, table_rows
 from cabbie.run import Run, RunError, write_json, write_parquet
@@ -61,6 +62,40 @@ ROUTES_SCHEMA = pa.schema(
 )
 
 
+def answer_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Return the report's first table: the recommended router beside the paper's methods
+    (Dijkstra among them): success, TD regret mean and p90, top-1, and the recommended router's
+    paired difference in regret where the evaluation computed it (it is the reference)."""
+    best = recommended(results)
+    ref = results.get("reference")
+    header = ["method", "success", "TD regret mean", "p90", "top-1"]
+    paired = best is not None and best == ref and bool(results.get("bootstrap"))
+    if paired:
+        header.append(f"{results['methods'][best]['label']} minus it (regret, 95% CI)")
+    rows = []
+    for method in dict.fromkeys([*([best] if best else []), *MAIN_ROWS]):
+        m = results["methods"].get(method)
+        if m is None:
+            rows.append([label(method), "not run", "-", "-", "-", *(["-"] if paired else [])])
+            continue
+        name = f"{m['label']} (recommended)" if method == best else m["label"]
+        p = m["all"]
+        row = [name, pct(p["success"]), pct(p["regret"]), pct(p["regret_p90"], std=False)]
+        row.append(pct(p["top1"]))
+        if paired:
+            b = results["bootstrap"].get(method, {}).get("all", {}).get("regret")
+            row.append(_ci(b) if method != best else "-")
+        rows.append(row)
+    return header, rows
+
+
+def _ci(d: dict[str, float] | None) -> str:
+    """Return a paired difference as '+1.23 [+0.45, +2.01]' points, '-' where undefined."""
+    if not d or not math.isfinite(d["diff"]):
+        return "-"
+    return f"{100 * d['diff']:+.2f} [{100 * d['lo']:+.2f}, {100 * d['hi']:+.2f}]"
+
+
 def pct(x: dict[str, float] | float | None, *, std: bool = True) -> str:
     """Return 'mean ± std %' of a mean_std dict (or a plain fraction); '-' where undefined."""
     if x is None:
@@ -93,12 +128,13 @@ def main_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
 
 def extended_table(results: dict[str, Any], period: str) -> tuple[list[str], list[list[str]]]:
     """Return every method's metrics over one period (all, peak, offpeak)."""
-    header = ["method", "seeds", "cases", *COLUMNS.values(), "TD moves on GPS maps"]
+    header = ["method", "kind", "seeds", "cases", *COLUMNS.values(), "TD moves on GPS maps"]
     rows = []
-    for m in results["methods"].values():
+    for method, m in by_kind(results):
         p = m[period]
         rows.append(
-            [m["label"], str(m["seeds"]), f"{int(p['cases']['mean']):,}"]
+            [m["label"], KINDS[method_kind(method, m)], str(m["seeds"])]
+            + [f"{int(p['cases']['mean']):,}"]
             + [pct(p[k]) for k in COLUMNS]
             + [pct(m["fallback_share"])]
         )
@@ -108,10 +144,11 @@ def extended_table(results: dict[str, Any], period: str) -> tuple[list[str], lis
 def distribution_table(results: dict[str, Any], period: str) -> tuple[list[str], list[list[str]]]:
     """Return every method's route distribution over one period: success, blocked and revisit
     shares, regret mean, median, p90, p99 and share above 25% (means over seeds)."""
-    header = ["method", "seeds", *DIST_COLUMNS.values()]
+    header = ["method", "kind", "seeds", *DIST_COLUMNS.values()]
     rows = [
-        [m["label"], str(m["seeds"])] + [pct(m[period][k], std=False) for k in DIST_COLUMNS]
-        for m in results["methods"].values()
+        [m["label"], KINDS[method_kind(method, m)], str(m["seeds"])]
+        + [pct(m[period][k], std=False) for k in DIST_COLUMNS]
+        for method, m in by_kind(results)
     ]
     return header, rows
 
@@ -128,7 +165,7 @@ def causes_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     for c in CAUSES:
         header += [f"{CAUSE_NAMES[c]}: routes", f"{CAUSE_NAMES[c]}: regret"]
     rows = []
-    for m in results["methods"].values():
+    for _, m in by_kind(results):
         p = m["all"]
         if "wander" not in p:  # results of an older evaluation
             continue
@@ -143,22 +180,16 @@ def bootstrap_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]
     """Return reference-minus-method differences with 95% paired bootstrap intervals."""
     header = ["vs", "period", "top-1", "saved time rate (eq. 14)", "TD saved time", "TD regret"]
     rows = []
-
-    def ci(d: dict[str, float] | None) -> str:
-        if not d or not math.isfinite(d["diff"]):
-            return "-"
-        return f"{100 * d['diff']:+.2f} [{100 * d['lo']:+.2f}, {100 * d['hi']:+.2f}]"
-
     for other, by_period in results["bootstrap"].items():
         for period, b in by_period.items():
             rows.append(
                 [
                     results["methods"][other]["label"],
                     period,
-                    ci(b.get("top1")),
-                    ci(b["saved"]),
-                    ci(b["td_saved"]),
-                    ci(b["regret"]),
+                    _ci(b.get("top1")),
+                    _ci(b["saved"]),
+                    _ci(b["td_saved"]),
+                    _ci(b["regret"]),
                 ]
             )
     return header, rows
@@ -285,6 +316,8 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
     )
     blocks: list[Block] = [
         ("h1", "cabbie evaluation: routes learned from experienced drivers"),
+        *answer_blocks(r),
+        ("h2", "The details"),
         (
             "p",
             f"Run {run.root}: {r['cases']:,} test trips of the {split} ({r['peak_cases']:,} "
@@ -369,6 +402,45 @@ def report_blocks(run: Run, results: dict[str, Any], figs: dict[str, str | None]
         if figs.get(key):
             blocks += [("p", cap), ("img", (str(figs[key]), cap))]
     return blocks
+
+
+def answer_blocks(results: dict[str, Any]) -> list[Block]:
+    """Return the report's opening: which router to use, beside the paper's and Dijkstra."""
+    best = recommended(results)
+    if best is None:
+        return [("p", "No deployable router was scored: nothing to recommend.")]
+    m = results["methods"][best]
+    where = "the true maps" if results["truth"] else "the GPS-built maps"
+    hindsight = [
+        r["label"] for k, r in results["methods"].items() if method_kind(k, r) == "hindsight"
+    ]
+    apart = (
+        f" Hindsight methods ({', '.join(hindsight)}) read the truth or the very trips they "
+        "are scored on: bounds, never recommended; the tables below list them apart."
+        if hindsight
+        else ""
+    )
+    return [
+        ("h2", f"The answer: {m['label']}"),
+        (
+            "p",
+            f"Recommended: {m['label']}, of the deployable routers whose success is within "
+            f"{SUCCESS_SLACK:.0%} of the best the one with the lowest time-dependent regret: "
+            f"{pct(m['all']['regret'])} slower than the fastest route on {where} of the slots "
+            f"each trip meets, {pct(m['all']['regret_p90'], std=False)} at the 90th "
+            f"percentile, {pct(m['all']['success'])} of routes succeed "
+            f"({results['cases']:,} test trips).{apart}",
+        ),
+        ("table", answer_table(results)),
+        (
+            "p",
+            "Success: the route reaches the destination and takes no "
+            f"{_blocked_words(results)}. TD regret: (T - T_oracle) / T_oracle, the route and the "
+            "oracle's timed on the maps of the slots they pass through, over the routes that "
+            "succeed. Top-1: the share of test demonstrations where the driver's move is the "
+            "router's first choice.",
+        ),
+    ]
 
 
 def _blocked_words(results: dict[str, Any]) -> str:

@@ -46,7 +46,7 @@ from cabbie.ingest.byvehicle import (
 from cabbie.ingest.clock import Clock
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.demos import write_demos
-from cabbie.ingest.readers import Source, input_paths, open_source
+from cabbie.ingest.readers import Source, bbox_for, input_paths, open_source
 from cabbie.ingest.sink import ParquetSink
 from cabbie.ingest.sql import copy_sql_rejects, count_rows, data_bbox, merge_rejects, sorted_rows
 from cabbie.ingest.ttm import build_ttm
@@ -61,11 +61,16 @@ class IngestRequest:
     fmt: str
     input: Path
     out: Path
-    bbox: str = "beijing-4th-ring"  # a preset, 'minlon,minlat,maxlon,maxlat', or 'data'
+    #: A preset, 'minlon,minlat,maxlon,maxlat' or 'data'; '' (the default): the format's city
+    #: (``Reader.default_bbox``), else the data's own extent.
+    bbox: str = ""
     size: str = "20x20"
     columns: dict[str, str] = field(default_factory=dict)
     cfg: IngestConfig = field(default_factory=IngestConfig)
     glob: bool = False  # ``input`` is a pattern (--glob); otherwise it is read literally
+
+    def __post_init__(self) -> None:
+        self.bbox = bbox_for(self.fmt, self.bbox)
 
     def input_fingerprint(self) -> list[Any]:
         """Return (path, size, mtime) of the input files, to notice a changed input.

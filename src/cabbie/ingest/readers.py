@@ -69,16 +69,19 @@ class Source:
 
 
 class Reader(Protocol):
-    """One input format: its name, its local time zone, and how it registers the view ``src``.
+    """One input format: its name, its city, and how it registers the view ``src``.
 
     ``default_tz`` is the zone of --hours, weekdays and the maps' days and slots when the user
-    gives no --tz. ``register`` creates view ``src`` (columns of :data:`schema.SOURCE_COLUMNS`)
-    over the existing inputs at ``paths`` (one unless --glob matched several) on ``con``;
-    ``columns`` is the --columns mapping, which only formats with ``uses_columns`` accept.
+    gives no --tz, ``default_bbox`` the grid's --bbox; both are None for a format that implies
+    no city (csv, parquet: :func:`tz_for`, :func:`bbox_for`). ``register`` creates view ``src``
+    (columns of :data:`schema.SOURCE_COLUMNS`) over the existing inputs at ``paths`` (one
+    unless --glob matched several) on ``con``; ``columns`` is the --columns mapping, which only
+    formats with ``uses_columns`` accept.
     """
 
     name: str
-    default_tz: str
+    default_tz: str | None
+    default_bbox: str | None
     uses_columns: bool
 
     def register(
@@ -100,6 +103,28 @@ def reader_for(fmt: str) -> Reader:
         return READERS[fmt]
     except KeyError:
         raise InputError(f"unknown --format {fmt!r}; choose one of {', '.join(READERS)}") from None
+
+
+def bbox_for(fmt: str, bbox: str = "") -> str:
+    """Return the --bbox of an ingest: the user's, else the format's city's, else ``data``
+    (the data's own extent: csv and parquet imply no city, so no city's box is assumed)."""
+    return bbox or reader_for(fmt).default_bbox or "data"
+
+
+def tz_for(fmt: str, tz: str | None = None) -> str:
+    """Return the --tz of an ingest: the user's, else the format's city's.
+
+    A format that implies no city (csv, parquet) has none: --hours, weekdays and slots are local
+    times, and a silent guess (UTC) would shift every map of a city elsewhere, so it raises
+    InputError asking for --tz.
+    """
+    zone = tz or reader_for(fmt).default_tz
+    if zone is None:
+        raise InputError(
+            f"--format {fmt} implies no city: give --tz, the IANA zone of its local time "
+            "(e.g. Europe/Paris, America/New_York or UTC); --hours, weekdays and slots use it"
+        )
+    return zone
 
 
 def open_source(
@@ -208,7 +233,8 @@ class TDriveReader:
     """
 
     name = "tdrive"
-    default_tz = "Asia/Shanghai"
+    default_tz: str | None = "Asia/Shanghai"
+    default_bbox: str | None = "beijing-4th-ring"
     uses_columns = False
 
     def register(
@@ -248,7 +274,8 @@ class GeoLifeReader:
     """
 
     name = "geolife"
-    default_tz = "Asia/Shanghai"
+    default_tz: str | None = "Asia/Shanghai"
+    default_bbox: str | None = "beijing-4th-ring"
     uses_columns = False
 
     def register(
@@ -310,7 +337,8 @@ class CabspottingReader:
     """
 
     name = "cabspotting"
-    default_tz = "America/Los_Angeles"
+    default_tz: str | None = "America/Los_Angeles"
+    default_bbox: str | None = "sf"
     uses_columns = False
 
     def register(
@@ -617,7 +645,8 @@ class PortoReader:
     """The Porto taxi CSV (Kaggle ECML/PKDD 2015): one record per trip, a fix every 15 s."""
 
     name = "porto"
-    default_tz = "Europe/Lisbon"
+    default_tz: str | None = "Europe/Lisbon"
+    default_bbox: str | None = "porto"
     uses_columns = False
 
     def register(
@@ -707,7 +736,8 @@ class CsvReader:
     """Any delimited text with a header: --columns maps the roles (vehicle, time, lon, lat, ...)."""
 
     name = "csv"
-    default_tz = "UTC"
+    default_tz: str | None = None  # no city: --tz is required (tz_for)
+    default_bbox: str | None = None  # no city: the data's own extent
     uses_columns = True
 
     def register(
@@ -722,7 +752,8 @@ class ParquetReader:
     """Any Parquet file: --columns maps the roles (vehicle, time, lon, lat, ...)."""
 
     name = "parquet"
-    default_tz = "UTC"
+    default_tz: str | None = None  # no city: --tz is required (tz_for)
+    default_bbox: str | None = None  # no city: the data's own extent
     uses_columns = True
 
     def register(
@@ -904,7 +935,7 @@ def _occupied_expr(col: str, typ: str) -> str:
 
 
 #: Every input format by name (the --format choices, in this order). A new format is one class
-#: with ``name``, ``default_tz`` and ``register``, and one entry here.
+#: with ``name``, ``default_tz``, ``default_bbox`` and ``register``, and one entry here.
 READERS: dict[str, Reader] = {
     r.name: r
     for r in (
