@@ -18,6 +18,7 @@ from cabbie.cli import app
 from cabbie.errors import CabbieError
 from cabbie.evaluation.harness import label
 from cabbie.evaluation.job import evaluate, evaluate_done
+from cabbie.evaluation.kinds import method_kind, recommended
 from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import Grid, direction_of
@@ -148,23 +149,43 @@ def _md_row(md: str, label: str) -> list[str]:
 
 def test_report_tables_show_the_numbers_of_results_json(city: Path, evaluated: dict) -> None:  # type: ignore[type-arg]
     md = (city / "report" / "report.md").read_text()
+    # The answer first: the recommended router beside the paper's methods, Dijkstra among them.
+    best = recommended(evaluated)
+    assert best is not None and method_kind(best, evaluated["methods"][best]) == "deployable"
+    answer = md.split("## The answer: ")[1].split("## The details")[0]
+    assert answer.startswith(evaluated["methods"][best]["label"])
+    assert md.index("## The answer") < md.index("## Table IV")
+    labels = [line.split("|")[1].strip() for line in answer.splitlines() if line.startswith("| ")]
+    want = [label(m) for m in dict.fromkeys([best, *MAIN_ROWS])]
+    assert labels[1:] == [f"{want[0]} (recommended)", *want[1:]]  # after the header
+    row = _md_row(answer, f"{want[0]} (recommended)")
+    a = evaluated["methods"][best]["all"]
+    assert row[1:4] == [pct(a["success"]), pct(a["regret"]), pct(a["regret_p90"], std=False)]
+    table4 = md.split("## Table IV")[1]
     for method in MAIN_ROWS:
-        row = _md_row(md, label(method))
+        row = _md_row(table4, label(method))
         m, paper = evaluated["methods"].get(method), evaluated["paper"][method]
         assert row[1] == str(m["seeds"] if m else 0)
         for i, k in enumerate(("top1", "top2", "success", "saved")):
             assert row[2 + 2 * i] == (pct(m["all"][k]) if m else "not run"), (method, k)
             assert row[3 + 2 * i] == ("-" if paper[k] is None else f"{paper[k]:.1f}%")
     every = md.split("## Every method")[1]  # the extended table of all trips: every method
-    for m in evaluated["methods"].values():
+    kinds = {"td-oracle": "hindsight", "driver": "drivers' record", "dijkstra": "deployable"}
+    for method, m in evaluated["methods"].items():
         row = _md_row(every, m["label"])
-        assert row[2] == f"{int(m['all']['cases']['mean']):,}"
-        assert row[3:9] == [pct(m["all"][k]) for k in COLUMNS]
+        assert row[1] == kinds.get(method, row[1])
+        assert row[3] == f"{int(m['all']['cases']['mean']):,}"
+        assert row[4:10] == [pct(m["all"][k]) for k in COLUMNS]
+    # Hindsight methods and the drivers' records come after every deployable router.
+    rows = [line for line in every.split("peak departures:")[0].splitlines() if line[:2] == "| "]
+    shown = [r.split("|")[2].strip() for r in rows[1:]]  # below the header
+    assert len(shown) == len(evaluated["methods"]) and "hindsight" in shown
+    assert shown == sorted(shown, key=["deployable", "hindsight", "drivers' record"].index)
     dist = md.split("## How the routes are distributed")[1]  # all trips first
     for m in evaluated["methods"].values():
         row = _md_row(dist, m["label"])
-        assert row[1] == str(m["seeds"])
-        assert row[2:] == [pct(m["all"][k], std=False) for k in DIST_COLUMNS], m["label"]
+        assert row[2] == str(m["seeds"])
+        assert row[3:] == [pct(m["all"][k], std=False) for k in DIST_COLUMNS], m["label"]
     page = (city / "report" / "report.html").read_text()
     assert page.count("<table>") >= 8 and "Simple-VIN" in page
     assert "How the routes are distributed" in page and "Driver (true path)" in page
