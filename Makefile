@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 # The tests and `make sumo-demo` also need Eclipse SUMO (the `sumo` extra); `make demo` does not.
 SUMO_STAMP := $(VENV)/.installed-sumo
 
-.PHONY: demo test lint bench fuzz sf sumo-demo clean
+.PHONY: demo headline test lint bench fuzz sf sumo-demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -18,8 +18,15 @@ $(SUMO_STAMP): $(STAMP)
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo]'
 	touch $(SUMO_STAMP)
 
+# The main job (docs/results.md has its time), then the README's headline from its results
+# (tests/test_headline.py checks the README against tests/data/demo-headline.json, written here).
 demo: $(STAMP)
 	$(BIN)/cabbie demo --out runs/demo
+	$(BIN)/python -m cabbie.evaluation.headline runs/demo/report/results.json
+	@echo "next: cabbie serve --run runs/demo, then open http://127.0.0.1:8000/"
+
+headline: $(STAMP)
+	$(BIN)/python -m cabbie.evaluation.headline runs/demo/report/results.json
 
 test: $(SUMO_STAMP)
 	$(BIN)/ruff check src tests bench
