@@ -165,3 +165,9 @@ def test_the_city_formats_default_to_their_city(tmp_path: Path) -> None:
         tz_for("parquet")
     assert IngestRequest("csv", tmp_path, tmp_path).bbox == "data"
     assert IngestRequest("porto", tmp_path, tmp_path).bbox == "porto"
+
+
+def test_serve_on_a_missing_run_says_so(tmp_path: Path) -> None:
+    res = runner.invoke(app, ["serve", "--run", str(tmp_path / "nope")])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "nope: no such directory" in res.output and "make demo" in res.output

@@ -794,6 +794,10 @@ def serve(
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
     OpenAPI at /docs) and the map page at /. Models load once, before the server listens."""
+    if not run.is_dir():
+        raise RunError(
+            f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
+        )
     import uvicorn
 
     from cabbie.serve.app import create_app
