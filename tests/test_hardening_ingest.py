@@ -323,6 +323,8 @@ def test_parquet_time_column_of_an_unusable_type(tmp_path: Path, time_sql: str) 
         tmp_path / "run",
         "--tz",
         "UTC",
+        "--bbox",
+        "beijing-4th-ring",
     )
     _one_line_error(code, output, "in.parquet", "'ts' (for time)")
 
@@ -339,6 +341,8 @@ def test_parquet_integer_time_columns_are_epoch_seconds(tmp_path: Path, time_sql
         tmp_path / "run",
         "--tz",
         "Asia/Shanghai",
+        "--bbox",
+        "beijing-4th-ring",
     )
     assert code == 0, output
     clean = _strict_json(tmp_path / "run" / "manifest.json")["stages"]["clean"]
@@ -357,6 +361,8 @@ def test_parquet_vehicle_column_of_an_unusable_type(tmp_path: Path, vehicle_sql:
         tmp_path / "run",
         "--tz",
         "UTC",
+        "--bbox",
+        "beijing-4th-ring",
     )
     _one_line_error(code, output, "'vehicle_id' (for vehicle)")
 
@@ -371,3 +377,11 @@ def test_out_inside_the_input_directory_resumes(tmp_path: Path) -> None:
     assert again["fingerprint"] == first["fingerprint"]
     assert again["stages"] == first["stages"]  # every stage reused, not redone
     assert again["stages"]["clean"]["rows_in"] == 2
+
+
+def test_a_parquet_of_one_point_asks_for_a_bbox(tmp_path: Path) -> None:
+    """--bbox data (parquet's default) over fixes at one point: one line naming the file."""
+    _parquet(tmp_path / "in.parquet", "1202115600")
+    args = ["--format", "parquet", "--out", tmp_path / "run", "--tz", "UTC"]
+    code, output = _cli("ingest", tmp_path / "in.parquet", *args)
+    _one_line_error(code, output, "in.parquet: the fixes span no area", "give --bbox")

@@ -186,9 +186,12 @@ def ingest(
         cfg=cfg,
         glob=glob,
     )
-    if req.bbox == "data" and not bbox:
-        err.print(f"--format {fmt} implies no city: the grid covers the data's own extent")
     _ingest(req, force=force)
+    if req.bbox == "data" and not bbox:
+        console.print(
+            f"--format {fmt} implies no city: the grid covers the data's own extent "
+            "(the 0.1-99.9% box; --bbox sets another)"
+        )
 
 
 @app.command()

@@ -219,6 +219,12 @@ def _data_grid(con: duckdb.DuckDBPyConnection, req: IngestRequest) -> Grid:
     bbox = data_bbox(con)
     if bbox is None:
         raise schema.InputError(f"{req.input}: no parseable fix to take a bbox from")
+    min_lon, min_lat, max_lon, max_lat = bbox
+    if not (min_lon < max_lon and min_lat < max_lat):
+        raise schema.InputError(
+            f"{req.input}: the fixes span no area to put a grid on (lon {min_lon:g}..{max_lon:g}, "
+            f"lat {min_lat:g}..{max_lat:g}); give --bbox"
+        )
     rows, cols = parse_size(req.size)
     return Grid.from_bbox(bbox, rows=rows, cols=cols)
 
