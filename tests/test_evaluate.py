@@ -19,7 +19,14 @@ from cabbie.errors import CabbieError
 from cabbie.evaluation.harness import label
 from cabbie.evaluation.job import evaluate, evaluate_done
 from cabbie.evaluation.kinds import method_kind, recommended
-from cabbie.evaluation.report import COLUMNS, DIST_COLUMNS, MAIN_ROWS, ROUTES_SCHEMA, pct
+from cabbie.evaluation.report import (
+    ANSWER_ROWS,
+    COLUMNS,
+    DIST_COLUMNS,
+    MAIN_ROWS,
+    ROUTES_SCHEMA,
+    pct,
+)
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import Grid, direction_of
 from cabbie.maps import TYPICAL_S, TrafficMaps
@@ -156,7 +163,8 @@ def test_report_tables_show_the_numbers_of_results_json(city: Path, evaluated: d
     assert answer.startswith(evaluated["methods"][best]["label"])
     assert md.index("## The answer") < md.index("## Table IV")
     labels = [line.split("|")[1].strip() for line in answer.splitlines() if line.startswith("| ")]
-    want = [label(m) for m in dict.fromkeys([best, *MAIN_ROWS])]
+    want = [label(m) for m in dict.fromkeys([best, *ANSWER_ROWS]) if m in MAIN_ROWS or m == best]
+    want += [label(m) for m in ("maxent-irl",) if m in evaluated["methods"] and m != best]
     assert labels[1:] == [f"{want[0]} (recommended)", *want[1:]]  # after the header
     row = _md_row(answer, f"{want[0]} (recommended)")
     a = evaluated["methods"][best]["all"]

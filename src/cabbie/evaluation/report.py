@@ -25,6 +25,9 @@ Block = tuple[
     str, Any
 ]  # ("h1" | "h2" | "p", text), ("table", (header, rows)), ("img", (file, alt))
 MAIN_ROWS = ("lstm-vin", "simple-vin", "dijkstra", "gp-vin")
+#: The answer table: the recommended router, the paper's methods (Dijkstra among them), and the
+#: strongest classical baseline, where the run has it.
+ANSWER_ROWS = (*MAIN_ROWS, "maxent-irl")
 COLUMNS = {
     "top1": "top-1",
     "top2": "top-2",
@@ -64,8 +67,9 @@ ROUTES_SCHEMA = pa.schema(
 
 def answer_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     """Return the report's first table: the recommended router beside the paper's methods
-    (Dijkstra among them): success, TD regret mean and p90, top-1, and the recommended router's
-    paired difference in regret where the evaluation computed it (it is the reference)."""
+    (Dijkstra among them) and MaxEnt IRL (``ANSWER_ROWS``): success, TD regret mean and p90,
+    top-1, and the recommended router's paired difference in regret where the evaluation
+    computed it (when it is the reference)."""
     best = recommended(results)
     ref = results.get("reference")
     header = ["method", "success", "TD regret mean", "p90", "top-1"]
@@ -73,8 +77,10 @@ def answer_table(results: dict[str, Any]) -> tuple[list[str], list[list[str]]]:
     if paired:
         header.append(f"{results['methods'][best]['label']} minus it (regret, 95% CI)")
     rows = []
-    for method in dict.fromkeys([*([best] if best else []), *MAIN_ROWS]):
+    for method in dict.fromkeys([*([best] if best else []), *ANSWER_ROWS]):
         m = results["methods"].get(method)
+        if m is None and method not in MAIN_ROWS:
+            continue  # MaxEnt IRL where it was not fitted
         if m is None:
             rows.append([label(method), "not run", "-", "-", "-", *(["-"] if paired else [])])
             continue
