@@ -10,7 +10,7 @@ SUMO_STAMP := $(VENV)/.installed-sumo
 # builds from its source package in about 2 minutes) and Java 17+ (.ci/run installs it).
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: demo test lint bench fuzz sf sumo-demo clean
+.PHONY: demo headline test lint bench fuzz sf sumo-demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -26,8 +26,15 @@ $(TEST_STAMP): $(SUMO_STAMP)
 	$(BIN)/pip install --quiet -c constraints.txt -e '.[dev,sumo,roads,spark]'
 	touch $(TEST_STAMP)
 
+# The main job (docs/results.md has its time), then the README's headline from its results
+# (tests/test_headline.py checks the README against tests/data/demo-headline.json, written here).
 demo: $(STAMP)
 	$(BIN)/cabbie demo --out runs/demo
+	$(BIN)/python -m cabbie.evaluation.headline runs/demo/report/results.json
+	@echo "next: cabbie serve --run runs/demo, then open http://127.0.0.1:8000/"
+
+headline: $(STAMP)
+	$(BIN)/python -m cabbie.evaluation.headline runs/demo/report/results.json
 
 test: $(TEST_STAMP)
 	$(BIN)/ruff check src tests bench
