@@ -36,7 +36,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("cabbie.routing",),
     ("cabbie.evaluation",),
     ("cabbie.simulate",),
-    ("cabbie.summary",),
+    ("cabbie.summary", "cabbie.presets"),
     ("cabbie.pipeline",),
     ("cabbie.serve",),
     ("cabbie.cli", "cabbie.entry"),

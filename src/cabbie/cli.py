@@ -6,7 +6,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -23,16 +23,20 @@ from typer import _click
 from typer.core import TyperGroup
 
 from cabbie.errors import CabbieError
-from cabbie.forecast.registry import FORECASTERS
-from cabbie.forecast.settings import PRESETS, ForecastSettings, parse_models
+from cabbie.forecast.settings import FORECASTER_NAMES, PRESETS, ForecastSettings, parse_models
 from cabbie.grid import PRESETS as BBOX_PRESETS
 from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, parse_hours
-from cabbie.ingest.job import IngestRequest, run_ingest
-from cabbie.ingest.readers import READERS, parse_columns, tz_for
-from cabbie.pipeline import EXPERIMENTS, PIPELINES, run_pipeline
+from cabbie.ingest.formats import FORMATS
+from cabbie.presets import EXPERIMENTS, PIPELINES
 from cabbie.run import RunError, claim_run, read_manifest
 from cabbie.summary import print_summary
 
+if TYPE_CHECKING:
+    from cabbie.ingest.job import IngestRequest
+
+# The CLI is thin: a command imports the stages it runs inside its function, so `cabbie --help`
+# and `cabbie ingest` load no model stack (torch, scikit-learn, matplotlib; tests/
+# test_architecture.py checks the import closure).
 console = Console()
 err = Console(stderr=True, soft_wrap=True)
 
@@ -101,6 +105,8 @@ def _ingest(
                 req, master=master or DEFAULT_MASTER, force=force, progress=tick
             )
         else:
+            from cabbie.ingest.job import run_ingest
+
             manifest = run_ingest(req, force=force, progress=tick)
     print_summary(manifest, console)
     console.print(
@@ -115,7 +121,7 @@ def ingest(
         typer.Argument(help="File, directory or zip to read (literally; see --glob)."),
     ],
     out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
-    fmt: Annotated[str, typer.Option("--format", help=f"One of {', '.join(READERS)}.")] = "csv",
+    fmt: Annotated[str, typer.Option("--format", help=f"One of {', '.join(FORMATS)}.")] = "csv",
     grid: Annotated[str, typer.Option(help="ROWSxCOLS.")] = "20x20",
     bbox: Annotated[
         str,
@@ -123,7 +129,7 @@ def ingest(
             help=f"Preset ({', '.join(BBOX_PRESETS)}), "
             "'minlon,minlat,maxlon,maxlat' "
             "or 'data' (the data's own 0.1-99.9% extent); default: the format's city ("
-            + ", ".join(f"{n} {r.default_bbox}" for n, r in READERS.items() if r.default_bbox)
+            + ", ".join(f"{n} {r.bbox}" for n, r in FORMATS.items() if r.bbox)
             + "), else 'data'.",
             show_default=False,
         ),
@@ -143,7 +149,7 @@ def ingest(
         str | None,
         typer.Option(
             help="Local time zone (IANA); default: the format's city ("
-            + ", ".join(f"{n} {r.default_tz}" for n, r in READERS.items() if r.default_tz)
+            + ", ".join(f"{n} {r.tz}" for n, r in FORMATS.items() if r.tz)
             + "); required for a format of no city (csv, parquet)."
         ),
     ] = None,
@@ -199,6 +205,9 @@ def ingest(
     ] = None,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
+    from cabbie.ingest.job import IngestRequest
+    from cabbie.ingest.readers import parse_columns, tz_for
+
     cfg = IngestConfig(
         tz=tz_for(fmt, tz),
         slot_s=parse_duration(slot),
@@ -399,7 +408,7 @@ def forecast(
     run: Annotated[Path, typer.Option("--run", help="Run directory (with ttm.npz).")],
     model: Annotated[
         str,
-        typer.Option(help=f"{', '.join(FORECASTERS)}, a comma-separated list, or all."),
+        typer.Option(help=f"{', '.join(FORECASTER_NAMES)}, a comma-separated list, or all."),
     ] = "ha",
     preset: Annotated[
         str, typer.Option(help=f"Neural presets: {', '.join(PRESETS)}.")
@@ -844,6 +853,8 @@ def _print_results(results: dict[str, Any], run: Path) -> None:
 
 
 def _pipeline(out: Path, name: str, **overrides: Any) -> None:
+    from cabbie.pipeline import run_pipeline
+
     cfg = replace(PIPELINES[name], **overrides)
     with _bars() as tick:
         results = run_pipeline(out, cfg, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))

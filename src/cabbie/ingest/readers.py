@@ -40,6 +40,7 @@ from cabbie.ingest.byvehicle import (
     group_vehicles,
     register_src,
 )
+from cabbie.ingest.formats import FORMATS
 from cabbie.ingest.schema import InputError
 from cabbie.ingest.textscan import Scanned, scan_fixes
 
@@ -242,8 +243,8 @@ class TDriveReader:
     """
 
     name = "tdrive"
-    default_tz: str | None = "Asia/Shanghai"
-    default_bbox: str | None = "beijing-4th-ring"
+    default_tz: str | None = FORMATS["tdrive"].tz
+    default_bbox: str | None = FORMATS["tdrive"].bbox
     uses_columns = False
     suffixes: tuple[str, ...] = (".txt",)
 
@@ -284,8 +285,8 @@ class GeoLifeReader:
     """
 
     name = "geolife"
-    default_tz: str | None = "Asia/Shanghai"
-    default_bbox: str | None = "beijing-4th-ring"
+    default_tz: str | None = FORMATS["geolife"].tz
+    default_bbox: str | None = FORMATS["geolife"].bbox
     uses_columns = False
     suffixes: tuple[str, ...] = (".plt",)
 
@@ -348,8 +349,8 @@ class CabspottingReader:
     """
 
     name = "cabspotting"
-    default_tz: str | None = "America/Los_Angeles"
-    default_bbox: str | None = "sf"
+    default_tz: str | None = FORMATS["cabspotting"].tz
+    default_bbox: str | None = FORMATS["cabspotting"].bbox
     uses_columns = False
     suffixes: tuple[str, ...] = (".txt", ".txt.gz")
 
@@ -660,8 +661,8 @@ class PortoReader:
     """The Porto taxi CSV (Kaggle ECML/PKDD 2015): one record per trip, a fix every 15 s."""
 
     name = "porto"
-    default_tz: str | None = "Europe/Lisbon"
-    default_bbox: str | None = "porto"
+    default_tz: str | None = FORMATS["porto"].tz
+    default_bbox: str | None = FORMATS["porto"].bbox
     uses_columns = False
     suffixes: tuple[str, ...] = ()
 
@@ -752,8 +753,8 @@ class CsvReader:
     """Any delimited text with a header: --columns maps the roles (vehicle, time, lon, lat, ...)."""
 
     name = "csv"
-    default_tz: str | None = None  # no city: --tz is required (tz_for)
-    default_bbox: str | None = None  # no city: the data's own extent
+    default_tz: str | None = FORMATS["csv"].tz
+    default_bbox: str | None = FORMATS["csv"].bbox
     uses_columns = True
     suffixes: tuple[str, ...] = ()
 
@@ -769,8 +770,8 @@ class ParquetReader:
     """Any Parquet file: --columns maps the roles (vehicle, time, lon, lat, ...)."""
 
     name = "parquet"
-    default_tz: str | None = None  # no city: --tz is required (tz_for)
-    default_bbox: str | None = None  # no city: the data's own extent
+    default_tz: str | None = FORMATS["parquet"].tz
+    default_bbox: str | None = FORMATS["parquet"].bbox
     uses_columns = True
     suffixes: tuple[str, ...] = ()
 
@@ -965,3 +966,5 @@ READERS: dict[str, Reader] = {
         ParquetReader(),
     )
 }
+if list(READERS) != list(FORMATS):  # the command line lists FORMATS alone
+    raise ImportError("ingest.readers and ingest.formats list other formats")
