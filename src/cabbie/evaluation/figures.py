@@ -47,9 +47,11 @@ def _area(h: Harness) -> tuple[np.ndarray, str]:
     return np.asarray(h.allowed.any(axis=0)), "cells the GPS data moved through"
 
 
-def _geo(ax: Any, grid: Grid, area: np.ndarray, *, ticks: bool = True) -> None:
+def _geo(
+    ax: Any, grid: Grid, area: np.ndarray, *, ticks: bool = True, color: str = "tab:cyan"
+) -> None:
     """Put ``ax`` on lon/lat axes (a degree of longitude as long as it is on the ground) and draw
-    the outline of ``area`` (a [R, C] mask of cells)."""
+    the outline of ``area`` (a [R, C] mask of cells) in ``color``."""
     ax.set_xlim(grid.min_lon, grid.max_lon)
     ax.set_ylim(grid.min_lat, grid.max_lat)
     ax.set_aspect(1 / math.cos(math.radians((grid.min_lat + grid.max_lat) / 2)))
@@ -58,7 +60,7 @@ def _geo(ax: Any, grid: Grid, area: np.ndarray, *, ticks: bool = True) -> None:
         padded = np.pad(area.astype(float), 1)
         rows, cols = np.arange(-1, grid.rows + 1), np.arange(-1, grid.cols + 1)
         lon, lat = grid.cell_center(*np.meshgrid(rows, cols, indexing="ij"))
-        ax.contour(lon, lat, padded, levels=[0.5], colors="tab:cyan", linewidths=1.2)
+        ax.contour(lon, lat, padded, levels=[0.5], colors=color, linewidths=1.2)
     if ticks:
         ax.set_xlabel("lon")
         ax.set_ylabel("lat")
@@ -137,7 +139,7 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
     current = _mean_over_moves(h.known[c.day[i], c.slot[i]])
     im = ax.imshow(current, cmap="magma_r", extent=_extent(grid))
     area, area_name = _area(h)
-    _geo(ax, grid, area)
+    _geo(ax, grid, area, color="white")  # the routes take the colour cycle's cyan
     fig.colorbar(im, ax=ax, shrink=0.8, label="current map: mean traverse time (s)")
     styles = {
         "driver": ("k", "--"),
@@ -170,7 +172,7 @@ def fig7_routes(path: Path, h: Harness, per: dict[str, list[PerCase]]) -> str | 
     t0 = int(c.t0[i])
     ax.set_title(
         f"trip {c.trip_id[i]}, {h.maps.day[c.day[i]]} {t0 // 3600:02d}:{t0 % 3600 // 60:02d} "
-        f"(times: TD scoring; outline: the {area_name})",
+        f"(times: TD scoring; white outline: the {area_name})",
         fontsize=9,
     )
     fig.savefig(path, dpi=80, bbox_inches="tight")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import textwrap
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +22,13 @@ from cabbie.run import RunError, write_json
 
 BEGIN = "<!-- headline: `make demo` writes this block from runs/demo/report/results.json -->"
 END = "<!-- /headline -->"
-#: Beside the recommended router: the paper's LSTM-VIN, the strongest classical baseline and
-#: Dijkstra on the current map, each where the run scored it.
-OTHERS = ("lstm-vin", "maxent-irl", "dijkstra")
+#: Beside the recommended router, in these words: the paper's LSTM-VIN, the strongest classical
+#: baseline and Dijkstra on the current map, each where the run scored it.
+OTHERS = {
+    "lstm-vin": "the paper's LSTM-VIN",
+    "maxent-irl": "MaxEnt IRL",
+    "dijkstra": "Dijkstra on the current GPS map",
+}
 _KEYS = ("success", "regret", "regret_p90")
 
 
@@ -54,18 +59,16 @@ def render(results: dict[str, Any]) -> str:
             f"{pct(a['success'])} of routes succeed)"
         )
 
-    others = [f"{ms[m]['label']} {says(m)}" for m in OTHERS if m in ms and m != best]
+    others = [f"{words} {says(m)}" for m, words in OTHERS.items() if m in ms and m != best]
     where = "true maps" if results["truth"] else "GPS-built maps"
-    lines = [
-        BEGIN,
+    text = (
         f"On the built-in city ({results['cases']:,} test trips, each route timed on the {where} "
         f"of the slots it meets), the recommended router, **{ms[best]['label']}**, is "
         f"{says(best)} slower than the time-dependent optimum on average; "
         + "; ".join(others)
-        + ".",
-        END,
-    ]
-    return "\n".join(lines)
+        + "."
+    )
+    return "\n".join([BEGIN, textwrap.fill(text, width=100, break_on_hyphens=False), END])
 
 
 def readme_block(text: str) -> str:
