@@ -23,9 +23,15 @@ def test_the_readme_headline_is_what_the_demo_run_renders() -> None:
     assert readme_block((REPO / "README.md").read_text()) == render(fixture)
 
 
-def _row(success: float, regret: float, label: str = "") -> dict[str, Any]:
+def _row(
+    success: float, regret: float, label: str = "", *, hindsight: bool = False
+) -> dict[str, Any]:
     stat = {"success": success, "regret": regret, "regret_p90": 2 * regret}
-    return {"label": label, "all": {k: {"mean": v, "std": 0.0, "n": 1} for k, v in stat.items()}}
+    return {
+        "label": label,
+        "hindsight": hindsight,  # what the evaluation writes from the router's uses_truth
+        "all": {k: {"mean": v, "std": 0.0, "n": 1} for k, v in stat.items()},
+    }
 
 
 def _results(**rows: dict[str, Any]) -> dict[str, Any]:
@@ -37,13 +43,13 @@ def _results(**rows: dict[str, Any]) -> dict[str, Any]:
 def test_hindsight_and_records_are_never_recommended() -> None:
     r = _results(
         **{
-            "td-oracle": _row(1.0, 0.0),
-            "dijkstra-true-map": _row(1.0, 0.01),
-            "dijkstra-true-last": _row(1.0, 0.02),
-            "lstm-vin-soft-now-own-true": _row(1.0, 0.03),
-            "lstm-vin-soft-now-own": _row(1.0, 0.03),
-            "driver": _row(1.0, 0.02),
-            "driver-true": _row(1.0, 0.01),
+            "td-oracle": _row(1.0, 0.0, hindsight=True),
+            "dijkstra-true-map": _row(1.0, 0.01, hindsight=True),
+            "dijkstra-true-last": _row(1.0, 0.02, hindsight=True),
+            "lstm-vin-soft-now-own-true": _row(1.0, 0.03, hindsight=True),
+            "lstm-vin-soft-now-own": _row(1.0, 0.03, hindsight=True),
+            "driver": _row(1.0, 0.02, hindsight=True),
+            "driver-true": _row(1.0, 0.01, hindsight=True),
             "maxent-irl": _row(0.99, 0.06),
             "lstm-vin-soft": _row(0.995, 0.055),
             "dijkstra": _row(0.5, 0.27),
@@ -60,10 +66,14 @@ def test_hindsight_and_records_are_never_recommended() -> None:
     assert {m for m, k in kinds.items() if k == "record"} == {"driver", "driver-true"}
     assert recommended(r) == "lstm-vin-soft"
     assert [m for m, _ in by_kind(r)][:3] == ["maxent-irl", "lstm-vin-soft", "dijkstra"]
-    # A row's own flag wins over its name (the routers' uses_truth, once results carry it).
-    r["methods"]["lstm-vin-soft"]["uses_truth"] = True
+    # The flag decides, never the name: a router that declares it reads the truth is
+    # hindsight whatever it is called, and a row without the flag is refused.
+    r["methods"]["lstm-vin-soft"]["hindsight"] = True
     assert method_kind("lstm-vin-soft", r["methods"]["lstm-vin-soft"]) == "hindsight"
     assert recommended(r) == "maxent-irl"
+    del r["methods"]["maxent-irl"]["hindsight"]
+    with pytest.raises(RunError, match="no 'hindsight' flag"):
+        recommended(r)
 
 
 def test_the_recommendation_weighs_success_before_regret() -> None:
@@ -72,14 +82,17 @@ def test_the_recommendation_weighs_success_before_regret() -> None:
     assert recommended(r) == "maxent"  # within 1 point of the best success, lower regret
     r["methods"]["maxent"] = _row(0.98, 0.05, "maxent")
     assert recommended(r) == "vin"
-    assert recommended(_results(**{"td-oracle": _row(1.0, 0.0)})) is None
+    assert recommended(_results(**{"td-oracle": _row(1.0, 0.0, hindsight=True)})) is None
 
 
 def test_the_headline_reads_only_what_trim_keeps_and_replaces_only_its_block(
     tmp_path: Path,
 ) -> None:
     r = _results(
-        **{"lstm-vin-soft": _row(0.995, 0.056, "LSTM-VIN (soft planner)"), "td-oracle": _row(1, 0)}
+        **{
+            "lstm-vin-soft": _row(0.995, 0.056, "LSTM-VIN (soft planner)"),
+            "td-oracle": _row(1, 0, hindsight=True),
+        }
     )
     r["methods"]["lstm-vin-soft"]["all"]["top1"] = {"mean": 0.8, "std": 0, "n": 1}  # not read
     r["bootstrap"] = {}
