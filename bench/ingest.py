@@ -7,6 +7,9 @@ Prints, for the same Parquet file in the same run:
 - the baseline: DuckDB alone reading the file and sorting it by (vehicle, time) into Arrow,
   the floor that any ingest pays; the ratio ingest / baseline says what cleaning, trips,
   matching, maps and writing cost on top;
+- the whole process: ``cabbie ingest`` as a user runs it (interpreter start, imports, the
+  ingest) against ``bench/pandas_ttm.py``, a vectorised pandas script doing less (no cleaning,
+  trips, rejects or demos), also a whole process; the ratio pandas / cabbie (goal >= 2x);
 - peak resident memory of an ingest of N/4 and of N fixes (separate processes), to show that
   memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
   sort spills to disk beyond its memory limit).
@@ -60,6 +63,30 @@ def _baseline_once(raw: Path) -> float:
     ).to_arrow_reader(1_000_000)
     rows = sum(len(b) for b in reader)
     assert rows > 0
+    return time.perf_counter() - t
+
+
+#: The grid both whole-process runs use (the sample's city).
+BBOX, SIZE = (116.27, 39.83, 116.49, 39.99), (20, 20)
+
+
+def _cli_once(raw: Path, out: Path) -> float:
+    """Return the wall seconds of one ``cabbie ingest`` process, as a user runs it."""
+    cabbie = Path(sys.executable).parent / "cabbie"
+    bbox = ",".join(str(v) for v in BBOX)
+    cmd = [str(cabbie), "ingest", str(raw), "--out", str(out), "--format", "parquet"]
+    cmd += ["--tz", "Asia/Shanghai", "--bbox", bbox, "--grid", "x".join(map(str, SIZE))]
+    t = time.perf_counter()
+    subprocess.run([*cmd, "--force"], check=True, capture_output=True)
+    return time.perf_counter() - t
+
+
+def _pandas_once(raw: Path, out: Path) -> float:
+    """Return the wall seconds of one process of the pandas baseline script."""
+    script = Path(__file__).with_name("pandas_ttm.py")
+    args = [str(v) for v in (*BBOX, *SIZE)]
+    t = time.perf_counter()
+    subprocess.run([sys.executable, str(script), str(raw), str(out), *args], check=True)
     return time.perf_counter() - t
 
 
@@ -137,6 +164,11 @@ def _bench(n_fixes: int, repeat: int, work: Path) -> None:
         f"{c['rows_in'] / base_s / 1e6:.2f} M fixes/s"
     )
     print(f"ratio ingest / baseline: {ingest_s / base_s:.2f}x")
+    cli_s = min(_cli_once(raw, work / "run-cli") for _ in range(repeat))
+    pandas_s = min(_pandas_once(raw, work / "pandas-ttm.npz") for _ in range(repeat))
+    print(f"whole process, cabbie ingest (start-up included): {cli_s:.2f} s")
+    print(f"whole process, pandas script (bench/pandas_ttm.py): {pandas_s:.2f} s")
+    print(f"ratio whole process pandas / cabbie: {pandas_s / cli_s:.2f}x   (goal: >= 2x)")
 
     peaks = {label: _peak(raws[label], work / f"run-{label.replace('/', '')}") for label in sizes}
     for label, p in peaks.items():

@@ -16,7 +16,7 @@ NUMBER = r"\d+(\.\d+)?"
 
 #: The line each benchmark prints with its ratio against the same run's baseline.
 RATIO_LINES = {
-    "ingest.py": rf"^ratio ingest / baseline: {NUMBER}x$",
+    "ingest.py": rf"^ratio whole process pandas / cabbie: {NUMBER}x   \(goal: >= 2x\)$",
     "forecast.py": rf"^paper / default seconds per epoch: {NUMBER}x$",
     "vin.py": rf"^training steps/s .*: grouped {NUMBER}, per-state {NUMBER} -> {NUMBER}x",
     "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
