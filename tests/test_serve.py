@@ -23,6 +23,7 @@ from typer.testing import CliRunner
 
 from cabbie.cli import app as cli_app
 from cabbie.evaluation.job import evaluate
+from cabbie.evaluation.kinds import recommended
 from cabbie.evaluation.scoring import route_times
 from cabbie.forecast.job import run_forecast
 from cabbie.grid import DIRECTION_NAMES, DIRECTION_STEPS
@@ -188,13 +189,10 @@ def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
 def test_default_method_is_the_best_fair_method_of_the_report(
     client: TestClient, served: Service
 ) -> None:
-    results = json.loads(served.run.results.read_text())["methods"]
-    fair = {
-        m: (v["all"]["success"]["mean"], -v["all"]["regret"]["mean"])
-        for m, v in results.items()
-        if m in served.methods and not served.methods[m].hindsight
-    }
-    assert served.default == max(fair, key=lambda m: fair[m])
+    results = json.loads(served.run.results.read_text())
+    served_rows = {m: v for m, v in results["methods"].items() if m in served.methods}
+    assert served.default == recommended({"methods": served_rows})  # the report's one rule
+    assert not served.methods[served.default].hindsight
     listed = client.get("/methods").json()
     assert listed["default"] == served.default
     names = [m["method"] for m in listed["methods"]]

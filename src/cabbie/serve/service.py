@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from cabbie.errors import CabbieError, shorten
+from cabbie.evaluation.kinds import recommended
 from cabbie.evaluation.scoring import reaches
 from cabbie.graph import Timing, time_routes
 from cabbie.grid import DIRECTION_NAMES, Grid
@@ -564,18 +565,27 @@ def _report(run: Run) -> dict[str, dict[str, float | None]]:
 
 
 def _default(methods: dict[str, Method], *, has_report: bool) -> tuple[str, str]:
-    """Return (method, why): the best non-hindsight method of the report (highest success, then
-    lowest regret); without a report the first trained one, else the first served one."""
-    fair = [m for m in methods.values() if not m.hindsight]
-    ranked = [m for m in fair if m.success is not None]
-    if ranked:
-        best = max(
-            ranked, key=lambda m: (m.success, -(m.regret if m.regret is not None else math.inf))
-        )
-        return best.method, "the best method of the run's report (success, then regret)"
-    pick = next(iter(fair or methods.values()))
+    """Return (method, why): the report's recommended router among the served ones
+    (``evaluation.kinds.recommended``, the report's one rule: of the methods that do not read the
+    truth, those within a point of the best success, the lowest regret); without a report the
+    first served method that does not read the truth."""
+    fair = {m.method: m for m in methods.values() if not m.hindsight}
+    rows = {
+        name: {
+            "hindsight": False,
+            "all": {
+                "success": {"mean": math.nan if m.success is None else m.success},
+                "regret": {"mean": math.nan if m.regret is None else m.regret},
+            },
+        }
+        for name, m in fair.items()
+    }
+    best = recommended({"methods": rows})
+    if best is not None:
+        return best, "the report's recommended router (success, then regret)"
+    pick = next(iter(fair.values() or methods.values())).method
     why = "no report: run `cabbie evaluate`" if not has_report else "no method has a report line"
-    return pick.method, f"the first served method ({why})"
+    return pick, f"the first served method ({why})"
 
 
 def _roads(run: Run, grid: Grid) -> dict[str, list[list[bool]]] | None:
