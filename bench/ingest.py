@@ -8,7 +8,7 @@ Prints, for the same Parquet file in the same run:
   the floor that any ingest pays; the ratio ingest / baseline says what cleaning, trips,
   matching, maps and writing cost on top;
 - the whole process: ``cabbie ingest`` as a user runs it (interpreter start, imports, the
-  ingest) against ``bench/pandas_ttm.py``, a vectorised pandas script doing less (no cleaning,
+  ingest) against ``bench/baselines/pandas_ttm.py``, a vectorised pandas script doing less (no cleaning,
   trips, rejects or demos), also a whole process; the ratio pandas / cabbie (goal >= 2x);
 - peak resident memory of an ingest of N/4 and of N fixes (separate processes), to show that
   memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
@@ -83,7 +83,7 @@ def _cli_once(raw: Path, out: Path) -> float:
 
 def _pandas_once(raw: Path, out: Path) -> float:
     """Return the wall seconds of one process of the pandas baseline script."""
-    script = Path(__file__).with_name("pandas_ttm.py")
+    script = Path(__file__).parent / "baselines" / "pandas_ttm.py"
     args = [str(v) for v in (*BBOX, *SIZE)]
     t = time.perf_counter()
     subprocess.run([sys.executable, str(script), str(raw), str(out), *args], check=True)
@@ -167,7 +167,7 @@ def _bench(n_fixes: int, repeat: int, work: Path) -> None:
     cli_s = min(_cli_once(raw, work / "run-cli") for _ in range(repeat))
     pandas_s = min(_pandas_once(raw, work / "pandas-ttm.npz") for _ in range(repeat))
     print(f"whole process, cabbie ingest (start-up included): {cli_s:.2f} s")
-    print(f"whole process, pandas script (bench/pandas_ttm.py): {pandas_s:.2f} s")
+    print(f"whole process, pandas script (bench/baselines/pandas_ttm.py): {pandas_s:.2f} s")
     print(f"ratio whole process pandas / cabbie: {pandas_s / cli_s:.2f}x   (goal: >= 2x)")
 
     peaks = {label: _peak(raws[label], work / f"run-{label.replace('/', '')}") for label in sizes}

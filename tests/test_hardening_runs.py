@@ -59,7 +59,8 @@ def test_force_replaces_the_run_whole(city: Path, tmp_path: Path) -> None:
 
 def test_ingest_over_a_simulated_run_is_refused(city: Path, tmp_path: Path) -> None:
     fixes = str(city / "input" / "fixes.parquet")
-    v = over_run(city, tmp_path, ["ingest", fixes, "--format", "parquet", "--grid", "5x5"])
+    args = ["ingest", fixes, "--format", "parquet", "--tz", "Asia/Shanghai", "--grid", "5x5"]
+    v = over_run(city, tmp_path, args)
     assert v.outcome == "clear" and not v.lost and "cabbie simulate city" in v.why, v.why
 
 

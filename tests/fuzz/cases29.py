@@ -331,7 +331,7 @@ def run_simulate(city: Path, tmp: Path, sumo: bool) -> list[tuple[str, Verdict]]
     out.append(("city over a city of other settings", over_run(city, tmp / "c1", other)))
     out.append(("ingest over a city run", over_run(city, tmp / "c2", [
         "ingest", str(city / "input" / "fixes.parquet"), "--format", "parquet", "--bbox",
-        "beijing-4th-ring", "--grid", "5x5"])))  # fmt: skip
+        "beijing-4th-ring", "--tz", "Asia/Shanghai", "--grid", "5x5"])))  # fmt: skip
     if sumo:
         out.append(
             ("sumo --out a file", out_is_file(tmp / "f2", ["simulate", "sumo", *SMALL_SUMO]))
