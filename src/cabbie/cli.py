@@ -73,13 +73,21 @@ app.add_typer(simulate_app, name="simulate")
 _FORCE_HELP = "Replace a run of another kind or other settings in OUT (refused without it)."
 
 
-def _ingest(
-    req: IngestRequest, *, force: bool, engine: str = "duckdb", master: str | None = None
-) -> None:
+def _check_engine(engine: str, master: str | None) -> None:
     if engine not in ("duckdb", "spark"):
         raise CabbieError(f"--engine {engine!r}: choose duckdb or spark")
     if master is not None and engine != "spark":
         raise CabbieError("--master is for --engine spark")
+
+
+def _spark_extra(exc: ImportError) -> CabbieError:
+    return CabbieError(f"--engine spark needs the spark extra ({exc}): pip install 'cabbie[spark]'")
+
+
+def _ingest(
+    req: IngestRequest, *, force: bool, engine: str = "duckdb", master: str | None = None
+) -> None:
+    _check_engine(engine, master)
     with Progress(
         TextColumn("[bold]ingest[/]"),
         BarColumn(),
@@ -98,9 +106,7 @@ def _ingest(
             try:  # the `spark` extra; importing it costs a second, so only here
                 from cabbie.ingest.spark import DEFAULT_MASTER, run_spark_ingest
             except ImportError as exc:
-                raise CabbieError(
-                    f"--engine spark needs the spark extra ({exc}): pip install 'cabbie[spark]'"
-                ) from None
+                raise _spark_extra(exc) from None
             manifest = run_spark_ingest(
                 req, master=master or DEFAULT_MASTER, force=force, progress=tick
             )
@@ -685,10 +691,25 @@ def match_cmd(
     delta: Annotated[
         float | None, typer.Option(help="shortest: longest path between consecutive fixes, m.")
     ] = None,
+    engine: Annotated[
+        str,
+        typer.Option(
+            help="duckdb (this machine, the default) or spark (Apache Spark, the `spark` extra: "
+            "the same matcher per partition of trips, the same artifacts)."
+        ),
+    ] = "duckdb",
+    master: Annotated[
+        str | None,
+        typer.Option(
+            help="--engine spark: the Spark master, local[N] (default local[*]) or "
+            "spark://HOST:PORT (RUN on a filesystem every executor sees)."
+        ),
+    ] = None,
 ) -> None:
     """Map-match every trip onto RUN/roads (HMM, fastmm): traversals.parquet, match_rejects,
     edge maps etm.npz and edge-level demos.parquet; accuracy against a simulator's truth.
     Options left out take MatchConfig's defaults (docs/architecture.md, "Roads")."""
+    _check_engine(engine, master)
     from cabbie.roads.job import run_match
     from cabbie.roads.matching import MatchConfig
 
@@ -702,7 +723,15 @@ def match_cmd(
     }
     cfg = MatchConfig(**{k: v for k, v in given.items() if v is not None})  # type: ignore[arg-type]
     with _bars() as tick:
-        s = run_match(run, cfg, progress=tick)
+        if engine == "spark":
+            try:  # the `spark` extra, loaded only here
+                from cabbie.ingest.spark import DEFAULT_MASTER
+                from cabbie.roads.spark import run_spark_match
+            except ImportError as exc:
+                raise _spark_extra(exc) from None
+            s = run_spark_match(run, cfg, master=master or DEFAULT_MASTER, progress=tick)
+        else:
+            s = run_match(run, cfg, progress=tick)
     by = s["trips_by_status"]
     rate = f"{s['fixes_per_s']:,.0f} fixes/s" if s.get("fixes_per_s") else "kept from before"
     console.print(

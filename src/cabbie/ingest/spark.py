@@ -240,7 +240,7 @@ _TASK_ERROR = re.compile(r"cabbie\.[\w.]*?(\w+Error): (.+)")
 
 
 @contextmanager
-def _task_errors() -> Iterator[None]:
+def task_errors() -> Iterator[None]:
     """Turn a CabbieError raised in a Spark task back into one (its one-line message)."""
     try:
         yield
@@ -253,7 +253,7 @@ def _task_errors() -> Iterator[None]:
         raise
 
 
-class _TaskProgress:
+class TaskProgress:
     """Report ("tasks", done, total) of the running Spark stages every half second."""
 
     def __init__(self, spark: SparkSession, progress: Progress | None) -> None:
@@ -262,7 +262,7 @@ class _TaskProgress:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._poll, daemon=True)
 
-    def __enter__(self) -> _TaskProgress:
+    def __enter__(self) -> TaskProgress:
         if self._progress is not None:
             self._thread.start()
         return self
@@ -360,7 +360,7 @@ class SparkIngest:
             "demos": lambda: self.demos(fp),
         }
         try:
-            with _task_errors(), _TaskProgress(self.spark, self.progress):
+            with task_errors(), TaskProgress(self.spark, self.progress):
                 run_stages(self.run, manifest, runners, force=force)
         finally:
             shutil.rmtree(self.staging, ignore_errors=True)
@@ -562,7 +562,7 @@ def _read_json(path: Path) -> dict[str, Any]:
 # --------------------------------------------------------------------------- tasks
 
 
-def _attempt() -> str:
+def attempt_name() -> str:
     """Return a name unique to this task attempt (for the files it writes)."""
     ctx = TaskContext.get()
     return f"{ctx.partitionId()}-{ctx.taskAttemptId()}" if ctx else f"{os.getpid()}"
@@ -580,7 +580,7 @@ def _read_task(
 def _read_shard(shard: Shard, job: Job) -> Iterator[pa.RecordBatch]:
     """Register the shard's ``src``, write its SQL rejects and its summary, yield the rest."""
     staging = Path(job.staging)
-    con = connect(staging / f".duckdb-{_attempt()}")
+    con = connect(staging / f".duckdb-{attempt_name()}")
     con.sql("SET threads = 1")  # a task is one core's work
     reader = reader_taking(job.fmt, job.columns)
     src: Source = reader.register(con, [Path(p) for p in shard.paths], job.columns)
@@ -588,7 +588,7 @@ def _read_shard(shard: Shard, job: Job) -> Iterator[pa.RecordBatch]:
         raise RuntimeError(f"internal error: shard {shard.index} lists other files than planned")
     rows = count_rows(con, "src")
     rejects = staging / f"sql-rejects-{shard.index:05d}.parquet"
-    tmp = staging / f".sql-rejects-{shard.index:05d}-{_attempt()}.parquet"
+    tmp = staging / f".sql-rejects-{shard.index:05d}-{attempt_name()}.parquet"
     n_rejects = copy_sql_rejects(con, job.grid, list(src.files), tmp)
     by_reason = con.sql(
         f"SELECT reason, count(*) FROM read_parquet({literal(tmp)}) GROUP BY 1"
@@ -605,7 +605,7 @@ def _read_shard(shard: Shard, job: Job) -> Iterator[pa.RecordBatch]:
         "vehicle_numeric": numeric,
         "rejects": str(rejects),
     }
-    tmp_json = staging / f".shard-{shard.index:05d}-{_attempt()}.json"
+    tmp_json = staging / f".shard-{shard.index:05d}-{attempt_name()}.json"
     tmp_json.write_text(json.dumps(summary))
     os.replace(tmp_json, staging / f"shard-{shard.index:05d}.json")
     vnum = "CAST(vehicle AS DOUBLE)" if numeric else "NULL::DOUBLE"
@@ -640,7 +640,7 @@ def _process_task(
     (trip ids from 0) by the DuckDB engine's clean loop; yields the partition's summary."""
     ctx = TaskContext.get()
     part = ctx.partitionId() if ctx else 0
-    root = Path(job.staging) / f"part-{_attempt()}"
+    root = Path(job.staging) / f"part-{attempt_name()}"
     src = Source(job.fmt, files.to_pylist(), time_is_local=time_is_local)
     stage = CleanStage(
         duckdb.connect(), src, job.grid, job.cfg, Run(root), "", None, job.batch_rows
@@ -681,7 +681,7 @@ def _demos_task(
         for i in batch.column(0).to_pylist():
             con = connect()
             con.sql("SET threads = 1")
-            path = Path(staging) / f"demos-{i:05d}-{_attempt()}.parquet"
+            path = Path(staging) / f"demos-{i:05d}-{attempt_name()}.parquet"
             rows = write_demos(
                 con, run.moves, run.trips, path, trip_range=(bounds[i], bounds[i + 1])
             )

@@ -156,7 +156,14 @@ def _share_near(run: Run, net: RoadNetwork) -> float:
 def trip_fixes(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Return (trip ids, start offsets, lon, lat, t UTC s) of the run's trip fixes, by trip and
     time; ``start`` has one entry more than trips."""
-    pts = read_parquet(run.points, ["trip_id", "ts", "lon", "lat"])
+    return trip_arrays(read_parquet(run.points, ["trip_id", "ts", "lon", "lat"]))
+
+
+def trip_arrays(
+    pts: pa.Table,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Return :func:`trip_fixes`'s arrays of the fixes in ``pts`` (trip_id, ts, lon, lat; any
+    order, fixes of no trip ignored)."""
     pts = pts.filter(pc.is_valid(pts["trip_id"]))
     trip = pts["trip_id"].to_numpy()
     t = pts["ts"].cast(pa.int64()).to_numpy() / 1000.0
@@ -207,27 +214,50 @@ def _tables(
     return trav, status
 
 
+def match_fingerprint(run: Run, cfg: MatchConfig) -> str:
+    """Return the match stage's fingerprint (RunError naming a missing input)."""
+    for path, made_by in ((run.road_edges, "cabbie roads"), (run.points, "cabbie ingest"),
+                          (run.trips, "cabbie ingest"), (run.ttm, "cabbie ingest")):  # fmt: skip
+        if not path.is_file():
+            raise RunError(f"{path}: missing; run `{made_by}` first")
+    settings = {"match": cfg.to_dict(), "fastmm": fastmm.__version__, "version": MATCH_VERSION}
+    return fingerprint(settings, run.road_edges, run.points, run.trips)
+
+
+def match_done(run: Run, fp: str) -> bool:
+    """Return whether the match stage is done with fingerprint ``fp`` (its outputs in place)."""
+    outputs = (run.traversals, run.match_rejects, run.etm, run.edge_demos)
+    return run.stage_done(run.match_dir, fp) and all(made_with(p) == fp for p in outputs)
+
+
+def match_chunk(
+    matcher: Matcher,
+    ids: np.ndarray,
+    start: np.ndarray,
+    lon: np.ndarray,
+    lat: np.ndarray,
+    t: np.ndarray,
+) -> tuple[pa.Table, pa.Table]:
+    """Match the trips ``ids`` (fixes ``[start[i], start[i + 1])`` of the arrays, ``start``
+    from 0) and return their (traversals, status) tables."""
+    lo, hi = start[0], start[-1]
+    res = matcher.match_trips(start - lo, lon[lo:hi], lat[lo:hi], t[lo:hi])
+    return _tables(matcher.net, ids, np.diff(start), res)
+
+
 def run_match(
     run_dir: Path, cfg: MatchConfig, *, progress: Progress | None = None
 ) -> dict[str, Any]:
     """Match every trip of RUN onto RUN/roads (resuming chunks done); write traversals, rejects,
     edge maps and demonstrations; return the summary (also in the manifest)."""
     run = Run(run_dir)
-    manifest = run.read_manifest()
-    for path, made_by in ((run.road_edges, "cabbie roads"), (run.points, "cabbie ingest"),
-                          (run.trips, "cabbie ingest"), (run.ttm, "cabbie ingest")):  # fmt: skip
-        if not path.is_file():
-            raise RunError(f"{path}: missing; run `{made_by}` first")
-    settings = {"match": cfg.to_dict(), "fastmm": fastmm.__version__, "version": MATCH_VERSION}
-    fp = fingerprint(settings, run.road_edges, run.points, run.trips)
-    outputs = (run.traversals, run.match_rejects, run.etm, run.edge_demos)
-    if run.stage_done(run.match_dir, fp) and all(made_with(p) == fp for p in outputs):
-        return dict(manifest.get("roads", {}).get("match", {}))
+    fp = match_fingerprint(run, cfg)
+    if match_done(run, fp):
+        return dict(run.read_manifest().get("roads", {}).get("match", {}))
     run.clear_done(run.match_dir)
     net = read_network(run.road_nodes, run.road_edges)
     t0 = time.perf_counter()
     ids, start, lon, lat, t = trip_fixes(run)
-    n_fixes = np.diff(start)
     matcher = Matcher(net, cfg, run.match_dir / "ubodt")
     setup_s = time.perf_counter() - t0
     match_s = match_cpu_s = 0.0
@@ -239,33 +269,53 @@ def run_match(
         parts.append(part)
         if made_with(part) != fp or made_with(status_part) != fp:
             t1, c1 = time.perf_counter(), time.process_time()
-            lo, hi = start[a], start[b]
-            res = matcher.match_trips(start[a : b + 1] - lo, lon[lo:hi], lat[lo:hi], t[lo:hi])
+            trav, status = match_chunk(matcher, ids[a:b], start[a : b + 1], lon, lat, t)
             match_s += time.perf_counter() - t1
             match_cpu_s += time.process_time() - c1
-            trav, status = _tables(net, ids[a:b], n_fixes[a:b], res)
             write_parquet(trav, part, fingerprint=fp)
             write_parquet(status, status_part, fingerprint=fp)
         if progress:
             progress("trips", b, len(ids))
+    status_parts = [p.with_name(p.name.replace("part-", "status-")) for p in parts]
+    timings = {"setup_s": setup_s, "match_s": match_s, "match_cpu_s": match_cpu_s}
+    summary = finish_match(run, cfg, net, parts, status_parts, fp, timings, since=t0)
+    for p in [*parts, *status_parts]:
+        p.unlink(missing_ok=True)
+    return summary
+
+
+def finish_match(
+    run: Run,
+    cfg: MatchConfig,
+    net: RoadNetwork,
+    parts: list[Path],
+    status_parts: list[Path],
+    fp: str,
+    timings: dict[str, float],
+    *,
+    since: float,
+    **extra: Any,
+) -> dict[str, Any]:
+    """Write traversals.parquet and match_rejects.parquet from the matched parts (in trip
+    order), then the edge maps, demos and accuracy; mark the stage done; return the summary
+    (also in the manifest, with ``extra``). ``timings``: setup_s, match_s, match_cpu_s."""
     trav = _concat([pq.read_table(p) for p in parts], TRAVERSALS_SCHEMA)
-    status = _concat(
-        [pq.read_table(p.with_name(p.name.replace("part-", "status-"))) for p in parts],
-        STATUS_SCHEMA,
-    )
+    status = _concat([pq.read_table(p) for p in status_parts], STATUS_SCHEMA)
     write_parquet(trav, run.traversals, fingerprint=fp)
     rejects = status.filter(pc.not_equal(status["status"], MATCHED))
     write_parquet(rejects, run.match_rejects, fingerprint=fp)
-    summary = _summary(status, trav, n_fixes, setup_s, match_s, match_cpu_s)
+    n_fixes = status["n_fixes"].to_numpy().astype(np.int64)
+    summary = _summary(
+        status, trav, n_fixes, timings["setup_s"], timings["match_s"], timings["match_cpu_s"]
+    )
     summary.update(_maps(run, net, trav, fp))
     if run.truth_routes.exists():
         summary["accuracy"] = truth_accuracy(run, net, trav)
-    summary["seconds"] = time.perf_counter() - t0
+    summary["seconds"] = time.perf_counter() - since
     summary["settings"] = cfg.to_dict()
-    for p in parts:
-        p.unlink(missing_ok=True)
-        p.with_name(p.name.replace("part-", "status-")).unlink(missing_ok=True)
+    summary.update(extra)
     run.mark_done(run.match_dir, fp, stage="match", **summary)
+    manifest = run.read_manifest()
     manifest.setdefault("roads", {})["match"] = summary
     write_json(run.manifest, manifest)
     return summary
