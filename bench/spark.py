@@ -1,8 +1,10 @@
 """The ingest on Spark: throughput on local[1] and local[2], on a standalone cluster of 1 and 2
-workers (one core each), against the DuckDB engine on the same input, in the same run.
+workers (one core each), against the DuckDB engine on the same input, in the same run; with
+``--match``, map matching on local[1] and local[2] against the single-machine matcher.
 
 Usage: python bench/spark.py [--fixes 1000000] [--files 8] [--dir /tmp/cabbie-bench-spark]
                              [--no-cluster] [--smoke]
+       python bench/spark.py --match [--copies 300] [--dir ...] [--smoke]
 
 The input is generated fixes (``cabbie simulate sample``'s generator) in ``--files`` Parquet
 files read with ``--glob``. For each Spark master a session is started (its start-up time is
@@ -14,24 +16,40 @@ artifacts are checked equal to the DuckDB engine's (the manifest's counts and tt
 ``--smoke``: 20,000 fixes, local masters only (seconds to minutes; for the test that keeps
 this script working, not a measurement). This machine's cores are shared: read the ratios
 next to the load printed with them.
+
+``--match``: a small SUMO city (one morning hour, ~100 taxi trips, its own net as RUN/roads) is
+simulated once into --dir; its trip fixes, repeated ``--copies`` times under new trip ids (the
+same trips, so the cost per fix is the city's), are the input. ``cabbie match`` runs on it once
+per engine, each on a fresh copy of the run (every stage, the UBODT built on the driver
+included): the single-machine matcher, then Spark local[1] and local[2] (each session warmed up
+by matching the city once). Printed: the stage's seconds, the matching phase's seconds, fixes/s
+of each, the scaling ratio (local[2] / local[1]) and the overhead ratios (Spark / single
+machine); every Spark run's traversals, rejects, demos and etm.npz are checked equal to the
+single machine's. ``--match --smoke``: 3 copies.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.spark import run_spark_ingest, spark_session
 from cabbie.ingest.sparkcluster import LocalCluster
+from cabbie.roads.job import run_match
+from cabbie.roads.matching import MatchConfig
+from cabbie.roads.spark import run_spark_match
 from cabbie.simulate.sample import write_sample
 
 CFG = IngestConfig(tz="Asia/Shanghai")
@@ -94,8 +112,16 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "cabbie-bench-spark")
     ap.add_argument("--no-cluster", action="store_true", help="local masters only")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
+    ap.add_argument("--match", action="store_true", help="map matching instead of the ingest")
+    ap.add_argument("--copies", type=int, default=300, help="--match: times the trips repeat")
     args = ap.parse_args()
-    if args.smoke:
+    if args.match:
+        if args.smoke:
+            with tempfile.TemporaryDirectory(prefix="cabbie-bench-spark-") as tmp:
+                _bench_match(3, Path(tmp))
+        else:
+            _bench_match(args.copies, args.dir)
+    elif args.smoke:
         with tempfile.TemporaryDirectory(prefix="cabbie-bench-spark-") as tmp:
             _bench(SMOKE_FIXES, 4, Path(tmp), cluster=False)
     else:
@@ -144,6 +170,116 @@ def _bench(n: int, files: int, work: Path, *, cluster: bool) -> None:
             f"{by['standalone 1w'] / by['standalone 2w']:.2f}x"
         )
     print(f"overhead spark local[2] / duckdb: {by['local[2]'] / duck_s:.2f}x")
+    print(f"load after: {os.getloadavg()[0]:.2f}")
+
+
+# --------------------------------------------------------------------------- map matching
+
+CITY = {
+    "days": 1,
+    "spider_arms": 6,
+    "spider_rings": 3,
+    "spider_spacing_m": 500.0,
+    "bbox": "116.36,39.895,116.40,39.925",
+    "grid_size": (8, 8),
+    "hours": (8.0, 9.0),
+    "warmup_s": 600.0,
+    "background_per_day": 1500,
+    "fares_per_day": 150,
+}
+MATCH_KEPT = ("roads", "points.parquet", "trips.parquet", "ttm.npz", "manifest.json")
+MATCH_TIMES = ("setup_s", "match_s", "fixes_per_s", "match_cpu_s", "fixes_per_cpu_s", "seconds")
+
+
+def _city(work: Path) -> Path:
+    """Simulate the SUMO city once (kept in ``work``); return its run."""
+    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.scenario import simulate_sumo
+
+    run = work / "city"
+    if not (run / "roads" / "edges.parquet").exists():
+        shutil.rmtree(run, ignore_errors=True)
+        simulate_sumo(SumoConfig(**CITY), run, say=lambda m: None)  # type: ignore[arg-type]
+    return run
+
+
+def _fresh(src: Path, to: Path) -> Path:
+    """Copy what ``cabbie match`` reads (not its outputs, nor a simulator's truth) to ``to``."""
+    shutil.rmtree(to, ignore_errors=True)
+    to.mkdir(parents=True)
+    for name in MATCH_KEPT:
+        if (src / name).is_dir():
+            shutil.copytree(src / name, to / name, ignore=shutil.ignore_patterns("match"))
+        else:
+            shutil.copy2(src / name, to / name)
+    for name in ("traversals.parquet", "match_rejects.parquet", "etm.npz", "demos.parquet"):
+        (to / "roads" / name).unlink(missing_ok=True)
+    return to
+
+
+def _repeated(city: Path, work: Path, copies: int) -> Path:
+    """Return a run whose trip fixes are the city's ``copies`` times over, new trip ids each."""
+    run = _fresh(city, work / f"match-input-{copies}")
+    pts = pq.read_table(city / "points.parquet")
+    pts = pts.filter(pc.is_valid(pts["trip_id"]))
+    step = int(pc.max(pts["trip_id"]).as_py()) + 1
+    parts = [
+        pts.set_column(5, "trip_id", pc.add(pts["trip_id"], pa.scalar(k * step, pa.int64())))
+        for k in range(copies)
+    ]
+    pq.write_table(pa.concat_tables(parts), run / "points.parquet")
+    return run
+
+
+def _same_match(a: Path, b: Path) -> bool:
+    for name in ("traversals", "match_rejects", "demos"):
+        ta, tb = (pq.read_table(r / "roads" / f"{name}.parquet") for r in (a, b))
+        if not ta.equals(tb):
+            return False
+    with np.load(a / "roads" / "etm.npz") as x, np.load(b / "roads" / "etm.npz") as y:
+        return all(x[k].tobytes() == y[k].tobytes() for k in x.files)
+
+
+def _bench_match(copies: int, work: Path) -> None:
+    work.mkdir(parents=True, exist_ok=True)
+    city = _city(work)
+    inp = _repeated(city, work, copies)
+    cfg = MatchConfig()
+    print(f"match input: {copies} copies of a SUMO city's trips; load {os.getloadavg()[0]:.2f}")
+    t = time.perf_counter()
+    single = run_match(_fresh(inp, work / "m-single"), cfg)
+    rows = [("single machine", time.perf_counter() - t, 0.0, single)]
+    fixes = single["fixes"]
+    for master in ("local[1]", "local[2]"):
+        t = time.perf_counter()
+        spark = spark_session(master, app="cabbie-bench-match")
+        start_s = time.perf_counter() - t
+        try:
+            run_spark_match(_fresh(city, work / "m-warm"), cfg, spark=spark)
+            out = _fresh(inp, work / f"m-{master[6]}")
+            t = time.perf_counter()
+            s = run_spark_match(out, cfg, spark=spark)
+            rows.append((f"spark {master}", time.perf_counter() - t, start_s, s))
+        finally:
+            spark.stop()
+        assert _same_match(work / "m-single", out), master
+        assert {k: v for k, v in s.items() if k not in (*MATCH_TIMES, "engine")} == {
+            k: v for k, v in single.items() if k not in MATCH_TIMES
+        }, master
+    print(f"{fixes:,} fixes in {single['trips']:,} trips")
+    print(f"{'engine':<16}{'stage s':>9}{'fixes/s':>10}{'match s':>9}{'fixes/s':>10}{'start s':>9}")
+    for label, secs, start_s, s in rows:
+        print(
+            f"{label:<16}{secs:>9.2f}{fixes / secs:>10,.0f}{s['match_s']:>9.2f}"
+            f"{fixes / s['match_s']:>10,.0f}{start_s:>9.1f}"
+        )
+    print("every Spark run: the single machine's traversals, rejects, demos and etm.npz")
+    by = {label: (secs, s["match_s"]) for label, secs, _, s in rows}
+    one, two, base = by["spark local[1]"], by["spark local[2]"], by["single machine"]
+    print(f"scaling match local[2] / local[1] throughput: stage {one[0] / two[0]:.2f}x, "
+          f"matching {one[1] / two[1]:.2f}x")  # fmt: skip
+    print(f"overhead match spark local[1] / single machine: {one[0] / base[0]:.2f}x")
+    print(f"overhead match spark local[2] / single machine: {two[0] / base[0]:.2f}x")
     print(f"load after: {os.getloadavg()[0]:.2f}")
 
 
