@@ -41,5 +41,25 @@ def test_bench_smoke_runs_and_prints_its_ratio(script: str, tmp_path: Path) -> N
     assert re.search(RATIO_LINES[script], res.stdout, flags=re.MULTILINE), res.stdout
 
 
+@pytest.mark.slow
+def test_bench_spark_match_smoke_runs_and_prints_its_ratios(tmp_path: Path) -> None:
+    if shutil.which("java") is None:
+        pytest.skip("no Java (Spark needs Java 17+)")
+    pytest.importorskip("libsumo", reason="the sumo extra is not installed")
+    res = subprocess.run(
+        [sys.executable, str(BENCH / "spark.py"), "--match", "--smoke"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, f"spark.py --match --smoke failed:\n{res.stdout}\n{res.stderr}"
+    for line in (
+        rf"^scaling match local\[2\] / local\[1\] throughput: stage {NUMBER}x, matching {NUMBER}x$",
+        rf"^overhead match spark local\[2\] / single machine: {NUMBER}x$",
+    ):
+        assert re.search(line, res.stdout, flags=re.MULTILINE), res.stdout
+
+
 def test_every_bench_script_has_a_smoke_test() -> None:
     assert sorted(p.name for p in BENCH.glob("*.py")) == sorted(RATIO_LINES)

@@ -57,7 +57,8 @@ from cabbie.roads.matching import MatchConfig, Matcher
 from cabbie.roads.network import read_network
 from cabbie.run import Run, write_parquet
 
-#: Trip fixes per partition, at most (matching costs ~1 ms a fix: a task of a few minutes).
+#: Trip fixes per partition, at most: about 10 s of matching a task here (~30,000 fixes/s a
+#: core), long enough to pay for a task's start, short enough to retry.
 PARTITION_FIXES = 200_000
 PARTS_ARROW = pa.schema(
     [
