@@ -53,6 +53,7 @@ from cabbie.roads.spark import run_spark_match
 from cabbie.simulate.sample import write_sample
 
 CFG = IngestConfig(tz="Asia/Shanghai")
+BOX = "beijing-4th-ring"  # the generated fixes' city (parquet implies none)
 SMOKE_FIXES = 20_000
 WARM_FIXES = 5_000
 
@@ -90,14 +91,16 @@ def _spark_run(label: str, make: Any, inp: Path, warm: Path, work: Path) -> dict
     start_s = time.perf_counter() - t
     try:
         run_spark_ingest(
-            IngestRequest("parquet", warm, work / "warm", cfg=CFG, glob=True),
+            IngestRequest("parquet", warm, work / "warm", bbox=BOX, cfg=CFG, glob=True),
             force=True,
             spark=spark,
         )
         out = work / label.replace("[", "-").replace("]", "").replace(" ", "-")
         t = time.perf_counter()
         m = run_spark_ingest(
-            IngestRequest("parquet", inp, out, cfg=CFG, glob=True), force=True, spark=spark
+            IngestRequest("parquet", inp, out, bbox=BOX, cfg=CFG, glob=True),
+            force=True,
+            spark=spark,
         )
         seconds = time.perf_counter() - t
     finally:
@@ -134,7 +137,8 @@ def _bench(n: int, files: int, work: Path, *, cluster: bool) -> None:
     print(f"input: {n:,} generated fixes in {files} Parquet files; load {os.getloadavg()[0]:.2f}")
     t = time.perf_counter()
     duck = run_ingest(
-        IngestRequest("parquet", inp, work / "duckdb", cfg=CFG, glob=True), force=True
+        IngestRequest("parquet", inp, work / "duckdb", bbox=BOX, cfg=CFG, glob=True),
+        force=True,
     )
     duck_s = time.perf_counter() - t
     rows = duck["stages"]["clean"]["rows_in"]

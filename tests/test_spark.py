@@ -42,6 +42,8 @@ from cabbie.ingest.sparkcluster import LocalCluster
 
 pytestmark = pytest.mark.slow
 CFG = IngestConfig(tz="Asia/Shanghai")
+#: The generated fixes' city: csv, parquet and cabspotting would assume another extent.
+BOX = "beijing-4th-ring"
 #: Manifest entries that may differ between the engines (how long, not what).
 TIMES = ("seconds", "timings_s")
 
@@ -121,7 +123,9 @@ def parquet_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_parquet_files_equal_the_duckdb_engine(
     local: SparkSession, parquet_dir: Path, tmp_path: Path
 ) -> None:
-    req = IngestRequest("parquet", parquet_dir / "**" / "*.parquet", tmp_path, cfg=CFG, glob=True)
+    req = IngestRequest(
+        "parquet", parquet_dir / "**" / "*.parquet", tmp_path, bbox=BOX, cfg=CFG, glob=True
+    )
     m = _both(req, tmp_path, local, partitions=5)  # 5 ranges of vehicles, numbers not text
     assert m["files"] == 4 and m["engine"]["master"] == "local[2]"
 
@@ -166,7 +170,8 @@ def test_tdrive_and_cabspotting_text_equal_the_duckdb_engine(
     _both(IngestRequest("tdrive", tdrive, tmp_path / "t", cfg=CFG), tmp_path / "t", local)
     # Cabspotting: the by-vehicle path of the DuckDB engine (its rejects written as it goes).
     cfg = IngestConfig(tz="Asia/Shanghai", occupied_only=False)
-    _both(IngestRequest("cabspotting", cabs, tmp_path / "c", cfg=cfg), tmp_path / "c", local)
+    req = IngestRequest("cabspotting", cabs, tmp_path / "c", bbox=BOX, cfg=cfg)
+    _both(req, tmp_path / "c", local)
 
 
 def test_cli_engine_spark_and_its_errors(
@@ -180,6 +185,8 @@ def test_cli_engine_spark_and_its_errors(
         "parquet",
         "--tz",
         "Asia/Shanghai",
+        "--bbox",
+        BOX,
     ]
     res = runner.invoke(app, [*base, "--out", str(tmp_path / "duck")])
     assert res.exit_code == 0, res.output
@@ -244,7 +251,9 @@ def test_standalone_cluster_equals_the_duckdb_engine_and_survives_a_lost_worker(
     spark = cluster.session()
     tracker = spark.sparkContext.statusTracker()
     assert spark.sparkContext.master == cluster.url
-    req = IngestRequest("parquet", parquet_dir / "**" / "*.parquet", tmp_path, cfg=CFG, glob=True)
+    req = IngestRequest(
+        "parquet", parquet_dir / "**" / "*.parquet", tmp_path, bbox=BOX, cfg=CFG, glob=True
+    )
     _both(req, tmp_path / "ok", spark, partitions=7)
 
     # Kill worker 0 (and its executor) while the process stage (7 tasks) is under way.
