@@ -8,8 +8,9 @@ Prints, for the same Parquet file in the same run:
   the floor that any ingest pays; the ratio ingest / baseline says what cleaning, trips,
   matching, maps and writing cost on top;
 - the whole process: ``cabbie ingest`` as a user runs it (interpreter start, imports, the
-  ingest) against ``bench/baselines/pandas_ttm.py``, a vectorised pandas script doing less (no cleaning,
-  trips, rejects or demos), also a whole process; the ratio pandas / cabbie (goal >= 2x);
+  ingest) against ``bench/baselines/pandas_ttm.py``, a vectorised pandas script doing less (no
+  cleaning, trips, rejects or demos), also a whole process; the ratio pandas / cabbie (goal
+  >= 2x);
 - peak resident memory of an ingest of N/4 and of N fixes (separate processes), to show that
   memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
   sort spills to disk beyond its memory limit).

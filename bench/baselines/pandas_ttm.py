@@ -1,7 +1,8 @@
 """bench/ingest.py's whole-process baseline: a vectorised pandas script doing less than
 ``cabbie ingest`` (no cleaning, no trips, no rejects, no demonstrations, no accounting).
 
-Usage: python bench/baselines/pandas_ttm.py FIXES.parquet OUT.npz MINLON MINLAT MAXLON MAXLAT ROWS COLS
+Usage: python bench/baselines/pandas_ttm.py FIXES.parquet OUT.npz MINLON MINLAT MAXLON MAXLAT
+ROWS COLS
 
 It reads the fixes, keeps those in the box, sorts them by (vehicle, time), puts each on the grid,
 and where a vehicle's next fix is in a neighbouring cell takes the time since it entered its
