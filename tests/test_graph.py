@@ -8,8 +8,10 @@ import heapq
 import numpy as np
 import pytest
 
-from cabbie.graph import (
+from cabbie.graph import (  # the private kernels: the compiled and the old backtracking
     Graph,
+    _backtrack,
+    _td_dijkstra,
     from_edges,
     grid_graph,
     rank_actions,
@@ -200,3 +202,52 @@ def test_rank_actions_orders_moves_by_time_plus_time_to_go() -> None:
     allowed[top[0, 0], 0, 0] = False  # forbid the best first move from node 0
     again = rank_actions(g, m, np.zeros(1, int), np.zeros(1, int), node[:1], dest[:1], 1, allowed)
     assert again[0, 0] == top[0, 1]
+
+
+def _python_backtrack(pred: np.ndarray, start: np.ndarray, goal: np.ndarray) -> list[list[int]]:
+    """The backtracking td_plan ran in Python before it was compiled (the reference)."""
+    paths = []
+    for i in range(len(start)):
+        v = int(goal[i])
+        seq = [v]
+        while v != start[i] and pred[i, v] >= 0 and len(seq) <= pred.shape[1]:
+            v = int(pred[i, v])
+            seq.append(v)
+        paths.append(seq[::-1] if v == start[i] else [int(start[i])])
+    return paths
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_backtracking_returns_the_python_loops_routes(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rows, cols, slots, n = int(rng.integers(3, 12)), int(rng.integers(3, 12)), 3, 300
+    maps = rng.uniform(20, 200, (2, slots, 8, rows, cols))
+    maps[rng.random(maps.shape) < rng.uniform(0.1, 0.6)] = np.inf  # unreachable places too
+    g = grid_graph(rows, cols)
+    which = rng.integers(0, 2, n)
+    start, goal = rng.integers(0, rows * cols, n), rng.integers(0, rows * cols, n)
+    goal[:5] = start[:5]  # trips that are already there
+    maps[..., 0, 0] = np.inf  # cell 0 cannot be left: trips from it reach nothing
+    start[5:10], goal[5:10] = 0, rows * cols - 1
+    t0 = rng.uniform(0, 600, n)
+    seeds, sigma = rng.integers(0, 2**31, n), float(rng.choice([0.0, 0.3]))
+    flat = np.ascontiguousarray(g.flat(maps)).reshape(-1)
+    pred = _td_dijkstra(flat, slots, g.n_edges, g.actions, g.dst, 0.0, 200.0, which, start, t0,
+                        goal, seeds, sigma)  # fmt: skip
+    old = _python_backtrack(pred, start, goal)
+    new = td_plan(g, maps, which, 0.0, 200.0, start, t0, goal, seeds, sigma)
+    assert [p.tolist() for p in new] == old
+    assert all(p.dtype == np.int64 for p in new)
+    unreached = [i for i, p in enumerate(old) if p[-1] != goal[i]]
+    assert unreached and all(old[i] == [start[i]] for i in unreached)  # the case is exercised
+    # a pred chain that never reaches the start (a cycle) stops at the node cap, as before
+    cyc = np.full((1, 4), -1, dtype=np.int64)
+    cyc[0, 3], cyc[0, 2], cyc[0, 1] = 2, 1, 2
+    got = _backtrack(cyc, np.array([0]), np.array([3]))
+    assert got[0][got[1][0] : got[1][1]].tolist() == [0] == _python_backtrack(cyc, [0], [3])[0]
+
+
+def test_td_plan_of_no_trips_is_no_routes() -> None:
+    g = grid_graph(3, 3)
+    none = np.zeros(0, np.int64)
+    assert td_plan(g, np.ones((1, 1, 8, 3, 3)), none, 0.0, 1.0, none, np.zeros(0), none) == []

@@ -188,7 +188,8 @@ def td_plan(
     (exact when waiting never helps, which piecewise-constant slot maps satisfy up to slot
     boundaries). With ``sigma > 0`` driver ``seed[i]`` perceives each edge's time with his own
     fixed lognormal error (random utility; the same driver keeps his view when he re-plans).
-    One search per trip, a few dozen microseconds each; the GIL is released.
+    One search per trip, a few dozen microseconds each, and the backtracking, compiled: the
+    GIL is released for both.
     """
     flat = np.ascontiguousarray(g.flat(costs), dtype=np.float64)
     n_slots = flat.shape[1]
@@ -211,15 +212,42 @@ def td_plan(
         seeds,
         float(sigma),
     )
-    paths = []
-    for i in range(n):  # backtrack (a loop over trips, each a few dozen steps)
-        v = int(goal[i])
-        seq = [v]
-        while v != start[i] and pred[i, v] >= 0 and len(seq) <= g.n_nodes:
-            v = int(pred[i, v])
-            seq.append(v)
-        paths.append(np.array(seq[::-1] if v == start[i] else [int(start[i])]))
-    return paths
+    if n == 0:
+        return []
+    nodes, offsets = _backtrack(pred, start, goal)
+    return np.split(nodes, offsets[1:-1])
+
+
+@numba.njit(cache=True, nogil=True)
+def _backtrack(pred, start, goal):  # type: ignore[no-untyped-def]
+    """Return (nodes, offsets): per trip ``i`` its route ``nodes[offsets[i]:offsets[i + 1]]``,
+    followed back from ``goal[i]`` along ``pred[i]`` to ``start[i]`` (just the start when the
+    goal was not reached, or the chain runs longer than the graph has nodes). Compiled and
+    GIL-free: a batch's backtracking in Python held the GIL for tens of milliseconds."""
+    n, n_nodes = pred.shape
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    nodes = np.empty(max(n * 8, 16), dtype=np.int64)
+    seq = np.empty(n_nodes + 2, dtype=np.int64)
+    for i in range(n):
+        v = goal[i]
+        seq[0] = v
+        k = 1
+        while v != start[i] and pred[i, v] >= 0 and k <= n_nodes:
+            v = pred[i, v]
+            seq[k] = v
+            k += 1
+        if v != start[i]:
+            seq[0] = start[i]
+            k = 1
+        at = offsets[i]
+        if at + k > len(nodes):
+            grown = np.empty(max(2 * len(nodes), at + k), dtype=np.int64)
+            grown[:at] = nodes[:at]
+            nodes = grown
+        for j in range(k):
+            nodes[at + j] = seq[k - 1 - j]
+        offsets[i + 1] = at + k
+    return nodes[: offsets[n]].copy(), offsets
 
 
 @numba.njit(cache=True, nogil=True)
