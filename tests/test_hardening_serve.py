@@ -149,7 +149,7 @@ def test_chunked_planning_plans_what_one_call_does(served: Service) -> None:
 
 def test_the_compiled_planners_release_the_gil() -> None:
     # A batch in a worker thread must not stall the event loop (bench/serve.py measures it).
-    for kernel in ("_td_dijkstra", "_time_moves"):
+    for kernel in ("_td_dijkstra", "_backtrack", "_time_moves"):
         assert getattr(graph, kernel).targetoptions.get("nogil") is True, kernel
 
 
@@ -214,3 +214,29 @@ def test_a_large_batch_is_validated_in_chunks_with_its_places_kept(
 
     whole = RoutesRequest.model_validate_json(json.dumps(body))
     assert limits._validate_in_chunks(RoutesRequest, json.dumps(body).encode(), "pairs") == whole
+
+
+def test_a_batch_answer_over_http_is_service_routes_encoded(
+    client: TestClient, served: Service
+) -> None:
+    # The answer is encoded in chunks (limits.encode_json): byte for byte JSONResponse's.
+    from starlette.responses import JSONResponse
+
+    from cabbie.serve.schemas import RoutesRequest
+
+    b = json.loads(http_cases(served)[12][2])
+    cells = np.flatnonzero(served.usable.ravel())
+    rng = np.random.default_rng(5)
+    pairs = []
+    for o, d in zip(rng.choice(cells, 700), rng.choice(cells, 700), strict=True):
+        if o != d:
+            (lon0, lat0), (lon1, lat1) = (served.grid.cell_center(*served.grid.cell(int(v)))
+                                          for v in (o, d))  # fmt: skip
+            pairs.append({"origin": {"lon": float(lon0), "lat": float(lat0)},
+                          "destination": {"lon": float(lon1), "lat": float(lat1)}})  # fmt: skip
+    for method in ("dijkstra", "td-oracle"):
+        body = {"pairs": pairs, "depart": b["depart"], "method": method, "geometry": True}
+        res = client.post("/routes", json=body)
+        assert res.status_code == 200 and res.headers["content-type"] == "application/json"
+        want = JSONResponse(served.routes(RoutesRequest.model_validate(body))).body
+        assert res.content == want

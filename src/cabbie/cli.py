@@ -955,6 +955,8 @@ def serve(
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
         )
+    import gc
+
     import uvicorn
 
     from cabbie.serve.app import create_app, listen
@@ -969,6 +971,10 @@ def serve(
             f"{service.default}); Ctrl-C stops"
         )
         config = uvicorn.Config(create_app(service), log_level="warning")
+        # The loaded run (models, maps, libraries: ~500k objects) never becomes garbage: out of
+        # the collector's sight, a full collection (triggered by a batch's allocations) no
+        # longer walks it for 50-600 ms with the GIL held, stalling every request.
+        gc.freeze()
         uvicorn.Server(config).run(sockets=[sock])
 
 

@@ -16,6 +16,7 @@ not finite reading slot 0.
 from __future__ import annotations
 
 import heapq
+import itertools
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -194,9 +195,10 @@ def td_plan(
     flat = np.ascontiguousarray(g.flat(costs), dtype=np.float64)
     n_slots = flat.shape[1]
     n = len(origin)
-    seeds = np.zeros(n, dtype=np.int64) if seed is None else np.asarray(seed, dtype=np.int64)
-    start = np.asarray(origin, dtype=np.int64)
-    goal = np.asarray(dest, dtype=np.int64)
+    # Contiguous: the kernels are compiled (or loaded from numba's cache, GIL held) per array
+    # layout, and a strided column (a batch's origins) would compile a second version.
+    seeds = np.zeros(n, dtype=np.int64) if seed is None else _vector(seed, np.int64)
+    start, goal = _vector(origin, np.int64), _vector(dest, np.int64)
     pred = _td_dijkstra(
         flat.reshape(-1),
         n_slots,
@@ -205,9 +207,9 @@ def td_plan(
         g.dst,
         float(slot_start_s),
         float(slot_s),
-        np.asarray(which, dtype=np.int64),
+        _vector(which, np.int64),
         start,
-        np.asarray(t0, dtype=np.float64),
+        _vector(t0, np.float64),
         goal,
         seeds,
         float(sigma),
@@ -215,7 +217,13 @@ def td_plan(
     if n == 0:
         return []
     nodes, offsets = _backtrack(pred, start, goal)
-    return np.split(nodes, offsets[1:-1])
+    bounds = offsets.tolist()
+    return [nodes[a:b] for a, b in itertools.pairwise(bounds)]
+
+
+def _vector(x: npt.ArrayLike, dtype: type) -> np.ndarray:
+    """Return ``x`` as a contiguous 1-d array of ``dtype``."""
+    return np.ascontiguousarray(np.asarray(x, dtype=dtype).reshape(-1))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -357,12 +365,8 @@ def time_routes(
     """
     flat = np.ascontiguousarray(g.flat(costs), dtype=np.float64)
     n = len(paths)
-    length = max((len(p) for p in paths), default=1)
-    pad = np.full((n, max(length, 1)), -1, dtype=np.int64)
     take = np.ones(n, dtype=bool) if ok is None else np.asarray(ok, dtype=bool)
-    for i, p in enumerate(paths):
-        if take[i]:
-            pad[i, : len(p)] = p
+    pad = _padded(paths, take)
     m = max(pad.shape[1] - 1, 0)
     edge = np.full((n, m), -1, dtype=np.int64)
     slot = np.full((n, m), -1, dtype=np.int64)
@@ -394,6 +398,22 @@ def time_routes(
         hit,
     )
     return Timing(edge, slot, seconds, fell, eta, hit)
+
+
+def _padded(paths: list[np.ndarray], take: npt.NDArray[np.bool_]) -> IntArray:
+    """Return [n, longest] the routes ``paths[i]`` with ``take[i]``, padded with -1 (one
+    vectorised scatter: a Python loop over a batch's routes held the GIL for milliseconds)."""
+    n = len(paths)
+    lengths = np.fromiter(map(len, paths), dtype=np.int64, count=n)
+    pad = np.full((n, max(int(lengths.max(initial=1)), 1)), -1, dtype=np.int64)
+    if not lengths.any():
+        return pad
+    nodes = np.concatenate(paths).astype(np.int64, copy=False)
+    row = np.repeat(np.arange(n), lengths)
+    col = np.arange(len(nodes)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    sel = take[row]
+    pad[row[sel], col[sel]] = nodes[sel]
+    return pad
 
 
 @numba.njit(cache=True, nogil=True)

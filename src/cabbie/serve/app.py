@@ -37,14 +37,14 @@ from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from cabbie import __version__
 from cabbie.errors import CabbieError, shorten
-from cabbie.serve.limits import Admission, RequestError, parse, validation_errors
+from cabbie.serve.limits import Admission, RequestError, encode_json, parse, validation_errors
 from cabbie.serve.schemas import (
     ErrorAnswer,
     Kind,
@@ -208,13 +208,14 @@ def create_app(service: Service) -> FastAPI:
         return JSONResponse(await run_in_threadpool(service.route, req))
 
     @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS | _BUSY)
-    async def routes(request: Request) -> JSONResponse:
+    async def routes(request: Request) -> Response:
         """Plan up to 10,000 trips (``MAX_BATCH``) in one batch with one method; return per
         trip its cells, whether it reached the destination and its ETA. Batches beyond the
         pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
         req = await parse(request, RoutesRequest, items="pairs")
         async with admission.admit(len(req.pairs)):
-            return await run_in_threadpool(lambda: JSONResponse(service.routes(req)))
+            body = await run_in_threadpool(lambda: encode_json(service.routes(req), "routes"))
+            return Response(body, media_type="application/json")
 
     _document_bodies(app, {"/route": RouteRequest, "/routes": RoutesRequest})
     return app

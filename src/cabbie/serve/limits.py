@@ -10,6 +10,8 @@
   chunked planning (``service.PLAN_CHUNK``) the memory of the batches is bounded by
   ``ACTIVE_PAIRS``, whatever the clients send.
 - No error message quotes more than ``errors.MAX_ECHO`` characters of what it was sent.
+- A large answer is encoded ``ENCODE_CHUNK`` elements of its list at a time (``encode_json``),
+  so the worker thread lets go of the GIL between them.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import collections
 import contextlib
 import functools
 import json
+import re
 from collections.abc import AsyncIterator
 from typing import Any, TypeVar
 
@@ -45,6 +48,8 @@ QUEUED_PAIRS = 30_000
 QUEUE_WAIT_S = 60.0
 #: What Retry-After says (seconds): about one full batch's planning.
 RETRY_AFTER_S = 2
+#: Elements of an answer's list encoded in one json.dumps call (one call holds the GIL).
+ENCODE_CHUNK = 250
 #: Content types read as JSON (a missing one is taken as JSON, as FastAPI does).
 JSON_TYPES = ("", "application/json")
 
@@ -100,8 +105,8 @@ def _validate_in_chunks(model: type[M], body: bytes, items: str) -> M:
     """Validate ``body`` as ``model``, its list ``items`` in chunks: one pydantic call over
     10,000 pairs holds the GIL for a few hundred milliseconds, and with it the event loop."""
     try:
-        data = json.loads(body)
-    except ValueError:  # malformed: pydantic's own error names where
+        data = loads_in_pieces(body.decode("utf-8"), items)
+    except ValueError:  # malformed (or not UTF-8): pydantic's own error names where
         return model.model_validate_json(body)
     values = data.get(items) if isinstance(data, dict) else None
     field = model.model_fields[items]
@@ -120,6 +125,93 @@ def _validate_in_chunks(model: type[M], body: bytes, items: str) -> M:
                 e["loc"] = ("body", items, a + int(i), *rest)
             raise RequestValidationError(errors) from None
     return model.model_validate({**data, items: done})
+
+
+def encode_json(content: dict[str, Any], items: str, chunk: int = ENCODE_CHUNK) -> bytes:
+    """Return ``content`` encoded as Starlette's JSONResponse encodes it (the same bytes), its
+    list ``items`` (its last key) ``chunk`` elements per json.dumps call: one call over a
+    10,000-route answer holds the GIL for 30-70 ms, and with it the event loop."""
+    if list(content)[-1:] != [items]:
+        raise ValueError(f"{items!r} is not the last key of the answer")
+    head = _dumps({k: v for k, v in content.items() if k != items})[:-1]  # without its "}"
+    values = content[items]
+    parts = [head + ("," if len(head) > 1 else "") + _dumps(items) + ":["]
+    parts += [_dumps(values[a : a + chunk])[1:-1] + "," for a in range(0, len(values), chunk)]
+    if values:
+        parts[-1] = parts[-1][:-1]
+    return ("".join(parts) + "]}").encode("utf-8")
+
+
+_dumps = functools.partial(
+    json.dumps, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":")
+)
+
+
+def loads_in_pieces(text: str, items: str) -> Any:
+    """Return ``json.loads(text)``, the list ``items`` of its top-level object decoded one
+    element per call (ValueError, as json.loads, if it is not JSON): one json.loads of a
+    10,000-pair batch holds the GIL for 30-40 ms, one element's call a few microseconds."""
+    i = _space(text, 0)
+    if text[i : i + 1] != "{":
+        return json.loads(text)
+    out: dict[str, Any] = {}
+    try:
+        i = _space(text, i + 1)
+        while text[i] != "}":
+            if text[i] != '"':
+                _fail(text, i)
+            key, i = _DECODER.raw_decode(text, i)
+            i = _expect(text, _space(text, i), ":")
+            if key == items and text[i] == "[":
+                out[key], i = _array(text, i)
+            else:
+                out[key], i = _DECODER.raw_decode(text, i)
+            i = _space(text, i)
+            if text[i] != "}":
+                i = _expect(text, i, ",")
+                if text[i] == "}":
+                    _fail(text, i)  # no trailing comma
+    except IndexError:
+        raise json.JSONDecodeError("Expecting '}'", text, len(text)) from None
+    if _space(text, i + 1) != len(text):
+        _fail(text, _space(text, i + 1), "Extra data")
+    return out
+
+
+def _array(text: str, i: int) -> tuple[list[Any], int]:
+    """Return the array at ``text[i] == "["`` and the index after it, element by element."""
+    values: list[Any] = []
+    i = _space(text, i + 1)
+    while text[i] != "]":
+        value, i = _DECODER.raw_decode(text, i)
+        values.append(value)
+        i = _space(text, i)
+        if text[i] != "]":
+            i = _expect(text, i, ",")
+            if text[i] == "]":
+                _fail(text, i, "Expecting value")  # no trailing comma
+    return values, i + 1
+
+
+def _space(text: str, i: int) -> int:
+    """Return the index of the first character at or after ``i`` that is not JSON whitespace."""
+    return _SPACE.match(text, i).end()  # type: ignore[union-attr]
+
+
+def _expect(text: str, i: int, char: str) -> int:
+    """Return the index after ``char`` at ``text[i]`` and its whitespace; JSONDecodeError if
+    another character is there."""
+    if text[i] != char:
+        _fail(text, i, f"Expecting {char!r} delimiter")
+    return _space(text, i + 1)
+
+
+def _fail(text: str, i: int, why: str = "Expecting property name") -> Any:
+    raise json.JSONDecodeError(why, text, i)
+
+
+_DECODER = json.JSONDecoder()
+_SPACE = re.compile(r"[ \t\n\r]*")
 
 
 def validation_errors(exc: ValidationError) -> list[dict[str, Any]]:
@@ -196,4 +288,4 @@ class Admission:
             self._wake()
 
 
-__all__ = ["Admission", "RequestError", "parse", "read_body", "validation_errors"]
+__all__ = ["Admission", "RequestError", "encode_json", "parse", "read_body", "validation_errors"]

@@ -19,6 +19,7 @@ the highest success rate, then the lowest mean regret.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import date, datetime, timedelta
 from typing import Any
@@ -103,6 +104,11 @@ def plan_chunked(
     return paths
 
 
+def _pair_end(i: int) -> str:
+    """Return the field of a batch's ``i``-th point (origins and destinations interleaved)."""
+    return f"pairs[{i // 2}].{('origin', 'destination')[i % 2]}"
+
+
 def _number(x: float, digits: int = 1) -> float | None:
     """Return ``x`` rounded for JSON, None where it is not finite (JSON has no inf or NaN)."""
     return round(float(x), digits) if math.isfinite(x) else None
@@ -165,9 +171,10 @@ class Service:
             )
         return Departure(day, t0, int(self.maps.slot_of(t0)), local)
 
-    def nodes(self, lon: np.ndarray, lat: np.ndarray, fields: list[str]) -> np.ndarray:
-        """Return the node of each point; FieldError naming ``fields[i]`` (+ ``.lon`` or
-        ``.lat``) for the first point outside the bbox or in a cell no driver went to."""
+    def nodes(self, lon: np.ndarray, lat: np.ndarray, field: Callable[[int], str]) -> np.ndarray:
+        """Return the node of each point; FieldError naming ``field(i)`` (+ ``.lon`` or
+        ``.lat``) for the first point outside the bbox or in a cell no driver went to (a
+        function: a batch's 20,000 names are not made for the one an error needs)."""
         g = self.grid
         lon, lat = np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
         bad_lon = (lon < g.min_lon) | (lon > g.max_lon)
@@ -181,14 +188,14 @@ class Service:
                 else ("lat", lat[i], g.min_lat, g.max_lat)
             )
             raise FieldError(
-                f"{fields[i]}.{axis}", f"{value:g} is outside the run's bbox ({lo:g} .. {hi:g})"
+                f"{field(i)}.{axis}", f"{value:g} is outside the run's bbox ({lo:g} .. {hi:g})"
             )
         r, c = g.cell_of(lon, lat)
         off = np.flatnonzero(~self.usable[r, c])
         if len(off):
             i = int(off[0])
             raise FieldError(
-                fields[i], f"cell (row {r[i]}, col {c[i]}) is never driven in this run: no route"
+                field(i), f"cell (row {r[i]}, col {c[i]}) is never driven in this run: no route"
             )
         return g.node(r, c)
 
@@ -228,7 +235,7 @@ class Service:
         o, d = self.nodes(
             np.array([p.lon for p in ends]),
             np.array([p.lat for p in ends]),
-            ["origin", "destination"],
+            ("origin", "destination").__getitem__,
         )
         if o == d:
             raise FieldError("destination", "in the same cell as the origin: nothing to route")
@@ -402,8 +409,7 @@ class Service:
             day[i], slot[i], t0[i] = dep.day, dep.slot, dep.t0
         lon = np.array([[p.origin.lon, p.destination.lon] for p in pairs]).ravel()
         lat = np.array([[p.origin.lat, p.destination.lat] for p in pairs]).ravel()
-        fields = [f"pairs[{i}].{end}" for i in range(n) for end in ("origin", "destination")]
-        nodes = self.nodes(lon, lat, fields).reshape(n, 2)
+        nodes = self.nodes(lon, lat, _pair_end).reshape(n, 2)
         same = np.flatnonzero(nodes[:, 0] == nodes[:, 1])
         if len(same):
             raise FieldError(
