@@ -78,16 +78,15 @@ def test_edge_cases_decode_or_fail_as_json_loads(text: str) -> None:
 def test_an_answer_encoded_in_chunks_is_the_bytes_jsonresponse_sends(
     head: dict[str, Any], routes: list[Any], chunk: int
 ) -> None:
-    content = {**head, "routes": routes}
     try:
-        want = JSONResponse(content).body
+        want = JSONResponse({**head, "routes": routes}).body
     except ValueError:  # inf or NaN: JSON has none
         with pytest.raises(ValueError, match="not JSON compliant"):
-            encode_json(content, "routes", chunk)
+            encode_json(head, "routes", iter(routes), chunk)
         return
-    assert encode_json(content, "routes", chunk) == want
+    assert encode_json(head, "routes", iter(routes), chunk) == want
 
 
-def test_encoding_in_chunks_wants_the_list_last() -> None:
-    with pytest.raises(ValueError, match="last key"):
-        encode_json({"routes": [], "count": 0}, "routes")
+def test_encoding_in_chunks_refuses_a_head_with_the_list_in_it() -> None:
+    with pytest.raises(ValueError, match="in the answer's head"):
+        encode_json({"routes": [], "count": 0}, "routes", [])

@@ -44,7 +44,7 @@ from starlette.concurrency import run_in_threadpool
 
 from cabbie import __version__
 from cabbie.errors import CabbieError, shorten
-from cabbie.serve.limits import Admission, RequestError, encode_json, parse, validation_errors
+from cabbie.serve.limits import Admission, RequestError, parse, validation_errors
 from cabbie.serve.schemas import (
     ErrorAnswer,
     Kind,
@@ -213,8 +213,10 @@ def create_app(service: Service) -> FastAPI:
         trip its cells, whether it reached the destination and its ETA. Batches beyond the
         pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
         req = await parse(request, RoutesRequest, items="pairs")
-        async with admission.admit(len(req.pairs)):
-            body = await run_in_threadpool(lambda: encode_json(service.routes(req), "routes"))
+        batch = await run_in_threadpool(service.batch, req)
+        del req  # its 10,000 parsed pairs: arrays from here on, while it waits and plans
+        async with admission.admit(len(batch)):
+            body = await run_in_threadpool(service.routes_json, batch)
             return Response(body, media_type="application/json")
 
     _document_bodies(app, {"/route": RouteRequest, "/routes": RoutesRequest})

@@ -20,9 +20,10 @@ import asyncio
 import collections
 import contextlib
 import functools
+import itertools
 import json
 import re
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterable
 from typing import Any, TypeVar
 
 from fastapi import Request
@@ -127,18 +128,19 @@ def _validate_in_chunks(model: type[M], body: bytes, items: str) -> M:
     return model.model_validate({**data, items: done})
 
 
-def encode_json(content: dict[str, Any], items: str, chunk: int = ENCODE_CHUNK) -> bytes:
-    """Return ``content`` encoded as Starlette's JSONResponse encodes it (the same bytes), its
-    list ``items`` (its last key) ``chunk`` elements per json.dumps call: one call over a
+def encode_json(
+    head: dict[str, Any], items: str, values: Iterable[Any], chunk: int = ENCODE_CHUNK
+) -> bytes:
+    """Return ``{**head, items: list(values)}`` encoded as Starlette's JSONResponse encodes it
+    (the same bytes), ``values`` taken and encoded ``chunk`` at a time: one json.dumps over a
     10,000-route answer holds the GIL for 30-70 ms, and with it the event loop."""
-    if list(content)[-1:] != [items]:
-        raise ValueError(f"{items!r} is not the last key of the answer")
-    head = _dumps({k: v for k, v in content.items() if k != items})[:-1]  # without its "}"
-    values = content[items]
-    parts = [head + ("," if len(head) > 1 else "") + _dumps(items) + ":["]
-    parts += [_dumps(values[a : a + chunk])[1:-1] + "," for a in range(0, len(values), chunk)]
-    if values:
-        parts[-1] = parts[-1][:-1]
+    if items in head:
+        raise ValueError(f"{items!r} is in the answer's head")
+    start = _dumps(head)[:-1]  # without its "}"
+    parts = [start + ("," if len(start) > 1 else "") + _dumps(items) + ":["]
+    it = iter(values)
+    while piece := list(itertools.islice(it, chunk)):
+        parts.append(("," if len(parts) > 1 else "") + _dumps(piece)[1:-1])
     return ("".join(parts) + "]}").encode("utf-8")
 
 

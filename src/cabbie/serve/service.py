@@ -19,7 +19,7 @@ the highest success rate, then the lowest mean regret.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import date, datetime, timedelta
 from typing import Any
@@ -46,6 +46,7 @@ from cabbie.routing.routers import (
     truth_maps,
 )
 from cabbie.run import Run, RunError, damaged, read_json, read_npz
+from cabbie.serve.limits import encode_json
 from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
 from cabbie.simulate.files import CityRun
 from cabbie.timezone import zone
@@ -76,6 +77,19 @@ class Departure:
     t0: float
     slot: int
     local: datetime
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A ``POST /routes`` request read into arrays: its router, its queries, whether the
+    answer adds each route's positions."""
+
+    router: Router
+    queries: Queries
+    geometry: bool
+
+    def __len__(self) -> int:
+        return len(self.queries)
 
 
 @dataclass(frozen=True)
@@ -261,32 +275,53 @@ class Service:
             "destination": self._end(req.destination.lon, req.destination.lat, int(d)),
         }
 
-    def routes(self, req: RoutesRequest) -> dict[str, Any]:
+    def batch(self, req: RoutesRequest) -> Batch:
+        """Return ``POST /routes``' request checked and read into arrays (FieldError naming the
+        first field the run cannot answer); the parsed pairs are no longer needed after it."""
+        router = self.router(req.method)
+        return Batch(router, self._batch_queries(req.pairs, req.depart), req.geometry)
+
+    def routes(self, req: RoutesRequest | Batch) -> dict[str, Any]:
         """Return the answer of ``POST /routes``: the pairs planned in ``Router.plan`` calls of
         ``PLAN_CHUNK`` pairs, with their cells, arrival flags and ETAs on the predicted maps."""
-        router = self.router(req.method)
-        q = self._batch_queries(req.pairs, req.depart)
-        paths = plan_chunked(router, q, self.known)
+        head, routes = self._planned(req if isinstance(req, Batch) else self.batch(req))
+        return {**head, "routes": list(routes)}
+
+    def routes_json(self, batch: Batch) -> bytes:
+        """Return the answer of ``routes`` as JSON, the same bytes JSONResponse sends, its
+        routes made and encoded ``ENCODE_CHUNK`` at a time (``limits.encode_json``): a batch
+        never holds 10,000 answers' objects for the collector to walk, nor the GIL for long."""
+        head, routes = self._planned(batch)
+        return encode_json(head, "routes", routes)
+
+    def _planned(self, b: Batch) -> tuple[dict[str, Any], Iterator[dict[str, Any]]]:
+        """Return (the answer without its routes, the routes made one by one, lazily)."""
+        q = b.queries
+        paths = plan_chunked(b.router, q, self.known)
         ok = reaches(paths, q.dest, self.grid.step_cap)
         eta = self._timing(paths, q).eta
-        routes = []
-        for p, reached, e in zip(paths, ok.tolist(), eta.tolist(), strict=True):
+        head = {
+            "method": b.router.method,
+            "model": b.router.name,
+            "eta_maps": self.eta_maps,
+            "cols": self.grid.cols,
+            "count": len(paths),
+        }
+        return head, self._route_items(paths, ok.tolist(), eta.tolist(), b.geometry)
+
+    def _route_items(
+        self, paths: list[np.ndarray], ok: list[bool], eta: list[float], geometry: bool
+    ) -> Iterator[dict[str, Any]]:
+        for p, reached, e in zip(paths, ok, eta, strict=True):
+            cells = p.tolist()
             r: dict[str, Any] = {
-                "cells": p.tolist(),
+                "cells": cells,
                 "reached": reached,
                 "eta_s": _number(e) if reached else None,
             }
-            if req.geometry:
-                r["coordinates"] = [list(self.centres[v]) for v in p.tolist()]
-            routes.append(r)
-        return {
-            "method": router.method,
-            "model": router.name,
-            "eta_maps": self.eta_maps,
-            "cols": self.grid.cols,
-            "count": len(routes),
-            "routes": routes,
-        }
+            if geometry:
+                r["coordinates"] = [list(self.centres[v]) for v in cells]
+            yield r
 
     def traffic(self, day: date, slot: int, kind: str) -> dict[str, Any]:
         """Return ``GET /maps/{date}/{slot}``: per cell its 8 traverse times (N .. NW, null: no
@@ -609,4 +644,4 @@ def _warm(service: Service) -> None:
         service._timing(r.plan(q, service.known), q)
 
 
-__all__ = ["FieldError", "Service", "load_service"]
+__all__ = ["Batch", "FieldError", "Service", "load_service"]
