@@ -22,7 +22,8 @@ queueing as much as the server.
 
 - the load test (issue 29): /health p50 / p99 / max, asked every 10 ms, first with nothing
   else running (the baseline, same run) and then while one ``--load-pairs`` batch (default
-  10,000) of Dijkstra, of the oracle and of ``--method`` is planned; then the server's peak
+  10,000) of Dijkstra, of the oracle and of ``--method`` is planned (``--load-repeats`` such
+  batches one after another, for more /health samples); then the server's peak
   memory (RSS, sampled every 20 ms from /proc) while 4 such batches of ``--method`` are sent
   at once, and while 6 are (the admission queue holds 4: the others get 503 + Retry-After);
   every status is counted (any 5xx but those 503s is an error).
@@ -196,11 +197,12 @@ async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, path:
 
 
 async def _batches_and_health(
-    port: int, bodies: list[bytes], pid: int
+    port: int, bodies: list[bytes], pid: int, one_by_one: bool = False
 ) -> tuple[list[float], list[int], float, int]:
-    """Send ``bodies`` to /routes at once (one connection each) while /health is asked every
-    10 ms and the server's RSS sampled every 20 ms; return (/health latencies, batch statuses,
-    batch wall, peak RSS in bytes). No bodies: /health alone for 1 s (the baseline)."""
+    """Send ``bodies`` to /routes at once (one connection each; ``one_by_one``: each after the
+    last one's answer) while /health is asked every 10 ms and the server's RSS sampled every
+    20 ms; return (/health latencies, batch statuses, batch wall, peak RSS in bytes). No
+    bodies: /health alone for 1 s (the baseline)."""
     done = asyncio.Event()
     peak = 0
 
@@ -230,17 +232,19 @@ async def _batches_and_health(
             peak = max(peak, rss(pid))
             await asyncio.sleep(0.02)
 
-    watch = [asyncio.create_task(health()), asyncio.create_task(memory())]
+    asked, sampled = asyncio.create_task(health()), asyncio.create_task(memory())
     t0 = time.perf_counter()
-    if bodies:
+    if bodies and one_by_one:
+        statuses = [await batch(b) for b in bodies]
+    elif bodies:
         statuses = list(await asyncio.gather(*(batch(b) for b in bodies)))
     else:
         statuses = []
         await asyncio.sleep(1.0)
     wall = time.perf_counter() - t0
     done.set()
-    lat = await watch[0]
-    await watch[1]
+    lat = await asked
+    await sampled
     return lat, statuses, wall, peak
 
 
@@ -255,7 +259,7 @@ def rss(pid: int) -> int:
     return 0
 
 
-def load_test(port: int, pid: int, service: Service, method: str, n: int) -> bool:
+def load_test(port: int, pid: int, service: Service, method: str, n: int, repeats: int = 1) -> bool:
     """Run the load test (see the module doc); print its lines; return whether any request
     got a 5xx other than the admission's 503."""
     rng = np.random.default_rng(7)
@@ -274,14 +278,15 @@ def load_test(port: int, pid: int, service: Service, method: str, n: int) -> boo
     for m in dict.fromkeys(["dijkstra", "td-oracle", method]):
         if m not in service.methods:
             continue
-        lat, st, wall, _ = asyncio.run(_batches_and_health(port, [body(m)], pid))
+        lat, st, wall, _ = asyncio.run(_batches_and_health(port, [body(m)] * repeats, pid, True))
         p50, p99 = stats(lat)
+        runs = f"{repeats} x " if repeats > 1 else "a "
         print(
-            f"/health during a {n:,}-pair {m} batch ({wall:.1f} s, status {st[0]}): p50 "
+            f"/health during {runs}{n:,}-pair {m} batch ({wall:.1f} s, status {st[0]}): p50 "
             f"{p50:.1f} ms, p99 {p99:.1f} ms, max {max(lat) * 1000:.1f} ms, {len(lat)} asked; "
             f"ratio p99 / alone {p99 / h99:.1f}x"
         )
-        bad |= st[0] >= 500
+        bad |= any(s >= 500 for s in st)
     for k in (4, 6):
         before = rss(pid)
         lat, st, wall, peak = asyncio.run(_batches_and_health(port, [body(method)] * k, pid))
@@ -361,6 +366,9 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, help="pairs per batch (at most 10,000)")
     ap.add_argument("--method", help="the method asked for (default: the run's default)")
     ap.add_argument("--load-pairs", type=int, help="pairs of each load-test batch")
+    ap.add_argument(
+        "--load-repeats", type=int, default=1, help="batches per method, one after another"
+    )
     ap.add_argument("--no-load", action="store_true", help="skip the load test")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
     args = ap.parse_args()
@@ -442,7 +450,7 @@ def main() -> None:
             )
             if not args.no_load:
                 n_load = args.load_pairs or sz.load_pairs
-                if load_test(port, proc.pid, service, method, n_load):
+                if load_test(port, proc.pid, service, method, n_load, args.load_repeats):
                     print("load test: a 5xx other than 503")
         finally:
             stop_server(proc)
