@@ -19,6 +19,7 @@ the highest success rate, then the lowest mean regret.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import date, datetime, timedelta
 from typing import Any
@@ -46,6 +47,7 @@ from cabbie.routing.routers import (
     truth_maps,
 )
 from cabbie.run import Run, RunError, damaged, read_json, read_npz
+from cabbie.serve.limits import encode_json
 from cabbie.serve.schemas import Pair, RouteRequest, RoutesRequest
 from cabbie.simulate.files import CityRun
 from cabbie.timezone import zone
@@ -79,6 +81,19 @@ class Departure:
 
 
 @dataclass(frozen=True)
+class Batch:
+    """A ``POST /routes`` request read into arrays: its router, its queries, whether the
+    answer adds each route's positions."""
+
+    router: Router
+    queries: Queries
+    geometry: bool
+
+    def __len__(self) -> int:
+        return len(self.queries)
+
+
+@dataclass(frozen=True)
 class Method:
     """A served method: its routers' names (seeds), its report line, hindsight or not."""
 
@@ -102,6 +117,11 @@ def plan_chunked(
             Queries(q.origin[part], q.dest[part], q.day[part], q.slot[part], q.t0[part]), known
         )
     return paths
+
+
+def _pair_end(i: int) -> str:
+    """Return the field of a batch's ``i``-th point (origins and destinations interleaved)."""
+    return f"pairs[{i // 2}].{('origin', 'destination')[i % 2]}"
 
 
 def _number(x: float, digits: int = 1) -> float | None:
@@ -166,9 +186,10 @@ class Service:
             )
         return Departure(day, t0, int(self.maps.slot_of(t0)), local)
 
-    def nodes(self, lon: np.ndarray, lat: np.ndarray, fields: list[str]) -> np.ndarray:
-        """Return the node of each point; FieldError naming ``fields[i]`` (+ ``.lon`` or
-        ``.lat``) for the first point outside the bbox or in a cell no driver went to."""
+    def nodes(self, lon: np.ndarray, lat: np.ndarray, field: Callable[[int], str]) -> np.ndarray:
+        """Return the node of each point; FieldError naming ``field(i)`` (+ ``.lon`` or
+        ``.lat``) for the first point outside the bbox or in a cell no driver went to (a
+        function: a batch's 20,000 names are not made for the one an error needs)."""
         g = self.grid
         lon, lat = np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
         bad_lon = (lon < g.min_lon) | (lon > g.max_lon)
@@ -182,14 +203,14 @@ class Service:
                 else ("lat", lat[i], g.min_lat, g.max_lat)
             )
             raise FieldError(
-                f"{fields[i]}.{axis}", f"{value:g} is outside the run's bbox ({lo:g} .. {hi:g})"
+                f"{field(i)}.{axis}", f"{value:g} is outside the run's bbox ({lo:g} .. {hi:g})"
             )
         r, c = g.cell_of(lon, lat)
         off = np.flatnonzero(~self.usable[r, c])
         if len(off):
             i = int(off[0])
             raise FieldError(
-                fields[i], f"cell (row {r[i]}, col {c[i]}) is never driven in this run: no route"
+                field(i), f"cell (row {r[i]}, col {c[i]}) is never driven in this run: no route"
             )
         return g.node(r, c)
 
@@ -229,7 +250,7 @@ class Service:
         o, d = self.nodes(
             np.array([p.lon for p in ends]),
             np.array([p.lat for p in ends]),
-            ["origin", "destination"],
+            ("origin", "destination").__getitem__,
         )
         if o == d:
             raise FieldError("destination", "in the same cell as the origin: nothing to route")
@@ -255,32 +276,53 @@ class Service:
             "destination": self._end(req.destination.lon, req.destination.lat, int(d)),
         }
 
-    def routes(self, req: RoutesRequest) -> dict[str, Any]:
+    def batch(self, req: RoutesRequest) -> Batch:
+        """Return ``POST /routes``' request checked and read into arrays (FieldError naming the
+        first field the run cannot answer); the parsed pairs are no longer needed after it."""
+        router = self.router(req.method)
+        return Batch(router, self._batch_queries(req.pairs, req.depart), req.geometry)
+
+    def routes(self, req: RoutesRequest | Batch) -> dict[str, Any]:
         """Return the answer of ``POST /routes``: the pairs planned in ``Router.plan`` calls of
         ``PLAN_CHUNK`` pairs, with their cells, arrival flags and ETAs on the predicted maps."""
-        router = self.router(req.method)
-        q = self._batch_queries(req.pairs, req.depart)
-        paths = plan_chunked(router, q, self.known)
+        head, routes = self._planned(req if isinstance(req, Batch) else self.batch(req))
+        return {**head, "routes": list(routes)}
+
+    def routes_json(self, batch: Batch) -> bytes:
+        """Return the answer of ``routes`` as JSON, the same bytes JSONResponse sends, its
+        routes made and encoded ``ENCODE_CHUNK`` at a time (``limits.encode_json``): a batch
+        never holds 10,000 answers' objects for the collector to walk, nor the GIL for long."""
+        head, routes = self._planned(batch)
+        return encode_json(head, "routes", routes)
+
+    def _planned(self, b: Batch) -> tuple[dict[str, Any], Iterator[dict[str, Any]]]:
+        """Return (the answer without its routes, the routes made one by one, lazily)."""
+        q = b.queries
+        paths = plan_chunked(b.router, q, self.known)
         ok = reaches(paths, q.dest, self.grid.step_cap)
         eta = self._timing(paths, q).eta
-        routes = []
-        for p, reached, e in zip(paths, ok.tolist(), eta.tolist(), strict=True):
+        head = {
+            "method": b.router.method,
+            "model": b.router.name,
+            "eta_maps": self.eta_maps,
+            "cols": self.grid.cols,
+            "count": len(paths),
+        }
+        return head, self._route_items(paths, ok.tolist(), eta.tolist(), b.geometry)
+
+    def _route_items(
+        self, paths: list[np.ndarray], ok: list[bool], eta: list[float], geometry: bool
+    ) -> Iterator[dict[str, Any]]:
+        for p, reached, e in zip(paths, ok, eta, strict=True):
+            cells = p.tolist()
             r: dict[str, Any] = {
-                "cells": p.tolist(),
+                "cells": cells,
                 "reached": reached,
                 "eta_s": _number(e) if reached else None,
             }
-            if req.geometry:
-                r["coordinates"] = [list(self.centres[v]) for v in p.tolist()]
-            routes.append(r)
-        return {
-            "method": router.method,
-            "model": router.name,
-            "eta_maps": self.eta_maps,
-            "cols": self.grid.cols,
-            "count": len(routes),
-            "routes": routes,
-        }
+            if geometry:
+                r["coordinates"] = [list(self.centres[v]) for v in cells]
+            yield r
 
     def traffic(self, day: date, slot: int, kind: str) -> dict[str, Any]:
         """Return ``GET /maps/{date}/{slot}``: per cell its 8 traverse times (N .. NW, null: no
@@ -403,8 +445,7 @@ class Service:
             day[i], slot[i], t0[i] = dep.day, dep.slot, dep.t0
         lon = np.array([[p.origin.lon, p.destination.lon] for p in pairs]).ravel()
         lat = np.array([[p.origin.lat, p.destination.lat] for p in pairs]).ravel()
-        fields = [f"pairs[{i}].{end}" for i in range(n) for end in ("origin", "destination")]
-        nodes = self.nodes(lon, lat, fields).reshape(n, 2)
+        nodes = self.nodes(lon, lat, _pair_end).reshape(n, 2)
         same = np.flatnonzero(nodes[:, 0] == nodes[:, 1])
         if len(same):
             raise FieldError(
@@ -613,4 +654,4 @@ def _warm(service: Service) -> None:
         service._timing(r.plan(q, service.known), q)
 
 
-__all__ = ["FieldError", "Service", "load_service"]
+__all__ = ["Batch", "FieldError", "Service", "load_service"]
