@@ -29,6 +29,7 @@ from cabbie.vin.train import (
     CHECKPOINT_KEYS,
     accuracy,
     demo_batches,
+    load_inputs,
     load_vin,
     logits_for,
     resumable,
@@ -371,3 +372,36 @@ def test_resuming_with_other_settings_is_refused(small_city: Path) -> None:
         train(small_city, "simple", epochs=2, resume=True, name="settings", seed=1)
     assert not resumable(small_city, "simple", epochs=2, name="settings", seed=1)
     assert resumable(small_city, "simple", epochs=2, name="settings", seed=0)
+
+
+def test_a_model_is_loaded_with_the_input_transform_it_was_trained_on(
+    small_city: Path, tmp_path: Path
+) -> None:
+    for planner in ("learned", "cost"):
+        name = f"inputs-{planner}"
+        train(small_city, "simple", epochs=0, name=name, planner=planner, score_routes=False)
+        d = small_city / "vin" / name
+        _, info = load_vin(d)
+        cfg = VINConfig(**info["vin"])
+        saved = load_inputs(d, cfg)
+        assert saved is not None and (d / "inputs.npz").exists()
+        refit = load_vin_data(Run(small_city), None, cfg=cfg)[4]  # the same fit, made again
+        assert (saved.reward_min, saved.reward_max) == (refit.reward_min, refit.reward_max) or (
+            np.isnan(saved.reward_min) and np.isnan(refit.reward_min)
+        )
+        if planner == "cost":
+            assert saved.static is not None and refit.static is not None
+            np.testing.assert_array_equal(saved.static, refit.static)
+        # The saved fit, not the run's maps, is what a router sees: another run's maps (here,
+        # the same run with its GPS maps doubled) leave the scaler of the trained model alone.
+        other = tmp_path / planner
+        shutil.copytree(small_city, other)
+        maps = TrafficMaps.load(Run(other).ttm)
+        maps.ttm = maps.ttm * 2
+        maps.save(Run(other).ttm)
+        again = load_inputs(other / "vin" / name, cfg)
+        assert again is not None
+        np.testing.assert_array_equal(again.reward_max, saved.reward_max)  # NaN: a cost planner
+        if planner == "learned":
+            moved = load_vin_data(Run(other), None, cfg=cfg)[4]
+            assert moved.reward_max == 2 * saved.reward_max  # a refit would have moved
