@@ -25,6 +25,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("cabbie.grid",),
     ("cabbie.db",),
     ("cabbie.run",),
+    ("cabbie.specs", "cabbie.stages"),
     ("cabbie.maps",),
     ("cabbie.graph",),
     ("cabbie.ingest",),

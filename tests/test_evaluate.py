@@ -340,7 +340,7 @@ def test_vehicle_split_keeps_test_taxis_out_of_the_maps(
 def test_pipeline_runs_every_stage_then_resumes(tmp_path: Path) -> None:
     cfg = PipelineConfig(
         forecasts=("ha",),
-        vins=(("simple", "ha", "learned"), ("double", "ha", "cost")),
+        vins=("simple-vin", "ha-vin-cost"),
         seeds=1,
         days=11,
         trips_per_day=200,
@@ -369,7 +369,7 @@ def test_the_real_data_pipeline_runs_on_an_ingested_run_and_refuses_anything_els
     cfg = replace(
         PIPELINES["real"],
         forecasts=("ha",),
-        vins=(("double", "ha", "cost"),),
+        vins=("ha-vin-cost",),
         seeds=1,
         learned_seeds=1,
         vin_epochs=1,
@@ -437,7 +437,7 @@ def test_the_pipeline_runs_steps_side_by_side_after_what_they_need(tmp_path: Pat
     forecast is done; the same models as the serial run on one torch thread; then resumes."""
     cfg = PipelineConfig(
         forecasts=("ha",),
-        vins=(("simple", "ha", "learned"), ("double", "ha", "soft")),
+        vins=("simple-vin", "ha-vin-soft"),
         days=11,
         trips_per_day=200,
         grid=(10, 10),

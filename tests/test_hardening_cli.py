@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from cabbie.cli import app
 from cabbie.errors import CabbieError
 from cabbie.simulate.city import CityConfig
-from cabbie.vin.train import make_job
+from cabbie.specs import VINSpec
 
 
 @pytest.mark.parametrize(
@@ -38,7 +38,7 @@ def test_the_settings_are_checked_where_they_are_made() -> None:
     with pytest.raises(CabbieError, match="--grid 5x4"):
         CityConfig(grid_size=(5, 4))
     with pytest.raises(CabbieError, match="--epochs -1"):
-        make_job(Path("nowhere"), "simple", epochs=-1)
+        VINSpec(kind="simple", epochs=-1)
 
 
 def test_a_tiny_city_of_two_days_still_gets_its_scenario_report(tmp_path: Path) -> None:

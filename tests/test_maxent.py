@@ -15,6 +15,7 @@ import torch
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.errors import CabbieError
 from cabbie.graph import grid_graph, shortest_path
 from cabbie.graph import times_to as graph_times_to
 from cabbie.grid import DIRECTION_STEPS, Grid, direction_of
@@ -23,12 +24,12 @@ from cabbie.maps import TrafficMaps
 from cabbie.maxent.model import MaxEntConfig, MaxEntCost, MaxEntError, load_weights, save_weights
 from cabbie.maxent.train import (
     load_model,
-    make_job,
     maxent_done,
     train_maxent,
 )
 from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, Setting, States, maxent_routers
 from cabbie.run import Run
+from cabbie.specs import MaxEntSpec
 from cabbie.vin.values import (
     BIG,
     goal_mask,
@@ -291,8 +292,8 @@ def test_stage_fingerprint_registry_and_clear_errors(corridor: tuple) -> None:  
         demos.write_bytes(saved)
     with pytest.raises(MaxEntError, match="epochs 0"):
         MaxEntConfig(epochs=0)
-    with pytest.raises(MaxEntError, match="split"):
-        make_job(Run(run), split="taxis")
+    with pytest.raises(CabbieError, match="--split 'taxis'"):
+        MaxEntSpec(split="taxis")
     res = CliRunner().invoke(app, ["maxent", "--run", str(run), "--epochs", "0"])
     assert res.exit_code == 2 and "error:" in res.output and "epochs 0" in res.output
 

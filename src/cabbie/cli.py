@@ -23,12 +23,19 @@ from typer import _click
 from typer.core import TyperGroup
 
 from cabbie.errors import CabbieError
-from cabbie.forecast.settings import FORECASTER_NAMES, PRESETS, ForecastSettings, parse_models
+from cabbie.forecast.settings import (
+    FORECASTER_NAMES,
+    PRESETS,
+    ForecastSettings,
+    ForecastSpec,
+    parse_models,
+)
 from cabbie.grid import PRESETS as BBOX_PRESETS
 from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, parse_hours
 from cabbie.ingest.formats import FORMATS
 from cabbie.presets import EXPERIMENTS, PIPELINES
 from cabbie.run import RunError, claim_run, read_manifest
+from cabbie.specs import VIN_PRESETS, MaxEntSpec, VINSpec
 from cabbie.summary import print_summary
 
 if TYPE_CHECKING:
@@ -421,26 +428,18 @@ def forecast(
             "(Table II of a slow model; no VIN can train on it).",
         ),
     ] = _FORECAST.folds,
-    epochs: Annotated[int | None, typer.Option(help="Override the preset's epochs.")] = None,
+    epochs: Annotated[
+        int | None, typer.Option(help="Override the preset's epochs.")
+    ] = _FORECAST.epochs,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from checkpoints.")] = False,
 ) -> None:
     """Forecast the next traverse-time maps; write RUN/forecast/<model>/ and Table II."""
     from cabbie.forecast.job import load_metrics, run_forecast
 
-    names = parse_models(model)
-    ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)  # checks them up front
-    for name in names:
+    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)  # checked now
+    for name in parse_models(model):
         with _bars() as tick:
-            run_forecast(
-                run,
-                name,
-                preset=preset,
-                m=m,
-                folds=folds,
-                resume=resume,
-                epochs=epochs,
-                progress=tick,
-            )
+            run_forecast(run, ForecastSpec(name, settings), resume=resume, progress=tick)
     _print_forecasts(load_metrics(run))
     console.print(f"wrote {run / 'forecast'} (table.md, <model>/forecast.npz, metrics.json)")
 
@@ -498,23 +497,30 @@ def _print_forecasts(metrics: dict[str, dict[str, Any]]) -> None:
     console.print(table)
 
 
+_VIN = VINSpec()  # cabbie train's defaults (tests/test_specs.py: one option per field)
+
+
 @app.command("train")
 def train_cmd(
     run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
-    model: Annotated[str, typer.Option(help="double or simple.")] = "double",
+    model: Annotated[str, typer.Option(help="double or simple.")] = _VIN.kind,
     forecast: Annotated[
         str, typer.Option(help="Forecast for a double model's second reward (RUN/forecast/<name>).")
-    ] = "ha",
-    preset: Annotated[str, typer.Option(help="paper (Table III), fast or demo.")] = "fast",
+    ] = str(_VIN.forecast),
+    preset: Annotated[
+        str, typer.Option(help=f"{', '.join(VIN_PRESETS)} (paper: Table III).")
+    ] = _VIN.preset,
     epochs: Annotated[
         int | None, typer.Option(min=0, help="Override the preset's epochs (0: the start).")
-    ] = None,
+    ] = _VIN.epochs,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from the checkpoint.")] = False,
-    seed: Annotated[int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")] = 0,
+    seed: Annotated[
+        int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")
+    ] = _VIN.seed,
     split: Annotated[
         str,
         typer.Option(help="days (the run's split.json) or vehicles (taxis split by id)."),
-    ] = "days",
+    ] = _VIN.split,
     planner: Annotated[
         str,
         typer.Option(
@@ -522,7 +528,7 @@ def train_cmd(
             "exactly Dijkstra on the current map before training; name gets -cost) or soft "
             "(the same costs trained by the MaxEnt route likelihood; name gets -soft)."
         ),
-    ] = "learned",
+    ] = _VIN.planner,
     current: Annotated[
         str,
         typer.Option(
@@ -531,25 +537,31 @@ def train_cmd(
             "slot's true map) or own-true (the departure slot's true map: what the drivers "
             "see); the true ones need the built-in city; name gets -now-<current>."
         ),
-    ] = "last",
+    ] = _VIN.current,
+    score_routes: Annotated[
+        bool,
+        typer.Option(
+            help="Score the planned routes of validation and test trips in metrics.json (a "
+            "quick check; `cabbie evaluate` scores them in full)."
+        ),
+    ] = _VIN.score_routes,
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
     from cabbie.vin.train import load_vin_metrics, train
 
+    spec = VINSpec(
+        kind=model,
+        forecast=forecast,
+        planner=planner,
+        current=current,
+        preset=preset,
+        epochs=epochs,
+        seed=seed,
+        split=split,
+        score_routes=score_routes,
+    )
     with _bars() as tick:
-        train(
-            run,
-            model,
-            forecast=forecast,
-            preset=preset,
-            epochs=epochs,
-            resume=resume,
-            progress=tick,
-            seed=seed,
-            split=split,
-            planner=planner,
-            current=current,
-        )
+        train(run, spec, resume=resume, progress=tick)
     table = Table(title="value iteration networks: imitation of the drivers")
     for col in (
         "model",
@@ -739,22 +751,30 @@ def roads_geojson_cmd(
     )
 
 
+_MAXENT = MaxEntSpec()  # cabbie maxent's defaults (tests/test_specs.py: one option per field)
+
+
 @app.command("maxent")
 def maxent_cmd(
     run: Annotated[Path, typer.Option("--run", help="Run directory (ingested).")],
-    epochs: Annotated[int | None, typer.Option(help="Epochs (default: MaxEntConfig's).")] = None,
-    seed: Annotated[int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")] = 0,
+    epochs: Annotated[
+        int | None, typer.Option(help="Epochs (default: MaxEntConfig's).")
+    ] = _MAXENT.epochs,
+    seed: Annotated[
+        int, typer.Option(help="Training seed (past 0 the name gets -s<seed>).")
+    ] = _MAXENT.seed,
     split: Annotated[
         str,
         typer.Option(help="days (the run's split.json) or vehicles (taxis split by id)."),
-    ] = "days",
+    ] = _MAXENT.split,
 ) -> None:
     """Fit the MaxEnt IRL baseline (Ziebart et al. 2008) to the drivers; write RUN/maxent/<name>/
     (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it)."""
     from cabbie.maxent.train import train_maxent
 
+    spec = MaxEntSpec(epochs=epochs, seed=seed, split=split)
     with _bars() as tick:
-        m = train_maxent(run, epochs=epochs, seed=seed, split=split, progress=tick)
+        m = train_maxent(run, spec, progress=tick)
     table = Table(title="MaxEnt IRL: imitation of the drivers (Dijkstra on learned costs)")
     for col in ("split", "epoch kept", "top-1", "top-2", "log-likelihood", "s / epoch"):
         table.add_column(col, justify="left" if col == "split" else "right")

@@ -37,15 +37,11 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
 from cabbie.run import Run, RunError, damaged, read_npz, read_parquet, read_split
+from cabbie.specs import CURRENT_MAPS, SPLITS, TRUE_CURRENT_MAPS
 
-SPLITS = ("days", "vehicles")
 HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
 VEHICLE_RULE = "crc32(vehicle_id) % 5: 0 test, 1 val, else fit"
 ROLES = ("fit", "val", "test")
-#: The current maps a model may be given: "last" (what a trip knows) and the information
-#: ceilings, which read the slot's own trips or the truth.
-CURRENT_MAPS = ("last", "own", "true", "own-true")
-TRUE_CURRENT_MAPS = ("true", "own-true")
 #: A move the true current map blocks (a river) costs this many typical moves there.
 BLOCKED_MOVES = 50.0
 

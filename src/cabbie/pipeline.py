@@ -6,7 +6,8 @@ record (``stage.json``: a fingerprint of its settings and input artifacts) match
 do now, so an interrupted run picks up where it stopped, a changed setting redoes what depends
 on it, and the neural stages resume from their own checkpoints.
 
-The forecasts and trainings are :class:`Step` s with the steps they need. With ``workers`` 1
+The forecasts and trainings are stages (``stages.Stage``: a spec bound to the run), each a
+:class:`Step` with the steps it needs. With ``workers`` 1
 they run one after another in this process (torch's default threads, progress bars); with more,
 each in a process of its own with one thread (torch, BLAS), as many at a time as there are
 workers, a step starting once the steps it needs are done. On two cores two one-thread
@@ -22,97 +23,54 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
 from cabbie.evaluation.job import evaluate, evaluate_done
-from cabbie.forecast.job import forecast_done, forecast_resumable, run_forecast
-from cabbie.maxent.train import maxent_done, model_name, train_maxent
-from cabbie.presets import PipelineConfig
+from cabbie.forecast.job import ForecastStage
+from cabbie.forecast.settings import ForecastSettings, ForecastSpec
+from cabbie.maxent.train import MaxEntStage
+from cabbie.presets import PipelineConfig, router_spec
 from cabbie.progress import Progress
 from cabbie.run import Run, fingerprint
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
-from cabbie.vin.train import resumable, train, train_done, vin_name
+from cabbie.specs import MAXENT, MaxEntSpec
+from cabbie.stages import Stage, is_done, run_stage
+from cabbie.vin.train import VINStage
 
 Say = Callable[[str], None]
 
 
 @dataclass(frozen=True)
 class Step:
-    """One forecast or training: its name, the steps it needs done first, whether it is done
-    (its output made with the same settings and inputs) and what runs it, both top-level
-    functions of ``args`` (picklable, so a worker process can run it; ``run`` also takes
-    ``progress=``)."""
+    """One stage of the job and the steps (labels) it needs done first; the stage is picklable,
+    so a worker process can run it."""
 
-    name: str
-    needs: tuple[str, ...]
-    done: Callable[..., bool]
-    run: Callable[..., object]
-    args: tuple[Any, ...]
-
-
-def forecast_is_done(out: Path, name: str, settings: dict[str, Any]) -> bool:
-    return forecast_done(out, name, **settings)
-
-
-def forecast_step(
-    out: Path, name: str, settings: dict[str, Any], progress: Progress | None
-) -> None:
-    """Run forecast ``name``, resuming from its checkpoints where they match."""
-    resume = forecast_resumable(out, name, **settings)
-    run_forecast(out, name, resume=resume, progress=progress, **settings)
-
-
-def vin_is_done(out: Path, kind: str, vin: dict[str, Any]) -> bool:
-    return train_done(out, kind, **vin)
-
-
-def vin_step(out: Path, kind: str, vin: dict[str, Any], progress: Progress | None) -> None:
-    """Train a VIN, resuming from its checkpoint where it matches."""
-    train(out, kind, resume=resumable(out, kind, **vin), progress=progress, **vin)
-
-
-def maxent_is_done(out: Path, me: dict[str, Any]) -> bool:
-    return maxent_done(out, **me)
-
-
-def maxent_step(out: Path, me: dict[str, Any], progress: Progress | None) -> None:
-    """Fit MaxEnt IRL."""
-    train_maxent(out, progress=progress, **me)
+    stage: Stage
+    needs: tuple[str, ...] = ()
 
 
 def pipeline_steps(out: Path, cfg: PipelineConfig) -> list[Step]:
     """Return the forecasts and trainings of ``cfg`` in its order; with workers, the longest
     chain first (the LSTM forecast, then the soft VINs on it), so the last step ends soonest."""
-    fc: dict[str, Any] = {"preset": cfg.forecast_preset, "epochs": cfg.forecast_epochs}
-    forecasts, vins = list(cfg.forecasts), list(cfg.vins)
+    run = Run(out)
+    fc = ForecastSettings(preset=cfg.forecast_preset, epochs=cfg.forecast_epochs)
+    forecasts, vins = list(cfg.forecasts), cfg.vin_specs()
     if cfg.workers > 1:
         forecasts.sort(key=lambda name: name != "lstm")
-        vins.sort(key=lambda v: (v[2] != "soft", v[1] != "lstm"))
-    steps = [
-        Step(f"forecast {name}", (), forecast_is_done, forecast_step, (out, name, fc))
-        for name in forecasts
-    ]
-    for kind, forecast, planner in vins:
-        for seed in range(cfg.seeds if planner != "learned" else cfg.learned_seeds):
-            vin: dict[str, Any] = {
-                "forecast": forecast,
-                "preset": cfg.vin_preset,
-                "epochs": cfg.vin_epochs,
-                "seed": seed,
-                "score_routes": False,
-                "planner": planner,
-            }
-            needs = (f"forecast {forecast}",) if forecast in cfg.forecasts else ()
-            name = f"train {vin_name(kind, forecast, seed, planner)}"
-            steps.append(Step(name, needs, vin_is_done, vin_step, (out, kind, vin)))
+        vins.sort(key=lambda v: (v.planner != "soft", v.forecast != "lstm"))
+    steps = [Step(ForecastStage.of(run, ForecastSpec(name, fc))) for name in forecasts]
+    for spec in vins:
+        needs = (f"forecast {spec.forecast}",) if spec.forecast in cfg.forecasts else ()
+        steps.append(Step(VINStage.of(run, spec), needs))
     if cfg.maxent:
-        me: dict[str, Any] = {"epochs": cfg.maxent_epochs, "seed": 0}
-        steps.append(Step(f"train {model_name(0)}", (), maxent_is_done, maxent_step, (out, me)))
+        me = router_spec(MAXENT)
+        assert isinstance(me, MaxEntSpec)
+        steps.append(Step(MaxEntStage.of(run, replace(me, epochs=cfg.maxent_epochs))))
     return steps
 
 
@@ -166,11 +124,11 @@ def run_steps(steps: list[Step], *, workers: int, progress: Progress | None, say
     kept = "done before with the same settings and inputs, kept"
     if workers <= 1:
         for step in steps:
-            if step.done(*step.args):
-                say(f"{step.name}: {kept}")
+            if is_done(step.stage):
+                say(f"{step.stage.label}: {kept}")
                 continue
             t, cpu = time.perf_counter(), time.process_time()
-            step.run(*step.args, progress=progress)
+            run_stage(step.stage, progress)
             say(_took(step, time.perf_counter() - t, time.process_time() - cpu))
         return
     pending, running = list(steps), dict[Future[tuple[float, float]], Step]()
@@ -181,17 +139,18 @@ def run_steps(steps: list[Step], *, workers: int, progress: Progress | None, say
         ready = [s for s in pending if finished.issuperset(s.needs)]
         while ready:
             step = ready.pop(0)
-            if step.name not in to_run and step.done(*step.args):
+            label = step.stage.label
+            if label not in to_run and is_done(step.stage):
                 pending.remove(step)
-                finished.add(step.name)
-                say(f"{step.name}: {kept}")
+                finished.add(label)
+                say(f"{label}: {kept}")
                 ready = [s for s in pending if finished.issuperset(s.needs)]
                 continue
-            to_run.add(step.name)
+            to_run.add(label)
             if len(running) < workers:
                 pending.remove(step)
-                running[pool.submit(_one_thread_step, step.run, step.args)] = step
-                say(f"{step.name}: started")
+                running[pool.submit(_one_thread_step, step.stage)] = step
+                say(f"{label}: started")
 
     context = multiprocessing.get_context("spawn")  # no fork of a process holding torch threads
     with one_thread_children(), ProcessPoolExecutor(workers, mp_context=context) as pool:
@@ -203,7 +162,7 @@ def run_steps(steps: list[Step], *, workers: int, progress: Progress | None, say
             for future in done:
                 step = running.pop(future)
                 say(_took(step, *future.result()))
-                finished.add(step.name)
+                finished.add(step.stage.label)
     if pending:
         missing = sorted({n for s in pending for n in s.needs} - finished)
         raise RuntimeError(f"steps wait for steps not in the job: {missing}")
@@ -228,12 +187,12 @@ def one_thread_children() -> Iterator[None]:
 
 def _took(step: Step, seconds: float, cpu: float) -> str:
     """Return a finished step's line: wall time, and CPU time (its share of a busy machine)."""
-    return f"{step.name}: {seconds:.0f} s ({cpu:.0f} s CPU)"
+    return f"{step.stage.label}: {seconds:.0f} s ({cpu:.0f} s CPU)"
 
 
-def _one_thread_step(run: Callable[..., object], args: tuple[Any, ...]) -> tuple[float, float]:
-    """Run one step in a worker process on one torch thread; return its wall and CPU seconds."""
+def _one_thread_step(stage: Stage) -> tuple[float, float]:
+    """Run one stage in a worker process on one torch thread; return its wall and CPU seconds."""
     torch.set_num_threads(1)
     t, cpu = time.perf_counter(), time.process_time()
-    run(*args, progress=None)
+    run_stage(stage)
     return time.perf_counter() - t, time.process_time() - cpu

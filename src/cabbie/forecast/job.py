@@ -20,6 +20,7 @@ days, and no VIN may train on it (vin.rewards.forecast_maps refuses it).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,11 +30,10 @@ from cabbie.forecast.metrics import paired, report
 from cabbie.forecast.models import Forecaster, Hooks
 from cabbie.forecast.plots import fig6
 from cabbie.forecast.registry import FORECASTERS, check_model, make_forecaster
-from cabbie.forecast.settings import ForecastSettings
+from cabbie.forecast.settings import ForecastSettings, ForecastSpec
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import (
-    HISTORY_DAYS,
     STAGE,
     Run,
     RunError,
@@ -43,6 +43,7 @@ from cabbie.run import (
     write_json,
     write_npz,
 )
+from cabbie.stages import is_done
 
 AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}
 METRICS = "metrics.json"
@@ -53,31 +54,91 @@ FIG6 = "fig6.png"
 TABLE = "table.md"
 
 
+@dataclass(frozen=True)
+class ForecastStage:
+    """One forecast (a ``stages.Stage``): the spec, the run it reads and the folder it writes,
+    RUN/forecast/<model>."""
+
+    run: Run
+    spec: ForecastSpec
+    product = "forecast.npz"
+
+    @classmethod
+    def of(cls, run: Path | Run, spec: ForecastSpec) -> ForecastStage:
+        """Return the stage that makes ``spec``'s forecast in ``run``."""
+        return cls(run if isinstance(run, Run) else Run(run), spec)
+
+    @property
+    def label(self) -> str:
+        """Return the stage's name in the pipeline's lines."""
+        return f"forecast {self.spec.name}"
+
+    @property
+    def out(self) -> Path:
+        """Return RUN/forecast/<model>."""
+        return self.run.forecast_dir(self.spec.name)
+
+    def settings(self) -> dict[str, Any]:
+        """Return the model's settings (incl. preset, seed and m) and the folds."""
+        config = make_forecaster(self.spec.model, self.spec.settings).config()
+        return {"model": self.spec.model, "folds": self.spec.settings.folds, "config": config}
+
+    def inputs(self) -> list[Path]:
+        """Return the maps, the split and the true maps that metrics.json scores against."""
+        r = self.run
+        return [r.ttm, r.split_path, *([r.truth_ttm] if r.has_truth else [])]
+
+    def fingerprint(self) -> str:
+        """Return the fingerprint of settings and inputs."""
+        return fingerprint(self.settings(), *self.inputs())
+
+    def resumable(self) -> bool:
+        """Return whether RUN/forecast/<model>'s checkpoints were made with exactly these
+        settings and inputs, so that a resume continues this forecast (and not another one)."""
+        if not all(p.exists() for p in self.inputs()):
+            return False
+        return _checkpoints_made_with(self.out) == self.fingerprint()
+
+    def execute(self, *, resume: bool, progress: Progress | None) -> dict[str, Any]:
+        """Make the forecast; write RUN/forecast/<model> and return its metrics."""
+        return _run(self, resume=resume, progress=progress)
+
+
+def as_spec(spec: ForecastSpec | str, settings: dict[str, Any]) -> ForecastSpec:
+    """Return ``spec``, or for a forecaster's name its spec with ``settings`` (ForecastSettings'
+    fields: the shorthand ``run_forecast(run, "ha", folds=2)``)."""
+    if isinstance(spec, ForecastSpec):
+        return replace(spec, settings=replace(spec.settings, **settings)) if settings else spec
+    return ForecastSpec(check_model(spec), ForecastSettings(**settings))
+
+
 def run_forecast(
-    run: Path,
-    name: str,
+    run: Path | Run,
+    spec: ForecastSpec | str,
     *,
-    preset: str = "default",
-    m: int = HISTORY_DAYS,
-    folds: int = 3,
     resume: bool = False,
-    epochs: int | None = None,
     progress: Progress | None = None,
+    **settings: Any,
 ) -> dict[str, Any]:
-    """Forecast with model ``name`` on RUN/ttm.npz and write RUN/forecast/<name>; return metrics.
+    """Forecast with ``spec`` (or a forecaster's name and ``settings``, :func:`as_spec`) on
+    RUN/ttm.npz and write RUN/forecast/<name>; return metrics.
 
     The days are split as RUN/split.json says (written by the first stage that asks). When every
     output is written, RUN/forecast/<name>/stage.json records the stage's fingerprint
     (:func:`forecast_done`).
     """
-    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)
-    r = Run(run)
-    out = r.forecast_dir(check_model(name))
+    return _run(ForecastStage.of(run, as_spec(spec, settings)), resume=resume, progress=progress)
+
+
+def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> dict[str, Any]:
+    """Run the forecast ``stage`` (see :func:`run_forecast`)."""
+    r, name, settings = stage.run, stage.spec.model, stage.spec.settings
+    out = stage.out
     maps = TrafficMaps.load(r.ttm)
     split = r.split(len(maps.day), m=settings.m)
     out.mkdir(parents=True, exist_ok=True)
     (out / STAGE).unlink(missing_ok=True)  # a re-run is not done until it has finished
-    fp = stage_fingerprint(r, name, settings)
+    fp = stage.fingerprint()
     _claim_checkpoints(out, fp, resume=resume)
     pred, fold_of, final = _forecast(maps.ttm, split, name, settings, out, resume, progress)
     write_npz(
@@ -104,46 +165,20 @@ def run_forecast(
     r.mark_done(out, fp, model=name)
     for path in _checkpoint_files(out):  # only an unfinished stage resumes from them
         path.unlink()
-    write_table(run)
+    write_table(r.root)
     return metrics
 
 
-def forecast_done(
-    run: Path,
-    name: str,
-    *,
-    preset: str = "default",
-    m: int = HISTORY_DAYS,
-    folds: int = 3,
-    epochs: int | None = None,
-) -> bool:
+def forecast_done(run: Path | Run, spec: ForecastSpec | str, **settings: Any) -> bool:
     """Return whether RUN/forecast/<name> holds a finished forecast with exactly these settings
     and inputs (RUN/ttm.npz, RUN/split.json, the true maps if any): a stage to skip."""
-    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)
-    r = Run(run)
-    out = r.forecast_dir(check_model(name))
-    if not (r.ttm.exists() and r.split_path.exists()):
-        return False
-    return r.stage_done(out, stage_fingerprint(r, name, settings))
+    return is_done(ForecastStage.of(run, as_spec(spec, settings)))
 
 
-def forecast_resumable(
-    run: Path,
-    name: str,
-    *,
-    preset: str = "default",
-    m: int = HISTORY_DAYS,
-    folds: int = 3,
-    epochs: int | None = None,
-) -> bool:
+def forecast_resumable(run: Path | Run, spec: ForecastSpec | str, **settings: Any) -> bool:
     """Return whether RUN/forecast/<name>'s checkpoints were made with exactly these settings
     and inputs, so that a resume continues this forecast (and not another one)."""
-    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)
-    r = Run(run)
-    out = r.forecast_dir(check_model(name))
-    if not (r.ttm.exists() and r.split_path.exists()):
-        return False
-    return _checkpoints_made_with(out) == stage_fingerprint(r, name, settings)
+    return ForecastStage.of(run, as_spec(spec, settings)).resumable()
 
 
 def _checkpoints_made_with(out: Path) -> str | None:
@@ -176,14 +211,6 @@ def _claim_checkpoints(out: Path, fp: str, *, resume: bool) -> None:
         for path in stale:
             path.unlink()
     write_json(out / CHECKPOINTS, {"fingerprint": fp})
-
-
-def stage_fingerprint(r: Run, name: str, settings: ForecastSettings) -> str:
-    """Return the fingerprint of forecast ``name``: the model's settings (incl. preset, seed and
-    m), the folds, the maps, the split and the true maps that metrics.json scores against."""
-    config = make_forecaster(name, settings).config()
-    inputs = [r.ttm, r.split_path, *([r.truth_ttm] if r.has_truth else [])]
-    return fingerprint({"model": name, "folds": settings.folds, "config": config}, *inputs)
 
 
 def _folds(days: tuple[int, ...], k: int) -> list[list[int]]:

@@ -103,6 +103,23 @@ class ForecastSettings:
         return p if self.epochs is None else replace(p, epochs=self.epochs)
 
 
+@dataclass(frozen=True)
+class ForecastSpec:
+    """A forecast to make (``cabbie forecast``'s options for one model): the forecaster and its
+    settings, checked on creation. Its folder is RUN/forecast/<name>."""
+
+    model: str
+    settings: ForecastSettings = field(default_factory=ForecastSettings)
+
+    def __post_init__(self) -> None:
+        check_model(self.model)
+
+    @property
+    def name(self) -> str:
+        """Return the forecast's folder name (the forecaster's)."""
+        return self.model
+
+
 def check_model(name: str) -> str:
     """Return ``name`` if it names a forecaster; else raise ForecastSettingError."""
     if name not in FORECASTER_NAMES:

@@ -38,10 +38,11 @@ from torch.nn import functional
 
 from cabbie.errors import CabbieError
 from cabbie.run import write_npz
+from cabbie.specs import MAXENT
 from cabbie.vin.values import BIG, above_floor
 
-#: The method's name in ROUTERS, results.json and RUN/maxent/<name>.
-METHOD = "maxent-irl"
+#: The method's name in ROUTERS, results.json and RUN/maxent/<name> (``specs.MAXENT``).
+METHOD = MAXENT
 LABEL = "MaxEnt IRL"
 _EPS = 1e-2  # the smallest argument of the inverse softplus (nats)
 

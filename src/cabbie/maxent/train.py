@@ -36,12 +36,14 @@ from torch import nn
 from torch.nn import functional
 
 from cabbie.grid import Grid
-from cabbie.known import SPLITS, Roles, build_known, run_roles
+from cabbie.known import Roles, build_known, run_roles
 from cabbie.maps import TrafficMaps, fill_blanks
 from cabbie.maxent.model import METHOD, MaxEntConfig, MaxEntCost, MaxEntError, load_weights
 from cabbie.maxent.model import save_weights as save_model_weights
 from cabbie.progress import Progress
 from cabbie.run import Run, RunError, fingerprint, read_parquet, safe_name, write_json
+from cabbie.specs import MaxEntSpec
+from cabbie.stages import is_done
 from cabbie.vin.demos import Demonstrations, load_demonstrations
 from cabbie.vin.train import grouped_batches, split_info
 from cabbie.vin.values import (
@@ -121,13 +123,41 @@ def load_data(run: Run, split: str) -> tuple[MaxEntData, Roles]:
 
 
 @dataclass(frozen=True)
-class MaxEntJob:
-    """One training job: settings, the run it reads and the folder it writes."""
+class MaxEntStage:
+    """One MaxEnt IRL training (a ``stages.Stage``): the spec, the settings resolved from it
+    (``cfg``: MaxEntConfig's, or the given base, with the spec's seed and epochs), the run it
+    reads and the folder it writes, RUN/maxent/<name> (the spec's name unless given)."""
 
     run: Run
+    spec: MaxEntSpec
     cfg: MaxEntConfig
-    split: str
     name: str
+    product = WEIGHTS
+
+    @classmethod
+    def of(
+        cls,
+        run: Path | Run,
+        spec: MaxEntSpec,
+        *,
+        name: str | None = None,
+        cfg: MaxEntConfig | None = None,
+    ) -> MaxEntStage:
+        """Return the stage that trains ``spec`` on ``run`` (``cfg``: the other settings)."""
+        base = replace(cfg or MaxEntConfig(), seed=spec.seed)
+        base = base if spec.epochs is None else replace(base, epochs=spec.epochs)
+        r = run if isinstance(run, Run) else Run(run)
+        return cls(run=r, spec=spec, cfg=base, name=name or spec.name)
+
+    @property
+    def label(self) -> str:
+        """Return the stage's name in the pipeline's lines."""
+        return f"train {self.name}"
+
+    @property
+    def split(self) -> str:
+        """Return the split of trips it trains on."""
+        return self.spec.split
 
     @property
     def out(self) -> Path:
@@ -148,37 +178,24 @@ class MaxEntJob:
         """Return the fingerprint of settings and inputs."""
         return fingerprint(self.settings(), *self.inputs())
 
+    def resumable(self) -> bool:
+        """Return False: a MaxEnt fit takes seconds and keeps no checkpoint."""
+        return False
+
+    def execute(self, *, resume: bool, progress: Progress | None) -> dict[str, Any]:
+        """Fit the model (on one torch thread, see :func:`train_maxent`); return its metrics."""
+        with torch_threads(1):
+            return _train(self, progress)
+
 
 def maxent_root(run: Run) -> Path:
     """Return RUN/maxent (one folder per trained MaxEnt IRL model)."""
     return run.root / ROOT
 
 
-def model_name(seed: int) -> str:
-    """Return the model's folder name: maxent-irl, '-s<seed>' past seed 0."""
-    return METHOD if seed == 0 else f"{METHOD}-s{seed}"
-
-
-def make_job(
-    run: Path | Run,
-    *,
-    epochs: int | None = None,
-    seed: int = 0,
-    split: str = "days",
-    name: str | None = None,
-    cfg: MaxEntConfig | None = None,
-) -> MaxEntJob:
-    """Return the job of these settings (MaxEntError for a bad one, see :class:`MaxEntConfig`)."""
-    if split not in SPLITS:
-        raise MaxEntError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
-    if epochs is not None and epochs < 1:
-        raise MaxEntError(f"--epochs {epochs}: need at least 1")
-    if not 0 <= seed < 2**32:  # what numpy's and torch's generators accept
-        raise MaxEntError(f"--seed {seed}: need 0 .. {2**32 - 1}")
-    base = replace(cfg or MaxEntConfig(), seed=seed)
-    base = base if epochs is None else replace(base, epochs=epochs)
-    r = run if isinstance(run, Run) else Run(run)
-    return MaxEntJob(run=r, cfg=base, split=split, name=name or model_name(seed))
+def as_spec(spec: MaxEntSpec | None, fields: dict[str, Any]) -> MaxEntSpec:
+    """Return ``spec`` (default: MaxEntSpec's defaults) with ``fields`` (MaxEntSpec's)."""
+    return replace(spec or MaxEntSpec(), **fields)
 
 
 # --- likelihood, ranking, training -------------------------------------------------------------
@@ -347,23 +364,24 @@ def fit_model(
 
 def train_maxent(
     run: Path | Run,
+    spec: MaxEntSpec | None = None,
     *,
-    epochs: int | None = None,
-    seed: int = 0,
-    split: str = "days",
     name: str | None = None,
     cfg: MaxEntConfig | None = None,
     progress: Progress | None = None,
     threads: int | None = 1,
+    **fields: Any,
 ) -> dict[str, Any]:
-    """Fit the MaxEnt IRL baseline on RUN; write RUN/maxent/<name>/ and return its metrics.
+    """Fit the MaxEnt IRL baseline of ``spec`` (with ``fields``, MaxEntSpec's) on RUN; write
+    RUN/maxent/<name>/ and return its metrics. ``cfg``: the settings a spec does not name.
 
     ``threads``: torch's intra-op threads while training (restored after; None: leave them).
     One by default: a batch's tensors are small, and on a busy two-core machine two threads
     made each soft backup several times slower, not faster.
     """
+    stage = MaxEntStage.of(run, as_spec(spec, fields), name=name, cfg=cfg)
     with torch_threads(threads):
-        return _train(run, epochs, seed, split, name, cfg, progress)
+        return _train(stage, progress)
 
 
 @contextmanager
@@ -380,17 +398,9 @@ def torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def _train(
-    run: Path | Run,
-    epochs: int | None,
-    seed: int,
-    split: str,
-    name: str | None,
-    cfg: MaxEntConfig | None,
-    progress: Progress | None,
-) -> dict[str, Any]:
+def _train(job: MaxEntStage, progress: Progress | None) -> dict[str, Any]:
     """:func:`train_maxent` under its thread setting."""
-    job = make_job(run, epochs=epochs, seed=seed, split=split, name=name, cfg=cfg)
+    split = job.split
     data, roles = load_data(job.run, split)
     if not len(data.demos.of_role("fit")):
         raise RunError(f"{job.run.root}: no training demonstrations in the '{split}' split")
@@ -407,7 +417,7 @@ def _train(
 
 
 def model_metrics(
-    job: MaxEntJob,
+    job: MaxEntStage,
     model: MaxEntCost,
     data: MaxEntData,
     log: list[dict[str, float]],
@@ -439,7 +449,7 @@ def model_metrics(
 
 
 def save_outputs(
-    job: MaxEntJob,
+    job: MaxEntStage,
     model: MaxEntCost,
     data: MaxEntData,
     log: list[dict[str, float]],
@@ -464,13 +474,17 @@ def save_outputs(
     write_json(out / METRICS, metrics)
 
 
-def maxent_done(run: Path | Run, **settings: Any) -> bool:
+def maxent_done(
+    run: Path | Run,
+    spec: MaxEntSpec | None = None,
+    *,
+    name: str | None = None,
+    cfg: MaxEntConfig | None = None,
+    **fields: Any,
+) -> bool:
     """Return whether RUN/maxent/<name> holds a model trained with exactly these settings
-    (those of :func:`train_maxent`, less ``progress``) on the run's current inputs."""
-    job = make_job(run, **settings)
-    if not all(p.exists() for p in job.inputs()):
-        return False
-    return (job.out / WEIGHTS).exists() and job.run.stage_done(job.out, job.fingerprint())
+    (those of :func:`train_maxent`) on the run's current inputs."""
+    return is_done(MaxEntStage.of(run, as_spec(spec, fields), name=name, cfg=cfg))
 
 
 # --- trained models ---------------------------------------------------------------------------

@@ -28,12 +28,9 @@ from cabbie.errors import CabbieError
 from cabbie.grid import DIRECTION_OFFSETS
 from cabbie.known import allowed_moves
 from cabbie.maps import TYPICAL_S
+from cabbie.specs import COST_PLANNERS, PLANNERS
 from cabbie.vin.values import BIG, above_floor, neighbour_values, soft_values
 
-#: The planners a VIN can be built on (``VINConfig.planner``).
-PLANNERS = ("learned", "cost", "soft")
-#: The planners on learned move costs (:class:`CostVIN`): their inputs are times, not rewards.
-COST_PLANNERS = ("cost", "soft")
 #: The soft planner's move cost at the start, in nats per typical move is 1 / SOFT_TEMPERATURE:
 #: how sharply the drivers are assumed to prefer the faster route before training (MaxEnt IRL's
 #: starting temperature too). Its cheapest move costs ln 8 + SOFT_MARGIN nats, which keeps the

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import json
-import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -34,7 +33,7 @@ from torch import nn
 from cabbie.errors import CabbieError
 from cabbie.forecast.store import READ_ERRORS, CheckpointError, load_torch, refused, save_torch
 from cabbie.grid import Grid
-from cabbie.known import CURRENT_MAPS, TRUE_CURRENT_MAPS, VEHICLE_RULE, Roles
+from cabbie.known import VEHICLE_RULE, Roles
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.run import (
@@ -46,11 +45,11 @@ from cabbie.run import (
     read_parquet,
     write_json,
 )
+from cabbie.specs import COST_PLANNERS, TRUE_CURRENT_MAPS, VIN_PRESETS, VINSpec
+from cabbie.stages import is_done
 from cabbie.vin.demos import Demonstrations, load_vin_data
 from cabbie.vin.model import (
     COST_K,
-    COST_PLANNERS,
-    PLANNERS,
     SOFT_Z_DOWN,
     VINConfig,
     gather_logits,
@@ -113,18 +112,32 @@ SOFT_PRESETS = {
 }
 
 
+if not tuple(PRESETS) == tuple(SOFT_PRESETS) == VIN_PRESETS:
+    raise ImportError("vin.train and specs.VIN_PRESETS list other presets")
+
+
 @dataclass(frozen=True)
-class Job:
-    """One training job: what to train on which inputs, and where it goes."""
+class VINStage:
+    """One VIN training (a ``stages.Stage``): the spec, the run it reads and the folder it
+    writes, RUN/vin/<name> (the spec's name unless given), and the settings resolved from the
+    spec (its preset's, the cost planner's grid shape)."""
 
     run: Run
-    kind: str  # "simple" or "double"
-    forecast: str | None  # the predicted map's forecast (DoubleVIN only)
-    split: str
-    cfg: TrainConfig
-    preset: str
+    spec: VINSpec
     name: str
-    score_routes: bool
+    cfg: TrainConfig
+    product = METRICS
+
+    @classmethod
+    def of(cls, run: Path | Run, spec: VINSpec, name: str | None = None) -> VINStage:
+        """Return the stage that trains ``spec`` on ``run``."""
+        the_run = run if isinstance(run, Run) else Run(run)
+        return cls(the_run, spec, name or spec.name, train_config(the_run, spec))
+
+    @property
+    def label(self) -> str:
+        """Return the stage's name in the pipeline's lines."""
+        return f"train {self.name}"
 
     @property
     def out(self) -> Path:
@@ -138,11 +151,11 @@ class Job:
             # Added after models were trained on the last map: theirs stay valid.
             del config["vin"]["current"]
         out: dict[str, Any] = {
-            "kind": self.kind,
-            "forecast": self.forecast,
-            "split": self.split,
+            "kind": self.spec.kind,
+            "forecast": self.spec.forecast,
+            "split": self.spec.split,
             "config": config,
-            "score_routes": self.score_routes,
+            "score_routes": self.spec.score_routes,
         }
         if self.cfg.vin.planner == "soft":
             # The soft cost form's lower bound: soft models trained before it are stale.
@@ -151,12 +164,12 @@ class Job:
 
     def inputs(self) -> list[Path]:
         """Return the run's files the model is made from."""
-        r = self.run
+        r, spec = self.run, self.spec
         paths = [r.demos, r.trips, r.ttm]
-        paths += [r.split_path] if self.split == "days" else [r.moves, r.manifest]
-        if self.forecast is not None and self.split == "days":
-            paths.append(r.forecast_npz(self.forecast))
-        if self.cfg.vin.current in TRUE_CURRENT_MAPS:
+        paths += [r.split_path] if spec.split == "days" else [r.moves, r.manifest]
+        if spec.forecast is not None and spec.split == "days":
+            paths.append(r.forecast_npz(spec.forecast))
+        if spec.current in TRUE_CURRENT_MAPS:
             paths.append(r.truth_ttm)
         return paths
 
@@ -169,71 +182,47 @@ class Job:
             settings["config"] = {k: v for k, v in settings["config"].items() if k != "epochs"}
         return fingerprint(settings, *self.inputs())
 
+    def resumable(self) -> bool:
+        """Return whether RUN/vin/<name> holds a checkpoint this stage can resume from: made
+        with the same settings on the same inputs."""
+        if not all(p.exists() for p in self.inputs()):
+            return False
+        try:
+            return matching_checkpoint(self) is not None
+        except CheckpointError:
+            return False
 
-def make_job(
-    run: Path | Run,
-    kind: str,
-    *,
-    forecast: str = "ha",
-    preset: str = "fast",
-    epochs: int | None = None,
-    name: str | None = None,
-    seed: int = 0,
-    split: str = "days",
-    score_routes: bool = True,
-    planner: str = "learned",
-    current: str = "last",
-) -> Job:
-    """Return the training job of these settings (see :func:`train`)."""
-    if preset not in PRESETS:
-        raise CabbieError(f"--preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    if kind not in ("simple", "double"):
-        raise CabbieError(f"--model {kind!r}: choose 'simple' or 'double'")
-    if planner not in PLANNERS:
-        raise CabbieError(f"--planner {planner!r}: choose one of {', '.join(PLANNERS)}")
-    if epochs is not None and epochs < 0:
-        raise CabbieError(f"--epochs {epochs}: need 0 (the start, untrained) or more")
-    if current not in CURRENT_MAPS:
-        raise CabbieError(f"--current {current!r}: choose one of {', '.join(CURRENT_MAPS)}")
-    if current != "last" and split != "days":
-        raise CabbieError(f"--current {current}: only with --split days")
-    if not 0 <= seed < 2**32:  # what numpy's and torch's generators accept
-        raise CabbieError(f"--seed {seed}: need 0 .. {2**32 - 1}")
-    cfg = replace((SOFT_PRESETS if planner == "soft" else PRESETS)[preset], seed=seed)
-    cfg = cfg if epochs is None else replace(cfg, epochs=epochs)
-    cfg = replace(cfg, vin=replace(cfg.vin, current=current))
-    the_run = run if isinstance(run, Run) else Run(run)
-    if planner in COST_PLANNERS:  # K: at most; the cost planner stops when values converge
-        shape = run_shape(the_run)
-        cfg = replace(cfg, vin=replace(cfg.vin, planner=planner, k=COST_K, shape=shape))
-    return Job(
-        run=the_run,
-        kind=kind,
-        forecast=forecast if kind == "double" else None,
-        split=split,
-        cfg=cfg,
-        preset=preset,
-        name=name or vin_name(kind, forecast, seed, planner, current),
-        score_routes=score_routes,
+    def execute(self, *, resume: bool, progress: Progress | None) -> dict[str, Any]:
+        """Train the VIN; write RUN/vin/<name>/ and return its metrics."""
+        return train_stage(self, resume=resume, progress=progress)
+
+
+def train_config(run: Run, spec: VINSpec) -> TrainConfig:
+    """Return the training settings of ``spec``: its preset's (the soft planner's own), with the
+    spec's seed, epochs and current map; K and the grid's shape for the cost planners."""
+    cfg = replace(
+        (SOFT_PRESETS if spec.planner == "soft" else PRESETS)[spec.preset], seed=spec.seed
     )
+    cfg = cfg if spec.epochs is None else replace(cfg, epochs=spec.epochs)
+    cfg = replace(cfg, vin=replace(cfg.vin, current=spec.current))
+    if spec.planner in COST_PLANNERS:  # K: at most; the cost planner stops when values converge
+        shape = run_shape(run)
+        cfg = replace(cfg, vin=replace(cfg.vin, planner=spec.planner, k=COST_K, shape=shape))
+    return cfg
+
+
+def as_spec(spec: VINSpec | str, fields: dict[str, Any]) -> VINSpec:
+    """Return ``spec``, or for a kind ("simple", "double") the spec of that kind with ``fields``
+    (the shorthand ``train(run, "simple", epochs=2)``)."""
+    if isinstance(spec, VINSpec):
+        return replace(spec, **fields) if fields else spec
+    return VINSpec(kind=spec, **fields)
 
 
 def run_shape(run: Run) -> tuple[int, int]:
     """Return RUN's grid (rows, cols) as its manifest records it."""
     grid = Grid.from_dict(run.read_manifest()["grid"])
     return grid.rows, grid.cols
-
-
-def vin_name(
-    kind: str, forecast: str, seed: int = 0, planner: str = "learned", current: str = "last"
-) -> str:
-    """Return the model's directory name: simple-vin or <forecast>-vin, '-cost' / '-soft' for
-    the planners on learned costs, '-now-<current>' for an information ceiling's current map,
-    '-s<seed>' past seed 0."""
-    base = f"{forecast}-vin" if kind == "double" else "simple-vin"
-    base = base if planner == "learned" else f"{base}-{planner}"
-    base = base if current == "last" else f"{base}-now-{current}"
-    return base if seed == 0 else f"{base}-s{seed}"
 
 
 # --- mini-batches and logits ------------------------------------------------------------------
@@ -363,11 +352,11 @@ class Fit:
     log: list[dict[str, float]] = field(default_factory=list)
 
 
-def start_fit(job: Job, *, resume: bool) -> Fit:
+def start_fit(job: VINStage, *, resume: bool) -> Fit:
     """Return a fresh model and optimiser, or with ``resume`` the checkpoint's state (weights,
     optimiser, random generators, best epoch, log: the run continues exactly as if never
     stopped). RunError if the checkpoint was made with other settings or inputs."""
-    model = make_model(job.kind, job.cfg.vin)
+    model = make_model(job.spec.kind, job.cfg.vin)
     fit = Fit(model, optimiser(model, job.cfg), rng=job_rng(job))
     ck = job.out / CHECKPOINT
     if not (resume and ck.exists()):
@@ -401,19 +390,7 @@ def optimiser(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
     return torch.optim.Adam(groups, lr=cfg.lr)
 
 
-def resumable(run: Path | Run, kind: str, **settings: Any) -> bool:
-    """Return whether RUN/vin/<name> holds a checkpoint these settings (those of :func:`train`)
-    can resume from: made with the same settings on the same inputs."""
-    job = make_job(run, kind, **settings)
-    if not all(p.exists() for p in job.inputs()):
-        return False
-    try:
-        return matching_checkpoint(job) is not None
-    except CheckpointError:
-        return False
-
-
-def matching_checkpoint(job: Job) -> dict[str, Any] | None:
+def matching_checkpoint(job: VINStage) -> dict[str, Any] | None:
     """Return the state in RUN/vin/<name>/checkpoint.pt if it was made with this job's settings
     and inputs; None if there is none or it was made otherwise. CheckpointError if it cannot
     be read safely (the one place that loads a checkpoint and compares its fingerprint)."""
@@ -424,7 +401,7 @@ def matching_checkpoint(job: Job) -> dict[str, Any] | None:
     return state if state["fingerprint"] == job.fingerprint(resume=True) else None
 
 
-def job_rng(job: Job) -> np.random.Generator:
+def job_rng(job: VINStage) -> np.random.Generator:
     """Return the job's generator of mini-batch draws (seeded by the training seed)."""
     return np.random.default_rng(job.cfg.seed)
 
@@ -477,7 +454,7 @@ def save_checkpoint(fit: Fit, epoch: int, path: Path, fp: str) -> None:
 
 
 def fit_epochs(
-    job: Job,
+    job: VINStage,
     fit: Fit,
     rewards: RewardMaps,
     demos: Demonstrations,
@@ -525,11 +502,11 @@ def fit_epochs(
 
 
 def model_metrics(
-    job: Job, model: nn.Module, rewards: RewardMaps, demos: Demonstrations, roles: Roles
+    job: VINStage, model: nn.Module, rewards: RewardMaps, demos: Demonstrations, roles: Roles
 ) -> dict[str, Any]:
     """Return metrics.json's content: accuracy on validation and test, quick route success."""
     routes: dict[str, Any] = {"val_routes": None, "test_routes": None}
-    if job.score_routes:  # a quick check; `cabbie evaluate` scores routes in full
+    if job.spec.score_routes:  # a quick check; `cabbie evaluate` scores routes in full
         maps = TrafficMaps.load(job.run.ttm)
         trips = read_parquet(job.run.trips)
         for role in ("val", "test"):
@@ -537,10 +514,10 @@ def model_metrics(
                 model, rewards, maps, trips, roles.trip, role=role, typical_s=job.cfg.vin.typical_s
             )
     return {
-        "model": job.kind,
-        "forecast": job.forecast,
-        "preset": job.preset,
-        "split": job.split,
+        "model": job.spec.kind,
+        "forecast": job.spec.forecast,
+        "preset": job.spec.preset,
+        "split": job.spec.split,
         "seed": job.cfg.seed,
         "config": asdict(job.cfg),
         "val": accuracy(model, rewards, demos, demos.of_role("val")),
@@ -550,12 +527,14 @@ def model_metrics(
     }
 
 
-def save_outputs(job: Job, fit: Fit, inputs: InputFit, metrics: dict[str, Any]) -> None:
+def save_outputs(job: VINStage, fit: Fit, inputs: InputFit, metrics: dict[str, Any]) -> None:
     """Write model.pt, inputs.npz, config.json, log.csv and metrics.json."""
     out = job.out
     save_torch(out / MODEL, fit.model.state_dict())
     inputs.save(out / INPUTS)
-    config = {"kind": job.kind, "forecast": job.forecast, "split": job.split, **asdict(job.cfg)}
+    spec = job.spec
+    config = {"kind": spec.kind, "forecast": spec.forecast, "split": spec.split, **asdict(job.cfg)}
+    config["spec"] = spec.to_dict()  # read back by model_spec
     if job.cfg.vin.planner == "soft":
         config["soft_z_down"] = SOFT_Z_DOWN  # the cost form it was trained with
     write_json(out / CONFIG, config)
@@ -566,7 +545,7 @@ def save_outputs(job: Job, fit: Fit, inputs: InputFit, metrics: dict[str, Any]) 
     write_json(out / METRICS, metrics)
 
 
-def draw_figure(job: Job, model: nn.Module, rewards: RewardMaps, roles: Roles) -> None:
+def draw_figure(job: VINStage, model: nn.Module, rewards: RewardMaps, roles: Roles) -> None:
     """Fig. 5 for the longest test trip."""
     maps = TrafficMaps.load(job.run.ttm)
     trips = read_parquet(job.run.trips)
@@ -585,44 +564,28 @@ def split_info(roles: Roles) -> dict[str, Any]:
 
 def train(
     run: Path | Run,
-    kind: str,
+    spec: VINSpec | str,
     *,
-    forecast: str = "ha",
-    preset: str = "fast",
-    epochs: int | None = None,
     resume: bool = False,
     progress: Progress | None = None,
     name: str | None = None,
-    seed: int = 0,
-    split: str = "days",
-    score_routes: bool = True,
-    planner: str = "learned",
-    current: str = "last",
+    **fields: Any,
 ) -> dict[str, Any]:
-    """Train a VIN on RUN's demonstrations; write RUN/vin/<name>/ and return its metrics.
-
-    ``forecast`` names the predicted map of a double model (a simple one ignores it);
-    ``planner``: "learned" (the paper's VIN), "cost" or "soft" (``vin.model.CostVIN``);
-    ``current``: the current map it is given (``vin.model.CURRENT_MAPS``; "last" but for
-    information ceilings).
-    """
-    job = make_job(
-        run,
-        kind,
-        forecast=forecast,
-        preset=preset,
-        epochs=epochs,
-        name=name,
-        seed=seed,
-        split=split,
-        score_routes=score_routes,
-        planner=planner,
-        current=current,
+    """Train the VIN of ``spec`` (or of a kind and ``VINSpec`` fields, :func:`as_spec`) on RUN's
+    demonstrations; write RUN/vin/<name>/ (the spec's name unless given) and return its
+    metrics."""
+    return train_stage(
+        VINStage.of(run, as_spec(spec, fields), name), resume=resume, progress=progress
     )
+
+
+def train_stage(job: VINStage, *, resume: bool, progress: Progress | None) -> dict[str, Any]:
+    """Run the training ``job`` (see :func:`train`)."""
+    split = job.spec.split
     job.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(job.cfg.seed)
     rewards, demos, roles, _, inputs = load_vin_data(
-        job.run, job.forecast, split=split, cfg=job.cfg.vin
+        job.run, job.spec.forecast, split=split, cfg=job.cfg.vin
     )
     if not len(demos.of_role("fit")):
         raise RunError(f"{job.run.root}: no training demonstrations in the '{split}' split")
@@ -637,26 +600,46 @@ def train(
     return metrics
 
 
-def train_done(run: Path | Run, kind: str, **settings: Any) -> bool:
-    """Return whether RUN/vin/<name> holds a model trained with exactly these settings (those of
-    :func:`train`, less ``resume`` and ``progress``) on the run's current inputs."""
-    job = make_job(run, kind, **settings)
-    if not all(p.exists() for p in job.inputs()):
-        return False
-    return (job.out / METRICS).exists() and job.run.stage_done(job.out, job.fingerprint())
+def train_done(
+    run: Path | Run, spec: VINSpec | str, *, name: str | None = None, **fields: Any
+) -> bool:
+    """Return whether RUN/vin/<name> holds a model trained with exactly ``spec`` (as
+    :func:`train` takes it) on the run's current inputs."""
+    return is_done(VINStage.of(run, as_spec(spec, fields), name))
+
+
+def resumable(
+    run: Path | Run, spec: VINSpec | str, *, name: str | None = None, **fields: Any
+) -> bool:
+    """Return whether RUN/vin/<name> holds a checkpoint ``spec`` (as :func:`train` takes it)
+    can resume from: made with the same settings on the same inputs."""
+    return VINStage.of(run, as_spec(spec, fields), name).resumable()
 
 
 # --- trained models ---------------------------------------------------------------------------
 
 
 def discover_vins(run: Path | Run) -> dict[str, list[Path]]:
-    """Return RUN/vin/<name>/ model directories by method ('lstm-vin-s2' -> 'lstm-vin')."""
+    """Return RUN/vin/<name>/ model directories by method (its spec's, read from config.json:
+    'lstm-vin-s2' -> 'lstm-vin'); a model given another name than its spec's is a method of
+    its own."""
     r = run if isinstance(run, Run) else Run(run)
     out: dict[str, list[Path]] = {}
     for d in sorted(r.vin_root.glob(f"*/{MODEL}")):
-        method = re.sub(r"-s\d+$", "", d.parent.name)
+        spec = model_spec(d.parent)
+        method = spec.method if d.parent.name == spec.name else d.parent.name
         out.setdefault(method, []).append(d.parent)
     return out
+
+
+def model_spec(model_dir: Path) -> VINSpec:
+    """Return the spec RUN/vin/<name> was trained with (its config.json); ArtifactError naming
+    the file if it is missing or damaged."""
+    config = model_config(model_dir)
+    try:
+        return VINSpec.from_config(config)
+    except (KeyError, TypeError, ValueError, AttributeError, CabbieError) as exc:
+        raise refused(model_dir / CONFIG, exc) from exc
 
 
 def model_config(model_dir: Path) -> dict[str, Any]:
