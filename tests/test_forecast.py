@@ -17,17 +17,18 @@ from typer.testing import CliRunner
 from cabbie.cli import app
 from cabbie.errors import CabbieError
 from cabbie.forecast.data import Scaler
-from cabbie.forecast.job import forecast_done, run_forecast
+from cabbie.forecast.job import ForecastStage, run_forecast
 from cabbie.forecast.metrics import paired, scores
 from cabbie.forecast.models import Baseline, GPForecaster, Hooks
 from cabbie.forecast.neural import NeuralForecaster, masked_rmse
 from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster
-from cabbie.forecast.settings import PRESETS, ForecastSettings, parse_models
+from cabbie.forecast.settings import PRESETS, ForecastSettings, ForecastSpec, parse_models
 from cabbie.forecast.store import CheckpointError
 from cabbie.known import forecast_maps
 from cabbie.run import HISTORY_DAYS, Run, RunError, SplitError, read_split, split_days
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
+from cabbie.stages import is_done
 
 
 def test_split_is_by_whole_days_in_time_order() -> None:
@@ -243,7 +244,7 @@ def test_unknown_names_are_refused_before_any_path_is_built(tmp_path: Path) -> N
     with pytest.raises(CabbieError, match=r"'bogus': choose one of paper, default, fast"):
         run_forecast(run, "lstm", preset="bogus")
     with pytest.raises(CabbieError, match="escaped"):
-        forecast_done(run, "../../escaped")
+        ForecastSpec("../../escaped")
     assert list(tmp_path.rglob("*")) == []
 
 
@@ -360,24 +361,28 @@ def fresh_run(city_run: Path, tmp_path: Path) -> Path:
 
 def test_the_split_comes_from_the_run_and_stages_are_fingerprinted(fresh_run: Path) -> None:
     run = Run(fresh_run)
-    assert not forecast_done(fresh_run, "ha", folds=2)
+
+    def done(model: str, **settings: Any) -> bool:
+        return is_done(ForecastStage.of(run, ForecastSpec(model, ForecastSettings(**settings))))
+
+    assert not done("ha", folds=2)
     run_forecast(fresh_run, "ha", folds=2)
     n_days = len(np.load(run.forecast_npz("ha"))["day"])
     split = read_split(run.split_path)
     assert split == split_days(n_days, m=HISTORY_DAYS)
     assert np.load(run.forecast_npz("ha"))["role"].tolist() == split.roles(n_days)
-    assert forecast_done(fresh_run, "ha", folds=2)
-    assert forecast_done(fresh_run, "ha", folds=2, preset="fast")  # no setting of ha's
-    assert not forecast_done(fresh_run, "ha", folds=3)
-    assert not forecast_done(fresh_run, "yesterday", folds=2)
-    assert not forecast_done(fresh_run, "lstm", folds=2)
+    assert done("ha", folds=2)
+    assert done("ha", folds=2, preset="fast")  # no setting of ha's
+    assert not done("ha", folds=3)
+    assert not done("yesterday", folds=2)
+    assert not done("lstm", folds=2)
     with pytest.raises(RunError, match="another split"):
         run_forecast(fresh_run, "ha", m=3)
     # The stage is done only while its inputs are the ones it was made from.
     z = dict(np.load(run.ttm))
     z["ttm"] = z["ttm"] * np.float32(1.01)
     np.savez_compressed(run.ttm, **z)
-    assert not forecast_done(fresh_run, "ha", folds=2)
+    assert not done("ha", folds=2)
 
 
 def test_cli_refuses_a_crafted_checkpoint_in_one_line(fresh_run: Path) -> None:

@@ -14,7 +14,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
-from cabbie.forecast.job import forecast_resumable, run_forecast
+from cabbie.forecast.job import ForecastStage, run_forecast
+from cabbie.forecast.settings import ForecastSettings, ForecastSpec
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps
@@ -208,10 +209,10 @@ def test_a_forecast_never_resumes_checkpoints_of_other_inputs(tmp_path: Path) ->
     with pytest.raises(CutShortError):
         run_forecast(run, "lstm", progress=stop, **settings)
     assert list((run / "forecast" / "lstm").glob("checkpoint*.pt"))
-    assert forecast_resumable(run, "lstm", **settings)
+    assert ForecastStage.of(run, ForecastSpec("lstm", ForecastSettings(**settings))).resumable()
     maps = TrafficMaps.load(run / "ttm.npz")
     maps.ttm *= 2  # the same shape, other times: what another ingest would leave
     maps.save(run / "ttm.npz")
-    assert not forecast_resumable(run, "lstm", **settings)
+    assert not ForecastStage.of(run, ForecastSpec("lstm", ForecastSettings(**settings))).resumable()
     with pytest.raises(RunError, match="other settings or inputs"):
         run_forecast(run, "lstm", resume=True, **settings)

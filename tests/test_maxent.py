@@ -23,13 +23,14 @@ from cabbie.known import build_known
 from cabbie.maps import TrafficMaps
 from cabbie.maxent.model import MaxEntConfig, MaxEntCost, MaxEntError, load_weights, save_weights
 from cabbie.maxent.train import (
+    MaxEntStage,
     load_model,
-    maxent_done,
     train_maxent,
 )
 from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, Setting, States, maxent_routers
 from cabbie.run import Run
 from cabbie.specs import MaxEntSpec
+from cabbie.stages import is_done
 from cabbie.vin.values import (
     BIG,
     goal_mask,
@@ -278,16 +279,20 @@ def test_plans_always_end_at_the_destination_on_a_connected_map() -> None:
 def test_stage_fingerprint_registry_and_clear_errors(corridor: tuple) -> None:  # type: ignore[type-arg]
     run, _ = corridor
     assert list(ROUTERS)[-2:] == ["maxent-irl", "vin"]
-    assert maxent_done(run, cfg=FAST)
-    assert not maxent_done(run, cfg=FAST, epochs=3)
-    assert not maxent_done(run, cfg=FAST, seed=1)
+
+    def done(spec: MaxEntSpec) -> bool:
+        return is_done(MaxEntStage.of(run, spec, cfg=FAST))
+
+    assert done(MaxEntSpec())
+    assert not done(MaxEntSpec(epochs=3))
+    assert not done(MaxEntSpec(seed=1))
     stage = json.loads((run / "maxent" / "maxent-irl" / "stage.json").read_text())
     assert stage["method"] == "maxent-irl" and stage["split"]["trips"]["test"] > 0
     demos = run / "demos.parquet"
     saved = demos.read_bytes()
     try:
         demos.write_bytes(saved + b"x")  # a changed input
-        assert not maxent_done(run, cfg=FAST)
+        assert not done(MaxEntSpec())
     finally:
         demos.write_bytes(saved)
     with pytest.raises(MaxEntError, match="epochs 0"):

@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 import re
 import shutil
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -21,19 +22,20 @@ from cabbie.maps import TrafficMaps
 from cabbie.run import Run, RunError, read_split
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
+from cabbie.specs import VINSpec
+from cabbie.stages import is_done
 from cabbie.vin.demos import Demonstrations, load_vin_data
 from cabbie.vin.model import VINConfig, action_mask, make_model, value_iteration
 from cabbie.vin.rewards import RewardMaps
 from cabbie.vin.route import plan_routes
 from cabbie.vin.train import (
     CHECKPOINT_KEYS,
+    VINStage,
     accuracy,
     demo_batches,
     load_vin,
     logits_for,
-    resumable,
     train,
-    train_done,
 )
 
 ROWS = COLS = 7
@@ -293,22 +295,27 @@ def test_days_come_from_the_runs_split_not_a_forecast(small_city: Path, tmp_path
 
 
 def test_train_records_a_fingerprint_the_pipeline_can_check(small_city: Path) -> None:
-    kw = {"forecast": "ha", "preset": "demo", "epochs": 1, "name": "fp-check"}
-    assert not train_done(small_city, "simple", **kw)
-    train(small_city, "simple", score_routes=False, **kw)
-    assert train_done(small_city, "simple", score_routes=False, **kw)
-    assert not train_done(small_city, "simple", score_routes=False, **{**kw, "epochs": 2})
-    assert not train_done(small_city, "simple", score_routes=False, seed=1, **kw)
+    spec = VINSpec(kind="simple", preset="demo", epochs=1, score_routes=False)
+
+    def done(spec: VINSpec) -> bool:
+        return is_done(VINStage.of(small_city, spec, "fp-check"))
+
+    assert not done(spec)
+    train(small_city, spec, name="fp-check")
+    assert done(spec)
+    assert not done(replace(spec, score_routes=True))
+    assert not done(replace(spec, epochs=2))
+    assert not done(replace(spec, seed=1))
     stage = json.loads((small_city / "vin" / "fp-check" / "stage.json").read_text())
     assert stage["split"]["kind"] == "days" and stage["split"]["trips"]["test"] > 0
     demos = small_city / "demos.parquet"
     saved = demos.read_bytes()
     try:
         demos.write_bytes(saved + b"x")  # a changed input
-        assert not train_done(small_city, "simple", score_routes=False, **kw)
+        assert not done(spec)
     finally:
         demos.write_bytes(saved)
-    assert train_done(small_city, "simple", score_routes=False, **kw)
+    assert done(spec)
 
 
 # --------------------------------------------------- checkpoints: no code runs, resume is exact
@@ -369,5 +376,6 @@ def test_resuming_with_other_settings_is_refused(small_city: Path) -> None:
     train(small_city, "simple", epochs=1, name="settings", seed=0)
     with pytest.raises(RunError, match="other settings"):
         train(small_city, "simple", epochs=2, resume=True, name="settings", seed=1)
-    assert not resumable(small_city, "simple", epochs=2, name="settings", seed=1)
-    assert resumable(small_city, "simple", epochs=2, name="settings", seed=0)
+    spec = VINSpec(kind="simple", epochs=2)
+    assert not VINStage.of(small_city, replace(spec, seed=1), "settings").resumable()
+    assert VINStage.of(small_city, spec, "settings").resumable()

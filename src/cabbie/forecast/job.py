@@ -43,7 +43,6 @@ from cabbie.run import (
     write_json,
     write_npz,
 )
-from cabbie.stages import is_done
 
 AGAINST = {"vs_gps": "gps", "vs_truth": "truth", "vs_truth_observed": "truth where seen"}
 METRICS = "metrics.json"
@@ -125,7 +124,7 @@ def run_forecast(
 
     The days are split as RUN/split.json says (written by the first stage that asks). When every
     output is written, RUN/forecast/<name>/stage.json records the stage's fingerprint
-    (:func:`forecast_done`).
+    (``stages.is_done(ForecastStage.of(run, spec))``).
     """
     return _run(ForecastStage.of(run, as_spec(spec, settings)), resume=resume, progress=progress)
 
@@ -167,18 +166,6 @@ def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> di
         path.unlink()
     write_table(r.root)
     return metrics
-
-
-def forecast_done(run: Path | Run, spec: ForecastSpec | str, **settings: Any) -> bool:
-    """Return whether RUN/forecast/<name> holds a finished forecast with exactly these settings
-    and inputs (RUN/ttm.npz, RUN/split.json, the true maps if any): a stage to skip."""
-    return is_done(ForecastStage.of(run, as_spec(spec, settings)))
-
-
-def forecast_resumable(run: Path | Run, spec: ForecastSpec | str, **settings: Any) -> bool:
-    """Return whether RUN/forecast/<name>'s checkpoints were made with exactly these settings
-    and inputs, so that a resume continues this forecast (and not another one)."""
-    return ForecastStage.of(run, as_spec(spec, settings)).resumable()
 
 
 def _checkpoints_made_with(out: Path) -> str | None:

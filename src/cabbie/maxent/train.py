@@ -15,7 +15,7 @@ router's ranking (move cost + cost to go, Dijkstra on the learned costs); epoch 
 
 Writes RUN/maxent/<name>/: weights.npz, config.json, log.csv, metrics.json (validation and test
 top-1 / top-2 and log-likelihood) and stage.json (fingerprint of settings and inputs:
-:func:`maxent_done`).
+``stages.is_done(MaxEntStage.of(run, spec))``).
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ from cabbie.maxent.model import save_weights as save_model_weights
 from cabbie.progress import Progress
 from cabbie.run import Run, RunError, fingerprint, read_parquet, safe_name, write_json
 from cabbie.specs import MaxEntSpec
-from cabbie.stages import is_done
 from cabbie.vin.demos import Demonstrations, load_demonstrations
 from cabbie.vin.train import grouped_batches, split_info
 from cabbie.vin.values import (
@@ -472,19 +471,6 @@ def save_outputs(
         w.writeheader()
         w.writerows(log)
     write_json(out / METRICS, metrics)
-
-
-def maxent_done(
-    run: Path | Run,
-    spec: MaxEntSpec | None = None,
-    *,
-    name: str | None = None,
-    cfg: MaxEntConfig | None = None,
-    **fields: Any,
-) -> bool:
-    """Return whether RUN/maxent/<name> holds a model trained with exactly these settings
-    (those of :func:`train_maxent`) on the run's current inputs."""
-    return is_done(MaxEntStage.of(run, as_spec(spec, fields), name=name, cfg=cfg))
 
 
 # --- trained models ---------------------------------------------------------------------------

@@ -19,7 +19,7 @@ LABELS = {
     "last-vin": "Last-map VIN",
     "yesterday-vin": "Yesterday VIN",
 }
-#: The planners on learned costs, by the suffix of their VINs' names (``vin.train.vin_name``).
+#: The planners on learned costs, by the suffix of their VINs' names (``specs.VINSpec.method``).
 PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner"}
 #: The information ceilings' current maps (``vin.model.CURRENT_MAPS``), by their name suffix.
 CURRENT_LABELS = {

@@ -14,7 +14,7 @@ states (``bench/vin.py`` measures this against one VI per state).
 
 Writes RUN/vin/<name>/: model.pt, config.json, log.csv, metrics.json (top-1 / top-2 accuracy on
 validation and test demonstrations; success rate of planned routes on test trips), fig5.png and
-stage.json (the fingerprint of settings and inputs: :func:`train_done`).
+stage.json (the fingerprint of settings and inputs: ``stages.is_done(VINStage.of(run, spec))``).
 """
 
 from __future__ import annotations
@@ -46,7 +46,6 @@ from cabbie.run import (
     write_json,
 )
 from cabbie.specs import COST_PLANNERS, TRUE_CURRENT_MAPS, VIN_PRESETS, VINSpec
-from cabbie.stages import is_done
 from cabbie.vin.demos import Demonstrations, load_vin_data
 from cabbie.vin.model import (
     COST_K,
@@ -598,22 +597,6 @@ def train_stage(job: VINStage, *, resume: bool, progress: Progress | None) -> di
     draw_figure(job, fit.model, rewards, roles)
     job.run.mark_done(job.out, fp, name=job.name, split=split_info(roles))
     return metrics
-
-
-def train_done(
-    run: Path | Run, spec: VINSpec | str, *, name: str | None = None, **fields: Any
-) -> bool:
-    """Return whether RUN/vin/<name> holds a model trained with exactly ``spec`` (as
-    :func:`train` takes it) on the run's current inputs."""
-    return is_done(VINStage.of(run, as_spec(spec, fields), name))
-
-
-def resumable(
-    run: Path | Run, spec: VINSpec | str, *, name: str | None = None, **fields: Any
-) -> bool:
-    """Return whether RUN/vin/<name> holds a checkpoint ``spec`` (as :func:`train` takes it)
-    can resume from: made with the same settings on the same inputs."""
-    return VINStage.of(run, as_spec(spec, fields), name).resumable()
 
 
 # --- trained models ---------------------------------------------------------------------------
