@@ -30,7 +30,8 @@ from cabbie.forecast.job import run_forecast
 from cabbie.grid import direction_of
 from cabbie.known import BLOCKED_MOVES, Known, current_maps
 from cabbie.maps import TYPICAL_S, TrafficMaps
-from cabbie.pipeline import PIPELINES, PipelineConfig, run_pipeline
+from cabbie.pipeline import run_pipeline
+from cabbie.presets import PIPELINES, PipelineConfig
 from cabbie.routing.labels import label
 from cabbie.routing.routers import COMPILED, ROUTERS, Queries, States
 from cabbie.run import Run, RunError
