@@ -15,6 +15,7 @@ import torch
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.errors import CabbieError
 from cabbie.graph import grid_graph, shortest_path
 from cabbie.graph import times_to as graph_times_to
 from cabbie.grid import DIRECTION_STEPS, Grid, direction_of
@@ -22,13 +23,14 @@ from cabbie.known import build_known
 from cabbie.maps import TrafficMaps
 from cabbie.maxent.model import MaxEntConfig, MaxEntCost, MaxEntError, load_weights, save_weights
 from cabbie.maxent.train import (
+    MaxEntStage,
     load_model,
-    make_job,
-    maxent_done,
     train_maxent,
 )
 from cabbie.routing.routers import ROUTERS, MaxEntRouter, Queries, Setting, States, maxent_routers
 from cabbie.run import Run
+from cabbie.specs import MaxEntSpec
+from cabbie.stages import is_done
 from cabbie.vin.values import (
     BIG,
     goal_mask,
@@ -277,22 +279,26 @@ def test_plans_always_end_at_the_destination_on_a_connected_map() -> None:
 def test_stage_fingerprint_registry_and_clear_errors(corridor: tuple) -> None:  # type: ignore[type-arg]
     run, _ = corridor
     assert list(ROUTERS)[-2:] == ["maxent-irl", "vin"]
-    assert maxent_done(run, cfg=FAST)
-    assert not maxent_done(run, cfg=FAST, epochs=3)
-    assert not maxent_done(run, cfg=FAST, seed=1)
+
+    def done(spec: MaxEntSpec) -> bool:
+        return is_done(MaxEntStage.of(run, spec, cfg=FAST))
+
+    assert done(MaxEntSpec())
+    assert not done(MaxEntSpec(epochs=3))
+    assert not done(MaxEntSpec(seed=1))
     stage = json.loads((run / "maxent" / "maxent-irl" / "stage.json").read_text())
     assert stage["method"] == "maxent-irl" and stage["split"]["trips"]["test"] > 0
     demos = run / "demos.parquet"
     saved = demos.read_bytes()
     try:
         demos.write_bytes(saved + b"x")  # a changed input
-        assert not maxent_done(run, cfg=FAST)
+        assert not done(MaxEntSpec())
     finally:
         demos.write_bytes(saved)
     with pytest.raises(MaxEntError, match="epochs 0"):
         MaxEntConfig(epochs=0)
-    with pytest.raises(MaxEntError, match="split"):
-        make_job(Run(run), split="taxis")
+    with pytest.raises(CabbieError, match="--split 'taxis'"):
+        MaxEntSpec(split="taxis")
     res = CliRunner().invoke(app, ["maxent", "--run", str(run), "--epochs", "0"])
     assert res.exit_code == 2 and "error:" in res.output and "epochs 0" in res.output
 
