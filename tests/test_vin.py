@@ -382,7 +382,6 @@ def test_resuming_with_other_settings_is_refused(small_city: Path) -> None:
     assert VINStage.of(small_city, spec, "settings").resumable()
 
 
-
 def test_a_model_is_loaded_with_the_input_transform_it_was_trained_on(
     small_city: Path, tmp_path: Path
 ) -> None:
