@@ -171,8 +171,14 @@ def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
 
     monkeypatch.setattr(Service, "route", route)
     # What each router declares (``Router.plans``), never a list of classes: the numba searches
-    # plan inline; MaxEnt IRL (its costs come from a torch model) and the VINs on a thread.
-    assert served.inline == {"dijkstra", "dijkstra-true-map", "dijkstra-true-last", "td-oracle"}
+    # (MaxEnt IRL's on the costs the service made at load) plan inline; the VINs on a thread.
+    assert served.inline == {
+        "dijkstra",
+        "dijkstra-true-map",
+        "dijkstra-true-last",
+        "td-oracle",
+        "maxent-irl",
+    }
     asked = [
         ("dijkstra", []),
         ("dijkstra", ["td-oracle"]),
@@ -183,7 +189,7 @@ def test_fast_methods_plan_on_the_event_loop_and_vins_on_worker_threads(
     for method, compare in asked:
         res = client.post("/route", json=body(served, method=method, compare=compare))
         assert res.status_code == 200, res.text
-    assert on_loop == [True, True, False, False, False]
+    assert on_loop == [True, True, True, False, False]
 
 
 def test_default_method_is_the_best_fair_method_of_the_report(

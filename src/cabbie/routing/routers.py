@@ -312,7 +312,9 @@ class MaxEntRouter:
     model: nn.Module
     method: str = MAXENT
     uses_truth: bool = False
-    plans: str = TORCH  # the costs of a day's maps come from a torch model
+    #: A compiled search on costs a torch model makes once per day of a ``Known`` (memo); the
+    #: service makes them all when it loads, so its requests plan in compiled code only.
+    plans: str = COMPILED
 
     def costs(self, known: Known, days: np.ndarray) -> np.ndarray:
         """Return the learned costs [day, slot, 8, R, C] of ``known``'s current maps of

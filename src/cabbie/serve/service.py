@@ -643,7 +643,9 @@ def _roads(run: Run, grid: Grid) -> dict[str, list[list[bool]]] | None:
 
 
 def _warm(service: Service) -> None:
-    """Plan one short route with every router (compiles numba code on the first run)."""
+    """Plan one short route with every router (compiles numba code on the first run), and one
+    on every day with the compiled ones: what they derive from a day's maps (MaxEnt IRL's costs)
+    is made now, so that no request planned on the event loop waits for it."""
     cells = np.flatnonzero(service.usable.ravel())
     if len(cells) < 2:
         raise RunError(f"{service.run.root}: fewer than two driven cells; nothing to route")
@@ -652,6 +654,13 @@ def _warm(service: Service) -> None:
     q = Queries(cells[:1], cells[-1:], one, one, np.array([t0]))
     for r in service.routers.values():
         service._timing(r.plan(q, service.known), q)
+    days = np.arange(len(service.maps.day))
+    every = Queries(
+        np.full(len(days), cells[0]), np.full(len(days), cells[-1]), days, days * 0, days * 0 + t0
+    )
+    for r in service.routers.values():
+        if r.plans == COMPILED:
+            r.plan(every, service.known)
 
 
 __all__ = ["Batch", "FieldError", "Service", "load_service"]
