@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 from typing import Protocol
 
 import numpy as np
@@ -317,13 +316,16 @@ class MaxEntRouter:
     plans: str = COMPILED
 
     def costs(self, known: Known, days: np.ndarray) -> np.ndarray:
-        """Return the learned costs [day, slot, 8, R, C] of ``known``'s current maps of
-        ``days`` (each made once per ``Known``; inf elsewhere and where there is no move)."""
-        out = np.full(known.current.shape, np.inf)
+        """Return the learned costs [day, slot, 8, R, C] of ``known``'s current maps, those of
+        ``days`` made (each once per ``Known``; inf where not made yet and where there is no
+        move). One array per ``Known``, filled day by day: a request costs no copy of it."""
+        out, made = known.memo(
+            ("maxent", self.name), lambda: (np.full(known.current.shape, np.inf), set())
+        )
         for d in np.unique(days).tolist():
-            out[d] = known.memo(
-                ("maxent", self.name, d), partial(maxent_costs, self.model, known, d)
-            )
+            if d not in made:  # two threads may both make a day: the same costs, no harm
+                out[d] = maxent_costs(self.model, known, d)
+                made.add(d)
         return out
 
     def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
