@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -75,6 +75,19 @@ class BatchResult:
     n_trips: int
     stats: Counter[str]
 
+    def from_trip(self, first_trip: int) -> BatchResult:
+        """Return this result with its trip ids (numbered from 0 in the batch) from
+        ``first_trip``: batches are processed side by side, each numbering its own trips, and
+        take their place in the run's numbering in stream order."""
+        if not first_trip:
+            return self
+        return replace(
+            self,
+            points=shift_trips(self.points, first_trip),
+            trips=shift_trips(self.trips, first_trip),
+            moves=shift_trips(self.moves, first_trip),
+        )
+
     def tables(self) -> dict[str, pa.Table]:
         """Return the tables by artifact: points, rejects, trips, moves."""
         return {
@@ -83,6 +96,17 @@ class BatchResult:
             "trips": self.trips,
             "moves": self.moves,
         }
+
+
+def shift_trips(table: pa.Table, first_trip: int) -> pa.Table:
+    """Return ``table`` with its trip ids (numbered from 0 in their part) from ``first_trip``
+    (NULL, a fix in no trip, stays NULL)."""
+    i = table.schema.get_field_index("trip_id")
+    if not first_trip or i < 0:
+        return table
+    col = table.column(i)
+    shifted = pc.add(col, pa.scalar(first_trip, col.type))
+    return table.set_column(i, table.schema.field(i), shifted)
 
 
 @dataclass

@@ -21,8 +21,9 @@ from __future__ import annotations
 import contextlib
 import json
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +38,13 @@ from cabbie import __version__
 from cabbie.db import connect
 from cabbie.grid import Grid, parse_size
 from cabbie.ingest import schema
-from cabbie.ingest.batch import Counts, add_window_codes, process_vehicles, whole_vehicles
+from cabbie.ingest.batch import (
+    BatchResult,
+    Counts,
+    add_window_codes,
+    process_vehicles,
+    whole_vehicles,
+)
 from cabbie.ingest.byvehicle import (
     VehicleStream,
     row_rejects_table,
@@ -179,6 +186,9 @@ def stage_artifacts(run: Run) -> dict[str, tuple[Path, ...]]:
 #: Batches of the by-vehicle path: smaller than DuckDB's, since fresh memory is what costs on
 #: this machine (a quarter of the rows per batch: 15% faster, 150 MB less peak memory).
 BY_VEHICLE_BATCH_ROWS = 250_000
+#: Batches processed side by side (numpy and Arrow release the GIL in their array work), in
+#: threads beside DuckDB's fetches and the sinks' writes; written in stream order.
+PROCESS_THREADS = 2
 
 #: The rejects' text columns, built as dictionary arrays (:func:`tables.coded`).
 REJECTS_CODED = ("source", "vehicle_id", "reason")
@@ -432,29 +442,54 @@ class CleanStage:
                 )
                 for name, (path, sch) in outputs.items()
             }
+            workers = stack.enter_context(ThreadPoolExecutor(max_workers=PROCESS_THREADS))
+            pending: deque[tuple[pa.Table | None, pa.Table, Future[BatchResult]]] = deque()
             next_trip = 0
             for sql_rejects, batch in batches:
-                with self.clock("process"):
-                    result = process_vehicles(
-                        batch, self.src, self.grid, self.cfg, files, next_trip
+                job = workers.submit(
+                    process_vehicles, batch, self.src, self.grid, self.cfg, files, 0
+                )
+                pending.append((sql_rejects, batch, job))
+                while len(pending) > PROCESS_THREADS or (pending and pending[0][2].done()):
+                    next_trip = self._write_batch(
+                        *pending.popleft(), sinks, next_trip, total, final_rejects
                     )
-                next_trip += result.n_trips
-                rejects = [r for r in (sql_rejects, result.rejects) if r is not None]
-                with self.clock("write_wait"):
-                    for r in rejects:
-                        sinks["rejects"].write(r)
-                    for name, table in result.tables().items():
-                        if name != "rejects":
-                            sinks[name].write(table)
-                self.counts.rows_in += len(batch) + (len(sql_rejects) if sql_rejects else 0)
-                self.counts.add(result)
-                if final_rejects:
-                    for r in rejects:
-                        self.counts.rejected.update(reason_counts(r))
-                if self.progress:
-                    self.progress("rows", self.counts.rows_in, total())
+            while pending:
+                next_trip = self._write_batch(
+                    *pending.popleft(), sinks, next_trip, total, final_rejects
+                )
             self.clock.start("write_wait")  # the sinks finish their writes on leaving
         self.clock.stop()
+
+    def _write_batch(
+        self,
+        sql_rejects: pa.Table | None,
+        batch: pa.Table,
+        job: Future[BatchResult],
+        sinks: dict[str, ParquetSink],
+        next_trip: int,
+        total: Callable[[], int],
+        final_rejects: bool,
+    ) -> int:
+        """Write one processed batch (its trips numbered from ``next_trip``), count it, and
+        return the next batch's first trip id. Batches are written in stream order."""
+        with self.clock("process"):  # waiting for the batch's worker
+            result = job.result().from_trip(next_trip)
+        rejects = [r for r in (sql_rejects, result.rejects) if r is not None]
+        with self.clock("write_wait"):
+            for r in rejects:
+                sinks["rejects"].write(r)
+            for name, table in result.tables().items():
+                if name != "rejects":
+                    sinks[name].write(table)
+        self.counts.rows_in += len(batch) + (len(sql_rejects) if sql_rejects else 0)
+        self.counts.add(result)
+        if final_rejects:
+            for r in rejects:
+                self.counts.rejected.update(reason_counts(r))
+        if self.progress:
+            self.progress("rows", self.counts.rows_in, total())
+        return next_trip + result.n_trips
 
     def _batches(self) -> Iterator[pa.Table]:
         """Yield the sorted rows in batches of whole vehicles, timing the sort and the fetches."""

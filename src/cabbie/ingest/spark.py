@@ -62,7 +62,7 @@ from cabbie.errors import CabbieError
 from cabbie.grid import Grid
 from cabbie.ingest import schema
 from cabbie.ingest.archives import stored
-from cabbie.ingest.batch import whole_vehicles
+from cabbie.ingest.batch import shift_trips, whole_vehicles
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.demos import write_demos
 from cabbie.ingest.job import (
@@ -442,7 +442,7 @@ class SparkIngest:
                     first_trip = 0
                     for p in parts:
                         for table in _part_tables(Path(p["dir"]) / f"{name}.parquet"):
-                            sink.write(_shift_trips(table, first_trip))
+                            sink.write(shift_trips(table, first_trip))
                         first_trip += p["trips"]
                         if name == "points" and self.progress:
                             done += p["rows_in"]
@@ -543,15 +543,6 @@ def _part_tables(path: Path) -> Iterator[pa.Table]:
     f = pq.ParquetFile(path)
     for i in range(f.num_row_groups):
         yield f.read_row_group(i)
-
-
-def _shift_trips(table: pa.Table, first_trip: int) -> pa.Table:
-    """Return ``table`` with its trip ids (numbered from 0 in their part) from ``first_trip``."""
-    i = table.schema.get_field_index("trip_id")
-    if not first_trip or i < 0:
-        return table
-    shifted = pa.compute.add(table.column(i), pa.scalar(first_trip, pa.int64()))
-    return table.set_column(i, "trip_id", shifted)
 
 
 def _read_json(path: Path) -> dict[str, Any]:
