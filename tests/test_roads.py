@@ -26,6 +26,7 @@ from cabbie.roads.job import thin
 from cabbie.roads.matching import MATCHED, OFF_NETWORK, TOO_SPARSE, MatchConfig, Matcher
 from cabbie.roads.network import NetworkError, largest_component, read_network, write_network
 from cabbie.roads.readers import parse_maxspeed, read_any, read_beijing, read_osm
+from roadcity import tiny_sumo
 
 M_PER_DEG = 6_371_000.0 * math.pi / 180.0
 LON0, LAT0, STEP = 116.30, 39.90, 0.004  # a street grid of ~340 m x 445 m blocks
@@ -242,25 +243,6 @@ def test_edge_maps_scale_a_partly_driven_edge_and_skip_short_pieces() -> None:
     assert demos["slot"].to_pylist() == [0, 0, 0]
 
 
-def _tiny(**kw: object) -> object:
-    from cabbie.simulate.sumo.config import SumoConfig
-
-    settings: dict[str, object] = {
-        "days": 2,
-        "spider_arms": 6,
-        "spider_rings": 3,
-        "spider_spacing_m": 500.0,
-        "bbox": "116.36,39.895,116.40,39.925",
-        "grid_size": (8, 8),
-        "hours": (8.0, 9.0),
-        "warmup_s": 600.0,
-        "background_per_day": 1500,
-        "fares_per_day": 150,
-        "incidents_per_day": 1.0,
-    }
-    return SumoConfig(**{**settings, **kw})  # type: ignore[arg-type]
-
-
 @pytest.mark.slow
 def test_a_sumo_city_is_matched_onto_its_own_net_against_sumos_routes(tmp_path: Path) -> None:
     pytest.importorskip("libsumo")
@@ -268,7 +250,7 @@ def test_a_sumo_city_is_matched_onto_its_own_net_against_sumos_routes(tmp_path: 
     from cabbie.simulate.sumo import scenario
 
     run = tmp_path / "run"
-    scenario.simulate_sumo(_tiny(), run, say=lambda m: None)  # type: ignore[arg-type]
+    scenario.simulate_sumo(tiny_sumo(), run, say=lambda m: None)  # type: ignore[arg-type]
     edges = pq.read_table(run / "roads" / "edges.parquet")
     routes = pq.read_table(run / "truth" / "routes.parquet")
     assert routes.num_rows > 100 and set(routes.column("edges")[0].as_py()) <= set(
@@ -312,7 +294,7 @@ def test_a_match_cut_short_resumes_and_a_far_network_is_refused(tmp_path: Path) 
     from cabbie.simulate.sumo import scenario
 
     run = tmp_path / "run"
-    scenario.simulate_sumo(_tiny(days=1), run, say=lambda m: None)  # type: ignore[arg-type]
+    scenario.simulate_sumo(tiny_sumo(days=1), run, say=lambda m: None)  # type: ignore[arg-type]
     real = Matcher.match_trips
     calls: list[int] = []
 

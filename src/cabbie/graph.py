@@ -4,7 +4,10 @@ rankings and route timing, one kernel each.
 Every router, the scoring, the service, the closed loop and the city report route on a
 :class:`Graph`. The grid is one instance (:func:`grid_graph`: a node per cell, an edge per move,
 edge id ``direction * cells + node``, so a map ``[..., 8, R, C]`` is already its edge costs
-once flattened); a road network (junctions and road segments) is another (:func:`from_edges`).
+once flattened); a road network (junctions and road segments) is another (:func:`from_edges`),
+and its line graph (:func:`line_graph`: a node per road edge, an edge per turn ``e -> e'``
+costed by the time of ``e'``) is what the routers plan on for roads: a route is then the road
+edges driven, and a decision is the next edge, as in the edge-level demonstrations.
 
 Costs are arrays whose last axes are the graph's ``edge_shape`` (``[8, R, C]`` on the grid,
 ``[E]`` on roads), usually per (day, slot): ``costs[day, slot, *edge_shape]``. An entry that is
@@ -46,6 +49,9 @@ class Graph:
     dst: IntArray  # [E]
     actions: IntArray  # [N, A]
     edge_shape: tuple[int, ...]  # the trailing axes of a cost array
+    #: Where each edge reads its cost (None: cost ``e`` is edge ``e``'s). A line graph's turn
+    #: ``e -> e'`` costs what road edge ``e'`` costs: its cost arrays are per road edge.
+    cost_of: IntArray | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -57,7 +63,12 @@ class Graph:
 
     def flat(self, costs: np.ndarray) -> np.ndarray:
         """Return ``costs[..., *edge_shape]`` as ``[..., E]`` (a view where it can be); costs
-        already ``[..., E]`` come back as they are."""
+        already ``[..., E]`` come back as they are. With ``cost_of`` the costs are read
+        through it (a copy)."""
+        if self.cost_of is not None:
+            if costs.shape[-1:] != self.edge_shape:
+                raise ValueError(f"costs of shape {costs.shape} do not end in {self.edge_shape}")
+            return np.take(costs, self.cost_of, axis=-1)
         lead = costs.shape[: costs.ndim - len(self.edge_shape)]
         if costs.shape[len(lead) :] == self.edge_shape:
             return costs.reshape(*lead, self.n_edges)
@@ -93,6 +104,28 @@ def from_edges(src: npt.ArrayLike, dst: npt.ArrayLike, n_nodes: int) -> Graph:
     rank = np.arange(len(s)) - np.repeat(np.cumsum(degree) - degree, degree)
     actions[s[order], rank] = order
     return Graph(s, d, actions, (len(s),))
+
+
+def line_graph(u: npt.ArrayLike, v: npt.ArrayLike, *, uturns: bool = True) -> Graph:
+    """Return the line graph of the road edges ``u[e] -> v[e]``: node ``e`` is "at the end of
+    road edge ``e``", edge ``t`` the turn from ``src[t]`` onto ``dst[t]`` (every edge leaving
+    the junction ``v[src[t]]``; the U-turn back onto the reverse edge only with ``uturns``),
+    costed by the cost of road edge ``dst[t]`` (``cost_of``): cost arrays are ``[..., E]``.
+    Turns are numbered by their edge in, then their edge out."""
+    a, b = np.asarray(u, dtype=np.int64), np.asarray(v, dtype=np.int64)
+    n = len(a)
+    order = np.argsort(a, kind="stable")  # out-edges grouped by their start junction
+    n_junctions = int(max(a.max(initial=-1), b.max(initial=-1))) + 1
+    start = np.searchsorted(a[order], np.arange(n_junctions + 1))
+    deg = np.diff(start)[b]  # per edge in, how many edges leave its end junction
+    src = np.repeat(np.arange(n), deg)
+    pos = np.arange(len(src)) - np.repeat(np.cumsum(deg) - deg, deg)
+    dst = order[start[b][src] + pos]
+    if not uturns:
+        keep = ~((a[dst] == b[src]) & (b[dst] == a[src]))
+        src, dst = src[keep], dst[keep]
+    g = from_edges(src, dst, n)
+    return Graph(g.src, g.dst, g.actions, (n,), cost_of=g.dst)
 
 
 @lru_cache(maxsize=16)
@@ -156,7 +189,7 @@ def rank_actions(
         sel = np.flatnonzero(key == grp)
         cost = flat[day[sel[0]], slot[sel[0]]]
         dests, inv = np.unique(dest[sel], return_inverse=True)
-        to = times_to(g, cost, dests)
+        to = times_to(g, costs[day[sel[0]], slot[sel[0]]], dests)
         e = g.actions[node[sel]]  # [m, A]
         has = e >= 0
         e0 = np.where(has, e, 0)

@@ -13,6 +13,13 @@ s - 1 (the last complete one). ``vehicles``: taxis are split by a stable hash of
 every day is a fitting day, the current map is the slot's own map made from the fit taxis'
 moves only, and the one "forecast" is the mean over days of those maps (a historical prior).
 
+Two networks (``network``). ``grid``: a node per cell, maps [day, slot, 8, R, C]. ``roads``: the
+run's road network (RUN/roads) as its line graph (``graph.line_graph``: a node per road edge, a
+graph edge per turn, costed by the time of the edge turned onto), maps [day, slot, edge] from
+RUN/roads/etm.npz (the ttm.npz axes), forecasts from RUN/roads/forecast/<model>/forecast.npz
+(the grid forecast's arrays), blanks filled by ``maps.fill_edge_blanks``; a route is the road
+edges driven, a decision the next edge. Roads take the split of days only.
+
 Neither the truth nor the maps of the slot being driven are in a ``Known``: routers that read
 them (the oracle, the true-map Dijkstras, the information ceilings) load them themselves and say
 so (``Router.uses_truth``).
@@ -24,6 +31,7 @@ import warnings
 import zlib
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import numpy as np
@@ -31,13 +39,15 @@ import pyarrow as pa
 
 from cabbie.db import connect
 from cabbie.errors import CabbieError
-from cabbie.graph import Graph, grid_graph
+from cabbie.graph import Graph, grid_graph, line_graph
 from cabbie.grid import DIRECTION_OFFSETS, Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.ttm import build_ttm
-from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks
+from cabbie.maps import TYPICAL_S, TrafficMaps, fill_blanks, fill_edge_blanks
+from cabbie.roads.edgemaps import EdgeMaps
+from cabbie.roads.network import RoadNetwork, read_network
 from cabbie.run import Run, RunError, damaged, read_npz, read_parquet, read_split
-from cabbie.specs import CURRENT_MAPS, SPLITS, TRUE_CURRENT_MAPS
+from cabbie.specs import CURRENT_MAPS, NETWORKS, SPLITS, TRUE_CURRENT_MAPS
 
 HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
 VEHICLE_RULE = "crc32(vehicle_id) % 5: 0 test, 1 val, else fit"
@@ -73,13 +83,17 @@ class Known:
     slot_start: np.ndarray  # seconds after local midnight of each slot's start
     slot_s: float
     tz: str
-    current_raw: np.ndarray  # [day, slot, 8, R, C] seconds known when the slot begins (NaN: none)
-    current: np.ndarray  # the same, filled (``maps.fill_blanks``; inf: no move)
-    allowed: np.ndarray  # [8, R, C] the usable moves (between cells some driver went to)
+    current_raw: np.ndarray  # [day, slot, *edges] seconds known when the slot begins (NaN: none)
+    current: np.ndarray  # the same, filled (``filled``; inf: no move)
+    allowed: np.ndarray  # [*edges] the usable moves (grid: between cells some driver went to)
     fit_days: np.ndarray  # the days fitting statistics come from
     forecasts: dict[str, np.ndarray] = field(default_factory=dict)  # raw, by forecaster
     #: Forecasters whose output exists but a router may not read (with the reason).
     refused: dict[str, str] = field(default_factory=dict)
+    #: "grid" (edges are moves [8, R, C]) or "roads" (edges are road edges [E]; ``graph`` is
+    #: the road network's line graph, ``roads`` the network).
+    network: str = "grid"
+    roads: RoadNetwork | None = None
     #: What routers derive from this knowledge (their inputs, filled forecasts), made once:
     #: lives and dies with it, never copied into another Known.
     _memo: dict[Hashable, Any] = field(default_factory=dict, init=False, repr=False)
@@ -108,11 +122,19 @@ class Known:
         return cast(T, self._memo[key])
 
     def filled(self, maps: np.ndarray) -> np.ndarray:
-        """Return ``maps`` filled the one way every router and score sees (``fill_blanks``)."""
+        """Return ``maps`` filled the one way every router and score sees (``fill_blanks``;
+        on roads ``fill_edge_blanks``)."""
+        if self.roads is not None:
+            return fill_edge_blanks(maps, self.fit_days, self.roads.free_time)
         return fill_blanks(maps, self.fit_days, self.allowed)
 
+    @property
+    def n_edges(self) -> int:
+        """Return how many entries a map of one slot has (moves or road edges)."""
+        return int(np.prod(self.current.shape[2:]))
+
     def with_current(self, day: int, slot: int, current: np.ndarray) -> Known:
-        """Return this knowledge with ``current`` [8, R, C] (seconds, NaN: none) as day
+        """Return this knowledge with ``current`` [*edges] (seconds, NaN: none) as day
         ``day``'s current map from slot ``slot`` on (the closed loop's own measurements)."""
         raw = self.current_raw.copy()
         raw[day, slot:] = current[None]
@@ -195,11 +217,17 @@ def fit_vehicle_maps(run: Run, fit_trips: np.ndarray, maps: TrafficMaps) -> np.n
     return sub.on_days(maps.day)
 
 
-def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
-    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split and
-    forecast the training days (out of sample)."""
-    path = run.forecast_npz(forecast)
-    made_by = f"cabbie forecast --run {run.root} --model {forecast}"
+def forecast_maps(
+    run: Run, forecast: str, fit_days: np.ndarray, *, path: Path | None = None
+) -> np.ndarray:
+    """Return RUN/forecast/<forecast>'s predicted maps (or those of ``path``: an edge
+    forecast); it must be made on the run's split and forecast the training days (out of
+    sample)."""
+    roads = path is not None
+    path = path or run.forecast_npz(forecast)
+    made_by = f"cabbie forecast --run {run.root} --model {forecast}" + (
+        " --network roads" if roads else ""
+    )
     z = read_npz(path, ("pred", "role", "fold"), made_by=made_by)
     pred, role = z["pred"], z["role"].astype(str)
     if not np.array_equal(np.flatnonzero(role == "fit"), fit_days):
@@ -216,9 +244,16 @@ def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
 DEMO_COLUMNS = ["trip_id", "day", "slot", "row", "col", "dest_row", "dest_col", "action"]
 
 
-def build_known(run: Run, split: str = "days", *, maps: TrafficMaps | None = None) -> Known:
-    """Return what RUN's trips may know at departure under ``split`` (see the module doc)."""
+def build_known(
+    run: Run, split: str = "days", *, maps: TrafficMaps | None = None, network: str = "grid"
+) -> Known:
+    """Return what RUN's trips may know at departure under ``split`` on ``network`` (see the
+    module doc)."""
+    if network not in NETWORKS:
+        raise CabbieError(f"--network {network!r}: choose one of {', '.join(NETWORKS)}")
     maps = maps or TrafficMaps.load(run.ttm)
+    if network == "roads":
+        return build_road_known(run, split, maps)
     trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
     roles = run_roles(run, maps, trips, split)
     allowed = allowed_moves(passable_cells(read_parquet(run.demos, DEMO_COLUMNS), maps))
@@ -254,4 +289,88 @@ def build_known(run: Run, split: str = "days", *, maps: TrafficMaps | None = Non
         fit_days=roles.fit_days,
         forecasts=forecasts,
         refused=refused,
+    )
+
+
+#: What makes RUN/roads: the network, then the matching (edge maps, edge demonstrations).
+ROADS_MADE_BY = "cabbie roads --run RUN --net PATH, then cabbie match --run RUN"
+
+
+def road_network(run: Run) -> RoadNetwork:
+    """Return RUN's road network (RunError naming the commands if it has none)."""
+    if not run.road_edges.exists() or not run.road_nodes.exists():
+        raise RunError(f"{run.root} has no road network (RUN/roads): run `{ROADS_MADE_BY}`")
+    return read_network(run.road_nodes, run.road_edges)
+
+
+def road_maps(run: Run, net: RoadNetwork) -> EdgeMaps:
+    """Return RUN's GPS edge maps, checked against its network and ttm.npz's axes."""
+    if not run.etm.exists():
+        raise RunError(f"{run.root} has no edge maps ({run.etm}): run `cabbie match --run RUN`")
+    etm = EdgeMaps.load(run.etm)
+    if etm.etm.shape[-1] != net.n_edges or not np.array_equal(etm.edge_id, net.edge_id):
+        why = ValueError(f"{etm.etm.shape[-1]} edges, the network has {net.n_edges}")
+        raise damaged(run.etm, why, f"cabbie match --run {run.root}")
+    return etm
+
+
+def road_truth(run: Run, gps: EdgeMaps) -> np.ndarray | None:
+    """Return RUN/truth/etm.npz on the GPS edge maps' days and edges (NaN: no true entry), or
+    None without it."""
+    if not run.truth_etm.exists():
+        return None
+    truth = EdgeMaps.load(run.truth_etm)
+    out = np.full(gps.etm.shape, np.nan)
+    days = {d: i for i, d in enumerate(truth.day.tolist())}
+    edges = {e: i for i, e in enumerate(truth.edge_id.tolist())}
+    col = np.array([edges.get(e, -1) for e in gps.edge_id.tolist()], dtype=np.int64)
+    for i, d in enumerate(gps.day.tolist()):
+        if d in days:
+            row = truth.etm[days[d]].astype(np.float64)[:, np.maximum(col, 0)]
+            out[i] = np.where(col[None] >= 0, row, np.nan)
+    return out
+
+
+def build_road_known(run: Run, split: str, maps: TrafficMaps) -> Known:
+    """Return what RUN's trips may know at departure on its road network: the last complete
+    slot's GPS edge map as the current map, the edge forecasts of RUN/roads/forecast."""
+    if split != "days":
+        raise CabbieError(f"--split {split!r}: routers on roads take the split of days only")
+    net = road_network(run)
+    etm = road_maps(run, net)
+    if etm.etm.shape[:2] != maps.ttm.shape[:2]:
+        why = ValueError(f"[day, slot] {etm.etm.shape[:2]}, ttm.npz's {maps.ttm.shape[:2]}")
+        raise damaged(run.etm, why, f"cabbie match --run {run.root}")
+    trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
+    roles = run_roles(run, maps, trips, split)
+    raw = np.full(etm.etm.shape, np.nan)
+    raw[:, 1:] = etm.etm[:, :-1]
+    forecasts, refused = {}, {}
+    for path in sorted(run.road_forecast_root.glob("*/forecast.npz")):
+        name = path.parent.name
+        try:
+            pred = forecast_maps(run, name, roles.fit_days, path=path)
+        except RunError as exc:
+            refused[name] = str(exc)
+            continue
+        if pred.shape != etm.etm.shape:
+            why = ValueError(f"pred of shape {pred.shape}, the edge maps' is {etm.etm.shape}")
+            raise damaged(path, why, f"cabbie forecast --run {run.root} --network roads")
+        forecasts[name] = pred
+    return Known(
+        grid=maps.grid,
+        graph=line_graph(net.u, net.v),
+        split=split,
+        day=maps.day,
+        slot_start=maps.slot_start,
+        slot_s=float(maps.slot_s),
+        tz=maps.tz,
+        current_raw=raw,
+        current=fill_edge_blanks(raw, roles.fit_days, net.free_time),
+        allowed=np.ones(net.n_edges, dtype=bool),
+        fit_days=roles.fit_days,
+        forecasts=forecasts,
+        refused=refused,
+        network="roads",
+        roads=net,
     )

@@ -181,6 +181,23 @@ def fill_blanks(
     return np.where(allowed[None, None], out, np.inf)
 
 
+def fill_edge_blanks(
+    etm: npt.NDArray[np.floating], fit_days: np.ndarray, free_s: np.ndarray
+) -> npt.NDArray[np.float64]:
+    """Return edge maps ``etm`` [day, slot, edge] with blank entries filled one way, as every
+    router and score on roads sees them: the median of the same (slot, edge) over the fitting
+    days; else of the edge over all fitting data; else the edge's free-flow time ``free_s``
+    (length / speed limit: every edge of a road network is drivable, none is blocked)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
+        fit = etm[fit_days]
+        hist = np.nanmedian(fit, axis=0)  # [slot, edge]
+        edge = np.nanmedian(fit.reshape(-1, etm.shape[-1]), axis=0) if fit.size else free_s
+    edge = np.where(np.isfinite(edge), edge, free_s)
+    out = np.where(np.isfinite(etm), etm, hist[None]).astype(np.float64)
+    return np.where(np.isfinite(out), out, edge[None, None])
+
+
 def never_seen(ttm: np.ndarray) -> np.ndarray:
     """Return mask[dir, row, col]: True where ``ttm[day, slot, dir, row, col]`` has no finite
     entry on any day and slot (a move no GPS trace ever made)."""

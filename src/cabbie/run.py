@@ -423,6 +423,25 @@ class Run:
         """Return the path of the true edge maps [day, slot, edge] (a simulator's)."""
         return self.truth_dir / "etm.npz"
 
+    @property
+    def road_forecast_root(self) -> Path:
+        """Return RUN/roads/forecast (edge forecasts: one folder per forecaster)."""
+        return self.roads_dir / "forecast"
+
+    def road_forecast_npz(self, model: str) -> Path:
+        """Return the path of an edge forecast's predictions [day, slot, edge]."""
+        return self.road_forecast_root / safe_name(model, "forecast") / "forecast.npz"
+
+    @property
+    def road_models_root(self) -> Path:
+        """Return RUN/roads/models (the learned routers on roads: one folder per model)."""
+        return self.roads_dir / "models"
+
+    @property
+    def road_report_dir(self) -> Path:
+        """Return RUN/roads/report (``cabbie evaluate --network roads``)."""
+        return self.roads_dir / "report"
+
     # later stages
     @property
     def forecast_root(self) -> Path:

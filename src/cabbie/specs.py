@@ -18,6 +18,9 @@ from cabbie.errors import CabbieError
 
 #: How trips are split into fitting, validation and test trips (``known.run_roles``).
 SPLITS = ("days", "vehicles")
+#: The networks routers plan on (``--network``): the paper's grid of cells (the default, so
+#: Table IV stays what it was) or the run's road network (RUN/roads, ``cabbie roads``/``match``).
+NETWORKS = ("grid", "roads")
 #: What a VIN is given as its current map: the last complete slot's GPS map (deployable), or an
 #: information ceiling: the departure slot's own GPS map, the last slot's true map, the
 #: departure slot's true map (what the drivers see).

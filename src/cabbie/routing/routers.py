@@ -31,7 +31,7 @@ from torch import nn
 
 from cabbie.graph import rank_actions, td_plan
 from cabbie.known import Known, current_maps
-from cabbie.maps import TrafficMaps, direction_medians, fill_blanks, never_seen
+from cabbie.maps import TrafficMaps, direction_medians, never_seen
 from cabbie.maxent.model import METHOD as MAXENT
 from cabbie.maxent.train import cost_maps, trained_models
 from cabbie.run import Run
@@ -69,16 +69,22 @@ class Queries:
 
 @dataclass(frozen=True)
 class States:
-    """Decision states: in (``day``, ``slot``), at cell (``row``, ``col``), heading for ``dest``."""
+    """Decision states: in (``day``, ``slot``), at cell (``row``, ``col``), heading for ``dest``;
+    on roads at graph node ``node`` (the road edge just driven; ``row`` and ``col`` unused)."""
 
     day: np.ndarray
     slot: np.ndarray
     row: np.ndarray
     col: np.ndarray
     dest: np.ndarray  # node
+    node: np.ndarray | None = None  # the graph node (None: the cell ``row``, ``col``)
 
     def __len__(self) -> int:
         return len(self.day)
+
+    def nodes(self, known: Known) -> np.ndarray:
+        """Return the graph node of each state."""
+        return self.node if self.node is not None else self.row * known.grid.cols + self.col
 
 
 class Router(Protocol):
@@ -109,8 +115,9 @@ class Router(Protocol):
         ...
 
     def rank(self, states: States, known: Known, k: int) -> np.ndarray | None:
-        """Return [n, k]: at each state the ``k`` best actions (direction indices), best first;
-        None if the method does not rank actions."""
+        """Return [n, k]: at each state the ``k`` best actions (direction indices; on roads
+        positions in ``known.graph.actions[node]``), best first; None if the method does not
+        rank actions."""
         ...
 
 
@@ -136,8 +143,7 @@ def static_plan(known: Known, maps: np.ndarray, q: Queries) -> list[np.ndarray]:
 def static_rank(known: Known, maps: np.ndarray, states: States, k: int) -> np.ndarray:
     """Return [n, k]: shortest paths read as a policy on ``maps[day, slot]``, best first."""
     s = states
-    node = s.row * known.grid.cols + s.col
-    return rank_actions(known.graph, maps, s.day, s.slot, node, s.dest, k, known.allowed)
+    return rank_actions(known.graph, maps, s.day, s.slot, s.nodes(known), s.dest, k, known.allowed)
 
 
 @dataclass(frozen=True)
@@ -412,12 +418,14 @@ def true_last_slot_dijkstra_routers(s: Setting) -> list[Router]:
         return []
     last = np.full(s.score.shape, np.nan)
     last[:, 1:] = s.score[:, :-1]
-    filled = np.where(np.isinf(last), np.inf, fill_blanks(last, s.known.fit_days, s.known.allowed))
+    filled = np.where(np.isinf(last), np.inf, s.known.filled(last))
     return [HindsightDijkstra(TRUE_LAST, filled)]
 
 
 def maxent_routers(s: Setting) -> list[Router]:
     """Every trained MaxEnt IRL baseline of the run (RUN/maxent/<name>); none if untrained."""
+    if s.known.network != "grid":
+        return []
     return [MaxEntRouter(name, m) for name, m in trained_models(s.run, s.known.split).items()]
 
 
@@ -425,6 +433,8 @@ def vin_routers(s: Setting) -> list[Router]:
     """Every trained VIN of the run (RUN/vin/<name>), seeds grouped by method."""
     out: list[Router] = []
     maps: TrafficMaps | None = None
+    if s.known.network != "grid":
+        return out
     for method, dirs in discover_vins(s.run).items():
         for d in dirs:
             model, info = load_vin(d)

@@ -1,0 +1,146 @@
+"""Routers on roads: the road ``Known`` (line graph, edge maps, edge forecasts) and the routers
+of the one protocol planning on it, on a small SUMO city matched onto its own network."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cabbie.errors import CabbieError
+from cabbie.graph import line_graph, time_routes, times_to
+from cabbie.known import Known, build_known, road_truth
+from cabbie.roads.edgemaps import EdgeMaps
+from cabbie.routing.routers import (
+    CurrentDijkstra,
+    ForecastDijkstra,
+    HindsightDijkstra,
+    Queries,
+    States,
+    TimeDependentOracle,
+)
+from cabbie.run import Run, write_npz
+from roadcity import matched_city
+
+
+@pytest.fixture(scope="module")
+def road_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("libsumo")
+    return matched_city(tmp_path_factory.mktemp("roads") / "run", days=10, fares_per_day=200)
+
+
+def test_the_line_graph_turns_onto_every_edge_leaving_the_junction() -> None:
+    # Junctions 0 - 1 - 2 both ways: edges 0: 0->1, 1: 1->0, 2: 1->2, 3: 2->1.
+    g = line_graph([0, 1, 1, 2], [1, 0, 2, 1])
+    assert list(zip(g.src.tolist(), g.dst.tolist(), strict=True)) == [
+        (0, 1), (0, 2), (1, 0), (2, 3), (3, 1), (3, 2)
+    ]  # fmt: skip
+    assert g.cost_of.tolist() == g.dst.tolist() and g.edge_shape == (4,)
+    no_u = line_graph([0, 1, 1, 2], [1, 0, 2, 1], uturns=False)
+    assert list(zip(no_u.src.tolist(), no_u.dst.tolist(), strict=True)) == [(0, 2), (3, 1)]
+    # A turn costs the edge turned onto: from edge 0 to edge 3 is edge 2 then edge 3.
+    assert times_to(g, np.array([1.0, 2.0, 3.0, 4.0]), [3])[0].tolist() == [7.0, 8.0, 4.0, 0.0]
+    with pytest.raises(ValueError, match="do not end in"):
+        g.flat(np.zeros(6))
+
+
+def _known(run: Path) -> Known:
+    return build_known(Run(run), "days", network="roads")
+
+
+def _queries(k: Known, n: int = 40, seed: int = 0) -> Queries:
+    rng = np.random.default_rng(seed)
+    o, d = rng.integers(0, k.graph.n_nodes, (2, n))
+    keep = o != d
+    day = np.full(keep.sum(), 8)
+    slot = rng.integers(0, len(k.slot_start), keep.sum())
+    return Queries(o[keep], d[keep], day, slot, k.slot_start[slot] + 60.0)
+
+
+def test_the_road_known_holds_the_line_graph_and_the_last_slots_edge_map(road_run: Path) -> None:
+    k = _known(road_run)
+    etm = EdgeMaps.load(Run(road_run).etm)
+    assert k.network == "roads" and k.roads is not None
+    assert k.graph.n_nodes == k.roads.n_edges == etm.etm.shape[-1]
+    assert k.current.shape == etm.etm.shape and np.isfinite(k.current).all()
+    # The current map of slot s is the GPS map of slot s - 1; slot 0 knows nothing.
+    assert np.isnan(k.current_raw[:, 0]).all()
+    np.testing.assert_array_equal(k.current_raw[:, 1:], etm.etm[:, :-1])
+    seen = np.isfinite(k.current_raw)
+    np.testing.assert_array_equal(k.current[seen], k.current_raw[seen])
+    # A blank with no data anywhere reads its free-flow time.
+    never = ~np.isfinite(etm.etm[k.fit_days]).any(axis=(0, 1))
+    if never.any():
+        assert np.allclose(k.current[0, 0, never], k.roads.free_time[never])
+    measured = np.full(k.n_edges, 7.0)
+    loop = k.with_current(8, 2, measured)
+    assert (loop.current[8, 2:] == 7.0).all() and (loop.current[8, :2] == k.current[8, :2]).all()
+    with pytest.raises(CabbieError, match="split of days only"):
+        build_known(Run(road_run), "vehicles", network="roads")
+    with pytest.raises(CabbieError, match="--network 'lanes'"):
+        build_known(Run(road_run), "days", network="lanes")
+
+
+def _valid(k: Known, route: np.ndarray) -> bool:
+    net = k.roads
+    assert net is not None
+    return bool((net.v[route[:-1]] == net.u[route[1:]]).all())
+
+
+def test_dijkstra_and_the_oracle_route_edge_by_edge_and_the_oracle_is_fastest(
+    road_run: Path,
+) -> None:
+    k = _known(road_run)
+    q = _queries(k)
+    truth = road_truth(Run(road_run), EdgeMaps.load(Run(road_run).etm))
+    assert truth is not None and np.isfinite(truth).all()
+    routers = [CurrentDijkstra(), HindsightDijkstra("dijkstra-true-map", truth)]
+    oracle = TimeDependentOracle(truth)
+    assert oracle.uses_truth and not routers[0].uses_truth
+    got = {r.method: r.plan(q, k) for r in [*routers, oracle]}
+    for routes in got.values():
+        assert all(p[0] == o and p[-1] == d and _valid(k, p) for p, o, d in
+                   zip(routes, q.origin, q.dest, strict=True))  # fmt: skip
+    # Dijkstra's route is the cheapest on the current map of the departure slot.
+    cur = got["dijkstra"]
+    for i in range(len(q)):
+        cost = k.current[q.day[i], q.slot[i]]
+        best = times_to(k.graph, cost, [q.dest[i]])[0, q.origin[i]]
+        assert cost[cur[i][1:]].sum() == pytest.approx(best)
+    timed = {
+        m: time_routes(k.graph, truth, r, q.day, q.t0, slot_start=k.first_slot_s,
+                       slot_s=k.slot_s).eta for m, r in got.items()
+    }  # fmt: skip
+    assert (timed[oracle.method] <= timed["dijkstra"] + 1e-6).all()
+    assert (timed[oracle.method] <= timed["dijkstra-true-map"] + 1e-6).all()
+    assert (timed[oracle.method] < timed["dijkstra"] - 1e-6).any()
+    ranks = CurrentDijkstra().rank(
+        States(q.day, q.slot, q.origin * 0, q.origin * 0, q.dest, node=q.origin), k, 2
+    )
+    first = k.graph.dst[k.graph.actions[q.origin, ranks[:, 0]]]
+    assert (first == np.array([r[1] for r in cur])).all()
+
+
+def test_an_edge_forecast_is_read_and_planned_on(road_run: Path) -> None:
+    run = Run(road_run)
+    etm = EdgeMaps.load(run.etm)
+    truth = road_truth(run, etm)
+    assert truth is not None
+    split = run.split(len(etm.day))
+    role = np.array(split.roles(len(etm.day)))
+    path = run.road_forecast_npz("perfect")
+    path.parent.mkdir(parents=True)
+    write_npz(path, pred=truth, role=role, fold=np.where(role == "history", -1, 0))
+    try:
+        k = _known(road_run)
+        assert set(k.forecasts) == {"perfect"}
+        q = _queries(k, seed=1)
+        fc = ForecastDijkstra("perfect").plan(q, k)
+        hind = HindsightDijkstra("dijkstra-true-map", truth).plan(q, k)
+        assert all(np.array_equal(a, b) for a, b in zip(fc, hind, strict=True))
+        write_npz(path, pred=truth[:, :, :5], role=role, fold=np.where(role == "history", -1, 0))
+        with pytest.raises(CabbieError, match="edge maps"):
+            _known(road_run)
+    finally:
+        path.unlink()
