@@ -29,13 +29,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from cabbie.graph import rank_actions, td_plan
+from cabbie.graph import Graph, rank_actions, td_plan
 from cabbie.known import Known, current_maps
 from cabbie.maps import TrafficMaps, direction_medians, never_seen
 from cabbie.maxent.model import METHOD as MAXENT
 from cabbie.maxent.train import cost_maps, trained_models
 from cabbie.run import Run
 from cabbie.vin.demos import load_vin_data
+from cabbie.vin.edges import EdgeConfig, EdgeCost, EdgeInputs, turn_costs, turn_graph
+from cabbie.vin.edgetrain import discover_edge_models, load_edge_model
 from cabbie.vin.model import VINConfig
 from cabbie.vin.rewards import InputFit, RewardMaps, reward_maps
 from cabbie.vin.route import plan_routes
@@ -133,17 +135,24 @@ class Setting:
     recorded: list[np.ndarray]  # the drivers' recorded routes of the queries to be planned
 
 
-def static_plan(known: Known, maps: np.ndarray, q: Queries) -> list[np.ndarray]:
-    """Return the fastest route of each query on ``maps[day, slot]`` of its departure."""
+def static_plan(
+    known: Known, maps: np.ndarray, q: Queries, graph: Graph | None = None
+) -> list[np.ndarray]:
+    """Return the fastest route of each query on ``maps[day, slot]`` of its departure (on
+    ``graph``, whose edges the maps cost; ``known.graph`` when None)."""
     d, s = maps.shape[:2]
     flat = maps.reshape(d * s, 1, *maps.shape[2:])
-    return td_plan(known.graph, flat, q.day * s + q.slot, 0.0, 1e9, q.origin, q.t0, q.dest)
+    g = graph or known.graph
+    return td_plan(g, flat, q.day * s + q.slot, 0.0, 1e9, q.origin, q.t0, q.dest)
 
 
-def static_rank(known: Known, maps: np.ndarray, states: States, k: int) -> np.ndarray:
+def static_rank(
+    known: Known, maps: np.ndarray, states: States, k: int, graph: Graph | None = None
+) -> np.ndarray:
     """Return [n, k]: shortest paths read as a policy on ``maps[day, slot]``, best first."""
-    s = states
-    return rank_actions(known.graph, maps, s.day, s.slot, s.nodes(known), s.dest, k, known.allowed)
+    s, g = states, graph or known.graph
+    allowed = known.allowed if graph is None else None
+    return rank_actions(g, maps, s.day, s.slot, s.nodes(known), s.dest, k, allowed)
 
 
 @dataclass(frozen=True)
@@ -341,6 +350,54 @@ class MaxEntRouter:
         return static_rank(known, self.costs(known, states.day), states, k)
 
 
+@dataclass(frozen=True)
+class EdgePlannerRouter:
+    """A learned planner on roads (``vin.edges``: MaxEnt IRL on edges or the double-rewarded
+    graph VIN): the cheapest route on the turn costs it learned from the departure slot's
+    current (and predicted) edge map; its ranking is turn cost + cost to go on them."""
+
+    method: str
+    name: str
+    model: EdgeCost
+    cfg: EdgeConfig
+    uses_truth: bool = False
+    #: A compiled search on costs made once per day of a ``Known`` (memo), as MaxEnt's.
+    plans: str = COMPILED
+
+    def costs(self, known: Known, days: np.ndarray) -> np.ndarray:
+        """Return the learned turn costs [day, slot, T] of ``known``, those of ``days`` made
+        (each once per ``Known``; inf where not made yet)."""
+        shape = (*known.current.shape[:2], known.graph.n_edges)
+        out, made = known.memo(("edges", self.name), lambda: (np.full(shape, np.inf), set()))
+        x = known.memo(("edge-inputs", self.cfg), lambda: EdgeInputs(known, self.cfg))
+        for d in np.unique(days).tolist():
+            if d not in made:
+                out[d] = turn_costs(self.model, x, d)
+                made.add(d)
+        return out
+
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        g = known.memo("turn-graph", lambda: turn_graph(known.graph))
+        return static_plan(known, self.costs(known, queries.day), queries, g)
+
+    def rank(self, states: States, known: Known, k: int) -> np.ndarray:
+        g = known.memo("turn-graph", lambda: turn_graph(known.graph))
+        return static_rank(known, self.costs(known, states.day), states, k, g)
+
+
+def edge_model_routers(s: Setting, *, maxent: bool) -> list[Router]:
+    """Every trained road planner of the run (RUN/roads/models/<name>) of MaxEnt IRL's kind
+    (``maxent``) or the VINs'; none on the grid."""
+    if s.known.network != "roads":
+        return []
+    out: list[Router] = []
+    for d in discover_edge_models(s.run):
+        model, spec = load_edge_model(d)
+        if (spec.kind == "maxent") == maxent:
+            out.append(EdgePlannerRouter(spec.method, d.name, model, model.cfg))
+    return out
+
+
 def maxent_costs(model: nn.Module, known: Known, day: int) -> np.ndarray:
     """Return a MaxEnt model's costs [slot, 8, R, C] of day ``day``'s current maps of
     ``known`` (inf: no move)."""
@@ -423,9 +480,10 @@ def true_last_slot_dijkstra_routers(s: Setting) -> list[Router]:
 
 
 def maxent_routers(s: Setting) -> list[Router]:
-    """Every trained MaxEnt IRL baseline of the run (RUN/maxent/<name>); none if untrained."""
+    """Every trained MaxEnt IRL baseline of the run (RUN/maxent/<name>; on roads
+    RUN/roads/models/maxent-irl*); none if untrained."""
     if s.known.network != "grid":
-        return []
+        return edge_model_routers(s, maxent=True)
     return [MaxEntRouter(name, m) for name, m in trained_models(s.run, s.known.split).items()]
 
 
@@ -434,7 +492,7 @@ def vin_routers(s: Setting) -> list[Router]:
     out: list[Router] = []
     maps: TrafficMaps | None = None
     if s.known.network != "grid":
-        return out
+        return edge_model_routers(s, maxent=False)
     for method, dirs in discover_vins(s.run).items():
         for d in dirs:
             model, info = load_vin(d)
