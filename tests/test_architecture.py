@@ -1,8 +1,8 @@
 """The import graph follows the layer order of docs/architecture.md and has no cycles.
 
 Layers, lowest first: the base modules (errors, timezone, progress, grid, db, run, maps), then
-ingest -> roads -> known -> forecast -> vin -> maxent -> routing -> evaluation, then simulate, pipeline,
-serve and cli on top.
+ingest -> roads -> known -> forecast -> vin -> maxent -> routing -> evaluation, then simulate,
+pipeline, serve and cli on top.
 A module may import its own package and anything below its layer, never above. Imports sit at
 the top of a module (cli.py alone may defer heavy imports), and no private name crosses modules.
 """

@@ -35,7 +35,7 @@ from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, p
 from cabbie.ingest.formats import FORMATS
 from cabbie.presets import EXPERIMENTS, PIPELINES
 from cabbie.run import RunError, claim_run, read_manifest
-from cabbie.specs import VIN_PRESETS, MaxEntSpec, VINSpec
+from cabbie.specs import NETWORKS, VIN_PRESETS, MaxEntSpec, VINSpec
 from cabbie.summary import print_summary
 
 if TYPE_CHECKING:
@@ -69,6 +69,12 @@ app = typer.Typer(
 simulate_app = typer.Typer(help="Generate data to run cabbie on.", no_args_is_help=True)
 _DEMO = PIPELINES["demo"]
 _INGEST = IngestConfig()  # the CLI's defaults are the dataclass's, written once
+
+
+_NETWORK_HELP = (
+    "grid (the paper's cells; the default, so Table IV stays reproducible) or roads (the run's "
+    "road network: `cabbie roads` + `cabbie match` first)."
+)
 
 
 def _minutes(seconds: float) -> str:
@@ -551,9 +557,16 @@ def train_cmd(
             "quick check; `cabbie evaluate` scores them in full)."
         ),
     ] = _VIN.score_routes,
+    network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
 ) -> None:
-    """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/."""
+    """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/; with
+    --network roads the double-rewarded graph VIN on the road graph (its --forecast, 'none'
+    for none), RUN/roads/models/<forecast>-vin/."""
     from cabbie.vin.train import load_vin_metrics, train
+
+    if _network(network) == "roads":
+        _train_roads(run, "vin", None if forecast == "none" else forecast, epochs, seed)
+        return
 
     spec = VINSpec(
         kind=model,
@@ -590,6 +603,26 @@ def train_cmd(
             f"{m['parameters']:,}",
         )
     console.print(table)
+
+
+def _train_roads(run: Path, kind: str, forecast: str | None, epochs: int | None, seed: int) -> None:
+    from cabbie.vin.edgetrain import EdgeSpec, train_edges
+
+    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed)
+    if epochs is not None:
+        spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, epochs=epochs)
+    with _bars() as tick:
+        m = train_edges(run, spec, progress=tick)
+    table = Table(title=f"{m['name']} on roads: the drivers' next edges")
+    for col in ("role", "decisions", "log-likelihood", "top-1"):
+        table.add_column(col, justify="left" if col == "role" else "right")
+    for role in ("fit", "val", "test"):
+        r = m[role]
+        table.add_row(role, str(r["steps"]), f"{r['loglik']:.3f}", f"{100 * r['top1']:.1f}%")
+    console.print(table)
+    console.print(
+        f"wrote {run / 'roads' / 'models' / m['name']} (weights.npz, config.json, metrics.json)"
+    )
 
 
 @app.command("loop")
@@ -796,10 +829,20 @@ def maxent_cmd(
         str,
         typer.Option(help="days (the run's split.json) or vehicles (taxis split by id)."),
     ] = _MAXENT.split,
+    network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
+    forecast: Annotated[
+        str | None,
+        typer.Option(help="roads: an edge forecast whose time is a feature (RUN/roads/forecast)."),
+    ] = None,
 ) -> None:
     """Fit the MaxEnt IRL baseline (Ziebart et al. 2008) to the drivers; write RUN/maxent/<name>/
-    (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it)."""
+    (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it); with --network roads
+    on the road graph's edges, RUN/roads/models/maxent-irl/."""
     from cabbie.maxent.train import train_maxent
+
+    if _network(network) == "roads":
+        _train_roads(run, "maxent", forecast, epochs, seed)
+        return
 
     spec = MaxEntSpec(epochs=epochs, seed=seed, split=split)
     with _bars() as tick:
@@ -846,13 +889,23 @@ def evaluate(
     glob: Annotated[
         bool, typer.Option("--glob", help="--test-input is a pattern (as for ingest).")
     ] = False,
+    network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
 ) -> None:
     """Score every router (routing.routers.ROUTERS) on the test trips; write RUN/report/
-    (report.md, report.html, results.json)."""
+    (report.md, report.html, results.json); with --network roads RUN/roads/report/."""
     from cabbie.evaluation.external import ingest_external
     from cabbie.evaluation.job import evaluate as run_evaluate
     from cabbie.run import Run
 
+    if _network(network) == "roads":
+        if test_input is not None:
+            raise RunError("--test-input is for --network grid only (for now)")
+        from cabbie.evaluation.roads import evaluate_roads
+
+        with _bars() as tick:
+            r = evaluate_roads(run, max_cases=max_cases, progress=tick)
+        _print_road_results(r, run)
+        return
     if test_input is None and (fmt or name or glob):
         raise RunError("--format, --name and --glob describe --test-input: give it too")
     ext = None
@@ -862,6 +915,31 @@ def evaluate(
     with _bars() as tick:
         results = run_evaluate(run, max_cases=max_cases, progress=tick, cases_from=ext)
     _print_results(results, ext.root if ext else run)
+
+
+def _print_road_results(r: dict[str, Any], run: Path) -> None:
+    table = Table(title=f"routes on roads: {r['cases']} test trips, timed on {r['scored_on']}")
+    cols = ("method", "success", "TD regret", "match", "match >= 90%", "edge P", "edge R", "top-1")
+    for col in cols:
+        table.add_column(col, justify="left" if col == "method" else "right")
+
+    def pct(x: dict[str, Any] | None) -> str:
+        ok = x and x.get("n") and x["mean"] == x["mean"]
+        return f"{100 * x['mean']:.1f}%" if ok and x else "-"
+
+    for row in r["methods"].values():
+        a = row["all"]
+        keys = ("success", "regret", "match", "match90", "edge_precision", "edge_recall")
+        name = row["label"] + (" (hindsight)" if row["hindsight"] else "")
+        table.add_row(name, *(pct(a[k]) for k in keys), pct(row["top1"]))
+    console.print(table)
+    console.print(f"wrote {run / 'roads' / 'report'} (report.md, results.json, routes.parquet)")
+
+
+def _network(network: str) -> str:
+    if network not in NETWORKS:
+        raise CabbieError(f"--network {network!r}: choose one of {', '.join(NETWORKS)}")
+    return network
 
 
 def _print_results(results: dict[str, Any], run: Path) -> None:

@@ -453,10 +453,15 @@ def dijkstra_routers(s: Setting) -> list[Router]:
 
 
 def predicted_dijkstra_routers(s: Setting) -> list[Router]:
-    """Dijkstra on the LSTM forecast of the departure slot (split of days, if forecast)."""
-    if s.known.split != "days" or PREDICTED_BY not in s.known.forecasts:
+    """Dijkstra on the LSTM forecast of the departure slot (split of days, if forecast; on
+    roads, without an LSTM forecast, on the first edge forecast by name)."""
+    if s.known.split != "days":
         return []
-    return [ForecastDijkstra(PREDICTED_BY)]
+    if PREDICTED_BY in s.known.forecasts:
+        return [ForecastDijkstra(PREDICTED_BY)]
+    if s.known.network == "roads" and s.known.forecasts:  # the edge forecast there is
+        return [ForecastDijkstra(sorted(s.known.forecasts)[0])]
+    return []
 
 
 def true_map_dijkstra_routers(s: Setting) -> list[Router]:
