@@ -3,11 +3,17 @@ of the one protocol planning on it, on a small SUMO city matched onto its own ne
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
+import torch
+from typer.testing import CliRunner
 
+from cabbie.cli import app
 from cabbie.errors import CabbieError
 from cabbie.graph import line_graph, time_routes, times_to
 from cabbie.known import Known, build_known, road_truth
@@ -21,6 +27,16 @@ from cabbie.routing.routers import (
     TimeDependentOracle,
 )
 from cabbie.run import Run, write_npz
+from cabbie.vin.edges import (
+    EdgeConfig,
+    EdgeCost,
+    EdgeInputs,
+    hop_diameter,
+    soft_values,
+    top_classes,
+    turn_costs,
+)
+from cabbie.vin.edgetrain import EdgeSpec, train_edges
 from roadcity import matched_city
 
 
@@ -144,3 +160,77 @@ def test_an_edge_forecast_is_read_and_planned_on(road_run: Path) -> None:
             _known(road_run)
     finally:
         path.unlink()
+
+
+def _write_forecast(run: Run, name: str, pred: np.ndarray) -> None:
+    role = np.array(run.split(pred.shape[0]).roles(pred.shape[0]))
+    path = run.road_forecast_npz(name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_npz(path, pred=pred, role=role, fold=np.where(role == "history", -1, 0))
+
+
+def test_an_untrained_planner_costs_the_current_time_and_a_price_per_turn(road_run: Path) -> None:
+    k = _known(road_run)
+    for kind in ("maxent", "vin"):
+        cfg = EdgeConfig(kind, None, top_classes(k.roads))
+        x = EdgeInputs(k, cfg)
+        cost = turn_costs(EdgeCost(cfg), x, 8)  # [slot, T]
+        want = x.floor + k.current[8][:, k.graph.dst] / x.tau + np.log1p(np.exp(-4.0))
+        np.testing.assert_allclose(cost, want, rtol=1e-5)
+    # Soft values fall to 0 at the destination and are finite once enough sweeps reached it.
+    v = soft_values(k.graph, torch.from_numpy(cost[:1]), torch.tensor([3]), hop_diameter(k.graph))
+    assert float(v[0, 3]) == 0.0 and bool((v < 1e5).all())
+
+
+@pytest.mark.slow
+def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
+    run = Run(road_run)
+    truth = road_truth(run, EdgeMaps.load(run.etm))
+    assert truth is not None
+    _write_forecast(run, "perfect", truth)
+    try:
+        for args in (["maxent", "--epochs", "2"], ["train", "--forecast", "perfect",
+                                                    "--epochs", "2"]):  # fmt: skip
+            res = CliRunner().invoke(app, [*args, "--run", str(road_run), "--network", "roads"])
+            assert res.exit_code == 0, res.output
+        out = run.road_models_root
+        assert {p.name for p in out.iterdir()} == {"maxent-irl", "perfect-vin"}
+        m = json.loads((out / "perfect-vin" / "metrics.json").read_text())
+        # Training raised the validation likelihood from the untrained start.
+        assert m["log"][0]["val_loglik"] < max(r["val_loglik"] for r in m["log"][1:])
+        assert m["val"]["loglik"] >= m["log"][0]["val_loglik"] and 0 < m["test"]["top1"] <= 1
+        before = (out / "perfect-vin" / "weights.npz").stat().st_mtime_ns
+        train_edges(road_run, EdgeSpec(kind="vin", forecast="perfect", epochs=2))
+        assert (out / "perfect-vin" / "weights.npz").stat().st_mtime_ns == before  # kept
+        res = CliRunner().invoke(app, ["evaluate", "--run", str(road_run), "--network", "roads"])
+        assert res.exit_code == 0, res.output
+    finally:
+        run.road_forecast_npz("perfect").unlink()
+    rep = run.road_report_dir
+    r = json.loads((rep / "results.json").read_text())
+    methods = r["methods"]
+    assert {"td-oracle", "driver", "dijkstra", "dijkstra-predicted", "maxent-irl",
+            "perfect-vin"} <= set(methods)  # fmt: skip
+    assert r["truth"] and r["reference"] == "perfect-vin" and r["cases"] > 50
+    oracle = methods["td-oracle"]["all"]
+    assert oracle["regret"]["mean"] == 0.0 and oracle["success"]["mean"] == 1.0
+    assert methods["td-oracle"]["hindsight"] and not methods["perfect-vin"]["hindsight"]
+    for name, row in methods.items():
+        a = row["all"]
+        assert a["regret"]["mean"] >= -1e-9, name  # nothing beats the oracle on its maps
+        if name == "driver":
+            assert a["match"]["mean"] == pytest.approx(1.0)
+    b = r["vs_dijkstra"]["maxent-irl"]["all"]
+    assert b["lo"] <= b["diff"] <= b["hi"] and b["n"] > 0
+    routes = pq.read_table(rep / "routes.parquet")
+    ids = set(EdgeMaps.load(run.etm).edge_id.tolist())
+    first = routes.filter(pc.equal(routes["method"], "dijkstra")).slice(0, 20)
+    assert all(set(e) <= ids and len(e) >= 2 for e in first["edges"].to_pylist())
+    assert routes.num_rows == r["cases"] * sum(row["seeds"] for row in methods.values())
+    assert "| Dijkstra |" in (rep / "report.md").read_text()
+
+
+def test_road_commands_without_roads_or_with_a_bad_network_are_one_line(tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["evaluate", "--run", str(tmp_path), "--network", "lanes"])
+    assert res.exit_code != 0 and "--network 'lanes'" in res.output
+    assert "Traceback" not in res.output
