@@ -162,10 +162,10 @@ class EdgeCost(nn.Module):
         self.cfg = cfg
         f = n_features(cfg)
         if cfg.kind == "vin":
-            self.g: nn.Module = nn.Sequential(nn.Linear(f, cfg.hidden), nn.Tanh(),
-                                              nn.Linear(cfg.hidden, 1))  # fmt: skip
-            nn.init.zeros_(self.g[2].weight)
-            nn.init.zeros_(self.g[2].bias)
+            out = nn.Linear(cfg.hidden, 1)
+            nn.init.zeros_(out.weight)
+            nn.init.zeros_(out.bias)
+            self.g: nn.Module = nn.Sequential(nn.Linear(f, cfg.hidden), nn.Tanh(), out)
         else:
             self.g = nn.Linear(f, 1)
             nn.init.zeros_(self.g.weight)
