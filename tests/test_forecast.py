@@ -24,7 +24,7 @@ from cabbie.forecast.neural import NeuralForecaster, masked_rmse
 from cabbie.forecast.registry import FORECASTERS, load_forecaster, make_forecaster
 from cabbie.forecast.settings import PRESETS, ForecastSettings, ForecastSpec, parse_models
 from cabbie.forecast.store import CheckpointError
-from cabbie.known import forecast_maps
+from cabbie.known import FORECAST_FLOOR_S, forecast_maps
 from cabbie.run import HISTORY_DAYS, Run, RunError, SplitError, read_split, split_days
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
@@ -166,6 +166,26 @@ def test_forecast_job_writes_out_of_sample_forecasts(city_run: Path) -> None:
     assert m["vs_gps"]["all"]["n"] > 0 and m["vs_truth"]["all"]["n"] > m["vs_gps"]["all"]["n"]
     assert (city_run / "forecast" / "ha" / "fig6.png").exists()
     assert "| ha | gps |" in (city_run / "forecast" / "table.md").read_text()
+
+
+def test_routers_read_forecasts_floored_at_a_positive_time(city_run: Path) -> None:
+    """A forecaster may extrapolate below 0 (the demo's LSTM and GP did on one entry each); a
+    planner's Dijkstra on a negative cost is wrong, so what routers read is floored."""
+    run_forecast(city_run, "ha", folds=3)
+    path = city_run / "forecast" / "ha" / "forecast.npz"
+    original = path.read_bytes()
+    z = dict(np.load(path))
+    fit = np.flatnonzero(z["role"] == "fit")
+    z["pred"][fit[0], 0, 0, 0, 0], z["pred"][fit[0], 0, 1, 0, 0] = -5.0, 0.25
+    np.savez(path, **z)
+    try:
+        pred = forecast_maps(Run(city_run), "ha", fit)
+    finally:
+        path.write_bytes(original)
+    assert pred[fit[0], 0, 0, 0, 0] == pred[fit[0], 0, 1, 0, 0] == FORECAST_FLOOR_S
+    assert np.isnan(pred[0]).all()  # history days have no forecast, floored or not
+    finite = np.isfinite(z["pred"]) & (z["pred"] >= FORECAST_FLOOR_S)
+    assert np.array_equal(pred[finite], z["pred"][finite])
 
 
 def test_folds_0_forecasts_the_test_days_only_and_feeds_no_vin(city_run: Path) -> None:

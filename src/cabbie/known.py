@@ -52,6 +52,8 @@ from cabbie.specs import CURRENT_MAPS, NETWORKS, SPLITS, TRUE_CURRENT_MAPS
 HOLDOUT = 5  # vehicles split: vehicle hash % 5 == 0 -> test, == 1 -> validation, else fit
 VEHICLE_RULE = "crc32(vehicle_id) % 5: 0 test, 1 val, else fit"
 ROLES = ("fit", "val", "test")
+#: The least traverse time (seconds) a forecast is read as (see ``forecast_maps``).
+FORECAST_FLOOR_S = 1.0
 #: A move the true current map blocks (a river) costs this many typical moves there.
 BLOCKED_MOVES = 50.0
 
@@ -237,7 +239,9 @@ def forecast_maps(
             f"{path} forecasts the test days only (--folds 0), so a VIN has no forecast of its "
             f"training days; run `{made_by} --folds 3`"
         )
-    return np.asarray(pred)
+    # A traverse time is positive; the LSTM and the GP extrapolate below 0 on rare entries (a
+    # planner's Dijkstra on a negative cost is wrong), so what routers read is floored.
+    return np.maximum(np.asarray(pred), FORECAST_FLOOR_S)  # NaN (no forecast) stays NaN
 
 
 #: The columns of demos.parquet that passable cells and demonstrations are read from.
