@@ -106,11 +106,22 @@ def test_test_days_never_leak_into_fitting(name: str) -> None:
     assert sc.mean_ == sc2.mean_ and np.array_equal(sc.climatology_, sc2.climatology_)
 
 
-@pytest.mark.parametrize("name", ["lstm", "convlstm"])
-def test_neural_models_learn_what_history_misses(name: str) -> None:
+def _ring(n: int) -> np.ndarray:
+    """Links of n road segments in a one-way ring (segment i feeds i + 1)."""
+    return np.stack([np.arange(n), (np.arange(n) + 1) % n])
+
+
+@pytest.mark.parametrize(
+    ("name", "edges"), [("lstm", False), ("convlstm", False), ("lstm", True), ("dcrnn", True)]
+)
+def test_neural_models_learn_what_history_misses(name: str, edges: bool) -> None:
     ttm = _growing(days=16)
+    if edges:  # the same series as [day, slot, edge]: a road network's maps
+        ttm = ttm.reshape(*ttm.shape[:2], -1)
     s = split_days(len(ttm), m=4, n_test=2, n_val=2)
-    net = NeuralForecaster(name, PRESETS["fast"]).fit(ttm, list(s.fit), list(s.val))
+    adjacency = _ring(ttm.shape[2]) if name == "dcrnn" else None
+    model = NeuralForecaster(name, PRESETS["fast"], adjacency=adjacency)
+    net = model.fit(ttm, list(s.fit), list(s.val))
     test = list(s.test)
     ha = Baseline("ha").fit(ttm, list(s.fit), list(s.val)).predict(ttm, test)
     e_net = scores(net.predict(ttm, test), ttm[test])["rel_error"]
@@ -212,8 +223,9 @@ def test_forecast_cli(city_run: Path) -> None:
 
 
 def test_the_registry_names_every_forecaster_and_refuses_others() -> None:
-    assert list(FORECASTERS) == ["last", "yesterday", "ha", "gp", "lstm", "convlstm"]
-    assert parse_models("all") == list(FORECASTERS)
+    assert list(FORECASTERS) == ["last", "yesterday", "ha", "gp", "lstm", "convlstm", "dcrnn"]
+    assert parse_models("all") == [n for n in FORECASTERS if n != "dcrnn"]
+    assert parse_models("all", "roads") == [n for n in FORECASTERS if n != "convlstm"]
     assert parse_models(" ha, lstm ") == ["ha", "lstm"]
     with pytest.raises(CabbieError, match=r"'prophet': choose from last, yesterday, ha, gp"):
         parse_models("ha,prophet")
@@ -251,9 +263,13 @@ def test_unknown_names_are_refused_before_any_path_is_built(tmp_path: Path) -> N
 @pytest.mark.parametrize("name", list(FORECASTERS))
 def test_every_forecaster_saves_and_loads_as_arrays_and_json(name: str, tmp_path: Path) -> None:
     ttm = _growing()
+    hooks = Hooks()
+    if name == "dcrnn":  # a graph forecaster: edge maps and the links between the edges
+        ttm = ttm.reshape(*ttm.shape[:2], -1)
+        hooks = Hooks(adjacency=_ring(ttm.shape[2]))
     s = split_days(len(ttm), m=4, n_test=2, n_val=2)
     settings = ForecastSettings(preset="fast", epochs=2)
-    model = make_forecaster(name, settings).fit(ttm, list(s.fit), list(s.val))
+    model = make_forecaster(name, settings, hooks).fit(ttm, list(s.fit), list(s.val))
     model.save(tmp_path)
     back = load_forecaster(tmp_path)
     assert type(back) is type(model) and back.config() == model.config()
@@ -422,3 +438,20 @@ def test_paired_comparison_against_a_baseline() -> None:
     assert q["peak"]["maps"] + q["offpeak"]["maps"] == q["all"]["maps"]
     same = paired(base, base, real, slot_start)
     assert same["all"]["mse_ratio"] == 1.0 and same["all"]["wins"] == 0.0
+    flat = (3, 6, -1)  # the same maps as road segments [day, slot, edge]: the same comparison
+    e = paired(half.reshape(flat), base.reshape(flat), real.reshape(flat), slot_start)
+    assert e["all"] == p["all"]
+
+
+def test_grid_only_and_graph_only_forecasters_are_refused_on_the_other_network() -> None:
+    with pytest.raises(CabbieError, match=r"--model convlstm: needs a grid .*choose from .*dcrnn"):
+        ForecastSpec("convlstm", network="roads")
+    with pytest.raises(CabbieError, match=r"--model dcrnn: needs a road graph"):
+        ForecastSpec("dcrnn")
+    with pytest.raises(CabbieError, match=r"--network 'rails': choose one of grid, roads"):
+        ForecastSpec("ha", network="rails")
+    res = CliRunner().invoke(
+        app, ["forecast", "--run", "x", "--network", "roads", "--model", "convlstm"]
+    )
+    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1
+    assert "needs a grid" in res.output

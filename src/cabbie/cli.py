@@ -35,7 +35,7 @@ from cabbie.ingest.config import IngestConfig, parse_duration, parse_holidays, p
 from cabbie.ingest.formats import FORMATS
 from cabbie.presets import EXPERIMENTS, PIPELINES
 from cabbie.run import RunError, claim_run, read_manifest
-from cabbie.specs import VIN_PRESETS, MaxEntSpec, VINSpec
+from cabbie.specs import NETWORKS, VIN_PRESETS, MaxEntSpec, VINSpec
 from cabbie.summary import print_summary
 
 if TYPE_CHECKING:
@@ -438,16 +438,27 @@ def forecast(
         int | None, typer.Option(help="Override the preset's epochs.")
     ] = _FORECAST.epochs,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from checkpoints.")] = False,
+    network: Annotated[
+        str,
+        typer.Option(
+            help=f"{' or '.join(NETWORKS)}: the grid's maps (RUN/ttm.npz) or the road "
+            "segments' (RUN/roads/etm.npz, after `cabbie match`; convlstm needs the grid)."
+        ),
+    ] = "grid",
 ) -> None:
-    """Forecast the next traverse-time maps; write RUN/forecast/<model>/ and Table II."""
-    from cabbie.forecast.job import load_metrics, run_forecast
+    """Forecast the next traverse-time maps; write RUN/forecast/<model>/ and Table II
+    (RUN/roads/forecast/ with --network roads)."""
+    from cabbie.forecast.job import forecast_root, load_metrics, run_forecast
 
     settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)  # checked now
-    for name in parse_models(model):
+    specs = [ForecastSpec(n, settings, network) for n in parse_models(model, network)]
+    for spec in specs:
         with _bars() as tick:
-            run_forecast(run, ForecastSpec(name, settings), resume=resume, progress=tick)
-    _print_forecasts(load_metrics(run))
-    console.print(f"wrote {run / 'forecast'} (table.md, <model>/forecast.npz, metrics.json)")
+            run_forecast(run, spec, resume=resume, progress=tick)
+    _print_forecasts(load_metrics(run, network))
+    console.print(
+        f"wrote {forecast_root(run, network)} (table.md, <model>/forecast.npz, metrics.json)"
+    )
 
 
 @contextmanager

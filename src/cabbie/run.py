@@ -423,19 +423,42 @@ class Run:
         """Return the path of the true edge maps [day, slot, edge] (a simulator's)."""
         return self.truth_dir / "etm.npz"
 
+    @property
+    def road_forecast_root(self) -> Path:
+        """Return RUN/roads/forecast (the forecasts of the edge maps, plus table.md)."""
+        return self.roads_dir / "forecast"
+
     # later stages
     @property
     def forecast_root(self) -> Path:
         """Return RUN/forecast (one folder per forecaster, plus table.md)."""
         return self.root / "forecast"
 
-    def forecast_dir(self, model: str) -> Path:
-        """Return RUN/forecast/<model> (``model`` must be a plain name, never a path)."""
-        return self.forecast_root / safe_name(model, "forecast")
+    def forecast_root_of(self, network: str) -> Path:
+        """Return the forecasts' folder of ``network``: RUN/forecast (grid) or
+        RUN/roads/forecast (roads)."""
+        if network == "grid":
+            return self.forecast_root
+        if network == "roads":
+            return self.road_forecast_root
+        raise RunError(f"--network {network!r}: choose grid or roads")
 
-    def forecast_npz(self, model: str) -> Path:
-        """Return the path of a forecast's predictions."""
-        return self.forecast_dir(model) / "forecast.npz"
+    def forecast_dir(self, model: str, network: str = "grid") -> Path:
+        """Return RUN/forecast/<model>, or RUN/roads/forecast/<model> for ``network`` roads
+        (``model`` must be a plain name, never a path)."""
+        return self.forecast_root_of(network) / safe_name(model, "forecast")
+
+    def forecast_npz(self, model: str, network: str = "grid") -> Path:
+        """Return the path of a forecast's predictions (on the grid or the roads)."""
+        return self.forecast_dir(model, network) / "forecast.npz"
+
+    def maps_of(self, network: str) -> Path:
+        """Return the maps a forecast of ``network`` reads: RUN/ttm.npz or RUN/roads/etm.npz."""
+        return self.etm if network == "roads" else self.ttm
+
+    def truth_maps_of(self, network: str) -> Path:
+        """Return the simulator's true maps of ``network``: RUN/truth/ttm.npz or etm.npz."""
+        return self.truth_etm if network == "roads" else self.truth_ttm
 
     @property
     def vin_root(self) -> Path:

@@ -18,6 +18,9 @@ from cabbie.errors import CabbieError
 
 #: How trips are split into fitting, validation and test trips (``known.run_roles``).
 SPLITS = ("days", "vehicles")
+#: The networks a stage can work on: the paper's grid of cells (a move per cell and direction),
+#: or the run's road network (RUN/roads: an entry per road segment). ``grid`` is every default.
+NETWORKS = ("grid", "roads")
 #: What a VIN is given as its current map: the last complete slot's GPS map (deployable), or an
 #: information ceiling: the departure slot's own GPS map, the last slot's true map, the
 #: departure slot's true map (what the drivers see).

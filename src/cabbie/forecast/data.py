@@ -1,8 +1,10 @@
 """The forecasting data set (the paper's Algorithm 1) and training-only statistics.
 
-A sample predicts the map of slot ``s`` of day ``j`` from the maps of slot ``s`` on the previous
-``m`` days (``cabbie.run.HISTORY_DAYS``), optionally with the ``k`` most recent slots of day
-``j`` itself (known online; the paper does not use them). The days are split once per run
+A map is whatever follows the day and slot axes: [8, R, C] moves on the grid (RUN/ttm.npz),
+[E] road segments on the roads (RUN/roads/etm.npz); everything here works on any such trailing
+shape. A sample predicts the map of slot ``s`` of day ``j`` from the maps of slot ``s`` on the
+previous ``m`` days (``cabbie.run.HISTORY_DAYS``), optionally with the ``k`` most recent slots of
+day ``j`` itself (known online; the paper does not use them). The days are split once per run
 (``cabbie.run.Split``, RUN/split.json). Every statistic a model uses (scalers, the climatology
 that fills blank inputs) is fitted on the fitting days only.
 """
@@ -10,7 +12,7 @@ that fills blank inputs) is fitted on the fitting days only.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -26,11 +28,25 @@ class ForecastDataError(CabbieError):
     """Data a forecaster cannot be fitted on (e.g. no observed time on the fitting days)."""
 
 
+@dataclass(frozen=True)
+class SlotMaps:
+    """The maps a forecast reads, on either network: ``values[day, slot, *entry]`` seconds (NaN:
+    no data), ``count`` behind each entry, the day and slot axes, and the name of an entry (by
+    its flat index over the trailing axes) for figures."""
+
+    values: FloatArray
+    count: np.ndarray
+    day: np.ndarray
+    slot_start: np.ndarray
+    slot_s: int
+    entry_name: Callable[[int], str]
+
+
 @dataclass
 class Scaler:
     """log1p then standardise with training-only mean and std; blanks filled by climatology.
 
-    ``climatology[slot, dir, row, col]``: the mean of the fitting days' observed values of that
+    ``climatology[slot, *entry]``: the mean of the fitting days' observed values of that
     entry (in the scaled space); 0 (the global mean) where never observed.
     """
 
@@ -77,7 +93,7 @@ class Scaler:
         return np.expm1(np.asarray(z, dtype=np.float64) * self.std_ + self.mean_).astype(np.float32)
 
     def filled(self, z: np.ndarray, slot: np.ndarray | slice) -> FloatArray:
-        """Return ``z[..., slot, dir, row, col]`` with NaN replaced by the climatology."""
+        """Return ``z[..., slot, *entry]`` with NaN replaced by the climatology."""
         return np.where(np.isfinite(z), z, self.climatology_[slot]).astype(np.float32)
 
 
@@ -90,7 +106,7 @@ def quiet() -> Iterator[None]:
 
 
 def history(z: FloatArray, days: list[int] | tuple[int, ...], m: int) -> FloatArray:
-    """Return X[sample, step, slot, dir, row, col]: the m previous days' maps of each day."""
+    """Return X[sample, step, slot, *entry]: the m previous days' maps of each day."""
     return (
         np.stack([z[d - m : d] for d in days])
         if len(days)
@@ -99,7 +115,7 @@ def history(z: FloatArray, days: list[int] | tuple[int, ...], m: int) -> FloatAr
 
 
 def recent(z: FloatArray, days: list[int] | tuple[int, ...], k: int) -> FloatArray:
-    """Return R[sample, slot, k, dir, row, col]: the k slots before each slot, same day (NaN
+    """Return R[sample, slot, k, *entry]: the k slots before each slot, same day (NaN
     before the first slot)."""
     n_slots = z.shape[1]
     out = np.full((len(days), n_slots, k, *z.shape[2:]), np.nan, dtype=np.float32)

@@ -1,5 +1,8 @@
 """``cabbie forecast``: fit a model, forecast every target (day, slot), score, write RUN/forecast.
 
+On ``--network roads`` the same stage reads the edge maps RUN/roads/etm.npz and writes the same
+files under RUN/roads/forecast/ (pred[day, slot, edge]); the split of days is the run's one.
+
 RUN/forecast/<model>/forecast.npz  pred[day, slot, dir, row, col] seconds (NaN on history days),
                                    role[day] (history/fit/val/test), fold[day] (which fit made it)
 RUN/forecast/<model>/metrics.json  scores on the test days against the GPS-built maps and, for
@@ -26,13 +29,17 @@ from typing import Any
 
 import numpy as np
 
+from cabbie.forecast.data import SlotMaps
 from cabbie.forecast.metrics import paired, report
 from cabbie.forecast.models import Forecaster, Hooks
-from cabbie.forecast.plots import fig6
+from cabbie.forecast.plots import fig6, road_map
 from cabbie.forecast.registry import FORECASTERS, check_model, make_forecaster
 from cabbie.forecast.settings import ForecastSettings, ForecastSpec
+from cabbie.grid import DIRECTION_NAMES
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
+from cabbie.roads.edgemaps import EdgeMaps
+from cabbie.roads.network import read_network
 from cabbie.run import (
     STAGE,
     Run,
@@ -50,13 +57,15 @@ PARAMS = "params.json"
 #: The fingerprint the folder's checkpoints were made with: only those may be resumed from.
 CHECKPOINTS = "checkpoints.json"
 FIG6 = "fig6.png"
+#: The road network coloured by the forecast of one test slot (roads only).
+ROAD_MAP = "roadmap.png"
 TABLE = "table.md"
 
 
 @dataclass(frozen=True)
 class ForecastStage:
     """One forecast (a ``stages.Stage``): the spec, the run it reads and the folder it writes,
-    RUN/forecast/<model>."""
+    RUN/forecast/<model> (RUN/roads/forecast/<model> on the roads)."""
 
     run: Run
     spec: ForecastSpec
@@ -70,22 +79,37 @@ class ForecastStage:
     @property
     def label(self) -> str:
         """Return the stage's name in the pipeline's lines."""
-        return f"forecast {self.spec.name}"
+        roads = " on roads" if self.spec.network == "roads" else ""
+        return f"forecast {self.spec.name}{roads}"
+
+    @property
+    def network(self) -> str:
+        """Return the network whose maps are forecast (``specs.NETWORKS``)."""
+        return self.spec.network
 
     @property
     def out(self) -> Path:
-        """Return RUN/forecast/<model>."""
-        return self.run.forecast_dir(self.spec.name)
+        """Return RUN/forecast/<model> (RUN/roads/forecast/<model> on the roads)."""
+        return self.run.forecast_dir(self.spec.name, self.network)
 
     def settings(self) -> dict[str, Any]:
-        """Return the model's settings (incl. preset, seed and m) and the folds."""
+        """Return the model's settings (incl. preset, seed and m), the folds and, off the
+        grid, the network (a grid forecast's fingerprint is what it was before roads)."""
         config = make_forecaster(self.spec.model, self.spec.settings).config()
-        return {"model": self.spec.model, "folds": self.spec.settings.folds, "config": config}
+        where = {} if self.network == "grid" else {"network": self.network}
+        return {
+            "model": self.spec.model,
+            "folds": self.spec.settings.folds,
+            "config": config,
+            **where,
+        }
 
     def inputs(self) -> list[Path]:
         """Return the maps, the split and the true maps that metrics.json scores against."""
-        r = self.run
-        return [r.ttm, r.split_path, *([r.truth_ttm] if r.has_truth else [])]
+        r, net = self.run, self.network
+        truth = r.truth_maps_of(net)
+        graph = [r.road_edges] if net == "roads" else []  # a graph forecaster's links
+        return [r.maps_of(net), r.split_path, *([truth] if truth.exists() else []), *graph]
 
     def fingerprint(self) -> str:
         """Return the fingerprint of settings and inputs."""
@@ -120,7 +144,8 @@ def run_forecast(
     **settings: Any,
 ) -> dict[str, Any]:
     """Forecast with ``spec`` (or a forecaster's name and ``settings``, :func:`as_spec`) on
-    RUN/ttm.npz and write RUN/forecast/<name>; return metrics.
+    RUN/ttm.npz (RUN/roads/etm.npz for ``spec.network`` roads) and write RUN/forecast/<name>
+    (RUN/roads/forecast/<name>); return metrics.
 
     The days are split as RUN/split.json says (written by the first stage that asks). When every
     output is written, RUN/forecast/<name>/stage.json records the stage's fingerprint
@@ -131,17 +156,18 @@ def run_forecast(
 
 def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> dict[str, Any]:
     """Run the forecast ``stage`` (see :func:`run_forecast`)."""
-    r, name, settings = stage.run, stage.spec.model, stage.spec.settings
+    r, name, settings, net = stage.run, stage.spec.model, stage.spec.settings, stage.network
     out = stage.out
-    maps = TrafficMaps.load(r.ttm)
+    maps = load_maps(r, net)
     split = r.split(len(maps.day), m=settings.m)
     out.mkdir(parents=True, exist_ok=True)
     (out / STAGE).unlink(missing_ok=True)  # a re-run is not done until it has finished
     fp = stage.fingerprint()
     _claim_checkpoints(out, fp, resume=resume)
-    pred, fold_of, final = _forecast(maps.ttm, split, name, settings, out, resume, progress)
+    hooks = Hooks(resume=resume, progress=progress, adjacency=adjacency(r, net))
+    pred, fold_of, final = _forecast(maps.values, split, name, settings, out, hooks)
     write_npz(
-        r.forecast_npz(name),
+        r.forecast_npz(name, net),
         pred=pred,
         role=np.array(split.roles(len(maps.day))),
         fold=fold_of,
@@ -149,7 +175,7 @@ def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> di
         slot_start=maps.slot_start,
         model=np.array(name),
     )
-    metrics = _metrics(r, maps, pred, split)
+    metrics = _metrics(r, net, maps, pred, split)
     metrics["model"] = final.state()
     metrics["split"] = {
         "fit": _dates(maps, split.fit),
@@ -161,11 +187,61 @@ def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> di
     write_json(out / PARAMS, final.state())
     write_json(out / METRICS, metrics)
     fig6(out / FIG6, maps, pred, split, name)
+    if net == "roads":
+        _road_figure(r, out / ROAD_MAP, maps, pred, split, name)
     r.mark_done(out, fp, model=name)
     for path in _checkpoint_files(out):  # only an unfinished stage resumes from them
         path.unlink()
-    write_table(r.root)
+    write_table(r.root, net)
     return metrics
+
+
+def _road_figure(
+    r: Run, path: Path, maps: SlotMaps, pred: np.ndarray, split: Split, name: str
+) -> None:
+    """Draw the roads coloured by the forecast of the first test day's most congested slot
+    (by the forecast's mean time over free-flow), beside the GPS-built and the true maps."""
+    net = read_network(r.road_nodes, r.road_edges)
+    day = split.test[0]
+    with np.errstate(invalid="ignore"):
+        slot = int(np.nanargmax(np.nanmean(pred[day] / net.free_time, axis=1)))
+    hh, mm = divmod(int(maps.slot_start[slot]) // 60, 60)
+    when = f"{maps.day[day]} {hh:02d}:{mm:02d}"
+    panels = [(f"{name} forecast", pred[day, slot]), ("GPS-built", maps.values[day, slot])]
+    if r.truth_maps_of("roads").exists():
+        panels.append(("truth", load_maps(r, "roads", truth=True).values[day, slot]))
+    road_map(path, net, panels, f"road segments at {when} (local), a test day")
+
+
+def load_maps(r: Run, network: str, *, truth: bool = False) -> SlotMaps:
+    """Return the run's GPS maps (``truth``: the simulator's true maps) of ``network``."""
+    path = r.truth_maps_of(network) if truth else r.maps_of(network)
+    if network == "roads":
+        if not path.exists() and not truth:
+            raise RunError(f"{path}: missing; run `cabbie match --run {r.root}` first")
+        e = EdgeMaps.load(path)
+        ids = e.edge_id
+        return SlotMaps(e.etm, e.count, e.day, e.slot_start, e.slot_s, lambda i: f"edge {ids[i]}")
+    g = TrafficMaps.load(path)
+    shape = g.ttm.shape[2:]
+
+    def cell(i: int) -> str:
+        d, row, col = np.unravel_index(i, shape)
+        return f"cell ({row}, {col}), direction {DIRECTION_NAMES[d]}"
+
+    return SlotMaps(g.ttm, g.count, g.day, g.slot_start, g.slot_s, cell)
+
+
+def adjacency(r: Run, network: str) -> np.ndarray | None:
+    """Return the road graph's edge-to-edge links [2, L] (edge a's end is edge b's start) for
+    a graph forecaster; None on the grid."""
+    if network != "roads":
+        return None
+    net = read_network(r.road_nodes, r.road_edges)
+    ids = read_npz(r.etm, ("edge_id",), made_by="cabbie match")["edge_id"]
+    if ids.tolist() != net.edge_id.tolist():
+        raise RunError(f"{r.etm}: its edges are not those of {r.road_edges}; run `cabbie match`")
+    return net.edge_links()
 
 
 def _checkpoints_made_with(out: Path) -> str | None:
@@ -210,17 +286,18 @@ def _forecast(
     name: str,
     settings: ForecastSettings,
     out: Path,
-    resume: bool,
-    progress: Progress | None,
+    hooks: Hooks,
 ) -> tuple[np.ndarray, np.ndarray, Forecaster]:
     """Return (pred, fold of each day, the test days' model): training days forecast out of
     sample, one fit per fold; test days by the model fitted on the fitting days."""
     pred = np.full(ttm.shape, np.nan, dtype=np.float32)
     fold_of = np.full(ttm.shape[0], -1, dtype=np.int64)
 
+    progress = hooks.progress
+
     def fitted(fit: list[int], val: list[int], ck: Path) -> Forecaster:
-        hooks = Hooks(checkpoint=ck, resume=resume, progress=progress)
-        return make_forecaster(name, settings, hooks).fit(ttm, fit, val)
+        with_ck = replace(hooks, checkpoint=ck)
+        return make_forecaster(name, settings, with_ck).fit(ttm, fit, val)
 
     train_folds = _folds(split.train, settings.folds) if settings.folds else []
     n_fits = len(train_folds) + 1
@@ -239,36 +316,41 @@ def _forecast(
     return pred, fold_of, final
 
 
-def _dates(maps: TrafficMaps, days: tuple[int, ...]) -> list[str]:
+def _dates(maps: SlotMaps, days: tuple[int, ...]) -> list[str]:
     return [str(maps.day[d]) for d in days]
 
 
-def _metrics(r: Run, maps: TrafficMaps, pred: np.ndarray, split: Split) -> dict[str, Any]:
+def _metrics(
+    r: Run, network: str, maps: SlotMaps, pred: np.ndarray, split: Split
+) -> dict[str, Any]:
     test = list(split.test)
-    out: dict[str, Any] = {"vs_gps": report(pred[test], maps.ttm[test], maps.slot_start)}
-    if r.has_truth:
-        truth = TrafficMaps.load(r.truth_ttm)
-        if truth.ttm.shape == maps.ttm.shape and truth.day.tolist() == maps.day.tolist():
-            real = truth.ttm[test]
+    values = maps.values
+    out: dict[str, Any] = {"vs_gps": report(pred[test], values[test], maps.slot_start)}
+    if r.truth_maps_of(network).exists():
+        truth = load_maps(r, network, truth=True)
+        if truth.values.shape == values.shape and truth.day.tolist() == maps.day.tolist():
+            real = truth.values[test]
             out["vs_truth"] = report(pred[test], real, maps.slot_start)
             # The same, on the entries the GPS saw in the test slot: where a forecast is
             # measurable at all, with a noise-free target.
-            seen = np.where(np.isfinite(maps.ttm[test]), real, np.nan)
+            seen = np.where(np.isfinite(values[test]), real, np.nan)
             out["vs_truth_observed"] = report(pred[test], seen, maps.slot_start)
     return out
 
 
-def forecast_root(run: Path) -> Path:
-    """Return RUN/forecast (one folder per model, and Table II)."""
-    return Run(run).root / "forecast"
+def forecast_root(run: Path, network: str = "grid") -> Path:
+    """Return RUN/forecast (RUN/roads/forecast on the roads): a folder per model, Table II."""
+    return Run(run).forecast_root_of(network)
 
 
-def load_metrics(run: Path) -> dict[str, dict[str, Any]]:
-    """Return the metrics of every model forecast in RUN, by model name (in FORECASTERS order)."""
-    if not forecast_root(run).exists():
-        raise RunError(f"{run}: no forecasts yet; run `cabbie forecast --run {run} --model ha`")
+def load_metrics(run: Path, network: str = "grid") -> dict[str, dict[str, Any]]:
+    """Return the metrics of every model forecast in RUN on ``network``, by model name (in
+    FORECASTERS order)."""
+    if not forecast_root(run, network).exists():
+        on = "" if network == "grid" else f" --network {network}"
+        raise RunError(f"{run}: no forecasts yet; run `cabbie forecast --run {run}{on} --model ha`")
     r = Run(run)
-    paths = {name: r.forecast_dir(name) / METRICS for name in FORECASTERS}
+    paths = {name: r.forecast_dir(name, network) / METRICS for name in FORECASTERS}
     return {name: _read_metrics(p) for name, p in paths.items() if p.exists()}
 
 
@@ -307,10 +389,10 @@ TABLE_NOTE = (
 )
 
 
-def table_rows(run: Path) -> list[list[str]]:
+def table_rows(run: Path, network: str = "grid") -> list[list[str]]:
     """Return the rows of the prediction table (the paper's Table II and more), TABLE_HEADER."""
     rows = []
-    for name, m in load_metrics(run).items():
+    for name, m in load_metrics(run, network).items():
         for against, label in AGAINST.items():
             if against not in m:
                 continue
@@ -337,22 +419,22 @@ def table_rows(run: Path) -> list[list[str]]:
 BASELINE = "ha"
 
 
-def against_baseline(r: Run) -> str:
+def against_baseline(r: Run, network: str = "grid") -> str:
     """Return the Markdown table of every forecast's MSE against :data:`BASELINE`'s on the test
     days (``metrics.paired``), or "" when the run has no baseline forecast."""
-    if not r.forecast_npz(BASELINE).exists():
+    if not r.forecast_npz(BASELINE, network).exists():
         return ""
-    maps = TrafficMaps.load(r.ttm)
+    maps = load_maps(r, network)
     preds = {
-        name: read_npz(r.forecast_npz(name), ("pred", "role"), made_by="cabbie forecast")
+        name: read_npz(r.forecast_npz(name, network), ("pred", "role"), made_by="cabbie forecast")
         for name in FORECASTERS
-        if r.forecast_npz(name).exists()
+        if r.forecast_npz(name, network).exists()
     }
     base = preds.pop(BASELINE)
     test = base["role"] == "test"
     rows = []
     for name, z in preds.items():
-        p = paired(z["pred"][test], base["pred"][test], maps.ttm[test], maps.slot_start)
+        p = paired(z["pred"][test], base["pred"][test], maps.values[test], maps.slot_start)
         rows.append(
             f"| {name} | "
             + " | ".join(
@@ -370,17 +452,19 @@ def against_baseline(r: Run) -> str:
     )
 
 
-def write_table(run: Path) -> str:
-    """Write RUN/forecast/table.md (the paper's Table II and more) and return it."""
+def write_table(run: Path, network: str = "grid") -> str:
+    """Write RUN/forecast/table.md (RUN/roads/forecast/table.md on the roads: the paper's Table
+    II and more) and return it."""
     lines = ["| " + " | ".join(TABLE_HEADER) + " |", "|" + "---|" * len(TABLE_HEADER)]
-    lines += ["| " + " | ".join(r) + " |" for r in table_rows(run)]
+    lines += ["| " + " | ".join(r) + " |" for r in table_rows(run, network)]
+    what = "traverse-time map" if network == "grid" else "edge traverse-time map (roads)"
     text = (
-        "# Forecasts of the next traverse-time map (test days)\n\n"
+        f"# Forecasts of the next {what} (test days)\n\n"
         + "\n".join(lines)
         + "\n\n"
         + TABLE_NOTE
         + "\n"
-        + against_baseline(Run(run))
+        + against_baseline(Run(run), network)
     )
-    (forecast_root(run) / TABLE).write_text(text)
+    (forecast_root(run, network) / TABLE).write_text(text)
     return text

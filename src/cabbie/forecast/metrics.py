@@ -45,7 +45,7 @@ def scores(pred: np.ndarray, real: np.ndarray) -> dict[str, float | int]:
 def report(pred: np.ndarray, real: np.ndarray, slot_start: np.ndarray) -> dict[str, Any]:
     """Return scores overall, for peak and off-peak slots, and per slot of day.
 
-    ``pred``, ``real``: [day, slot, dir, row, col] over the scored days.
+    ``pred``, ``real``: [day, slot, *entry] over the scored days (any map shape).
     """
     peak = peak_mask(slot_start)
     return {
@@ -67,19 +67,20 @@ def paired(
 ) -> dict[str, dict[str, float]]:
     """Return the model against a baseline on the same entries, for all / peak / off-peak.
 
-    ``pred``, ``base``, ``real``: [day, slot, dir, row, col] over the scored days. Scored where all
-    three are finite and the real time is positive. Per period: ``mse_ratio``, the model's MSE
-    over the baseline's; ``lo`` / ``hi``, its 95% bootstrap interval, resampling the (day,
-    slot) maps (entries of one map are not independent); ``wins``, the share of maps where the
-    model's MSE is the lower; ``maps`` scored.
+    ``pred``, ``base``, ``real``: [day, slot, *entry] over the scored days (any map shape).
+    Scored where all three are finite and the real time is positive. Per period: ``mse_ratio``,
+    the model's MSE over the baseline's; ``lo`` / ``hi``, its 95% bootstrap interval,
+    resampling the (day, slot) maps (entries of one map are not independent); ``wins``, the
+    share of maps where the model's MSE is the lower; ``maps`` scored.
     """
     ok = np.isfinite(pred) & np.isfinite(base) & np.isfinite(real) & (real > 0)
     r = np.where(ok, real, 0.0).astype(np.float64)
+    entry = tuple(range(2, ok.ndim))  # a map's axes: (dir, row, col) or (edge,)
 
     def sse(x: np.ndarray) -> np.ndarray:
-        return np.where(ok, (np.where(ok, x, 0.0) - r) ** 2, 0.0).sum(axis=(2, 3, 4))
+        return np.where(ok, (np.where(ok, x, 0.0) - r) ** 2, 0.0).sum(axis=entry)
 
-    sm, sb, n = sse(pred), sse(base), ok.sum(axis=(2, 3, 4))
+    sm, sb, n = sse(pred), sse(base), ok.sum(axis=entry)
     peak = peak_mask(slot_start)
     rng = np.random.default_rng(seed)
     out = {}

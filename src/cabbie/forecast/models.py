@@ -1,8 +1,9 @@
 """Forecasters with one interface (:class:`Forecaster`), their settings, baselines and the GP.
 
-``ttm[day, slot, dir, row, col]`` holds every day; a model only ever reads, for a target
+``ttm[day, slot, *entry]`` holds every day (a map is [dir, row, col] on the grid, [edge] on the
+roads); a model only ever reads, for a target
 (day j, slot s), the maps of days before j and, with ``recent > 0``, the slots before s of day
-j. ``predict`` returns seconds, [len(days), slot, dir, row, col]. Where a model has no input
+j. ``predict`` returns seconds, [len(days), slot, *entry]. Where a model has no input
 (e.g. ``last`` at the first slot of a day, or entries never observed), it falls back to the
 climatology of the fitting days, so that every model is scored on the same entries.
 
@@ -39,11 +40,14 @@ GP_CHUNK = 20_000
 @dataclass(frozen=True)
 class Hooks:
     """What a fit may do besides fitting: checkpoint to (and resume from) a file, report
-    progress. Models that train in one step ignore them."""
+    progress; and what it may know besides the maps: on the roads, ``adjacency`` [2, L], the
+    pairs (a, b) of edges where b continues a (``RoadNetwork.edge_links``). Models that train
+    in one step, or see no graph, ignore them."""
 
     checkpoint: Path | None = None
     resume: bool = False
     progress: Progress | None = None
+    adjacency: np.ndarray | None = None
 
 
 class Forecaster(Protocol):

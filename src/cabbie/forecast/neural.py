@@ -1,4 +1,5 @@
-"""Neural forecasters (PyTorch): the paper's LSTM and a ConvLSTM, with one training loop.
+"""Neural forecasters (PyTorch): the paper's LSTM, a ConvLSTM (grid) and a diffusion GRU
+(roads: DCRNN-style, over the road graph), with one training loop.
 
 Input of a sample (target day j, slot s): the scaled maps of slot s on days j-m .. j-1 and, with
 ``recent = k``, of slots s-k .. s-1 of day j, as a sequence of T = m + k steps (blanks filled
@@ -23,9 +24,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from cabbie.forecast.data import Scaler, history, recent
+from cabbie.forecast.data import ForecastDataError, Scaler, history, recent
 from cabbie.forecast.models import SCALER_KEYS, FloatArray, Hooks, fallback
-from cabbie.forecast.settings import ForecastSettings, Presets
+from cabbie.forecast.settings import GRAPH_MODELS, ForecastSettings, Presets
 from cabbie.forecast.store import (
     CONFIG,
     WEIGHTS,
@@ -89,6 +90,81 @@ class ConvLSTMNet(nn.Module):
         return self.out(h)
 
 
+#: Random-walk steps of the diffusion convolution, each way (DCRNN's K; they use 2).
+DIFFUSION_STEPS = 2
+#: The diffusion GRU's learning rate over the preset's: its few weights, each shared by every
+#: segment, move ~10x slower per step than the LSTM's wide head at the same rate (DCRNN
+#: trains with 1e-2).
+GRAPH_LR_SCALE = 10.0
+
+
+def random_walks(adjacency: np.ndarray, n: int) -> list[torch.Tensor]:
+    """Return the downstream and upstream random-walk matrices of a graph of ``n`` nodes with
+    links ``adjacency`` [2, L] (a -> b), as sparse [n, n] tensors: row b of the downstream one
+    averages b's predecessors (traffic of the edges that feed b), the upstream one b's
+    successors (queues spill back against the flow)."""
+    src, dst = (torch.from_numpy(np.asarray(a, dtype=np.int64)) for a in adjacency)
+    walks = []
+    for rows, cols in ((dst, src), (src, dst)):
+        deg = torch.bincount(rows, minlength=n).clamp(min=1).to(torch.float32)
+        vals = 1.0 / deg[rows]
+        index = torch.stack([rows, cols])
+        walk = torch.sparse_coo_tensor(index, vals, (n, n), check_invariants=True)
+        walks.append(walk.coalesce())
+    return walks
+
+
+class DiffusionConv(nn.Module):
+    """x [batch, n, c_in] -> [batch, n, c_out]: a linear map of x and of its 1..K steps of
+    diffusion along each random walk (Li et al. 2018, eq. 2)."""
+
+    def __init__(self, walks: list[torch.Tensor], c_in: int, c_out: int) -> None:
+        super().__init__()
+        self.walks = walks
+        self.lin = nn.Linear(c_in * (1 + DIFFUSION_STEPS * len(walks)), c_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, c = x.shape
+        flat = x.permute(1, 0, 2).reshape(n, b * c)  # [n, batch * c]
+        feats = [flat]
+        for walk in self.walks:
+            h = flat
+            for _ in range(DIFFUSION_STEPS):
+                h = torch.sparse.mm(walk, h)
+                feats.append(h)
+        z = torch.stack(feats, dim=-1).reshape(n, b, c * len(feats)).permute(1, 0, 2)
+        return self.lin(z)
+
+
+class DiffusionGRUNet(nn.Module):
+    """A DCRNN-style encoder (Li et al. 2018): a GRU per road segment whose gates are diffusion
+    convolutions over the road graph's line graph, run over the sequence of edge vectors; a
+    per-segment linear read-out of the last state. What the flattening LSTM cannot see: that
+    a segment's neighbours up- and downstream share its congestion."""
+
+    def __init__(self, adjacency: np.ndarray, n_edges: int, p: Presets) -> None:
+        super().__init__()
+        self.hidden = p.conv_hidden
+        walks = random_walks(adjacency, n_edges)
+        self.gates = DiffusionConv(walks, 1 + self.hidden, 2 * self.hidden)
+        self.cand = DiffusionConv(walks, 1 + self.hidden, self.hidden)
+        self.out = nn.Linear(self.hidden, 1)
+        # Untrained, it forecasts no deviation: with ``residual`` it starts as the HA baseline.
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # x: [batch, T, E] -> [batch, E]
+        b, t, n = x.shape
+        h = x.new_zeros(b, n, self.hidden)
+        for k in range(t):
+            xk = x[:, k, :, None]
+            r, u = torch.sigmoid(self.gates(torch.cat([xk, h], dim=-1))).chunk(2, dim=-1)
+            c = torch.tanh(self.cand(torch.cat([xk, r * h], dim=-1)))
+            h = u * h + (1 - u) * c
+        return self.out(h)[..., 0]
+
+
 def masked_rmse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Return the RMSE over the entries where ``mask`` is true (0 if there are none)."""
     n = mask.sum()
@@ -109,7 +185,8 @@ class TrainState:
 
 @dataclass
 class NeuralForecaster:
-    """``lstm`` or ``convlstm``; hyperparameters from a :class:`Presets`."""
+    """``lstm``, ``convlstm`` (grid) or ``dcrnn`` (roads, over ``adjacency``); hyperparameters
+    from a :class:`Presets`."""
 
     name: str
     preset: Presets
@@ -117,6 +194,7 @@ class NeuralForecaster:
     checkpoint: Path | None = None  # written every epoch; ``resume`` continues from it
     resume: bool = False
     progress: Progress | None = None  # ("<name> epochs", epoch, epochs)
+    adjacency: np.ndarray | None = None  # [2, L] edge links (dcrnn's graph), saved with it
     scaler_: Scaler | None = None
     net_: nn.Module | None = None
     log_: list[dict[str, float]] = field(default_factory=list)
@@ -130,6 +208,7 @@ class NeuralForecaster:
             checkpoint=hooks.checkpoint,
             resume=hooks.resume,
             progress=hooks.progress,
+            adjacency=hooks.adjacency if name in GRAPH_MODELS else None,
         )
 
     def config(self) -> dict[str, Any]:
@@ -161,6 +240,10 @@ class NeuralForecaster:
         """Return an untrained network for maps shaped like ``z`` [day, slot, dir, row, col]."""
         if self.name == "lstm":
             return LSTMNet(int(np.prod(z.shape[2:])), self.preset)
+        if self.name in GRAPH_MODELS:
+            if self.adjacency is None or z.ndim != 3:
+                raise ForecastDataError(f"{self.name} forecasts road segments: needs the roads")
+            return DiffusionGRUNet(self.adjacency, z.shape[2], self.preset)
         return ConvLSTMNet(z.shape[2], self.preset)
 
     def _forward(self, x: torch.Tensor, ha: torch.Tensor) -> torch.Tensor:
@@ -171,9 +254,10 @@ class NeuralForecaster:
     def _optimizer(self) -> torch.optim.Optimizer:
         assert self.net_ is not None
         p = self.preset
+        lr = p.lr * (GRAPH_LR_SCALE if self.name in GRAPH_MODELS else 1.0)
         if p.optimizer == "sgd":
-            return torch.optim.SGD(self.net_.parameters(), lr=p.lr)
-        return torch.optim.Adam(self.net_.parameters(), lr=p.lr)
+            return torch.optim.SGD(self.net_.parameters(), lr=lr)
+        return torch.optim.Adam(self.net_.parameters(), lr=lr)
 
     # ------------------------------------------------------------------ fit / predict
     def fit(self, ttm: FloatArray, fit_days: list[int], val_days: list[int]) -> NeuralForecaster:
@@ -337,7 +421,8 @@ class NeuralForecaster:
     def save(self, folder: Path) -> None:
         """Write model.json, the scaler (model.npz), the weights (model.pt) and log.csv."""
         assert self.net_ is not None and self.scaler_ is not None
-        save_model(folder, self.config(), self.scaler_.arrays())
+        graph = {} if self.adjacency is None else {"adjacency": self.adjacency}
+        save_model(folder, self.config(), {**self.scaler_.arrays(), **graph})
         save_torch(folder / WEIGHTS, {"model": self.net_.state_dict(), "log": self.log_})
         self.write_log(folder / LOG)
 
@@ -348,7 +433,10 @@ class NeuralForecaster:
             model = cls(str(c["name"]), Presets.from_dict(c["preset"]), m=int(c["m"]))
         except (KeyError, TypeError, ValueError) as exc:
             raise refused(folder / CONFIG, exc) from exc
-        model.scaler_ = Scaler.from_arrays(read_arrays(folder, SCALER_KEYS))
+        graph = ("adjacency",) if model.name in GRAPH_MODELS else ()
+        arrays = read_arrays(folder, SCALER_KEYS + graph)
+        model.scaler_ = Scaler.from_arrays(arrays)
+        model.adjacency = arrays.get("adjacency")
         model.net_ = model._net(model.scaler_.climatology_[None])
         w = load_torch(folder / WEIGHTS, ("model", "log"))
         try:

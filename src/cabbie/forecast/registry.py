@@ -20,6 +20,7 @@ FORECASTERS: dict[str, type[Forecaster]] = {
     "gp": GPForecaster,
     "lstm": NeuralForecaster,
     "convlstm": NeuralForecaster,
+    "dcrnn": NeuralForecaster,
 }
 if tuple(FORECASTERS) != FORECASTER_NAMES:  # the command line reads the names alone
     raise ImportError("forecast.registry and forecast.settings list other forecasters")

@@ -12,9 +12,14 @@ from typing import Any
 
 from cabbie.errors import CabbieError
 from cabbie.run import HISTORY_DAYS
+from cabbie.specs import NETWORKS
 
 #: Every forecaster, in Table II's order (``forecast.registry.FORECASTERS`` has their classes).
-FORECASTER_NAMES = ("last", "yesterday", "ha", "gp", "lstm", "convlstm")
+FORECASTER_NAMES = ("last", "yesterday", "ha", "gp", "lstm", "convlstm", "dcrnn")
+#: The forecasters that need the grid's rows and columns (convolutions over the map).
+GRID_ONLY = ("convlstm",)
+#: The forecasters of the road graph (diffusion over its edges' links): roads only.
+GRAPH_MODELS = ("dcrnn",)
 
 
 class ForecastSettingError(CabbieError):
@@ -106,13 +111,29 @@ class ForecastSettings:
 @dataclass(frozen=True)
 class ForecastSpec:
     """A forecast to make (``cabbie forecast``'s options for one model): the forecaster and its
-    settings, checked on creation. Its folder is RUN/forecast/<name>."""
+    settings and the network whose maps it forecasts, checked on creation. Its folder is
+    RUN/forecast/<name> on the grid, RUN/roads/forecast/<name> on the roads."""
 
     model: str
     settings: ForecastSettings = field(default_factory=ForecastSettings)
+    network: str = "grid"  # NETWORKS: RUN/ttm.npz's cells or RUN/roads/etm.npz's edges
 
     def __post_init__(self) -> None:
         check_model(self.model)
+        if self.network not in NETWORKS:
+            raise ForecastSettingError(
+                f"--network {self.network!r}: choose one of {', '.join(NETWORKS)}"
+            )
+        if self.model not in models_of(self.network):
+            why = (
+                "needs a grid (its convolutions run over rows and columns)"
+                if self.model in GRID_ONLY
+                else "needs a road graph (it diffuses along the road segments' links)"
+            )
+            raise ForecastSettingError(
+                f"--model {self.model}: {why}; on --network {self.network} choose from "
+                f"{', '.join(models_of(self.network))}"
+            )
 
     @property
     def name(self) -> str:
@@ -129,11 +150,18 @@ def check_model(name: str) -> str:
     return name
 
 
-def parse_models(spec: str) -> list[str]:
-    """Return the forecaster names of ``spec``: one name, a comma-separated list, or 'all'."""
+def parse_models(spec: str, network: str = "grid") -> list[str]:
+    """Return the forecaster names of ``spec``: one name, a comma-separated list, or 'all'
+    (every forecaster that runs on ``network``)."""
     if spec.strip() == "all":
-        return list(FORECASTER_NAMES)
+        return list(models_of(network))
     names = [check_model(n.strip()) for n in spec.split(",") if n.strip()]
     if not names:
         raise ForecastSettingError(f"--model {spec!r}: name at least one forecaster")
     return names
+
+
+def models_of(network: str) -> tuple[str, ...]:
+    """Return the forecasters that run on ``network``'s maps (Table II's order)."""
+    skip = GRAPH_MODELS if network == "grid" else GRID_ONLY
+    return tuple(n for n in FORECASTER_NAMES if n not in skip)

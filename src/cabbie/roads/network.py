@@ -110,6 +110,19 @@ class RoadNetwork:
             float(self.shape_lat.max()),
         )
 
+    def edge_links(self) -> IntArray:
+        """Return [2, L]: the pairs (a, b) of edges where b starts at a's end node (a car on a can
+        drive on to b), U-turns (b back along a) left out: the line graph a graph forecaster
+        diffuses traffic over."""
+        order = np.argsort(self.u, kind="stable")
+        starts = np.searchsorted(self.u[order], np.arange(self.n_nodes + 1))
+        n_out = np.diff(starts)[self.v]  # edges leaving each edge's end node
+        a = np.repeat(np.arange(self.n_edges), n_out)
+        first = np.repeat(starts[self.v], n_out)
+        b = order[first + np.arange(len(a)) - np.repeat(np.cumsum(n_out) - n_out, n_out)]
+        keep = self.v[b] != self.u[a]
+        return np.stack([a[keep], b[keep]]).astype(np.int64)
+
     def edges_subset(self, keep: npt.NDArray[np.bool_]) -> RoadNetwork:
         """Return the network of the edges ``keep`` and the nodes they touch (renumbered)."""
         used = np.zeros(self.n_nodes, dtype=bool)
