@@ -438,6 +438,13 @@ def forecast(
         int | None, typer.Option(help="Override the preset's epochs.")
     ] = _FORECAST.epochs,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from checkpoints.")] = False,
+    horizon: Annotated[
+        int,
+        typer.Option(
+            help="Slots ahead: a forecast of slot s knows the day's slots up to s - horizon "
+            "(folder <model>-h<horizon> past 1)."
+        ),
+    ] = _FORECAST.horizon,
     network: Annotated[
         str,
         typer.Option(
@@ -450,7 +457,7 @@ def forecast(
     (RUN/roads/forecast/ with --network roads)."""
     from cabbie.forecast.job import forecast_root, load_metrics, run_forecast
 
-    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds)  # checked now
+    settings = ForecastSettings(m=m, preset=preset, epochs=epochs, folds=folds, horizon=horizon)
     specs = [ForecastSpec(n, settings, network) for n in parse_models(model, network)]
     for spec in specs:
         with _bars() as tick:

@@ -114,12 +114,17 @@ def history(z: FloatArray, days: list[int] | tuple[int, ...], m: int) -> FloatAr
     )
 
 
-def recent(z: FloatArray, days: list[int] | tuple[int, ...], k: int) -> FloatArray:
-    """Return R[sample, slot, k, *entry]: the k slots before each slot, same day (NaN
-    before the first slot)."""
+def recent(
+    z: FloatArray, days: list[int] | tuple[int, ...], k: int, horizon: int = 1
+) -> FloatArray:
+    """Return R[sample, slot, k, *entry]: for each slot s, the k slots of the same day that end
+    ``horizon`` slots before it, s-horizon-k+1 .. s-horizon (NaN before the first slot): what
+    is known when slot s is forecast ``horizon`` slots ahead."""
     n_slots = z.shape[1]
     out = np.full((len(days), n_slots, k, *z.shape[2:]), np.nan, dtype=np.float32)
     for i, d in enumerate(days):
         for j in range(1, k + 1):
-            out[i, j:, k - j] = z[d, : n_slots - j]
+            shift = horizon - 1 + j
+            if shift < n_slots:
+                out[i, shift:, k - j] = z[d, : n_slots - shift]
     return out

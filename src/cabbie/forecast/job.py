@@ -23,6 +23,7 @@ days, and no VIN may train on it (vin.rewards.forecast_maps refuses it).
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -60,6 +61,8 @@ FIG6 = "fig6.png"
 #: The road network coloured by the forecast of one test slot (roads only).
 ROAD_MAP = "roadmap.png"
 TABLE = "table.md"
+#: A forecast made more than one slot ahead: RUN/forecast/<model>-h<slots>.
+HORIZON_DIR = re.compile(r"[a-z]+-h[0-9]+")
 
 
 @dataclass(frozen=True)
@@ -167,7 +170,7 @@ def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> di
     hooks = Hooks(resume=resume, progress=progress, adjacency=adjacency(r, net))
     pred, fold_of, final = _forecast(maps.values, split, name, settings, out, hooks)
     write_npz(
-        r.forecast_npz(name, net),
+        out / stage.product,
         pred=pred,
         role=np.array(split.roles(len(maps.day))),
         fold=fold_of,
@@ -186,9 +189,9 @@ def _run(stage: ForecastStage, *, resume: bool, progress: Progress | None) -> di
     final.save(out)
     write_json(out / PARAMS, final.state())
     write_json(out / METRICS, metrics)
-    fig6(out / FIG6, maps, pred, split, name)
+    fig6(out / FIG6, maps, pred, split, stage.spec.name)
     if net == "roads":
-        _road_figure(r, out / ROAD_MAP, maps, pred, split, name)
+        _road_figure(r, out / ROAD_MAP, maps, pred, split, stage.spec.name)
     r.mark_done(out, fp, model=name)
     for path in _checkpoint_files(out):  # only an unfinished stage resumes from them
         path.unlink()
@@ -350,8 +353,19 @@ def load_metrics(run: Path, network: str = "grid") -> dict[str, dict[str, Any]]:
         on = "" if network == "grid" else f" --network {network}"
         raise RunError(f"{run}: no forecasts yet; run `cabbie forecast --run {run}{on} --model ha`")
     r = Run(run)
-    paths = {name: r.forecast_dir(name, network) / METRICS for name in FORECASTERS}
+    paths = {name: r.forecast_dir(name, network) / METRICS for name in forecast_names(r, network)}
     return {name: _read_metrics(p) for name, p in paths.items() if p.exists()}
+
+
+def forecast_names(r: Run, network: str = "grid") -> list[str]:
+    """Return the forecasts' folder names in FORECASTERS order, each model's horizons in
+    order ('lstm', 'lstm-h2', 'lstm-h3'; ``ForecastSpec.name``)."""
+    root = r.forecast_root_of(network)
+    names = []
+    for model in FORECASTERS:
+        ahead = [p.name for p in root.glob(f"{model}-h*") if HORIZON_DIR.fullmatch(p.name)]
+        names += [model, *sorted(ahead, key=lambda n: int(n.rsplit("-h", 1)[1]))]
+    return names
 
 
 def _read_metrics(path: Path) -> dict[str, Any]:
@@ -386,6 +400,11 @@ TABLE_NOTE = (
     "it); 'gps' scores against the maps built from GPS, 'truth' against the built-in city's "
     "true maps, 'truth where seen' against the true maps on the entries the GPS observed in "
     "the test slot."
+)
+HORIZON_NOTE = (
+    " '<model>-h<k>': forecast k slots ahead (today's slots up to k before the target known; "
+    "the plain name is 1 slot ahead); ha, yesterday and gp read no slot of the same day and "
+    "are the same at every horizon."
 )
 
 
@@ -427,7 +446,7 @@ def against_baseline(r: Run, network: str = "grid") -> str:
     maps = load_maps(r, network)
     preds = {
         name: read_npz(r.forecast_npz(name, network), ("pred", "role"), made_by="cabbie forecast")
-        for name in FORECASTERS
+        for name in forecast_names(r, network)
         if r.forecast_npz(name, network).exists()
     }
     base = preds.pop(BASELINE)
@@ -463,6 +482,7 @@ def write_table(run: Path, network: str = "grid") -> str:
         + "\n".join(lines)
         + "\n\n"
         + TABLE_NOTE
+        + (HORIZON_NOTE if any("-h" in row[0] for row in table_rows(run, network)) else "")
         + "\n"
         + against_baseline(Run(run), network)
     )

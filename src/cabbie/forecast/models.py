@@ -93,14 +93,15 @@ class Baseline:
 
     name: str
     m: int = HISTORY_DAYS
+    horizon: int = 1  # ``last`` is the slot this many before the target
     scaler_: Scaler | None = None
 
     @classmethod
     def create(cls, name: str, settings: ForecastSettings, hooks: Hooks) -> Baseline:
-        return cls(name, m=settings.m)
+        return cls(name, m=settings.m, horizon=settings.horizon if name == "last" else 1)
 
     def config(self) -> dict[str, Any]:
-        return {"name": self.name, "m": self.m}
+        return {"name": self.name, "m": self.m, **horizon_of(self.horizon)}
 
     def fit(self, ttm: FloatArray, fit_days: list[int], val_days: list[int]) -> Baseline:
         self.scaler_ = Scaler.fit(ttm, fit_days)
@@ -110,7 +111,8 @@ class Baseline:
         out = np.full((len(days), *ttm.shape[1:]), np.nan, dtype=np.float32)
         for i, d in enumerate(days):
             if self.name == "last":
-                out[i, 1:] = ttm[d, :-1]
+                h = self.horizon
+                out[i, h:] = ttm[d, : ttm.shape[1] - h]
             elif self.name == "yesterday":
                 out[i] = ttm[d - 1]
             else:
@@ -128,9 +130,15 @@ class Baseline:
     @classmethod
     def load(cls, folder: Path) -> Baseline:
         c = read_config(folder, ("name", "m"))
-        model = cls(str(c["name"]), m=int(c["m"]))
+        model = cls(str(c["name"]), m=int(c["m"]), horizon=int(c.get("horizon", 1)))
         model.scaler_ = Scaler.from_arrays(read_arrays(folder, SCALER_KEYS))
         return model
+
+
+def horizon_of(horizon: int) -> dict[str, int]:
+    """Return the horizon as a config entry; none at 1 slot (the configs, and so the
+    fingerprints, of forecasts made before horizons stay what they were)."""
+    return {} if horizon == 1 else {"horizon": horizon}
 
 
 def fallback(pred: FloatArray, scaler: Scaler | None) -> FloatArray:

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from cabbie.forecast.data import ForecastDataError, Scaler, history, recent
-from cabbie.forecast.models import SCALER_KEYS, FloatArray, Hooks, fallback
+from cabbie.forecast.models import SCALER_KEYS, FloatArray, Hooks, fallback, horizon_of
 from cabbie.forecast.settings import GRAPH_MODELS, ForecastSettings, Presets
 from cabbie.forecast.store import (
     CONFIG,
@@ -195,6 +195,7 @@ class NeuralForecaster:
     resume: bool = False
     progress: Progress | None = None  # ("<name> epochs", epoch, epochs)
     adjacency: np.ndarray | None = None  # [2, L] edge links (dcrnn's graph), saved with it
+    horizon: int = 1  # slots ahead: today's slots up to s - horizon are known
     scaler_: Scaler | None = None
     net_: nn.Module | None = None
     log_: list[dict[str, float]] = field(default_factory=list)
@@ -209,10 +210,16 @@ class NeuralForecaster:
             resume=hooks.resume,
             progress=hooks.progress,
             adjacency=hooks.adjacency if name in GRAPH_MODELS else None,
+            horizon=settings.horizon,
         )
 
     def config(self) -> dict[str, Any]:
-        return {"name": self.name, "m": self.m, "preset": asdict(self.preset)}
+        return {
+            "name": self.name,
+            "m": self.m,
+            "preset": asdict(self.preset),
+            **horizon_of(self.horizon),
+        }
 
     # ------------------------------------------------------------------ data
     def _tensors(self, z: FloatArray, days: list[int]) -> tuple[torch.Tensor, ...]:
@@ -222,7 +229,7 @@ class NeuralForecaster:
         h = self.scaler_.filled(history(z, days, self.m), slice(None))  # [n_d, m, S, 8, R, C]
         steps = [np.moveaxis(h, 1, 2)]  # [n_d, S, m, 8, R, C]
         if self.preset.recent:
-            rec = recent(z, days, self.preset.recent)  # [n_d, S, k, 8, R, C]
+            rec = recent(z, days, self.preset.recent, self.horizon)  # [n_d, S, k, 8, R, C]
             clim = self.scaler_.climatology_[None, :, None]
             steps.append(np.where(np.isfinite(rec), rec, clim))
         x = np.concatenate(steps, axis=2).reshape(len(days) * s, -1, *z.shape[2:])
@@ -415,6 +422,7 @@ class NeuralForecaster:
             "preset": asdict(self.preset),
             "parameters": n,
             "epochs_run": len(self.log_),
+            **horizon_of(self.horizon),
         }
 
     # ------------------------------------------------------------------ save / load
@@ -430,7 +438,12 @@ class NeuralForecaster:
     def load(cls, folder: Path) -> NeuralForecaster:
         c = read_config(folder, ("name", "m", "preset"))
         try:
-            model = cls(str(c["name"]), Presets.from_dict(c["preset"]), m=int(c["m"]))
+            model = cls(
+                str(c["name"]),
+                Presets.from_dict(c["preset"]),
+                m=int(c["m"]),
+                horizon=int(c.get("horizon", 1)),
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise refused(folder / CONFIG, exc) from exc
         graph = ("adjacency",) if model.name in GRAPH_MODELS else ()

@@ -87,13 +87,14 @@ class ForecastSettings:
     preset: str = "default"
     epochs: int | None = None
     folds: int = 3
+    horizon: int = 1  # slots ahead: a forecast of slot s knows today's slots up to s - horizon
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             raise ForecastSettingError(
                 f"--preset {self.preset!r}: choose one of {', '.join(PRESETS)}"
             )
-        for name, value in (("m", self.m), ("epochs", self.epochs)):
+        for name, value in (("m", self.m), ("epochs", self.epochs), ("horizon", self.horizon)):
             if value is not None and value < 1:
                 raise ForecastSettingError(f"--{name} {value}: must be at least 1")
         if self.folds < 0 or self.folds == 1:
@@ -137,8 +138,9 @@ class ForecastSpec:
 
     @property
     def name(self) -> str:
-        """Return the forecast's folder name (the forecaster's)."""
-        return self.model
+        """Return the forecast's folder name: the forecaster's, '-h<horizon>' past 1 slot."""
+        h = self.settings.horizon
+        return self.model if h == 1 else f"{self.model}-h{h}"
 
 
 def check_model(name: str) -> str:
