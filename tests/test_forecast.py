@@ -453,5 +453,5 @@ def test_grid_only_and_graph_only_forecasters_are_refused_on_the_other_network()
     res = CliRunner().invoke(
         app, ["forecast", "--run", "x", "--network", "roads", "--model", "convlstm"]
     )
-    assert res.exit_code == 1 and len(res.output.strip().splitlines()) == 1
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1
     assert "needs a grid" in res.output

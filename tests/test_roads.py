@@ -26,30 +26,11 @@ from cabbie.roads.job import thin
 from cabbie.roads.matching import MATCHED, OFF_NETWORK, TOO_SPARSE, MatchConfig, Matcher
 from cabbie.roads.network import NetworkError, largest_component, read_network, write_network
 from cabbie.roads.readers import parse_maxspeed, read_any, read_beijing, read_osm
+from roadcity import LAT0, LON0, STEP
+from roadcity import osm_grid as _osm
+from roadcity import tiny_sumo as _tiny
 
 M_PER_DEG = 6_371_000.0 * math.pi / 180.0
-LON0, LAT0, STEP = 116.30, 39.90, 0.004  # a street grid of ~340 m x 445 m blocks
-
-
-def _osm(path: Path, n: int = 4, extra: str = "") -> None:
-    """Write an OSM file of an n x n grid of two-way residential streets, plus ``extra`` XML."""
-    nodes, ways = [], []
-    for i in range(n):
-        for j in range(n):
-            lat, lon = LAT0 + i * STEP, LON0 + j * STEP
-            nodes.append(f'<node id="{i * n + j + 1}" lat="{lat:.7f}" lon="{lon:.7f}"/>')
-    way = 1000
-    for i in range(n):
-        for refs in ([i * n + j + 1 for j in range(n)], [j * n + i + 1 for j in range(n)]):
-            way += 1
-            nd = "".join(f'<nd ref="{r}"/>' for r in refs)
-            ways.append(f'<way id="{way}">{nd}<tag k="highway" v="residential"/></way>')
-    path.write_text(
-        '<?xml version="1.0" encoding="UTF-8"?>\n<osm version="0.6">\n'
-        + "\n".join(nodes + ways)
-        + extra
-        + "\n</osm>\n"
-    )
 
 
 def test_an_osm_grid_becomes_two_way_edges_cut_at_every_junction(tmp_path: Path) -> None:
@@ -240,25 +221,6 @@ def test_edge_maps_scale_a_partly_driven_edge_and_skip_short_pieces() -> None:
     assert demos["next_edge"].to_pylist() == [1, -1, -1]
     assert demos["dest_node"].to_pylist() == [11, 11, 12]
     assert demos["slot"].to_pylist() == [0, 0, 0]
-
-
-def _tiny(**kw: object) -> object:
-    from cabbie.simulate.sumo.config import SumoConfig
-
-    settings: dict[str, object] = {
-        "days": 2,
-        "spider_arms": 6,
-        "spider_rings": 3,
-        "spider_spacing_m": 500.0,
-        "bbox": "116.36,39.895,116.40,39.925",
-        "grid_size": (8, 8),
-        "hours": (8.0, 9.0),
-        "warmup_s": 600.0,
-        "background_per_day": 1500,
-        "fares_per_day": 150,
-        "incidents_per_day": 1.0,
-    }
-    return SumoConfig(**{**settings, **kw})  # type: ignore[arg-type]
 
 
 @pytest.mark.slow

@@ -1,0 +1,48 @@
+"""Small road cities for the tests: a hand-made OSM street grid and a tiny SUMO spider's
+settings (shared by the road tests; ``tests/`` is on the path, as for ``test_serve``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+LON0, LAT0, STEP = 116.30, 39.90, 0.004  # a street grid of ~340 m x 445 m blocks
+
+
+def osm_grid(path: Path, n: int = 4, extra: str = "") -> None:
+    """Write an OSM file of an n x n grid of two-way residential streets, plus ``extra`` XML."""
+    nodes, ways = [], []
+    for i in range(n):
+        for j in range(n):
+            lat, lon = LAT0 + i * STEP, LON0 + j * STEP
+            nodes.append(f'<node id="{i * n + j + 1}" lat="{lat:.7f}" lon="{lon:.7f}"/>')
+    way = 1000
+    for i in range(n):
+        for refs in ([i * n + j + 1 for j in range(n)], [j * n + i + 1 for j in range(n)]):
+            way += 1
+            nd = "".join(f'<nd ref="{r}"/>' for r in refs)
+            ways.append(f'<way id="{way}">{nd}<tag k="highway" v="residential"/></way>')
+    path.write_text(
+        '<?xml version="1.0" encoding="UTF-8"?>\n<osm version="0.6">\n'
+        + "\n".join(nodes + ways)
+        + extra
+        + "\n</osm>\n"
+    )
+
+
+def tiny_sumo(**kw: object) -> object:
+    from cabbie.simulate.sumo.config import SumoConfig
+
+    settings: dict[str, object] = {
+        "days": 2,
+        "spider_arms": 6,
+        "spider_rings": 3,
+        "spider_spacing_m": 500.0,
+        "bbox": "116.36,39.895,116.40,39.925",
+        "grid_size": (8, 8),
+        "hours": (8.0, 9.0),
+        "warmup_s": 600.0,
+        "background_per_day": 1500,
+        "fares_per_day": 150,
+        "incidents_per_day": 1.0,
+    }
+    return SumoConfig(**{**settings, **kw})  # type: ignore[arg-type]
