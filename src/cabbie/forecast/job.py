@@ -451,9 +451,31 @@ def against_baseline(r: Run, network: str = "grid") -> str:
     }
     base = preds.pop(BASELINE)
     test = base["role"] == "test"
+    text = _ratio_table(preds, base["pred"], test, maps.values, maps.slot_start) + (
+        "Below 1: the model's squared error is smaller than HA's. Entries where both forecast "
+        "and the GPS observed the slot; the interval resamples whole test maps (day, slot).\n"
+    )
+    truth = r.truth_maps_of(network)
+    if network == "roads" and truth.exists():  # a simulator's: the noise-free target
+        real = load_maps(r, network, truth=True).values
+        seen = np.where(np.isfinite(maps.values), real, np.nan)
+        text += "\nThe same against the true maps, on the entries the GPS saw:\n" + _ratio_table(
+            preds, base["pred"], test, seen, maps.slot_start
+        )
+    return f"\n## Against {BASELINE} (the historical average), on the same entries\n" + text
+
+
+def _ratio_table(
+    preds: dict[str, dict[str, np.ndarray]],
+    base: np.ndarray,
+    test: np.ndarray,
+    real: np.ndarray,
+    slot_start: np.ndarray,
+) -> str:
+    """Return the Markdown table of each forecast's paired MSE ratio against ``base``."""
     rows = []
     for name, z in preds.items():
-        p = paired(z["pred"][test], base["pred"][test], maps.values[test], maps.slot_start)
+        p = paired(z["pred"][test], base[test], real[test], slot_start)
         rows.append(
             f"| {name} | "
             + " | ".join(
@@ -463,11 +485,25 @@ def against_baseline(r: Run, network: str = "grid") -> str:
             + f" | {100 * p['all']['wins']:.0f}% of {p['all']['maps']} |"
         )
     return (
-        f"\n## Against {BASELINE} (the historical average), on the same entries\n\n"
-        "| model | MSE / HA's, all [95% CI] | peak | off-peak | test maps where lower |\n"
+        "\n| model | MSE / HA's, all [95% CI] | peak | off-peak | test maps where lower |\n"
         "|---|---|---|---|---|\n" + "\n".join(rows) + "\n\n"
-        "Below 1: the model's squared error is smaller than HA's. Entries where both forecast "
-        "and the GPS observed the slot; the interval resamples whole test maps (day, slot).\n"
+    )
+
+
+def road_figures(r: Run, network: str) -> str:
+    """Return the Markdown that shows each forecast's roadmap.png (roads; "" on the grid)."""
+    names = [
+        n for n in forecast_names(r, network) if (r.forecast_dir(n, network) / ROAD_MAP).exists()
+    ]
+    if network != "roads" or not names:
+        return ""
+    return (
+        "\n## The roads coloured by each forecast\n\n"
+        "Each segment's traverse time over its free-flow time (green 1, red 3 or more, grey no "
+        "data) in the forecast, the GPS-built and (simulated runs) the true map, at the first "
+        "test day's slot the forecast finds most congested.\n\n"
+        + "\n".join(f"![{n}]({n}/{ROAD_MAP})" for n in names)
+        + "\n"
     )
 
 
@@ -485,6 +521,7 @@ def write_table(run: Path, network: str = "grid") -> str:
         + (HORIZON_NOTE if any("-h" in row[0] for row in table_rows(run, network)) else "")
         + "\n"
         + against_baseline(Run(run), network)
+        + road_figures(Run(run), network)
     )
     (forecast_root(run, network) / TABLE).write_text(text)
     return text
