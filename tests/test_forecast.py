@@ -115,8 +115,8 @@ def _ring(n: int) -> np.ndarray:
     ("name", "edges"), [("lstm", False), ("convlstm", False), ("lstm", True), ("dcrnn", True)]
 )
 def test_neural_models_learn_what_history_misses(name: str, edges: bool) -> None:
-    ttm = _growing(days=16)
-    if edges:  # the same series as [day, slot, edge]: a road network's maps
+    ttm = _growing(days=16, size=2 if edges else 4)
+    if edges:  # such series as [day, slot, edge]: a road network's maps (32 segments)
         ttm = ttm.reshape(*ttm.shape[:2], -1)
     s = split_days(len(ttm), m=4, n_test=2, n_val=2)
     adjacency = _ring(ttm.shape[2]) if name == "dcrnn" else None

@@ -51,8 +51,9 @@ def test_cabbie_maxent_has_one_option_per_maxent_spec_field_with_its_default() -
 
 def test_cabbie_forecast_has_one_option_per_forecast_setting_with_its_default() -> None:
     assert _options("forecast")["model"] == "ha"  # one forecaster or several: ForecastSpec.model
-    _check_options("forecast", ForecastSettings(), other=frozenset({"model"}))
-    assert {f.name for f in fields(ForecastSpec)} == {"model", "settings"}
+    assert _options("forecast")["network"] == ForecastSpec("ha").network  # ForecastSpec.network
+    _check_options("forecast", ForecastSettings(), other=frozenset({"model", "network"}))
+    assert {f.name for f in fields(ForecastSpec)} == {"model", "settings", "network"}
 
 
 def test_the_check_sees_a_missing_option() -> None:
