@@ -11,6 +11,7 @@ from matplotlib import colormaps
 from matplotlib.collections import LineCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from cabbie.forecast.data import SlotMaps
 from cabbie.forecast.metrics import scores
@@ -73,6 +74,8 @@ def road_map(
         ax.add_collection(lines)
         ax.autoscale_view()
         ax.set_aspect(1 / np.cos(np.radians(float(np.mean(net.node_lat)))))
+        ax.xaxis.set_major_locator(MaxNLocator(4))  # long lon labels would run together
+        ax.ticklabel_format(useOffset=False)  # degrees as they are, not offsets from -122.4
         ax.set_xlabel("longitude")
         ax.set_ylabel("latitude")
         ax.set_title(label)
