@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from cabbie.errors import CabbieError
-from cabbie.forecast.settings import FORECASTER_NAMES
+from cabbie.forecast.settings import models_of
 from cabbie.specs import MAXENT, PLANNERS, MaxEntSpec, RouterSpec, VINSpec
 
 
@@ -14,7 +14,8 @@ def _vin_specs() -> dict[str, VINSpec]:
     """Return every VIN on the last map by its name: simple-vin, <forecast>-vin, and each with
     the planners on learned costs (lstm-vin-soft, ...)."""
     kinds = [VINSpec(kind="simple", planner=p) for p in PLANNERS]
-    kinds += [VINSpec(forecast=f, planner=p) for f in FORECASTER_NAMES for p in PLANNERS]
+    # The VINs plan on the grid: the forecasts that run there (no dcrnn, a road-graph model).
+    kinds += [VINSpec(forecast=f, planner=p) for f in models_of("grid") for p in PLANNERS]
     return {spec.name: spec for spec in kinds}
 
 
