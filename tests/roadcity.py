@@ -30,6 +30,8 @@ def osm_grid(path: Path, n: int = 4, extra: str = "") -> None:
 
 
 def tiny_sumo(**kw: object) -> object:
+    """Return the settings of a tiny SUMO spider (6 arms, 3 rings, one morning hour a day),
+    ``kw`` overriding; sumo is an extra, so its config is imported only when asked for."""
     from cabbie.simulate.sumo.config import SumoConfig
 
     settings: dict[str, object] = {
