@@ -26,31 +26,10 @@ from cabbie.roads.job import thin
 from cabbie.roads.matching import MATCHED, OFF_NETWORK, TOO_SPARSE, MatchConfig, Matcher
 from cabbie.roads.network import NetworkError, largest_component, read_network, write_network
 from cabbie.roads.readers import parse_maxspeed, read_any, read_beijing, read_osm
-from roadcity import tiny_sumo
+from roadcity import LAT0, LON0, STEP, tiny_sumo
+from roadcity import osm_grid as _osm
 
 M_PER_DEG = 6_371_000.0 * math.pi / 180.0
-LON0, LAT0, STEP = 116.30, 39.90, 0.004  # a street grid of ~340 m x 445 m blocks
-
-
-def _osm(path: Path, n: int = 4, extra: str = "") -> None:
-    """Write an OSM file of an n x n grid of two-way residential streets, plus ``extra`` XML."""
-    nodes, ways = [], []
-    for i in range(n):
-        for j in range(n):
-            lat, lon = LAT0 + i * STEP, LON0 + j * STEP
-            nodes.append(f'<node id="{i * n + j + 1}" lat="{lat:.7f}" lon="{lon:.7f}"/>')
-    way = 1000
-    for i in range(n):
-        for refs in ([i * n + j + 1 for j in range(n)], [j * n + i + 1 for j in range(n)]):
-            way += 1
-            nd = "".join(f'<nd ref="{r}"/>' for r in refs)
-            ways.append(f'<way id="{way}">{nd}<tag k="highway" v="residential"/></way>')
-    path.write_text(
-        '<?xml version="1.0" encoding="UTF-8"?>\n<osm version="0.6">\n'
-        + "\n".join(nodes + ways)
-        + extra
-        + "\n</osm>\n"
-    )
 
 
 def test_an_osm_grid_becomes_two_way_edges_cut_at_every_junction(tmp_path: Path) -> None:

@@ -1,8 +1,9 @@
 """Forecasters with one interface (:class:`Forecaster`), their settings, baselines and the GP.
 
-``ttm[day, slot, dir, row, col]`` holds every day; a model only ever reads, for a target
+``ttm[day, slot, *entry]`` holds every day (a map is [dir, row, col] on the grid, [edge] on the
+roads); a model only ever reads, for a target
 (day j, slot s), the maps of days before j and, with ``recent > 0``, the slots before s of day
-j. ``predict`` returns seconds, [len(days), slot, dir, row, col]. Where a model has no input
+j. ``predict`` returns seconds, [len(days), slot, *entry]. Where a model has no input
 (e.g. ``last`` at the first slot of a day, or entries never observed), it falls back to the
 climatology of the fitting days, so that every model is scored on the same entries.
 
@@ -39,11 +40,14 @@ GP_CHUNK = 20_000
 @dataclass(frozen=True)
 class Hooks:
     """What a fit may do besides fitting: checkpoint to (and resume from) a file, report
-    progress. Models that train in one step ignore them."""
+    progress; and what it may know besides the maps: on the roads, ``adjacency`` [2, L], the
+    pairs (a, b) of edges where b continues a (``RoadNetwork.edge_links``). Models that train
+    in one step, or see no graph, ignore them."""
 
     checkpoint: Path | None = None
     resume: bool = False
     progress: Progress | None = None
+    adjacency: np.ndarray | None = None
 
 
 class Forecaster(Protocol):
@@ -89,14 +93,15 @@ class Baseline:
 
     name: str
     m: int = HISTORY_DAYS
+    horizon: int = 1  # ``last`` is the slot this many before the target
     scaler_: Scaler | None = None
 
     @classmethod
     def create(cls, name: str, settings: ForecastSettings, hooks: Hooks) -> Baseline:
-        return cls(name, m=settings.m)
+        return cls(name, m=settings.m, horizon=settings.horizon if name == "last" else 1)
 
     def config(self) -> dict[str, Any]:
-        return {"name": self.name, "m": self.m}
+        return {"name": self.name, "m": self.m, **horizon_of(self.horizon)}
 
     def fit(self, ttm: FloatArray, fit_days: list[int], val_days: list[int]) -> Baseline:
         self.scaler_ = Scaler.fit(ttm, fit_days)
@@ -106,7 +111,8 @@ class Baseline:
         out = np.full((len(days), *ttm.shape[1:]), np.nan, dtype=np.float32)
         for i, d in enumerate(days):
             if self.name == "last":
-                out[i, 1:] = ttm[d, :-1]
+                h = self.horizon
+                out[i, h:] = ttm[d, : ttm.shape[1] - h]
             elif self.name == "yesterday":
                 out[i] = ttm[d - 1]
             else:
@@ -124,9 +130,15 @@ class Baseline:
     @classmethod
     def load(cls, folder: Path) -> Baseline:
         c = read_config(folder, ("name", "m"))
-        model = cls(str(c["name"]), m=int(c["m"]))
+        model = cls(str(c["name"]), m=int(c["m"]), horizon=int(c.get("horizon", 1)))
         model.scaler_ = Scaler.from_arrays(read_arrays(folder, SCALER_KEYS))
         return model
+
+
+def horizon_of(horizon: int) -> dict[str, int]:
+    """Return the horizon as a config entry; none at 1 slot (the configs, and so the
+    fingerprints, of forecasts made before horizons stay what they were)."""
+    return {} if horizon == 1 else {"horizon": horizon}
 
 
 def fallback(pred: FloatArray, scaler: Scaler | None) -> FloatArray:
