@@ -39,6 +39,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("cabbie.simulate",),
     ("cabbie.summary", "cabbie.presets"),
     ("cabbie.pipeline",),
+    ("cabbie.live",),
     ("cabbie.serve",),
     ("cabbie.cli", "cabbie.entry"),
 ]

@@ -997,29 +997,64 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free one).")] = 8000,
     threads: Annotated[int, typer.Option(min=1, help="Torch threads of the process.")] = 1,
+    live: Annotated[
+        bool,
+        typer.Option(
+            "--live",
+            help="Accept fleet fixes (POST /fixes), keep live maps (GET /live) and their "
+            "journal in RUN/live/; route now on them.",
+        ),
+    ] = False,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            help="Bearer token the write endpoints need (default: $CABBIE_TOKEN); --live "
+            "beyond loopback refuses to start without one.",
+        ),
+    ] = None,
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
-    OpenAPI at /docs) and the map page at /. Models load once, before the server listens."""
+    OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
+    With --live also POST /fixes and GET /live (fleet fixes in, live maps out)."""
     if not run.is_dir():
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
         )
     import gc
+    import ipaddress
+    import os
+    import socket
 
     import uvicorn
 
     from cabbie.serve.app import create_app, listen
+    from cabbie.serve.live import TOKEN_ENV, LiveService
     from cabbie.serve.service import load_service
 
+    token = token or os.environ.get(TOKEN_ENV) or None
+    if live and token is None:
+        try:
+            loopback = all(
+                ipaddress.ip_address(info[4][0]).is_loopback
+                for info in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+            )
+        except (OSError, ValueError):
+            loopback = False
+        if not loopback:
+            raise CabbieError(
+                f"--host {host}: --live beyond loopback needs a write token (--token or "
+                f"${TOKEN_ENV}); without one listen on 127.0.0.1"
+            )
     sock = listen(host, port)  # before loading: a port in use is refused at once
     with sock:
         service = load_service(run, threads=threads)
+        live_service = LiveService(service, token=token) if live else None
         port = sock.getsockname()[1]
         err.print(
             f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
-            f"{service.default}); Ctrl-C stops"
+            f"{service.default}{'; live' if live else ''}); Ctrl-C stops"
         )
-        config = uvicorn.Config(create_app(service), log_level="warning")
+        config = uvicorn.Config(create_app(service, live_service), log_level="warning")
         # The loaded run (models, maps, libraries: ~500k objects) never becomes garbage: out of
         # the collector's sight, a full collection (triggered by a batch's allocations) no
         # longer walks it for 50-600 ms with the GIL held, stalling every request.

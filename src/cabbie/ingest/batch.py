@@ -74,6 +74,10 @@ class BatchResult:
     moves: pa.Table
     n_trips: int
     stats: Counter[str]
+    #: Per kept fix (the rows of ``points``) its segment, the trip number before trips of
+    #: fewer than ``min_cells`` cells are dropped (-1: in no trip): the live state needs to
+    #: know a trip that is still too short to keep (:mod:`cabbie.live.state`).
+    segment: IntArray | None = None
 
     def tables(self) -> dict[str, pa.Table]:
         """Return the tables by artifact: points, rejects, trips, moves."""
@@ -144,6 +148,7 @@ def process_vehicles(
         moves=moves_table(moves_from_visits(m.visits), m.good, m.new_id, cfg),
         n_trips=int(m.good.sum()),
         stats=stats,
+        segment=trip_no,
     )
 
 

@@ -45,6 +45,8 @@ from starlette.concurrency import run_in_threadpool
 from cabbie import __version__
 from cabbie.errors import CabbieError, shorten
 from cabbie.serve.limits import Admission, RequestError, parse, validation_errors
+from cabbie.serve.live import FixesRequest, LiveService, add_live_routes
+from cabbie.serve.now import Now
 from cabbie.serve.schemas import (
     ErrorAnswer,
     Kind,
@@ -129,8 +131,9 @@ def listen(host: str, port: int) -> socket.socket:
     return sock
 
 
-def create_app(service: Service) -> FastAPI:
-    """Return the FastAPI app answering from ``service`` (models loaded already, once)."""
+def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
+    """Return the FastAPI app answering from ``service`` (models loaded already, once); with
+    ``live``, the live endpoints too (``POST /fixes``, ``GET /live``: ``serve.live``)."""
     app = FastAPI(
         title="cabbie routes",
         version=__version__,
@@ -139,6 +142,7 @@ def create_app(service: Service) -> FastAPI:
     )
     app.state.service = service
     admission = app.state.admission = Admission()
+    now = app.state.now = live.now if live is not None else Now(service)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -201,11 +205,13 @@ def create_app(service: Service) -> FastAPI:
     @app.post("/route", response_model=RouteAnswer, responses=_ERRORS)
     async def route(request: Request) -> JSONResponse:
         """Plan one trip with ``method`` (default: the report's best) and each of ``compare``;
-        return a GeoJSON FeatureCollection with each route's moves and ETA."""
+        return a GeoJSON FeatureCollection with each route's moves and ETA. ``depart``
+        omitted: now; a day that is not one of the run's: history for its weekday and slot,
+        live maps where the fleet reports (``information`` says which)."""
         req = await parse(request, RouteRequest)
         if service.plans_inline(req):
-            return JSONResponse(service.route(req))
-        return JSONResponse(await run_in_threadpool(service.route, req))
+            return JSONResponse(now.route(req))
+        return JSONResponse(await run_in_threadpool(now.route, req))
 
     @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS | _BUSY)
     async def routes(request: Request) -> Response:
@@ -219,7 +225,11 @@ def create_app(service: Service) -> FastAPI:
             body = await run_in_threadpool(service.routes_json, batch)
             return Response(body, media_type="application/json")
 
-    _document_bodies(app, {"/route": RouteRequest, "/routes": RoutesRequest})
+    bodies: dict[str, type[BaseModel]] = {"/route": RouteRequest, "/routes": RoutesRequest}
+    if live is not None:
+        add_live_routes(app, live, _ERRORS)
+        bodies["/fixes"] = FixesRequest
+    _document_bodies(app, bodies)
     return app
 
 

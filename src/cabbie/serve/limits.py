@@ -67,12 +67,13 @@ class RequestError(CabbieError):
         self.headers = headers or {}
 
 
-async def read_body(request: Request) -> bytes:
-    """Return the request's body; RequestError 415 (not JSON), 413 (too large, declared or
-    sent) or 408 (not sent within ``READ_TIMEOUT_S``)."""
-    kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if kind not in JSON_TYPES and not kind.endswith("+json"):
-        raise RequestError(415, f"body: Content-Type {shorten(kind)!r}; send application/json")
+async def read_body(request: Request, types: tuple[str, ...] = ()) -> bytes:
+    """Return the request's body; RequestError 415 (not JSON, nor one of ``types``), 413 (too
+    large, declared or sent) or 408 (not sent within ``READ_TIMEOUT_S``)."""
+    kind = content_type(request)
+    if kind not in JSON_TYPES and not kind.endswith("+json") and kind not in types:
+        wanted = ", ".join(("application/json", *types))
+        raise RequestError(415, f"body: Content-Type {shorten(kind)!r}; send {wanted}")
     declared = request.headers.get("content-length", "")
     if declared.isascii() and declared.isdigit() and int(declared) > MAX_BODY_BYTES:
         raise RequestError(413, f"body: {int(declared):,} bytes; at most {MAX_BODY_BYTES:,}")
@@ -87,6 +88,11 @@ async def read_body(request: Request) -> bytes:
     except TimeoutError:
         raise RequestError(408, f"body: not sent within {READ_TIMEOUT_S:g} s") from None
     return b"".join(chunks)
+
+
+def content_type(request: Request) -> str:
+    """Return the request's media type, lower case, without its parameters."""
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
 async def parse(request: Request, model: type[M], items: str | None = None) -> M:
@@ -290,4 +296,12 @@ class Admission:
             self._wake()
 
 
-__all__ = ["Admission", "RequestError", "encode_json", "parse", "read_body", "validation_errors"]
+__all__ = [
+    "Admission",
+    "RequestError",
+    "content_type",
+    "encode_json",
+    "parse",
+    "read_body",
+    "validation_errors",
+]

@@ -41,8 +41,12 @@ class RouteRequest(_Strict):
 
     origin: Point
     destination: Point
-    depart: datetime = Field(
-        description="ISO-8601 departure; a time without a zone is read in the run's time zone",
+    depart: datetime | None = Field(
+        default=None,
+        description="ISO-8601 departure; a time without a zone is read in the run's time zone; "
+        "omitted: now (the fleet's clock under --live, else the wall clock); any date: a day "
+        "that is not one of the run's is routed on history for its weekday and slot, and on "
+        "the live maps where the fleet reports",
         examples=["2026-03-12T09:00:00+08:00"],
     )
     method: str | None = Field(

@@ -245,6 +245,8 @@ class Service:
     def route(self, req: RouteRequest) -> dict[str, Any]:
         """Return the GeoJSON FeatureCollection answering ``POST /route``: the asked method's
         route, then each compared method's, with ETA and moves on the predicted maps."""
+        if req.depart is None:  # serve.now.Now gives every request its time
+            raise FieldError("depart", "missing")
         dep = self.departure(req.depart)
         ends = [req.origin, req.destination]
         o, d = self.nodes(

@@ -1,0 +1,1 @@
+"""The live service's state: fleet fixes streamed in, maps kept by the batch ingest's rules."""
