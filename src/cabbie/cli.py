@@ -1062,6 +1062,68 @@ def serve(
         uvicorn.Server(config).run(sockets=[sock])
 
 
+@app.command()
+def replay(
+    run: Annotated[Path, typer.Option("--run", help="Run whose recorded fixes are sent.")],
+    day: Annotated[str, typer.Option(help="The local day to send (YYYY-MM-DD).")],
+    url: Annotated[
+        str, typer.Option(help="The live service (its base URL or .../fixes).")
+    ] = "http://127.0.0.1:8000",
+    speed: Annotated[
+        float, typer.Option(min=0, help="Seconds of the day per second of wall time (0: flat out).")
+    ] = 60.0,
+    every: Annotated[float, typer.Option(min=0.01, help="Seconds of wall time per batch.")] = 1.0,
+    token: Annotated[
+        str | None, typer.Option(help="Bearer token of the service (default: $CABBIE_TOKEN).")
+    ] = None,
+) -> None:
+    """Post RUN's recorded fixes of DAY to a live service (`cabbie serve --live`) in
+    accelerated time, as a fleet would: one Arrow batch every --every seconds, each batch id
+    made of the day and its number (a retried batch is applied once)."""
+    import datetime as dt
+    import os
+
+    from cabbie.live.replay import day_fixes, default_url, http_post, recorded_fixes
+    from cabbie.live.replay import replay as send
+    from cabbie.maps import TrafficMaps
+    from cabbie.run import Run
+
+    try:
+        when = dt.date.fromisoformat(day)
+    except ValueError:
+        raise CabbieError(f"--day {day!r}: expected a date such as 2026-03-12") from None
+    r = Run(run)
+    if not r.ttm.exists():
+        raise RunError(f"--run {run}: no ttm.npz; not an ingested run")
+    tz = TrafficMaps.load(r.ttm).tz
+    fixes, source = recorded_fixes(r)
+    fixes = day_fixes(fixes, when, tz)
+    target = default_url(url)
+    err.print(f"replaying {len(fixes):,} fixes of {when} from {source} to {target} at {speed:g}x")
+    post = http_post(target, token or os.environ.get("CABBIE_TOKEN"))
+    with Progress(
+        TextColumn("[bold]replay[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("batches", total=None)
+
+        def tick(what: str, done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        out = send(fixes, post, day=when, speed=speed, every_s=every, progress=tick)
+    totals = out.last.get("totals", {})
+    err.print(
+        f"sent {out.fixes:,} fixes in {out.batches:,} batches in {out.wall_s:.1f} s "
+        f"({out.retries} retries); service: {totals.get('received', '?')} received, "
+        f"{totals.get('kept', '?')} kept, {totals.get('rejected', '?')} rejected, "
+        f"{totals.get('pending', '?')} pending"
+    )
+
+
 def main() -> None:
     """Entry point of the console script."""
     app()

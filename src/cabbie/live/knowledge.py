@@ -55,8 +55,10 @@ def history(maps: TrafficMaps, known: Known, weekday: int) -> tuple[np.ndarray, 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
         mean_all = np.nanmean(maps.ttm, axis=0)
-        h = np.nanmean(maps.ttm[days], axis=0) if len(days) else mean_all
-    h: np.ndarray = np.where(np.isfinite(h), h, mean_all)
+        by_day = np.nanmean(maps.ttm[days], axis=0) if len(days) else mean_all
+    h = np.asarray(by_day, dtype=np.float64).copy()
+    blank = ~np.isfinite(h)
+    h[blank] = np.asarray(mean_all)[blank]
     fit = np.asarray(known.fit_days)
     stacked = np.concatenate([maps.ttm[fit], h[np.newaxis].astype(np.float32)])
     filled = fill_blanks(stacked, np.arange(len(fit)), known.allowed)[-1]

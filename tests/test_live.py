@@ -1,0 +1,382 @@
+"""The live service (issue 27): fixes in by the batch ingest's rules, routes for now.
+
+The unit tests run on a tiny grid; the slow ones replay a day of the small trained city of
+tests/test_serve.py (``build_served_run``, built once per session) into a copy of it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from datetime import date, datetime
+from pathlib import Path
+from typing import Any
+
+import duckdb
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from fastapi.testclient import TestClient
+from typer.testing import CliRunner
+
+from cabbie.cli import app as cli_app
+from cabbie.grid import Grid
+from cabbie.ingest.config import IngestConfig
+from cabbie.live.fixes import FixBatch, from_arrow_ipc, from_json
+from cabbie.live.knowledge import FADE_S, LiveView, day_known, live_current
+from cabbie.live.replay import day_fixes, http_post, recorded_fixes, replay, take
+from cabbie.live.state import CONTEXT, LiveState
+from cabbie.routing.routers import Queries
+from cabbie.serve.app import create_app
+from cabbie.serve.live import LiveService
+from cabbie.serve.service import Service, load_service
+from cabbie.timezone import utc_offsets
+from test_serve import build_served_run
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# --- the state on a tiny grid ----------------------------------------------------------------
+
+GRID = Grid(116.0, 39.0, 116.1, 39.1, 10, 10)
+CFG = IngestConfig(tz="UTC", hours=(0.0, 24.0), weekdays_only=False)
+T0 = 1_773_300_000.0  # 2026-03-12 07:20 UTC
+
+
+def _fixes(rows: list[tuple[str, float, float, float, bool]]) -> FixBatch:
+    return from_json(
+        [{"vehicle": v, "time": t, "lon": x, "lat": y, "occupied": o} for v, t, x, y, o in rows]
+    )
+
+
+def _drive(vehicle: str, t0: float, n: int, *, occupied: bool = True) -> list[Any]:
+    """A vehicle driving east along a row at ~36 km/h, one fix every 20 s (200 m)."""
+    return [(vehicle, t0 + 20 * i, 116.005 + 0.00234 * i, 39.055, occupied) for i in range(n)]
+
+
+def test_every_fix_is_counted_once_by_its_reason() -> None:
+    st = LiveState(GRID, CFG)
+    bad = [
+        ("a", T0, 0.0, 0.0, True),  # invalid_coordinate
+        ("a", T0, 117.0, 39.05, True),  # outside_bbox
+        ("", T0, 116.05, 39.05, True),  # unparseable (no vehicle)
+        ("a", float("nan"), 116.05, 39.05, True),  # unparseable (no time)
+        ("a", T0 + 86400 * 10, 116.05, 39.05, True),  # invalid_time: far ahead of receipt
+    ]
+    out = st.apply(_fixes(bad + _drive("a", T0, 30)), received_at=T0 + 600)
+    assert out["rejected"] == {
+        "invalid_coordinate": 1,
+        "outside_bbox": 1,
+        "unparseable": 2,
+        "invalid_time": 1,
+    }
+    # The trip ends (the taxi drives on empty): all but the last CONTEXT fixes settle.
+    empty = _drive("a", T0 + 600, CONTEXT + 2, occupied=False)
+    st.apply(_fixes(empty), T0 + 1000)
+    settled = st.frontier[st.vid_of["a"]]
+    assert settled >= T0 + 600  # the whole trip and the first empty fixes
+    resent = _drive("a", T0, 30)[20]  # settled, still held as context: a duplicate
+    conflict = ("a", resent[1], 116.01, 39.01, True)  # the same time elsewhere
+    older = ("a", T0 + 10, 116.01, 39.06, True)  # between settled fixes: out of order
+    behind = ("b", T0 - 3 * 3600, 116.05, 39.05, True)  # far behind the stream: late
+    out = st.apply(_fixes([resent, conflict, older, behind]), T0 + 1100)
+    assert out["rejected"] == {"duplicate": 1, "time_conflict": 1, "out_of_order": 1, "late": 1}
+    st.flush()
+    s = st.summary()
+    assert s["received"] == 5 + 30 + CONTEXT + 2 + 4 and s["pending"] == 0
+    assert s["received"] == s["kept"] + s["rejected"]
+    assert s["kept"] == 30 + CONTEXT + 2 and s["trips"] == 1 and s["moves"] > 0
+
+
+def test_a_fix_reaches_the_maps_in_its_own_batch() -> None:
+    """An open trip's moves are in the maps provisionally, and replaced, not added twice."""
+    st = LiveState(GRID, CFG)
+    drive = _drive("a", T0, 40)
+    seen = []
+    for i in range(0, 40, 4):
+        st.apply(_fixes(drive[i : i + 4]), T0 + 20 * i + 60)
+        seen.append(int(st.day_maps(np.datetime64("2026-03-12"))[1].sum()))
+    assert seen[1] > 0  # before the trip has ended
+    assert seen == sorted(seen)
+    one = LiveState(GRID, CFG)
+    one.apply(_fixes(drive), T0 + 900)
+    a, b = st.day_maps(np.datetime64("2026-03-12")), one.day_maps(np.datetime64("2026-03-12"))
+    assert np.array_equal(a[1], b[1]) and np.allclose(a[0], b[0], equal_nan=True)
+
+
+def test_a_trip_settles_after_context_fixes_or_a_quiet_gap() -> None:
+    st = LiveState(GRID, CFG)
+    st.apply(_fixes(_drive("a", T0, 10)), T0 + 300)
+    assert st.summary()["trips"] == 0 and st.summary()["provisional_moves"] > 0
+    empty = _drive("a", T0 + 200, CONTEXT, occupied=False)
+    st.apply(_fixes(empty), T0 + 600)
+    assert st.summary()["trips"] == 1 and st.summary()["provisional_moves"] == 0
+    st.apply(_fixes(_drive("b", T0 + 2000, 10)), T0 + 2300)  # "a" has been quiet > --gap
+    assert st.summary()["pending"] == 10  # only b's
+
+
+def test_live_values_blend_into_history_by_the_stated_rule() -> None:
+    n_slots, shape = 8, (8, 2, 2)
+    hist = np.full((n_slots, *shape), 100.0)
+    slot_maps = np.full((n_slots, *shape), np.nan)
+    slot_maps[1, 0, 0, 0] = 40.0  # seen in slot 1 only
+    slot_maps[2, 1, 0, 0] = 70.0  # seen in slot 2 (now)
+    recent = np.full(shape, np.nan)
+    recent[2, 0, 0] = 55.0  # last 5 minutes
+    start = np.arange(n_slots) * 1200.0
+    now_s = 2 * 1200 + 600.0
+    view = LiveView(now_s, slot_maps, ~np.isnan(slot_maps), recent, ~np.isnan(recent))
+    out, now_slot = live_current(view, hist, start, 1200.0)
+    assert now_slot == 2
+    assert out[1, 0, 0, 0] == 40 and out[2, 0, 0, 0] == 40  # the previous slot's live value
+    assert out[2, 1, 0, 0] == 70 and out[2, 2, 0, 0] == 55  # own slot; last 5 min first
+    assert out[2, 3, 0, 0] == 100 and out[0, 0, 0, 0] == 100  # nothing seen: history
+    w = 1 - (start[3] - now_s) / FADE_S
+    assert out[3, 1, 0, 0] == pytest.approx(w * 70 + (1 - w) * 100)
+    assert out[3, 3, 0, 0] == 100
+    assert np.all(out[7] == 100)  # more than an hour ahead: history alone
+
+
+# --- a replayed day of the served city ---------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build_served_run(tmp_path_factory.getbasetemp())
+
+
+def _copy(city: Path, tmp: Path) -> Path:
+    run = tmp / "run"
+    shutil.copytree(city, run, ignore=shutil.ignore_patterns("live"))
+    return run
+
+
+def _poster(client: TestClient, token: str | None = None) -> Any:
+    def post(body: bytes, headers: dict[str, str]) -> tuple[int, dict[str, Any]]:
+        h = {**headers, **({"Authorization": f"Bearer {token}"} if token else {})}
+        r = client.post("/fixes", content=body, headers=h)
+        return r.status_code, r.json()
+
+    return post
+
+
+def _replayed(run: Path, day_index: int = 7) -> tuple[Service, LiveService, TestClient, date]:
+    svc = load_service(run, warm=False)
+    live = LiveService(svc)
+    client = TestClient(create_app(svc, live))
+    day = svc.maps.day[day_index].astype(object)
+    fixes, _ = recorded_fixes(svc.run)
+    replay(day_fixes(fixes, day, svc.maps.tz), _poster(client), day=day, speed=0)
+    return svc, live, client, day
+
+
+@pytest.mark.slow
+def test_a_replayed_day_gives_the_batch_ingests_maps_and_counts(city: Path, tmp_path: Path) -> None:
+    svc, live, client, day = _replayed(_copy(city, tmp_path))
+    d = svc.day_index[day]
+    ttm, count = live.state.day_maps(np.datetime64(day))
+    assert np.array_equal(count, svc.maps.count[d])  # every move, once
+    # The same moves' mean: equal to float32 rounding (the ingest's interpolated times are
+    # made over batches of other shapes, which moves the last bits of a float64).
+    assert np.array_equal(np.isnan(ttm), np.isnan(svc.maps.ttm[d]))
+    assert np.allclose(ttm, svc.maps.ttm[d], rtol=1e-6, equal_nan=True)
+    report = client.get("/live").json()
+    assert report["received"] == report["kept"] + report["rejected"] + report["pending"]
+    assert report["coverage"]["day"] == str(day)
+    live.state.flush()
+    s = live.state.summary()
+    tz = svc.maps.tz
+    points = pq.read_table(svc.run.points, columns=["ts"]).column("ts").to_numpy()
+    t = points.astype("datetime64[ms]").astype(np.int64) / 1e3
+    local = np.floor((t + utc_offsets(t, tz)) / 86400).astype("datetime64[D]")
+    assert s["kept"] == int((local == np.datetime64(day)).sum())
+    rejects = duckdb.sql(
+        f"SELECT reason::VARCHAR, count(*) FROM read_parquet('{svc.run.rejects}') "
+        f"WHERE (ts AT TIME ZONE '{tz}')::DATE = DATE '{day}' GROUP BY ALL"
+    ).fetchall()
+    assert s["rejected_by_reason"] == dict(rejects)
+
+
+@pytest.mark.slow
+def test_a_route_now_is_the_offline_routers_route_on_the_same_maps(
+    city: Path, tmp_path: Path
+) -> None:
+    svc, _, client, day = _replayed(_copy(city, tmp_path))
+    o, dst = svc.grid.cell_center(1, 1), svc.grid.cell_center(8, 8)
+    fair = [m for m in svc.methods.values() if not m.hindsight]
+    body = {
+        "origin": {"lon": float(o[0]), "lat": float(o[1])},
+        "destination": {"lon": float(dst[0]), "lat": float(dst[1])},
+        "method": fair[0].method,
+        "compare": [m.method for m in fair[1:]],
+    }
+    answer = client.post("/route", json=body).json()
+    info = answer["information"]
+    assert info["day"] == "live" and info["clock"] == "fleet (newest fix)"
+    assert info["forecast"]["models"] == ["ha"]
+    # The offline routers, handed a Known made from the batch ingest's maps of that day by
+    # the stated rule, plan the same routes.
+    depart = datetime.fromisoformat(answer["depart"])
+    now_s = depart.hour * 3600 + depart.minute * 60 + depart.second + depart.microsecond / 1e6
+    d = svc.day_index[day]
+    moves = duckdb.sql(
+        f"SELECT direction, row, col, epoch(t_enter) + traverse_s AS exit_t, traverse_s "
+        f"FROM read_parquet('{svc.run.moves}') WHERE day = DATE '{day}' "
+        "AND traverse_s IS NOT NULL"
+    ).fetchnumpy()
+    now_t = depart.timestamp()
+    sel = (moves["exit_t"] >= now_t - 300) & (moves["exit_t"] <= now_t)
+    s, c = np.zeros((8, 10, 10)), np.zeros((8, 10, 10))
+    at = (moves["direction"][sel], moves["row"][sel], moves["col"][sel])
+    np.add.at(s, at, moves["traverse_s"][sel])
+    np.add.at(c, at, 1)
+    recent = np.where(c > 0, s / np.maximum(c, 1), np.nan)
+    view = LiveView(now_s, svc.maps.ttm[d], svc.maps.count[d], recent, c)
+    hist = client.app.state.now.history(day.weekday())[0]  # type: ignore[attr-defined]
+    current, slot = live_current(view, hist, svc.maps.slot_start, float(svc.maps.slot_s))
+    preds = client.app.state.now.forecasts(day, slot, svc.maps.ttm[d])  # type: ignore[attr-defined]
+    assert set(preds) == {"ha"}
+    known = day_known(svc.known, np.datetime64(day), current, {"ha": current})
+    orig, dest = svc.grid.node(1, 1), svc.grid.node(8, 8)
+    q = Queries(
+        np.array([orig]), np.array([dest]), np.array([0]), np.array([slot]), np.array([now_s])
+    )
+    for feature in answer["features"]:
+        router = svc.router(feature["properties"]["method"])
+        if router.method == "simple-vin":
+            continue  # reads the forecast too; checked through dijkstra and maxent
+        path = router.plan(q, known)[0].tolist()
+        cells = [list(svc.grid.cell(v)) for v in path]
+        assert [m["cell"] for m in feature["properties"]["moves"]] == cells[:-1]
+
+
+@pytest.mark.slow
+def test_any_date_is_routed_on_history_and_hindsight_is_refused(city: Path, tmp_path: Path) -> None:
+    svc = load_service(city, warm=False)
+    client = TestClient(create_app(svc))
+    o, dst = svc.grid.cell_center(1, 1), svc.grid.cell_center(8, 8)
+    body = {
+        "origin": {"lon": float(o[0]), "lat": float(o[1])},
+        "destination": {"lon": float(dst[0]), "lat": float(dst[1])},
+        "depart": "2027-01-05T09:00:00",
+    }
+    r = client.post("/route", json=body)
+    assert r.status_code == 200, r.text
+    info = r.json()["information"]
+    assert info["day"] == "history" and info["history"] == {"weekday": "Tuesday", "run_days": 2}
+    r = client.post("/route", json={**body, "method": "td-oracle"})
+    assert r.status_code == 422 and "recorded truth" in r.json()["message"]
+    r = client.post("/route", json={k: v for k, v in body.items() if k != "depart"})
+    assert r.status_code in (200, 422)  # now: on the wall clock, maybe outside the hours
+    if r.status_code == 200:
+        assert r.json()["information"]["clock"] == "wall clock"
+    else:
+        assert "outside the run's hours" in r.json()["message"]
+
+
+@pytest.mark.slow
+def test_a_retried_batch_is_applied_once_and_writes_need_the_token(
+    city: Path, tmp_path: Path
+) -> None:
+    svc = load_service(_copy(city, tmp_path), warm=False)
+    live = LiveService(svc, token="s3cret")
+    client = TestClient(create_app(svc, live))
+    lon, lat = svc.grid.cell_center(4, 4)
+    fixes = [{"vehicle": "v1", "time": "2026-03-12T02:00:00Z", "lon": lon, "lat": lat}]
+    body = {"batch_id": "b-1", "fixes": fixes}
+    assert client.post("/fixes", json=body).status_code == 401
+    bad = {"Authorization": "Bearer nope"}
+    assert client.post("/fixes", json=body, headers=bad).status_code == 401
+    ok = {"Authorization": "Bearer s3cret"}
+    first = client.post("/fixes", json=body, headers=ok).json()
+    again = client.post("/fixes", json=body, headers=ok).json()
+    assert not first["duplicate_batch"] and again["duplicate_batch"]
+    assert again["totals"]["received"] == 1
+    # restarted: the journal is applied again, the batch id still known
+    live2 = LiveService(svc, token="s3cret")
+    assert live2.state.summary() == live.state.summary()
+    client2 = TestClient(create_app(svc, live2))
+    assert client2.post("/fixes", json=body, headers=ok).json()["duplicate_batch"]
+
+
+def test_live_beyond_loopback_needs_a_token(tmp_path: Path) -> None:
+    r = CliRunner().invoke(
+        cli_app, ["serve", "--run", str(tmp_path), "--live", "--host", "0.0.0.0"]
+    )
+    assert r.exit_code == 2 and "needs a write token" in r.output
+
+
+# --- SIGKILL during a batch ---------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _serve(run: Path, port: int) -> subprocess.Popen[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
+    args = ["serve", "--run", str(run), "--live", "--port", str(port)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cabbie.cli", *args], stderr=subprocess.PIPE, text=True, env=env
+    )
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if "serving" in line:
+            threading.Thread(target=proc.stderr.read, daemon=True).start()
+            return proc
+    raise AssertionError(f"the server did not start: {proc.wait()}")
+
+
+@pytest.mark.slow
+def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
+    city: Path, tmp_path: Path
+) -> None:
+    """The service is SIGKILLed while a replay posts batch after batch, and restarted; the
+    replay sends its unanswered batch again. The state equals an uninterrupted replay's."""
+    run = _copy(city, tmp_path)
+    svc = load_service(city, warm=False)
+    day = svc.maps.day[7].astype(object)
+    fixes = day_fixes(recorded_fixes(svc.run)[0], day, svc.maps.tz)
+    fixes = take(fixes, np.arange(len(fixes) // 2))  # half a day: enough, and quicker
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _serve(run, port)
+    done: dict[str, Any] = {}
+
+    def client() -> None:
+        done["out"] = replay(fixes, http_post(url + "/fixes"), day=day, speed=0, give_up_s=120)
+
+    sender = threading.Thread(target=client)
+    sender.start()
+    time.sleep(2.0)  # batches are flowing: the kill lands while one is journalled or applied
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    proc = _serve(run, port)
+    try:
+        sender.join(timeout=300)
+        with urllib.request.urlopen(url + "/live") as r:
+            after = json.loads(r.read())
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait()
+    assert "out" in done and done["out"].retries >= 1  # the kill cut a batch off
+    reference = LiveState(svc.grid, IngestConfig.from_dict(svc.run.read_manifest()["config"]))
+
+    def apply(body: bytes, headers: dict[str, str]) -> tuple[int, dict[str, Any]]:
+        reference.apply(from_arrow_ipc(body), time.time())
+        return 200, {}
+
+    replay(fixes, apply, day=day, speed=0)
+    ref = reference.summary()
+    assert after["received"] == len(fixes) == ref["received"]
+    for key in ("batches", "kept", "rejected_by_reason", "pending", "trips", "moves"):
+        assert after[key] == ref[key], key
