@@ -326,7 +326,10 @@ def _serve(run: Path, port: int) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
     args = ["serve", "--run", str(run), "--live", "--port", str(port)]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cabbie.cli", *args], stderr=subprocess.PIPE, text=True, env=env
+        [sys.executable, "-c", "from cabbie.entry import main; main()", *args],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     assert proc.stderr is not None
     for line in proc.stderr:
