@@ -22,6 +22,7 @@ RATIO_LINES = {
     "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
     "spark.py": rf"^overhead spark local\[2\] / duckdb: {NUMBER}x$",
     "match.py": rf"^ratio fastmm / mapTrace fixes per CPU second: {NUMBER}x$",
+    "live.py": rf"^ratio live \(\d+ s batches\) / one batch fixes/s: {NUMBER}x$",
 }
 
 

@@ -82,7 +82,9 @@ def live_current(view: LiveView, hist: np.ndarray, slot_start: np.ndarray, slot_
     seen = np.isfinite(np.where(np.isfinite(view.recent), view.recent, prev))
     for s in range(now_slot + 1, n):
         w = max(0.0, 1.0 - (float(slot_start[s]) - view.now_s) / FADE_S)
-        out[s] = np.where(seen, w * fresh + (1 - w) * hist[s], hist[s])
+        if w > 0:  # inf (a move off the driven cells) stays inf: no 0 * inf
+            with np.errstate(invalid="ignore"):
+                out[s] = np.where(seen, w * fresh + (1 - w) * hist[s], hist[s])
     return out, now_slot
 
 

@@ -135,7 +135,8 @@ class LiveState:
         # Per vehicle: the time of its last settled fix, of its newest pending one.
         self.frontier = np.zeros(0)
         self.last_t = np.zeros(0)
-        self.provisional: dict[int, _Moves] = {}
+        self.provisional = _Moves.empty()  # the open trips' moves, and their vehicles
+        self.provisional_vid = np.zeros(0, np.int64)
         self.sums: dict[int, npt.NDArray[np.int64]] = {}  # day number -> [size] ns
         self.counts: dict[int, npt.NDArray[np.int32]] = {}
         self.recent = _Moves.empty()  # committed moves that left their cell lately
@@ -367,33 +368,29 @@ class LiveState:
     def _update_maps(
         self, vehicles: np.ndarray, commit: _Moves, pending: _Moves, pending_vid: np.ndarray
     ) -> None:
-        had = [v for v in vehicles.tolist() if v in self.provisional]
-        old = _Moves.concat([self.provisional.pop(v) for v in had])
-        self._add(old, -1)
+        mine = np.isin(self.provisional_vid, vehicles)  # replaced by this processing's
+        self._add(_Moves.concat([self.provisional.take(mine), pending]), -1, len(pending))
         self._add(commit, 1)
-        self._add(pending, 1)
-        if len(pending):
-            order = np.argsort(pending_vid, kind="stable")
-            pv = pending_vid[order]
-            cuts = np.flatnonzero(np.diff(pv)) + 1
-            for part in np.split(order, cuts):
-                mask = np.zeros(len(pending), bool)
-                mask[part] = True
-                self.provisional[int(pending_vid[part[0]])] = pending.take(mask)
+        self.provisional = _Moves.concat([self.provisional.take(~mine), pending])
+        self.provisional_vid = np.concatenate([self.provisional_vid[~mine], pending_vid])
         horizon = self.watermark - WINDOW_S
         self.recent = _Moves.concat([self.recent.take(self.recent.exit_t >= horizon), commit])
         self.tally["moves"] += len(commit)
 
-    def _add(self, m: _Moves, sign: int) -> None:
+    def _add(self, m: _Moves, sign: int, flip: int = 0) -> None:
+        """Add ``sign`` times each move to the maps (its last ``flip`` moves the other way)."""
         if not len(m):
             return
+        signs = np.full(len(m), sign, np.int64)
+        if flip:
+            signs[-flip:] = -sign
         for d in np.unique(m.day).tolist():
             sel = m.day == d
             if d not in self.sums:
                 self.sums[d] = np.zeros(self.size, np.int64)
                 self.counts[d] = np.zeros(self.size, np.int32)
-            np.add.at(self.sums[d], m.key[sel], sign * m.ns[sel])
-            np.add.at(self.counts[d], m.key[sel], sign)
+            np.add.at(self.sums[d], m.key[sel], signs[sel] * m.ns[sel])
+            np.add.at(self.counts[d], m.key[sel], signs[sel].astype(np.int32))
 
     def _drop(self, drop: np.ndarray) -> None:
         if not drop.any():
@@ -423,7 +420,7 @@ class LiveState:
         """Return (mean seconds [8, R, C], count) of the moves that left their cell within
         ``WINDOW_S`` before ``now`` (default: the newest fix), open trips' included."""
         now = self.watermark if now is None else now
-        m = _Moves.concat([self.recent, *self.provisional.values()])
+        m = _Moves.concat([self.recent, self.provisional])
         m = m.take((m.exit_t >= now - WINDOW_S) & (m.exit_t <= now))
         cell = m.key % (8 * self.grid.rows * self.grid.cols)
         n = 8 * self.grid.rows * self.grid.cols
@@ -447,7 +444,7 @@ class LiveState:
             "pending": pending,
             "trips": self.tally["trips"],
             "moves": self.tally["moves"],
-            "provisional_moves": sum(len(m) for m in self.provisional.values()),
+            "provisional_moves": len(self.provisional),
             "vehicles": len(self.names),
         }
 

@@ -1,0 +1,318 @@
+"""The live service (issue 27): fixes into the live maps, routes while fixes stream in, memory.
+
+Usage: python bench/live.py [--run RUN] [--windows 60,300,1200] [--rate 10000]
+                            [--concurrency 8] [--requests 2000] [--smoke]
+
+On RUN (default: a fresh built-in city, 20x20, 10 days, with an `ha` forecast, a one-epoch
+MaxEnt IRL and an untrained Simple-VIN, evaluated) every recorded day's fixes are folded onto
+one day (vehicle ids made per day: a fleet N days large), in time order. Then:
+
+1. Ingest, in process, one core: ``LiveState.apply`` on batches of ``w`` seconds of fleet time
+   for each ``--windows`` w; fixes/s, and per batch the time from its arrival to its moves
+   being in the maps (fix-to-map latency: a fix reaches the maps in the batch that brings
+   it), p50 / p99. Baseline in the same run: the batch ingest's own per-vehicle functions
+   (``ingest.batch.process_vehicles``) over the same fixes as one batch; the ratio says what
+   streaming (re-cleaning a vehicle's open trip with each batch) costs.
+2. Routes while ingesting: a real ``cabbie serve --live`` on loopback; ``POST /route`` with
+   ``depart`` omitted (now, on the live day) at ``--concurrency``, first with no fixes coming
+   (the baseline), then while a feeder posts ``--rate`` fixes/s (Arrow batches of a tenth of
+   a second); p50 / p99 of each and the ratio.
+3. Memory: the server's RSS at the start, middle and end of that fed day.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import itertools
+
+import numpy as np
+
+from cabbie.evaluation.job import evaluate
+from cabbie.forecast.job import run_forecast
+from cabbie.ingest.config import IngestConfig
+from cabbie.live.fixes import FixBatch, arrow_ipc
+from cabbie.live.replay import recorded_fixes, take
+from cabbie.live.state import LiveState
+from cabbie.maps import TrafficMaps
+from cabbie.maxent.train import train_maxent
+from cabbie.run import Run
+from cabbie.simulate.city import CityConfig
+from cabbie.simulate.scenario import simulate_city
+from cabbie.timezone import utc_offsets
+from cabbie.vin.train import train
+
+GOAL_FIXES_S = 50_000
+GOAL_MAP_P99_S = 1.0
+GOAL_ROUTE_P50_MS, GOAL_ROUTE_P99_MS = 10.0, 50.0
+
+
+def make_run(out: Path, city: CityConfig) -> Path:
+    simulate_city(city, out, report=False)
+    run_forecast(out, "ha", folds=2)
+    train(out, "simple", preset="demo", epochs=0, score_routes=False)
+    train_maxent(out, epochs=1)
+    evaluate(out, max_cases=100)
+    return out
+
+
+def folded_day(run: Run, maps: TrafficMaps, tz: str) -> tuple[FixBatch, np.datetime64]:
+    """Every day's fixes moved onto the run's last day, vehicles renamed per day; time order."""
+    f, _ = recorded_fixes(run)
+    day_no = np.floor((f.t + utc_offsets(f.t, tz)) / 86400)
+    target = maps.day[-1]
+    shift = (float((target - np.datetime64("1970-01-01", "D")).astype(np.int64)) - day_no) * 86400
+    vehicle = np.array([f"{v}-{int(d)}" for v, d in zip(f.vehicle, day_no, strict=True)], object)
+    b = replace(f, t=f.t + shift, vehicle=vehicle)
+    return take(b, np.argsort(b.t, kind="stable")), target
+
+
+def cuts(t: np.ndarray, window_s: float) -> list[tuple[int, int]]:
+    edges = np.arange(t[0], t[-1] + window_s, window_s)
+    at = [*np.searchsorted(t, edges).tolist(), len(t)]
+    return [(a, z) for a, z in itertools.pairwise(at) if z > a]
+
+
+def ingest(fixes: FixBatch, grid: object, cfg: IngestConfig, windows: list[float]) -> None:
+    # The baseline: the whole day as one batch, the batch ingest's functions called once.
+    st = LiveState(grid, cfg)  # type: ignore[arg-type]
+    st.apply(take(fixes, np.arange(min(1000, len(fixes)))), float(fixes.t.max()))  # warm-up
+    t = time.perf_counter()
+    one = LiveState(grid, cfg)  # type: ignore[arg-type]
+    one.apply(fixes, float(fixes.t.max()))
+    one.flush()
+    batch_s = time.perf_counter() - t
+    base = len(fixes) / batch_s
+    print(f"baseline: the whole day in one batch (process_vehicles once): {base:,.0f} fixes/s")
+    for w in windows:
+        st = LiveState(grid, cfg)  # type: ignore[arg-type]
+        lat, weights = [], []
+        t = time.perf_counter()
+        for a, z in cuts(fixes.t, w):
+            s = time.perf_counter()
+            st.apply(take(fixes, np.arange(a, z)), float(fixes.t[z - 1]))
+            lat.append(time.perf_counter() - s)
+            weights.append(z - a)
+        st.flush()
+        wall = time.perf_counter() - t
+        rate = len(fixes) / wall
+        per_fix = np.repeat(lat, weights)
+        p50, p99 = np.percentile(per_fix, [50, 99])
+        print(
+            f"ingest, batches of {w:g} s of fleet time ({len(lat)} batches, "
+            f"{len(fixes) / len(lat):,.0f} fixes each): {rate:,.0f} fixes/s; fix-to-map "
+            f"latency p50 {p50 * 1e3:.0f} ms, p99 {p99 * 1e3:.0f} ms "
+            f"(goal >= {GOAL_FIXES_S:,} fixes/s, p99 < {GOAL_MAP_P99_S:g} s)"
+        )
+        print(f"ratio live ({w:g} s batches) / one batch fixes/s: {rate / base:.2f}x")
+
+
+# --- the server and a small keep-alive client -------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start(run: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-c", "from cabbie.entry import main; main()", "serve", "--live"]
+    cmd += ["--run", str(run), "--port", str(port), "--threads", "1"]
+    with log.open("wb") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"cabbie serve exited {proc.returncode}:\n{log.read_text()}")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
+                return proc
+        except OSError:
+            time.sleep(0.2)
+    proc.kill()
+    raise SystemExit("cabbie serve did not answer within 600 s")
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+async def _post(r: asyncio.StreamReader, w: asyncio.StreamWriter, body: bytes) -> int:
+    w.write(
+        b"POST /route HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\n"
+        b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body
+    )
+    await w.drain()
+    head = await r.readuntil(b"\r\n\r\n")
+    n = next(
+        int(x.split(b":", 1)[1])
+        for x in head.split(b"\r\n")
+        if x.lower().startswith(b"content-length:")
+    )
+    await r.readexactly(n)
+    return int(head.split(b" ", 2)[1])
+
+
+async def _routes(port: int, bodies: list[bytes], conc: int) -> tuple[list[float], int]:
+    lat: list[float] = []
+    errors = 0
+    todo = iter(bodies)
+
+    async def worker() -> None:
+        nonlocal errors
+        r, w = await asyncio.open_connection("127.0.0.1", port, limit=2**24)
+        for body in todo:
+            t = time.perf_counter()
+            status = await _post(r, w, body)
+            lat.append(time.perf_counter() - t)
+            errors += status != 200
+        w.close()
+
+    await asyncio.gather(*(worker() for _ in range(conc)))
+    return lat, errors
+
+
+def route_bodies(run: Run, n: int, rng: np.random.Generator) -> list[bytes]:
+    z = np.load(run.root / "ttm.npz", allow_pickle=False)
+    maps = TrafficMaps.load(run.ttm)
+    driven = np.isfinite(z["ttm"]).any(axis=(0, 1, 2))
+    rows, cols = np.nonzero(driven)
+    out = []
+    for _ in range(n):
+        a, b = rng.choice(len(rows), 2, replace=False)
+        lon, lat = maps.grid.cell_center(rows[[a, b]], cols[[a, b]])
+        body = {
+            "origin": {"lon": float(lon[0]), "lat": float(lat[0])},
+            "destination": {"lon": float(lon[1]), "lat": float(lat[1])},
+        }
+        out.append(json.dumps(body).encode())
+    return out
+
+
+def feed(port: int, fixes: FixBatch, rate: float, marks: dict[str, float], pid: int) -> None:
+    """Post ``fixes`` at ``rate`` fixes/s in batches of a tenth of a second; RSS at 0/50/100%."""
+    per = max(1, int(rate / 10))
+    n = len(fixes)
+    start = time.monotonic()
+    marks["start"] = rss_mb(pid)
+    for k, a in enumerate(range(0, n, per)):
+        time.sleep(max(0.0, start + k * 0.1 - time.monotonic()))
+        body = arrow_ipc(take(fixes, np.arange(a, min(a + per, n))))
+        req = urllib.request.Request(
+            f"http://127.0.0.1:{port}/fixes",
+            data=body,
+            method="POST",
+            headers={"Content-Type": "application/vnd.apache.arrow.stream", "Batch-Id": f"b{k}"},
+        )
+        with urllib.request.urlopen(req, timeout=60) as r:
+            r.read()
+        if a <= n // 2 < a + per:
+            marks["middle"] = rss_mb(pid)
+    marks["end"] = rss_mb(pid)
+    marks["fed_s"] = time.monotonic() - start
+
+
+def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
+    shutil.rmtree(run / "live", ignore_errors=True)
+    port = free_port()
+    proc = start(run, port, run.parent / "live-bench-server.log")
+    try:
+        # The live day must exist for "now": a first batch, then the unloaded baseline.
+        first = max(1, int(args.rate / 10))
+        marks: dict[str, float] = {}
+        bodies = route_bodies(Run(run), args.requests, np.random.default_rng(7))
+        lead = take(fixes, np.arange(min(first * 10, len(fixes))))
+        feed(port, lead, args.rate, {}, proc.pid)
+        rest = take(fixes, np.arange(len(lead), len(fixes)))
+        asyncio.run(_routes(port, bodies[:50], args.concurrency))  # warm-up
+        lat0, err0 = asyncio.run(_routes(port, bodies, args.concurrency))
+        p50a, p99a = np.percentile(np.array(lat0) * 1e3, [50, 99])
+        print(
+            f"routes now, no fixes coming, concurrency {args.concurrency}: p50 {p50a:.1f} ms, "
+            f"p99 {p99a:.1f} ms, errors {err0}"
+        )
+        feeder = threading.Thread(target=feed, args=(port, rest, args.rate, marks, proc.pid))
+        feeder.start()
+        lat: list[float] = []
+        errors = 0
+        while feeder.is_alive():
+            part, e = asyncio.run(_routes(port, bodies, args.concurrency))
+            lat += part
+            errors += e
+        feeder.join()
+        p50, p99 = np.percentile(np.array(lat) * 1e3, [50, 99])
+        achieved = len(rest) / marks["fed_s"]
+        print(
+            f"routes now while ingesting {achieved:,.0f} fixes/s (asked {args.rate:,.0f}), "
+            f"concurrency {args.concurrency}: p50 {p50:.1f} ms, p99 {p99:.1f} ms, "
+            f"{len(lat)} routes, errors {errors} (goal p50 < {GOAL_ROUTE_P50_MS:g} ms, "
+            f"p99 < {GOAL_ROUTE_P99_MS:g} ms)"
+        )
+        print(f"ratio route p50 ingesting / not: {p50 / p50a:.2f}x")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/live") as r:
+            live = json.loads(r.read())
+        print(
+            f"server RSS: start {marks['start']:.0f} MB, middle {marks['middle']:.0f} MB, "
+            f"end {marks['end']:.0f} MB of the fed day ({live['received']:,} fixes received, "
+            f"{live['kept']:,} kept, {live['pending']:,} pending)"
+        )
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--run", type=Path)
+    p.add_argument("--windows", default="60,300,1200")
+    p.add_argument("--rate", type=float, default=10_000)
+    p.add_argument("--concurrency", type=int, default=8)
+    p.add_argument("--requests", type=int, default=2000)
+    p.add_argument("--smoke", action="store_true")
+    args = p.parse_args()
+    if args.smoke:
+        args.windows, args.rate, args.requests = "300", 2000.0, 100
+    run = args.run
+    if run is None:
+        run = Path("live-bench-run").resolve()
+        if not (run / "report").exists():
+            size = (10, 10) if args.smoke else (20, 20)
+            trips = 150 if args.smoke else 600
+            city = CityConfig(days=10, trips_per_day=trips, grid_size=size)
+            make_run(run, city)
+    r = Run(run)
+    maps = TrafficMaps.load(r.ttm)
+    cfg = IngestConfig.from_dict(r.read_manifest()["config"])
+    fixes, day = folded_day(r, maps, cfg.tz)
+    print(f"load: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores")
+    print(f"the fleet: {len(fixes):,} fixes of {len(set(fixes.vehicle)):,} vehicles on {day}")
+    ingest(fixes, maps.grid, cfg, [float(w) for w in args.windows.split(",")])
+    serving(run, fixes, args)
+    print(f"load: {os.getloadavg()[0]:.1f} (1 min) at the end")
+
+
+if __name__ == "__main__":
+    main()
