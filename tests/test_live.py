@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -383,3 +384,33 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     assert after["received"] == len(fixes) == ref["received"]
     for key in ("batches", "kept", "rejected_by_reason", "pending", "trips", "moves"):
         assert after[key] == ref[key], key
+
+
+@pytest.mark.slow
+def test_every_error_has_one_shape_and_docs_work_offline(city: Path) -> None:
+    svc = load_service(city, warm=False)
+    client = TestClient(create_app(svc))
+    answers = {
+        404: client.get("/no/such/path"),
+        405: client.get("/route"),
+        400: client.post(
+            "/route", content=b"{not json", headers={"content-type": "application/json"}
+        ),
+        415: client.post("/route", content=b"x", headers={"content-type": "text/plain"}),
+        422: client.post("/route", json={"origin": {"lon": 1}}),
+    }
+    codes = {404: "not_found", 405: "method_not_allowed", 400: "malformed_json"}
+    codes |= {415: "unsupported_media_type", 422: "invalid_field"}
+    for status, r in answers.items():
+        assert r.status_code == status, r.text
+        body = r.json()
+        assert set(body) == {"message", "code", "detail"} and body["code"] == codes[status]
+    assert "allowed: POST" in answers[405].json()["message"]
+    page = client.get("/docs")
+    assert (
+        page.status_code == 200
+        and "cdn" not in page.text
+        and "http" not in page.text.split("<body>")[0].replace("http-equiv", "")
+    )
+    for asset in re.findall(r'(?:src|href)="(/docs-assets/[^"]+)"', page.text):
+        assert client.get(asset).status_code == 200

@@ -7,10 +7,12 @@
 - ``GET /methods``, ``GET /maps/{date}/{slot}?kind=current|predicted``, ``GET /info`` (what the
   page draws), ``GET /health``; OpenAPI at ``/docs``; the map page at ``/``.
 
-Every bad request gets a 4xx JSON body ``{"message": "<field>: <what is wrong>", "detail":
-[...]}``: 400 for a body that is not JSON, 422 for a field that fails validation or that the run
-cannot answer (a point outside its bbox, a time outside its days and hours, an unknown method),
-404 for a map date or slot the run does not have.
+Every error, whatever its status, has one shape ``{"message": "<field>: <what is wrong>",
+"code": "<machine-readable>", "detail": [...]}`` (``CODES``): 400 for a body that is not JSON,
+422 for a field that fails validation or that the run cannot answer (a point outside its bbox,
+a time outside its hours, an unknown method), 404 for a map date or slot the run does not have
+and for a path that is no endpoint, 405 for a method an endpoint does not take. ``/docs`` is
+Swagger UI from local assets (``serve.docs``).
 
 Where planning runs: ``POST /route`` with methods that plan in compiled code (Dijkstra, the
 oracle, MaxEnt IRL: ``Service.plans_inline``) is answered on the event loop itself, because
@@ -41,9 +43,11 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from cabbie import __version__
 from cabbie.errors import CabbieError, shorten
+from cabbie.serve.docs import add_offline_docs
 from cabbie.serve.limits import Admission, RequestError, parse, validation_errors
 from cabbie.serve.live import FixesRequest, LiveService, add_live_routes
 from cabbie.serve.now import Now
@@ -106,9 +110,33 @@ def _invalid(exc: RequestValidationError) -> JSONResponse:
         for e in errors[:20]
     ]
     return JSONResponse(
-        {"message": "; ".join(lines), "detail": jsonable_encoder(detail)},
+        {
+            "message": "; ".join(lines),
+            "code": "malformed_json" if malformed else "invalid_field",
+            "detail": jsonable_encoder(detail),
+        },
         status_code=400 if malformed else 422,
     )
+
+
+#: The machine-readable ``code`` of every error answer, by status (one error shape for all).
+CODES = {
+    400: "bad_body",
+    401: "unauthorized",
+    404: "not_found",
+    405: "method_not_allowed",
+    408: "body_timeout",
+    413: "too_large",
+    415: "unsupported_media_type",
+    422: "invalid_field",
+    503: "busy",
+}
+
+
+def error(status: int, message: str, detail: list[Any], headers: Any = None) -> JSONResponse:
+    """Return the one error shape: ``{"message", "code", "detail"}``."""
+    body = {"message": message, "code": CODES.get(status, "error"), "detail": detail}
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 def listen(host: str, port: int) -> socket.socket:
@@ -139,7 +167,10 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
         version=__version__,
         description="Routes planned by the trained routers of one cabbie run, with ETAs on its "
         "predicted maps. The map page is at `/`.",
+        docs_url=None,  # serve.docs: Swagger UI from local assets, not a CDN
+        redoc_url=None,
     )
+    add_offline_docs(app)
     app.state.service = service
     admission = app.state.admission = Admission()
     now = app.state.now = live.now if live is not None else Now(service)
@@ -155,14 +186,23 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
     @app.exception_handler(RequestError)
     async def refused(request: Request, exc: RequestError) -> JSONResponse:
         detail = [{"field": "body", "msg": str(exc)}]
-        return JSONResponse(
-            {"message": str(exc), "detail": detail}, status_code=exc.status, headers=exc.headers
-        )
+        return error(exc.status, str(exc), detail, exc.headers)
 
     @app.exception_handler(FieldError)
     async def field_error(request: Request, exc: FieldError) -> JSONResponse:
-        detail = [{"field": exc.field, "msg": exc.reason}]
-        return JSONResponse({"message": str(exc), "detail": detail}, status_code=exc.status)
+        return error(exc.status, str(exc), [{"field": exc.field, "msg": exc.reason}])
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        where = f"{request.method} {shorten(request.url.path)}"
+        if exc.status_code == 404:
+            message = f"{where}: no such endpoint (see /docs)"
+        elif exc.status_code == 405:
+            allow = (exc.headers or {}).get("allow", "?")
+            message = f"{where}: method not allowed (allowed: {allow})"
+        else:
+            message = f"{where}: {shorten(str(exc.detail))}"
+        return error(exc.status_code, message, [], exc.headers)
 
     @app.get("/", include_in_schema=False)
     def page() -> FileResponse:

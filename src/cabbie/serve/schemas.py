@@ -166,7 +166,11 @@ class Methods(BaseModel):
 
 
 class ErrorAnswer(BaseModel):
-    """Every 4xx: ``message`` names the field; ``detail`` lists each problem with its place."""
+    """Every error, whatever its status (404 and 405 too): ``message`` names the field,
+    ``code`` says what went wrong for a program (``invalid_field``, ``malformed_json``,
+    ``not_found``, ``method_not_allowed``, ``too_large``, ``unauthorized``, ``busy``, ...),
+    ``detail`` lists each problem with its place."""
 
     message: str
+    code: str
     detail: list[dict[str, Any]]
