@@ -6,6 +6,7 @@ tests/test_serve.py (``build_served_run``, built once per session) into a copy o
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -414,3 +415,46 @@ def test_every_error_has_one_shape_and_docs_work_offline(city: Path) -> None:
     )
     for asset in re.findall(r'(?:src|href)="(/docs-assets/[^"]+)"', page.text):
         assert client.get(asset).status_code == 200
+
+
+@pytest.mark.slow
+def test_table_gives_the_routes_etas_and_distances(city: Path) -> None:
+    svc = load_service(city, warm=False)
+    client = TestClient(create_app(svc))
+    cells = [(1, 1), (5, 5), (8, 2)]
+    ends = [(8, 8), (5, 5)]
+
+    def pt(rc: tuple[int, int]) -> dict[str, float]:
+        lon, lat = svc.grid.cell_center(*rc)
+        return {"lon": float(lon), "lat": float(lat)}
+
+    depart = f"{svc.maps.day[8]}T09:10:00"
+    body = {"origins": [pt(c) for c in cells], "destinations": [pt(c) for c in ends]}
+    r = client.post("/table", json={**body, "depart": depart, "method": "dijkstra"})
+    assert r.status_code == 200, r.text
+    t = r.json()
+    assert len(t["durations"]) == 3 and all(len(row) == 2 for row in t["durations"])
+    assert t["durations"][1][1] == 0 and t["distances"][1][1] == 0  # the same cell
+    for i, a in enumerate(cells):
+        for j, b in enumerate(ends):
+            if a == b:
+                continue
+            one = client.post(
+                "/route",
+                json={
+                    "origin": pt(a),
+                    "destination": pt(b),
+                    "depart": depart,
+                    "method": "dijkstra",
+                },
+            ).json()["features"][0]["properties"]
+            assert t["durations"][i][j] == one["eta_s"]
+            cells_on = [tuple(m["cell"]) for m in one["moves"]] + [b]
+            h, w = svc.grid.cell_size_m
+            metres = sum(
+                float(np.hypot((r2 - r1) * h, (c2 - c1) * w))
+                for (r1, c1), (r2, c2) in itertools.pairwise(cells_on)
+            )
+            assert t["distances"][i][j] == pytest.approx(metres, abs=0.5)
+    too_many = {"origins": [pt((1, 1))] * 101, "destinations": [pt((2, 2))]}
+    assert client.post("/table", json=too_many).json()["code"] == "invalid_field"

@@ -225,10 +225,12 @@ def _bad(s: Service) -> list[tuple[str, Any, int, str]]:
         ("lon beyond the earth", b | {"origin": {"lon": 400, "lat": 39.9}}, 422, "origin.lon"),
         ("field misspelt", b | {"origin": {"lng": 116.3, "lat": 39.9}}, 422, "origin.lon"),
         ("unknown field", b | {"speed": 3}, 422, "speed"),
-        ("missing depart", {k: v for k, v in b.items() if k != "depart"}, 422, "depart"),
+        ("depart past year 9999", b | {"depart": "9999-12-31T23:59:59-12:00"}, 422, "depart"),
         ("depart not a time", b | {"depart": "soon"}, 422, "depart"),
-        ("a day the run lacks", b | {"depart": "2026-03-14T09:00:00+08:00"}, 422, "depart"),
-        ("before the run's days", b | {"depart": "2025-01-06T09:00:00"}, 422, "depart"),
+        # a day the run lacks is routed on history (tests/test_live.py), but not by hindsight
+        ("hindsight on another day", b | {"depart": "2027-01-05T09:00:00",
+                                          "method": "td-oracle"}, 422, "method"),
+        ("another day, outside hours", b | {"depart": "2027-01-05T21:00:00"}, 422, "depart"),
         ("before the run's hours", b | {"depart": f"{DAY}T07:59:00+08:00"}, 422, "depart"),
         ("after the run's hours", b | {"depart": f"{DAY}T20:00:00+08:00"}, 422, "depart"),
         ("outside hours in UTC", b | {"depart": f"{DAY}T14:00:00Z"}, 422, "depart"),  # 22:00

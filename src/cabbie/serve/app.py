@@ -61,6 +61,7 @@ from cabbie.serve.schemas import (
     RoutesRequest,
 )
 from cabbie.serve.service import FieldError, Service
+from cabbie.serve.table import TableAnswer, TableRequest, table
 
 STATIC = Path(__file__).resolve().parent / "static"
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -265,7 +266,19 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
             body = await run_in_threadpool(service.routes_json, batch)
             return Response(body, media_type="application/json")
 
-    bodies: dict[str, type[BaseModel]] = {"/route": RouteRequest, "/routes": RoutesRequest}
+    @app.post("/table", response_model=TableAnswer, responses=_ERRORS)
+    async def travel_times(request: Request) -> JSONResponse:
+        """Return the travel-time matrix of up to 100 origins x 100 destinations (OSRM's
+        ``/table``): per pair the ETA (s) and distance (m) of ``method``'s route at
+        ``depart`` (now if omitted), timed as ``/route`` times its routes."""
+        req = await parse(request, TableRequest)
+        return JSONResponse(await run_in_threadpool(table, now, req))
+
+    bodies: dict[str, type[BaseModel]] = {
+        "/route": RouteRequest,
+        "/routes": RoutesRequest,
+        "/table": TableRequest,
+    }
     if live is not None:
         add_live_routes(app, live, _ERRORS)
         bodies["/fixes"] = FixesRequest

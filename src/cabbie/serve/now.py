@@ -85,27 +85,37 @@ class Now:
 
     # --- routes ----------------------------------------------------------------------------
 
-    def route(self, req: RouteRequest) -> dict[str, Any]:
-        """Return the answer of ``POST /route`` at ``req.depart`` (now if omitted)."""
+    def resolve(self, depart: datetime | None) -> tuple[Service, dict[str, Any], datetime]:
+        """Return (the Service that answers a departure, what it knows, the departure in the
+        run's zone): the run's own for a recorded day, a one-day one for any other (or the
+        live) day; ``depart`` None is now."""
         s = self.service
-        if req.depart is None:
+        if depart is None:
             when, clock = self.now()
         else:
-            when, clock = req.depart, "given"
-        local = when.astimezone(s.tz) if when.tzinfo else when.replace(tzinfo=s.tz)
-        req = req.model_copy(update={"depart": local})
+            when, clock = depart, "given"
+        try:
+            local = when.astimezone(s.tz) if when.tzinfo else when.replace(tzinfo=s.tz)
+        except OverflowError:  # e.g. 9999-12-31T23:59:59-12:00 is in year 10000 here
+            raise FieldError("depart", f"{when.isoformat()} is no time in {s.maps.tz}") from None
         day = local.date()
         if day in s.day_index and not self._is_live(day):
-            answer = s.route(req)
-            answer["information"] = {"day": "recorded", "clock": clock, "eta_maps": s.eta_maps}
-            return answer
+            return s, {"day": "recorded", "clock": clock, "eta_maps": s.eta_maps}, local
         ds = self.day_service(day, local)
-        for i, name in enumerate((req.method, *req.compare)):
-            if name is not None and name in s.methods and s.methods[name].hindsight:
-                field = "method" if i == 0 else f"compare[{i - 1}]"
-                raise FieldError(field, f"{name} reads the recorded truth: only the run's own days")
-        answer = ds.service.route(req)
-        answer["information"] = {**ds.information, "clock": clock}
+        return ds.service, {**ds.information, "clock": clock}, local
+
+    def route(self, req: RouteRequest) -> dict[str, Any]:
+        """Return the answer of ``POST /route`` at ``req.depart`` (now if omitted)."""
+        service, info, local = self.resolve(req.depart)
+        if service is not self.service:
+            for i, name in enumerate((req.method, *req.compare)):
+                m = self.service.methods.get(name) if name is not None else None
+                if m is not None and m.hindsight:
+                    field = "method" if i == 0 else f"compare[{i - 1}]"
+                    why = f"{name} reads the recorded truth: only the run's own days"
+                    raise FieldError(field, why)
+        answer = service.route(req.model_copy(update={"depart": local}))
+        answer["information"] = info
         return answer
 
     def _is_live(self, day: date) -> bool:

@@ -302,7 +302,7 @@ class Service:
         q = b.queries
         paths = plan_chunked(b.router, q, self.known)
         ok = reaches(paths, q.dest, self.grid.step_cap)
-        eta = self._timing(paths, q).eta
+        eta = self.timing(paths, q).eta
         head = {
             "method": b.router.method,
             "model": b.router.name,
@@ -422,7 +422,8 @@ class Service:
 
     # --- helpers ----------------------------------------------------------------------------
 
-    def _timing(self, paths: list[np.ndarray], q: Queries) -> Timing:
+    def timing(self, paths: list[np.ndarray], q: Queries) -> Timing:
+        """Return the routes timed on the predicted maps (the evaluation's rule)."""
         return time_routes(
             self.known.graph,
             self.predicted,
@@ -460,7 +461,7 @@ class Service:
         self, router: Router, role: str, path: np.ndarray, q: Queries, dep: Departure
     ) -> dict[str, Any]:
         reached = bool(reaches([path], q.dest, self.grid.step_cap)[0])
-        t = self._timing([path], q)
+        t = self.timing([path], q)
         nodes = path.tolist()
         n = len(nodes) - 1
         moves = [
@@ -655,7 +656,7 @@ def _warm(service: Service) -> None:
     one = np.array([0])
     q = Queries(cells[:1], cells[-1:], one, one, np.array([t0]))
     for r in service.routers.values():
-        service._timing(r.plan(q, service.known), q)
+        service.timing(r.plan(q, service.known), q)
     days = np.arange(len(service.maps.day))
     every = Queries(
         np.full(len(days), cells[0]), np.full(len(days), cells[-1]), days, days * 0, days * 0 + t0
