@@ -456,5 +456,6 @@ def test_table_gives_the_routes_etas_and_distances(city: Path) -> None:
                 for (r1, c1), (r2, c2) in itertools.pairwise(cells_on)
             )
             assert t["distances"][i][j] == pytest.approx(metres, abs=0.5)
+            assert t["distances"][i][j] == one["distance_m"]  # beside the duration, alike
     too_many = {"origins": [pt((1, 1))] * 101, "destinations": [pt((2, 2))]}
     assert client.post("/table", json=too_many).json()["code"] == "invalid_field"

@@ -199,7 +199,8 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
         if exc.status_code == 404:
             message = f"{where}: no such endpoint (see /docs)"
         elif exc.status_code == 405:
-            allow = (exc.headers or {}).get("allow", "?")
+            headers = {k.lower(): v for k, v in (exc.headers or {}).items()}
+            allow = headers.get("allow", "?")
             message = f"{where}: method not allowed (allowed: {allow})"
         else:
             message = f"{where}: {shorten(str(exc.detail))}"

@@ -97,6 +97,7 @@ class RouteProperties(BaseModel):
     hindsight: bool
     reached: bool
     eta_s: float | None
+    distance_m: float | None = None  # through the cells' centres
     depart: str
     arrive: str | None
     moves: list[Move]
@@ -131,6 +132,7 @@ class BatchRoute(BaseModel):
     cells: list[int]
     reached: bool
     eta_s: float | None
+    distance_m: float | None = None  # through the cells' centres
     coordinates: list[tuple[float, float]] | None = None
 
 

@@ -129,6 +129,16 @@ def _number(x: float, digits: int = 1) -> float | None:
     return round(float(x), digits) if math.isfinite(x) else None
 
 
+def route_metres(grid: Grid, path: np.ndarray) -> float:
+    """Return the length of a route through its cells' centres in metres (the grid's cell
+    size at its mid latitude): the distance given beside every ETA."""
+    if len(path) < 2:
+        return 0.0
+    h, w = grid.cell_size_m
+    r, c = grid.cell(np.asarray(path))
+    return float(np.hypot(np.diff(r) * h, np.diff(c) * w).sum())
+
+
 def _clock(seconds: float) -> str:
     """Return seconds after midnight as HH:MM."""
     return f"{int(seconds // 3600):02d}:{int(seconds % 3600 // 60):02d}"
@@ -321,6 +331,7 @@ class Service:
                 "cells": cells,
                 "reached": reached,
                 "eta_s": _number(e) if reached else None,
+                "distance_m": _number(route_metres(self.grid, p), 0) if reached else None,
             }
             if geometry:
                 r["coordinates"] = [list(self.centres[v]) for v in cells]
@@ -494,6 +505,7 @@ class Service:
                 "hindsight": router.uses_truth,
                 "reached": reached,
                 "eta_s": eta,
+                "distance_m": _number(route_metres(self.grid, path), 0) if reached else None,
                 "depart": dep.local.isoformat(),
                 "arrive": (dep.local + timedelta(seconds=eta)).isoformat()
                 if eta is not None
@@ -666,4 +678,4 @@ def _warm(service: Service) -> None:
             r.plan(every, service.known)
 
 
-__all__ = ["Batch", "FieldError", "Service", "load_service"]
+__all__ = ["Batch", "FieldError", "Service", "load_service", "plan_chunked", "route_metres"]

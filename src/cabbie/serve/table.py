@@ -14,11 +14,10 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from cabbie.evaluation.scoring import reaches
-from cabbie.grid import Grid
 from cabbie.routing.routers import Queries
 from cabbie.serve.now import Now
 from cabbie.serve.schemas import MAX_NAME, Point
-from cabbie.serve.service import plan_chunked
+from cabbie.serve.service import plan_chunked, route_metres
 
 #: The most origins, and the most destinations, of one table (100 x 100 = 10,000 routes: one
 #: ``/routes`` batch).
@@ -75,7 +74,7 @@ def table(now: Now, req: TableRequest) -> dict[str, Any]:
         ok = reaches(paths, q.dest, s.grid.step_cap)
         eta = np.where(ok, s.timing(paths, q).eta, np.nan)
         duration[go] = eta
-        distance[go] = np.where(ok, [path_metres(s.grid, p) for p in paths], np.nan)
+        distance[go] = np.where(ok, [route_metres(s.grid, p) for p in paths], np.nan)
     return {
         "method": router.method,
         "model": router.name,
@@ -87,15 +86,6 @@ def table(now: Now, req: TableRequest) -> dict[str, Any]:
     }
 
 
-def path_metres(grid: Grid, path: np.ndarray) -> float:
-    """Return the length of a route through cell centres (metres, the grid's cell size)."""
-    if len(path) < 2:
-        return 0.0
-    h, w = grid.cell_size_m
-    r, c = grid.cell(np.asarray(path))
-    return float(np.hypot(np.diff(r) * h, np.diff(c) * w).sum())
-
-
 def _rows(x: np.ndarray, m: int, digits: int) -> list[list[float | None]]:
     return [
         [round(float(v), digits) if np.isfinite(v) else None for v in row]
@@ -103,4 +93,4 @@ def _rows(x: np.ndarray, m: int, digits: int) -> list[list[float | None]]:
     ]
 
 
-__all__ = ["MAX_SIDE", "TableAnswer", "TableRequest", "path_metres", "table"]
+__all__ = ["MAX_SIDE", "TableAnswer", "TableRequest", "table"]
