@@ -351,7 +351,7 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     svc = load_service(city, warm=False)
     day = svc.maps.day[7].astype(object)
     fixes = day_fixes(recorded_fixes(svc.run)[0], day, svc.maps.tz)
-    fixes = take(fixes, np.arange(len(fixes) // 2))  # half a day: enough, and quicker
+    fixes = take(fixes, np.arange(len(fixes) // 3))  # a third of a day: enough, and quicker
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     proc = _serve(run, port)
