@@ -275,6 +275,10 @@ def test_any_date_is_routed_on_history_and_hindsight_is_refused(city: Path, tmp_
     assert info["day"] == "history" and info["history"] == {"weekday": "Tuesday", "run_days": 2}
     r = client.post("/route", json={**body, "method": "td-oracle"})
     assert r.status_code == 422 and "recorded truth" in r.json()["message"]
+    pair = {k: body[k] for k in ("origin", "destination")}
+    r = client.post("/routes", json={"pairs": [pair], "depart": body["depart"]})
+    assert r.status_code == 200 and r.json()["count"] == 1, r.text
+    assert r.json()["routes"][0]["reached"]
     r = client.post("/route", json={k: v for k, v in body.items() if k != "depart"})
     assert r.status_code in (200, 422)  # now: on the wall clock, maybe outside the hours
     if r.status_code == 200:

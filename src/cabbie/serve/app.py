@@ -261,10 +261,11 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
         trip its cells, whether it reached the destination and its ETA. Batches beyond the
         pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
         req = await parse(request, RoutesRequest, items="pairs")
-        batch = await run_in_threadpool(service.batch, req)
+        answering, req = now.batch(req)  # the batch's depart: now if omitted, any date
+        batch = await run_in_threadpool(answering.batch, req)
         del req  # its 10,000 parsed pairs: arrays from here on, while it waits and plans
         async with admission.admit(len(batch)):
-            body = await run_in_threadpool(service.routes_json, batch)
+            body = await run_in_threadpool(answering.routes_json, batch)
             return Response(body, media_type="application/json")
 
     @app.post("/table", response_model=TableAnswer, responses=_ERRORS)

@@ -33,7 +33,7 @@ from cabbie.live.knowledge import with_forecast as forecast_ahead
 from cabbie.live.state import LiveState
 from cabbie.maps import TrafficMaps
 from cabbie.run import RunError
-from cabbie.serve.schemas import RouteRequest
+from cabbie.serve.schemas import RouteRequest, RoutesRequest
 from cabbie.serve.service import FORECASTS, FieldError, Service
 
 #: A live day's Known is made again at most this often (seconds of wall time).
@@ -117,6 +117,15 @@ class Now:
         answer = service.route(req.model_copy(update={"depart": local}))
         answer["information"] = info
         return answer
+
+    def batch(self, req: RoutesRequest) -> tuple[Service, RoutesRequest]:
+        """Return the Service that answers a ``POST /routes`` and the request with its time:
+        the batch's ``depart`` (now if omitted, any date) when no pair has its own; pairs
+        with their own times are answered on the run's days, as before."""
+        if any(p.depart is not None for p in req.pairs):
+            return self.service, req
+        service, _, local = self.resolve(req.depart)
+        return service, req.model_copy(update={"depart": local})
 
     def _is_live(self, day: date) -> bool:
         return self.live is not None and np.datetime64(day, "D") in self.live.days()

@@ -72,7 +72,11 @@ class RoutesRequest(_Strict):
     """``POST /routes``: up to ``MAX_BATCH`` trips, planned together by one method."""
 
     pairs: list[Pair] = Field(min_length=1, max_length=MAX_BATCH)
-    depart: datetime | None = Field(default=None, description="for pairs without their own")
+    depart: datetime | None = Field(
+        default=None,
+        description="for pairs without their own; omitted (and no pair has its own): now; "
+        "any date, as POST /route",
+    )
     method: str | None = Field(default=None, max_length=MAX_NAME)
     geometry: bool = Field(default=False, description="add each route's [lon, lat] positions")
 
