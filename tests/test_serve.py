@@ -225,10 +225,12 @@ def _bad(s: Service) -> list[tuple[str, Any, int, str]]:
         ("lon beyond the earth", b | {"origin": {"lon": 400, "lat": 39.9}}, 422, "origin.lon"),
         ("field misspelt", b | {"origin": {"lng": 116.3, "lat": 39.9}}, 422, "origin.lon"),
         ("unknown field", b | {"speed": 3}, 422, "speed"),
-        ("missing depart", {k: v for k, v in b.items() if k != "depart"}, 422, "depart"),
+        ("depart past year 9999", b | {"depart": "9999-12-31T23:59:59-12:00"}, 422, "depart"),
         ("depart not a time", b | {"depart": "soon"}, 422, "depart"),
-        ("a day the run lacks", b | {"depart": "2026-03-14T09:00:00+08:00"}, 422, "depart"),
-        ("before the run's days", b | {"depart": "2025-01-06T09:00:00"}, 422, "depart"),
+        # a day the run lacks is routed on history (tests/test_live.py), but not by hindsight
+        ("hindsight on another day", b | {"depart": "2027-01-05T09:00:00",
+                                          "method": "td-oracle"}, 422, "method"),
+        ("another day, outside hours", b | {"depart": "2027-01-05T21:00:00"}, 422, "depart"),
         ("before the run's hours", b | {"depart": f"{DAY}T07:59:00+08:00"}, 422, "depart"),
         ("after the run's hours", b | {"depart": f"{DAY}T20:00:00+08:00"}, 422, "depart"),
         ("outside hours in UTC", b | {"depart": f"{DAY}T14:00:00Z"}, 422, "depart"),  # 22:00
@@ -332,7 +334,9 @@ def test_routes_batch_limit_and_bad_pairs_are_named(client: TestClient, served: 
     bad = [pair, pair, {**pair, "origin": {"lon": 0.0, "lat": 0.0}}]
     res = client.post("/routes", json={"pairs": bad, "depart": f"{DAY}T09:10"})
     assert res.status_code == 422 and res.json()["message"].startswith("pairs[2].origin.lon:")
-    res = client.post("/routes", json={"pairs": [pair]})
+    res = client.post("/routes", json={"pairs": [pair]})  # no depart at all: now (issue 27)
+    assert res.status_code == 200 or res.json()["message"].startswith("depart:"), res.text
+    res = client.post("/routes", json={"pairs": [pair, {**pair, "depart": f"{DAY}T09:10"}]})
     assert res.status_code == 422 and res.json()["message"].startswith("pairs[0].depart:")
     late = [pair, {**pair, "depart": f"{DAY}T23:00"}]
     res = client.post("/routes", json={"pairs": late, "depart": f"{DAY}T09:10"})

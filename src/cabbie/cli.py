@@ -1093,34 +1093,131 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free one).")] = 8000,
     threads: Annotated[int, typer.Option(min=1, help="Torch threads of the process.")] = 1,
+    live: Annotated[
+        bool,
+        typer.Option(
+            "--live",
+            help="Accept fleet fixes (POST /fixes), keep live maps (GET /live) and their "
+            "journal in RUN/live/; route now on them.",
+        ),
+    ] = False,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            help="Bearer token the write endpoints need (default: $CABBIE_TOKEN); --live "
+            "beyond loopback refuses to start without one.",
+        ),
+    ] = None,
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
-    OpenAPI at /docs) and the map page at /. Models load once, before the server listens."""
+    OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
+    With --live also POST /fixes and GET /live (fleet fixes in, live maps out)."""
     if not run.is_dir():
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
         )
     import gc
+    import ipaddress
+    import os
+    import socket
 
     import uvicorn
 
     from cabbie.serve.app import create_app, listen
+    from cabbie.serve.live import TOKEN_ENV, LiveService
     from cabbie.serve.service import load_service
 
+    token = token or os.environ.get(TOKEN_ENV) or None
+    if live and token is None:
+        try:
+            loopback = all(
+                ipaddress.ip_address(info[4][0]).is_loopback
+                for info in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+            )
+        except (OSError, ValueError):
+            loopback = False
+        if not loopback:
+            raise CabbieError(
+                f"--host {host}: --live beyond loopback needs a write token (--token or "
+                f"${TOKEN_ENV}); without one listen on 127.0.0.1"
+            )
     sock = listen(host, port)  # before loading: a port in use is refused at once
     with sock:
         service = load_service(run, threads=threads)
+        live_service = LiveService(service, token=token) if live else None
         port = sock.getsockname()[1]
         err.print(
             f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
-            f"{service.default}); Ctrl-C stops"
+            f"{service.default}{'; live' if live else ''}); Ctrl-C stops"
         )
-        config = uvicorn.Config(create_app(service), log_level="warning")
+        config = uvicorn.Config(create_app(service, live_service), log_level="warning")
         # The loaded run (models, maps, libraries: ~500k objects) never becomes garbage: out of
         # the collector's sight, a full collection (triggered by a batch's allocations) no
         # longer walks it for 50-600 ms with the GIL held, stalling every request.
         gc.freeze()
         uvicorn.Server(config).run(sockets=[sock])
+
+
+@app.command()
+def replay(
+    run: Annotated[Path, typer.Option("--run", help="Run whose recorded fixes are sent.")],
+    day: Annotated[str, typer.Option(help="The local day to send (YYYY-MM-DD).")],
+    url: Annotated[
+        str, typer.Option(help="The live service (its base URL or .../fixes).")
+    ] = "http://127.0.0.1:8000",
+    speed: Annotated[
+        float, typer.Option(min=0, help="Seconds of the day per second of wall time (0: flat out).")
+    ] = 60.0,
+    every: Annotated[float, typer.Option(min=0.01, help="Seconds of wall time per batch.")] = 1.0,
+    token: Annotated[
+        str | None, typer.Option(help="Bearer token of the service (default: $CABBIE_TOKEN).")
+    ] = None,
+) -> None:
+    """Post RUN's recorded fixes of DAY to a live service (`cabbie serve --live`) in
+    accelerated time, as a fleet would: one Arrow batch every --every seconds, each batch id
+    made of the day and its number (a retried batch is applied once)."""
+    import datetime as dt
+    import os
+
+    from cabbie.live.replay import day_fixes, default_url, http_post, recorded_fixes
+    from cabbie.live.replay import replay as send
+    from cabbie.maps import TrafficMaps
+    from cabbie.run import Run
+
+    try:
+        when = dt.date.fromisoformat(day)
+    except ValueError:
+        raise CabbieError(f"--day {day!r}: expected a date such as 2026-03-12") from None
+    r = Run(run)
+    if not r.ttm.exists():
+        raise RunError(f"--run {run}: no ttm.npz; not an ingested run")
+    tz = TrafficMaps.load(r.ttm).tz
+    fixes, source = recorded_fixes(r)
+    fixes = day_fixes(fixes, when, tz)
+    target = default_url(url)
+    err.print(f"replaying {len(fixes):,} fixes of {when} from {source} to {target} at {speed:g}x")
+    post = http_post(target, token or os.environ.get("CABBIE_TOKEN"))
+    with Progress(
+        TextColumn("[bold]replay[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("batches", total=None)
+
+        def tick(what: str, done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        out = send(fixes, post, day=when, speed=speed, every_s=every, progress=tick)
+    totals = out.last.get("totals", {})
+    err.print(
+        f"sent {out.fixes:,} fixes in {out.batches:,} batches in {out.wall_s:.1f} s "
+        f"({out.retries} retries); service: {totals.get('received', '?')} received, "
+        f"{totals.get('kept', '?')} kept, {totals.get('rejected', '?')} rejected, "
+        f"{totals.get('pending', '?')} pending"
+    )
 
 
 def main() -> None:

@@ -7,10 +7,12 @@
 - ``GET /methods``, ``GET /maps/{date}/{slot}?kind=current|predicted``, ``GET /info`` (what the
   page draws), ``GET /health``; OpenAPI at ``/docs``; the map page at ``/``.
 
-Every bad request gets a 4xx JSON body ``{"message": "<field>: <what is wrong>", "detail":
-[...]}``: 400 for a body that is not JSON, 422 for a field that fails validation or that the run
-cannot answer (a point outside its bbox, a time outside its days and hours, an unknown method),
-404 for a map date or slot the run does not have.
+Every error, whatever its status, has one shape ``{"message": "<field>: <what is wrong>",
+"code": "<machine-readable>", "detail": [...]}`` (``CODES``): 400 for a body that is not JSON,
+422 for a field that fails validation or that the run cannot answer (a point outside its bbox,
+a time outside its hours, an unknown method), 404 for a map date or slot the run does not have
+and for a path that is no endpoint, 405 for a method an endpoint does not take. ``/docs`` is
+Swagger UI from local assets (``serve.docs``).
 
 Where planning runs: ``POST /route`` with methods that plan in compiled code (Dijkstra, the
 oracle, MaxEnt IRL: ``Service.plans_inline``) is answered on the event loop itself, because
@@ -41,10 +43,14 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from cabbie import __version__
 from cabbie.errors import CabbieError, shorten
+from cabbie.serve.docs import add_offline_docs
 from cabbie.serve.limits import Admission, RequestError, parse, validation_errors
+from cabbie.serve.live import FixesRequest, LiveService, add_live_routes
+from cabbie.serve.now import Now
 from cabbie.serve.schemas import (
     ErrorAnswer,
     Kind,
@@ -55,6 +61,7 @@ from cabbie.serve.schemas import (
     RoutesRequest,
 )
 from cabbie.serve.service import FieldError, Service
+from cabbie.serve.table import TableAnswer, TableRequest, table
 
 STATIC = Path(__file__).resolve().parent / "static"
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -104,9 +111,33 @@ def _invalid(exc: RequestValidationError) -> JSONResponse:
         for e in errors[:20]
     ]
     return JSONResponse(
-        {"message": "; ".join(lines), "detail": jsonable_encoder(detail)},
+        {
+            "message": "; ".join(lines),
+            "code": "malformed_json" if malformed else "invalid_field",
+            "detail": jsonable_encoder(detail),
+        },
         status_code=400 if malformed else 422,
     )
+
+
+#: The machine-readable ``code`` of every error answer, by status (one error shape for all).
+CODES = {
+    400: "bad_body",
+    401: "unauthorized",
+    404: "not_found",
+    405: "method_not_allowed",
+    408: "body_timeout",
+    413: "too_large",
+    415: "unsupported_media_type",
+    422: "invalid_field",
+    503: "busy",
+}
+
+
+def error(status: int, message: str, detail: list[Any], headers: Any = None) -> JSONResponse:
+    """Return the one error shape: ``{"message", "code", "detail"}``."""
+    body = {"message": message, "code": CODES.get(status, "error"), "detail": detail}
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 def listen(host: str, port: int) -> socket.socket:
@@ -129,16 +160,21 @@ def listen(host: str, port: int) -> socket.socket:
     return sock
 
 
-def create_app(service: Service) -> FastAPI:
-    """Return the FastAPI app answering from ``service`` (models loaded already, once)."""
+def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
+    """Return the FastAPI app answering from ``service`` (models loaded already, once); with
+    ``live``, the live endpoints too (``POST /fixes``, ``GET /live``: ``serve.live``)."""
     app = FastAPI(
         title="cabbie routes",
         version=__version__,
         description="Routes planned by the trained routers of one cabbie run, with ETAs on its "
         "predicted maps. The map page is at `/`.",
+        docs_url=None,  # serve.docs: Swagger UI from local assets, not a CDN
+        redoc_url=None,
     )
+    add_offline_docs(app)
     app.state.service = service
     admission = app.state.admission = Admission()
+    now = app.state.now = live.now if live is not None else Now(service)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -151,14 +187,24 @@ def create_app(service: Service) -> FastAPI:
     @app.exception_handler(RequestError)
     async def refused(request: Request, exc: RequestError) -> JSONResponse:
         detail = [{"field": "body", "msg": str(exc)}]
-        return JSONResponse(
-            {"message": str(exc), "detail": detail}, status_code=exc.status, headers=exc.headers
-        )
+        return error(exc.status, str(exc), detail, exc.headers)
 
     @app.exception_handler(FieldError)
     async def field_error(request: Request, exc: FieldError) -> JSONResponse:
-        detail = [{"field": exc.field, "msg": exc.reason}]
-        return JSONResponse({"message": str(exc), "detail": detail}, status_code=exc.status)
+        return error(exc.status, str(exc), [{"field": exc.field, "msg": exc.reason}])
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        where = f"{request.method} {shorten(request.url.path)}"
+        if exc.status_code == 404:
+            message = f"{where}: no such endpoint (see /docs)"
+        elif exc.status_code == 405:
+            headers = {k.lower(): v for k, v in (exc.headers or {}).items()}
+            allow = headers.get("allow", "?")
+            message = f"{where}: method not allowed (allowed: {allow})"
+        else:
+            message = f"{where}: {shorten(str(exc.detail))}"
+        return error(exc.status_code, message, [], exc.headers)
 
     @app.get("/", include_in_schema=False)
     def page() -> FileResponse:
@@ -201,11 +247,13 @@ def create_app(service: Service) -> FastAPI:
     @app.post("/route", response_model=RouteAnswer, responses=_ERRORS)
     async def route(request: Request) -> JSONResponse:
         """Plan one trip with ``method`` (default: the report's best) and each of ``compare``;
-        return a GeoJSON FeatureCollection with each route's moves and ETA."""
+        return a GeoJSON FeatureCollection with each route's moves and ETA. ``depart``
+        omitted: now; a day that is not one of the run's: history for its weekday and slot,
+        live maps where the fleet reports (``information`` says which)."""
         req = await parse(request, RouteRequest)
         if service.plans_inline(req):
-            return JSONResponse(service.route(req))
-        return JSONResponse(await run_in_threadpool(service.route, req))
+            return JSONResponse(now.route(req))
+        return JSONResponse(await run_in_threadpool(now.route, req))
 
     @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS | _BUSY)
     async def routes(request: Request) -> Response:
@@ -213,13 +261,30 @@ def create_app(service: Service) -> FastAPI:
         trip its cells, whether it reached the destination and its ETA. Batches beyond the
         pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
         req = await parse(request, RoutesRequest, items="pairs")
-        batch = await run_in_threadpool(service.batch, req)
+        answering, req = now.batch(req)  # the batch's depart: now if omitted, any date
+        batch = await run_in_threadpool(answering.batch, req)
         del req  # its 10,000 parsed pairs: arrays from here on, while it waits and plans
         async with admission.admit(len(batch)):
-            body = await run_in_threadpool(service.routes_json, batch)
+            body = await run_in_threadpool(answering.routes_json, batch)
             return Response(body, media_type="application/json")
 
-    _document_bodies(app, {"/route": RouteRequest, "/routes": RoutesRequest})
+    @app.post("/table", response_model=TableAnswer, responses=_ERRORS)
+    async def travel_times(request: Request) -> JSONResponse:
+        """Return the travel-time matrix of up to 100 origins x 100 destinations (OSRM's
+        ``/table``): per pair the ETA (s) and distance (m) of ``method``'s route at
+        ``depart`` (now if omitted), timed as ``/route`` times its routes."""
+        req = await parse(request, TableRequest)
+        return JSONResponse(await run_in_threadpool(table, now, req))
+
+    bodies: dict[str, type[BaseModel]] = {
+        "/route": RouteRequest,
+        "/routes": RoutesRequest,
+        "/table": TableRequest,
+    }
+    if live is not None:
+        add_live_routes(app, live, _ERRORS)
+        bodies["/fixes"] = FixesRequest
+    _document_bodies(app, bodies)
     return app
 
 

@@ -41,8 +41,12 @@ class RouteRequest(_Strict):
 
     origin: Point
     destination: Point
-    depart: datetime = Field(
-        description="ISO-8601 departure; a time without a zone is read in the run's time zone",
+    depart: datetime | None = Field(
+        default=None,
+        description="ISO-8601 departure; a time without a zone is read in the run's time zone; "
+        "omitted: now (the fleet's clock under --live, else the wall clock); any date: a day "
+        "that is not one of the run's is routed on history for its weekday and slot, and on "
+        "the live maps where the fleet reports",
         examples=["2026-03-12T09:00:00+08:00"],
     )
     method: str | None = Field(
@@ -68,7 +72,11 @@ class RoutesRequest(_Strict):
     """``POST /routes``: up to ``MAX_BATCH`` trips, planned together by one method."""
 
     pairs: list[Pair] = Field(min_length=1, max_length=MAX_BATCH)
-    depart: datetime | None = Field(default=None, description="for pairs without their own")
+    depart: datetime | None = Field(
+        default=None,
+        description="for pairs without their own; omitted (and no pair has its own): now; "
+        "any date, as POST /route",
+    )
     method: str | None = Field(default=None, max_length=MAX_NAME)
     geometry: bool = Field(default=False, description="add each route's [lon, lat] positions")
 
@@ -93,6 +101,7 @@ class RouteProperties(BaseModel):
     hindsight: bool
     reached: bool
     eta_s: float | None
+    distance_m: float | None = None  # through the cells' centres
     depart: str
     arrive: str | None
     moves: list[Move]
@@ -127,6 +136,7 @@ class BatchRoute(BaseModel):
     cells: list[int]
     reached: bool
     eta_s: float | None
+    distance_m: float | None = None  # through the cells' centres
     coordinates: list[tuple[float, float]] | None = None
 
 
@@ -162,7 +172,11 @@ class Methods(BaseModel):
 
 
 class ErrorAnswer(BaseModel):
-    """Every 4xx: ``message`` names the field; ``detail`` lists each problem with its place."""
+    """Every error, whatever its status (404 and 405 too): ``message`` names the field,
+    ``code`` says what went wrong for a program (``invalid_field``, ``malformed_json``,
+    ``not_found``, ``method_not_allowed``, ``too_large``, ``unauthorized``, ``busy``, ...),
+    ``detail`` lists each problem with its place."""
 
     message: str
+    code: str
     detail: list[dict[str, Any]]

@@ -129,6 +129,16 @@ def _number(x: float, digits: int = 1) -> float | None:
     return round(float(x), digits) if math.isfinite(x) else None
 
 
+def route_metres(grid: Grid, path: np.ndarray) -> float:
+    """Return the length of a route through its cells' centres in metres (the grid's cell
+    size at its mid latitude): the distance given beside every ETA."""
+    if len(path) < 2:
+        return 0.0
+    h, w = grid.cell_size_m
+    r, c = grid.cell(np.asarray(path))
+    return float(np.hypot(np.diff(r) * h, np.diff(c) * w).sum())
+
+
 def _clock(seconds: float) -> str:
     """Return seconds after midnight as HH:MM."""
     return f"{int(seconds // 3600):02d}:{int(seconds % 3600 // 60):02d}"
@@ -245,6 +255,8 @@ class Service:
     def route(self, req: RouteRequest) -> dict[str, Any]:
         """Return the GeoJSON FeatureCollection answering ``POST /route``: the asked method's
         route, then each compared method's, with ETA and moves on the predicted maps."""
+        if req.depart is None:  # serve.now.Now gives every request its time
+            raise FieldError("depart", "missing")
         dep = self.departure(req.depart)
         ends = [req.origin, req.destination]
         o, d = self.nodes(
@@ -300,7 +312,7 @@ class Service:
         q = b.queries
         paths = plan_chunked(b.router, q, self.known)
         ok = reaches(paths, q.dest, self.grid.step_cap)
-        eta = self._timing(paths, q).eta
+        eta = self.timing(paths, q).eta
         head = {
             "method": b.router.method,
             "model": b.router.name,
@@ -319,6 +331,7 @@ class Service:
                 "cells": cells,
                 "reached": reached,
                 "eta_s": _number(e) if reached else None,
+                "distance_m": _number(route_metres(self.grid, p), 0) if reached else None,
             }
             if geometry:
                 r["coordinates"] = [list(self.centres[v]) for v in cells]
@@ -420,7 +433,8 @@ class Service:
 
     # --- helpers ----------------------------------------------------------------------------
 
-    def _timing(self, paths: list[np.ndarray], q: Queries) -> Timing:
+    def timing(self, paths: list[np.ndarray], q: Queries) -> Timing:
+        """Return the routes timed on the predicted maps (the evaluation's rule)."""
         return time_routes(
             self.known.graph,
             self.predicted,
@@ -458,7 +472,7 @@ class Service:
         self, router: Router, role: str, path: np.ndarray, q: Queries, dep: Departure
     ) -> dict[str, Any]:
         reached = bool(reaches([path], q.dest, self.grid.step_cap)[0])
-        t = self._timing([path], q)
+        t = self.timing([path], q)
         nodes = path.tolist()
         n = len(nodes) - 1
         moves = [
@@ -491,6 +505,7 @@ class Service:
                 "hindsight": router.uses_truth,
                 "reached": reached,
                 "eta_s": eta,
+                "distance_m": _number(route_metres(self.grid, path), 0) if reached else None,
                 "depart": dep.local.isoformat(),
                 "arrive": (dep.local + timedelta(seconds=eta)).isoformat()
                 if eta is not None
@@ -653,7 +668,7 @@ def _warm(service: Service) -> None:
     one = np.array([0])
     q = Queries(cells[:1], cells[-1:], one, one, np.array([t0]))
     for r in service.routers.values():
-        service._timing(r.plan(q, service.known), q)
+        service.timing(r.plan(q, service.known), q)
     days = np.arange(len(service.maps.day))
     every = Queries(
         np.full(len(days), cells[0]), np.full(len(days), cells[-1]), days, days * 0, days * 0 + t0
@@ -663,4 +678,4 @@ def _warm(service: Service) -> None:
             r.plan(every, service.known)
 
 
-__all__ = ["Batch", "FieldError", "Service", "load_service"]
+__all__ = ["Batch", "FieldError", "Service", "load_service", "plan_chunked", "route_metres"]
