@@ -265,7 +265,10 @@ class CostVIN(nn.Module):
     on those costs, so the route is the cheapest under the learned costs, as for the hard planner.
     """
 
-    shift: torch.Tensor  # [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a
+    #: [8, 1, 3, 3] one-hot kernels: V of the neighbour in direction a. Kept as a buffer so
+    #: saved models load as they were; ``neighbour_values`` shifts by slicing (the same
+    #: numbers, about 5x faster than this convolution on CPU).
+    shift: torch.Tensor
 
     def __init__(self, cfg: VINConfig, *, double: bool, soft: bool = False) -> None:
         super().__init__()
@@ -314,9 +317,7 @@ class CostVIN(nn.Module):
         v = torch.full_like(goal, -UNREACHABLE, dtype=cost.dtype).masked_fill(goal, 0.0)
         q = -cost
         for _ in range(self.cfg.k):
-            ahead = nn.functional.conv2d(
-                nn.functional.pad(v, (1, 1, 1, 1), value=-UNREACHABLE), self.shift
-            )
+            ahead = neighbour_values(v[:, 0], fill=-UNREACHABLE)
             q = -cost + ahead
             if allowed is not None:
                 q = q.masked_fill(~allowed, -UNREACHABLE)

@@ -53,11 +53,11 @@ def above_floor(base: torch.Tensor, floor: float, eps: float) -> torch.Tensor:
     return inverse_softplus((base - floor).clamp(min=eps))
 
 
-def neighbour_values(v: torch.Tensor) -> torch.Tensor:
+def neighbour_values(v: torch.Tensor, fill: float = BIG) -> torch.Tensor:
     """Return [G, 8, R, C]: the value ``v[G, R, C]`` of the neighbour in each direction
-    (``BIG`` off the map)."""
+    (``fill`` off the map)."""
     _, rows, cols = v.shape
-    p = functional.pad(v, (1, 1, 1, 1), value=BIG)
+    p = functional.pad(v, (1, 1, 1, 1), value=fill)
     return torch.stack(
         [p[:, 1 + dr : 1 + dr + rows, 1 + dc : 1 + dc + cols] for dr, dc in DIRECTION_STEPS], dim=1
     )
