@@ -109,14 +109,14 @@ def test_no_hindsight_method_is_the_default_or_served_unflagged(ceiling_run: Pat
 
 def test_the_loop_drives_no_router_that_reads_the_truth(ceiling_run: Path, tmp_path: Path) -> None:
     ctx = loop_context(Run(ceiling_run))
-    driven = loop_routers(ctx, ["vin", "dijkstra", "maxent-irl"])
+    driven = loop_routers(ctx.setting, ["vin", "dijkstra", "maxent-irl"])
     assert set(driven) == {"simple-vin", "dijkstra", "maxent-irl"}
     assert not any(r.uses_truth for r in driven.values())
     for name in ("td-oracle", "dijkstra-true-map", "dijkstra-true-last"):
         with pytest.raises(CabbieError, match="reads the truth"):
-            loop_routers(ctx, [name])
+            loop_routers(ctx.setting, [name])
     only_ceilings = tmp_path / "ceilings"
     shutil.copytree(ceiling_run, only_ceilings)
     shutil.rmtree(only_ceilings / "vin" / "simple-vin")
     with pytest.raises(CabbieError, match="reads the truth"):
-        loop_routers(loop_context(Run(only_ceilings)), ["vin"])
+        loop_routers(loop_context(Run(only_ceilings)).setting, ["vin"])

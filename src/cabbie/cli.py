@@ -333,15 +333,28 @@ def _simulate_city(
 @simulate_app.command("sumo")
 def simulate_sumo_cmd(
     out: Annotated[Path, typer.Option("--out", help="Run directory to write.")],
-    net: Annotated[
-        str, typer.Option(help="'spider' (a ring-and-radial city) or a .net.xml / .osm file.")
+    city: Annotated[
+        str,
+        typer.Option(
+            help="spider (a ring-and-radial city) or sf (northern San Francisco from "
+            "OpenStreetMap: ../shared/data/osm-sf, or --net); sets the net, time zone and demand."
+        ),
     ] = "spider",
+    net: Annotated[
+        str | None,
+        typer.Option(help="A .net.xml / .osm file instead of the city's net ('spider': its own)."),
+    ] = None,
     days: Annotated[int, typer.Option(help="Weekdays to simulate (08-20).")] = 15,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     micro: Annotated[bool, typer.Option("--micro", help="Microscopic, not mesoscopic.")] = False,
-    background: Annotated[int, typer.Option(help="Background vehicles a day.")] = 44000,
-    fares: Annotated[int, typer.Option(help="Taxi fares (the demonstrations) a day.")] = 2400,
-    grid: Annotated[str, typer.Option(help="ROWSxCOLS over the built-in city's bbox.")] = "20x20",
+    background: Annotated[
+        int | None, typer.Option(help="Background vehicles a day (spider 44000, sf 30000).")
+    ] = None,
+    fares: Annotated[
+        int | None,
+        typer.Option(help="Taxi fares (the demonstrations) a day (spider 2400, sf 1600)."),
+    ] = None,
+    grid: Annotated[str, typer.Option(help="ROWSxCOLS over the city's bbox.")] = "20x20",
     force: Annotated[bool, typer.Option("--force", help=_FORCE_HELP)] = False,
 ) -> None:
     """Simulate a SUMO city (needs the `sumo` extra): taxi GPS and true maps, ingested into RUN;
@@ -350,17 +363,18 @@ def simulate_sumo_cmd(
     from cabbie.simulate.sumo.tools import require_sumo
 
     require_sumo()
-    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.config import city_config
     from cabbie.simulate.sumo.scenario import simulate_sumo
 
-    cfg = SumoConfig(
+    given = {"background_per_day": background, "fares_per_day": fares}
+    cfg = city_config(
+        city,
+        net=net,
         days=days,
         seed=seed,
-        net=net,
         micro=micro,
-        background_per_day=background,
-        fares_per_day=fares,
         grid_size=parse_size(grid),
+        **{k: v for k, v in given.items() if v is not None},
     )
     with _bars() as tick:
         s = simulate_sumo(
@@ -605,17 +619,32 @@ def loop_cmd(
         "test"
     ),
     seeds: Annotated[int, typer.Option(help="Seeds (vehicle choice, demand variation).")] = 3,
-    window: Annotated[str, typer.Option(help="Departures measured, local hours START-END.")] = (
-        "8-10"
-    ),
+    window: Annotated[
+        str | None,
+        typer.Option(help="Departures measured, local hours START-END (grid 8-10, roads 8-11)."),
+    ] = None,
+    network: Annotated[
+        str,
+        typer.Option(
+            help="What cabbie's routers plan on: grid (cells, their routes made road routes in "
+            "their corridor) or roads (RUN/roads, driven as planned, re-planned every 5 min)."
+        ),
+    ] = "grid",
 ) -> None:
     """Drive cabbie's routes back into the SUMO city (needs the `sumo` extra): a share of the
-    traffic routed by each router, re-planned every slot, against SUMO's own routing on current
-    travel times, the equilibrium and free flow; RUN/loop/results.json and RUN/report/loop.*."""
+    traffic routed by each router, re-planned every slot (roads: every 5 minutes, with SUMO's),
+    against SUMO's own routing on current travel times, the equilibrium and free flow;
+    RUN/loop/[roads/]results.json and RUN/report/loop[-roads].*."""
     from cabbie.simulate.sumo.tools import require_sumo
 
     require_sumo()
-    from cabbie.simulate.sumo.loop_job import LoopConfig, parse_days, parse_window, run_loop
+    from cabbie.simulate.sumo.loop_job import (
+        WINDOWS,
+        LoopConfig,
+        parse_days,
+        parse_window,
+        run_loop,
+    )
     from cabbie.simulate.sumo.loop_report import write_loop_report
 
     cfg = LoopConfig(
@@ -623,7 +652,8 @@ def loop_cmd(
         shares=_floats(share, "--share"),
         seeds=seeds,
         days=parse_days(days),
-        **parse_window(window),
+        network=network,
+        **parse_window(window or WINDOWS.get(network, "8-10")),
     )
     with _bars() as tick:
         res = run_loop(run, cfg, progress=tick, say=lambda m: err.print(f"[dim]{m}[/]"))

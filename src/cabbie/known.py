@@ -24,6 +24,7 @@ import warnings
 import zlib
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, TypeVar, cast
 
 import numpy as np
@@ -195,10 +196,13 @@ def fit_vehicle_maps(run: Run, fit_trips: np.ndarray, maps: TrafficMaps) -> np.n
     return sub.on_days(maps.day)
 
 
-def forecast_maps(run: Run, forecast: str, fit_days: np.ndarray) -> np.ndarray:
-    """Return RUN/forecast/<forecast>'s predicted maps; it must be made on the run's split and
-    forecast the training days (out of sample)."""
-    path = run.forecast_npz(forecast)
+def forecast_maps(
+    run: Run, forecast: str, fit_days: np.ndarray, *, path: Path | None = None
+) -> np.ndarray:
+    """Return RUN/forecast/<forecast>'s predicted maps (``path``: another forecast.npz of the
+    same arrays, such as an edge forecast); it must be made on the run's split and forecast
+    the training days (out of sample)."""
+    path = path or run.forecast_npz(forecast)
     made_by = f"cabbie forecast --run {run.root} --model {forecast}"
     z = read_npz(path, ("pred", "role", "fold"), made_by=made_by)
     pred, role = z["pred"], z["role"].astype(str)

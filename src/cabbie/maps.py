@@ -169,6 +169,8 @@ def fill_blanks(
     fitting data (``typical_s`` where no direction has any). Moves outside ``allowed[8, R, C]``
     (out of or into a cell no driver ever visited) become inf.
     """
+    if allowed.ndim == 1:  # a road network's maps [day, slot, edge]
+        return _fill_edges(ttm, fit_days, allowed, typical_s)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
         hist = np.nanmedian(ttm[fit_days], axis=0)  # [slot, 8, R, C]
@@ -178,6 +180,21 @@ def fill_blanks(
     )
     out = np.where(np.isfinite(ttm), ttm, hist[None]).astype(np.float64)
     out = np.where(np.isfinite(out), out, typical[None, None, :, None, None])
+    return np.where(allowed[None, None], out, np.inf)
+
+
+def _fill_edges(
+    etm: npt.NDArray[np.floating], fit_days: np.ndarray, allowed: np.ndarray, typical_s: float
+) -> npt.NDArray[np.float64]:
+    """``fill_blanks`` of edge maps [day, slot, edge]: the median of the same (slot, edge) over
+    the fitting days, then the edge's median over all fitting data, then the median edge."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
+        hist = np.nanmedian(etm[fit_days], axis=0)  # [slot, edge]
+        typical = np.nanmedian(etm[fit_days], axis=(0, 1))  # [edge]
+    fallback = float(np.nanmedian(typical)) if np.isfinite(typical).any() else typical_s
+    out = np.where(np.isfinite(etm), etm, hist[None]).astype(np.float64)
+    out = np.where(np.isfinite(out), out, np.nan_to_num(typical, nan=fallback)[None, None])
     return np.where(allowed[None, None], out, np.inf)
 
 

@@ -16,6 +16,9 @@ from typing import Any
 
 from cabbie.errors import CabbieError
 
+#: The networks a command routes on: the grid (the paper's cells and moves, the default: Table
+#: IV stays as it was) or the run's road network (RUN/roads).
+NETWORKS = ("grid", "roads")
 #: How trips are split into fitting, validation and test trips (``known.run_roles``).
 SPLITS = ("days", "vehicles")
 #: What a VIN is given as its current map: the last complete slot's GPS map (deployable), or an

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from cabbie.errors import CabbieError
 
@@ -11,6 +13,22 @@ from cabbie.errors import CabbieError
 BBOX = "beijing-4th-ring"
 TZ = "Asia/Shanghai"
 SPIDER = "spider"
+#: The north-SF OpenStreetMap extract of ../shared/data (``--city sf``), relative to it.
+SF_OSM = "osm-sf/san-francisco-north.osm"
+#: The named cities of ``cabbie simulate sumo --city``: what each sets unless an option is given.
+#: ``sf``: northern San Francisco from OpenStreetMap, cut to the extract's mapped bounds (the
+#: README's box: the Golden Gate bridge's approach beyond it goes), Pacific time, and a demand
+#: sized to the net (5,4xx edges, 15x the spider's; measured in docs/results.md, "Closed loop on
+#: roads").
+CITIES: dict[str, dict[str, object]] = {
+    SPIDER: {},
+    "sf": {
+        "tz": "America/Los_Angeles",
+        "cut": "-122.485,37.7805,-122.3942,37.811",
+        "background_per_day": 30000,
+        "fares_per_day": 1600,
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -46,6 +64,8 @@ class SumoConfig:
     gps_noise_m: float = 15.0
     dropout: float = 0.02  # share of fixes lost
     garbage: float = 0.001  # share of fixes replaced by garbage ((0,0) or a far jump)
+    tz: str = TZ  # the city's time zone (days, slots and hours are local)
+    cut: str = ""  # an OSM net is cut to this lon/lat box (min_lon,min_lat,max_lon,max_lat)
 
     def __post_init__(self) -> None:
         """Refuse settings no scenario can be made of (CabbieError naming the option)."""
@@ -66,6 +86,13 @@ class SumoConfig:
             (0 <= self.fare_peak_share <= 0.5, "fare peak share: need 0 .. 0.5"),
             (self.replan_s > 0 and self.fix_interval_s > 0, "re-plan and fix intervals: > 0"),
         ]
+        if self.cut:
+            try:
+                x0, y0, x1, y1 = (float(v) for v in self.cut.split(","))
+                ok = x0 < x1 and y0 < y1
+            except ValueError:
+                ok = False
+            checks.append((ok, f"cut {self.cut}: need min_lon,min_lat,max_lon,max_lat"))
         if self.net != SPIDER:
             checks.append(
                 (
@@ -99,7 +126,40 @@ class SumoConfig:
         return max(1, self.fares_per_day // self.fares_per_taxi)
 
     def settings(self) -> dict[str, object]:
-        """Return every setting but the number of days (the fingerprint of one day's run)."""
+        """Return every setting but the number of days (the fingerprint of one day's run); the
+        settings added later only where they differ from their default, so a run made before
+        them keeps its fingerprint (and its simulated days)."""
         out = asdict(self)
         del out["days"]
+        for key, default in _LATER.items():
+            if out[key] == default:
+                del out[key]
         return out
+
+
+#: Settings added after runs were made with the others, and their defaults.
+_LATER = {"tz": TZ, "cut": ""}
+
+
+def shared_data() -> Path:
+    """Return the shared data folder: $CABBIE_SHARED_DATA, else ../shared/data beside the
+    checkout this cabbie runs from."""
+    env = os.environ.get("CABBIE_SHARED_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[4].parent / "shared" / "data"
+
+
+def city_config(city: str, *, net: str | None = None, **settings: Any) -> SumoConfig:
+    """Return the scenario of the named ``city`` (``CITIES``) with ``settings`` over its own;
+    ``net`` replaces the city's net (``sf``: the extract in :func:`shared_data`). CabbieError
+    for an unknown city or an SF extract that is not there."""
+    if city not in CITIES:
+        raise CabbieError(f"--city {city}: choose one of {', '.join(CITIES)}")
+    preset: dict[str, Any] = dict(CITIES[city])
+    if city != SPIDER and net is None:
+        path = shared_data() / SF_OSM
+        if not path.is_file():
+            raise CabbieError(
+                f"--city {city}: the OpenStreetMap extract {path} is not there; give it with --net"
+            )
+        net = str(path)
+    return SumoConfig(**{**preset, **({"net": net} if net else {}), **settings})

@@ -11,9 +11,14 @@ departing in the window, are routed by one strategy; everyone else drives as bef
 - ``sumo``: SUMO's own routing on current travel times (``vehicle.rerouteTraveltime`` at
   departure, ``simulation.findRoute`` + ``vehicle.setRoute`` from the next edge on at every
   slot), the edges' weights the mean of their current travel times over the last 5 min;
-- a cabbie router (:mod:`loop_planners`): a grid route at departure and again at every slot
-  boundary, on the loop's own current map, made a road route by
-  :func:`loop_routes.corridor_route` on the last slot's edge times.
+- a cabbie router on the grid (:mod:`loop_planners`): a grid route at departure and again at
+  every slot boundary, on the loop's own current map, made a road route by
+  :func:`loop_routes.corridor_route` on the last slot's edge times;
+- a cabbie router on roads (:mod:`loop_roads`, ``LoopDay.roads``): a road route, driven as
+  planned, made on what SUMO's routing sees (the edges' last 5 minutes) at the same times:
+  in the minute before a vehicle departs (after the sample SUMO's weights are set from) and
+  from its next edge every ``LoopDay.replan_s``; on roads SUMO's own routing re-routes at that
+  cadence too (on the grid at every slot boundary, as before).
 
 Edge travel times are sampled every ``SAMPLE_S`` (``edge.getTraveltime`` where a vehicle is
 on the edge; its free-flow time where none is); their mean over a slot is that slot's measured
@@ -28,6 +33,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple, cast
 
 import libsumo
 import numpy as np
@@ -50,6 +56,21 @@ BASELINES = (SUMO, EQUILIBRIUM, FREE_FLOW)
 
 #: plan(slot, tt_last[edge], origin cells, dest cells, t0 s) -> one grid route (nodes) each.
 GridPlanner = Callable[[int, FloatArray, np.ndarray, np.ndarray, np.ndarray], list[np.ndarray]]
+
+
+class RoadRoute(NamedTuple):
+    """A road route as driven: the loop net's edge indices, and how many turns SUMO has no
+    connection for had to be repaired (:func:`loop_roads.repair`)."""
+
+    edges: list[int]
+    repairs: int
+
+
+#: plan(slot, tt_recent[edge], from edges, to edges, t0 s) -> per trip its road route from the
+#: from-edge to the to-edge (edge indices of the loop's net), or None (no route found).
+EdgePlanner = Callable[
+    [int, FloatArray, np.ndarray, np.ndarray, np.ndarray], list[RoadRoute | None]
+]
 
 
 @dataclass(frozen=True)
@@ -81,6 +102,8 @@ class LoopDay:
     origin: npt.NDArray[np.int64]
     dest: npt.NDArray[np.int64]
     seed: int
+    roads: bool = False  # cabbie routers plan on the road graph (an EdgePlanner)
+    replan_s: float = 0.0  # on roads: the re-planning cadence of SUMO's and cabbie's routes
 
 
 @dataclass
@@ -96,6 +119,11 @@ class LoopResult:
     fallback: int = 0
     route_m: float = 0.0
     inside_m: float = 0.0
+    # on roads: routes set as planned, set after repairs (their repairs), no route found
+    planned: int = 0
+    repaired: int = 0
+    repairs: int = 0
+    unplanned: int = 0
     teleports: int = 0
     vehicle_seconds: float = 0.0
     wall_s: float = 0.0
@@ -103,7 +131,10 @@ class LoopResult:
 
 
 def simulate_loop(
-    day: LoopDay, strategy: str, chosen: list[str], planner: GridPlanner | None = None
+    day: LoopDay,
+    strategy: str,
+    chosen: list[str],
+    planner: GridPlanner | EdgePlanner | None = None,
 ) -> LoopResult:
     """Run the window with the ``chosen`` vehicles routed by ``strategy`` (see the module;
     ``planner`` for a cabbie router); return their times."""
@@ -165,9 +196,16 @@ class _Loop:
     """A running window (one libsumo connection)."""
 
     def __init__(
-        self, day: LoopDay, strategy: str, chosen: list[str], planner: GridPlanner | None
+        self,
+        day: LoopDay,
+        strategy: str,
+        chosen: list[str],
+        planner: GridPlanner | EdgePlanner | None,
     ) -> None:
-        self.day, self.strategy, self.planner = day, strategy, planner
+        self.day, self.strategy = day, strategy
+        # One of the two kinds, by the day's network (a callable's type cannot be told apart).
+        self.planner = cast(GridPlanner | None, None if day.roads else planner)
+        self.edge_planner = cast(EdgePlanner | None, planner if day.roads else None)
         self.index = {v: i for i, v in enumerate(chosen)}
         pos = {v: i for i, v in enumerate(day.candidates)}
         self.origin = np.array([day.origin[pos[v]] for v in chosen], dtype=np.int64)
@@ -178,6 +216,7 @@ class _Loop:
         self.edge_index = {e: i for i, e in enumerate(day.net.edges)}
         self.active: set[str] = set()
         self.plans: dict[str, np.ndarray] = {}  # vehicle -> grid route (the latest)
+        self.road_plans: dict[str, list[int]] = {}  # vehicle -> road route from its origin
         self.scheduled = np.array([day.depart[pos[v]] for v in chosen], dtype=np.float64)
         self.events = sorted(
             [(i.start, i.edge, day.cfg.incident_speed) for i in day.factors.incidents]
@@ -187,6 +226,9 @@ class _Loop:
 
     def run(self) -> None:
         """Step from begin to stop (see the module)."""
+        if self.day.roads:
+            self.run_roads()
+            return
         w, slot_s = self.day.window, self.day.cfg.slot_s
         h0 = self.day.cfg.hours[0] * 3600
         cabbie = self.strategy not in BASELINES
@@ -216,6 +258,86 @@ class _Loop:
             self.result.teleports += libsumo.simulation.getStartingTeleportNumber()
             self.result.vehicle_seconds += libsumo.vehicle.getIDCount()
 
+    def run_roads(self) -> None:
+        """Step from begin to stop, cabbie's routers on roads (see the module)."""
+        w, every = self.day.window, self.day.replan_s
+        cabbie = self.strategy not in BASELINES
+        for step in range(1, int(w.stop_s - w.begin_s) + 1):
+            libsumo.simulationStep()
+            t = w.begin_s + step
+            self.incidents(t)
+            for v in libsumo.simulation.getArrivedIDList():
+                if v in self.active:
+                    self.active.discard(v)
+                    self.result.arrive[self.index[v]] = t
+            if step % SAMPLE_S == 0:
+                self.edges.sample(self.day.net.edges)
+                if self.strategy == SUMO:
+                    self.set_weights(self.edges.current())
+                if cabbie:
+                    self.plan_departures(t)
+            if w.start_s <= t < w.stop_s and (t - w.start_s) % every == 0:
+                if cabbie:
+                    self.replan_roads(t)
+                elif self.strategy == SUMO:
+                    for v in self.active:
+                        self.reroute_ahead(v, t)
+            for v in libsumo.simulation.getDepartedIDList():
+                if v in self.index:
+                    self.departed(v, t)
+            self.result.teleports += libsumo.simulation.getStartingTeleportNumber()
+            self.result.vehicle_seconds += libsumo.vehicle.getIDCount()
+
+    def road_plan(self, t: float, src: np.ndarray, dst: np.ndarray) -> list[RoadRoute | None]:
+        """Return the road planner's routes src -> dst (net edges) on the last 5 minutes."""
+        planner = self.edge_planner
+        assert planner is not None
+        h0, slot_s = self.day.cfg.hours[0] * 3600, self.day.cfg.slot_s
+        tic = time.perf_counter()
+        slot = int((t - h0) // slot_s)
+        routes = planner(slot, self.edges.current(), src, dst, np.full(len(src), t))
+        self.result.plan_s += time.perf_counter() - tic
+        for r in routes:
+            self.result.unplanned += r is None
+            if r is not None:
+                self.result.planned += r.repairs == 0
+                self.result.repaired += r.repairs > 0
+                self.result.repairs += r.repairs
+                self.result.route_m += float(self.day.net.length[r.edges].sum())
+        return routes
+
+    def plan_departures(self, t: float) -> None:
+        """Plan the road routes of the chosen vehicles due to depart before the next sample
+        (and of those due before that still waiting to enter), from their origin edges."""
+        due = [
+            v
+            for v, i in self.index.items()
+            if np.isnan(self.result.depart[i])
+            and v not in self.road_plans
+            and self.scheduled[i] < t + SAMPLE_S
+        ]
+        if not due:
+            return
+        idx = np.array([self.index[v] for v in due])
+        for v, r in zip(due, self.road_plan(t, self.origin[idx], self.dest[idx]), strict=True):
+            self.road_plans[v] = [] if r is None else r.edges  # planned once
+
+    def replan_roads(self, t: float) -> None:
+        """Re-plan every chosen vehicle on the road from its next edge (the current one kept:
+        a mesoscopic vehicle is already queued for the next)."""
+        moving: list[tuple[str, int, list[str]]] = []
+        for v in self.active:
+            route, k = libsumo.vehicle.getRoute(v), libsumo.vehicle.getRouteIndex(v)
+            if k >= 0 and k + 2 < len(route) and route[k + 1] in self.edge_index:
+                moving.append((v, self.edge_index[route[k + 1]], list(route)))
+        if not moving:
+            return
+        src = np.array([m[1] for m in moving], dtype=np.int64)
+        dst = np.array([self.dest[self.index[m[0]]] for m in moving], dtype=np.int64)
+        for (v, _, route), r in zip(moving, self.road_plan(t, src, dst), strict=True):
+            if r is not None:
+                self.set_route(v, r.edges, keep=1, current=route)
+
     def incidents(self, t: float) -> None:
         """Close or reopen the incidents' edges that start or end by ``t``."""
         while self.events and self.events[0][0] <= t:
@@ -238,6 +360,8 @@ class _Loop:
         elif self.strategy == FREE_FLOW:
             self.set_route(v, fastest_route(self.day.graph, self.edges.free, self.origin[i],
                                             self.dest[i]), keep=0)  # fmt: skip
+        elif self.day.roads and self.road_plans.get(v):
+            self.set_route(v, self.road_plans[v], keep=0)
         elif self.strategy != EQUILIBRIUM and v in self.plans:
             self.follow(v, self.plans[v], int(self.origin[i]), keep=0)
 

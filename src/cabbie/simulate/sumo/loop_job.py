@@ -8,6 +8,10 @@ RUN/loop/sims/<key>.json       one simulation's chosen trips and their times, wi
                                fingerprint of its settings and inputs (kept on a re-run)
 RUN/loop/results.json          per strategy and share: trips, mean travel time, savings against
                                SUMO's own routing, the equilibrium and free flow, 95% intervals
+RUN/loop/roads/                ``--network roads``: the same (sims/, results.json) with cabbie's
+                               routers on the road graph (:mod:`loop_roads`), re-planned with
+                               SUMO's routing every 5 minutes; results split by trip length
+                               (free-flow time, ``LONG_S``) and by peak / off-peak departure
 
 *Who is chosen*: a share P of the **background vehicles** departing in the window, a seeded
 random permutation per (day, seed) of which each share takes the first P% (a larger share holds
@@ -15,7 +19,9 @@ the smaller one's trips). Background vehicles, not fares: they are 95% of the tr
 share is the share of the traffic that follows the same advice (what the sweep asks), and each
 has an equilibrium route to compare with; 50% of the fares would be 2.5% of the traffic. The
 ``equilibrium`` strategy changes no route, so it is simulated once per (day, seed) and each
-share reads its own trips off it.
+share reads its own trips off it. On roads, candidates are the background vehicles whose first
+and last edges are in RUN/roads (the net's largest strongly connected component), so every
+strategy can route every chosen trip.
 """
 
 from __future__ import annotations
@@ -31,9 +37,12 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 
 from cabbie.errors import CabbieError, shorten
 from cabbie.evaluation.scoring import paired_bootstrap
+from cabbie.maps import PEAK_HOURS
 from cabbie.maxent.train import maxent_root
 from cabbie.progress import Progress
 from cabbie.run import (
@@ -63,12 +72,21 @@ from cabbie.simulate.sumo.loop import (
     EQUILIBRIUM,
     SAMPLE_S,
     SUMO,
+    EdgePlanner,
+    GridPlanner,
     LoopDay,
     LoopResult,
     Window,
     simulate_loop,
 )
 from cabbie.simulate.sumo.loop_planners import grid_planner, loop_context, loop_routers
+from cabbie.simulate.sumo.loop_roads import (
+    RoadLink,
+    road_known,
+    road_link,
+    road_planner,
+    road_setting,
+)
 from cabbie.simulate.sumo.loop_routes import (
     CORRIDOR_SHARE,
     OUTSIDE_PENALTY,
@@ -78,12 +96,18 @@ from cabbie.simulate.sumo.loop_routes import (
 )
 from cabbie.simulate.sumo.network import SUMO_ERRORS, read_network
 from cabbie.simulate.sumo.roads import Network
+from cabbie.specs import NETWORKS
 
 Say = Callable[[str], None]
 MADE_BY = "cabbie loop"
 SHARES = (1.0, 5.0, 20.0, 50.0)
 #: Bump when a simulation's meaning changes (old results are then redone).
 VERSION = 1
+#: On roads, a trip is long when its free-flow fastest time is at least this (s).
+LONG_S = 600.0
+#: The default window (local hours) of each network: on roads past the morning peak (08-10),
+#: so that off-peak departures are measured too.
+WINDOWS = {"grid": "8-10", "roads": "8-11"}
 
 
 @dataclass(frozen=True)
@@ -97,9 +121,12 @@ class LoopConfig:
     start_h: float = 8.0
     end_h: float = 10.0
     drain_h: float = 0.5  # simulated after the last measured departure
+    network: str = "grid"  # NETWORKS: what cabbie's routers plan on
 
     def __post_init__(self) -> None:
         """Refuse a sweep no loop can run (CabbieError naming the option)."""
+        if self.network not in NETWORKS:
+            raise CabbieError(f"--network {self.network}: choose one of {', '.join(NETWORKS)}")
         for p in self.shares:
             if not (0 < p <= 100):
                 raise CabbieError(f"--share {p:g}: need a percentage in (0, 100]")
@@ -149,11 +176,15 @@ def run_loop(
     if split is None or not split.test:
         raise CabbieError(f"{run.split_path}: no test days; train models on RUN first")
     days = list(split.test)[: cfg.days]
-    ctx = loop_context(run)
-    routers = loop_routers(ctx, list(cfg.routers))
+    roads = cfg.network == "roads"
     net_file = files.net_dir / "net.net.xml"
     remake = f"cabbie simulate sumo --out {files.root} --force"
     net = scenario_file(net_file, remake, read_network, net_file)
+    ctx = loop_context(run)
+    link = road_link(run, net) if roads else None
+    road = road_known(run, link) if link is not None else None
+    setting = road_setting(run, road) if road is not None else ctx.setting
+    routers = loop_routers(setting, list(cfg.routers))
     graph = scenario_file(net_file, remake, read_graph, net_file, ctx.maps.grid, net)
     eq_dir = files.equilibrium_dir
     eq = scenario_file(eq_dir, remake, load_equilibrium, scfg, net, eq_dir)
@@ -163,22 +194,32 @@ def run_loop(
     base = {"version": VERSION, "sumo": scfg.settings(), "window": asdict(window),
             "sample_s": SAMPLE_S, "current_s": CURRENT_S, "corridor": CORRIDOR_SHARE,
             "penalty": OUTSIDE_PENALTY}  # fmt: skip
+    if roads:
+        base.update(network="roads", replan_s=CURRENT_S)
+    out_dir = loop_dir(files.root, cfg.network)
     sims: dict[tuple[int, int, str, float], dict[str, Any]] = {}
     simulated, wall = 0, 0.0
     for d, k in sorted({(j[0], j[1]) for j in jobs}):
-        day = loop_day(files, scfg, net, graph, eq, window, d, k)
+        day = loop_day(files, scfg, net, graph, eq, window, d, k, link=link)
         perm = np.random.default_rng([k, d, 11]).permutation(len(day.candidates))
+        free = _free_times(day, perm[: _count(max(cfg.shares), len(perm))]) if roads else {}
         for _, _, s, p in [j for j in jobs if j[:2] == (d, k)]:
             chosen = [day.candidates[i] for i in np.sort(perm[: _count(p, len(perm))])]
             key = f"d{d:03d}-s{k}-{s}" + ("" if s == EQUILIBRIUM else f"-p{p:g}")
-            out = files.root / "loop" / "sims" / f"{key}.json"
-            inputs = [net_file, *(_router_inputs(run, s) if s not in BASELINES else [])]
+            out = out_dir / "sims" / f"{key}.json"
+            inputs = [net_file, *(_router_inputs(run, s, roads) if s not in BASELINES else [])]
             fp = fingerprint({**base, "day": d, "seed": k, "strategy": s, "share": p}, *inputs)
             done = cached(out, fp)
             if done is None:
-                planner = None if s in BASELINES else grid_planner(ctx, routers[s], d, net)
+                planner: GridPlanner | EdgePlanner | None = None
+                if s not in BASELINES and road is not None and link is not None:
+                    planner = road_planner(road, routers[s], d, link, graph)
+                elif s not in BASELINES:
+                    planner = grid_planner(ctx, routers[s], d, net)
                 result = simulate_loop(day, s, chosen, planner)
                 done = _record(result, fp, len(day.candidates))
+                if roads:
+                    done["free_s"] = [free.get(v) for v in chosen]
                 out.parent.mkdir(parents=True, exist_ok=True)
                 write_json(out, done)
                 simulated += 1
@@ -190,8 +231,30 @@ def run_loop(
     results = summarise(sims, cfg, days, list(routers), window)
     results.update(simulated=simulated, sim_wall_s=wall, seconds=time.perf_counter() - t0)
     results["gps_scale"] = ctx.gps_scale
-    write_json(files.root / "loop" / "results.json", results)
+    write_json(out_dir / "results.json", results)
     return results
+
+
+def loop_dir(root: Path, network: str) -> Path:
+    """Return where a sweep on ``network`` keeps its simulations and results."""
+    return root / "loop" / ("roads" if network == "roads" else "")
+
+
+def _free_times(day: LoopDay, pick: np.ndarray) -> dict[str, float]:
+    """Return the free-flow fastest time (s, the first edge included) of candidates ``pick``."""
+    g, free = day.graph, day.net.free_time
+    m = csr_matrix((np.maximum(free[g.dst], 1e-6), (g.src, g.dst)), shape=(g.n_edges,) * 2)
+    origins, inv = np.unique(day.origin[pick], return_inverse=True)
+    out: dict[str, float] = {}
+    for lo in range(0, len(origins), 256):  # a few hundred rows of [origin, edge] at a time
+        rows = origins[lo : lo + 256]
+        dist = dijkstra(m, indices=rows)
+        for j in np.flatnonzero((inv >= lo) & (inv < lo + len(rows))):
+            i = int(pick[j])
+            t = float(dist[inv[j] - lo, day.dest[i]] + free[day.origin[i]])
+            if math.isfinite(t):
+                out[day.candidates[i]] = t
+    return out
 
 
 #: What a cached simulation (RUN/loop/sims/<key>.json) holds: one without all of it is redone.
@@ -326,8 +389,11 @@ def loop_day(
     window: Window,
     d: int,
     seed: int,
+    *,
+    link: RoadLink | None = None,
 ) -> LoopDay:
-    """Return day ``d`` under ``seed`` (route files written; see the module)."""
+    """Return day ``d`` under ``seed`` (route files written; see the module); with ``link``
+    the roads loop's day (candidates on RUN/roads, re-planned every ``CURRENT_S``)."""
     folder = files.root / "loop" / "days" / f"{d:03d}" / f"s{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([cfg.seed, 2, d])  # the scenario's day: its factors first
@@ -350,9 +416,14 @@ def loop_day(
                     f'departLane="best"><route edges="{edges}"/></vehicle>\n')  # fmt: skip
         f.write("</routes>\n")
     ids, depart, origin, dest = _candidates(background, net, window)
+    if link is not None:
+        on = (link.road_of[origin] >= 0) & (link.road_of[dest] >= 0)
+        ids = tuple(v for v, ok in zip(ids, on, strict=True) if ok)
+        depart, origin, dest = depart[on], origin[on], dest[on]
     sumo_seed = int(np.random.default_rng([cfg.seed, 8, d, seed]).integers(2**31))
     return LoopDay(cfg, files.net_dir / "net.net.xml", net, graph, (background, fare_file),
-                   factors, window, ids, depart, origin, dest, sumo_seed)  # fmt: skip
+                   factors, window, ids, depart, origin, dest, sumo_seed,
+                   roads=link is not None, replan_s=CURRENT_S)  # fmt: skip
 
 
 def _candidates(
@@ -380,9 +451,16 @@ def _candidates(
             np.array(dst, dtype=np.int64))  # fmt: skip
 
 
-def _router_inputs(run: Run, name: str) -> list[Path]:
+def _router_inputs(run: Run, name: str, roads: bool = False) -> list[Path]:
     """Return the files a cabbie strategy depends on: the run's maps and split, and its trained
-    model's folder (weights, config, stage.json: the forecast it was trained on)."""
+    model's folder (weights, config, stage.json: the forecast it was trained on); on roads the
+    edge maps, the road network and the models and forecasts under RUN/roads."""
+    if roads:
+        folders = [f / name for f in sorted(run.roads_dir.glob("*")) if (f / name).is_dir()]
+        model = [p for f in folders for p in sorted(f.iterdir())
+                 if p.suffix in (".pt", ".npz", ".json") and p.name != "metrics.json"]  # fmt: skip
+        fc = sorted((run.roads_dir / "forecast").glob("*/forecast.npz"))
+        return [run.etm, run.road_edges, run.split_path, *fc, *model]
     folders = [run.vin_root / name, maxent_root(run) / name]
     model = [p for f in folders if f.is_dir() for p in sorted(f.iterdir())
              if p.suffix in (".pt", ".npz", ".json") and p.name != "metrics.json"]  # fmt: skip
@@ -409,6 +487,10 @@ def _record(r: LoopResult, fp: str, candidates: int) -> dict[str, Any]:
         "vehicle_seconds": r.vehicle_seconds,
         "wall_s": r.wall_s,
         "plan_s": r.plan_s,
+        "planned": r.planned,
+        "repaired": r.repaired,
+        "repairs": r.repairs,
+        "unplanned": r.unplanned,
     }
 
 
@@ -437,8 +519,9 @@ def summarise(
         times = {
             s: _pooled(sims, s, p, days, cfg.seeds, window, top) for s in (*BASELINES, *routers)
         }
+        keys = sorted(times[SUMO])
+        groups = _groups(sims, p, days, cfg.seeds, keys) if cfg.network == "roads" else {}
         for s in (*BASELINES, *routers):
-            keys = sorted(times[SUMO])
             mine = np.array([times[s].get(x, np.nan) for x in keys])
             row: dict[str, Any] = {
                 "strategy": s,
@@ -446,15 +529,20 @@ def summarise(
                 "trips": int(np.isfinite(mine).sum()),
                 "mean_s": float(np.nanmean(mine)) if np.isfinite(mine).any() else None,
                 "unfinished": _unfinished(sims, s, p, days, cfg.seeds, top),
-                **_corridor(sims, s, p),
+                **(_as_planned(sims, s, p) if cfg.network == "roads" else _corridor(sims, s, p)),
             }
             for against in BASELINES:
                 if against == s:
                     continue
                 other = np.array([times[against].get(x, np.nan) for x in keys])
-                b = paired_bootstrap(other, mine)
-                ref = float(np.nanmean(other[np.isfinite(mine)])) if b["n"] else float("nan")
-                row[f"saved_vs_{against}"] = _nan_none({**b, "pct": 100 * b["diff"] / ref})
+                row[f"saved_vs_{against}"] = _saved(other, mine)
+            sumo = np.array([times[SUMO].get(x, np.nan) for x in keys])
+            row["by"] = {
+                g: {"trips": int(np.isfinite(mine[m]).sum()),
+                    "mean_s": float(np.nanmean(mine[m])) if np.isfinite(mine[m]).any() else None,
+                    "saved_vs_sumo": _saved(sumo[m], mine[m]) if s != SUMO else None}
+                for g, m in groups.items()
+            }  # fmt: skip
             table.append(row)
     return {
         "config": asdict(cfg),
@@ -462,6 +550,60 @@ def summarise(
         "window": asdict(window),
         "strategies": [*BASELINES, *routers],
         "rows": table,
+    }
+
+
+def _saved(base: np.ndarray, mine: np.ndarray) -> dict[str, float | None]:
+    """Return the paired saving base - mine (s, %) with its 95% bootstrap interval."""
+    b = paired_bootstrap(base, mine)
+    ref = float(np.nanmean(base[np.isfinite(mine)])) if b["n"] else float("nan")
+    return _nan_none({**b, "pct": 100 * b["diff"] / ref})
+
+
+#: The groups results on roads are split into (``LONG_S``, ``maps.PEAK_HOURS``).
+GROUPS = ("short", "long", "peak", "off-peak")
+
+
+def _groups(
+    sims: dict[tuple[int, int, str, float], dict[str, Any]],
+    share: float,
+    days: list[int],
+    seeds: int,
+    keys: list[str],
+) -> dict[str, np.ndarray]:
+    """Return per group of ``GROUPS`` the mask over ``keys`` (day/seed/vehicle) of its trips:
+    by free-flow time (short < ``LONG_S`` <= long) and by departure (under SUMO's routing) in
+    or out of the peak hours."""
+    free: dict[str, float] = {}
+    depart: dict[str, float] = {}
+    for d in days:
+        for k in range(seeds):
+            sim = sims[(d, k, SUMO, share)]
+            ff = sim.get("free_s") or [None] * len(sim["vehicles"])
+            for v, f, t in zip(sim["vehicles"], ff, sim["depart"], strict=True):
+                free[f"{d}/{k}/{v}"] = np.nan if f is None else f
+                depart[f"{d}/{k}/{v}"] = np.nan if t is None else t
+    f = np.array([free.get(x, np.nan) for x in keys])
+    h = np.array([depart.get(x, np.nan) for x in keys]) / 3600
+    peak = np.any([(h >= a) & (h < b) for a, b in PEAK_HOURS], axis=0)
+    return {"short": f < LONG_S, "long": f >= LONG_S, "peak": peak,
+            "off-peak": np.isfinite(h) & ~peak}  # fmt: skip
+
+
+def _as_planned(
+    sims: dict[tuple[int, int, str, float], dict[str, Any]], strategy: str, share: float
+) -> dict[str, float | None]:
+    """Return the share of a road router's routes set as planned (the others needed a turn
+    repaired), the repairs per route and the share of its plans that found no route (None for
+    the baselines)."""
+    mine = [v for k, v in sims.items() if k[2] == strategy and k[3] == share]
+    ok, fixed = (sum(int(v.get(x, 0)) for v in mine) for x in ("planned", "repaired"))
+    none, repairs = (sum(int(v.get(x, 0)) for v in mine) for x in ("unplanned", "repairs"))
+    plans = ok + fixed + none
+    return {
+        "as_planned": ok / (ok + fixed) if ok + fixed else None,
+        "repairs_per_route": repairs / (ok + fixed) if ok + fixed else None,
+        "no_route": none / plans if plans else None,
     }
 
 

@@ -68,7 +68,7 @@ def loop_context(run: Run) -> LoopContext:
     return LoopContext(setting, maps, scale)
 
 
-def loop_routers(ctx: LoopContext, names: list[str]) -> dict[str, Router]:
+def loop_routers(setting: Setting, names: list[str]) -> dict[str, Router]:
     """Return the run's routers of the factories ``names`` by method (a factory's first router
     per method: one seed drives); CabbieError for a name the loop cannot drive, a router that
     reads the truth (``Router.uses_truth``: no driver has it) or one the run has not trained."""
@@ -77,11 +77,11 @@ def loop_routers(ctx: LoopContext, names: list[str]) -> dict[str, Router]:
     for name in names:
         if name not in drivable:
             raise CabbieError(f"--router {name}: the loop drives one of {', '.join(drivable)}")
-        found = ROUTERS[name](ctx.setting)
+        found = ROUTERS[name](setting)
         honest = [r for r in found if not r.uses_truth]
         if not honest:
             why = "reads the truth (hindsight)" if found else "has none trained"
-            raise CabbieError(f"--router {name}: {ctx.setting.run.root} {why}")
+            raise CabbieError(f"--router {name}: {setting.run.root} {why}")
         for r in honest:
             out.setdefault(r.method, r)
     return out

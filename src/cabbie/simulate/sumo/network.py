@@ -59,6 +59,9 @@ def build_net(cfg: SumoConfig, folder: Path) -> Path:
             "--remove-edges.isolated",
             "--keep-edges.by-vclass",
             "passenger",
+            "--keep-edges.components",
+            "1",
+            *([f"--keep-edges.in-geo-boundary={cfg.cut}"] if cfg.cut else []),
             "--no-warnings",
         )
     elif src.name.endswith(".net.xml"):

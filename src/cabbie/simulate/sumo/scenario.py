@@ -45,7 +45,7 @@ from cabbie.run import (
 from cabbie.simulate.drivers import assign_vehicles
 from cabbie.simulate.report import gps_vs_truth, predictor_errors
 from cabbie.simulate.scenario import weekdays
-from cabbie.simulate.sumo.config import SPIDER, TZ, SumoConfig
+from cabbie.simulate.sumo.config import SPIDER, SumoConfig
 from cabbie.simulate.sumo.day import DayResult, simulate_day, vehroute_file
 from cabbie.simulate.sumo.demand import Equilibrium, day_factors, equilibrium, replay
 from cabbie.simulate.sumo.files import SumoRun
@@ -119,7 +119,7 @@ def simulate_sumo(
             files.root,
             bbox=bbox,
             size=f"{rows}x{cols}",
-            cfg=IngestConfig(tz=TZ, slot_s=cfg.slot_s, hours=cfg.hours),
+            cfg=IngestConfig(tz=cfg.tz, slot_s=cfg.slot_s, hours=cfg.hours),
         ),
         force=True,  # RUN/input is inside RUN, so the ingest's own input check cannot see it
         progress=renamed(progress, "ingest") if progress else None,
@@ -234,7 +234,7 @@ def _write_outputs(
     first_trip = 0
     for d, (day, result) in enumerate(zip(dates, days, strict=True)):
         midnight = float(np.datetime64(day, "s").astype(np.int64))
-        utc0 = float(local_to_utc(np.array([midnight + 12 * 3600]), TZ)[0]) - 12 * 3600
+        utc0 = float(local_to_utc(np.array([midnight + 12 * 3600]), cfg.tz)[0]) - 12 * 3600
         driven = read_vehroutes(vehroute_file(files.day_dir(d)))
         f, t, r = _day_tables(cfg, grid, d, day, result, utc0, first_trip, driven)
         fixes.append(f)
@@ -256,7 +256,7 @@ def _write_outputs(
         slot_start=(cfg.hours[0] * 3600 + np.arange(cfg.n_slots) * cfg.slot_s).astype(np.int64),
         grid=grid,
         slot_s=cfg.slot_s,
-        tz=TZ,
+        tz=cfg.tz,
         stat="truth",
     ).save(files.truth_ttm)
     veh_s = float(sum(s["vehicle_seconds"] for s in stats))
