@@ -243,3 +243,65 @@ def test_a_tiny_city_loop_end_to_end_then_resumed(tiny_run: Path) -> None:
         loop_job.simulate_loop = real
     assert again.exit_code == 0, again.output
     assert json.loads((tiny_run / "loop" / "results.json").read_text())["simulated"] == 0
+
+
+def _turns(arcs: list[tuple[int, int]], n: int = 5) -> RoadGraph:
+    from scipy.sparse import csr_matrix
+
+    a = np.array(arcs, dtype=np.int64)
+    return RoadGraph(n, a[:, 0], a[:, 1], csr_matrix((n, 1)), np.zeros(n, dtype=np.int64))
+
+
+def test_a_turn_sumo_does_not_connect_is_repaired_back_onto_the_plan() -> None:
+    from cabbie.simulate.sumo.loop_roads import arcs, repair
+
+    tt = np.array([10.0, 10.0, 10.0, 30.0, 10.0])
+    g = _turns([(0, 1), (1, 3), (3, 2), (2, 4)])  # no turn 1 -> 2: round by 3
+    route = repair([0, 1, 2, 4], g, arcs(g), tt)
+    assert route.edges == [0, 1, 3, 2, 4] and route.repairs == 1
+    # A way from 1 straight to the plan's last edge costs less than the detour through 2.
+    g = _turns([(0, 1), (1, 3), (3, 2), (2, 4), (1, 4)])
+    assert repair([0, 1, 2, 4], g, arcs(g), tt).edges == [0, 1, 4]
+    g = _turns([(0, 1), (1, 2), (2, 4)])
+    assert repair([0, 1, 2, 4], g, arcs(g), tt) == ([0, 1, 2, 4], 0)  # nothing to repair
+    stuck = repair([0, 1, 2, 4], _turns([(0, 1)]), {(0, 1)}, tt)
+    assert stuck.edges == [0, 1] and stuck.repairs == 1  # no way on: it ends there
+
+
+def test_the_loop_on_roads_drives_road_routes_with_sumos_information(tiny_run: Path) -> None:
+    from cabbie.roads.job import run_match
+    from cabbie.roads.matching import MatchConfig
+
+    args = ["loop", "--run", str(tiny_run), "--network", "roads", "--router", "dijkstra",
+            "--share", "50", "--seeds", "1", "--days", "1", "--window", "8-8.75"]  # fmt: skip
+    if not (tiny_run / "roads" / "etm.npz").exists():
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 2 and "cabbie match --run" in res.output
+        run_match(tiny_run, MatchConfig())
+    res = CliRunner().invoke(app, [*args[:-4], "--router", "td-oracle", "--window", "8-8.75"])
+    assert res.exit_code == 2 and "hindsight" in res.output  # truth on roads: refused too
+    assert (
+        "--network nope: choose one of grid, roads"
+        in CliRunner().invoke(app, [*args, "--network", "nope"]).output
+    )
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    results = json.loads((tiny_run / "loop" / "roads" / "results.json").read_text())
+    assert results["config"]["network"] == "roads" and results["simulated"] == 4
+    rows = {r["strategy"]: r for r in results["rows"]}
+    d, sumo = rows["dijkstra"], rows[SUMO]
+    assert d["trips"] == sumo["trips"] > 100 and d["no_route"] == 0
+    # Road routes driven as planned (the turns SUMO connects), on the same information as
+    # SUMO's routing: nearly as fast as it (the corridor-free routes of a broken planner, with
+    # a U-turn or a detour in most, took 25-50% longer here).
+    assert d["as_planned"] > 0.8
+    assert abs(d["mean_s"] - sumo["mean_s"]) < 0.1 * sumo["mean_s"]
+    sims = sorted((tiny_run / "loop" / "roads" / "sims").glob("*dijkstra*.json"))
+    record = json.loads(sims[0].read_text())
+    assert record["planned"] + record["repaired"] >= d["trips"]  # planned again on the way
+    by = d["by"]
+    assert by["short"]["trips"] + by["long"]["trips"] == d["trips"]
+    assert by["peak"]["trips"] == d["trips"] and by["off-peak"]["trips"] == 0  # 8-8.75 h
+    assert by["short"]["saved_vs_sumo"]["n"] == by["short"]["trips"]
+    page = (tiny_run / "report" / "loop-roads.md").read_text()
+    assert "Closed loop on roads" in page and "by trip length and departure" in page

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from cabbie.cli import app
 from cabbie.grid import Grid
 from cabbie.maps import TrafficMaps
+from cabbie.errors import CabbieError
 from cabbie.run import read_manifest, read_parquet
 from cabbie.simulate.sumo import tools
 from cabbie.simulate.sumo.fleet import anticipate, history
@@ -365,3 +366,43 @@ def test_an_osm_city_runs_through_the_scenario_into_the_normal_ingest(tmp_path: 
     assert 116.29 < gps.grid.min_lon < gps.grid.max_lon < 116.33
     assert 39.89 < gps.grid.min_lat < gps.grid.max_lat < 39.93
     assert np.isfinite(gps.ttm).sum() > 20 and np.isfinite(truth.ttm).mean() > 0.3
+
+
+def test_a_named_city_sets_its_net_zone_and_demand_and_says_what_is_missing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from cabbie.simulate.sumo.config import SF_OSM, SumoConfig, city_config
+
+    assert city_config("spider", days=3) == SumoConfig(days=3)
+    with pytest.raises(CabbieError, match="--city nope: choose one of spider, sf"):
+        city_config("nope")
+    monkeypatch.setenv("CABBIE_SHARED_DATA", str(tmp_path))
+    with pytest.raises(CabbieError, match="osm-sf/san-francisco-north.osm is not there"):
+        city_config("sf")
+    (tmp_path / SF_OSM).parent.mkdir(parents=True)
+    (tmp_path / SF_OSM).write_text("<osm/>")
+    sf = city_config("sf", background_per_day=500)
+    assert sf.net == str(tmp_path / SF_OSM) and sf.tz == "America/Los_Angeles"
+    assert sf.background_per_day == 500 and sf.cut.startswith("-122.485,")
+    # The settings added for it leave the fingerprint of a spider run as it was.
+    assert "tz" not in SumoConfig().settings() and "cut" in sf.settings()
+    with pytest.raises(CabbieError, match="cut 1,2: need min_lon"):
+        SumoConfig(cut="1,2")
+
+
+@pytest.mark.slow
+def test_the_north_sf_extract_becomes_a_net_cut_to_its_box(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    from cabbie.simulate.sumo.config import SF_OSM, city_config
+    from cabbie.simulate.sumo.network import build_net, read_network
+
+    if not (shared_data / SF_OSM).exists():
+        pytest.skip("no north-SF extract")
+    cfg = city_config("sf", net=str(shared_data / SF_OSM))
+    net = read_network(build_net(cfg, tmp_path))
+    x0, y0, x1, y1 = (float(v) for v in cfg.cut.split(","))
+    assert len(net.edges) > 4000
+    inside = (net.piece_lon > x0 - 0.003) & (net.piece_lon < x1 + 0.003)
+    inside &= (net.piece_lat > y0 - 0.003) & (net.piece_lat < y1 + 0.003)
+    assert inside.mean() > 0.97  # edges crossing the box are kept whole

@@ -348,11 +348,11 @@ def simulate_sumo_cmd(
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     micro: Annotated[bool, typer.Option("--micro", help="Microscopic, not mesoscopic.")] = False,
     background: Annotated[
-        int | None, typer.Option(help="Background vehicles a day (spider 44000, sf 30000).")
+        int | None, typer.Option(help="Background vehicles a day (spider 44000, sf 12000).")
     ] = None,
     fares: Annotated[
         int | None,
-        typer.Option(help="Taxi fares (the demonstrations) a day (spider 2400, sf 1600)."),
+        typer.Option(help="Taxi fares (the demonstrations) a day (spider 2400, sf 1000)."),
     ] = None,
     grid: Annotated[str, typer.Option(help="ROWSxCOLS over the city's bbox.")] = "20x20",
     force: Annotated[bool, typer.Option("--force", help=_FORCE_HELP)] = False,

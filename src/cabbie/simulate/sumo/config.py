@@ -18,15 +18,15 @@ SF_OSM = "osm-sf/san-francisco-north.osm"
 #: The named cities of ``cabbie simulate sumo --city``: what each sets unless an option is given.
 #: ``sf``: northern San Francisco from OpenStreetMap, cut to the extract's mapped bounds (the
 #: README's box: the Golden Gate bridge's approach beyond it goes), Pacific time, and a demand
-#: sized to the net (5,4xx edges, 15x the spider's; measured in docs/results.md, "Closed loop on
-#: roads").
+#: sized to this machine (5,283 edges, 15x the spider's: marouter's equilibrium of 39,000
+#: template trips had not converged after 16 minutes here, 15,600 took 83 s of CPU).
 CITIES: dict[str, dict[str, object]] = {
     SPIDER: {},
     "sf": {
         "tz": "America/Los_Angeles",
         "cut": "-122.485,37.7805,-122.3942,37.811",
-        "background_per_day": 30000,
-        "fares_per_day": 1600,
+        "background_per_day": 12000,
+        "fares_per_day": 1000,
     },
 }
 
