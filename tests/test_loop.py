@@ -268,6 +268,7 @@ def test_a_turn_sumo_does_not_connect_is_repaired_back_onto_the_plan() -> None:
     assert stuck.edges == [0, 1] and stuck.repairs == 1  # no way on: it ends there
 
 
+@pytest.mark.slow
 def test_the_loop_on_roads_drives_road_routes_with_sumos_information(tiny_run: Path) -> None:
     from cabbie.roads.job import run_match
     from cabbie.roads.matching import MatchConfig

@@ -103,6 +103,8 @@ MADE_BY = "cabbie loop"
 SHARES = (1.0, 5.0, 20.0, 50.0)
 #: Bump when a simulation's meaning changes (old results are then redone).
 VERSION = 1
+#: Bump when the road routes of cabbie's routers change (their simulations are then redone).
+ROAD_PLANNER_VERSION = 2
 #: On roads, a trip is long when its free-flow fastest time is at least this (s).
 LONG_S = 600.0
 #: The default window (local hours) of each network: on roads past the morning peak (08-10),
@@ -208,7 +210,10 @@ def run_loop(
             key = f"d{d:03d}-s{k}-{s}" + ("" if s == EQUILIBRIUM else f"-p{p:g}")
             out = out_dir / "sims" / f"{key}.json"
             inputs = [net_file, *(_router_inputs(run, s, roads) if s not in BASELINES else [])]
-            fp = fingerprint({**base, "day": d, "seed": k, "strategy": s, "share": p}, *inputs)
+            mine = {} if s in BASELINES or not roads else {"planner": ROAD_PLANNER_VERSION}
+            fp = fingerprint(
+                {**base, **mine, "day": d, "seed": k, "strategy": s, "share": p}, *inputs
+            )
             done = cached(out, fp)
             if done is None:
                 planner: GridPlanner | EdgePlanner | None = None

@@ -200,7 +200,8 @@ def road_planner(
         now = known.with_current(day, slot, current)
         # A vehicle can only take the turns SUMO connects its edge to, and enter its last edge
         # from the edges SUMO connects to it: the router plans from the end of each first turn
-        # to the start of each edge into the last one; the fastest on the current map is taken.
+        # to the start of each edge into the last one; the fastest on the current map, as it
+        # will be driven (repaired), is taken.
         ways = [
             (i, a, b)
             for i in range(len(origin))
@@ -216,7 +217,7 @@ def road_planner(
             slot=np.full(n, slot, dtype=np.int64),
             t0=np.asarray(t0, dtype=np.float64)[qi],
         )
-        best: list[tuple[float, list[int]] | None] = [None] * len(origin)
+        best: list[tuple[float, RoadRoute] | None] = [None] * len(origin)
         for j, nodes in enumerate(router.plan(q, now)):
             i, a, b = int(qi[j]), int(via[j]), int(into[j])
             if a == dest[i]:
@@ -230,10 +231,11 @@ def road_planner(
                 if edges is None or nodes[-1] != q.dest[j]:
                     continue  # no route this way
                 path = [int(origin[i]), a, *link.net_of[edges].tolist(), b, int(dest[i])]
-            cost = float(tt[path[1:]].sum())
+            route = repair(path, graph, connected, tt)  # timed as it will be driven
+            cost = float(tt[route.edges[1:]].sum())
             if best[i] is None or cost < best[i][0]:  # type: ignore[index]
-                best[i] = (cost, path)
+                best[i] = (cost, route)
         # No route: the vehicle keeps its own.
-        return [None if b is None else repair(b[1], graph, connected, tt) for b in best]
+        return [None if b is None else b[1] for b in best]
 
     return plan
