@@ -306,3 +306,37 @@ def test_the_loop_on_roads_drives_road_routes_with_sumos_information(tiny_run: P
     assert by["short"]["saved_vs_sumo"]["n"] == by["short"]["trips"]
     page = (tiny_run / "report" / "loop-roads.md").read_text()
     assert "Closed loop on roads" in page and "by trip length and departure" in page
+
+
+@pytest.mark.slow
+def test_the_road_planner_finds_what_sumos_fastest_path_finds(tiny_run: Path) -> None:
+    from cabbie.maps import TrafficMaps
+    from cabbie.roads.job import run_match
+    from cabbie.roads.matching import MatchConfig
+    from cabbie.routing.routers import CurrentDijkstra
+    from cabbie.run import Run
+    from cabbie.simulate.sumo.loop_roads import road_known, road_link, road_planner
+    from cabbie.simulate.sumo.loop_routes import read_graph
+    from cabbie.simulate.sumo.network import read_network
+
+    run = Run(tiny_run)
+    if not run.etm.exists():
+        run_match(tiny_run, MatchConfig())
+    net_file = tiny_run / "sumo" / "net" / "net.net.xml"
+    net = read_network(net_file)
+    g = read_graph(net_file, TrafficMaps.load(run.ttm).grid, net)
+    link = road_link(run, net)
+    plan = road_planner(road_known(run, link), CurrentDijkstra(), 7, link, g)
+    rng = np.random.default_rng(1)
+    tt = net.free_time * rng.uniform(1, 3, len(net.edges))  # a congested morning
+    on = np.flatnonzero(link.road_of >= 0)
+    o, d = rng.choice(on, 150), rng.choice(on, 150)
+    o, d = o[o != d], d[o != d]
+    routes = plan(0, tt, o, d, np.full(len(o), 8 * 3600.0))
+    mine = np.array([tt[r.edges[1:]].sum() for r in routes if r is not None])
+    best = np.array([tt[fastest_route(g, tt, int(a), int(b))[1:]].sum() for a, b in zip(o, d)])
+    assert len(mine) == len(o) and all(r.edges[0] == a and r.edges[-1] == b
+                                       for r, a, b in zip(routes, o, d))  # fmt: skip
+    # The junction graph knows no turn restrictions; through the turns SUMO connects it finds
+    # the edge graph's fastest routes (within 1% on average, where U-turns cost 3%).
+    assert (mine >= best - 1e-6).all() and mine.mean() < 1.01 * best.mean()
