@@ -137,3 +137,21 @@ def test_slot_of_clips_and_reads_slot_0_for_a_time_that_is_not_finite() -> None:
         n_slots=3,
     )
     assert got.tolist() == [0, 0, 1, 0, 2, 0, 0, 0]
+
+
+def test_edge_maps_are_filled_by_the_slot_then_the_edge_then_the_median_edge() -> None:
+    from cabbie.maps import fill_blanks
+
+    nan = np.nan
+    etm = np.array(
+        [
+            [[10.0, nan, nan], [12.0, 30.0, nan]],  # day 0: slots 0, 1 over 3 edges
+            [[14.0, 20.0, nan], [nan, nan, nan]],  # day 1
+        ]
+    )
+    out = fill_blanks(etm, np.array([0, 1]), np.array([True, True, False]))
+    assert out[1, 1, 0] == 12.0  # the same slot's median over the fitting days
+    assert out[0, 0, 1] == 20.0 and out[1, 1, 1] == 30.0
+    assert np.isinf(out[:, :, 2]).all()  # not allowed
+    # never seen: the median of the edges' own medians (12 and 25)
+    assert fill_blanks(etm, np.array([0, 1]), np.ones(3, dtype=bool))[0, 0, 2] == 18.5
