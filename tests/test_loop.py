@@ -334,9 +334,11 @@ def test_the_road_planner_finds_what_sumos_fastest_path_finds(tiny_run: Path) ->
     o, d = o[o != d], d[o != d]
     routes = plan(0, tt, o, d, np.full(len(o), 8 * 3600.0))
     mine = np.array([tt[r.edges[1:]].sum() for r in routes if r is not None])
-    best = np.array([tt[fastest_route(g, tt, int(a), int(b))[1:]].sum() for a, b in zip(o, d)])
-    assert len(mine) == len(o) and all(r.edges[0] == a and r.edges[-1] == b
-                                       for r, a, b in zip(routes, o, d))  # fmt: skip
+    pairs = list(zip(o.tolist(), d.tolist(), strict=True))
+    best = np.array([tt[fastest_route(g, tt, a, b)[1:]].sum() for a, b in pairs])
+    assert len(mine) == len(o)
+    assert all(r is not None and r.edges[0] == a and r.edges[-1] == b
+               for r, (a, b) in zip(routes, pairs, strict=True))  # fmt: skip
     # The junction graph knows no turn restrictions; through the turns SUMO connects it finds
     # the edge graph's fastest routes (within 1% on average, where U-turns cost 3%).
     assert (mine >= best - 1e-6).all() and mine.mean() < 1.01 * best.mean()

@@ -15,9 +15,9 @@ import pytest
 from typer.testing import CliRunner
 
 from cabbie.cli import app
+from cabbie.errors import CabbieError
 from cabbie.grid import Grid
 from cabbie.maps import TrafficMaps
-from cabbie.errors import CabbieError
 from cabbie.run import read_manifest, read_parquet
 from cabbie.simulate.sumo import tools
 from cabbie.simulate.sumo.fleet import anticipate, history
@@ -377,7 +377,7 @@ def test_a_named_city_sets_its_net_zone_and_demand_and_says_what_is_missing(
     with pytest.raises(CabbieError, match="--city nope: choose one of spider, sf"):
         city_config("nope")
     monkeypatch.setenv("CABBIE_SHARED_DATA", str(tmp_path))
-    with pytest.raises(CabbieError, match="osm-sf/san-francisco-north.osm is not there"):
+    with pytest.raises(CabbieError, match=r"osm-sf/san-francisco-north\.osm is not there"):
         city_config("sf")
     (tmp_path / SF_OSM).parent.mkdir(parents=True)
     (tmp_path / SF_OSM).write_text("<osm/>")
