@@ -137,3 +137,24 @@ def test_slot_of_clips_and_reads_slot_0_for_a_time_that_is_not_finite() -> None:
         n_slots=3,
     )
     assert got.tolist() == [0, 0, 1, 0, 2, 0, 0, 0]
+
+
+def test_edge_maps_are_filled_by_the_slot_then_the_edge_then_its_free_flow_time() -> None:
+    from cabbie.maps import fill_edge_blanks
+
+    nan = np.nan
+    etm = np.array(
+        [
+            [[10.0, nan, nan], [12.0, 30.0, nan]],  # day 0: slots 0, 1 over 3 edges
+            [[14.0, 20.0, nan], [nan, nan, nan]],  # day 1
+        ]
+    )
+    free = np.array([5.0, 6.0, 7.0])
+    out = fill_edge_blanks(etm, np.array([0, 1]), free)
+    assert out[1, 1, 0] == 12.0  # the same slot's median over the fitting days
+    assert out[0, 0, 1] == 20.0 and out[1, 1, 1] == 30.0
+    assert (out[:, :, 2] == 7.0).all()  # never seen: its free-flow time (every edge drivable)
+    assert out[0, 0, 0] == 10.0  # what was seen stays
+    # only day 0 fits: day 1's entries are not history, but are kept where seen
+    one = fill_edge_blanks(etm, np.array([0]), free)
+    assert one[0, 0, 1] == 30.0 and one[1, 0, 1] == 20.0  # edge 1: its day-0 median
