@@ -234,3 +234,46 @@ def test_road_commands_without_roads_or_with_a_bad_network_are_one_line(tmp_path
     res = CliRunner().invoke(app, ["evaluate", "--run", str(tmp_path), "--network", "lanes"])
     assert res.exit_code != 0 and "--network 'lanes'" in res.output
     assert "Traceback" not in res.output
+
+
+def test_the_road_service_answers_osrm_like_routes_along_the_edges(road_run: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    from cabbie.serve.roads import create_road_app, load_road_service
+
+    service = load_road_service(road_run)
+    client = TestClient(create_road_app(service))
+    net = service.net
+    meta = client.get("/methods").json()
+    assert meta["default"] == "dijkstra" or meta["default"] in service.routers
+    assert {m["name"]: m["hindsight"] for m in meta["methods"]}["td-oracle"] is True
+    # From the middle of edge 3 to the middle of edge 40.
+    mid = [net.offset[e] + (net.offset[e + 1] - net.offset[e]) // 2 for e in (3, 40)]
+    o, d = ({"lon": float(net.shape_lon[i]), "lat": float(net.shape_lat[i])} for i in mid)
+    body = {"origin": o, "destination": d, "depart": f"{meta['days'][8]}T08:30:00",
+            "method": "dijkstra", "compare": ["td-oracle"]}  # fmt: skip
+    res = client.post("/route", json=body)
+    assert res.status_code == 200, res.text
+    j = res.json()
+    assert j["code"] == "Ok" and [w["edge"] for w in j["waypoints"]] == [
+        net.edge_id[3],
+        net.edge_id[40],
+    ]
+    ids = list(net.edge_id)
+    for r in j["routes"]:
+        steps = r["legs"][0]["steps"]
+        edges = [ids.index(s["edge"]) for s in steps]
+        assert r["reached"] and edges[-1] == 40
+        assert net.u[edges[0]] == net.v[3] and (net.v[edges[:-1]] == net.u[edges[1:]]).all()
+        assert r["distance"] == pytest.approx(net.length[edges].sum(), abs=0.1)
+        assert r["duration"] == pytest.approx(sum(s["duration"] for s in steps), abs=0.5)
+        coords = r["geometry"]["coordinates"]
+        assert coords[0] == [net.shape_lon[net.offset[edges[0]]],
+                             net.shape_lat[net.offset[edges[0]]]]  # fmt: skip
+        assert r["hindsight"] == (r["method"] == "td-oracle")
+    bad = client.post("/route", json={**body, "depart": "2020-01-01T08:30:00"})
+    assert bad.status_code == 422 and bad.json()["field"] == "depart"
+    far = client.post("/route", json={**body, "origin": {"lon": 10.0, "lat": 10.0}})
+    assert far.status_code == 422 and "from the nearest road" in far.json()["message"]
+    assert client.post("/route", json={**body, "method": "nope"}).json()["field"] == "method"
+    assert len(client.get("/network").json()["features"]) == net.n_edges

@@ -1075,9 +1075,12 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free one).")] = 8000,
     threads: Annotated[int, typer.Option(min=1, help="Torch threads of the process.")] = 1,
+    network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
-    OpenAPI at /docs) and the map page at /. Models load once, before the server listens."""
+    OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
+    With --network roads: POST /route answers road routes (OSRM /route/v1-like), GET
+    /network is the road network as GeoJSON, / its map page."""
     if not run.is_dir():
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
@@ -1085,6 +1088,20 @@ def serve(
     import gc
 
     import uvicorn
+
+    if _network(network) == "roads":
+        from cabbie.serve.app import listen
+        from cabbie.serve.roads import create_road_app, load_road_service
+
+        sock = listen(host, port)
+        with sock:
+            road = load_road_service(run)
+            url = f"http://{host}:{sock.getsockname()[1]}/"
+            n, default = len(road.routers), road.default
+            err.print(f"serving {run}'s roads at {url} ({n} routers, default {default})")
+            cfg = uvicorn.Config(create_road_app(road), log_level="warning")
+            uvicorn.Server(cfg).run(sockets=[sock])
+        return
 
     from cabbie.serve.app import create_app, listen
     from cabbie.serve.service import load_service
