@@ -4,6 +4,7 @@ of the one protocol planning on it, on a small SUMO city matched onto its own ne
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -277,3 +278,39 @@ def test_the_road_service_answers_osrm_like_routes_along_the_edges(road_run: Pat
     assert far.status_code == 422 and "from the nearest road" in far.json()["message"]
     assert client.post("/route", json={**body, "method": "nope"}).json()["field"] == "method"
     assert len(client.get("/network").json()["features"]) == net.n_edges
+
+
+def test_hindsight_demonstrations_follow_the_fastest_route_on_the_gps_maps(road_run: Path) -> None:
+    from cabbie.vin.edgetrain import edge_demos, hindsight_demos
+
+    run, k = Run(road_run), _known(road_run)
+    drivers = edge_demos(run, k)
+    td = hindsight_demos(run, k, drivers)
+    test = drivers.role == "test"
+    # Test trips keep the drivers' decisions; fit and val trips get the fastest routes'.
+    np.testing.assert_array_equal(td.node[td.role == "test"], drivers.node[test])
+    learn = np.isin(td.role, ("fit", "val"))
+    assert learn.any() and set(td.trip_id[learn]) <= set(drivers.trip_id[~test])
+    own = k.filled(EdgeMaps.load(run.etm).etm.astype(float))
+    g = k.graph
+    for trip in np.unique(td.trip_id[learn])[:20]:
+        sel = td.trip_id == trip
+        nodes, acts = td.node[sel], td.action[sel]
+        nxt = g.dst[g.actions[nodes, acts]]
+        assert (nxt[:-1] == nodes[1:]).all() and nxt[-1] == td.dest[sel][0]  # one chain
+        # No single edge swap makes it faster on the maps it was planned on: compare with
+        # the static fastest route on the departure slot's map (never faster than the TD one).
+        day, slot = td.day[sel][0], td.slot[sel][0]
+        t0 = k.slot_start[slot] + k.slot_s / 2
+        path = np.r_[nodes, nxt[-1]]
+        td_time = time_routes(g, own, [path], [day], [t0], slot_start=k.first_slot_s,
+                              slot_s=k.slot_s).eta[0]  # fmt: skip
+        static = CurrentDijkstra().plan(Queries(nodes[:1], nxt[-1:], np.array([day]),
+                                                np.array([slot]), np.array([t0])),
+                                        replace(k, current=own))[0]  # fmt: skip
+        st_time = time_routes(g, own, [static], [day], [t0], slot_start=k.first_slot_s,
+                              slot_s=k.slot_s).eta[0]  # fmt: skip
+        assert td_time <= st_time + 1e-6
+    with pytest.raises(CabbieError, match="--demos 'oracle'"):
+        EdgeSpec(demos="oracle")
+    assert EdgeSpec(demos="hindsight", forecast="ha").name == "ha-vin-td"

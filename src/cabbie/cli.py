@@ -558,6 +558,13 @@ def train_cmd(
         ),
     ] = _VIN.score_routes,
     network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
+    demos: Annotated[
+        str,
+        typer.Option(
+            help="roads: imitate the drivers, or hindsight (each fit trip's fastest route on "
+            "the GPS edge maps of the slots it drove; name gets -td)."
+        ),
+    ] = "drivers",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/; with
     --network roads the double-rewarded graph VIN on the road graph (its --forecast, 'none'
@@ -565,7 +572,7 @@ def train_cmd(
     from cabbie.vin.train import load_vin_metrics, train
 
     if _network(network) == "roads":
-        _train_roads(run, "vin", None if forecast == "none" else forecast, epochs, seed)
+        _train_roads(run, "vin", None if forecast == "none" else forecast, epochs, seed, demos)
         return
 
     spec = VINSpec(
@@ -605,12 +612,19 @@ def train_cmd(
     console.print(table)
 
 
-def _train_roads(run: Path, kind: str, forecast: str | None, epochs: int | None, seed: int) -> None:
+def _train_roads(
+    run: Path,
+    kind: str,
+    forecast: str | None,
+    epochs: int | None,
+    seed: int,
+    demos: str = "drivers",
+) -> None:
     from cabbie.vin.edgetrain import EdgeSpec, train_edges
 
-    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed)
+    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos)
     if epochs is not None:
-        spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, epochs=epochs)
+        spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos, epochs=epochs)
     with _bars() as tick:
         m = train_edges(run, spec, progress=tick)
     table = Table(title=f"{m['name']} on roads: the drivers' next edges")

@@ -46,8 +46,8 @@ from cabbie.vin.edgetrain import WEIGHTS, edge_demos
 
 #: A route may take at most this many times the line graph's hop diameter turns.
 CAP_FACTOR = 4
-#: The method the others are compared with: the first of these that ran (else any "-vin").
-REFERENCES = ("lstm-vin", "gp-vin", "ha-vin", "vin")
+#: The method the others are compared with: the first of these that ran.
+REFERENCES = tuple(f"{f}vin{td}" for td in ("-td", "") for f in ("lstm-", "gp-", "ha-", ""))
 BASELINE = "dijkstra"
 PERIODS = ("all", "peak", "offpeak")
 MATCH_SHARE = 0.9
@@ -232,6 +232,7 @@ def evaluate_roads(
             p.regret = (p.seconds - oracle.seconds) / oracle.seconds
             p.saved = (driver.seconds - p.seconds) / driver.seconds
     results = road_results(run, c, per, truth is not None, cap, d.dropped)
+    results["forecasts"] = sorted(known.forecasts)
     out = run.road_report_dir
     run.clear_done(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -306,8 +307,7 @@ def road_results(
             "top1": mean_std([float(h.mean()) for h in hits if len(h)]) if hits else None,
             **{k: {s: mean_std([x[k][s] for x in seeds]) for s in seeds[0][k]} for k in periods},
         }
-    vins = [m for m in by if m.endswith("-vin") or m == "vin"]
-    ref = next((m for m in REFERENCES if m in by), vins[0] if vins else None)
+    ref = next((m for m in REFERENCES if m in by), None)
 
     def boot(a: str, b: str) -> dict[str, Any]:
         ra, rb = _seed_mean(by[a], "regret"), _seed_mean(by[b], "regret")
@@ -391,7 +391,9 @@ def road_report_md(r: dict[str, Any]) -> str:
         f"Regret against the time-dependent oracle; match: PROCAB's share of the driver's "
         f"distance shared (match90: share of routes >= 90% matched); edge precision / recall "
         f"against the driver's matched route; top-1: the next edge at test decisions. "
-        f"Hindsight methods (they read the truth or the trip scored) are marked *.",
+        f"Hindsight methods (they read the truth or the trip scored) are marked *. Edge "
+        f"forecasts: {', '.join(r.get('forecasts', [])) or 'none'} (Dijkstra on the forecast "
+        f"plans on the LSTM's, else the first of these).",
         "",
         "| method | success % | TD regret % | regret p90 % | match % | match90 % | edge P % "
         "| edge R % | top-1 % | regret vs Dijkstra (95% CI) |",

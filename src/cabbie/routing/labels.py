@@ -20,7 +20,8 @@ LABELS = {
     "yesterday-vin": "Yesterday VIN",
 }
 #: The planners on learned costs, by the suffix of their VINs' names (``specs.VINSpec.method``).
-PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner"}
+#: ``td``: a road planner trained on the fastest routes of past trips (``--demos hindsight``).
+PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner", "td": "trained on fastest routes"}
 #: The information ceilings' current maps (``vin.model.CURRENT_MAPS``), by their name suffix.
 CURRENT_LABELS = {
     "own": "departure slot's own GPS map",

@@ -138,7 +138,7 @@ class RoadService:
                     "location": [float(net.node_lon[net.v[e]]), float(net.node_lat[net.v[e]])],
                 }
                 for e in (o, d)
-            ],  # fmt: skip
+            ],
             "timed_on": self.predicted_by,
         }
 

@@ -3,7 +3,11 @@ planners of ``vin.edges`` fitted to the drivers' edge-level demonstrations.
 
 Demonstrations (RUN/roads/demos.parquet): at every edge of a matched trip but its last, the
 next edge driven, towards the trip's last edge; a step whose next edge does not leave the
-edge's end junction (a gap in the matched route) is dropped and counted. Trips take their
+edge's end junction (a gap in the matched route) is dropped and counted. With ``--demos
+hindsight`` the fit and val trips' decisions are instead those of their fastest route on the
+GPS edge maps of the slots they drove (``hindsight_demos``): what the fleet measured, known
+after the fact, so a planner learns which current and predicted times foretell the fastest
+route rather than what the drivers did (SUMO's taxis drive far from it). Trips take their
 role (fit / val / test) from the run's split of days; fit trips train, the epoch of best
 validation likelihood is kept, test trips are only scored. Each step is timed in its own
 (day, slot): the costs are those of that slot's current (and predicted) map.
@@ -26,9 +30,11 @@ import numpy as np
 import torch
 
 from cabbie.errors import CabbieError
+from cabbie.graph import td_plan
 from cabbie.known import Known, build_known, run_roles
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
+from cabbie.roads.edgemaps import EdgeMaps
 from cabbie.run import Run, fingerprint, read_json, read_npz, read_parquet, write_json, write_npz
 from cabbie.specs import MAXENT, SEED_LIMIT
 from cabbie.vin.edges import (
@@ -43,6 +49,7 @@ from cabbie.vin.edges import (
 )
 
 WEIGHTS, CONFIG, METRICS = "weights.npz", "config.json", "metrics.json"
+DEMO_SOURCES = ("drivers", "hindsight")
 #: Bumped when training or the model change meaning (part of the fingerprint).
 VERSION = 1
 
@@ -57,19 +64,26 @@ class EdgeSpec:
     lr: float = 0.05
     batch: int = 256  # (day, slot, destination) groups per step
     seed: int = 0
+    #: What it imitates: "drivers" (their matched routes) or "hindsight" (the fastest route of
+    #: each fit and val trip on the GPS edge maps of the slots it drove, a route a system with
+    #: the fleet's past measurements can compute; the name gets -td).
+    demos: str = "drivers"
 
     def __post_init__(self) -> None:
         if self.kind not in EDGE_KINDS:
             raise CabbieError(f"--model {self.kind!r} on roads: choose one of {EDGE_KINDS}")
+        if self.demos not in DEMO_SOURCES:
+            raise CabbieError(f"--demos {self.demos!r}: choose one of {', '.join(DEMO_SOURCES)}")
         if self.epochs < 0 or self.batch < 1 or not 0 <= self.seed < SEED_LIMIT:
             raise CabbieError(f"epochs {self.epochs}, batch {self.batch}, seed {self.seed}")
 
     @property
     def method(self) -> str:
         """Return the report's row: ``maxent-irl``, ``<forecast>-vin`` or ``vin``."""
+        td = "-td" if self.demos == "hindsight" else ""
         if self.kind == "maxent":
-            return MAXENT
-        return f"{self.forecast}-vin" if self.forecast else "vin"
+            return MAXENT + td
+        return (f"{self.forecast}-vin" if self.forecast else "vin") + td
 
     @property
     def name(self) -> str:
@@ -129,6 +143,39 @@ def edge_demos(run: Run, known: Known) -> EdgeDemos:
         role=role[keep],
         dropped=int((step & ~found).sum()),
     )
+
+
+def hindsight_demos(run: Run, known: Known, d: EdgeDemos) -> EdgeDemos:
+    """Return next-edge decisions along each fit or val trip's fastest route on the filled GPS
+    edge maps of the slots driven (time-dependent, from the middle of its departure slot),
+    every decision in the trip's departure (day, slot): the planner plans at departure; test
+    trips keep the drivers' decisions (they are only scored)."""
+    own = known.memo("own-gps", lambda: known.filled(EdgeMaps.load(run.etm).etm.astype(float)))
+    learn = np.isin(d.role, ("fit", "val"))
+    first = np.flatnonzero(learn & np.r_[True, d.trip_id[1:] != d.trip_id[:-1]])
+    if not len(first):
+        return d
+    maps = TrafficMaps.load(run.ttm)
+    t0 = maps.slot_start[d.slot[first]] + known.slot_s / 2  # the departure slot's middle
+    paths = td_plan(known.graph, own, d.day[first], known.first_slot_s, known.slot_s,
+                    d.node[first], t0, d.dest[first])  # fmt: skip
+    g = known.graph
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("trip_id", "day", "slot", "node",
+                                                          "dest", "action", "role")}  # fmt: skip
+    for i, p in zip(first, paths, strict=True):
+        if len(p) < 2 or p[-1] != d.dest[i]:
+            continue
+        acts = g.actions[p[:-1]]
+        a = np.argmax((acts >= 0) & (g.dst[np.maximum(acts, 0)] == p[1:, None]), axis=1)
+        n = len(a)
+        for k, v in (("trip_id", d.trip_id[i]), ("day", d.day[i]), ("slot", d.slot[i]),
+                     ("dest", d.dest[i]), ("role", d.role[i])):  # fmt: skip
+            rows[k].append(np.full(n, v))
+        rows["node"].append(p[:-1])
+        rows["action"].append(a)
+    test = d.take(~learn)
+    cat = {k: np.concatenate([*v, getattr(test, k)]) for k, v in rows.items()}
+    return EdgeDemos(**cat, dropped=d.dropped)
 
 
 def group_keys(d: EdgeDemos, n_slots: int, n_nodes: int) -> np.ndarray:
@@ -242,6 +289,8 @@ def train_edges(
     model = EdgeCost(cfg)
     x = EdgeInputs(known, cfg)
     d = edge_demos(run, known)
+    if spec.demos == "hindsight":
+        d = hindsight_demos(run, known, d)
     sweeps = hop_diameter(known.graph)
     t0 = time.perf_counter()
     log = fit(model, x, d, spec, sweeps, progress)
