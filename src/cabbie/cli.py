@@ -848,6 +848,9 @@ def maxent_cmd(
         str | None,
         typer.Option(help="roads: an edge forecast whose time is a feature (RUN/roads/forecast)."),
     ] = None,
+    demos: Annotated[
+        str, typer.Option(help="roads: drivers or hindsight (as for `cabbie train`).")
+    ] = "drivers",
 ) -> None:
     """Fit the MaxEnt IRL baseline (Ziebart et al. 2008) to the drivers; write RUN/maxent/<name>/
     (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it); with --network roads
@@ -855,7 +858,7 @@ def maxent_cmd(
     from cabbie.maxent.train import train_maxent
 
     if _network(network) == "roads":
-        _train_roads(run, "maxent", forecast, epochs, seed)
+        _train_roads(run, "maxent", forecast, epochs, seed, demos)
         return
 
     spec = MaxEntSpec(epochs=epochs, seed=seed, split=split)
