@@ -41,12 +41,26 @@ def _check_options(
         assert options[name] == default, f"cabbie {command} --{name}"
 
 
+#: The options that pick the road planners (``vin.edgetrain.EdgeSpec``) instead of the grid's.
+ROAD_OPTIONS = frozenset({"network", "demos"})
+
+
 def test_cabbie_train_has_one_option_per_vin_spec_field_with_its_default() -> None:
-    _check_options("train", VINSpec(), alias={"model": "kind"})
+    _check_options("train", VINSpec(), alias={"model": "kind"}, other=ROAD_OPTIONS)
 
 
 def test_cabbie_maxent_has_one_option_per_maxent_spec_field_with_its_default() -> None:
-    _check_options("maxent", MaxEntSpec())
+    _check_options("maxent", MaxEntSpec(), other=ROAD_OPTIONS | {"forecast"})
+
+
+def test_the_road_options_are_edge_spec_fields_with_their_defaults() -> None:
+    from cabbie.vin.edgetrain import EdgeSpec
+
+    spec = asdict(EdgeSpec())
+    for command in ("train", "maxent"):
+        opts = _options(command)
+        assert opts["network"] == "grid" and opts["demos"] == spec["demos"]
+        assert set(ROAD_OPTIONS - {"network"}) <= set(spec)
 
 
 def test_cabbie_forecast_has_one_option_per_forecast_setting_with_its_default() -> None:
