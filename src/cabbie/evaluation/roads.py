@@ -46,7 +46,7 @@ from cabbie.vin.edgetrain import WEIGHTS, edge_demos
 
 #: A route may take at most this many times the line graph's hop diameter turns.
 CAP_FACTOR = 4
-#: The method the others are compared with: the first of these that ran.
+#: The method the others are compared with: the first of these that ran (else the first VIN).
 REFERENCES = tuple(f"{f}vin{td}" for td in ("-td", "") for f in ("lstm-", "gp-", "ha-", ""))
 BASELINE = "dijkstra"
 PERIODS = ("all", "peak", "offpeak")
@@ -307,7 +307,8 @@ def road_results(
             "top1": mean_std([float(h.mean()) for h in hits if len(h)]) if hits else None,
             **{k: {s: mean_std([x[k][s] for x in seeds]) for s in seeds[0][k]} for k in periods},
         }
-    ref = next((m for m in REFERENCES if m in by), None)
+    vins = [m for m in by if m.endswith(("-vin-td", "-vin")) or m in ("vin", "vin-td")]
+    ref = next((m for m in REFERENCES if m in by), vins[0] if vins else None)
 
     def boot(a: str, b: str) -> dict[str, Any]:
         ra, rb = _seed_mean(by[a], "regret"), _seed_mean(by[b], "regret")
