@@ -4,6 +4,7 @@ of the one protocol planning on it, on a small SUMO city matched onto its own ne
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -234,3 +235,84 @@ def test_road_commands_without_roads_or_with_a_bad_network_are_one_line(tmp_path
     res = CliRunner().invoke(app, ["evaluate", "--run", str(tmp_path), "--network", "lanes"])
     assert res.exit_code != 0 and "--network 'lanes'" in res.output
     assert "Traceback" not in res.output
+
+
+def test_the_road_service_answers_osrm_like_routes_along_the_edges(road_run: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    from cabbie.serve.roads import create_road_app, load_road_service
+
+    service = load_road_service(road_run)
+    client = TestClient(create_road_app(service))
+    net = service.net
+    meta = client.get("/methods").json()
+    assert meta["default"] == "dijkstra" or meta["default"] in service.routers
+    assert {m["name"]: m["hindsight"] for m in meta["methods"]}["td-oracle"] is True
+    # From the middle of edge 3 to the middle of edge 40.
+    mid = [net.offset[e] + (net.offset[e + 1] - net.offset[e]) // 2 for e in (3, 40)]
+    o, d = ({"lon": float(net.shape_lon[i]), "lat": float(net.shape_lat[i])} for i in mid)
+    body = {"origin": o, "destination": d, "depart": f"{meta['days'][8]}T08:30:00",
+            "method": "dijkstra", "compare": ["td-oracle"]}  # fmt: skip
+    res = client.post("/route", json=body)
+    assert res.status_code == 200, res.text
+    j = res.json()
+    assert j["code"] == "Ok" and [w["edge"] for w in j["waypoints"]] == [
+        net.edge_id[3],
+        net.edge_id[40],
+    ]
+    ids = list(net.edge_id)
+    for r in j["routes"]:
+        steps = r["legs"][0]["steps"]
+        edges = [ids.index(s["edge"]) for s in steps]
+        assert r["reached"] and edges[-1] == 40
+        assert net.u[edges[0]] == net.v[3] and (net.v[edges[:-1]] == net.u[edges[1:]]).all()
+        assert r["distance"] == pytest.approx(net.length[edges].sum(), abs=0.1)
+        assert r["duration"] == pytest.approx(sum(s["duration"] for s in steps), abs=0.5)
+        coords = r["geometry"]["coordinates"]
+        assert coords[0] == [net.shape_lon[net.offset[edges[0]]],
+                             net.shape_lat[net.offset[edges[0]]]]  # fmt: skip
+        assert r["hindsight"] == (r["method"] == "td-oracle")
+    bad = client.post("/route", json={**body, "depart": "2020-01-01T08:30:00"})
+    assert bad.status_code == 422 and bad.json()["field"] == "depart"
+    now = client.post("/route", json={k: v for k, v in body.items() if k != "depart"})
+    assert now.status_code == 422 and "grid only" in now.json()["message"]
+    far = client.post("/route", json={**body, "origin": {"lon": 10.0, "lat": 10.0}})
+    assert far.status_code == 422 and "from the nearest road" in far.json()["message"]
+    assert client.post("/route", json={**body, "method": "nope"}).json()["field"] == "method"
+    assert len(client.get("/network").json()["features"]) == net.n_edges
+
+
+def test_hindsight_demonstrations_follow_the_fastest_route_on_the_gps_maps(road_run: Path) -> None:
+    from cabbie.vin.edgetrain import edge_demos, hindsight_demos
+
+    run, k = Run(road_run), _known(road_run)
+    drivers = edge_demos(run, k)
+    td = hindsight_demos(run, k, drivers)
+    test = drivers.role == "test"
+    # Test trips keep the drivers' decisions; fit and val trips get the fastest routes'.
+    np.testing.assert_array_equal(td.node[td.role == "test"], drivers.node[test])
+    learn = np.isin(td.role, ("fit", "val"))
+    assert learn.any() and set(td.trip_id[learn]) <= set(drivers.trip_id[~test])
+    own = k.filled(EdgeMaps.load(run.etm).etm.astype(float))
+    g = k.graph
+    for trip in np.unique(td.trip_id[learn])[:20]:
+        sel = td.trip_id == trip
+        nodes, acts = td.node[sel], td.action[sel]
+        nxt = g.dst[g.actions[nodes, acts]]
+        assert (nxt[:-1] == nodes[1:]).all() and nxt[-1] == td.dest[sel][0]  # one chain
+        # No single edge swap makes it faster on the maps it was planned on: compare with
+        # the static fastest route on the departure slot's map (never faster than the TD one).
+        day, slot = td.day[sel][0], td.slot[sel][0]
+        t0 = k.slot_start[slot] + k.slot_s / 2
+        path = np.r_[nodes, nxt[-1]]
+        td_time = time_routes(g, own, [path], [day], [t0], slot_start=k.first_slot_s,
+                              slot_s=k.slot_s).eta[0]  # fmt: skip
+        static = CurrentDijkstra().plan(Queries(nodes[:1], nxt[-1:], np.array([day]),
+                                                np.array([slot]), np.array([t0])),
+                                        replace(k, current=own))[0]  # fmt: skip
+        st_time = time_routes(g, own, [static], [day], [t0], slot_start=k.first_slot_s,
+                              slot_s=k.slot_s).eta[0]  # fmt: skip
+        assert td_time <= st_time + 1e-6
+    with pytest.raises(CabbieError, match="--demos 'oracle'"):
+        EdgeSpec(demos="oracle")
+    assert EdgeSpec(demos="hindsight", forecast="ha").name == "ha-vin-td"

@@ -590,6 +590,13 @@ def train_cmd(
         ),
     ] = _VIN.score_routes,
     network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
+    demos: Annotated[
+        str,
+        typer.Option(
+            help="roads: imitate the drivers, or hindsight (each fit trip's fastest route on "
+            "the GPS edge maps of the slots it drove; name gets -td)."
+        ),
+    ] = "drivers",
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/; with
     --network roads the double-rewarded graph VIN on the road graph (its --forecast, 'none'
@@ -597,7 +604,7 @@ def train_cmd(
     from cabbie.vin.train import load_vin_metrics, train
 
     if _network(network) == "roads":
-        _train_roads(run, "vin", None if forecast == "none" else forecast, epochs, seed)
+        _train_roads(run, "vin", None if forecast == "none" else forecast, epochs, seed, demos)
         return
 
     spec = VINSpec(
@@ -637,12 +644,19 @@ def train_cmd(
     console.print(table)
 
 
-def _train_roads(run: Path, kind: str, forecast: str | None, epochs: int | None, seed: int) -> None:
+def _train_roads(
+    run: Path,
+    kind: str,
+    forecast: str | None,
+    epochs: int | None,
+    seed: int,
+    demos: str = "drivers",
+) -> None:
     from cabbie.vin.edgetrain import EdgeSpec, train_edges
 
-    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed)
+    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos)
     if epochs is not None:
-        spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, epochs=epochs)
+        spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos, epochs=epochs)
     with _bars() as tick:
         m = train_edges(run, spec, progress=tick)
     table = Table(title=f"{m['name']} on roads: the drivers' next edges")
@@ -882,6 +896,9 @@ def maxent_cmd(
         str | None,
         typer.Option(help="roads: an edge forecast whose time is a feature (RUN/roads/forecast)."),
     ] = None,
+    demos: Annotated[
+        str, typer.Option(help="roads: drivers or hindsight (as for `cabbie train`).")
+    ] = "drivers",
 ) -> None:
     """Fit the MaxEnt IRL baseline (Ziebart et al. 2008) to the drivers; write RUN/maxent/<name>/
     (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it); with --network roads
@@ -889,7 +906,7 @@ def maxent_cmd(
     from cabbie.maxent.train import train_maxent
 
     if _network(network) == "roads":
-        _train_roads(run, "maxent", forecast, epochs, seed)
+        _train_roads(run, "maxent", forecast, epochs, seed, demos)
         return
 
     spec = MaxEntSpec(epochs=epochs, seed=seed, split=split)
@@ -1138,10 +1155,13 @@ def serve(
             "beyond loopback refuses to start without one.",
         ),
     ] = None,
+    network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
     OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
-    With --live also POST /fixes and GET /live (fleet fixes in, live maps out)."""
+    With --live also POST /fixes and GET /live (fleet fixes in, live maps out). With
+    --network roads: POST /route answers road routes (OSRM /route/v1-like), GET /network
+    is the road network as GeoJSON, / its map page."""
     if not run.is_dir():
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
@@ -1152,6 +1172,22 @@ def serve(
     import socket
 
     import uvicorn
+
+    if _network(network) == "roads":
+        if live:
+            raise CabbieError("--live --network roads: live maps are kept for the grid only")
+        from cabbie.serve.app import listen
+        from cabbie.serve.roads import create_road_app, load_road_service
+
+        sock = listen(host, port)
+        with sock:
+            road = load_road_service(run)
+            url = f"http://{host}:{sock.getsockname()[1]}/"
+            n, default = len(road.routers), road.default
+            err.print(f"serving {run}'s roads at {url} ({n} routers, default {default})")
+            cfg = uvicorn.Config(create_road_app(road), log_level="warning")
+            uvicorn.Server(cfg).run(sockets=[sock])
+        return
 
     from cabbie.serve.app import create_app, listen
     from cabbie.serve.live import TOKEN_ENV, LiveService
