@@ -244,6 +244,28 @@ def forecast_maps(
     return np.maximum(np.asarray(pred), FORECAST_FLOOR_S)  # NaN (no forecast) stays NaN
 
 
+def run_forecasts(
+    run: Run, fit_days: np.ndarray, shape: tuple[int, ...], network: str
+) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Return RUN's forecasts on ``network`` a router may read (``forecast_maps``), by name,
+    and those it may not, with the reason; a forecast of other maps' shape (another run's) is
+    an error, never planned on."""
+    forecasts, refused = {}, {}
+    for path in sorted(run.forecast_root_of(network).glob("*/forecast.npz")):
+        name = path.parent.name
+        try:
+            pred = forecast_maps(run, name, fit_days, path=path if network == "roads" else None)
+        except RunError as exc:
+            refused[name] = str(exc)
+            continue
+        if pred.shape != shape:
+            why = ValueError(f"pred of shape {pred.shape}, the maps' is {shape}")
+            made_by = f"cabbie forecast --run {run.root} --model {name} --network {network}"
+            raise damaged(path, why, made_by)
+        forecasts[name] = pred
+    return forecasts, refused
+
+
 #: The columns of demos.parquet that passable cells and demonstrations are read from.
 DEMO_COLUMNS = ["trip_id", "day", "slot", "row", "col", "dest_row", "dest_col", "action"]
 
@@ -265,19 +287,10 @@ def build_known(
         raw = current_maps(run, maps, "last")
     else:
         raw = fit_vehicle_maps(run, trips["trip_id"].to_numpy()[roles.trip == "fit"], maps)
-    forecasts, refused = {}, {}
+    forecasts: dict[str, np.ndarray] = {}
+    refused: dict[str, str] = {}
     if split == "days":
-        for path in sorted(run.forecast_root.glob("*/forecast.npz")):
-            name = path.parent.name
-            try:
-                pred = forecast_maps(run, name, roles.fit_days)
-            except RunError as exc:
-                refused[name] = str(exc)
-                continue
-            if pred.shape != maps.ttm.shape:  # another run's forecast: never plan on it
-                why = ValueError(f"pred of shape {pred.shape}, the maps' is {maps.ttm.shape}")
-                raise damaged(path, why, f"cabbie forecast --run {run.root} --model {name}")
-            forecasts[name] = pred
+        forecasts, refused = run_forecasts(run, roles.fit_days, maps.ttm.shape, "grid")
     grid = maps.grid
     return Known(
         grid=grid,
@@ -349,18 +362,7 @@ def build_road_known(run: Run, split: str, maps: TrafficMaps) -> Known:
     roles = run_roles(run, maps, trips, split)
     raw = np.full(etm.etm.shape, np.nan)
     raw[:, 1:] = etm.etm[:, :-1]
-    forecasts, refused = {}, {}
-    for path in sorted(run.road_forecast_root.glob("*/forecast.npz")):
-        name = path.parent.name
-        try:
-            pred = forecast_maps(run, name, roles.fit_days, path=path)
-        except RunError as exc:
-            refused[name] = str(exc)
-            continue
-        if pred.shape != etm.etm.shape:
-            why = ValueError(f"pred of shape {pred.shape}, the edge maps' is {etm.etm.shape}")
-            raise damaged(path, why, f"cabbie forecast --run {run.root} --network roads")
-        forecasts[name] = pred
+    forecasts, refused = run_forecasts(run, roles.fit_days, etm.etm.shape, "roads")
     return Known(
         grid=maps.grid,
         graph=line_graph(net.u, net.v),
