@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from cabbie.simulate.sumo import tools
 from cabbie.simulate.sumo.fleet import anticipate, history
 from cabbie.simulate.sumo.roads import Network
 from cabbie.simulate.sumo.truth import DETOUR, move_times, read_edge_data
+from roadcity import tiny_sumo
 
 E, N, W, NE = 2, 0, 6, 1  # direction indices (N, NE, E, SE, S, SW, W, NW)
 M_PER_DEG = 6_371_000.0 * math.pi / 180.0
@@ -169,23 +171,9 @@ def test_a_missing_sumo_is_one_clear_line_not_a_traceback(
     assert not (tmp_path / "run").exists()
 
 
-def _tiny(**kw: object) -> object:
-    from cabbie.simulate.sumo.config import SumoConfig
-
-    settings: dict[str, object] = {
-        "days": 2,
-        "spider_arms": 6,
-        "spider_rings": 3,
-        "spider_spacing_m": 500.0,
-        "bbox": "116.36,39.895,116.40,39.925",
-        "grid_size": (8, 8),
-        "hours": (8.0, 9.0),
-        "warmup_s": 600.0,
-        "background_per_day": 1500,
-        "fares_per_day": 200,
-        "incidents_per_day": 1.0,
-    }
-    return SumoConfig(**{**settings, **kw})  # type: ignore[arg-type]
+def _tiny(**kw: object) -> Any:
+    """The road tests' tiny spider (``roadcity.tiny_sumo``) with 200 fares a day."""
+    return tiny_sumo(**{"fares_per_day": 200, **kw})
 
 
 def test_a_tiny_spider_end_to_end_into_the_normal_ingest(tmp_path: Path) -> None:

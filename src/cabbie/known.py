@@ -259,7 +259,8 @@ def run_forecasts(
             refused[name] = str(exc)
             continue
         if pred.shape != shape:
-            why = ValueError(f"pred of shape {pred.shape}, the maps' is {shape}")
+            maps = "edge maps" if network == "roads" else "maps"
+            why = ValueError(f"pred of shape {pred.shape}, the {maps}' is {shape}")
             made_by = f"cabbie forecast --run {run.root} --model {name} --network {network}"
             raise damaged(path, why, made_by)
         forecasts[name] = pred
