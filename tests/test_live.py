@@ -360,14 +360,23 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     url = f"http://127.0.0.1:{port}"
     proc = _serve(run, port)
     done: dict[str, Any] = {}
+    killed = threading.Event()
+    post = http_post(url + "/fixes")
+    calls = itertools.count()
+
+    def post_and_kill(body: bytes, headers: dict[str, str]) -> tuple[int, dict[str, Any]]:
+        # The 20th batch is posted with a kill a moment behind it, so the kill lands while
+        # that batch is sent, journalled or applied (a sleep in the test raced a fast replay).
+        if next(calls) == 20:
+            threading.Timer(0.005, lambda: (proc.send_signal(signal.SIGKILL), killed.set())).start()
+        return post(body, headers)
 
     def client() -> None:
-        done["out"] = replay(fixes, http_post(url + "/fixes"), day=day, speed=0, give_up_s=120)
+        done["out"] = replay(fixes, post_and_kill, day=day, speed=0, give_up_s=120)
 
     sender = threading.Thread(target=client)
     sender.start()
-    time.sleep(2.0)  # batches are flowing: the kill lands while one is journalled or applied
-    proc.send_signal(signal.SIGKILL)
+    assert killed.wait(timeout=120)
     proc.wait()
     proc = _serve(run, port)
     try:
