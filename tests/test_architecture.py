@@ -45,6 +45,10 @@ LAYERS: list[tuple[str, ...]] = [
 ]
 #: cli.py defers heavy imports; entry.py defers cli itself, to catch Ctrl-C while it loads.
 DEFERRED_OK = {"cabbie.cli", "cabbie.entry"}
+#: Single deferred imports elsewhere, each with its reason: the ingest loads numba (the text
+#: scanner's compiler) only for the formats that need it (tests/test_textscan.py checks that a
+#: Parquet ingest never loads it).
+DEFERRED_IMPORTS = {("cabbie.ingest.readers", "cabbie.ingest.textscan")}
 
 
 def _module_name(path: Path) -> str:
@@ -137,7 +141,7 @@ def test_no_imports_inside_functions() -> None:
         for name, tree in _modules().items()
         if name not in DEFERRED_OK
         for node, top in _imports(tree)
-        if not top
+        if not top and not any((name, t) in DEFERRED_IMPORTS for t in _targets(node, set()))
     ]
     assert not deferred, "imports inside functions: " + ", ".join(deferred)
 

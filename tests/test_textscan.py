@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import gzip
 import random
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +21,7 @@ from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.ingest.readers import CABSPOTTING_SQL, open_source
 from cabbie.ingest.textscan import scan_fixes
 from cabbie.run import Run
+from cabbie.simulate.sample import write_sample
 
 T0 = 1211907600  # Tuesday 2008-05-27 10:00 PDT
 
@@ -168,3 +171,24 @@ def test_the_by_vehicle_path_writes_what_the_duckdb_sort_writes(
     assert m["rows_in"] == m["rows_kept"] + m["rows_rejected"] and m["lines_skipped"] == 5
     with np.load(fast.ttm) as x, np.load(slow.ttm) as y:
         assert all(np.array_equal(x[k], y[k], equal_nan=x[k].dtype.kind == "f") for k in x.files)
+
+
+def test_a_parquet_ingest_never_loads_numba(tmp_path: Path) -> None:
+    """numba (the text scanner's compiler, 0.4 s of start-up) is loaded for the text formats
+    only: a Parquet ingest in a fresh process, as `cabbie ingest` runs it, never imports it."""
+    raw = tmp_path / "fixes.parquet"
+    write_sample(raw, 2_000, seed=1)
+    script = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from cabbie.ingest.config import IngestConfig\n"
+        "from cabbie.ingest.job import IngestRequest, run_ingest\n"
+        f"run_ingest(IngestRequest('parquet', Path({str(raw)!r}), Path({str(tmp_path / 'run')!r}),"
+        " cfg=IngestConfig(tz='Asia/Shanghai')))\n"
+        "print(sorted(m for m in ('numba', 'torch', 'sklearn') if m in sys.modules))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, check=True
+    ).stdout
+    assert out.strip().splitlines()[-1] == "[]"
+    assert Run(tmp_path / "run").ttm.exists()  # the ingest ran to its maps

@@ -23,7 +23,7 @@ import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import duckdb
 import numpy as np
@@ -42,7 +42,9 @@ from cabbie.ingest.byvehicle import (
 )
 from cabbie.ingest.formats import FORMATS
 from cabbie.ingest.schema import InputError
-from cabbie.ingest.textscan import Scanned, scan_fixes
+
+if TYPE_CHECKING:
+    from cabbie.ingest.textscan import Scanned
 
 PORTO_INTERVAL_S = 15
 _WS = "' ' || chr(9) || chr(13)"  # SQL for the characters trimmed from text fields
@@ -411,11 +413,16 @@ CABSPOTTING_SQL = """
                     AND lat IS NOT NULL AS ok FROM g)
 """
 
-_Scan = tuple[Scanned, list[str]]  # a file's scan, the text of the lines it left
+_Scan = tuple["Scanned", list[str]]  # a file's scan, the text of the lines it left
 
 
 def _scan_one(name: str, content: bytes) -> _Scan:
     """Decompress and scan one file (on a worker thread: zlib and the scanner release the GIL)."""
+    # Deferred (tests/test_architecture.py names this one exception): the scanner is compiled
+    # by numba, whose import (scipy and yaml with it) costs every ingest about 0.4 s at start,
+    # and only the Cabspotting text needs it.
+    from cabbie.ingest.textscan import scan_fixes
+
     text = expand(name, content)
     _refuse_binary(name, text)
     s = scan_fixes(text)
