@@ -178,10 +178,22 @@ def made_with(path: Path) -> str | None:
     return fp.decode() if fp is not None else None
 
 
+#: zlib's level for .npz artifacts: 1 deflates a run's maps 5x faster than numpy's default (6)
+#: for files 13% larger (a 14-day ttm.npz: 0.4 s against 2.0 s, 3.0 MB against 2.6 MB), and the
+#: maps' write is the ingest's serial tail.
+NPZ_LEVEL = 1
+
+
 def write_npz(path: Path, **arrays: Any) -> None:
-    """Write arrays to a compressed .npz atomically."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
+    """Write arrays to a compressed .npz atomically (what ``np.savez_compressed`` writes, at
+    ``NPZ_LEVEL``; ``np.load`` reads it; never pickled)."""
+    with (
+        atomic_path(path) as tmp,
+        zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL) as zf,
+    ):
+        for name, value in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
