@@ -33,21 +33,10 @@ from cabbie.roads.job import thin, trip_fixes
 from cabbie.roads.matching import MATCHED, MatchConfig, Matcher
 from cabbie.roads.network import read_network
 from cabbie.run import Run
-from cabbie.simulate.sumo.config import SumoConfig
+from cabbie.simulate.sumo.config import tiny_spider
 from cabbie.simulate.sumo.scenario import simulate_sumo
 
-SMOKE = {
-    "days": 1,
-    "spider_arms": 6,
-    "spider_rings": 3,
-    "spider_spacing_m": 500.0,
-    "bbox": "116.36,39.895,116.40,39.925",
-    "grid_size": (8, 8),
-    "hours": (8.0, 9.0),
-    "warmup_s": 600.0,
-    "background_per_day": 1500,
-    "fares_per_day": 100,
-}
+SMOKE = {"days": 1, "fares_per_day": 100}  # over config.TINY_SPIDER
 
 
 def _sample(ids: np.ndarray, n: int, truth: dict[int, list[str]]) -> np.ndarray:
@@ -106,7 +95,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.smoke:
         args.run = Path(tempfile.mkdtemp()) / "run"
-        simulate_sumo(SumoConfig(**SMOKE), args.run, say=lambda m: None)  # type: ignore[arg-type]
+        simulate_sumo(tiny_spider(**SMOKE), args.run, say=lambda m: None)
         args.trips = 30
     run = Run(args.run)
     net = read_network(run.road_nodes, run.road_edges)

@@ -179,31 +179,19 @@ def _bench(n: int, files: int, work: Path, *, cluster: bool) -> None:
 
 # --------------------------------------------------------------------------- map matching
 
-CITY = {
-    "days": 1,
-    "spider_arms": 6,
-    "spider_rings": 3,
-    "spider_spacing_m": 500.0,
-    "bbox": "116.36,39.895,116.40,39.925",
-    "grid_size": (8, 8),
-    "hours": (8.0, 9.0),
-    "warmup_s": 600.0,
-    "background_per_day": 1500,
-    "fares_per_day": 150,
-}
 MATCH_KEPT = ("roads", "points.parquet", "trips.parquet", "ttm.npz", "manifest.json")
 MATCH_TIMES = ("setup_s", "match_s", "fixes_per_s", "match_cpu_s", "fixes_per_cpu_s", "seconds")
 
 
 def _city(work: Path) -> Path:
     """Simulate the SUMO city once (kept in ``work``); return its run."""
-    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.config import tiny_spider
     from cabbie.simulate.sumo.scenario import simulate_sumo
 
     run = work / "city"
     if not (run / "roads" / "edges.parquet").exists():
         shutil.rmtree(run, ignore_errors=True)
-        simulate_sumo(SumoConfig(**CITY), run, say=lambda m: None)  # type: ignore[arg-type]
+        simulate_sumo(tiny_spider(), run, say=lambda m: None)
     return run
 
 

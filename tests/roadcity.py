@@ -31,24 +31,12 @@ def osm_grid(path: Path, n: int = 4, extra: str = "") -> None:
 
 
 def tiny_sumo(**kw: object) -> Any:
-    """Return the settings of a tiny SUMO spider (6 arms, 3 rings, one morning hour a day),
-    ``kw`` overriding; sumo is an extra, so its config is imported only when asked for."""
-    from cabbie.simulate.sumo.config import SumoConfig
+    """Return the settings of the tiny SUMO spider (``config.TINY_SPIDER``) the road tests
+    share: 2 days, an incident a day, ``kw`` overriding; sumo is an extra, so its config is
+    imported only when asked for."""
+    from cabbie.simulate.sumo.config import tiny_spider
 
-    settings: dict[str, object] = {
-        "days": 2,
-        "spider_arms": 6,
-        "spider_rings": 3,
-        "spider_spacing_m": 500.0,
-        "bbox": "116.36,39.895,116.40,39.925",
-        "grid_size": (8, 8),
-        "hours": (8.0, 9.0),
-        "warmup_s": 600.0,
-        "background_per_day": 1500,
-        "fares_per_day": 150,
-        "incidents_per_day": 1.0,
-    }
-    return SumoConfig(**{**settings, **kw})
+    return tiny_spider(**{"days": 2, "incidents_per_day": 1.0, **kw})
 
 
 def matched_city(run: Path, **kw: object) -> Path:

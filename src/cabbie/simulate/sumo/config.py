@@ -148,6 +148,27 @@ def shared_data() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[4].parent / "shared" / "data"
 
 
+#: A tiny spider (6 arms, 3 rings, one morning hour a day, 1,500 background vehicles and 150
+#: fares): seconds to simulate, for the tests and the benchmarks' smoke runs.
+TINY_SPIDER: dict[str, Any] = {
+    "days": 1,
+    "spider_arms": 6,
+    "spider_rings": 3,
+    "spider_spacing_m": 500.0,
+    "bbox": "116.36,39.895,116.40,39.925",
+    "grid_size": (8, 8),
+    "hours": (8.0, 9.0),
+    "warmup_s": 600.0,
+    "background_per_day": 1500,
+    "fares_per_day": 150,
+}
+
+
+def tiny_spider(**settings: Any) -> SumoConfig:
+    """Return the scenario of ``TINY_SPIDER`` with ``settings`` over it."""
+    return SumoConfig(**{**TINY_SPIDER, **settings})
+
+
 def city_config(city: str, *, net: str | None = None, **settings: Any) -> SumoConfig:
     """Return the scenario of the named ``city`` (``CITIES``) with ``settings`` over its own;
     ``net`` replaces the city's net (``sf``: the extract in :func:`shared_data`). CabbieError
