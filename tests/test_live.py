@@ -35,7 +35,7 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.live.fixes import FixBatch, from_arrow_ipc, from_json
 from cabbie.live.knowledge import FADE_S, LiveView, day_known, live_current
 from cabbie.live.replay import day_fixes, http_post, recorded_fixes, replay, take
-from cabbie.live.state import CONTEXT, LiveState
+from cabbie.live.state import CONTEXT, FIREWALL, LiveState
 from cabbie.routing.routers import Queries
 from cabbie.serve.app import create_app
 from cabbie.serve.live import LiveService
@@ -79,12 +79,12 @@ def test_every_fix_is_counted_once_by_its_reason() -> None:
         "unparseable": 2,
         "invalid_time": 1,
     }
-    # The trip ends (the taxi drives on empty): all but the last CONTEXT fixes settle.
+    # The trip ends (the taxi drives on empty): every fix before a run of slow ones settles.
     empty = _drive("a", T0 + 600, CONTEXT + 2, occupied=False)
     st.apply(_fixes(empty), T0 + 1000)
     settled = st.frontier[st.vid_of["a"]]
     assert settled >= T0 + 600  # the whole trip and the first empty fixes
-    resent = _drive("a", T0, 30)[20]  # settled, still held as context: a duplicate
+    resent = empty[-4]  # settled, one of the last CONTEXT held: a duplicate
     conflict = ("a", resent[1], 116.01, 39.01, True)  # the same time elsewhere
     older = ("a", T0 + 10, 116.01, 39.06, True)  # between settled fixes: out of order
     behind = ("b", T0 - 3 * 3600, 116.05, 39.05, True)  # far behind the stream: late
@@ -113,15 +113,23 @@ def test_a_fix_reaches_the_maps_in_its_own_batch() -> None:
     assert np.array_equal(a[1], b[1]) and np.allclose(a[0], b[0], equal_nan=True)
 
 
-def test_a_trip_settles_after_context_fixes_or_a_quiet_gap() -> None:
+def test_fixes_settle_behind_a_firewall_and_a_trip_counts_when_over() -> None:
     st = LiveState(GRID, CFG)
     st.apply(_fixes(_drive("a", T0, 10)), T0 + 300)
-    assert st.summary()["trips"] == 0 and st.summary()["provisional_moves"] > 0
-    empty = _drive("a", T0 + 200, CONTEXT, occupied=False)
+    s = st.summary()  # slow fixes: each one behind FIREWALL slow segments is final at once
+    assert s["pending"] == 0 and s["kept"] == 10 and s["moves"] > 0 and s["trips"] == 0
+    jump = ("a", T0 + 200, 116.09, 39.055, True)  # 7 km in 20 s: its fate waits on the next
+    st.apply(_fixes([jump]), T0 + 320)
+    assert st.summary()["pending"] == 1 and st.summary()["trips"] == 0
+    empty = _drive("a", T0 + 220, FIREWALL + 2, occupied=False)  # back on the road, empty
     st.apply(_fixes(empty), T0 + 600)
-    assert st.summary()["trips"] == 1 and st.summary()["provisional_moves"] == 0
+    s = st.summary()
+    assert s["trips"] == 1 and s["rejected_by_reason"] == {"speed_jump": 1}
+    assert s["provisional_moves"] == 0 and s["pending"] == 0
+    st.apply(_fixes([("a", T0 + 330, 116.09, 39.055, False)]), T0 + 620)  # a jump again
     st.apply(_fixes(_drive("b", T0 + 2000, 10)), T0 + 2300)  # "a" has been quiet > --gap
-    assert st.summary()["pending"] == 10  # only b's
+    assert st.summary()["pending"] == 0  # its last fix cleaned as a vehicle's last one
+    assert st.summary()["rejected_by_reason"] == {"speed_jump": 2}
 
 
 def test_live_values_blend_into_history_by_the_stated_rule() -> None:

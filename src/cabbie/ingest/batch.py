@@ -78,6 +78,9 @@ class BatchResult:
     #: fewer than ``min_cells`` cells are dropped (-1: in no trip): the live state needs to
     #: know a trip that is still too short to keep (:mod:`cabbie.live.state`).
     segment: IntArray | None = None
+    #: Every segment's cell visits (``trip`` the segment, ``fix`` the kept fix that made the
+    #: visit): the live state matches only an open trip's new tail (:mod:`cabbie.live.state`).
+    visits: Visits | None = None
 
     def from_trip(self, first_trip: int) -> BatchResult:
         """Return this result with its trip ids (numbered from 0 in the batch) from
@@ -130,7 +133,7 @@ class Fixes:
 class Matched:
     """A batch's trips on the grid: raw trip numbers (from segmentation) and kept trip ids."""
 
-    visits: Visits  # cell visits, numbered by raw trip number
+    visits: Visits  # cell visits, numbered by raw trip number (``fix``: the kept row)
     n_cells: IntArray  # visits per raw trip number
     good: BoolArray  # raw trip number kept (at least min_cells visits)
     new_id: IntArray  # trip id of each raw trip number (-1: dropped)
@@ -173,6 +176,7 @@ def process_vehicles(
         n_trips=int(m.good.sum()),
         stats=stats,
         segment=trip_no,
+        visits=m.visits,
     )
 
 
@@ -320,6 +324,7 @@ def match_trips(
     in_trip = np.flatnonzero(trip_no >= 0)
     y, x = grid.to_continuous(lon[in_trip], lat[in_trip])
     visits = cell_visits(trip_no[in_trip], t[in_trip], y, x)
+    visits.fix = in_trip[visits.fix]  # the kept fix's row, not its place among those in trips
     n_raw = int(trip_no.max()) + 1 if len(trip_no) else 0
     n_cells = visits_per_trip(visits, n_raw)
     good = n_cells >= min_cells

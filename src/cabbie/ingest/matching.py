@@ -24,12 +24,15 @@ FloatArray = npt.NDArray[np.float64]
 
 @dataclass
 class Visits:
-    """Ordered cell visits of each trip: visit v of trip ``trip[v]`` entered at ``t_enter[v]``."""
+    """Ordered cell visits of each trip: visit v of trip ``trip[v]`` entered at ``t_enter[v]``,
+    made by fix ``fix[v]`` (a trip's first fix, or the fix ending the segment that crossed into
+    the cell: a visit depends on that fix and the one before it only)."""
 
     trip: IntArray
     row: npt.NDArray[np.int32]
     col: npt.NDArray[np.int32]
     t_enter: FloatArray
+    fix: IntArray
 
     def __len__(self) -> int:
         return len(self.trip)
@@ -77,9 +80,11 @@ def cell_visits(trip: IntArray, t: FloatArray, y: FloatArray, x: FloatArray) -> 
     v_row = np.empty(total, dtype=np.int32)
     v_col = np.empty(total, dtype=np.int32)
     v_t = np.empty(total, dtype=np.float64)
+    v_fix = np.empty(total, dtype=np.int64)
 
     f = np.flatnonzero(first)
     v_trip[start[f]], v_row[start[f]], v_col[start[f]], v_t[start[f]] = trip[f], r[f], c[f], t[f]
+    v_fix[start[f]] = f
 
     seg = np.repeat(np.arange(n), steps)  # fix index that each crossing's segment ends at
     k = np.arange(len(seg)) - np.repeat(np.cumsum(steps) - steps, steps) + 1  # 1..steps
@@ -95,7 +100,8 @@ def cell_visits(trip: IntArray, t: FloatArray, y: FloatArray, x: FloatArray) -> 
     pos = start[seg] + first[seg] + k - 1
     v_trip[pos], v_row[pos], v_col[pos] = trip[seg], cr, cc
     v_t[pos] = t[i0] + frac * (t[i1] - t[i0])
-    return Visits(v_trip, v_row, v_col, v_t)
+    v_fix[pos] = seg
+    return Visits(v_trip, v_row, v_col, v_t, v_fix)
 
 
 def visits_per_trip(visits: Visits, n_trips: int) -> IntArray:

@@ -42,15 +42,17 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from cabbie.errors import CabbieError
 from cabbie.grid import Grid
 from cabbie.ingest import schema
-from cabbie.ingest.batch import process_vehicles, window_codes
+from cabbie.ingest.batch import batch_fixes, process_vehicles, window_codes
 from cabbie.ingest.byvehicle import FileRows, sql_reasons
+from cabbie.ingest.clean import fast_segments
 from cabbie.ingest.config import IngestConfig
+from cabbie.ingest.matching import Moves, Visits, moves_from_visits
 from cabbie.ingest.readers import Source
+from cabbie.ingest.tables import day_slot
 from cabbie.live.fixes import FixBatch
 from cabbie.maps import EPOCH_DAY
 from cabbie.timezone import utc_offsets
@@ -59,6 +61,11 @@ from cabbie.timezone import utc_offsets
 #: it is final: the ingest's cleaning of a fix reads a few neighbours (spikes in rounds, bursts
 #: of up to 3 garbage fixes), so 16 leave it the same as over the whole day.
 CONTEXT = 16
+#: Kept rows joined by this many slow segments in a row are a firewall: the cleaning never
+#: removes one of them, whatever comes before or after (a spike is reached and left too fast,
+#: a burst is at most 3 fixes), so every fix up to the last of them is final; a batch cleans a
+#: vehicle again only from the fix before it (:meth:`LiveState._anchors`).
+FIREWALL = 3
 #: The "last 5 minutes" map's window.
 WINDOW_S = 300.0
 #: A fix this far ahead of the time its batch was received is refused (``invalid_time``): a
@@ -109,6 +116,38 @@ class _Moves:
         return len(self.key)
 
 
+@dataclass
+class _Window:
+    """The touched vehicles' rows as cleaned, split and matched together (``w.`` below)."""
+
+    vid: npt.NDArray[np.int64]
+    t: npt.NDArray[np.float64]
+    code: npt.NDArray[np.int64]  # reject code, -1 kept
+    seg: npt.NDArray[np.int64]  # segment (trip before the min-cells rule), -1 none
+    group: npt.NDArray[np.int64]  # row -> vehicle group
+    start: npt.NDArray[np.int64]  # per group: first row, end
+    end: npt.NDArray[np.int64]
+    gv: npt.NDArray[np.int64]  # per group: vehicle
+    old: npt.NDArray[np.int64]  # per group: the anchor, the last settled row (start - 1: none)
+    stale: npt.NDArray[np.bool_]  # per group: quiet (or flushed): everything settles
+    slow: npt.NDArray[np.bool_]  # row i and i - 1: kept, one vehicle's, a slow segment
+    on: npt.NDArray[np.bool_]  # per group: its anchor is inside an open trip
+    kept: npt.NDArray[np.int64]  # the kept rows (res.points' rows)
+    visits: Visits  # every segment's visits, ``fix`` the kept fix that made each
+
+
+@dataclass
+class _Stitched:
+    """The visits of the segments still open to change (numbered as the window's)."""
+
+    visits: Visits  # ``fix``: the window row that made each
+    kind: npt.NDArray[np.int8]  # 0 a stand-in, 1 carried from before, 2 made in this window
+    live: npt.NDArray[np.bool_]  # per segment: still the live state's (begins after the anchor)
+    is_sa: npt.NDArray[np.bool_]  # per segment: the open trip through its vehicle's anchor
+    first_row: npt.NDArray[np.int64]  # per segment
+    last_row: npt.NDArray[np.int64]
+
+
 class LiveState:
     """Fixes applied batch by batch; maps per day and slot, counted like the batch ingest."""
 
@@ -135,6 +174,16 @@ class LiveState:
         # Per vehicle: the time of its last settled fix, of its newest pending one.
         self.frontier = np.zeros(0)
         self.last_t = np.zeros(0)
+        # Per vehicle, when its anchor is inside an open trip: the cell visit holding it.
+        self.ov_on = np.zeros(0, bool)
+        self.ov_row = np.zeros(0, np.int64)
+        self.ov_col = np.zeros(0, np.int64)
+        self.ov_t = np.zeros(0)
+        # Settled fixes no longer matched again, kept to tell a resent fix (``_remember``).
+        self.h_vid = np.zeros(0, np.int64)
+        self.h_t = np.zeros(0)
+        self.h_lon = np.zeros(0)
+        self.h_lat = np.zeros(0)
         self.provisional = _Moves.empty()  # the open trips' moves, and their vehicles
         self.provisional_vid = np.zeros(0, np.int64)
         self.sums: dict[int, npt.NDArray[np.int64]] = {}  # day number -> [size] ns
@@ -217,6 +266,10 @@ class LiveState:
             grow = len(self.names) - len(self.frontier)
             self.frontier = np.append(self.frontier, np.full(grow, -np.inf))
             self.last_t = np.append(self.last_t, np.full(grow, -np.inf))
+            self.ov_on = np.append(self.ov_on, np.zeros(grow, bool))
+            self.ov_row = np.append(self.ov_row, np.zeros(grow, np.int64))
+            self.ov_col = np.append(self.ov_col, np.zeros(grow, np.int64))
+            self.ov_t = np.append(self.ov_t, np.zeros(grow))
             self._dict = pa.array(self.names, pa.string())
         return vid
 
@@ -232,10 +285,13 @@ class LiveState:
         behind = alive[b.t[alive] <= self.frontier[vid[alive]]]
         for i in behind.tolist():  # rare: a resent or reordered fix
             v, ti = int(vid[i]), float(b.t[i])
-            mine = np.flatnonzero((self.p_vid == v) & (self.p_t == ti))
+            lon = np.concatenate([self.p_lon, self.h_lon])
+            lat = np.concatenate([self.p_lat, self.h_lat])
+            p_same = (self.p_vid == v) & (self.p_t == ti)
+            mine = np.flatnonzero(np.concatenate([p_same, (self.h_vid == v) & (self.h_t == ti)]))
             if not len(mine):
                 code[i] = _CODE[OUT_OF_ORDER]
-            elif ((self.p_lon[mine] == b.lon[i]) & (self.p_lat[mine] == b.lat[i])).any():
+            elif ((lon[mine] == b.lon[i]) & (lat[mine] == b.lat[i])).any():
                 code[i] = _CODE[schema.DUPLICATE]
             else:
                 code[i] = _CODE[schema.TIME_CONFLICT]
@@ -252,66 +308,238 @@ class LiveState:
 
     def flush(self) -> None:
         """Settle every pending fix and trip, as at the end of the input (the end of a day)."""
-        self._process(np.unique(self.p_vid[~self.p_counted]), flush=True)
+        self._process(self._waiting(), flush=True)
+
+    def _waiting(self) -> np.ndarray:
+        """Return the vehicles with fixes or a trip not yet settled."""
+        return np.union1d(self.p_vid[~self.p_counted], np.flatnonzero(self.ov_on))
 
     # --- cleaning, trips and moves of the touched vehicles -----------------------------------
 
     def _process(self, touched: np.ndarray, *, flush: bool = False) -> None:
         quiet = np.flatnonzero(self.last_t < self.watermark - self.cfg.gap_s)
         if len(quiet):  # vehicles gone quiet with fixes still pending: their trips are over
-            waiting = np.unique(self.p_vid[~self.p_counted])
-            touched = np.union1d(touched, np.intersect1d(quiet, waiting))
+            touched = np.union1d(touched, np.intersect1d(quiet, self._waiting()))
         if not len(touched):
             return
         rows = np.flatnonzero(np.isin(self.p_vid, touched))
         rows = rows[np.lexsort((self.p_seq[rows], self.p_t[rows], self.p_vid[rows]))]
+        w = self._window(rows, flush)
+        sv = self._stitched(w)
+        new = self._anchors(w, sv)
+        self._moves_and_trips(w, sv, new)
+        self._settle(w, sv, rows, new)
+
+    def _window(self, rows: np.ndarray, flush: bool) -> _Window:
+        """Clean, split and match the rows (each touched vehicle's) by the ingest's function."""
+        cand = self._candidates(rows)
+        res = process_vehicles(cand, _SOURCE, self.grid, self.cfg, _FILES, 0)
         vid, t = self.p_vid[rows], self.p_t[rows]
-        counted = self.p_counted[rows]
-        res = process_vehicles(self._candidates(rows), _SOURCE, self.grid, self.cfg, _FILES, 0)
-        code, seg, trip = self._classified(res, self.p_seq[rows])
+        code, seg = self._classified(res, self.p_seq[rows])
+        n = len(rows)
         start = np.flatnonzero(np.diff(vid, prepend=-1))  # each vehicle's first row
-        end = np.append(start[1:], len(vid))
+        end = np.append(start[1:], n)
         group = np.cumsum(np.diff(vid, prepend=-1) != 0) - 1  # row -> vehicle group
-        stale = flush | (t[end - 1] < self.watermark - self.cfg.gap_s)  # per group
+        counted = self.p_counted[rows]  # the settled rows: each vehicle's first ones
+        old = start - 1 + np.bincount(group, weights=counted, minlength=len(start)).astype(int)
+        stale = flush | (t[end - 1] < self.watermark - self.cfg.gap_s)
+        # Consecutive kept rows of a vehicle joined by a slow segment (``fast_segments``, the
+        # cleaning's own test, on the ingest's metres); only with an occupancy flag (a stay
+        # split is no rule of neighbours, so without one a trip settles when its vehicle is
+        # quiet).
+        kept = code < 0
+        slow = np.zeros(n, bool)
+        if n > 1 and cand.column("occupied").null_count < n:
+            f = batch_fixes(cand, _SOURCE, self.grid, self.cfg)
+            fast = fast_segments(f.vid, f.t, f.x, f.y, self.cfg.max_speed_kmh)
+            slow[1:] = (group[1:] == group[:-1]) & kept[1:] & kept[:-1] & ~fast
+        if res.visits is None:
+            raise AssertionError("process_vehicles returned no visits")
+        gv = vid[start]
+        return _Window(
+            vid=vid,
+            t=t,
+            code=code,
+            seg=seg,
+            group=group,
+            start=start,
+            end=end,
+            gv=gv,
+            old=old,
+            stale=stale,
+            slow=slow,
+            on=self.ov_on[gv] & (old >= start),
+            kept=np.flatnonzero(kept),
+            visits=res.visits,
+        )
 
-        # Segments (trips before the min-cells rule): first and last row, live (its first
-        # fix not yet counted), final.
-        in_seg = np.flatnonzero(seg >= 0)
-        ids, first = np.unique(seg[in_seg], return_index=True)
-        last = np.zeros(len(ids), np.int64)
-        np.maximum.at(last, np.searchsorted(ids, seg[in_seg]), in_seg)
-        first = in_seg[first]
-        g = group[first]
-        live = ~counted[first]
-        final = live & ((end[g] - last - 1 >= CONTEXT) | stale[g])
-        # Settle point per vehicle: its first open segment's first row, CONTEXT rows before
-        # its end.
-        settle = np.where(stale, end, np.maximum(start, end - CONTEXT))
-        open_trips = live & ~final
-        np.minimum.at(settle, g[open_trips], first[open_trips])
+    def _stitched(self, w: _Window) -> _Stitched:
+        """The visits of the trips that are still open to change: those that begin after their
+        vehicle's anchor, and the open trip through the anchor, whose visits up to it were
+        matched before: the visit holding the anchor (the only one a later fix can extend) is
+        carried in, followed by the window's visits made after the anchor."""
+        v, n = w.visits, len(w.vid)
+        vrow = w.kept[v.fix]  # the window row that made each visit
+        nseg = int(w.seg.max()) + 1 if len(w.seg) and w.seg.max() >= 0 else 0
+        in_seg = np.flatnonzero(w.seg >= 0)
+        first_row = np.full(nseg, n - 1, np.int64)
+        np.minimum.at(first_row, w.seg[in_seg], in_seg)
+        last_row = np.full(nseg, -1, np.int64)
+        np.maximum.at(last_row, w.seg[in_seg], in_seg)
+        g_on = np.flatnonzero(w.on)
+        sa = w.seg[w.old[g_on]]  # the segment through each anchor of an open trip
+        if (sa < 0).any():
+            raise AssertionError("an open trip's anchor is in no segment")
+        is_sa = np.zeros(nseg, bool)
+        is_sa[sa] = True
+        live = (first_row > w.old[w.group[first_row]]) | is_sa
+        take = live[v.trip] & (~is_sa[v.trip] | (vrow > w.old[w.group[vrow]]))
+        k, gv = len(g_on), w.gv[g_on]
+        # The carried visit goes in twice, the first copy standing in for the visit before it,
+        # so that ``moves_from_visits`` times the move out of the carried one from its own
+        # entry (the stand-in's move is dropped).
+        trip = np.concatenate([sa, sa, v.trip[take]])
+        made_by = np.concatenate([w.old[g_on], w.old[g_on], vrow[take]])
+        kind = np.concatenate(
+            [np.zeros(k, np.int8), np.ones(k, np.int8), np.full(int(take.sum()), 2, np.int8)]
+        )
+        order = np.lexsort((made_by, trip))  # stable: the stand-in, the carried visit, the new
+        row = np.concatenate([self.ov_row[gv], self.ov_row[gv], v.row[take]])
+        col = np.concatenate([self.ov_col[gv], self.ov_col[gv], v.col[take]])
+        t_enter = np.concatenate([self.ov_t[gv], self.ov_t[gv], v.t_enter[take]])
+        visits = Visits(
+            trip[order],
+            row[order].astype(np.int32),
+            col[order].astype(np.int32),
+            t_enter[order],
+            made_by[order],
+        )
+        return _Stitched(visits, kind[order], live, is_sa, first_row, last_row)
 
-        settled = (np.arange(len(vid)) < settle[group]) & ~counted
-        reasons = code[settled]
+    def _anchors(self, w: _Window, sv: _Stitched) -> np.ndarray:
+        """Return each vehicle's new anchor: the last row that no later fix can change (its
+        cleaning, its trip, the visits it made), the last row of a quiet vehicle; or the old
+        anchor (start - 1: none)."""
+        n = len(w.vid)
+        # Rows r - FIREWALL .. r, kept, with slow segments between them, are never removed by
+        # the spike rounds whatever follows or precedes them: every row up to r is final.
+        fw = w.slow.copy()
+        for k in range(1, FIREWALL):
+            fw[k:] &= w.slow[:-k]
+            fw[:k] = False
+        # An anchor inside a new trip needs its min-cells rule decided: min_cells visits made.
+        ok = fw & (np.arange(n) > w.old[w.group])
+        segs = np.maximum(w.seg, 0)
+        if len(sv.live):
+            new_trip = (w.seg >= 0) & sv.live[segs] & ~sv.is_sa[segs]
+            made = np.bincount(sv.visits.fix[sv.kind == 2], minlength=n)  # visits per row
+            cum = np.cumsum(made)
+            first = sv.first_row[segs]
+            upto = cum - cum[first] + made[first]  # the row's trip's visits up to it
+            ok &= ~new_trip | (upto >= self.cfg.min_cells)
+        new = w.old.copy()
+        at = np.flatnonzero(ok)
+        np.maximum.at(new, w.group[at], at)
+        new[w.stale] = w.end[w.stale] - 1
+        return new
+
+    def _moves_and_trips(self, w: _Window, sv: _Stitched, new: np.ndarray) -> None:
+        """Commit the moves no later fix can change, the open trips' others provisionally."""
+        vs = sv.visits
+        mv = moves_from_visits(vs)
+        src = np.flatnonzero(vs.trip[1:] == vs.trip[:-1])  # each move's visit (as made there)
+        real = sv.kind[src] != 0  # not the stand-in's
+        g = w.group[sv.first_row[mv.trip]]
+        final = w.stale[g] | (vs.fix[src + 1] <= new[g])  # its next visit made by then
+        own = sv.kind == 2
+        total = np.bincount(vs.trip[own], minlength=len(sv.live))
+        upto = np.bincount(
+            vs.trip[own & (vs.fix <= new[w.group[sv.first_row[vs.trip]]])], minlength=len(sv.live)
+        )
+        total[sv.is_sa] = upto[sv.is_sa] = self.cfg.min_cells  # kept: decided before
+        commit = real & final & (upto[mv.trip] >= self.cfg.min_cells)
+        pending = real & ~final & (total[mv.trip] >= self.cfg.min_cells)
+        # A trip is over once a kept fix after its last one is final (or its vehicle quiet).
+        last_kept = np.full(len(w.start), -1, np.int64)
+        at = w.kept[w.kept <= new[w.group[w.kept]]]
+        np.maximum.at(last_kept, w.group[at], at)
+        sg = w.group[sv.first_row]
+        over = sv.live & (w.stale[sg] | (sv.last_row < last_kept[sg]))
+        self.tally["trips"] += int((over & (total >= self.cfg.min_cells)).sum())
+        timed = ~np.isnan(mv.traverse_s)  # a trip's first move is not in the maps
+        commit &= timed
+        pending &= timed
+        vid = w.vid[sv.first_row[mv.trip]]
+        self._update_maps(
+            np.unique(w.vid),
+            self._map_moves(mv, commit),
+            self._map_moves(mv, pending),
+            vid[pending],
+        )
+
+    def _map_moves(self, mv: Moves, sel: np.ndarray) -> _Moves:
+        """The moves ``sel`` as map keys (their day and slot by the ingest's ``day_slot``)."""
+        t_enter, tr = mv.t_enter[sel], mv.traverse_s[sel]
+        day, slot = day_slot(t_enter, self.cfg)
+        r, c = self.grid.rows, self.grid.cols
+        slot_no = slot.to_numpy(zero_copy_only=False).astype(np.int64)
+        key = ((slot_no * 8 + mv.direction[sel].astype(np.int64)) * r + mv.row[sel]) * c
+        key += mv.col[sel]
+        day_no = day.cast(pa.int32()).to_numpy(zero_copy_only=False).astype(np.int64)
+        return _Moves(day_no, key, np.rint(tr * _NS).astype(np.int64), t_enter + tr)
+
+    def _settle(self, w: _Window, sv: _Stitched, rows: np.ndarray, new: np.ndarray) -> None:
+        """Count the rows up to each new anchor, carry its visit, keep what the next needs."""
+        n = len(w.vid)
+        at = np.arange(n)
+        settled = (at <= new[w.group]) & (at > w.old[w.group])
+        reasons = w.code[settled]
         self.tally["kept"] += int((reasons < 0).sum())
         self.tally.update(REASONS[c] for c in reasons[reasons >= 0].tolist())
-        moves, move_trip = self._moves(res)
-        kept_seg = np.zeros(res.n_trips, np.int64)  # kept trip id -> its segment
-        kept_seg[trip[trip >= 0]] = seg[trip >= 0]
-        owner = np.searchsorted(ids, kept_seg[move_trip])
-        self.tally["trips"] += int(final[np.searchsorted(ids, kept_seg)].sum())
-        commit = moves.take(final[owner])
-        pending = moves.take(open_trips[owner])
-        pending_vid = vid[first[owner]][open_trips[owner]]
-        self._update_maps(np.unique(vid), commit, pending, pending_vid)
-
-        # Keep CONTEXT settled rows before each vehicle's settle point; drop the rest.
-        has = settle > start
-        np.maximum.at(self.frontier, vid[start[has]], t[settle[has] - 1])
-        keep_from = np.maximum(start, settle - CONTEXT)
-        drop = np.zeros(len(self.p_vid), bool)
-        drop[rows[np.arange(len(vid)) < keep_from[group]]] = True
+        moved = new > w.old
+        np.maximum.at(self.frontier, w.gv[moved], w.t[new[moved]])
+        self.ov_on[w.gv[moved | w.stale]] = False
+        # The visit holding a new anchor inside an open trip: the last one made by then.
+        ga = np.flatnonzero(moved & ~w.stale)
+        seg = w.seg[new[ga]]
+        ga, seg = ga[seg >= 0], seg[seg >= 0]
+        if len(seg):
+            ga, seg = ga[sv.live[seg]], seg[sv.live[seg]]
+            vs = sv.visits
+            by_then = (sv.kind > 0) & (vs.fix <= new[w.group[sv.first_row[vs.trip]]])
+            last = np.full(len(sv.live), -1, np.int64)
+            np.maximum.at(last, vs.trip[by_then], np.flatnonzero(by_then))
+            j = last[seg]
+            if (j < 0).any():
+                raise AssertionError("an anchor in a trip without a visit")
+            v = w.gv[ga]
+            self.ov_on[v] = True
+            self.ov_row[v], self.ov_col[v], self.ov_t[v] = vs.row[j], vs.col[j], vs.t_enter[j]
+        # Keep the anchor and the row before it (a quiet vehicle: CONTEXT rows), and the rest.
+        keep_from = np.where(moved & ~w.stale, new - 1, w.start)
+        keep_from = np.where(w.stale, np.maximum(w.start, w.end - CONTEXT), keep_from)
         self.p_counted[rows[settled]] = True
-        self._drop(drop)
+        drop = rows[at < keep_from[w.group]]
+        self._remember(drop)
+        mask = np.zeros(len(self.p_vid), bool)
+        mask[drop] = True
+        self._drop(mask)
+
+    def _remember(self, rows: np.ndarray) -> None:
+        """Keep settled fixes no longer needed for matching, to tell a resent one (the last
+        ``CONTEXT`` of each vehicle, trimmed when they grow past twice that)."""
+        for name in ("vid", "t", "lon", "lat"):
+            h = getattr(self, "h_" + name)
+            setattr(self, "h_" + name, np.concatenate([h, getattr(self, "p_" + name)[rows]]))
+        if len(self.h_vid) > 2 * CONTEXT * max(len(self.names), 1):
+            order = np.lexsort((self.h_t, self.h_vid))
+            vid = self.h_vid[order]
+            ends = np.flatnonzero(np.append(vid[1:] != vid[:-1], True))  # each one's newest
+            at = np.arange(len(vid))
+            newest = ends[np.searchsorted(ends, at)] - at < CONTEXT
+            for name in ("vid", "t", "lon", "lat"):
+                h = getattr(self, "h_" + name)
+                setattr(self, "h_" + name, h[order][newest])
 
     def _candidates(self, rows: np.ndarray) -> pa.Table:
         """The rows as the ingest's candidates (``sql.candidates``' columns)."""
@@ -333,37 +561,15 @@ class LiveState:
         )
 
     @staticmethod
-    def _classified(res: Any, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per candidate row: its reject code (-1 kept), segment and kept trip (-1: none)."""
+    def _classified(res: Any, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per candidate row: its reject code (-1 kept) and segment (-1: in none)."""
         rej = res.rejects
         is_rej = np.isin(seq, rej.column("line").to_numpy())
         code = np.full(len(seq), -1, np.int64)
         code[is_rej] = rej.column("reason").combine_chunks().indices.to_numpy()
-        trip = np.full(len(seq), -1, np.int64)
-        trip[~is_rej] = pc.fill_null(res.points.column("trip_id"), -1).to_numpy()
         seg = np.full(len(seq), -1, np.int64)
         seg[~is_rej] = res.segment
-        return code, seg, trip
-
-    def _moves(self, res: Any) -> tuple[_Moves, np.ndarray]:
-        """The batch's moves with a traverse time as map keys, and the trip of each."""
-        mv = res.moves
-        tr = pc.fill_null(mv.column("traverse_s").cast(pa.float64()), np.nan).to_numpy()
-        ok = ~np.isnan(tr)
-        cols = {
-            c: mv.column(c).to_numpy(zero_copy_only=False)[ok]
-            for c in ("trip_id", "slot", "direction", "row", "col")
-        }
-        day = mv.column("day").cast(pa.int32()).to_numpy(zero_copy_only=False)[ok]
-        t_enter = mv.column("t_enter").cast(pa.int64()).to_numpy(zero_copy_only=False)[ok] / 1e3
-        r, c = self.grid.rows, self.grid.cols
-        key = (
-            (cols["slot"].astype(np.int64) * 8 + cols["direction"].astype(np.int64)) * r
-            + cols["row"].astype(np.int64)
-        ) * c + cols["col"].astype(np.int64)
-        tr = tr[ok]
-        m = _Moves(day.astype(np.int64), key, np.rint(tr * _NS).astype(np.int64), t_enter + tr)
-        return m, cols["trip_id"].astype(np.int64)
+        return code, seg
 
     def _update_maps(
         self, vehicles: np.ndarray, commit: _Moves, pending: _Moves, pending_vid: np.ndarray
