@@ -93,34 +93,40 @@ def ingest(fixes: FixBatch, grid: object, cfg: IngestConfig, windows: list[float
     # The baseline: the whole day as one batch, the batch ingest's functions called once.
     st = LiveState(grid, cfg)  # type: ignore[arg-type]
     st.apply(take(fixes, np.arange(min(1000, len(fixes)))), float(fixes.t.max()))  # warm-up
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     one = LiveState(grid, cfg)  # type: ignore[arg-type]
     one.apply(fixes, float(fixes.t.max()))
     one.flush()
-    batch_s = time.perf_counter() - t
-    base = len(fixes) / batch_s
-    print(f"baseline: the whole day in one batch (process_vehicles once): {base:,.0f} fixes/s")
+    base = len(fixes) / (time.perf_counter() - t)
+    base_cpu = len(fixes) / (time.process_time() - c)
+    print(
+        f"baseline: the whole day in one batch (the ingest's functions once): {base:,.0f} "
+        f"fixes/s ({base_cpu:,.0f} per CPU second)"
+    )
     for w in windows:
         st = LiveState(grid, cfg)  # type: ignore[arg-type]
         lat, weights = [], []
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for a, z in cuts(fixes.t, w):
             s = time.perf_counter()
             st.apply(take(fixes, np.arange(a, z)), float(fixes.t[z - 1]))
             lat.append(time.perf_counter() - s)
             weights.append(z - a)
         st.flush()
-        wall = time.perf_counter() - t
-        rate = len(fixes) / wall
+        rate = len(fixes) / (time.perf_counter() - t)
+        cpu = len(fixes) / (time.process_time() - c)
         per_fix = np.repeat(lat, weights)
         p50, p99 = np.percentile(per_fix, [50, 99])
         print(
             f"ingest, batches of {w:g} s of fleet time ({len(lat)} batches, "
-            f"{len(fixes) / len(lat):,.0f} fixes each): {rate:,.0f} fixes/s; fix-to-map "
-            f"latency p50 {p50 * 1e3:.0f} ms, p99 {p99 * 1e3:.0f} ms "
+            f"{len(fixes) / len(lat):,.0f} fixes each): {rate:,.0f} fixes/s ({cpu:,.0f} per "
+            f"CPU second); fix-to-map latency p50 {p50 * 1e3:.0f} ms, p99 {p99 * 1e3:.0f} ms "
             f"(goal >= {GOAL_FIXES_S:,} fixes/s, p99 < {GOAL_MAP_P99_S:g} s)"
         )
-        print(f"ratio live ({w:g} s batches) / one batch fixes/s: {rate / base:.2f}x")
+        print(
+            f"ratio live ({w:g} s batches) / one batch: {rate / base:.2f}x wall, "
+            f"{cpu / base_cpu:.2f}x CPU"
+        )
 
 
 # --- the server and a small keep-alive client -------------------------------------------------

@@ -74,13 +74,6 @@ class BatchResult:
     moves: pa.Table
     n_trips: int
     stats: Counter[str]
-    #: Per kept fix (the rows of ``points``) its segment, the trip number before trips of
-    #: fewer than ``min_cells`` cells are dropped (-1: in no trip): the live state needs to
-    #: know a trip that is still too short to keep (:mod:`cabbie.live.state`).
-    segment: IntArray | None = None
-    #: Every segment's cell visits (``trip`` the segment, ``fix`` the kept fix that made the
-    #: visit): the live state matches only an open trip's new tail (:mod:`cabbie.live.state`).
-    visits: Visits | None = None
 
     def from_trip(self, first_trip: int) -> BatchResult:
         """Return this result with its trip ids (numbered from 0 in the batch) from
@@ -140,6 +133,37 @@ class Matched:
     trip_id: IntArray  # trip id of each kept fix (-1: in no kept trip)
 
 
+@dataclass
+class Cleaned:
+    """One batch of whole vehicles cleaned, split into trips and matched, before its tables."""
+
+    fixes: Fixes
+    code: npt.NDArray[np.int8]  # per row: reject code (an index into schema.REASONS), -1 kept
+    keep: IntArray  # the kept rows
+    fast: BoolArray  # per kept row but the first: reached too fast from the kept row before
+    occupied: BoolArray | None  # per kept row
+    #: Per kept row its segment, the trip number before trips of fewer than ``min_cells`` cells
+    #: are dropped (-1: in no trip): the live state needs a trip still too short to keep.
+    segment: IntArray
+    matched: Matched
+
+
+def clean_split_match(
+    cand: pa.Table, src: Source, grid: Grid, cfg: IngestConfig, first_trip: int
+) -> Cleaned:
+    """Clean, segment and match one batch of whole vehicles sorted by (vehicle, time): the
+    arrays of :func:`process_vehicles` (the live state reads them without the tables)."""
+    f = batch_fixes(cand, src, grid, cfg)
+    code, keep, fast = reject_codes(f, cfg)
+    occupied, trip_key = source_trips(cand, keep)
+    kt = f.t[keep]
+    trip_no = segment_trips(
+        f.vid[keep], kt, f.x[keep], f.y[keep], cfg, occupied=occupied, trip_key=trip_key, fast=fast
+    )
+    m = match_trips(trip_no, kt, f.lon[keep], f.lat[keep], grid, cfg.min_cells, first_trip)
+    return Cleaned(f, code, keep, fast, occupied, trip_no, m)
+
+
 def process_vehicles(
     cand: pa.Table,
     src: Source,
@@ -154,14 +178,9 @@ def process_vehicles(
     Returns the kept points, the rows rejected here, the kept trips (ids from ``first_trip``)
     and their moves.
     """
-    f = batch_fixes(cand, src, grid, cfg)
-    code, keep, fast = reject_codes(f, cfg)
-    occupied, trip_key = source_trips(cand, keep)
+    c = clean_split_match(cand, src, grid, cfg, first_trip)
+    f, code, keep, occupied, m = c.fixes, c.code, c.keep, c.occupied, c.matched
     kt = f.t[keep]
-    trip_no = segment_trips(
-        f.vid[keep], kt, f.x[keep], f.y[keep], cfg, occupied=occupied, trip_key=trip_key, fast=fast
-    )
-    m = match_trips(trip_no, kt, f.lon[keep], f.lat[keep], grid, cfg.min_cells, first_trip)
     names = vehicle_names(cand.column("vehicle"), f.vid)
     kveh = pa.DictionaryArray.from_arrays(pa.array(f.vid[keep], pa.int32()), names)
     stats: Counter[str] = Counter(trips_too_short=int((~m.good).sum()))
@@ -175,8 +194,6 @@ def process_vehicles(
         moves=moves_table(moves_from_visits(m.visits), m.good, m.new_id, cfg),
         n_trips=int(m.good.sum()),
         stats=stats,
-        segment=trip_no,
-        visits=m.visits,
     )
 
 

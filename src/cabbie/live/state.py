@@ -46,9 +46,8 @@ import pyarrow as pa
 from cabbie.errors import CabbieError
 from cabbie.grid import Grid
 from cabbie.ingest import schema
-from cabbie.ingest.batch import batch_fixes, process_vehicles, window_codes
+from cabbie.ingest.batch import clean_split_match, window_codes
 from cabbie.ingest.byvehicle import FileRows, sql_reasons
-from cabbie.ingest.clean import fast_segments
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.matching import Moves, Visits, moves_from_visits
 from cabbie.ingest.readers import Source
@@ -76,8 +75,8 @@ LATE, OUT_OF_ORDER = "late", "out_of_order"
 REASONS = (*schema.REASONS, LATE, OUT_OF_ORDER)
 _CODE = {r: i for i, r in enumerate(REASONS)}
 _SOURCE = Source("live", ["live"])
-_FILES = pa.array(["live"], pa.string())
 _NS = 1e9
+_HELD = ("vid", "t", "lon", "lat")
 
 
 class LiveError(CabbieError):
@@ -180,10 +179,8 @@ class LiveState:
         self.ov_col = np.zeros(0, np.int64)
         self.ov_t = np.zeros(0)
         # Settled fixes no longer matched again, kept to tell a resent fix (``_remember``).
-        self.h_vid = np.zeros(0, np.int64)
-        self.h_t = np.zeros(0)
-        self.h_lon = np.zeros(0)
-        self.h_lat = np.zeros(0)
+        self.held: list[tuple[np.ndarray, ...]] = []
+        self.n_held = 0
         self.provisional = _Moves.empty()  # the open trips' moves, and their vehicles
         self.provisional_vid = np.zeros(0, np.int64)
         self.sums: dict[int, npt.NDArray[np.int64]] = {}  # day number -> [size] ns
@@ -253,15 +250,20 @@ class LiveState:
 
     def _vehicle_ids(self, vehicle: np.ndarray, alive: np.ndarray) -> npt.NDArray[np.int64]:
         vid = np.full(len(vehicle), -1, np.int64)
+        at = np.flatnonzero(alive)
+        if not len(at):
+            return vid
+        names, first, inverse = np.unique(vehicle[at], return_index=True, return_inverse=True)
         new = False
-        for i in np.flatnonzero(alive).tolist():
-            name = vehicle[i]
-            v = self.vid_of.get(name)
+        ids = np.empty(len(names), np.int64)
+        for k in np.argsort(first, kind="stable").tolist():  # new ones numbered as they come
+            v = self.vid_of.get(names[k])
             if v is None:
-                v = self.vid_of[name] = len(self.names)
-                self.names.append(name)
+                v = self.vid_of[names[k]] = len(self.names)
+                self.names.append(names[k])
                 new = True
-            vid[i] = v
+            ids[k] = v
+        vid[at] = ids[inverse.reshape(-1)]
         if new:
             grow = len(self.names) - len(self.frontier)
             self.frontier = np.append(self.frontier, np.full(grow, -np.inf))
@@ -283,12 +285,11 @@ class LiveState:
         code[alive[late]] = _CODE[LATE]
         alive = alive[~late]
         behind = alive[b.t[alive] <= self.frontier[vid[alive]]]
-        for i in behind.tolist():  # rare: a resent or reordered fix
+        if len(behind):  # rare: a resent or reordered fix
+            h_vid, h_t, lon, lat = self.history()
+        for i in behind.tolist():
             v, ti = int(vid[i]), float(b.t[i])
-            lon = np.concatenate([self.p_lon, self.h_lon])
-            lat = np.concatenate([self.p_lat, self.h_lat])
-            p_same = (self.p_vid == v) & (self.p_t == ti)
-            mine = np.flatnonzero(np.concatenate([p_same, (self.h_vid == v) & (self.h_t == ti)]))
+            mine = np.flatnonzero((h_vid == v) & (h_t == ti))
             if not len(mine):
                 code[i] = _CODE[OUT_OF_ORDER]
             elif ((lon[mine] == b.lon[i]) & (lat[mine] == b.lat[i])).any():
@@ -332,34 +333,30 @@ class LiveState:
 
     def _window(self, rows: np.ndarray, flush: bool) -> _Window:
         """Clean, split and match the rows (each touched vehicle's) by the ingest's function."""
-        cand = self._candidates(rows)
-        res = process_vehicles(cand, _SOURCE, self.grid, self.cfg, _FILES, 0)
+        c = clean_split_match(self._candidates(rows), _SOURCE, self.grid, self.cfg, 0)
         vid, t = self.p_vid[rows], self.p_t[rows]
-        code, seg = self._classified(res, self.p_seq[rows])
         n = len(rows)
+        seg = np.full(n, -1, np.int64)
+        seg[c.keep] = c.segment
         start = np.flatnonzero(np.diff(vid, prepend=-1))  # each vehicle's first row
         end = np.append(start[1:], n)
         group = np.cumsum(np.diff(vid, prepend=-1) != 0) - 1  # row -> vehicle group
         counted = self.p_counted[rows]  # the settled rows: each vehicle's first ones
         old = start - 1 + np.bincount(group, weights=counted, minlength=len(start)).astype(int)
         stale = flush | (t[end - 1] < self.watermark - self.cfg.gap_s)
-        # Consecutive kept rows of a vehicle joined by a slow segment (``fast_segments``, the
-        # cleaning's own test, on the ingest's metres); only with an occupancy flag (a stay
-        # split is no rule of neighbours, so without one a trip settles when its vehicle is
-        # quiet).
-        kept = code < 0
+        # Consecutive kept rows of a vehicle joined by a slow segment (the cleaning's own
+        # test); only with an occupancy flag (a stay split is no rule of neighbours: without
+        # one a trip settles when its vehicle is quiet).
         slow = np.zeros(n, bool)
-        if n > 1 and cand.column("occupied").null_count < n:
-            f = batch_fixes(cand, _SOURCE, self.grid, self.cfg)
-            fast = fast_segments(f.vid, f.t, f.x, f.y, self.cfg.max_speed_kmh)
-            slow[1:] = (group[1:] == group[:-1]) & kept[1:] & kept[:-1] & ~fast
-        if res.visits is None:
-            raise AssertionError("process_vehicles returned no visits")
+        if c.occupied is not None and len(c.keep) > 1:
+            a, b = c.keep[:-1], c.keep[1:]
+            ok = (b == a + 1) & (group[b] == group[a]) & ~c.fast
+            slow[b[ok]] = True
         gv = vid[start]
         return _Window(
             vid=vid,
             t=t,
-            code=code,
+            code=c.code.astype(np.int64),
             seg=seg,
             group=group,
             start=start,
@@ -369,8 +366,8 @@ class LiveState:
             stale=stale,
             slow=slow,
             on=self.ov_on[gv] & (old >= start),
-            kept=np.flatnonzero(kept),
-            visits=res.visits,
+            kept=c.keep,
+            visits=c.matched.visits,
         )
 
     def _stitched(self, w: _Window) -> _Stitched:
@@ -470,10 +467,12 @@ class LiveState:
         commit &= timed
         pending &= timed
         vid = w.vid[sv.first_row[mv.trip]]
+        both = self._map_moves(mv, commit | pending)
+        is_commit = commit[commit | pending]
         self._update_maps(
             np.unique(w.vid),
-            self._map_moves(mv, commit),
-            self._map_moves(mv, pending),
+            both.take(is_commit),
+            both.take(~is_commit),
             vid[pending],
         )
 
@@ -526,20 +525,25 @@ class LiveState:
         self._drop(mask)
 
     def _remember(self, rows: np.ndarray) -> None:
-        """Keep settled fixes no longer needed for matching, to tell a resent one (the last
-        ``CONTEXT`` of each vehicle, trimmed when they grow past twice that)."""
-        for name in ("vid", "t", "lon", "lat"):
-            h = getattr(self, "h_" + name)
-            setattr(self, "h_" + name, np.concatenate([h, getattr(self, "p_" + name)[rows]]))
-        if len(self.h_vid) > 2 * CONTEXT * max(len(self.names), 1):
-            order = np.lexsort((self.h_t, self.h_vid))
-            vid = self.h_vid[order]
+        """Keep settled fixes no longer needed for matching, to tell a resent one (at least the
+        last ``CONTEXT`` of each vehicle; trimmed to those when they grow past twice that)."""
+        if len(rows):
+            self.held.append(tuple(getattr(self, "p_" + c)[rows] for c in _HELD))
+            self.n_held += len(rows)
+        if self.n_held > 2 * CONTEXT * max(len(self.names), 1):
+            vid, t, lon, lat = self.history()
+            order = np.lexsort((t, vid))
+            vid = vid[order]
             ends = np.flatnonzero(np.append(vid[1:] != vid[:-1], True))  # each one's newest
             at = np.arange(len(vid))
-            newest = ends[np.searchsorted(ends, at)] - at < CONTEXT
-            for name in ("vid", "t", "lon", "lat"):
-                h = getattr(self, "h_" + name)
-                setattr(self, "h_" + name, h[order][newest])
+            newest = order[ends[np.searchsorted(ends, at)] - at < CONTEXT]
+            self.held = [(vid[newest], t[newest], lon[newest], lat[newest])]
+            self.n_held = len(newest)
+
+    def history(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Return the settled fixes held (vehicle, time, lon, lat) and the pending ones."""
+        parts = [tuple(getattr(self, "p_" + c) for c in _HELD), *self.held]
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))  # type: ignore[return-value]
 
     def _candidates(self, rows: np.ndarray) -> pa.Table:
         """The rows as the ingest's candidates (``sql.candidates``' columns)."""
@@ -559,17 +563,6 @@ class LiveState:
                 "trip_key": pa.nulls(n, pa.string()),
             }
         )
-
-    @staticmethod
-    def _classified(res: Any, seq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per candidate row: its reject code (-1 kept) and segment (-1: in none)."""
-        rej = res.rejects
-        is_rej = np.isin(seq, rej.column("line").to_numpy())
-        code = np.full(len(seq), -1, np.int64)
-        code[is_rej] = rej.column("reason").combine_chunks().indices.to_numpy()
-        seg = np.full(len(seq), -1, np.int64)
-        seg[~is_rej] = res.segment
-        return code, seg
 
     def _update_maps(
         self, vehicles: np.ndarray, commit: _Moves, pending: _Moves, pending_vid: np.ndarray
