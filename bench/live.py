@@ -27,10 +27,6 @@ import asyncio
 import json
 import os
 import shutil
-import signal
-import socket
-import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -57,6 +53,7 @@ from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.timezone import utc_offsets
 from cabbie.vin.train import train
+from client import free_port, load, start_server, stop_server
 
 GOAL_FIXES_S = 50_000
 GOAL_MAP_P99_S = 1.0
@@ -129,73 +126,11 @@ def ingest(fixes: FixBatch, grid: object, cfg: IngestConfig, windows: list[float
         )
 
 
-# --- the server and a small keep-alive client -------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start(run: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
-    cmd = [sys.executable, "-c", "from cabbie.entry import main; main()", "serve", "--live"]
-    cmd += ["--run", str(run), "--port", str(port), "--threads", "1"]
-    with log.open("wb") as f:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"cabbie serve exited {proc.returncode}:\n{log.read_text()}")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
-                return proc
-        except OSError:
-            time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("cabbie serve did not answer within 600 s")
-
-
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024
     return float("nan")
-
-
-async def _post(r: asyncio.StreamReader, w: asyncio.StreamWriter, body: bytes) -> int:
-    w.write(
-        b"POST /route HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\n"
-        b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body
-    )
-    await w.drain()
-    head = await r.readuntil(b"\r\n\r\n")
-    n = next(
-        int(x.split(b":", 1)[1])
-        for x in head.split(b"\r\n")
-        if x.lower().startswith(b"content-length:")
-    )
-    await r.readexactly(n)
-    return int(head.split(b" ", 2)[1])
-
-
-async def _routes(port: int, bodies: list[bytes], conc: int) -> tuple[list[float], int]:
-    lat: list[float] = []
-    errors = 0
-    todo = iter(bodies)
-
-    async def worker() -> None:
-        nonlocal errors
-        r, w = await asyncio.open_connection("127.0.0.1", port, limit=2**24)
-        for body in todo:
-            t = time.perf_counter()
-            status = await _post(r, w, body)
-            lat.append(time.perf_counter() - t)
-            errors += status != 200
-        w.close()
-
-    await asyncio.gather(*(worker() for _ in range(conc)))
-    return lat, errors
 
 
 def route_bodies(run: Run, n: int, rng: np.random.Generator) -> list[bytes]:
@@ -241,7 +176,7 @@ def feed(port: int, fixes: FixBatch, rate: float, marks: dict[str, float], pid: 
 def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
     shutil.rmtree(run / "live", ignore_errors=True)
     port = free_port()
-    proc = start(run, port, run.parent / "live-bench-server.log")
+    proc = start_server(run, port, run.parent / "live-bench-server.log", "--live")
     try:
         # The live day must exist for "now": a first batch, then the unloaded baseline.
         first = max(1, int(args.rate / 10))
@@ -250,8 +185,8 @@ def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
         lead = take(fixes, np.arange(min(first * 10, len(fixes))))
         feed(port, lead, args.rate, {}, proc.pid)
         rest = take(fixes, np.arange(len(lead), len(fixes)))
-        asyncio.run(_routes(port, bodies[:50], args.concurrency))  # warm-up
-        lat0, err0 = asyncio.run(_routes(port, bodies, args.concurrency))
+        asyncio.run(load(port, b"/route", bodies[:50], args.concurrency))  # warm-up
+        lat0, err0, _ = asyncio.run(load(port, b"/route", bodies, args.concurrency))
         p50a, p99a = np.percentile(np.array(lat0) * 1e3, [50, 99])
         print(
             f"routes now, no fixes coming, concurrency {args.concurrency}: p50 {p50a:.1f} ms, "
@@ -262,7 +197,7 @@ def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
         lat: list[float] = []
         errors = 0
         while feeder.is_alive():
-            part, e = asyncio.run(_routes(port, bodies, args.concurrency))
+            part, e, _ = asyncio.run(load(port, b"/route", bodies, args.concurrency))
             lat += part
             errors += e
         feeder.join()
@@ -283,11 +218,7 @@ def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
             f"{live['kept']:,} kept, {live['pending']:,} pending)"
         )
     finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
 
 
 def main() -> None:

@@ -39,13 +39,8 @@ import asyncio
 import json
 import os
 import resource
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import time
-import urllib.request
 from dataclasses import dataclass
 from datetime import date
 from pathlib import Path
@@ -61,6 +56,7 @@ from cabbie.serve.service import Service, load_service
 from cabbie.simulate.city import CityConfig
 from cabbie.simulate.scenario import simulate_city
 from cabbie.vin.train import train
+from client import free_port, get, load, post, start_server, stats, stop_server
 
 #: The fewest days the day split accepts: m history days + 1 fit, 2 validation and 3 test days.
 CITY_DAYS = HISTORY_DAYS + 6
@@ -120,82 +116,6 @@ def requests(s: Service, n: int, rng: np.random.Generator) -> list[dict[str, obj
     return out
 
 
-def stats(lat_s: list[float]) -> tuple[float, float]:
-    """Return (p50, p99) in milliseconds."""
-    a = np.array(lat_s) * 1000
-    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
-
-
-# --- a small keep-alive HTTP/1.1 client -------------------------------------------------------
-
-
-async def _post(
-    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, path: bytes, body: bytes
-) -> int:
-    """Send one POST on an open connection; return the status once the body has arrived."""
-    writer.write(
-        b"POST " + path + b" HTTP/1.1\r\nHost: bench\r\nContent-Type: application/json\r\n"
-        b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n" + body
-    )
-    await writer.drain()
-    head = await reader.readuntil(b"\r\n\r\n")
-    status = int(head.split(b" ", 2)[1])
-    length = 0
-    for line in head.split(b"\r\n")[1:]:
-        if line.lower().startswith(b"content-length:"):
-            length = int(line.split(b":", 1)[1])
-    await reader.readexactly(length)
-    return status
-
-
-async def _load(
-    port: int, path: bytes, bodies: list[bytes], concurrency: int
-) -> tuple[list[float], int, float]:
-    """Send every body over ``concurrency`` connections; return (latencies, errors, wall)."""
-    latencies: list[float] = []
-    errors = 0
-    queue = iter(range(len(bodies)))
-
-    async def worker() -> None:
-        nonlocal errors
-        reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=2**24)
-        try:
-            for i in queue:
-                t = time.perf_counter()
-                try:
-                    status = await _post(reader, writer, path, bodies[i])
-                except (OSError, asyncio.IncompleteReadError, ValueError):
-                    errors += 1
-                    writer.close()
-                    reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=2**24)
-                    continue
-                latencies.append(time.perf_counter() - t)
-                errors += status != 200
-        finally:
-            writer.close()
-
-    t0 = time.perf_counter()
-    await asyncio.gather(*(worker() for _ in range(concurrency)))
-    return latencies, errors, time.perf_counter() - t0
-
-
-async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, path: bytes) -> int:
-    """Send one GET on an open connection; return the status once the body has arrived."""
-    writer.write(b"GET " + path + b" HTTP/1.1\r\nHost: bench\r\n\r\n")
-    await writer.drain()
-    head = await reader.readuntil(b"\r\n\r\n")
-    length = next(
-        (
-            int(x.split(b":", 1)[1])
-            for x in head.split(b"\r\n")
-            if x.lower().startswith(b"content-length:")
-        ),
-        0,
-    )
-    await reader.readexactly(length)
-    return int(head.split(b" ", 2)[1])
-
-
 async def _batches_and_health(
     port: int, bodies: list[bytes], pid: int, one_by_one: bool = False
 ) -> tuple[list[float], list[int], float, int]:
@@ -209,7 +129,7 @@ async def _batches_and_health(
     async def batch(body: bytes) -> int:
         reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=2**26)
         try:
-            return await _post(reader, writer, b"/routes", body)
+            return await post(reader, writer, b"/routes", body)
         finally:
             writer.close()
 
@@ -219,7 +139,7 @@ async def _batches_and_health(
         try:
             while not done.is_set():
                 t = time.perf_counter()
-                await _get(reader, writer, b"/health")
+                await get(reader, writer, b"/health")
                 out.append(time.perf_counter() - t)
                 await asyncio.sleep(0.01)
         finally:
@@ -302,36 +222,6 @@ def load_test(port: int, pid: int, service: Service, method: str, n: int, repeat
     return bad
 
 
-# --- the server ---------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    """Return a free loopback port (closed again: the server binds it next)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_server(run: Path, port: int, log: Path) -> subprocess.Popen[bytes]:
-    """Start `cabbie serve` on ``port``; return the process once /health answers."""
-    cmd = [sys.executable, "-c", "from cabbie.cli import main; main()", "serve"]
-    cmd += ["--run", str(run), "--port", str(port), "--threads", "1"]
-    with log.open("wb") as f:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 600
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"cabbie serve exited {proc.returncode}:\n{log.read_text()}")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
-                if r.status == 200:
-                    return proc
-        except OSError:
-            time.sleep(0.2)
-    proc.kill()
-    raise SystemExit("cabbie serve did not answer /health within 600 s")
-
-
 def cpu_s(pid: int) -> float:
     """Return the CPU seconds (user + system) process ``pid`` has used; NaN without /proc."""
     try:
@@ -345,16 +235,6 @@ def own_cpu_s() -> float:
     """Return the CPU seconds (user + system) this process has used."""
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
-
-
-def stop_server(proc: subprocess.Popen[bytes]) -> None:
-    """Stop the server (SIGINT: uvicorn's clean shutdown; killed after 10 s)."""
-    proc.send_signal(signal.SIGINT)
-    try:
-        proc.wait(10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def main() -> None:
@@ -428,11 +308,11 @@ def main() -> None:
         port = free_port()
         proc = start_server(Path(run), port, Path(tmp) / "server.log")
         try:
-            asyncio.run(_load(port, b"/route", bodies[: min(200, n)], 4))  # warm up
+            asyncio.run(load(port, b"/route", bodies[: min(200, n)], 4))  # warm up
             p50_at: dict[int, float] = {}
             for c in levels:
                 server, client = cpu_s(proc.pid), own_cpu_s()
-                lat, errors, wall = asyncio.run(_load(port, b"/route", bodies, c))
+                lat, errors, wall = asyncio.run(load(port, b"/route", bodies, c))
                 server, client = cpu_s(proc.pid) - server, own_cpu_s() - client
                 p50, p99 = stats(lat)
                 p50_at[c] = p50
@@ -441,7 +321,7 @@ def main() -> None:
                     f"p99 {p99:.2f} ms, {n / wall:.0f} req/s, errors {errors}; CPU per "
                     f"request: server {server / n * 1000:.2f} ms, client {client / n * 1000:.2f} ms"
                 )
-            lat, errors, wall = asyncio.run(_load(port, b"/routes", batches, 1))
+            lat, errors, wall = asyncio.run(load(port, b"/routes", batches, 1))
             p50, p99 = stats(lat)
             rps = n_batches * batch_size / wall
             print(

@@ -132,6 +132,24 @@ def test_fixes_settle_behind_a_firewall_and_a_trip_counts_when_over() -> None:
     assert st.summary()["rejected_by_reason"] == {"speed_jump": 2}
 
 
+def test_a_state_read_back_from_its_snapshot_goes_on_as_if_never_stopped() -> None:
+    drive = _drive("a", T0, 40) + _drive("b", T0 + 100, 30, occupied=False)
+    drive.sort(key=lambda f: f[1])
+    whole, parted = LiveState(GRID, CFG), LiveState(GRID, CFG)
+    for i in range(0, len(drive), 7):
+        whole.apply(_fixes(drive[i : i + 7]), T0 + 2000)
+        if i == 28:  # mid-trip: pending fixes, an open trip's carried visit
+            assert parted.ov_on.any() and parted.summary()["provisional_moves"] >= 0
+            arrays = {k: np.array(v) for k, v in parted.to_arrays().items()}
+            parted = LiveState.from_arrays(GRID, CFG, arrays)
+        parted.apply(_fixes(drive[i : i + 7]), T0 + 2000)
+    whole.flush()
+    parted.flush()
+    assert parted.summary() == whole.summary()
+    a, b = whole.day_maps(np.datetime64("2026-03-12")), parted.day_maps(np.datetime64("2026-03-12"))
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[0], b[0], equal_nan=True)
+
+
 def test_live_values_blend_into_history_by_the_stated_rule() -> None:
     n_slots, shape = 8, (8, 2, 2)
     hist = np.full((n_slots, *shape), 100.0)
@@ -336,9 +354,9 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _serve(run: Path, port: int) -> subprocess.Popen[str]:
+def _serve(run: Path, port: int, *more: str) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    args = ["serve", "--run", str(run), "--live", "--port", str(port)]
+    args = ["serve", "--run", str(run), "--live", "--port", str(port), *more]
     proc = subprocess.Popen(
         [sys.executable, "-c", "from cabbie.entry import main; main()", *args],
         stderr=subprocess.PIPE,
@@ -357,8 +375,9 @@ def _serve(run: Path, port: int) -> subprocess.Popen[str]:
 def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     city: Path, tmp_path: Path
 ) -> None:
-    """The service is SIGKILLed while a replay posts batch after batch, and restarted; the
-    replay sends its unanswered batch again. The state equals an uninterrupted replay's."""
+    """The service (a snapshot every 7 batches) is SIGKILLed while a replay posts batch after
+    batch, and restarted from its snapshot and the journal's tail; the replay sends its
+    unanswered batch again. The state equals an uninterrupted replay's."""
     run = _copy(city, tmp_path)
     svc = load_service(city, warm=False)
     day = svc.maps.day[7].astype(object)
@@ -366,7 +385,7 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     fixes = take(fixes, np.arange(len(fixes) // 3))  # a third of a day: enough, and quicker
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = _serve(run, port)
+    proc = _serve(run, port, "--snapshot-every", "7")
     done: dict[str, Any] = {}
     killed = threading.Event()
     post = http_post(url + "/fixes")
@@ -386,7 +405,9 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     sender.start()
     assert killed.wait(timeout=120)
     proc.wait()
-    proc = _serve(run, port)
+    journal = sorted((run / "live" / "journal").glob("*.arrow"))
+    assert (run / "live" / "snapshot.npz").exists() and 0 < len(journal) <= 7  # the tail only
+    proc = _serve(run, port, "--snapshot-every", "7")
     try:
         sender.join(timeout=300)
         with urllib.request.urlopen(url + "/live") as r:

@@ -273,12 +273,24 @@ def test_the_road_service_answers_osrm_like_routes_along_the_edges(road_run: Pat
                              net.shape_lat[net.offset[edges[0]]]]  # fmt: skip
         assert r["hindsight"] == (r["method"] == "td-oracle")
     bad = client.post("/route", json={**body, "depart": "2020-01-01T08:30:00"})
-    assert bad.status_code == 422 and bad.json()["field"] == "depart"
+    assert bad.status_code == 422 and bad.json()["detail"][0]["field"] == "depart"
+    # The live work's one error shape, for every status (serve.errors).
+    for res, status, code in (
+        (bad, 422, "invalid_field"),
+        (client.post("/route", content=b"{", headers={"content-type": "application/json"}),
+         400, "malformed_json"),
+        (client.get("/nowhere"), 404, "not_found"),
+        (client.get("/route"), 405, "method_not_allowed"),
+        (client.post("/route", json={**body, "origin": {"lon": "x"}}), 422, "invalid_field"),
+    ):  # fmt: skip
+        assert res.status_code == status, res.text
+        assert set(res.json()) == {"message", "code", "detail"} and res.json()["code"] == code
     now = client.post("/route", json={k: v for k, v in body.items() if k != "depart"})
     assert now.status_code == 422 and "grid only" in now.json()["message"]
     far = client.post("/route", json={**body, "origin": {"lon": 10.0, "lat": 10.0}})
     assert far.status_code == 422 and "from the nearest road" in far.json()["message"]
-    assert client.post("/route", json={**body, "method": "nope"}).json()["field"] == "method"
+    unknown = client.post("/route", json={**body, "method": "nope"}).json()
+    assert unknown["detail"][0]["field"] == "method"
     assert len(client.get("/network").json()["features"]) == net.n_edges
 
 

@@ -29,7 +29,8 @@ from cabbie.forecast.job import run_forecast
 from cabbie.grid import DIRECTION_NAMES, DIRECTION_STEPS
 from cabbie.maxent.train import train_maxent
 from cabbie.routing.routers import DRIVER, Queries
-from cabbie.serve.app import create_app, field_name
+from cabbie.serve.app import create_app
+from cabbie.serve.errors import field_name
 from cabbie.serve.schemas import MAX_BATCH
 from cabbie.serve.service import Service, load_service
 from cabbie.simulate.city import CityConfig

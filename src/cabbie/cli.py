@@ -1156,6 +1156,14 @@ def serve(
         ),
     ] = None,
     network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
+    snapshot_every: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            help="--live: batches between two snapshots of the live state (RUN/live/"
+            "snapshot.npz; a restart applies only the journal after it).",
+        ),
+    ] = 500,
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
     OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
@@ -1170,6 +1178,7 @@ def serve(
     import ipaddress
     import os
     import socket
+    import sys
 
     import uvicorn
 
@@ -1190,7 +1199,7 @@ def serve(
         return
 
     from cabbie.serve.app import create_app, listen
-    from cabbie.serve.live import TOKEN_ENV, LiveService
+    from cabbie.serve.live import SWITCH_INTERVAL_S, TOKEN_ENV, LiveService
     from cabbie.serve.service import load_service
 
     token = token or os.environ.get(TOKEN_ENV) or None
@@ -1210,7 +1219,9 @@ def serve(
     sock = listen(host, port)  # before loading: a port in use is refused at once
     with sock:
         service = load_service(run, threads=threads)
-        live_service = LiveService(service, token=token) if live else None
+        live_service = (
+            LiveService(service, token=token, snapshot_every=snapshot_every) if live else None
+        )
         port = sock.getsockname()[1]
         err.print(
             f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
@@ -1221,6 +1232,11 @@ def serve(
         # the collector's sight, a full collection (triggered by a batch's allocations) no
         # longer walks it for 50-600 ms with the GIL held, stalling every request.
         gc.freeze()
+        if live:
+            # The ingest's worker thread holds the GIL for up to the switch interval each
+            # time the event loop lets it go (every socket write): 5 ms by default, a wait
+            # a route pays many times over while batches come.
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         uvicorn.Server(config).run(sockets=[sock])
 
 

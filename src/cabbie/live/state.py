@@ -12,17 +12,24 @@
    a settled fix: the ingest's rule, the first one kept).
 3. The rest joins its vehicle's pending fixes, and every vehicle the batch touched (or whose
    fixes went quiet for longer than ``--gap``) is cleaned, split into trips and matched again by
-   ``ingest.batch.process_vehicles``, the function the batch ingest calls: its pending fixes
-   and ``CONTEXT`` settled fixes before them, sorted by (vehicle, time, arrival) as the ingest
-   sorts by (vehicle, time, file, line).
+   ``ingest.batch.clean_split_match``, the arrays the batch ingest's ``process_vehicles`` makes
+   its tables from, sorted by (vehicle, time, arrival) as the ingest sorts by (vehicle, time,
+   file, line); but only from the fix before its *anchor* on.
 
-A trip is final once ``CONTEXT`` fixes of its vehicle follow it (the cleaning of a fix looks at
-a few neighbours: spikes, bursts of up to 3) or its vehicle has been quiet for longer than
-``--gap`` (any later fix starts a new trip). A final trip's moves are committed to the maps;
-the moves of the trips still open are in the maps provisionally (replaced each time their
-vehicle is processed again), so a fix reaches the maps in the batch that brings it. A fix is
-counted (kept, or rejected with its reason) when it settles: every fix before its vehicle's
-first open trip with ``CONTEXT`` fixes after it. ``received == kept + rejected + pending``.
+A vehicle's anchor is its last fix behind ``FIREWALL`` slow segments between kept fixes: the
+cleaning never removes such a run, whatever comes before or after it (a spike is reached and
+left too fast, a burst holds at most 3 fixes, the edge rule needs a fast segment), so every fix
+up to the anchor is final (counted, kept or rejected with its reason), and the fixes after it
+clean as over the whole day with the fix before the anchor as their only context. The trip
+split is a rule of neighbours (an occupancy change, a gap, a fast segment), so the trip through
+the anchor goes on as it would; it is not matched again: the cell visit holding the anchor is
+carried in and the window's visits made after the anchor follow it (``moves_from_visits`` times
+the move out of it from its own entry). A trip's moves made up to the anchor are in the maps
+for good once it has ``min_cells`` visits; the others provisionally (replaced each time their
+vehicle is processed again), so a fix reaches the maps in the batch that brings it. A trip
+counts once a final kept fix follows it, or its vehicle has been quiet for longer than
+``--gap`` (then every fix of the vehicle settles: its last are cleaned as a vehicle's last).
+``received == kept + rejected + pending``.
 
 The maps hold, per local day and slot, the sum (integer nanoseconds: adding and removing
 provisional moves is exact) and the count of the traverse times of the moves that entered a
@@ -30,11 +37,13 @@ cell in that slot: their mean is the batch ingest's ``ttm`` (``--ttm-stat mean``
 minutes" map holds the moves that left their cell within ``WINDOW_S`` of the newest fix.
 
 The state is a function of the batches applied, in order (no wall clock: the receipt time is
-part of the batch), so the journal of batches rebuilds it exactly (:mod:`cabbie.live.journal`).
+part of the batch), so the journal of batches rebuilds it exactly (:mod:`cabbie.live.journal`),
+and so does a snapshot of its arrays (``to_arrays``) followed by the journal's tail.
 """
 
 from __future__ import annotations
 
+import json
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -56,9 +65,8 @@ from cabbie.live.fixes import FixBatch
 from cabbie.maps import EPOCH_DAY
 from cabbie.timezone import utc_offsets
 
-#: Settled fixes kept before a vehicle's pending ones, and fixes that must follow a trip before
-#: it is final: the ingest's cleaning of a fix reads a few neighbours (spikes in rounds, bursts
-#: of up to 3 garbage fixes), so 16 leave it the same as over the whole day.
+#: Fixes kept as context for a vehicle gone quiet (its next fixes are cleaned after them), and
+#: settled fixes held per vehicle at least, to tell a resent one (``duplicate``).
 CONTEXT = 16
 #: Kept rows joined by this many slow segments in a row are a firewall: the cleaning never
 #: removes one of them, whatever comes before or after (a spike is reached and left too fast,
@@ -597,6 +605,68 @@ class LiveState:
         keep = ~drop
         for name in ("p_vid", "p_t", "p_lon", "p_lat", "p_occ", "p_seq", "p_counted"):
             setattr(self, name, getattr(self, name)[keep])
+
+    # --- a snapshot of the state (RUN/live/snapshot.npz: ``cabbie.live.journal``) ------------
+
+    _ARRAYS = (
+        "p_vid", "p_t", "p_lon", "p_lat", "p_occ", "p_seq", "p_counted",
+        "frontier", "last_t", "ov_on", "ov_row", "ov_col", "ov_t", "provisional_vid",
+    )  # fmt: skip
+    _MOVES = ("provisional", "recent")
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Return the whole state as named arrays (no objects: read back without pickle)."""
+        out = {name: getattr(self, name) for name in self._ARRAYS}
+        for name in self._MOVES:
+            m = getattr(self, name)
+            for part in ("day", "key", "ns", "exit_t"):
+                out[f"{name}_{part}"] = getattr(m, part)
+        for i, part in enumerate(_HELD):
+            out["held_" + part] = self.history()[i][len(self.p_vid) :]
+        days = sorted(self.sums)
+        out["days"] = np.array(days, np.int64)
+        out["sums"] = np.array([self.sums[d] for d in days], np.int64).reshape(-1, self.size)
+        out["counts"] = np.array([self.counts[d] for d in days], np.int32).reshape(-1, self.size)
+        out["names"] = np.array(self.names, dtype=str)
+        scalars = {
+            "seq": self.seq,
+            "watermark": self.watermark,
+            "received_at": self.received_at,
+            "batches": self.batches,
+            "lateness_s": self.lateness_s,
+            "tally": dict(self.tally),
+            "shape": list(self.shape),
+        }
+        out["scalars"] = np.frombuffer(json.dumps(scalars).encode(), np.uint8)
+        return out
+
+    @classmethod
+    def from_arrays(cls, grid: Grid, cfg: IngestConfig, z: Any) -> LiveState:
+        """Return the state that :meth:`to_arrays` wrote (``z``: a mapping of its arrays);
+        LiveError if it was made for another grid or slots."""
+        scalars = json.loads(bytes(z["scalars"]).decode())
+        st = cls(grid, cfg, lateness_s=float(scalars["lateness_s"]))
+        if tuple(scalars["shape"]) != st.shape:
+            raise LiveError(f"the snapshot's maps are {scalars['shape']}, this run's {st.shape}")
+        for name in cls._ARRAYS:
+            setattr(st, name, np.asarray(z[name]))
+        for name in cls._MOVES:
+            setattr(
+                st,
+                name,
+                _Moves(*(np.asarray(z[f"{name}_{p}"]) for p in ("day", "key", "ns", "exit_t"))),
+            )
+        held = tuple(np.asarray(z["held_" + part]) for part in _HELD)
+        st.held, st.n_held = [held], len(held[0])
+        for d, s_, c in zip(z["days"].tolist(), z["sums"], z["counts"], strict=True):
+            st.sums[int(d)], st.counts[int(d)] = np.array(s_), np.array(c)
+        st.names = [str(n) for n in z["names"].tolist()]
+        st.vid_of = {n: i for i, n in enumerate(st.names)}
+        st._dict = pa.array(st.names, pa.string())
+        st.seq, st.batches = int(scalars["seq"]), int(scalars["batches"])
+        st.watermark, st.received_at = float(scalars["watermark"]), float(scalars["received_at"])
+        st.tally = Counter(scalars["tally"])
+        return st
 
     # --- what the state holds --------------------------------------------------------------
 

@@ -37,6 +37,10 @@ from cabbie.serve.service import Service
 MAX_FIXES = 100_000
 ARROW_TYPES = ("application/vnd.apache.arrow.stream", "application/vnd.apache.arrow.file")
 PARQUET_TYPES = ("application/vnd.apache.parquet", "application/x-parquet")
+#: The GIL switch interval of ``serve --live`` (Python's default: 5 ms; see cli.serve).
+SWITCH_INTERVAL_S = 0.0005
+#: Batches between two snapshots of the live state (RUN/live/snapshot.npz).
+SNAPSHOT_EVERY = 500
 #: The environment variable holding the write token when ``--token`` is not given.
 TOKEN_ENV = "CABBIE_TOKEN"
 
@@ -81,19 +85,34 @@ class FixesAnswer(BaseModel):
 class LiveService:
     """The live state of a served run, its journal, and the routes of ``now``."""
 
-    def __init__(self, service: Service, *, token: str | None = None) -> None:
+    def __init__(
+        self,
+        service: Service,
+        *,
+        token: str | None = None,
+        snapshot_every: int = SNAPSHOT_EVERY,
+    ) -> None:
         self.service = service
         cfg = IngestConfig.from_dict(service.run.read_manifest()["config"])
-        self.state = LiveState(service.grid, cfg)
         self.journal = Journal(service.run.root / "live")
-        self.answers: dict[str, dict[str, Any]] = {}
+        self.snapshot_every = snapshot_every
+        snap = self.journal.read_snapshot()
+        if snap is None:
+            self.state = LiveState(service.grid, cfg)
+            self.answers: dict[str, dict[str, Any]] = {}
+        else:
+            self.state = LiveState.from_arrays(service.grid, cfg, snap[0])
+            self.answers = snap[1]
         self.lock = threading.Lock()
         self.token = token
         self.last_batch_wall: float | None = None
         self.last_applied_ms: float | None = None
+        self.resumed = {"snapshot_batches": self.state.batches, "journal_batches": 0}
         for batch_id, batch, received_at in self.journal.entries():
             self.answers[batch_id] = self._apply(batch_id, batch, received_at)
+            self.resumed["journal_batches"] += 1
         self.now = Now(service, self.state)
+        self.now.refresh()
 
     def _apply(self, batch_id: str, batch: FixBatch, received_at: float) -> dict[str, Any]:
         t = time.perf_counter()
@@ -112,6 +131,9 @@ class LiveService:
             self.answers[batch_id] = answer
             self.last_batch_wall = time.time()
             self.last_applied_ms = answer["applied_ms"]
+            self.now.refresh()  # the routes' snapshot, made here: no route waits for it
+            if self.journal.next - 1 - self.journal.held >= self.snapshot_every:
+                self.journal.write_snapshot(self.state.to_arrays(), self.answers)
             return {**answer, "duplicate_batch": False, "totals": self.state.summary()}
 
     def report(self) -> dict[str, Any]:
@@ -211,4 +233,12 @@ def add_live_routes(app: FastAPI, live: LiveService, errors: dict[int | str, Any
         return live.report()
 
 
-__all__ = ["MAX_FIXES", "TOKEN_ENV", "FixesRequest", "LiveService", "add_live_routes"]
+__all__ = [
+    "MAX_FIXES",
+    "SNAPSHOT_EVERY",
+    "SWITCH_INTERVAL_S",
+    "TOKEN_ENV",
+    "FixesRequest",
+    "LiveService",
+    "add_live_routes",
+]

@@ -36,7 +36,7 @@ from cabbie.run import RunError
 from cabbie.serve.schemas import RouteRequest, RoutesRequest
 from cabbie.serve.service import FORECASTS, FieldError, Service
 
-#: A live day's Known is made again at most this often (seconds of wall time).
+#: A live day's Known is made again at most this often while fixes come (seconds of wall time).
 REFRESH_S = 1.0
 WEEKDAYS = ("Monday", "Tuesday", "Wednesday", "Thursday", "Friday", "Saturday", "Sunday")
 
@@ -49,6 +49,7 @@ class DayService:
     information: dict[str, Any]
     made: float  # wall time it was made
     version: int  # the live state's batches when it was made
+    at: float  # the time (UTC epoch s) it is the knowledge of: its "now"
 
 
 class Now:
@@ -66,7 +67,8 @@ class Now:
                 except (RunError, OSError, ValueError) as exc:
                     self.refused[name] = shorten(str(exc), 200)
         self._history: dict[int, tuple[np.ndarray, int]] = {}
-        self._days: dict[date, DayService] = {}
+        self._days: dict[date, DayService] = {}  # replaced whole on each change, never edited
+        self.live_days: frozenset[date] = frozenset()  # the live state's days (``refresh``)
         self._forecasts: dict[tuple[date, int], dict[str, np.ndarray]] = {}
         self._clock: tuple[float, float] | None = None  # (watermark, wall time it was seen)
 
@@ -128,28 +130,46 @@ class Now:
         return service, req.model_copy(update={"depart": local})
 
     def _is_live(self, day: date) -> bool:
-        return self.live is not None and np.datetime64(day, "D") in self.live.days()
+        return day in self.live_days
 
     def day_service(self, day: date, local: datetime) -> DayService:
-        """Return the Service of ``day`` (made again for a live day when the fleet sent more
-        than ``REFRESH_S`` ago, or the slot of ``local`` moved on)."""
-        with self.lock:
-            live = self._is_live(day)
-            version = self.live.batches if self.live is not None else 0
-            old = self._days.get(day)
-            fresh = old is not None and (
-                not live
-                or old.version == version
-                or (
-                    time.time() - old.made < REFRESH_S
-                    and old.information["slot"] == self._slot(local)
-                )
-            )
-            if old is not None and fresh:
+        """Return the Service of ``day``. A live day's is a snapshot that the ingest makes
+        again after a batch (``refresh``), so a route never waits for a batch or a rebuild
+        while fixes come; a route makes it itself only when the snapshot was made for a time
+        more than ``REFRESH_S`` from its own (the fixes stopped coming) or another slot."""
+        old = self._days.get(day)  # one read: the snapshot is swapped whole, never edited
+        if old is not None:
+            if not self._is_live(day):
                 return old
-            made = self._make(day, local if live else None)
-            self._days[day] = made
+            near = abs(local.timestamp() - old.at) <= REFRESH_S
+            if near and old.information["slot"] == self._slot(local):
+                return old
+        with self.lock:
+            made = self._make(day, local if self._is_live(day) else None)
+            self._days = {**self._days, day: made}
             return made
+
+    def refresh(self) -> None:
+        """Make the live day's snapshot again (the ingest calls it after each batch, with the
+        state still; at most once per ``REFRESH_S`` while batches keep coming, and at once
+        when the fleet's slot moved on)."""
+        if self.live is None or not np.isfinite(self.live.watermark):
+            return
+        self.live_days = frozenset(d.astype(object) for d in self.live.days())
+        local = datetime.fromtimestamp(float(self.live.watermark), self.service.tz)
+        day = local.date()
+        old = self._days.get(day)
+        if old is not None and old.version == self.live.batches:
+            return
+        if (
+            old is not None
+            and time.time() - old.made < REFRESH_S
+            and old.information["slot"] == self._slot(local)
+        ):
+            return
+        with self.lock:
+            made = self._make(day, local)
+            self._days = {**self._days, day: made}
 
     def _slot(self, local: datetime) -> int:
         m = self.service.maps
@@ -231,7 +251,8 @@ class Now:
             day_index={day: 0},
         )
         version = self.live.batches if self.live is not None else 0
-        return DayService(service, info, time.time(), version)
+        at = local.timestamp() if local is not None else 0.0
+        return DayService(service, info, time.time(), version, at)
 
     def forecasts(self, day: date, now_slot: int, slot_maps: np.ndarray) -> dict[str, np.ndarray]:
         """Return each forecaster's prediction of ``day`` made at slot ``now_slot`` (made once

@@ -29,9 +29,7 @@ from zoneinfo import ZoneInfo
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
-from pydantic import ValidationError
 
-from cabbie.errors import CabbieError
 from cabbie.evaluation.kinds import recommended
 from cabbie.graph import time_routes
 from cabbie.known import Known, build_known, road_truth
@@ -40,6 +38,8 @@ from cabbie.roads.network import RoadNetwork, project
 from cabbie.routing.labels import label
 from cabbie.routing.routers import DRIVER, ROUTERS, Queries, Router, Setting
 from cabbie.run import Run, read_json
+from cabbie.serve.errors import add_error_handlers
+from cabbie.serve.limits import parse
 from cabbie.serve.schemas import RouteRequest
 from cabbie.serve.service import FORECASTS, FieldError
 from cabbie.timezone import zone
@@ -243,12 +243,7 @@ def create_road_app(service: RoadService) -> FastAPI:
     """Return the HTTP app of the road service."""
     app = FastAPI(title="cabbie routes on roads")
 
-    @app.exception_handler(CabbieError)
-    async def refused(request: Request, exc: CabbieError) -> JSONResponse:
-        field = getattr(exc, "field", None)
-        status = getattr(exc, "status", 422)
-        return JSONResponse({"code": "InvalidInput", "message": str(exc), "field": field},
-                            status_code=status)  # fmt: skip
+    add_error_handlers(app)
 
     @app.get("/")
     def page() -> FileResponse:
@@ -268,13 +263,7 @@ def create_road_app(service: RoadService) -> FastAPI:
 
     @app.post("/route")
     async def route(request: Request) -> JSONResponse:
-        try:
-            req = RouteRequest.model_validate_json(await request.body())
-        except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(str(x) for x in first["loc"]) or "body"
-            return JSONResponse({"code": "InvalidInput", "message": f"{where}: {first['msg']}",
-                                 "field": where}, status_code=422)  # fmt: skip
+        req = await parse(request, RouteRequest)  # the body limits, the one error shape
         return JSONResponse(service.route(req))
 
     return app
