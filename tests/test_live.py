@@ -132,6 +132,66 @@ def test_fixes_settle_behind_a_firewall_and_a_trip_counts_when_over() -> None:
     assert st.summary()["rejected_by_reason"] == {"speed_jump": 2}
 
 
+def _noisy_fleet(seed: int) -> list[Any]:
+    """Taxis on the tiny grid with what the cleaning removes: single garbage fixes, bursts of
+    2-3, jumps after which the taxi goes on elsewhere, empty stretches, short gaps."""
+    rng = np.random.default_rng(seed)
+    out: list[Any] = []
+    for v in range(12):
+        t, x, y, occ = T0 + rng.uniform(0, 300), 116.02 + 0.06 * rng.random(), 39.05, True
+        heading, since = rng.uniform(0, 2 * np.pi), 9
+        for _ in range(120):
+            t += rng.uniform(15, 40)
+            heading += rng.normal(0, 0.4)
+            if not (116.005 < x < 116.095 and 39.005 < y < 39.095):  # turn back at the edge
+                heading += np.pi
+            x = float(np.clip(x + 0.0015 * rng.uniform(1, 2) * np.cos(heading), 116.001, 116.099))
+            y = float(np.clip(y + 0.0012 * rng.uniform(1, 2) * np.sin(heading), 39.001, 39.099))
+            occ = (not occ) if rng.random() < 0.02 else occ
+            u, since = rng.random(), since + 1
+            if u < 0.05:  # garbage: 1 to 3 fixes far away, then back on the road
+                since = 0
+                for _ in range(int(rng.integers(1, 4))):
+                    gx, gy = 116.001 + 0.098 * rng.random(), 39.001 + 0.098 * rng.random()
+                    out.append((f"v{v}", t, gx, gy, occ))
+                    t += rng.uniform(3, 10)
+            elif u < 0.07:  # a jump: the taxi really is elsewhere from now on
+                since = 0
+                x, y = 116.001 + 0.098 * rng.random(), 39.001 + 0.098 * rng.random()
+            elif u < 0.08 and since > 3:  # not after garbage or a jump: a quiet taxi's last
+                t += rng.uniform(300, 600)  # fixes are cleaned as its last (the quiet rule)
+            out.append((f"v{v}", t, x, y, occ))
+    return sorted(out, key=lambda f: f[1])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noisy_fixes_in_batches_clean_as_in_one(seed: int) -> None:
+    """The firewall claim: cut into batches of every size, spikes, bursts and jumps included,
+    the state settles to what one batch of them all gives (maps, kept, rejects, trips). (A
+    taxi quiet for longer than --gap settles as at its end: no garbage or jump before a gap.)"""
+    fleet = _noisy_fleet(seed)
+    one = LiveState(GRID, CFG)
+    one.apply(_fixes(fleet), T0 + 86400)
+    one.flush()
+    cut = LiveState(GRID, CFG)
+    rng, i = np.random.default_rng(seed), 0
+    while i < len(fleet):
+        n = int(rng.integers(1, 60))
+        cut.apply(_fixes(fleet[i : i + n]), T0 + 86400)
+        i += n
+    cut.flush()
+    a, b = one.summary(), cut.summary()
+    assert a["rejected_by_reason"].get("speed_jump", 0) > 10  # the cleaning had work to do
+    for key in ("received", "kept", "rejected_by_reason", "pending", "trips", "moves"):
+        assert a[key] == b[key], key
+    (m1, c1), (m2, c2) = (
+        one.day_maps(np.datetime64("2026-03-12")),
+        cut.day_maps(np.datetime64("2026-03-12")),
+    )
+    assert c1.sum() > 50 and np.array_equal(c1, c2)
+    assert np.allclose(m1, m2, rtol=1e-6, equal_nan=True)
+
+
 def test_a_state_read_back_from_its_snapshot_goes_on_as_if_never_stopped() -> None:
     drive = _drive("a", T0, 40) + _drive("b", T0 + 100, 30, occupied=False)
     drive.sort(key=lambda f: f[1])
