@@ -27,7 +27,6 @@ import asyncio
 import json
 import os
 import shutil
-import threading
 import time
 import urllib.request
 from dataclasses import replace
@@ -37,6 +36,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import itertools
+import multiprocessing
 
 import numpy as np
 
@@ -192,7 +192,12 @@ def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
             f"routes now, no fixes coming, concurrency {args.concurrency}: p50 {p50a:.1f} ms, "
             f"p99 {p99a:.1f} ms, errors {err0}"
         )
-        feeder = threading.Thread(target=feed, args=(port, rest, args.rate, marks, proc.pid))
+        # The feeder is a process of its own: in this one it would share the GIL with the
+        # route client, and the rate it reaches would measure the client, not the server.
+        shared = multiprocessing.Manager().dict()
+        feeder = multiprocessing.get_context("fork").Process(
+            target=feed, args=(port, rest, args.rate, shared, proc.pid)
+        )
         feeder.start()
         lat: list[float] = []
         errors = 0
@@ -201,6 +206,7 @@ def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
             lat += part
             errors += e
         feeder.join()
+        marks = dict(shared)
         p50, p99 = np.percentile(np.array(lat) * 1e3, [50, 99])
         achieved = len(rest) / marks["fed_s"]
         print(
