@@ -37,6 +37,7 @@ from cabbie.live.knowledge import FADE_S, LiveView, day_known, live_current
 from cabbie.live.replay import day_fixes, http_post, recorded_fixes, replay, take
 from cabbie.live.state import CONTEXT, FIREWALL, LiveState
 from cabbie.routing.routers import Queries
+from cabbie.serve import live as serve_live
 from cabbie.serve.app import create_app
 from cabbie.serve.live import LiveService
 from cabbie.serve.service import Service, load_service
@@ -375,7 +376,7 @@ def test_any_date_is_routed_on_history_and_hindsight_is_refused(city: Path, tmp_
 
 @pytest.mark.slow
 def test_a_retried_batch_is_applied_once_and_writes_need_the_token(
-    city: Path, tmp_path: Path
+    city: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     svc = load_service(_copy(city, tmp_path), warm=False)
     live = LiveService(svc, token="s3cret")
@@ -396,6 +397,12 @@ def test_a_retried_batch_is_applied_once_and_writes_need_the_token(
     assert live2.state.summary() == live.state.summary()
     client2 = TestClient(create_app(svc, live2))
     assert client2.post("/fixes", json=body, headers=ok).json()["duplicate_batch"]
+    # Answers are kept for the last MAX_ANSWERS batches: older ids are forgotten.
+    monkeypatch.setattr(serve_live, "MAX_ANSWERS", 2)
+    for k in range(2, 5):
+        later = {"batch_id": f"b-{k}", "fixes": fixes}
+        assert not client2.post("/fixes", json=later, headers=ok).json()["duplicate_batch"]
+    assert list(live2.answers) == ["b-3", "b-4"]
 
 
 def test_live_beyond_loopback_needs_a_token(tmp_path: Path) -> None:

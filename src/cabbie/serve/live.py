@@ -39,6 +39,8 @@ ARROW_TYPES = ("application/vnd.apache.arrow.stream", "application/vnd.apache.ar
 PARQUET_TYPES = ("application/vnd.apache.parquet", "application/x-parquet")
 #: The GIL switch interval of ``serve --live`` (Python's default: 5 ms; see cli.serve).
 SWITCH_INTERVAL_S = 0.0005
+#: The most batch answers kept for retries (the oldest forgotten first).
+MAX_ANSWERS = 20_000
 #: Batches between two snapshots of the live state (RUN/live/snapshot.npz).
 SNAPSHOT_EVERY = 500
 #: The environment variable holding the write token when ``--token`` is not given.
@@ -109,10 +111,18 @@ class LiveService:
         self.last_applied_ms: float | None = None
         self.resumed = {"snapshot_batches": self.state.batches, "journal_batches": 0}
         for batch_id, batch, received_at in self.journal.entries():
-            self.answers[batch_id] = self._apply(batch_id, batch, received_at)
+            self._answered(batch_id, self._apply(batch_id, batch, received_at))
             self.resumed["journal_batches"] += 1
         self.now = Now(service, self.state)
         self.now.refresh()
+
+    def _answered(self, batch_id: str, answer: dict[str, Any]) -> None:
+        """Keep a batch's answer for its retries: the last ``MAX_ANSWERS`` batches' (memory
+        and the snapshot stay bounded; a batch retried after that many newer ones is applied
+        again)."""
+        self.answers[batch_id] = answer
+        while len(self.answers) > MAX_ANSWERS:
+            del self.answers[next(iter(self.answers))]
 
     def _apply(self, batch_id: str, batch: FixBatch, received_at: float) -> dict[str, Any]:
         t = time.perf_counter()
@@ -128,7 +138,7 @@ class LiveService:
             received_at = time.time()
             self.journal.append(batch_id, batch, received_at)
             answer = self._apply(batch_id, batch, received_at)
-            self.answers[batch_id] = answer
+            self._answered(batch_id, answer)
             self.last_batch_wall = time.time()
             self.last_applied_ms = answer["applied_ms"]
             self.now.refresh()  # the routes' snapshot, made here: no route waits for it
@@ -234,6 +244,7 @@ def add_live_routes(app: FastAPI, live: LiveService, errors: dict[int | str, Any
 
 
 __all__ = [
+    "MAX_ANSWERS",
     "MAX_FIXES",
     "SNAPSHOT_EVERY",
     "SWITCH_INTERVAL_S",
