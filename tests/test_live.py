@@ -35,8 +35,9 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.live.fixes import FixBatch, from_arrow_ipc, from_json
 from cabbie.live.knowledge import FADE_S, LiveView, day_known, live_current
 from cabbie.live.replay import day_fixes, http_post, recorded_fixes, replay, take
-from cabbie.live.state import CONTEXT, LiveState
+from cabbie.live.state import CONTEXT, FIREWALL, LiveState
 from cabbie.routing.routers import Queries
+from cabbie.serve import live as serve_live
 from cabbie.serve.app import create_app
 from cabbie.serve.live import LiveService
 from cabbie.serve.service import Service, load_service
@@ -79,12 +80,12 @@ def test_every_fix_is_counted_once_by_its_reason() -> None:
         "unparseable": 2,
         "invalid_time": 1,
     }
-    # The trip ends (the taxi drives on empty): all but the last CONTEXT fixes settle.
+    # The trip ends (the taxi drives on empty): every fix before a run of slow ones settles.
     empty = _drive("a", T0 + 600, CONTEXT + 2, occupied=False)
     st.apply(_fixes(empty), T0 + 1000)
     settled = st.frontier[st.vid_of["a"]]
     assert settled >= T0 + 600  # the whole trip and the first empty fixes
-    resent = _drive("a", T0, 30)[20]  # settled, still held as context: a duplicate
+    resent = empty[-4]  # settled, one of the last CONTEXT held: a duplicate
     conflict = ("a", resent[1], 116.01, 39.01, True)  # the same time elsewhere
     older = ("a", T0 + 10, 116.01, 39.06, True)  # between settled fixes: out of order
     behind = ("b", T0 - 3 * 3600, 116.05, 39.05, True)  # far behind the stream: late
@@ -113,15 +114,101 @@ def test_a_fix_reaches_the_maps_in_its_own_batch() -> None:
     assert np.array_equal(a[1], b[1]) and np.allclose(a[0], b[0], equal_nan=True)
 
 
-def test_a_trip_settles_after_context_fixes_or_a_quiet_gap() -> None:
+def test_fixes_settle_behind_a_firewall_and_a_trip_counts_when_over() -> None:
     st = LiveState(GRID, CFG)
     st.apply(_fixes(_drive("a", T0, 10)), T0 + 300)
-    assert st.summary()["trips"] == 0 and st.summary()["provisional_moves"] > 0
-    empty = _drive("a", T0 + 200, CONTEXT, occupied=False)
+    s = st.summary()  # slow fixes: each one behind FIREWALL slow segments is final at once
+    assert s["pending"] == 0 and s["kept"] == 10 and s["moves"] > 0 and s["trips"] == 0
+    jump = ("a", T0 + 200, 116.09, 39.055, True)  # 7 km in 20 s: its fate waits on the next
+    st.apply(_fixes([jump]), T0 + 320)
+    assert st.summary()["pending"] == 1 and st.summary()["trips"] == 0
+    empty = _drive("a", T0 + 220, FIREWALL + 2, occupied=False)  # back on the road, empty
     st.apply(_fixes(empty), T0 + 600)
-    assert st.summary()["trips"] == 1 and st.summary()["provisional_moves"] == 0
+    s = st.summary()
+    assert s["trips"] == 1 and s["rejected_by_reason"] == {"speed_jump": 1}
+    assert s["provisional_moves"] == 0 and s["pending"] == 0
+    st.apply(_fixes([("a", T0 + 330, 116.09, 39.055, False)]), T0 + 620)  # a jump again
     st.apply(_fixes(_drive("b", T0 + 2000, 10)), T0 + 2300)  # "a" has been quiet > --gap
-    assert st.summary()["pending"] == 10  # only b's
+    assert st.summary()["pending"] == 0  # its last fix cleaned as a vehicle's last one
+    assert st.summary()["rejected_by_reason"] == {"speed_jump": 2}
+
+
+def _noisy_fleet(seed: int) -> list[Any]:
+    """Taxis on the tiny grid with what the cleaning removes: single garbage fixes, bursts of
+    2-3, jumps after which the taxi goes on elsewhere, empty stretches, short gaps."""
+    rng = np.random.default_rng(seed)
+    out: list[Any] = []
+    for v in range(12):
+        t, x, y, occ = T0 + rng.uniform(0, 300), 116.02 + 0.06 * rng.random(), 39.05, True
+        heading, since = rng.uniform(0, 2 * np.pi), 9
+        for _ in range(120):
+            t += rng.uniform(15, 40)
+            heading += rng.normal(0, 0.4)
+            if not (116.005 < x < 116.095 and 39.005 < y < 39.095):  # turn back at the edge
+                heading += np.pi
+            x = float(np.clip(x + 0.0015 * rng.uniform(1, 2) * np.cos(heading), 116.001, 116.099))
+            y = float(np.clip(y + 0.0012 * rng.uniform(1, 2) * np.sin(heading), 39.001, 39.099))
+            occ = (not occ) if rng.random() < 0.02 else occ
+            u, since = rng.random(), since + 1
+            if u < 0.05:  # garbage: 1 to 3 fixes far away, then back on the road
+                since = 0
+                for _ in range(int(rng.integers(1, 4))):
+                    gx, gy = 116.001 + 0.098 * rng.random(), 39.001 + 0.098 * rng.random()
+                    out.append((f"v{v}", t, gx, gy, occ))
+                    t += rng.uniform(3, 10)
+            elif u < 0.07:  # a jump: the taxi really is elsewhere from now on
+                since = 0
+                x, y = 116.001 + 0.098 * rng.random(), 39.001 + 0.098 * rng.random()
+            elif u < 0.08 and since > 3:  # not after garbage or a jump: a quiet taxi's last
+                t += rng.uniform(300, 600)  # fixes are cleaned as its last (the quiet rule)
+            out.append((f"v{v}", t, x, y, occ))
+    return sorted(out, key=lambda f: f[1])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noisy_fixes_in_batches_clean_as_in_one(seed: int) -> None:
+    """The firewall claim: cut into batches of every size, spikes, bursts and jumps included,
+    the state settles to what one batch of them all gives (maps, kept, rejects, trips). (A
+    taxi quiet for longer than --gap settles as at its end: no garbage or jump before a gap.)"""
+    fleet = _noisy_fleet(seed)
+    one = LiveState(GRID, CFG)
+    one.apply(_fixes(fleet), T0 + 86400)
+    one.flush()
+    cut = LiveState(GRID, CFG)
+    rng, i = np.random.default_rng(seed), 0
+    while i < len(fleet):
+        n = int(rng.integers(1, 60))
+        cut.apply(_fixes(fleet[i : i + n]), T0 + 86400)
+        i += n
+    cut.flush()
+    a, b = one.summary(), cut.summary()
+    assert a["rejected_by_reason"].get("speed_jump", 0) > 10  # the cleaning had work to do
+    for key in ("received", "kept", "rejected_by_reason", "pending", "trips", "moves"):
+        assert a[key] == b[key], key
+    (m1, c1), (m2, c2) = (
+        one.day_maps(np.datetime64("2026-03-12")),
+        cut.day_maps(np.datetime64("2026-03-12")),
+    )
+    assert c1.sum() > 50 and np.array_equal(c1, c2)
+    assert np.allclose(m1, m2, rtol=1e-6, equal_nan=True)
+
+
+def test_a_state_read_back_from_its_snapshot_goes_on_as_if_never_stopped() -> None:
+    drive = _drive("a", T0, 40) + _drive("b", T0 + 100, 30, occupied=False)
+    drive.sort(key=lambda f: f[1])
+    whole, parted = LiveState(GRID, CFG), LiveState(GRID, CFG)
+    for i in range(0, len(drive), 7):
+        whole.apply(_fixes(drive[i : i + 7]), T0 + 2000)
+        if i == 28:  # mid-trip: pending fixes, an open trip's carried visit
+            assert parted.ov_on.any() and parted.summary()["provisional_moves"] >= 0
+            arrays = {k: np.array(v) for k, v in parted.to_arrays().items()}
+            parted = LiveState.from_arrays(GRID, CFG, arrays)
+        parted.apply(_fixes(drive[i : i + 7]), T0 + 2000)
+    whole.flush()
+    parted.flush()
+    assert parted.summary() == whole.summary()
+    a, b = whole.day_maps(np.datetime64("2026-03-12")), parted.day_maps(np.datetime64("2026-03-12"))
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[0], b[0], equal_nan=True)
 
 
 def test_live_values_blend_into_history_by_the_stated_rule() -> None:
@@ -289,7 +376,7 @@ def test_any_date_is_routed_on_history_and_hindsight_is_refused(city: Path, tmp_
 
 @pytest.mark.slow
 def test_a_retried_batch_is_applied_once_and_writes_need_the_token(
-    city: Path, tmp_path: Path
+    city: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     svc = load_service(_copy(city, tmp_path), warm=False)
     live = LiveService(svc, token="s3cret")
@@ -310,6 +397,12 @@ def test_a_retried_batch_is_applied_once_and_writes_need_the_token(
     assert live2.state.summary() == live.state.summary()
     client2 = TestClient(create_app(svc, live2))
     assert client2.post("/fixes", json=body, headers=ok).json()["duplicate_batch"]
+    # Answers are kept for the last MAX_ANSWERS batches: older ids are forgotten.
+    monkeypatch.setattr(serve_live, "MAX_ANSWERS", 2)
+    for k in range(2, 5):
+        later = {"batch_id": f"b-{k}", "fixes": fixes}
+        assert not client2.post("/fixes", json=later, headers=ok).json()["duplicate_batch"]
+    assert list(live2.answers) == ["b-3", "b-4"]
 
 
 def test_live_beyond_loopback_needs_a_token(tmp_path: Path) -> None:
@@ -328,9 +421,9 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def _serve(run: Path, port: int) -> subprocess.Popen[str]:
+def _serve(run: Path, port: int, *more: str) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    args = ["serve", "--run", str(run), "--live", "--port", str(port)]
+    args = ["serve", "--run", str(run), "--live", "--port", str(port), *more]
     proc = subprocess.Popen(
         [sys.executable, "-c", "from cabbie.entry import main; main()", *args],
         stderr=subprocess.PIPE,
@@ -349,8 +442,9 @@ def _serve(run: Path, port: int) -> subprocess.Popen[str]:
 def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     city: Path, tmp_path: Path
 ) -> None:
-    """The service is SIGKILLed while a replay posts batch after batch, and restarted; the
-    replay sends its unanswered batch again. The state equals an uninterrupted replay's."""
+    """The service (a snapshot every 7 batches) is SIGKILLed while a replay posts batch after
+    batch, and restarted from its snapshot and the journal's tail; the replay sends its
+    unanswered batch again. The state equals an uninterrupted replay's."""
     run = _copy(city, tmp_path)
     svc = load_service(city, warm=False)
     day = svc.maps.day[7].astype(object)
@@ -358,7 +452,7 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     fixes = take(fixes, np.arange(len(fixes) // 3))  # a third of a day: enough, and quicker
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = _serve(run, port)
+    proc = _serve(run, port, "--snapshot-every", "7")
     done: dict[str, Any] = {}
     killed = threading.Event()
     post = http_post(url + "/fixes")
@@ -378,7 +472,9 @@ def test_a_sigkill_during_a_batch_loses_no_fix_and_counts_none_twice(
     sender.start()
     assert killed.wait(timeout=120)
     proc.wait()
-    proc = _serve(run, port)
+    journal = sorted((run / "live" / "journal").glob("*.arrow"))
+    assert (run / "live" / "snapshot.npz").exists() and 0 < len(journal) <= 7  # the tail only
+    proc = _serve(run, port, "--snapshot-every", "7")
     try:
         sender.join(timeout=300)
         with urllib.request.urlopen(url + "/live") as r:
