@@ -325,8 +325,9 @@ def test_the_road_planner_finds_what_sumos_fastest_path_finds(tiny_run: Path) ->
     net_file = tiny_run / "sumo" / "net" / "net.net.xml"
     net = read_network(net_file)
     g = read_graph(net_file, TrafficMaps.load(run.ttm).grid, net)
-    link = road_link(run, net)
-    plan = road_planner(road_known(run, link), CurrentDijkstra(), 7, link, g)
+    known = road_known(run)
+    link = road_link(known, net)
+    plan = road_planner(known, CurrentDijkstra(), 7, link, g)
     rng = np.random.default_rng(1)
     tt = net.free_time * rng.uniform(1, 3, len(net.edges))  # a congested morning
     on = np.flatnonzero(link.road_of >= 0)
@@ -339,6 +340,53 @@ def test_the_road_planner_finds_what_sumos_fastest_path_finds(tiny_run: Path) ->
     assert len(mine) == len(o)
     assert all(r is not None and r.edges[0] == a and r.edges[-1] == b
                for r, (a, b) in zip(routes, pairs, strict=True))  # fmt: skip
-    # The junction graph knows no turn restrictions; through the turns SUMO connects it finds
-    # the edge graph's fastest routes (within 1% on average, where U-turns cost 3%).
+    # On the line graph of the turns SUMO connects it finds the edge graph's fastest routes
+    # (the junction graph's, with a repair where SUMO has no turn, was within 1%), driven as
+    # planned.
     assert (mine >= best - 1e-6).all() and mine.mean() < 1.01 * best.mean()
+    assert all(r is not None and r.repairs == 0 for r in routes)
+
+
+@pytest.mark.slow
+def test_learned_road_routers_drive_in_the_loop_as_planned(tiny_run: Path) -> None:
+    from cabbie.graph import line_graph
+    from cabbie.roads.job import run_match
+    from cabbie.roads.matching import MatchConfig
+    from cabbie.run import Run
+    from cabbie.simulate.sumo.loop_roads import road_known
+    from cabbie.vin.edgetrain import EdgeSpec, train_edges
+
+    run = Run(tiny_run)
+    if not run.etm.exists():
+        run_match(tiny_run, MatchConfig())
+    # The road Known plans on the turns SUMO connects (the net's, recorded at simulation).
+    known = road_known(run)
+    assert known.roads is not None and known.roads.turns is not None
+    every = line_graph(known.roads.u, known.roads.v)
+    assert 0 < known.graph.n_edges < every.n_edges
+    fc = ["forecast", "--run", str(tiny_run), "--network", "roads", "--model", "ha"]
+    assert CliRunner().invoke(app, fc).exit_code == 0
+    train_edges(run, EdgeSpec(kind="maxent", forecast="ha", epochs=1))
+    train_edges(run, EdgeSpec(kind="vin", forecast="ha", epochs=1))
+    args = ["loop", "--run", str(tiny_run), "--network", "roads", "--share", "50",
+            "--seeds", "1", "--days", "1", "--window", "8-8.75"]  # fmt: skip
+    res = CliRunner().invoke(app, [*args, "--router", "nope"])
+    assert res.exit_code == 2 and "ha-vin" in res.output  # the trained models are named
+    res = CliRunner().invoke(app, [*args, "--router", "maxent-irl,ha-vin"])
+    assert res.exit_code == 0, res.output
+    results = json.loads((tiny_run / "loop" / "roads" / "results.json").read_text())
+    assert results["strategies"][-2:] == ["maxent-irl", "ha-vin"]
+    rows = {r["strategy"]: r for r in results["rows"]}
+    sumo = rows[SUMO]
+    for name in ("maxent-irl", "ha-vin"):
+        r = rows[name]
+        assert r["trips"] == sumo["trips"] > 100 and r["no_route"] == 0
+        # Every route driven as SUMO got it from the planner: no turn repaired.
+        assert r["as_planned"] == 1.0 and r["repairs_per_route"] == 0.0
+        assert abs(r["mean_s"] - sumo["mean_s"]) < 0.2 * sumo["mean_s"]
+        sim = json.loads(
+            next((tiny_run / "loop" / "roads" / "sims").glob(f"*-{name}-*")).read_text()
+        )
+        assert sim["planned"] >= r["trips"] and sim["repaired"] == 0
+        assert r["by"]["short"]["trips"] + r["by"]["long"]["trips"] == r["trips"]
+    assert "HA-VIN" in (tiny_run / "report" / "loop-roads.md").read_text()

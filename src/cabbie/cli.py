@@ -361,6 +361,12 @@ def simulate_sumo_cmd(
         typer.Option(help="Taxi fares (the demonstrations) a day (spider 2400, sf 1000)."),
     ] = None,
     grid: Annotated[str, typer.Option(help="ROWSxCOLS over the city's bbox.")] = "20x20",
+    hours: Annotated[
+        str, typer.Option(help="START-END: the local hours simulated each day (e.g. 8-11).")
+    ] = "8-20",
+    spider: Annotated[
+        str, typer.Option(help="ARMSxRINGS of the spider city (every 3rd arm an arterial).")
+    ] = "12x8",
     force: Annotated[bool, typer.Option("--force", help=_FORCE_HELP)] = False,
 ) -> None:
     """Simulate a SUMO city (needs the `sumo` extra): taxi GPS and true maps, ingested into RUN;
@@ -373,6 +379,9 @@ def simulate_sumo_cmd(
     from cabbie.simulate.sumo.scenario import simulate_sumo
 
     given = {"background_per_day": background, "fares_per_day": fares}
+    arms, rings = _pair(spider, "--spider", "12x8", int, "x")
+    if (arms, rings) != (12, 8):
+        given.update(spider_arms=arms, spider_rings=rings)
     cfg = city_config(
         city,
         net=net,
@@ -380,6 +389,7 @@ def simulate_sumo_cmd(
         seed=seed,
         micro=micro,
         grid_size=parse_size(grid),
+        hours=_pair(hours, "--hours", "8-11", float, "-"),
         **{k: v for k, v in given.items() if v is not None},
     )
     with _bars() as tick:
@@ -399,6 +409,15 @@ def simulate_sumo_cmd(
         f"{_share(g['coverage'])} of the true entries (median GPS / truth {g['ratio_median']:.2f})"
     )
     print_summary(read_manifest(out), console)
+
+
+def _pair(text: str, option: str, example: str, kind: type, sep: str) -> tuple[Any, Any]:
+    """Return ``A<sep>B`` as two numbers of ``kind``; CabbieError naming ``option`` if not."""
+    try:
+        a, b = (kind(x) for x in text.split(sep))
+    except ValueError:
+        raise CabbieError(f"{option} {text}: need two numbers like {example}") from None
+    return a, b
 
 
 def _print_scenario(rep: dict[str, Any], out: Path) -> None:

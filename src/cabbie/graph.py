@@ -106,14 +106,26 @@ def from_edges(src: npt.ArrayLike, dst: npt.ArrayLike, n_nodes: int) -> Graph:
     return Graph(s, d, actions, (len(s),))
 
 
-def line_graph(u: npt.ArrayLike, v: npt.ArrayLike, *, uturns: bool = True) -> Graph:
+def line_graph(
+    u: npt.ArrayLike, v: npt.ArrayLike, *, uturns: bool = True, turns: npt.ArrayLike | None = None
+) -> Graph:
     """Return the line graph of the road edges ``u[e] -> v[e]``: node ``e`` is "at the end of
     road edge ``e``", edge ``t`` the turn from ``src[t]`` onto ``dst[t]`` (every edge leaving
-    the junction ``v[src[t]]``; the U-turn back onto the reverse edge only with ``uturns``),
+    the junction ``v[src[t]]``, or only the pairs ``turns[k] = (edge in, edge out)`` the
+    network allows when given; the U-turn back onto the reverse edge only with ``uturns``),
     costed by the cost of road edge ``dst[t]`` (``cost_of``): cost arrays are ``[..., E]``.
     Turns are numbered by their edge in, then their edge out."""
     a, b = np.asarray(u, dtype=np.int64), np.asarray(v, dtype=np.int64)
     n = len(a)
+    if turns is not None:
+        t = np.asarray(turns, dtype=np.int64).reshape(-1, 2)
+        t = t[np.lexsort((t[:, 1], t[:, 0]))]
+        if len(t) and (b[t[:, 0]] != a[t[:, 1]]).any():
+            raise ValueError("a turn joins two edges that do not meet at a junction")
+        if not uturns:
+            t = t[~((a[t[:, 1]] == b[t[:, 0]]) & (b[t[:, 1]] == a[t[:, 0]]))]
+        g = from_edges(t[:, 0], t[:, 1], n)
+        return Graph(g.src, g.dst, g.actions, (n,), cost_of=g.dst)
     order = np.argsort(a, kind="stable")  # out-edges grouped by their start junction
     n_junctions = int(max(a.max(initial=-1), b.max(initial=-1))) + 1
     start = np.searchsorted(a[order], np.arange(n_junctions + 1))

@@ -15,7 +15,9 @@ moves only, and the one "forecast" is the mean over days of those maps (a histor
 
 Two networks (``network``). ``grid``: a node per cell, maps [day, slot, 8, R, C]. ``roads``: the
 run's road network (RUN/roads) as its line graph (``graph.line_graph``: a node per road edge, a
-graph edge per turn, costed by the time of the edge turned onto), maps [day, slot, edge] from
+graph edge per turn, costed by the time of the edge turned onto; only the turns the network
+allows where it records them, RUN/roads/turns.parquet: SUMO's connections), maps
+[day, slot, edge] from
 RUN/roads/etm.npz (the ttm.npz axes), forecasts from RUN/roads/forecast/<model>/forecast.npz
 (the grid forecast's arrays), blanks filled by ``maps.fill_edge_blanks``; a route is the road
 edges driven, a decision the next edge. Roads take the split of days only.
@@ -318,7 +320,7 @@ def road_network(run: Run) -> RoadNetwork:
     """Return RUN's road network (RunError naming the commands if it has none)."""
     if not run.road_edges.exists() or not run.road_nodes.exists():
         raise RunError(f"{run.root} has no road network (RUN/roads): run `{ROADS_MADE_BY}`")
-    return read_network(run.road_nodes, run.road_edges)
+    return read_network(run.road_nodes, run.road_edges, run.road_turns)
 
 
 def road_maps(run: Run, net: RoadNetwork) -> EdgeMaps:
@@ -366,7 +368,7 @@ def build_road_known(run: Run, split: str, maps: TrafficMaps) -> Known:
     forecasts, refused = run_forecasts(run, roles.fit_days, etm.etm.shape, "roads")
     return Known(
         grid=maps.grid,
-        graph=line_graph(net.u, net.v),
+        graph=line_graph(net.u, net.v, turns=net.turns),
         split=split,
         day=maps.day,
         slot_start=maps.slot_start,

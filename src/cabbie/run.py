@@ -389,6 +389,12 @@ class Run:
         return self.roads_dir / "edges.parquet"
 
     @property
+    def road_turns(self) -> Path:
+        """Return the path of the turns the road network allows (SUMO's connections; absent:
+        every turn at a junction allowed)."""
+        return self.roads_dir / "turns.parquet"
+
+    @property
     def traversals(self) -> Path:
         """Return the path of the map-matched edge traversals of every trip."""
         return self.roads_dir / "traversals.parquet"

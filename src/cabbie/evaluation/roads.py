@@ -184,7 +184,8 @@ def score_road_router(
 
 def road_inputs(run: Run) -> list[Any]:
     """Return the files a road evaluation reads."""
-    paths = [run.ttm, run.trips, run.split_path, run.road_edges, run.road_nodes, run.etm]
+    paths = [run.ttm, run.trips, run.split_path, run.road_edges, run.road_nodes, run.road_turns]
+    paths += [run.etm]
     paths += [run.traversals, run.edge_demos, run.truth_etm]
     paths += sorted(run.road_forecast_root.glob("*/forecast.npz"))
     paths += sorted(run.road_models_root.glob(f"*/{WEIGHTS}"))

@@ -40,8 +40,9 @@ from cabbie.roads.network import (
     largest_component,
     read_network,
     write_network,
+    write_turns,
 )
-from cabbie.roads.readers import read_any
+from cabbie.roads.readers import guess_format, read_any
 from cabbie.run import (
     Run,
     RunError,
@@ -97,15 +98,24 @@ def build_roads(run_dir: Path, net_path: Path, fmt: str | None = None) -> dict[s
     if not Path(net_path).exists():
         raise NetworkError(f"--net {net_path}: no such file or folder")
     fp = fingerprint({"roads": fmt, "version": 1}, *_net_inputs(net_path))
-    if run.stage_done(run.roads_dir, fp) and all(
+    done = run.stage_done(run.roads_dir, fp) and all(
         made_with(p) == fp for p in (run.road_nodes, run.road_edges)
-    ):
+    )
+    if done and (made_with(run.road_turns) == fp or (fmt or guess_format(net_path)) != "sumo"):
+        return dict(manifest.get("roads", {}).get("network", {}))
+    if done:  # made before turns were recorded: add them, keep the network (and the matching)
+        net, _ = largest_component(read_any(net_path, fmt))
+        if not np.array_equal(net.edge_id, read_network(run.road_nodes, run.road_edges).edge_id):
+            raise RunError(
+                f"{run.road_edges} is not {net_path}'s network: run `cabbie roads` again"
+            )
+        write_turns(net, run.road_turns, fingerprint=fp)
         return dict(manifest.get("roads", {}).get("network", {}))
     run.clear_done(run.roads_dir)
     t0 = time.perf_counter()
     net, cut = largest_component(read_any(net_path, fmt))
     near = _share_near(run, net)
-    write_network(net, run.road_nodes, run.road_edges, fingerprint=fp)
+    write_network(net, run.road_nodes, run.road_edges, fingerprint=fp, turns=run.road_turns)
     info = {
         "net": str(net_path),
         "format": fmt,
@@ -119,6 +129,7 @@ def build_roads(run_dir: Path, net_path: Path, fmt: str | None = None) -> dict[s
         "length_dropped_km": cut.length_dropped_m / 1000,
         "speed_tagged_share": float(np.mean(net.speed_source == "tagged")),
         "oneway_share": float(np.mean(net.oneway)),
+        "turns": None if net.turns is None else len(net.turns),
         "trip_fixes_near_share": near,
         "seconds": time.perf_counter() - t0,
     }

@@ -6,6 +6,11 @@ rest is counted, never silently dropped) and written to RUN/roads/nodes.parquet 
 edges.parquet. Edge ids are the source's own, as strings: the SUMO edge id, OSM ``u-v-key``
 (OSM node ids, ``key`` numbering parallel edges), Beijing ``src-dst`` (the graph's vertex ids).
 Shapes are lists of [lon, lat] from the edge's start node to its end node.
+
+Turns: a source that records which turns a junction allows (SUMO's connections) gives them as
+``RoadNetwork.turns`` (edge in, edge out), written to RUN/roads/turns.parquet beside the edges
+(the same fingerprint); a source without (OSM, Beijing) has none, and every turn at a junction
+is allowed (``graph.line_graph``).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from cabbie.errors import CabbieError
-from cabbie.run import read_parquet, write_parquet
+from cabbie.run import damaged, made_with, read_parquet, write_parquet
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -78,6 +83,9 @@ class RoadNetwork:
     offset: IntArray  # [n_edges + 1]
     shape_lon: FloatArray
     shape_lat: FloatArray
+    #: [T, 2] the turns the source allows (edge in, edge out; rows of the edges), sorted; None:
+    #: the source records none (every turn at a junction allowed).
+    turns: IntArray | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -131,6 +139,11 @@ class RoadNetwork:
         counts = np.diff(self.offset)[keep]
         point_edge = np.repeat(np.arange(self.n_edges), np.diff(self.offset))
         point_keep = keep[point_edge]
+        turns = None
+        if self.turns is not None:
+            new = np.cumsum(keep) - 1
+            both = keep[self.turns[:, 0]] & keep[self.turns[:, 1]]
+            turns = new[self.turns[both]].astype(np.int64).reshape(-1, 2)
         return replace(
             self,
             node_id=self.node_id[used],
@@ -148,6 +161,7 @@ class RoadNetwork:
             offset=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
             shape_lon=self.shape_lon[point_keep],
             shape_lat=self.shape_lat[point_keep],
+            turns=turns,
         )
 
 
@@ -201,8 +215,14 @@ def largest_component(net: RoadNetwork) -> tuple[RoadNetwork, Components]:
     )
 
 
-def write_network(net: RoadNetwork, nodes: Path, edges: Path, *, fingerprint: str) -> None:
-    """Write the network's two tables (atomically, each recording ``fingerprint``)."""
+TURNS_SCHEMA = pa.schema([("edge_in", pa.int32()), ("edge_out", pa.int32())])
+
+
+def write_network(
+    net: RoadNetwork, nodes: Path, edges: Path, *, fingerprint: str, turns: Path | None = None
+) -> None:
+    """Write the network's two tables (atomically, each recording ``fingerprint``) and, at
+    ``turns``, its turns (a stale turns file removed when the network has none)."""
     nodes.parent.mkdir(parents=True, exist_ok=True)
     node_table = pa.table(
         {
@@ -236,10 +256,23 @@ def write_network(net: RoadNetwork, nodes: Path, edges: Path, *, fingerprint: st
     )
     write_parquet(node_table, nodes, fingerprint=fingerprint)
     write_parquet(edge_table, edges, fingerprint=fingerprint)
+    if turns is not None:
+        write_turns(net, turns, fingerprint=fingerprint)
 
 
-def read_network(nodes: Path, edges: Path) -> RoadNetwork:
-    """Return the network written by :func:`write_network` (ArtifactError naming a bad file)."""
+def write_turns(net: RoadNetwork, path: Path, *, fingerprint: str) -> None:
+    """Write the network's turns to ``path`` (remove ``path`` if it has none)."""
+    if net.turns is None:
+        path.unlink(missing_ok=True)
+        return
+    t = net.turns.astype(np.int32)
+    table = pa.table({"edge_in": t[:, 0], "edge_out": t[:, 1]}, schema=TURNS_SCHEMA)
+    write_parquet(table, path, fingerprint=fingerprint)
+
+
+def read_network(nodes: Path, edges: Path, turns: Path | None = None) -> RoadNetwork:
+    """Return the network written by :func:`write_network` (ArtifactError naming a bad file),
+    with the turns at ``turns`` if that file exists."""
     n = read_parquet(nodes, NODES_SCHEMA.names, made_by=MADE_BY)
     e = read_parquet(edges, EDGES_SCHEMA.names, made_by=MADE_BY)
     shape = e.column("shape").combine_chunks()
@@ -261,4 +294,17 @@ def read_network(nodes: Path, edges: Path) -> RoadNetwork:
         offset=offset,
         shape_lon=flat[0::2].astype(np.float64),
         shape_lat=flat[1::2].astype(np.float64),
+        turns=None if turns is None or not turns.exists() else read_turns(turns, edges, e.num_rows),
     )
+
+
+def read_turns(path: Path, edges: Path, n_edges: int) -> IntArray:
+    """Return the turns of ``path`` ([T, 2]); ArtifactError if they are not ``edges``' (another
+    fingerprint) or name an edge it does not have."""
+    t = read_parquet(path, TURNS_SCHEMA.names, made_by=MADE_BY)
+    out = np.stack([t["edge_in"].to_numpy(), t["edge_out"].to_numpy()], axis=1).astype(np.int64)
+    if made_with(path) != made_with(edges):
+        raise damaged(path, ValueError(f"made with another network than {edges}"), MADE_BY)
+    if len(out) and (out.min() < 0 or out.max() >= n_edges):
+        raise damaged(path, ValueError(f"a turn names an edge outside 0 .. {n_edges - 1}"), MADE_BY)
+    return out

@@ -13,6 +13,7 @@ from __future__ import annotations
 import re
 from collections import defaultdict
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -218,9 +219,13 @@ def read_sumo(path: Path) -> RoadNetwork:
     ox, oy = net.getLocationOffset()
     edges, coords = _Edges(), {}
     lengths: list[float] = []
+    pairs: list[tuple[str, str]] = []
     for e in net.getEdges(withInternal=False):
         if e.getFunction() == "internal" or not e.allows("passenger"):
             continue
+        pairs += [(e.getID(), o.getID()) for o, conns in e.getOutgoing().items()
+                  if any(c.getFromLane().allows("passenger") and c.getToLane().allows("passenger")
+                         for c in conns)]  # fmt: skip
         xy = np.array(e.getShape(), dtype=np.float64)
         lon, lat = proj(xy[:, 0] - ox, xy[:, 1] - oy, inverse=True)
         u, v = e.getFromNode(), e.getToNode()
@@ -230,7 +235,12 @@ def read_sumo(path: Path) -> RoadNetwork:
         edges.add(u.getID(), v.getID(), e.getID(), e.getSpeed(), e.getType() or "edge",
                   e.getLaneNumber(), e.getName() or "", list(lon), list(lat))  # fmt: skip
         lengths.append(e.getLength())
-    return edges.network(coords, lambda _c: 13.89, np.array(lengths))
+    out = edges.network(coords, lambda _c: 13.89, np.array(lengths))
+    index = {e: i for i, e in enumerate(out.edge_id.tolist())}
+    turns = [(index[a], index[b]) for a, b in pairs if a in index and b in index]
+    # SUMO's connections: the turns a car may take (a line graph of every turn would allow
+    # ones SUMO does not drive).
+    return replace(out, turns=np.unique(np.array(turns, dtype=np.int64).reshape(-1, 2), axis=0))
 
 
 def read_beijing(path: Path) -> RoadNetwork:

@@ -279,6 +279,7 @@ def train_edges(
         known.predicted(spec.forecast)  # the one error that names the command to make it
     out = models_root(run) / spec.name
     inputs = [run.etm, run.edge_demos, run.road_edges, run.split_path, run.trips]
+    inputs += [run.road_turns] if run.road_turns.exists() else []  # the turns it may take
     if spec.forecast:
         inputs.append(run.road_forecast_npz(spec.forecast))
     fp = fingerprint({"spec": asdict(spec), "version": VERSION}, *inputs)

@@ -226,67 +226,46 @@ class _Loop:
 
     def run(self) -> None:
         """Step from begin to stop (see the module)."""
-        if self.day.roads:
-            self.run_roads()
-            return
-        w, slot_s = self.day.window, self.day.cfg.slot_s
-        h0 = self.day.cfg.hours[0] * 3600
-        cabbie = self.strategy not in BASELINES
+        w = self.day.window
         for step in range(1, int(w.stop_s - w.begin_s) + 1):
             libsumo.simulationStep()
-            t = w.begin_s + step
-            self.incidents(t)
-            for v in libsumo.simulation.getArrivedIDList():
-                if v in self.active:
-                    self.active.discard(v)
-                    self.result.arrive[self.index[v]] = t
-            if step % SAMPLE_S == 0:
-                self.edges.sample(self.day.net.edges)
-                if self.strategy == SUMO:
-                    self.set_weights(self.edges.current())
-            if (t - h0) % slot_s == 0:  # a slot boundary
-                self.edges.close_slot()
-                if w.start_s <= t < w.stop_s:
-                    if cabbie:
-                        self.replan(t, int((t - h0) // slot_s))
-                    elif self.strategy == SUMO:
-                        for v in self.active:
-                            self.reroute_ahead(v, t)
-            for v in libsumo.simulation.getDepartedIDList():
-                if v in self.index:
-                    self.departed(v, t)
-            self.result.teleports += libsumo.simulation.getStartingTeleportNumber()
-            self.result.vehicle_seconds += libsumo.vehicle.getIDCount()
+            self._step(w.begin_s + step, step)
 
-    def run_roads(self) -> None:
-        """Step from begin to stop, cabbie's routers on roads (see the module)."""
-        w, every = self.day.window, self.day.replan_s
+    def _step(self, t: float, step: int) -> None:
+        """Do second ``t``'s bookkeeping (the ``step``-th of the window): incidents,
+        arrivals, edge samples (SUMO's weights, cabbie's departures on roads), slot ends, the
+        re-routing due at ``t``, departures, teleports."""
+        self.incidents(t)
+        for v in libsumo.simulation.getArrivedIDList():
+            if v in self.active:
+                self.active.discard(v)
+                self.result.arrive[self.index[v]] = t
         cabbie = self.strategy not in BASELINES
-        for step in range(1, int(w.stop_s - w.begin_s) + 1):
-            libsumo.simulationStep()
-            t = w.begin_s + step
-            self.incidents(t)
-            for v in libsumo.simulation.getArrivedIDList():
-                if v in self.active:
-                    self.active.discard(v)
-                    self.result.arrive[self.index[v]] = t
-            if step % SAMPLE_S == 0:
-                self.edges.sample(self.day.net.edges)
-                if self.strategy == SUMO:
-                    self.set_weights(self.edges.current())
-                if cabbie:
-                    self.plan_departures(t)
-            if w.start_s <= t < w.stop_s and (t - w.start_s) % every == 0:
-                if cabbie:
-                    self.replan_roads(t)
-                elif self.strategy == SUMO:
-                    for v in self.active:
-                        self.reroute_ahead(v, t)
-            for v in libsumo.simulation.getDepartedIDList():
-                if v in self.index:
-                    self.departed(v, t)
-            self.result.teleports += libsumo.simulation.getStartingTeleportNumber()
-            self.result.vehicle_seconds += libsumo.vehicle.getIDCount()
+        if step % SAMPLE_S == 0:
+            self.edges.sample(self.day.net.edges)
+            if self.strategy == SUMO:
+                self.set_weights(self.edges.current())
+            if cabbie and self.day.roads:
+                self.plan_departures(t)
+        w, slot_s = self.day.window, self.day.cfg.slot_s
+        slot_end = (t - self.day.cfg.hours[0] * 3600) % slot_s == 0
+        if slot_end:
+            self.edges.close_slot()
+        # Re-routing: on the grid at every slot boundary, on roads every ``replan_s``.
+        every = (t - w.start_s) % self.day.replan_s == 0 if self.day.roads else slot_end
+        if every and w.start_s <= t < w.stop_s:
+            if cabbie and self.day.roads:
+                self.replan_roads(t)
+            elif cabbie:
+                self.replan(t, int((t - self.day.cfg.hours[0] * 3600) // slot_s))
+            elif self.strategy == SUMO:
+                for v in self.active:
+                    self.reroute_ahead(v, t)
+        for v in libsumo.simulation.getDepartedIDList():
+            if v in self.index:
+                self.departed(v, t)
+        self.result.teleports += libsumo.simulation.getStartingTeleportNumber()
+        self.result.vehicle_seconds += libsumo.vehicle.getIDCount()
 
     def road_plan(self, t: float, src: np.ndarray, dst: np.ndarray) -> list[RoadRoute | None]:
         """Return the road planner's routes src -> dst (net edges) on the last 5 minutes."""

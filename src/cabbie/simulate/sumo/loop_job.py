@@ -104,7 +104,7 @@ SHARES = (1.0, 5.0, 20.0, 50.0)
 #: Bump when a simulation's meaning changes (old results are then redone).
 VERSION = 1
 #: Bump when the road routes of cabbie's routers change (their simulations are then redone).
-ROAD_PLANNER_VERSION = 2
+ROAD_PLANNER_VERSION = 3
 #: On roads, a trip is long when its free-flow fastest time is at least this (s).
 LONG_S = 600.0
 #: The default window (local hours) of each network: on roads past the morning peak (08-10),
@@ -183,8 +183,8 @@ def run_loop(
     remake = f"cabbie simulate sumo --out {files.root} --force"
     net = scenario_file(net_file, remake, read_network, net_file)
     ctx = loop_context(run)
-    link = road_link(run, net) if roads else None
-    road = road_known(run, link) if link is not None else None
+    road = road_known(run) if roads else None
+    link = road_link(road, net) if road is not None else None
     setting = road_setting(run, road) if road is not None else ctx.setting
     routers = loop_routers(setting, list(cfg.routers))
     graph = scenario_file(net_file, remake, read_graph, net_file, ctx.maps.grid, net)
@@ -465,7 +465,8 @@ def _router_inputs(run: Run, name: str, roads: bool = False) -> list[Path]:
         model = [p for f in folders for p in sorted(f.iterdir())
                  if p.suffix in (".pt", ".npz", ".json") and p.name != "metrics.json"]  # fmt: skip
         fc = sorted((run.roads_dir / "forecast").glob("*/forecast.npz"))
-        return [run.etm, run.road_edges, run.split_path, *fc, *model]
+        turns = [run.road_turns] if run.road_turns.exists() else []
+        return [run.etm, run.road_edges, *turns, run.split_path, *fc, *model]
     folders = [run.vin_root / name, maxent_root(run) / name]
     model = [p for f in folders if f.is_dir() for p in sorted(f.iterdir())
              if p.suffix in (".pt", ".npz", ".json") and p.name != "metrics.json"]  # fmt: skip

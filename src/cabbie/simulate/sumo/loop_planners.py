@@ -69,15 +69,26 @@ def loop_context(run: Run) -> LoopContext:
 
 
 def loop_routers(setting: Setting, names: list[str]) -> dict[str, Router]:
-    """Return the run's routers of the factories ``names`` by method (a factory's first router
-    per method: one seed drives); CabbieError for a name the loop cannot drive, a router that
-    reads the truth (``Router.uses_truth``: no driver has it) or one the run has not trained."""
+    """Return the run's routers of ``names`` by method (a factory's first router per method:
+    one seed drives). A name is a factory of ``ROUTERS`` (all its methods) or one router's
+    method or name (a trained model, ``ha-vin-td``, ``maxent-irl-s1``). CabbieError for a name
+    the loop cannot drive, a router that reads the truth (``Router.uses_truth``: no driver has
+    it) or one the run has not trained."""
     out: dict[str, Router] = {}
     drivable = [n for n in ROUTERS if n not in NOT_DRIVEN]
+    models: dict[str, Router] = {}  # every router by name and method, made when asked for
     for name in names:
-        if name not in drivable:
-            raise CabbieError(f"--router {name}: the loop drives one of {', '.join(drivable)}")
-        found = ROUTERS[name](setting)
+        if name in drivable:
+            found = ROUTERS[name](setting)
+        else:
+            if not models:
+                for r in (r for n in drivable for r in ROUTERS[n](setting)):
+                    models.setdefault(r.name, r)
+                    models.setdefault(r.method, r)
+            if name not in models:
+                known = ", ".join([*drivable, *sorted(set(models) - set(drivable))])
+                raise CabbieError(f"--router {name}: the loop drives one of {known}")
+            found = [models[name]]
         honest = [r for r in found if not r.uses_truth]
         if not honest:
             why = "reads the truth (hindsight)" if found else "has none trained"

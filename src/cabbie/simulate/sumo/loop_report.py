@@ -162,8 +162,10 @@ def road_blocks(results: dict[str, Any], figure: str) -> list[Block]:
             "the road graph with the edges' mean travel times of the last 5 minutes (what SUMO's "
             "own routing is given) as their current map, plus their forecasts; both plan in the "
             "minute before departure and again every 5 minutes from the vehicle's next edge. "
-            "Routes are driven as planned; a turn SUMO has no connection for is repaired (as "
-            "planned: the share of routes that needed none). Saved = baseline's time - "
+            "They plan on the turns SUMO connects (RUN/roads/turns.parquet) and their routes "
+            "are driven as planned; a turn SUMO has no connection for (a network without "
+            "turns) is repaired (as planned: the share of routes that needed none). Saved = "
+            "baseline's time - "
             "strategy's time, mean over trips, paired 95% bootstrap interval (positive: the "
             "strategy is faster); a trip still driving at the end counts until then.",
         ),
