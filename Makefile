@@ -10,7 +10,7 @@ SUMO_STAMP := $(VENV)/.installed-sumo
 # builds from its source package in about 2 minutes) and Java 17+ (.ci/run installs it).
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: demo headline test lint bench fuzz sf sumo-demo clean
+.PHONY: demo headline test lint bench fuzz sf sumo-demo roads-demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -83,6 +83,25 @@ sumo-demo: $(SUMO_STAMP)
 	$(BIN)/cabbie evaluate --run $(SUMO_RUN)
 	$(BIN)/cabbie loop --run $(SUMO_RUN) --router vin,maxent-irl --days 1 --seeds 1
 	@echo "sumo-demo: reports in $(SUMO_RUN)/report/report.html and $(SUMO_RUN)/report/loop.html"
+
+# The road version end to end (issue 26): a small spider city (8 arms x 5 rings, 144 edges,
+# 08-11 on 10 weekdays), matched onto its own roads, HA edge forecast, the graph VIN and MaxEnt
+# IRL on edges trained on the fastest routes of past trips, evaluated on roads, then driven in
+# SUMO's closed loop against SUMO's own routing (README: 14 min 39 s at load 7-9, 6 min CPU).
+ROADS_RUN ?= runs/roads-demo
+roads-demo: $(SUMO_STAMP)
+	$(BIN)/cabbie simulate sumo --out $(ROADS_RUN) --days 10 --spider 8x5 --hours 8-11 \
+	  --background 16000 --fares 800
+	$(BIN)/cabbie match --run $(ROADS_RUN)
+	$(BIN)/cabbie forecast --run $(ROADS_RUN) --network roads --model ha
+	$(BIN)/cabbie train --run $(ROADS_RUN) --network roads --forecast ha --demos hindsight \
+	  --epochs 2
+	$(BIN)/cabbie maxent --run $(ROADS_RUN) --network roads --demos hindsight --epochs 2
+	$(BIN)/cabbie evaluate --run $(ROADS_RUN) --network roads
+	$(BIN)/cabbie loop --run $(ROADS_RUN) --network roads \
+	  --router dijkstra,maxent-irl-td,ha-vin-td --share 5,20 --seeds 1 --days 1 --window 9-10.5
+	@echo "roads-demo: reports in $(ROADS_RUN)/roads/report/report.md and" \
+	  "$(ROADS_RUN)/report/loop-roads.html"
 
 bench: $(STAMP)
 	$(BIN)/python bench/ingest.py

@@ -62,6 +62,16 @@ def test_the_line_graph_turns_onto_every_edge_leaving_the_junction() -> None:
         g.flat(np.zeros(6))
 
 
+def test_a_network_that_records_its_turns_gets_only_those() -> None:
+    u, v = [0, 1, 1, 2], [1, 0, 2, 1]
+    g = line_graph(u, v, turns=[(3, 2), (0, 2), (3, 1)])  # no U-turn at 1 from edge 0
+    assert list(zip(g.src.tolist(), g.dst.tolist(), strict=True)) == [(0, 2), (3, 1), (3, 2)]
+    assert g.actions[0].tolist() == [0, -1] and g.cost_of.tolist() == [2, 1, 2]
+    assert line_graph(u, v, uturns=False, turns=[(0, 2), (3, 2)]).n_edges == 1
+    with pytest.raises(ValueError, match="do not meet"):
+        line_graph(u, v, turns=[(0, 3)])  # edge 0 ends at 1, edge 3 starts at 2
+
+
 def _known(run: Path) -> Known:
     return build_known(Run(run), "days", network="roads")
 

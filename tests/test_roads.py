@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,7 @@ from cabbie.roads.job import thin
 from cabbie.roads.matching import MATCHED, OFF_NETWORK, TOO_SPARSE, MatchConfig, Matcher
 from cabbie.roads.network import NetworkError, largest_component, read_network, write_network
 from cabbie.roads.readers import parse_maxspeed, read_any, read_beijing, read_osm
+from cabbie.run import ArtifactError
 from roadcity import LAT0, LON0, STEP, tiny_sumo
 from roadcity import osm_grid as _osm
 
@@ -139,6 +141,29 @@ def test_the_network_tables_round_trip(tmp_path: Path) -> None:
     assert np.allclose(back.shape_lon, net.shape_lon) and np.allclose(back.length, net.length)
     shape = pq.read_table(tmp_path / "e.parquet")["shape"][0].as_py()
     assert shape[0] == pytest.approx([LON0, LAT0]) and len(shape) == 2
+    assert back.turns is None  # OSM records no turns: every turn is allowed
+
+
+def test_turns_round_trip_follow_a_cut_and_must_be_the_networks(tmp_path: Path) -> None:
+    osm = tmp_path / "city.osm"
+    _osm(osm)
+    net = read_osm(osm)
+    links = net.edge_links().T  # every turn but the U-turns
+    net = replace(net, turns=links[: len(links) // 2])
+    files = tmp_path / "n.parquet", tmp_path / "e.parquet"
+    write_network(net, *files, fingerprint="f", turns=tmp_path / "t.parquet")
+    back = read_network(*files, tmp_path / "t.parquet")
+    assert back.turns is not None and (back.turns == net.turns).all()
+    keep = np.ones(net.n_edges, dtype=bool)
+    keep[int(net.turns[0, 1])] = False  # cut an edge some turn leads onto
+    cut = net.edges_subset(keep)
+    assert cut.turns is not None and len(cut.turns) < len(net.turns)
+    assert (cut.edge_id[cut.turns] == net.edge_id[net.turns[keep[net.turns].all(axis=1)]]).all()
+    write_network(net, *files, fingerprint="g")  # the edges re-made, the turns left stale
+    with pytest.raises(ArtifactError, match="another network"):
+        read_network(*files, tmp_path / "t.parquet")
+    write_network(replace(net, turns=None), *files, fingerprint="g", turns=tmp_path / "t.parquet")
+    assert not (tmp_path / "t.parquet").exists()
 
 
 def _drive(net_path: Path, route: list[tuple[int, int]], every_s: float, noise_m: float, seed: int):
