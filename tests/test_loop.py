@@ -390,3 +390,22 @@ def test_learned_road_routers_drive_in_the_loop_as_planned(tiny_run: Path) -> No
         assert sim["planned"] >= r["trips"] and sim["repaired"] == 0
         assert r["by"]["short"]["trips"] + r["by"]["long"]["trips"] == r["trips"]
     assert "HA-VIN" in (tiny_run / "report" / "loop-roads.md").read_text()
+
+
+def test_a_run_made_before_turns_gets_them_and_keeps_its_network(tiny_run: Path) -> None:
+    from cabbie.roads.job import build_roads
+    from cabbie.run import Run, made_with
+
+    run = Run(tiny_run)
+    edges = run.road_edges.read_bytes()
+    turns = run.road_turns.read_bytes()
+    run.road_turns.unlink()  # as `cabbie simulate sumo` wrote RUN/roads before turns
+    net_file = tiny_run / "sumo" / "net" / "net.net.xml"
+    res = CliRunner().invoke(app, ["roads", "--run", str(tiny_run), "--net", str(net_file),
+                                   "--format", "sumo"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert run.road_edges.read_bytes() == edges  # the matching, maps and models stay valid
+    assert run.road_turns.read_bytes() == turns
+    assert made_with(run.road_turns) == made_with(run.road_edges)
+    build_roads(tiny_run, net_file, "sumo")  # done: nothing is written again
+    assert run.road_edges.read_bytes() == edges

@@ -291,6 +291,21 @@ def test_a_bad_net_is_refused_in_one_line(tmp_path: Path) -> None:
         SumoConfig(net=str(tmp_path / "city.txt"))
 
 
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--hours", "8"], "--hours 8: need two numbers like 8-11"),
+        (["--hours", "11-8"], "hours 11.0-8.0: need 0 <= start < end <= 24"),
+        (["--spider", "2x2"], "spider 2 arms x 2 rings: need >= 3 x 2"),
+        (["--spider", "8"], "--spider 8: need two numbers like 12x8"),
+    ],
+)
+def test_bad_hours_or_spider_are_one_line(tmp_path: Path, option: list[str], message: str) -> None:
+    res = CliRunner().invoke(app, ["simulate", "sumo", "--out", str(tmp_path / "r"), *option])
+    assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "r").exists()
+
+
 def _osm_grid(path: Path, lon0: float, lat0: float, n: int, step_deg: float) -> None:
     """Write an OSM file of an n x n street grid (two-way residential streets) from (lon0, lat0)."""
     nodes, ways = [], []
