@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from cabbie.evaluation.agreement import driver_agreement, route_match
 from cabbie.evaluation.scoring import mean_std, paired_bootstrap, regret_stats
 from cabbie.graph import time_routes
 from cabbie.known import Known, build_known, road_truth, run_roles
@@ -38,7 +39,15 @@ from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.roads.edgemaps import EdgeMaps, day_slot
 from cabbie.routing.labels import label
-from cabbie.routing.routers import ORACLE, Queries, Router, Setting, States, make_routers
+from cabbie.routing.routers import (
+    ORACLE,
+    Queries,
+    Router,
+    Setting,
+    States,
+    forecast_dijkstra_methods,
+    make_routers,
+)
 from cabbie.run import Run, RunError, fingerprint, read_parquet, write_json, write_parquet
 from cabbie.timezone import seconds_of_day
 from cabbie.vin.edges import hop_diameter
@@ -134,19 +143,6 @@ class RoadScore:
     saved: np.ndarray | None = None
 
 
-def route_match(
-    route: np.ndarray, driver: np.ndarray, length: np.ndarray
-) -> tuple[float, float, float]:
-    """Return (share of the driver's distance on the route, edge precision, edge recall)."""
-    r, d = np.unique(route), np.unique(driver)
-    both = np.intersect1d(r, d)
-    return (
-        float(length[both].sum() / max(length[d].sum(), 1e-9)),
-        len(both) / max(len(r), 1),
-        len(both) / max(len(d), 1),
-    )
-
-
 def score_road_router(
     router: Router, c: RoadCases, known: Known, score: np.ndarray, cap: int, states: States,
     action: np.ndarray,
@@ -233,6 +229,11 @@ def evaluate_roads(
             p.saved = (driver.seconds - p.seconds) / driver.seconds
     results = road_results(run, c, per, truth is not None, cap, d.dropped)
     results["forecasts"] = sorted(known.forecasts)
+    results["vs_forecast_dijkstra"] = forecast_pairs(c, per, forecast_dijkstra_methods(known))
+    assert known.roads is not None
+    results["driver_agreement"] = driver_agreement(
+        run, known.roads, maps, c.trip_id, {p.method: p.match for p in per}
+    )
     out = run.road_report_dir
     run.clear_done(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -333,6 +334,25 @@ def road_results(
     }  # fmt: skip
 
 
+def forecast_pairs(
+    c: RoadCases, per: list[RoadScore], dijkstra_of: dict[str, str]
+) -> dict[str, Any]:
+    """Return, per learned planner given a forecast (``<forecast>-vin[-td]``), its paired
+    regret minus that of Dijkstra on the same forecast (``dijkstra_of``: forecast -> method):
+    what the planner adds to "plan on the forecast"."""
+    periods = {"all": np.ones(len(c), bool), "peak": c.peak, "offpeak": ~c.peak}
+    by = _by_method(per)
+    out: dict[str, Any] = {}
+    for m in by:
+        fc, vin, _ = m.partition("-vin")
+        if not vin or dijkstra_of.get(fc) not in by:
+            continue
+        ra, rb = _seed_mean(by[m], "regret"), _seed_mean(by[dijkstra_of[fc]], "regret")
+        out[m] = {"dijkstra": dijkstra_of[fc],
+                  **{k: paired_bootstrap(ra[s], rb[s]) for k, s in periods.items()}}  # fmt: skip
+    return out
+
+
 def routes_table(c: RoadCases, per: list[RoadScore], known: Known) -> pa.Table:
     """Return every router's route of every case, with its edges (the network's own ids)."""
     net = known.roads
@@ -417,4 +437,22 @@ def road_report_md(r: dict[str, Any]) -> str:
                 f"| {m} | {_interval(b['all'])} | {_interval(b['peak'])} "
                 f"| {_interval(b['offpeak'])} |"
             )
+    if r.get("vs_forecast_dijkstra"):
+        lines += ["", "Paired regret difference, each learned planner minus Dijkstra on the same "
+                  "forecast (95% CI, points):", "", "| method | Dijkstra | all | peak | off-peak |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for m, b in r["vs_forecast_dijkstra"].items():
+            lines.append(f"| {m} | {b['dijkstra']} | {_interval(b['all'])} "
+                         f"| {_interval(b['peak'])} | {_interval(b['offpeak'])} |")  # fmt: skip
+    for kind in ("same_day", "any_day"):
+        a = r.get("driver_agreement", {}).get(kind)
+        if not a or not a["pairs"]:
+            continue
+        routers = ", ".join(f"{k} {100 * v:.1f}%" for k, v in a["routers"].items())
+        lines += ["", f"Drivers' agreement ({kind.replace('_', ' ')}, same origin and "
+                  f"destination edges, departures within {r['driver_agreement']['window_s']:.0f}"
+                  f" s, every day's trips): {a['pairs']} ordered pairs of {a['trips']} trips; "
+                  f"match {100 * a['match']:.1f}%, >= 90% matched {100 * a['match90']:.1f}%; "
+                  f"the routers' match on the {a['cases']} test trips among them: "
+                  f"{routers}."]  # fmt: skip
     return "\n".join(lines) + "\n"

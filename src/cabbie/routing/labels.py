@@ -18,7 +18,11 @@ LABELS = {
     "maxent-irl": "MaxEnt IRL",
     "last-vin": "Last-map VIN",
     "yesterday-vin": "Yesterday VIN",
+    "dcrnn-vin": "DCRNN-VIN",
 }
+#: Forecasters' names in the report (``dijkstra-<forecast>``: Dijkstra on that edge forecast).
+FORECAST_LABELS = {"ha": "HA", "gp": "GP", "lstm": "LSTM", "dcrnn": "DCRNN", "last": "last-slot",
+                   "yesterday": "yesterday's"}  # fmt: skip
 #: The planners on learned costs, by the suffix of their VINs' names (``specs.VINSpec.method``).
 #: ``td``: a road planner trained on the fastest routes of past trips (``--demos hindsight``).
 PLANNER_LABELS = {"cost": "cost planner", "soft": "soft planner", "td": "trained on fastest routes"}
@@ -33,6 +37,9 @@ CURRENT_LABELS = {
 def label(method: str) -> str:
     """Return the report's name of a method (the paper's where it has one); a VIN on a
     planner of learned costs gets the planner's name, e.g. "LSTM-VIN (soft planner)"."""
+    head, _, fc = method.partition("-")
+    if head == "dijkstra" and fc in FORECAST_LABELS:
+        return f"Dijkstra ({FORECAST_LABELS[fc]} forecast)"
     base, now, current = method.partition("-now-")
     notes = [f"{CURRENT_LABELS.get(current, current)} as current map"] if now else []
     vin, _, planner = base.rpartition("-")

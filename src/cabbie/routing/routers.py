@@ -452,16 +452,29 @@ def dijkstra_routers(s: Setting) -> list[Router]:
     return [CurrentDijkstra()]
 
 
+def forecast_dijkstra_methods(known: Known) -> dict[str, str]:
+    """Return the Dijkstra method planning on each forecast of ``known`` (forecast -> method):
+    ``dijkstra-predicted`` on the LSTM's (on roads without one, on the first edge forecast by
+    name); on roads every other edge forecast too, as ``dijkstra-<forecast>``, so that a learned
+    planner can be compared with Dijkstra on the forecast it was given."""
+    if known.split != "days":
+        return {}
+    names = sorted(known.forecasts)
+    if PREDICTED_BY in known.forecasts:
+        first = PREDICTED_BY
+    elif known.network == "roads" and names:
+        first = names[0]
+    else:
+        return {}
+    out = {first: "dijkstra-predicted"}
+    if known.network == "roads":
+        out |= {f: f"dijkstra-{f}" for f in names if f != first}
+    return out
+
+
 def predicted_dijkstra_routers(s: Setting) -> list[Router]:
-    """Dijkstra on the LSTM forecast of the departure slot (split of days, if forecast; on
-    roads, without an LSTM forecast, on the first edge forecast by name)."""
-    if s.known.split != "days":
-        return []
-    if PREDICTED_BY in s.known.forecasts:
-        return [ForecastDijkstra(PREDICTED_BY)]
-    if s.known.network == "roads" and s.known.forecasts:  # the edge forecast there is
-        return [ForecastDijkstra(sorted(s.known.forecasts)[0])]
-    return []
+    """Dijkstra on a forecast of the departure slot (``forecast_dijkstra_methods``)."""
+    return [ForecastDijkstra(f, m) for f, m in forecast_dijkstra_methods(s.known).items()]
 
 
 def true_map_dijkstra_routers(s: Setting) -> list[Router]:
