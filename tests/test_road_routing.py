@@ -189,6 +189,7 @@ def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
     truth = road_truth(run, EdgeMaps.load(run.etm))
     assert truth is not None
     _write_forecast(run, "perfect", truth)
+    _write_forecast(run, "slow", truth * 1.5)
     try:
         for args in (["maxent", "--epochs", "2"], ["train", "--forecast", "perfect",
                                                     "--epochs", "2"]):  # fmt: skip
@@ -207,11 +208,20 @@ def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
         assert res.exit_code == 0, res.output
     finally:
         run.road_forecast_npz("perfect").unlink()
+        run.road_forecast_npz("slow").unlink()
     rep = run.road_report_dir
     r = json.loads((rep / "results.json").read_text())
     methods = r["methods"]
-    assert {"td-oracle", "driver", "dijkstra", "dijkstra-predicted", "maxent-irl",
-            "perfect-vin"} <= set(methods)  # fmt: skip
+    assert {"td-oracle", "driver", "dijkstra", "dijkstra-predicted", "dijkstra-slow",
+            "maxent-irl", "perfect-vin"} <= set(methods)  # fmt: skip
+    # The VIN is compared with Dijkstra on its own forecast (the first by name, "perfect").
+    own = r["vs_forecast_dijkstra"]["perfect-vin"]
+    assert own["dijkstra"] == "dijkstra-predicted" and own["all"]["n"] == r["cases"]
+    agree = r["driver_agreement"]
+    assert agree["trips"] > r["cases"] and agree["same_day"]["pairs"] <= agree["any_day"]["pairs"]
+    for kind in ("same_day", "any_day"):
+        a = agree[kind]
+        assert a["pairs"] == 0 or (0 < a["match"] <= 1 and a["routers"]["driver"] == 1.0)
     assert r["truth"] and r["reference"] == "perfect-vin" and r["cases"] > 50
     oracle = methods["td-oracle"]["all"]
     assert oracle["regret"]["mean"] == 0.0 and oracle["success"]["mean"] == 1.0
@@ -316,3 +326,36 @@ def test_hindsight_demonstrations_follow_the_fastest_route_on_the_gps_maps(road_
     with pytest.raises(CabbieError, match="--demos 'oracle'"):
         EdgeSpec(demos="oracle")
     assert EdgeSpec(demos="hindsight", forecast="ha").name == "ha-vin-td"
+
+
+def test_similar_trips_pair_on_the_same_edges_and_close_departures() -> None:
+    from cabbie.evaluation.agreement import WINDOW_S, route_match, similar_pairs
+
+    origin = np.array([1, 1, 1, 1, 2])
+    dest = np.array([5, 5, 5, 6, 5])
+    day = np.array([0, 0, 1, 0, 0])
+    t0 = np.array([0.0, WINDOW_S, -10.0, 0.0, 0.0])
+    pairs = {tuple(p) for p in similar_pairs(origin, dest, day, t0, same_day=True).tolist()}
+    assert pairs == {(0, 1), (1, 0)}  # trip 2: another day; 3 and 4: other edges
+    any_day = {tuple(p) for p in similar_pairs(origin, dest, day, t0, same_day=False).tolist()}
+    assert any_day == {(0, 1), (1, 0), (0, 2), (2, 0)}  # trips 1 and 2: 1210 s apart
+    length = np.array([1.0, 2.0, 3.0, 4.0])
+    share, precision, recall = route_match(np.array([0, 1]), np.array([1, 2, 3]), length)
+    assert share == pytest.approx(2 / 9) and precision == 0.5 and recall == pytest.approx(1 / 3)
+
+
+def test_a_road_planner_saved_before_the_clock_feature_loads_without_it(tmp_path: Path) -> None:
+    from cabbie.run import write_json
+    from cabbie.vin.edges import n_features
+    from cabbie.vin.edgetrain import CONFIG, WEIGHTS, load_edge_model
+
+    old = EdgeConfig("vin", "ha", ("primary",))
+    assert n_features(replace(old, clock=True)) == n_features(old) + 2
+    weights = {k: v.numpy() for k, v in EdgeCost(old).state_dict().items()}
+    write_npz(tmp_path / WEIGHTS, **weights)
+    model = {k: v for k, v in old.__dict__.items() if k != "clock"}
+    spec = {k: v for k, v in EdgeSpec(forecast="ha").__dict__.items() if k != "clock"}
+    write_json(tmp_path / CONFIG, {"spec": spec, "model": {**model, "classes": ["primary"]}})
+    loaded, got = load_edge_model(tmp_path)
+    assert not loaded.cfg.clock and got.name == "ha-vin" and not got.clock
+    assert EdgeSpec(forecast="ha", clock=True, demos="hindsight").name == "ha-vin-clock-td"

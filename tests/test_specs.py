@@ -42,7 +42,7 @@ def _check_options(
 
 
 #: The options that pick the road planners (``vin.edgetrain.EdgeSpec``) instead of the grid's.
-ROAD_OPTIONS = frozenset({"network", "demos"})
+ROAD_OPTIONS = frozenset({"network", "demos", "clock"})
 
 
 def test_cabbie_train_has_one_option_per_vin_spec_field_with_its_default() -> None:
@@ -60,6 +60,7 @@ def test_the_road_options_are_edge_spec_fields_with_their_defaults() -> None:
     for command in ("train", "maxent"):
         opts = _options(command)
         assert opts["network"] == "grid" and opts["demos"] == spec["demos"]
+        assert opts["clock"] == spec["clock"]
         assert set(ROAD_OPTIONS - {"network"}) <= set(spec)
 
 

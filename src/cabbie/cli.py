@@ -597,6 +597,9 @@ def train_cmd(
             "the GPS edge maps of the slots it drove; name gets -td)."
         ),
     ] = "drivers",
+    clock: Annotated[
+        bool, typer.Option(help="roads: the time of day as a feature (name gets -clock).")
+    ] = False,
 ) -> None:
     """Train a value iteration network to imitate the drivers; write RUN/vin/<name>/; with
     --network roads the double-rewarded graph VIN on the road graph (its --forecast, 'none'
@@ -604,7 +607,8 @@ def train_cmd(
     from cabbie.vin.train import load_vin_metrics, train
 
     if _network(network) == "roads":
-        _train_roads(run, "vin", None if forecast == "none" else forecast, epochs, seed, demos)
+        fc = None if forecast == "none" else forecast
+        _train_roads(run, "vin", fc, epochs, seed, demos, clock)
         return
 
     spec = VINSpec(
@@ -651,12 +655,13 @@ def _train_roads(
     epochs: int | None,
     seed: int,
     demos: str = "drivers",
+    clock: bool = False,
 ) -> None:
     from cabbie.vin.edgetrain import EdgeSpec, train_edges
 
-    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos)
+    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos, clock=clock)
     if epochs is not None:
-        spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos, epochs=epochs)
+        spec = replace(spec, epochs=epochs)
     with _bars() as tick:
         m = train_edges(run, spec, progress=tick)
     table = Table(title=f"{m['name']} on roads: the drivers' next edges")
@@ -899,6 +904,9 @@ def maxent_cmd(
     demos: Annotated[
         str, typer.Option(help="roads: drivers or hindsight (as for `cabbie train`).")
     ] = "drivers",
+    clock: Annotated[
+        bool, typer.Option(help="roads: the time of day as a feature (name gets -clock).")
+    ] = False,
 ) -> None:
     """Fit the MaxEnt IRL baseline (Ziebart et al. 2008) to the drivers; write RUN/maxent/<name>/
     (routes: Dijkstra on its learned costs; `cabbie evaluate` scores it); with --network roads
@@ -906,7 +914,7 @@ def maxent_cmd(
     from cabbie.maxent.train import train_maxent
 
     if _network(network) == "roads":
-        _train_roads(run, "maxent", forecast, epochs, seed, demos)
+        _train_roads(run, "maxent", forecast, epochs, seed, demos, clock)
         return
 
     spec = MaxEntSpec(epochs=epochs, seed=seed, split=split)

@@ -85,8 +85,11 @@ class RoadCases:
         return Queries(self.origin, self.dest, self.day, self.slot, self.t0)
 
 
-def load_road_cases(run: Run, known: Known, maps: TrafficMaps, max_cases: int | None) -> RoadCases:
-    """Return the test trips of RUN on its road network (the module's rule)."""
+def load_road_cases(
+    run: Run, known: Known, maps: TrafficMaps, max_cases: int | None, role: str = "test"
+) -> RoadCases:
+    """Return the test trips (those of ``role``) of RUN on its road network (the module's
+    rule)."""
     net = known.roads
     assert net is not None
     cols = ["trip_id", "seq", "edge", "t_exit"]
@@ -94,8 +97,8 @@ def load_road_cases(run: Run, known: Known, maps: TrafficMaps, max_cases: int | 
         [("trip_id", "ascending"), ("seq", "ascending")]
     )
     trips = read_parquet(run.trips, ["trip_id", "vehicle_id", "day"])
-    role = run_roles(run, maps, trips, known.split).trip
-    test = trips["trip_id"].to_numpy()[role == "test"]
+    roles = run_roles(run, maps, trips, known.split).trip
+    test = trips["trip_id"].to_numpy()[roles == role]
     tid = trav["trip_id"].to_numpy()
     edge = trav["edge"].to_numpy().astype(np.int64)
     t_exit = trav["t_exit"].cast(pa.int64()).to_numpy()

@@ -9,8 +9,9 @@ edge) and learn the cost of every turn in a (day, slot) from what is known at de
 ``pred``: the forecast of the slot (the current map again when the planner has none);
 ``tau``: the fitting days' median edge time / ``NATS_PER_EDGE``; ``x``: the edge's features
 (PROCAB-style: log length, road class, log free-flow time, log(now / free), log(pred / free),
-a blank flag: no current measurement) and, for the VIN, the same times of the edges one turn
-ahead (a graph convolution's message, in the sense of GVIN: congestion just past the edge);
+a blank flag: no current measurement; with ``clock`` the time of day) and, for the VIN, the
+same times of the edges one turn ahead (a graph convolution's message, in the sense of GVIN:
+congestion just past the edge);
 ``turn[k]``: a learned non-negative price of the turn's kind (straight, right, left, U-turn);
 ``floor``: ``ln(most turns at a junction) + 0.05``, which keeps the soft values finite.
 MaxEnt IRL (Ziebart et al. 2008) takes ``g`` linear, ``w_now = 1``, ``w_pred = 0`` (the
@@ -59,6 +60,10 @@ class EdgeConfig:
     forecast: str | None  # the predicted map's forecaster (None: the current map again)
     classes: tuple[str, ...]  # the road classes with a feature of their own
     hidden: int = 16  # the VIN's MLP width
+    #: The time of day (sine and cosine of the slot's start) as two more features, so the
+    #: weight of the current against the predicted map may differ between peak and off-peak
+    #: (False: the models trained before it, whose config.json lacks it).
+    clock: bool = False
 
 
 def headings(net: RoadNetwork) -> np.ndarray:
@@ -113,6 +118,7 @@ class EdgeInputs:
         if net is None:
             raise ValueError("a learned road planner needs a road Known (network='roads')")
         self.graph = known.graph
+        self.cfg = cfg
         self.turn = torch.from_numpy(turn_kinds(known.graph, net))
         free = net.free_time
         now = known.current
@@ -126,6 +132,10 @@ class EdgeInputs:
         self.static = torch.from_numpy(np.stack(static, axis=-1).astype(np.float32))  # [E, S]
         self.blank = torch.from_numpy((~np.isfinite(known.current_raw)).astype(np.float32))
         self.free = torch.from_numpy(free.astype(np.float32))
+        phase = 2 * math.pi * np.asarray(known.slot_start, dtype=np.float64) / 86400.0
+        self.clock = torch.from_numpy(
+            np.stack([np.sin(phase), np.cos(phase)], -1).astype(np.float32)
+        )
         # The mean over the edges one turn ahead (a node's out-turns), for the VIN's message.
         g = known.graph
         deg = np.bincount(g.src, minlength=net.n_edges).astype(np.float32)
@@ -143,6 +153,8 @@ class EdgeInputs:
         ln_pred = torch.log(pred / self.free)
         parts = [self.static.expand(len(day), -1, -1), ln_now[..., None], ln_pred[..., None]]
         parts.append(self.blank[day, slot][..., None])
+        if self.cfg.clock:
+            parts.append(self.clock[slot][:, None, :].expand(-1, now.shape[1], -1))
         if vin:
             for t in (ln_now, ln_pred):
                 parts.append(torch.sparse.mm(self.ahead, t.T).T[..., None])
@@ -151,7 +163,7 @@ class EdgeInputs:
 
 def n_features(cfg: EdgeConfig) -> int:
     """Return how many features an edge has for ``cfg``."""
-    return 2 + len(cfg.classes) + 3 + (2 if cfg.kind == "vin" else 0)
+    return 2 + len(cfg.classes) + 3 + (2 if cfg.kind == "vin" else 0) + (2 if cfg.clock else 0)
 
 
 class EdgeCost(nn.Module):

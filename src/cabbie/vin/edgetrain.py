@@ -68,6 +68,8 @@ class EdgeSpec:
     #: each fit and val trip on the GPS edge maps of the slots it drove, a route a system with
     #: the fleet's past measurements can compute; the name gets -td).
     demos: str = "drivers"
+    #: The time of day as a feature (``vin.edges.EdgeConfig.clock``; the name gets -clock).
+    clock: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in EDGE_KINDS:
@@ -80,7 +82,7 @@ class EdgeSpec:
     @property
     def method(self) -> str:
         """Return the report's row: ``maxent-irl``, ``<forecast>-vin`` or ``vin``."""
-        td = "-td" if self.demos == "hindsight" else ""
+        td = ("-clock" if self.clock else "") + ("-td" if self.demos == "hindsight" else "")
         if self.kind == "maxent":
             return MAXENT + td
         return (f"{self.forecast}-vin" if self.forecast else "vin") + td
@@ -285,7 +287,7 @@ def train_edges(
     if (out / WEIGHTS).exists() and run.stage_done(out, fp):
         return dict(read_json(out / METRICS, made_by="cabbie train --network roads"))
     assert known.roads is not None
-    cfg = EdgeConfig(spec.kind, spec.forecast, top_classes(known.roads))
+    cfg = EdgeConfig(spec.kind, spec.forecast, top_classes(known.roads), clock=spec.clock)
     model = EdgeCost(cfg)
     x = EdgeInputs(known, cfg)
     d = edge_demos(run, known)
@@ -316,13 +318,14 @@ def load_edge_model(model_dir: Path) -> tuple[EdgeCost, EdgeSpec]:
     made_by = "cabbie train --network roads"
     info = read_json(model_dir / CONFIG, ("spec", "model"), made_by=made_by)
     m = dict(info["model"])
-    cfg = EdgeConfig(m["kind"], m["forecast"], tuple(m["classes"]), int(m["hidden"]))
+    cfg = EdgeConfig(m["kind"], m["forecast"], tuple(m["classes"]), int(m["hidden"]),
+                     bool(m.get("clock", False)))  # fmt: skip
     model = EdgeCost(cfg)
     keys = tuple(model.state_dict())
     z = read_npz(model_dir / WEIGHTS, keys, made_by=made_by)
     model.load_state_dict({k: torch.from_numpy(np.asarray(z[k])) for k in keys})
     model.eval()
-    return model, EdgeSpec(**info["spec"])
+    return model, EdgeSpec(**info["spec"])  # a spec saved before a field came has its default
 
 
 def discover_edge_models(run: Run) -> list[Path]:

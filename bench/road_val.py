@@ -1,0 +1,87 @@
+"""Choose road planners' settings on validation days: every router of ``cabbie evaluate
+--network roads`` scored the same way (time-dependent regret against the oracle on the true
+edge maps, else the filled GPS ones) on the trips of the validation days, never the test days.
+
+Prints each router's mean regret (all / peak / off-peak) and, per learned planner, the paired
+regret difference (95% bootstrap interval, points) against Dijkstra on the current edge map
+and against Dijkstra on the forecast it was given.
+
+Usage: python bench/road_val.py RUN [--max-cases N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from cabbie.evaluation.roads import CAP_FACTOR, load_road_cases, score_road_router
+from cabbie.evaluation.scoring import paired_bootstrap
+from cabbie.known import build_known, road_truth
+from cabbie.maps import TrafficMaps
+from cabbie.roads.edgemaps import EdgeMaps
+from cabbie.routing.routers import (
+    ORACLE,
+    Setting,
+    States,
+    forecast_dijkstra_methods,
+    make_routers,
+)
+from cabbie.run import Run
+from cabbie.vin.edges import hop_diameter
+
+
+def fmt(b: dict[str, float]) -> str:
+    return f"{100 * b['diff']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
+
+
+def main(run_dir: str, max_cases: int | None) -> None:
+    t0 = time.perf_counter()
+    run = Run(run_dir)
+    maps = TrafficMaps.load(run.ttm)
+    known = build_known(run, "days", maps=maps, network="roads")
+    c = load_road_cases(run, known, maps, max_cases, role="val")
+    truth = road_truth(run, EdgeMaps.load(run.etm))
+    gps = known.filled(EdgeMaps.load(run.etm).etm.astype(np.float64))
+    score = gps if truth is None else np.where(np.isfinite(truth), truth, gps)
+    setting = Setting(run=run, known=known, score=score, has_truth=truth is not None,
+                      recorded=[p if ok else p[:1] for p, ok in zip(c.driver, c.driver_ok,
+                                                                   strict=True)])  # fmt: skip
+    empty = np.zeros(0, dtype=np.int64)
+    states = States(empty, empty, empty, empty, empty, node=empty)
+    cap = CAP_FACTOR * hop_diameter(known.graph)
+    per = {r.name: score_road_router(r, c, known, score, cap, states, empty)
+           for r in make_routers(setting)}  # fmt: skip
+    oracle = next(p for p in per.values() if p.method == ORACLE)
+    regret = {k: (p.seconds - oracle.seconds) / oracle.seconds for k, p in per.items()}
+    periods = {"all": np.ones(len(c), bool), "peak": c.peak, "offpeak": ~c.peak}
+    print(f"{run.root}: {len(c)} validation trips ({int(c.peak.sum())} peak), "
+          f"scored on {'true' if truth is not None else 'GPS'} edge maps")  # fmt: skip
+    print(f"{'router':28s} {'success':>8s} " + " ".join(f"{k:>8s}" for k in periods))
+    for k, r in regret.items():
+        means = [100 * float(np.nanmean(r[m])) for m in periods.values()]
+        print(f"{k:28s} {100 * per[k].success.mean():7.1f}% "
+              + " ".join(f"{v:7.2f}%" for v in means))  # fmt: skip
+    fc_dijkstra = {m: f for f, m in forecast_dijkstra_methods(known).items()}
+    by_method = {p.method: k for k, p in per.items()}
+    for k, p in per.items():
+        fc, vin, _ = p.method.partition("-vin")
+        if not vin and not p.method.startswith("maxent"):
+            continue
+        rows = [("dijkstra", "dijkstra")]
+        own = next((m for m, f in fc_dijkstra.items() if f == fc), None)
+        if own in by_method:
+            rows.append((own, by_method[own]))
+        for label, other in rows:
+            b = {s: paired_bootstrap(regret[k][m], regret[other][m]) for s, m in periods.items()}
+            print(f"{k} minus {label}: " + "  ".join(f"{s} {fmt(v)}" for s, v in b.items()))
+    print(f"({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run")
+    ap.add_argument("--max-cases", type=int, default=None)
+    a = ap.parse_args()
+    main(a.run, a.max_cases)
