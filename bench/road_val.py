@@ -4,7 +4,8 @@ edge maps, else the filled GPS ones) on the trips of the validation days, never 
 
 Prints each router's mean regret (all / peak / off-peak) and, per learned planner, the paired
 regret difference (95% bootstrap interval, points) against Dijkstra on the current edge map
-and against Dijkstra on the forecast it was given.
+and against Dijkstra on the forecast it was given; and each one's learned weights of its two
+reward maps (the current and the predicted edge map).
 
 Usage: python bench/road_val.py RUN [--max-cases N]
 """
@@ -15,6 +16,7 @@ import argparse
 import time
 
 import numpy as np
+import torch
 
 from cabbie.evaluation.roads import CAP_FACTOR, load_road_cases, score_road_router
 from cabbie.evaluation.scoring import paired_bootstrap
@@ -23,6 +25,7 @@ from cabbie.maps import TrafficMaps
 from cabbie.roads.edgemaps import EdgeMaps
 from cabbie.routing.routers import (
     ORACLE,
+    EdgePlannerRouter,
     Setting,
     States,
     forecast_dijkstra_methods,
@@ -71,11 +74,15 @@ def main(run_dir: str, max_cases: int | None) -> None:
             continue
         rows = [("dijkstra", "dijkstra")]
         own = next((m for m, f in fc_dijkstra.items() if f == fc), None)
-        if own in by_method:
+        if own is not None and own in by_method:
             rows.append((own, by_method[own]))
         for label, other in rows:
             b = {s: paired_bootstrap(regret[k][m], regret[other][m]) for s, m in periods.items()}
             print(f"{k} minus {label}: " + "  ".join(f"{s} {fmt(v)}" for s, v in b.items()))
+    for r in make_routers(setting):
+        if isinstance(r, EdgePlannerRouter):  # the two reward maps' learned weights
+            w = torch.exp(r.model.mix.detach()) / 2
+            print(f"{r.name}: weight of the current map {w[0]:.3f}, of the predicted {w[1]:.3f}")
     print(f"({time.perf_counter() - t0:.0f} s)")
 
 
