@@ -57,7 +57,9 @@ def main(run_dir: str, max_cases: int | None) -> None:
     per = {r.name: score_road_router(r, c, known, score, cap, states, empty)
            for r in make_routers(setting)}  # fmt: skip
     oracle = next(p for p in per.values() if p.method == ORACLE)
-    regret = {k: (p.seconds - oracle.seconds) / oracle.seconds for k, p in per.items()}
+    with np.errstate(all="ignore"):  # a trip the oracle times at 0 s has no regret
+        regret = {k: (p.seconds - oracle.seconds) / oracle.seconds for k, p in per.items()}
+    regret = {k: np.where(np.isfinite(r), r, np.nan) for k, r in regret.items()}
     periods = {"all": np.ones(len(c), bool), "peak": c.peak, "offpeak": ~c.peak}
     print(f"{run.root}: {len(c)} validation trips ({int(c.peak.sum())} peak), "
           f"scored on {'true' if truth is not None else 'GPS'} edge maps")  # fmt: skip
