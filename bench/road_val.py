@@ -7,7 +7,7 @@ regret difference (95% bootstrap interval, points) against Dijkstra on the curre
 and against Dijkstra on the forecast it was given; and each one's learned weights of its two
 reward maps (the current and the predicted edge map).
 
-Usage: python bench/road_val.py RUN [--max-cases N]
+Usage: python bench/road_val.py RUN [--max-cases N] [--against MODEL]
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ def fmt(b: dict[str, float]) -> str:
     return f"{100 * b['diff']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
 
 
-def main(run_dir: str, max_cases: int | None) -> None:
+def main(run_dir: str, max_cases: int | None, against: str | None) -> None:
     t0 = time.perf_counter()
     run = Run(run_dir)
     maps = TrafficMaps.load(run.ttm)
@@ -75,6 +75,8 @@ def main(run_dir: str, max_cases: int | None) -> None:
         if not vin and not p.method.startswith("maxent"):
             continue
         rows = [("dijkstra", "dijkstra")]
+        if against is not None and against in per and against != k:
+            rows.append((against, against))
         own = next((m for m, f in fc_dijkstra.items() if f == fc), None)
         if own is not None and own in by_method:
             rows.append((own, by_method[own]))
@@ -92,5 +94,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run")
     ap.add_argument("--max-cases", type=int, default=None)
+    ap.add_argument("--against", help="also compare every learned planner with this one")
     a = ap.parse_args()
-    main(a.run, a.max_cases)
+    main(a.run, a.max_cases, a.against)
