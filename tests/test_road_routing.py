@@ -212,11 +212,12 @@ def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
     rep = run.road_report_dir
     r = json.loads((rep / "results.json").read_text())
     methods = r["methods"]
-    assert {"td-oracle", "driver", "dijkstra", "dijkstra-predicted", "dijkstra-slow",
+    assert {"td-oracle", "driver", "dijkstra", "dijkstra-perfect", "dijkstra-slow",
             "maxent-irl", "perfect-vin"} <= set(methods)  # fmt: skip
-    # The VIN is compared with Dijkstra on its own forecast (the first by name, "perfect").
+    assert "dijkstra-predicted" not in methods  # the LSTM's name: there is no LSTM forecast
+    # The VIN is compared with Dijkstra on its own forecast.
     own = r["vs_forecast_dijkstra"]["perfect-vin"]
-    assert own["dijkstra"] == "dijkstra-predicted" and own["all"]["n"] == r["cases"]
+    assert own["dijkstra"] == "dijkstra-perfect" and own["all"]["n"] == r["cases"]
     agree = r["driver_agreement"]
     assert agree["trips"] > r["cases"] and agree["same_day"]["pairs"] <= agree["any_day"]["pairs"]
     for kind in ("same_day", "any_day"):

@@ -416,8 +416,8 @@ def road_report_md(r: dict[str, Any]) -> str:
         f"distance shared (match90: share of routes >= 90% matched); edge precision / recall "
         f"against the driver's matched route; top-1: the next edge at test decisions. "
         f"Hindsight methods (they read the truth or the trip scored) are marked *. Edge "
-        f"forecasts: {', '.join(r.get('forecasts', [])) or 'none'} (Dijkstra on the forecast "
-        f"plans on the LSTM's, else the first of these).",
+        f"forecasts: {', '.join(r.get('forecasts', [])) or 'none'} (Dijkstra plans on each: "
+        f"dijkstra-<forecast>, the LSTM's dijkstra-predicted).",
         "",
         "| method | success % | TD regret % | regret p90 % | match % | match90 % | edge P % "
         "| edge R % | top-1 % | regret vs Dijkstra (95% CI) |",

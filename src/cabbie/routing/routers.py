@@ -454,21 +454,14 @@ def dijkstra_routers(s: Setting) -> list[Router]:
 
 def forecast_dijkstra_methods(known: Known) -> dict[str, str]:
     """Return the Dijkstra method planning on each forecast of ``known`` (forecast -> method):
-    ``dijkstra-predicted`` on the LSTM's (on roads without one, on the first edge forecast by
-    name); on roads every other edge forecast too, as ``dijkstra-<forecast>``, so that a learned
-    planner can be compared with Dijkstra on the forecast it was given."""
+    ``dijkstra-predicted`` on the LSTM's; on roads every edge forecast, as
+    ``dijkstra-<forecast>`` (the LSTM's keeping its name), so that a learned planner can be
+    compared with Dijkstra on the forecast it was given."""
     if known.split != "days":
         return {}
-    names = sorted(known.forecasts)
-    if PREDICTED_BY in known.forecasts:
-        first = PREDICTED_BY
-    elif known.network == "roads" and names:
-        first = names[0]
-    else:
-        return {}
-    out = {first: "dijkstra-predicted"}
+    out = {PREDICTED_BY: "dijkstra-predicted"} if PREDICTED_BY in known.forecasts else {}
     if known.network == "roads":
-        out |= {f: f"dijkstra-{f}" for f in names if f != first}
+        out |= {f: f"dijkstra-{f}" for f in sorted(known.forecasts) if f != PREDICTED_BY}
     return out
 
 
