@@ -72,7 +72,7 @@ def main(run_dir: str, max_cases: int | None, against: str | None) -> None:
     by_method = {p.method: k for k, p in per.items()}
     for k, p in per.items():
         fc, vin, _ = p.method.partition("-vin")
-        if not vin and not p.method.startswith("maxent"):
+        if not vin and not p.method.startswith(("maxent", "vin")):
             continue
         rows = [("dijkstra", "dijkstra")]
         if against is not None and against in per and against != k:
