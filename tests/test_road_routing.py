@@ -368,7 +368,7 @@ def test_similar_trips_pair_on_the_same_edges_and_close_departures() -> None:
 
 
 def test_a_road_planner_saved_before_the_clock_feature_loads_without_it(tmp_path: Path) -> None:
-    from cabbie.run import write_json
+    from cabbie.run import ArtifactError, write_json
     from cabbie.vin.edges import n_features
     from cabbie.vin.edgetrain import CONFIG, WEIGHTS, load_edge_model
 
@@ -382,3 +382,10 @@ def test_a_road_planner_saved_before_the_clock_feature_loads_without_it(tmp_path
     loaded, got = load_edge_model(tmp_path)
     assert not loaded.cfg.clock and got.name == "ha-vin" and not got.clock
     assert EdgeSpec(forecast="ha", clock=True, demos="hindsight").name == "ha-vin-clock-td"
+    # A config of a newer cabbie (a spec field this one does not know) or a broken one: refused
+    # in one line naming the file, never half-read.
+    for broken in ({"spec": {**spec, "horizon": 3}}, {"model": {"kind": "vin"}}):
+        write_json(tmp_path / CONFIG, {"spec": spec, "model": {**model, "classes": ["primary"]},
+                                       **broken})  # fmt: skip
+        with pytest.raises(ArtifactError, match=r"config\.json: not a road planner's config"):
+            load_edge_model(tmp_path)

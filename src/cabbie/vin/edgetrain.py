@@ -22,7 +22,7 @@ without a forecast), ``-s<seed>`` past seed 0.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,16 @@ from cabbie.known import Known, build_known, run_roles
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.roads.edgemaps import EdgeMaps
-from cabbie.run import Run, fingerprint, read_json, read_npz, read_parquet, write_json, write_npz
+from cabbie.run import (
+    ArtifactError,
+    Run,
+    fingerprint,
+    read_json,
+    read_npz,
+    read_parquet,
+    write_json,
+    write_npz,
+)
 from cabbie.specs import MAXENT, SEED_LIMIT
 from cabbie.vin.edges import (
     EDGE_KINDS,
@@ -318,15 +327,24 @@ def load_edge_model(model_dir: Path) -> tuple[EdgeCost, EdgeSpec]:
     """Return a trained road planner and its spec (ArtifactError naming a bad file)."""
     made_by = "cabbie train --network roads"
     info = read_json(model_dir / CONFIG, ("spec", "model"), made_by=made_by)
-    m = dict(info["model"])
-    cfg = EdgeConfig(m["kind"], m["forecast"], tuple(m["classes"]), int(m["hidden"]),
-                     bool(m.get("clock", False)))  # fmt: skip
+    m, spec = dict(info["model"]), dict(info["spec"])
+    unknown = sorted(set(spec) - {f.name for f in fields(EdgeSpec)})
+    try:
+        if unknown:  # a model of a newer cabbie: refused, not half-read
+            raise TypeError(f"spec field {', '.join(unknown)} unknown to this cabbie")
+        cfg = EdgeConfig(m["kind"], m["forecast"], tuple(m["classes"]), int(m["hidden"]),
+                         bool(m.get("clock", False)))  # fmt: skip
+        saved = EdgeSpec(**spec)  # a spec saved before a field came has its default
+    except (KeyError, TypeError, ValueError) as e:
+        raise ArtifactError(
+            f"{model_dir / CONFIG}: not a road planner's config ({e}); retrain with `{made_by}`"
+        ) from None
     model = EdgeCost(cfg)
     keys = tuple(model.state_dict())
     z = read_npz(model_dir / WEIGHTS, keys, made_by=made_by)
     model.load_state_dict({k: torch.from_numpy(np.asarray(z[k])) for k in keys})
     model.eval()
-    return model, EdgeSpec(**info["spec"])  # a spec saved before a field came has its default
+    return model, saved
 
 
 def discover_edge_models(run: Run) -> list[Path]:
