@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
@@ -16,6 +17,7 @@ from typer.testing import CliRunner
 
 from cabbie.cli import app
 from cabbie.errors import CabbieError
+from cabbie.evaluation.roads import evaluate_roads
 from cabbie.graph import line_graph, time_routes, times_to
 from cabbie.known import Known, build_known, road_truth
 from cabbie.roads.edgemaps import EdgeMaps
@@ -316,3 +318,50 @@ def test_hindsight_demonstrations_follow_the_fastest_route_on_the_gps_maps(road_
     with pytest.raises(CabbieError, match="--demos 'oracle'"):
         EdgeSpec(demos="oracle")
     assert EdgeSpec(demos="hindsight", forecast="ha").name == "ha-vin-td"
+
+
+def test_other_vehicles_are_ingested_matched_and_scored_on_roads_as_the_runs_own(
+    road_run: Path, tmp_path: Path
+) -> None:
+    """`evaluate --network roads --test-input`: the fixes of a third of the vehicles, ingested,
+    matched and scored through the external path, give exactly the routes and scores the run's
+    own evaluation gives those vehicles' test trips (the same code, RUN's routers and maps)."""
+    run = Run(road_run)
+    own = evaluate_roads(run)
+    fixes = pq.read_table(run.root / "input" / "fixes.parquet")
+    vehicles = sorted(set(fixes["vehicle_id"].to_pylist()))[::3]
+    held = tmp_path / "held.parquet"
+    pq.write_table(fixes.filter(pc.is_in(fixes["vehicle_id"], pa.array(vehicles))), held)
+    args = ["evaluate", "--run", str(road_run), "--network", "roads", "--test-input", str(held)]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    ext = Run(run.external_dir("held"))
+    r = json.loads((ext.road_report_dir / "results.json").read_text())
+    assert r["external"]["run"] == str(ext.root) and r["external"]["trips_matched"] > 0
+    assert set(r["methods"]) == set(own["methods"]) and "dijkstra" in r["methods"]
+    # The run's own test trips of those vehicles, and the routes every router gave them.
+    trips = pq.read_table(run.trips, columns=["trip_id", "vehicle_id"])
+    of_held = trips.filter(pc.is_in(trips["vehicle_id"], pa.array(vehicles)))
+    mine = set(of_held["trip_id"].to_pylist())
+
+    def routes(path: Path, keep: set[int] | None) -> set[tuple[str, float, tuple[str, ...]]]:
+        t = pq.read_table(path).to_pylist()
+        return {(x["model"], x["depart_utc"].timestamp(), tuple(x["edges"])) for x in t
+                if keep is None or x["trip_id"] in keep}  # fmt: skip
+
+    got = routes(ext.road_report_dir / "routes.parquet", None)
+    assert got and got == routes(run.road_report_dir / "routes.parquet", mine)
+    assert r["cases"] == len(got) // sum(m["seeds"] for m in r["methods"].values())
+    assert (
+        r["cases"] < own["cases"]
+        and "Trips of other vehicles" in (ext.road_report_dir / "report.md").read_text()
+    )
+    # Bad input: one line, no traceback.
+    for bad, words in ((tmp_path / "none.parquet", "none.parquet"),):
+        res = CliRunner().invoke(app, [*args[:-1], str(bad)])
+        assert res.exit_code != 0 and words in res.output and "Traceback" not in res.output
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    res = CliRunner().invoke(app, ["evaluate", "--run", str(bare), "--network", "roads",
+                                   "--test-input", str(held)])  # fmt: skip
+    assert res.exit_code != 0 and "cabbie match" in res.output and "Traceback" not in res.output

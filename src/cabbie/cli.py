@@ -957,22 +957,34 @@ def evaluate(
     network: Annotated[str, typer.Option(help=_NETWORK_HELP)] = "grid",
 ) -> None:
     """Score every router (routing.routers.ROUTERS) on the test trips; write RUN/report/
-    (report.md, report.html, results.json); with --network roads RUN/roads/report/."""
+    (report.md, report.html, results.json); with --network roads RUN/roads/report/. With
+    --test-input: other vehicles' trips instead (on roads also matched onto RUN/roads with
+    RUN's matching settings), report in RUN/external/<name>/[roads/]report/."""
     from cabbie.evaluation.external import ingest_external
     from cabbie.evaluation.job import evaluate as run_evaluate
     from cabbie.run import Run
 
-    if _network(network) == "roads":
-        if test_input is not None:
-            raise RunError("--test-input is for --network grid only (for now)")
-        from cabbie.evaluation.roads import evaluate_roads
-
-        with _bars() as tick:
-            r = evaluate_roads(run, max_cases=max_cases, progress=tick)
-        _print_road_results(r, run)
-        return
+    roads = _network(network) == "roads"
     if test_input is None and (fmt or name or glob):
         raise RunError("--format, --name and --glob describe --test-input: give it too")
+    if roads:
+        from cabbie.evaluation.external import match_external
+        from cabbie.evaluation.roads import evaluate_roads
+
+        if test_input is not None and not Run(run).traversals.is_file():
+            raise RunError(f"{run}: not matched onto roads; run `cabbie match --run {run}`")
+        ext = None
+        if test_input is not None:
+            ext = ingest_external(Run(run), test_input, name=name, fmt=fmt, glob=glob)
+            console.print(f"external input ingested into [bold]{ext.root}[/]")
+        with _bars() as tick:
+            if ext is not None:
+                s = match_external(Run(run), ext, progress=tick)
+                console.print(f"matched {s['trips_by_status']['matched']:,} of "
+                              f"{s['trips']:,} external trips onto {run}'s roads")  # fmt: skip
+            r = evaluate_roads(run, max_cases=max_cases, progress=tick, cases_from=ext)
+        _print_road_results(r, ext.root if ext else run)
+        return
     ext = None
     if test_input is not None:
         ext = ingest_external(Run(run), test_input, name=name, fmt=fmt, glob=glob)

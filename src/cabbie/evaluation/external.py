@@ -9,18 +9,29 @@ external trips on RUN's test days, or on every day of RUN's maps when its VINs w
 on a split by vehicles (then every external vehicle is unseen). Trips on days RUN holds no
 maps for have no forecast and no map to be timed on: they are counted in the report and left
 out. The report goes to RUN/external/<name>/report/, in the layout of RUN/report/.
+
+On roads (``--network roads``) the external trips are also matched onto RUN's road network with
+RUN's matching settings (``match_external``: RUN/roads/{nodes,edges}.parquet copied, the UBODT
+linked, then ``cabbie match``'s own ``run_match``); the report goes to
+RUN/external/<name>/roads/report/.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import shutil
 from pathlib import Path
+from typing import Any
 
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.job import IngestRequest, run_ingest
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
+from cabbie.roads.job import run_match
+from cabbie.roads.matching import MatchConfig
 from cabbie.run import Run, RunError, read_parquet
 from cabbie.vin.demos import run_roles
 
@@ -80,3 +91,26 @@ def external_days(run: Run, ext: Run) -> dict[str, int]:
         "on_other_days_of_the_run": int(((pos >= 0) & (role != "test")).sum()),
         "on_days_without_maps": int((pos < 0).sum()),
     }
+
+
+def match_external(run: Run, ext: Run, *, progress: Progress | None = None) -> dict[str, Any]:
+    """Match ``ext``'s trips onto RUN's road network with the settings RUN was matched with;
+    return the match summary (resumes and skips like ``cabbie match``)."""
+    settings = run.read_manifest().get("roads", {}).get("match", {}).get("settings")
+    if settings is None or not run.traversals.is_file():
+        raise RunError(f"{run.root}: not matched onto roads; run `cabbie match --run {run.root}`")
+    for src, dst in ((run.road_nodes, ext.road_nodes), (run.road_edges, ext.road_edges)):
+        if not dst.is_file() or dst.read_bytes() != src.read_bytes():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dst)
+    cache = ext.match_dir / "ubodt"  # the network's shortest-path table: built once, for RUN
+    cache.mkdir(parents=True, exist_ok=True)
+    for f in (run.match_dir / "ubodt").glob("*"):
+        if f.is_file() and not (cache / f.name).exists():
+            with contextlib.suppress(OSError):  # another file system: fastmm builds its own
+                os.link(f, cache / f.name)
+    try:
+        cfg = MatchConfig(**settings)
+    except TypeError as exc:
+        raise RunError(f"{run.manifest}: match settings {settings} unreadable ({exc})") from None
+    return run_match(ext.root, cfg, progress=progress)

@@ -19,6 +19,14 @@ least 90%, ``match90``; edge precision and recall by count). Per test decision: 
 of every router that ranks. Paired bootstrap intervals of the reference (the first VIN that
 ran, by ``REFERENCES``) against every other method on regret, and of every method against
 Dijkstra on the current map.
+
+``cases_from`` (``evaluate --network roads --test-input``): the test cases and decisions are
+another run's trips (other vehicles' fixes ingested with RUN's settings and matched onto RUN's
+network, ``evaluation.external``) on RUN's test days, read by the same code through
+``CasesFrom``; routers, maps and models are RUN's; the report goes to EXT/roads/report/.
+Without truth (real data) every route is timed on RUN's filled GPS edge maps: the mean time
+RUN's own vehicles took on each edge in each slot (blanks: the slot's, then the edge's median,
+then free flow) - the time a route takes on those maps, not what a cab would take on it.
 """
 
 from __future__ import annotations
@@ -26,11 +34,13 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
+from cabbie.evaluation.external import external_days
 from cabbie.evaluation.scoring import mean_std, paired_bootstrap, regret_stats
 from cabbie.graph import time_routes
 from cabbie.known import Known, build_known, road_truth, run_roles
@@ -51,6 +61,30 @@ REFERENCES = tuple(f"{f}vin{td}" for td in ("-td", "") for f in ("lstm-", "gp-",
 BASELINE = "dijkstra"
 PERIODS = ("all", "peak", "offpeak")
 MATCH_SHARE = 0.9
+
+
+class CasesFrom(Run):
+    """RUN with another run's trips: RUN's maps, split, network, forecasts and models; the trips,
+    matched routes and edge demonstrations of ``ext``, so that one loader reads both."""
+
+    def __init__(self, run: Run, ext: Run) -> None:
+        super().__init__(run.root)
+        self.ext = ext
+
+    @property
+    def trips(self) -> Path:
+        """Return the external run's trips.parquet."""
+        return self.ext.trips
+
+    @property
+    def traversals(self) -> Path:
+        """Return the external run's matched routes."""
+        return self.ext.traversals
+
+    @property
+    def edge_demos(self) -> Path:
+        """Return the external run's edge-level demonstrations."""
+        return self.ext.edge_demos
 
 
 @dataclass
@@ -192,17 +226,24 @@ def road_inputs(run: Run) -> list[Any]:
 
 
 def evaluate_roads(
-    run_dir: Any, *, max_cases: int | None = None, progress: Progress | None = None
+    run_dir: Any,
+    *,
+    max_cases: int | None = None,
+    progress: Progress | None = None,
+    cases_from: Run | None = None,
 ) -> dict[str, Any]:
     """Score every router of RUN on its road network; write RUN/roads/report/ (results.json,
-    routes.parquet, report.md); return the results."""
+    routes.parquet, report.md), or EXT/roads/report/ with ``cases_from``; return the results."""
     run = run_dir if isinstance(run_dir, Run) else Run(run_dir)
     maps = TrafficMaps.load(run.ttm)
     known = build_known(run, "days", maps=maps, network="roads")
-    fp = fingerprint({"max_cases": max_cases, "network": "roads"}, *road_inputs(run))
-    c = load_road_cases(run, known, maps, max_cases)
+    src = run if cases_from is None else CasesFrom(run, cases_from)
+    ext_inputs = [] if cases_from is None else [src.trips, src.traversals, src.edge_demos]
+    fp = fingerprint({"max_cases": max_cases, "network": "roads"}, *road_inputs(run), *ext_inputs)
+    c = load_road_cases(src, known, maps, max_cases)
     if not len(c):
-        raise RunError(f"{run.root}: no matched test trip of two edges or more to evaluate on")
+        where = (cases_from or run).root
+        raise RunError(f"{where}: no matched trip of two edges or more on {run.root}'s test days")
     truth = road_truth(run, EdgeMaps.load(run.etm))
     score = truth if truth is not None and np.isfinite(truth).all() else None
     if score is None:  # GPS edge maps where the run has no (complete) truth
@@ -212,7 +253,7 @@ def evaluate_roads(
                       recorded=[p if ok else p[:1] for p, ok in zip(c.driver, c.driver_ok,
                                                                    strict=True)])  # fmt: skip
     routers = make_routers(setting)
-    d = edge_demos(run, known)
+    d = edge_demos(src, known)
     d = d.take(d.role == "test")
     states = States(d.day, d.slot, d.node * 0, d.node * 0, d.dest, node=d.node)
     cap = CAP_FACTOR * hop_diameter(known.graph)
@@ -233,7 +274,12 @@ def evaluate_roads(
             p.saved = (driver.seconds - p.seconds) / driver.seconds
     results = road_results(run, c, per, truth is not None, cap, d.dropped)
     results["forecasts"] = sorted(known.forecasts)
-    out = run.road_report_dir
+    if cases_from is not None:
+        match = cases_from.read_manifest().get("roads", {}).get("match", {})
+        results["external"] = {"run": str(cases_from.root), **external_days(run, cases_from),
+                               "trips_matched": match.get("trips_by_status", {}).get("matched"),
+                               "matched_share": match.get("matched_share")}  # fmt: skip
+    out = (cases_from or run).road_report_dir
     run.clear_done(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "results.json", results)
@@ -382,6 +428,29 @@ def _interval(b: dict[str, float] | None) -> str:
     return f"{100 * b['diff']:+.1f} [{100 * b['lo']:+.1f}, {100 * b['hi']:+.1f}]"
 
 
+def _external_md(r: dict[str, Any]) -> list[str]:
+    """Return the report's paragraphs on held-out trips and on timing without truth."""
+    out = []
+    if "external" in r:
+        e = r["external"]
+        share = e.get("matched_share")
+        out += [f"Trips of other vehicles ({e['run']}, ingested with the run's settings, matched "
+                f"onto its network with its matching settings): {e['trips']} trips, "
+                f"{e.get('trips_matched')} matched "
+                f"({'-' if share is None else f'{100 * share:.1f}%'}); {e['on_test_days']} on "
+                f"the run's test days, {e['on_other_days_of_the_run']} on its other days (not "
+                f"scored), {e['on_days_without_maps']} on days it has no maps for (left out). "
+                f"Routers, maps and models are the run's.", ""]  # fmt: skip
+    if not r["truth"]:
+        out += ["No truth: each route is timed on the run's GPS edge maps (the mean time the "
+                "run's own vehicles took on each edge in each slot it passes; blanks filled by "
+                "the slot's, then the edge's median, then free flow). That is the time a route "
+                "takes on those maps, not the time a cab would take on it (no stops, signals "
+                "or pick-ups beyond what the edge means hold), and the oracle is the fastest "
+                "route on them.", ""]  # fmt: skip
+    return out
+
+
 def road_report_md(r: dict[str, Any]) -> str:
     """Return report.md: the table of every method (all departures) and the intervals."""
     lines = [
@@ -396,6 +465,7 @@ def road_report_md(r: dict[str, Any]) -> str:
         f"forecasts: {', '.join(r.get('forecasts', [])) or 'none'} (Dijkstra on the forecast "
         f"plans on the LSTM's, else the first of these).",
         "",
+        *_external_md(r),
         "| method | success % | TD regret % | regret p90 % | match % | match90 % | edge P % "
         "| edge R % | top-1 % | regret vs Dijkstra (95% CI) |",
         "|---|---|---|---|---|---|---|---|---|---|",
