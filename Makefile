@@ -10,7 +10,7 @@ SUMO_STAMP := $(VENV)/.installed-sumo
 # builds from its source package in about 2 minutes) and Java 17+ (.ci/run installs it).
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: demo headline test lint bench fuzz sf sumo-demo clean
+.PHONY: demo headline test lint bench fuzz sf sf-roads sumo-demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -57,15 +57,36 @@ fuzz: $(STAMP)
 # seeds, the forecasters' default presets: hours).
 CABS ?= ../shared/data/cabspotting-sf/cabspottingdata
 SF_PRESET ?= fast
-sf: $(STAMP)
-	rm -rf runs/sf-input && mkdir -p runs/sf-input/train runs/sf-input/held-out
+# $(call hold_out,DIR): links to the cabs' files in DIR/train and DIR/held-out (every 9th cab).
+hold_out = rm -rf $(1) && mkdir -p $(1)/train $(1)/held-out && \
 	i=0; for f in $$(LC_ALL=C ls -d $(CABS)/new_*.txt*); do \
 	  if [ $$((i % 9)) -eq 4 ]; then d=held-out; else d=train; fi; \
-	  ln -s "$$(realpath $$f)" runs/sf-input/$$d/; i=$$((i + 1)); done
+	  ln -s "$$(realpath $$f)" $(1)/$$d/; i=$$((i + 1)); done
+sf: $(STAMP)
+	$(call hold_out,runs/sf-input)
 	$(BIN)/cabbie ingest runs/sf-input/train --format cabspotting --out runs/sf --bbox sf \
 	  --holidays 2008-05-26
 	$(BIN)/cabbie experiment --run runs/sf --preset $(SF_PRESET)
 	$(BIN)/cabbie evaluate --run runs/sf --test-input runs/sf-input/held-out
+
+# San Francisco on roads: the same held-out cabs, the fixes in the north-SF OpenStreetMap
+# extract's box matched onto its drive network; the road routers on the run's test trips and on
+# the held-out cabs (docs/results.md, "San Francisco on roads: held-out cabs").
+OSM_SF ?= ../shared/data/osm-sf/san-francisco-north.osm
+SFN_BOX := -122.4926,37.7728,-122.3938,37.8110
+SFN_EPOCHS ?= 2
+sf-roads: $(SUMO_STAMP)
+	$(call hold_out,runs/sfn-input)
+	$(BIN)/cabbie ingest runs/sfn-input/train --format cabspotting --out runs/sfn \
+	  --bbox=$(SFN_BOX) --holidays 2008-05-26
+	$(BIN)/cabbie roads --run runs/sfn --net $(OSM_SF)
+	$(BIN)/cabbie match --run runs/sfn
+	$(BIN)/cabbie forecast --run runs/sfn --network roads --model ha,lstm
+	$(BIN)/cabbie maxent --run runs/sfn --network roads --epochs $(SFN_EPOCHS)
+	$(BIN)/cabbie train --run runs/sfn --network roads --forecast ha --epochs $(SFN_EPOCHS)
+	$(BIN)/cabbie train --run runs/sfn --network roads --forecast lstm --epochs $(SFN_EPOCHS)
+	$(BIN)/cabbie evaluate --run runs/sfn --network roads --max-cases 2000
+	$(BIN)/cabbie evaluate --run runs/sfn --network roads --test-input runs/sfn-input/held-out
 
 # A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
 # sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report ->

@@ -341,7 +341,8 @@ def test_other_vehicles_are_ingested_matched_and_scored_on_roads_as_the_runs_own
     assert set(r["methods"]) == set(own["methods"]) and "dijkstra" in r["methods"]
     # The run's own test trips of those vehicles, and the routes every router gave them.
     trips = pq.read_table(run.trips, columns=["trip_id", "vehicle_id"])
-    of_held = trips.filter(pc.is_in(trips["vehicle_id"], pa.array(vehicles)))
+    names = pa.array([str(v) for v in vehicles])  # the ingest writes vehicle ids as text
+    of_held = trips.filter(pc.is_in(trips["vehicle_id"], names))
     mine = set(of_held["trip_id"].to_pylist())
 
     def routes(path: Path, keep: set[int] | None) -> set[tuple[str, float, tuple[str, ...]]]:
