@@ -10,7 +10,7 @@ SUMO_STAMP := $(VENV)/.installed-sumo
 # builds from its source package in about 2 minutes) and Java 17+ (.ci/run installs it).
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: demo headline test lint bench fuzz sf sf-roads sumo-demo clean
+.PHONY: demo headline test lint bench fuzz sf sumo-demo clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -68,25 +68,6 @@ sf: $(STAMP)
 	  --holidays 2008-05-26
 	$(BIN)/cabbie experiment --run runs/sf --preset $(SF_PRESET)
 	$(BIN)/cabbie evaluate --run runs/sf --test-input runs/sf-input/held-out
-
-# San Francisco on roads: the same held-out cabs, the fixes in the north-SF OpenStreetMap
-# extract's box matched onto its drive network; the road routers on the run's test trips and on
-# the held-out cabs (docs/results.md, "San Francisco on roads: held-out cabs").
-OSM_SF ?= ../shared/data/osm-sf/san-francisco-north.osm
-SFN_BOX := -122.4926,37.7728,-122.3938,37.8110
-SFN_EPOCHS ?= 2
-sf-roads: $(SUMO_STAMP)
-	$(call hold_out,runs/sfn-input)
-	$(BIN)/cabbie ingest runs/sfn-input/train --format cabspotting --out runs/sfn \
-	  --bbox=$(SFN_BOX) --holidays 2008-05-26
-	$(BIN)/cabbie roads --run runs/sfn --net $(OSM_SF)
-	$(BIN)/cabbie match --run runs/sfn
-	$(BIN)/cabbie forecast --run runs/sfn --network roads --model ha,lstm
-	$(BIN)/cabbie maxent --run runs/sfn --network roads --epochs $(SFN_EPOCHS)
-	$(BIN)/cabbie train --run runs/sfn --network roads --forecast ha --epochs $(SFN_EPOCHS)
-	$(BIN)/cabbie train --run runs/sfn --network roads --forecast lstm --epochs $(SFN_EPOCHS)
-	$(BIN)/cabbie evaluate --run runs/sfn --network roads --max-cases 2000
-	$(BIN)/cabbie evaluate --run runs/sfn --network roads --test-input runs/sfn-input/held-out
 
 # A smaller SUMO city end to end through the normal stages: scenario -> ingest (in `simulate
 # sumo`) -> forecasts -> the soft planner's LSTM-VIN -> MaxEnt IRL -> evaluation and report ->
