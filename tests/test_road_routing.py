@@ -333,8 +333,9 @@ def test_other_vehicles_are_ingested_matched_and_scored_on_roads_as_the_runs_own
     held = tmp_path / "held.parquet"
     pq.write_table(fixes.filter(pc.is_in(fixes["vehicle_id"], pa.array(vehicles))), held)
     args = ["evaluate", "--run", str(road_run), "--network", "roads", "--test-input", str(held)]
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 0, res.output
+    for _ in range(2):  # the second time every stage is kept, the report written again
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 0, res.output
     ext = Run(run.external_dir("held"))
     r = json.loads((ext.road_report_dir / "results.json").read_text())
     assert r["external"]["run"] == str(ext.root) and r["external"]["trips_matched"] > 0

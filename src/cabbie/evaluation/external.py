@@ -32,7 +32,7 @@ from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.roads.job import run_match
 from cabbie.roads.matching import MatchConfig
-from cabbie.run import Run, RunError, read_parquet
+from cabbie.run import STAGE, Run, RunError, read_json, read_parquet
 from cabbie.vin.demos import run_roles
 
 
@@ -113,4 +113,11 @@ def match_external(run: Run, ext: Run, *, progress: Progress | None = None) -> d
         cfg = MatchConfig(**settings)
     except TypeError as exc:
         raise RunError(f"{run.manifest}: match settings {settings} unreadable ({exc})") from None
-    return run_match(ext.root, cfg, progress=progress)
+    run_match(ext.root, cfg, progress=progress)
+    return match_summary(ext)
+
+
+def match_summary(ext: Run) -> dict[str, Any]:
+    """Return the summary of ``ext``'s finished match stage (its stage.json: a re-ingest
+    rewrites the manifest, the stage's own record stays)."""
+    return read_json(ext.match_dir / STAGE, ("trips", "trips_by_status"), made_by="cabbie match")

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from cabbie.evaluation.external import external_days
+from cabbie.evaluation.external import external_days, match_summary
 from cabbie.evaluation.scoring import mean_std, paired_bootstrap, regret_stats
 from cabbie.graph import time_routes
 from cabbie.known import Known, build_known, road_truth, run_roles
@@ -275,7 +275,7 @@ def evaluate_roads(
     results = road_results(run, c, per, truth is not None, cap, d.dropped)
     results["forecasts"] = sorted(known.forecasts)
     if cases_from is not None:
-        match = cases_from.read_manifest().get("roads", {}).get("match", {})
+        match = match_summary(cases_from)
         results["external"] = {"run": str(cases_from.root), **external_days(run, cases_from),
                                "trips_matched": match.get("trips_by_status", {}).get("matched"),
                                "matched_share": match.get("matched_share")}  # fmt: skip
@@ -356,8 +356,8 @@ def road_results(
     vins = [m for m in by if m.endswith(("-vin-td", "-vin")) or m in ("vin", "vin-td")]
     ref = next((m for m in REFERENCES if m in by), vins[0] if vins else None)
 
-    def boot(a: str, b: str) -> dict[str, Any]:
-        ra, rb = _seed_mean(by[a], "regret"), _seed_mean(by[b], "regret")
+    def boot(a: str, b: str, key: str = "regret") -> dict[str, Any]:
+        ra, rb = _seed_mean(by[a], key), _seed_mean(by[b], key)
         return {k: paired_bootstrap(ra[m], rb[m]) for k, m in periods.items()}
 
     return {
@@ -375,6 +375,11 @@ def road_results(
         "bootstrap": {} if ref is None else {o: boot(ref, o) for o in by if o != ref},
         "vs_dijkstra": {} if BASELINE not in by else {
             o: boot(o, BASELINE) for o in by if o != BASELINE
+        },
+        # Route match (PROCAB's share of the driver's distance) against Dijkstra's, paired: the
+        # measure that needs no truth, so the one to compare on real data.
+        "match_vs_dijkstra": {} if BASELINE not in by else {
+            o: boot(o, BASELINE, "match") for o in by if o != BASELINE
         },
     }  # fmt: skip
 
@@ -467,17 +472,19 @@ def road_report_md(r: dict[str, Any]) -> str:
         "",
         *_external_md(r),
         "| method | success % | TD regret % | regret p90 % | match % | match90 % | edge P % "
-        "| edge R % | top-1 % | regret vs Dijkstra (95% CI) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| edge R % | top-1 % | regret vs Dijkstra (95% CI) | match vs Dijkstra (95% CI) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m, row in r["methods"].items():
         a = row["all"]
         name = row["label"] + (" *" if row["hindsight"] else "")
         vs = r["vs_dijkstra"].get(m, {}).get("all")
+        mvs = r.get("match_vs_dijkstra", {}).get(m, {}).get("all")
         lines.append(
             f"| {name} | {_pct(a['success'])} | {_pct(a['regret'])} | {_pct(a['regret_p90'])} "
             f"| {_pct(a['match'])} | {_pct(a['match90'])} | {_pct(a['edge_precision'])} "
-            f"| {_pct(a['edge_recall'])} | {_pct(row['top1'])} | {_interval(vs)} |"
+            f"| {_pct(a['edge_recall'])} | {_pct(row['top1'])} | {_interval(vs)} "
+            f"| {_interval(mvs)} |"
         )
     if r["reference"]:
         lines += ["", f"Paired regret difference, {r['reference']} minus each (95% CI, points):",
