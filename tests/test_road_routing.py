@@ -4,6 +4,7 @@ of the one protocol planning on it, on a small SUMO city matched onto its own ne
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -326,13 +327,15 @@ def test_other_vehicles_are_ingested_matched_and_scored_on_roads_as_the_runs_own
     """`evaluate --network roads --test-input`: the fixes of a third of the vehicles, ingested,
     matched and scored through the external path, give exactly the routes and scores the run's
     own evaluation gives those vehicles' test trips (the same code, RUN's routers and maps)."""
-    run = Run(road_run)
+    # A copy without the models other tests leave (one reads a forecast they remove again).
+    run = Run(tmp_path / "run")
+    shutil.copytree(road_run, run.root, ignore=shutil.ignore_patterns("models", "external"))
     own = evaluate_roads(run)
     fixes = pq.read_table(run.root / "input" / "fixes.parquet")
     vehicles = sorted(set(fixes["vehicle_id"].to_pylist()))[::3]
     held = tmp_path / "held.parquet"
     pq.write_table(fixes.filter(pc.is_in(fixes["vehicle_id"], pa.array(vehicles))), held)
-    args = ["evaluate", "--run", str(road_run), "--network", "roads", "--test-input", str(held)]
+    args = ["evaluate", "--run", str(run.root), "--network", "roads", "--test-input", str(held)]
     for _ in range(2):  # the second time every stage is kept, the report written again
         res = CliRunner().invoke(app, args)
         assert res.exit_code == 0, res.output
