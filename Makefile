@@ -57,11 +57,13 @@ fuzz: $(STAMP)
 # seeds, the forecasters' default presets: hours).
 CABS ?= ../shared/data/cabspotting-sf/cabspottingdata
 SF_PRESET ?= fast
-sf: $(STAMP)
-	rm -rf runs/sf-input && mkdir -p runs/sf-input/train runs/sf-input/held-out
+# $(call hold_out,DIR): links to the cabs' files in DIR/train and DIR/held-out (every 9th cab).
+hold_out = rm -rf $(1) && mkdir -p $(1)/train $(1)/held-out && \
 	i=0; for f in $$(LC_ALL=C ls -d $(CABS)/new_*.txt*); do \
 	  if [ $$((i % 9)) -eq 4 ]; then d=held-out; else d=train; fi; \
-	  ln -s "$$(realpath $$f)" runs/sf-input/$$d/; i=$$((i + 1)); done
+	  ln -s "$$(realpath $$f)" $(1)/$$d/; i=$$((i + 1)); done
+sf: $(STAMP)
+	$(call hold_out,runs/sf-input)
 	$(BIN)/cabbie ingest runs/sf-input/train --format cabspotting --out runs/sf --bbox sf \
 	  --holidays 2008-05-26
 	$(BIN)/cabbie experiment --run runs/sf --preset $(SF_PRESET)
