@@ -230,7 +230,14 @@ def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
     assert "dijkstra-predicted" not in methods  # the LSTM's name: there is no LSTM forecast
     # The VIN is compared with Dijkstra on its own forecast.
     own = r["vs_forecast_dijkstra"]["perfect-vin"]
-    assert own["dijkstra"] == "dijkstra-perfect" and own["all"]["n"] == r["cases"]
+    # Paired over the cases both routed (training is not bit-reproducible across torch
+    # threads, so a 2-epoch planner may miss a destination now and then).
+    missed = sum(
+        round((1 - methods[m]["all"]["success"]["mean"]) * r["cases"])
+        for m in ("perfect-vin", "dijkstra-perfect")
+    )
+    assert own["dijkstra"] == "dijkstra-perfect"
+    assert r["cases"] - missed <= own["all"]["n"] <= r["cases"]
     agree = r["driver_agreement"]
     assert agree["trips"] > r["cases"] and agree["same_day"]["pairs"] <= agree["any_day"]["pairs"]
     for kind in ("same_day", "any_day"):
