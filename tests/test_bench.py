@@ -22,8 +22,12 @@ RATIO_LINES = {
     "serve.py": rf"^ratio http / in-process p50 at concurrency \d+: {NUMBER}x$",
     "spark.py": rf"^overhead spark local\[2\] / duckdb: {NUMBER}x$",
     "match.py": rf"^ratio fastmm / mapTrace fixes per CPU second: {NUMBER}x$",
-    "live.py": rf"^ratio live \(\d+ s batches\) / one batch fixes/s: {NUMBER}x$",
+    "live.py": rf"^ratio live \(\d+ s batches\) / one batch: {NUMBER}x wall, {NUMBER}x CPU$",
 }
+#: What bench/ holds beside the timed scripts: the HTTP client serve.py and live.py share, and
+#: the road planners' validation scoring (settings are chosen with it; tests/test_road_routing.py
+#: runs it on the road city).
+NOT_TIMED = {"client.py", "road_val.py"}
 
 
 @pytest.mark.slow
@@ -63,4 +67,4 @@ def test_bench_spark_match_smoke_runs_and_prints_its_ratios(tmp_path: Path) -> N
 
 
 def test_every_bench_script_has_a_smoke_test() -> None:
-    assert sorted(p.name for p in BENCH.glob("*.py")) == sorted(RATIO_LINES)
+    assert sorted(p.name for p in BENCH.glob("*.py")) == sorted({*RATIO_LINES, *NOT_TIMED})

@@ -4,7 +4,10 @@ of the one protocol planning on it, on a small SUMO city matched onto its own ne
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -450,3 +453,21 @@ def test_other_vehicles_are_ingested_matched_and_scored_on_roads_as_the_runs_own
     res = CliRunner().invoke(app, ["evaluate", "--run", str(bare), "--network", "roads",
                                    "--test-input", str(held)])  # fmt: skip
     assert res.exit_code != 0 and "cabbie match" in res.output and "Traceback" not in res.output
+
+
+@pytest.mark.slow
+def test_the_validation_scoring_script_scores_every_router_on_validation_days(
+    road_run: Path,
+) -> None:
+    """bench/road_val.py (where road settings are chosen) runs on a road run and scores the
+    routers on validation trips only."""
+    script = Path(__file__).resolve().parents[1] / "bench" / "road_val.py"
+    res = subprocess.run(
+        [sys.executable, str(script), str(road_run), "--max-cases", "30"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert re.search(r": \d+ validation trips \(\d+ peak\), scored on true edge maps$",
+                     res.stdout, flags=re.MULTILINE), res.stdout  # fmt: skip
+    for router in ("td-oracle", "dijkstra"):
+        assert re.search(rf"^{router} +\d+\.\d%", res.stdout, flags=re.MULTILINE), res.stdout
