@@ -222,9 +222,10 @@ def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
         assert (out / "perfect-vin" / "weights.npz").stat().st_mtime_ns == before  # kept
         res = CliRunner().invoke(app, ["evaluate", "--run", str(road_run), "--network", "roads"])
         assert res.exit_code == 0, res.output
-    finally:
+    finally:  # the forecasts and the planner trained on one go: later tests see the run as made
         run.road_forecast_npz("perfect").unlink()
         run.road_forecast_npz("slow").unlink()
+        shutil.rmtree(run.road_models_root / "perfect-vin", ignore_errors=True)
     rep = run.road_report_dir
     r = json.loads((rep / "results.json").read_text())
     methods = r["methods"]
