@@ -36,7 +36,7 @@ from cabbie.run import Run
 from cabbie.simulate.sumo.config import tiny_spider
 from cabbie.simulate.sumo.scenario import simulate_sumo
 
-SMOKE = {"days": 1, "fares_per_day": 100}  # over config.TINY_SPIDER
+SMOKE = {"days": 1, "fares_per_day": 285}  # over config.TINY_SPIDER
 
 
 def _sample(ids: np.ndarray, n: int, truth: dict[int, list[str]]) -> np.ndarray:

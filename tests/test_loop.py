@@ -178,12 +178,9 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny SUMO city of 10 days (1 hour each) with its split of days."""
     from cabbie.run import Run
     from cabbie.simulate.sumo import scenario
-    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.config import tiny_spider
 
-    cfg = SumoConfig(days=10, spider_arms=6, spider_rings=3, spider_spacing_m=500.0,
-                     bbox="116.36,39.895,116.40,39.925", grid_size=(8, 8), hours=(8.0, 9.0),
-                     warmup_s=600.0, background_per_day=1500, fares_per_day=200,
-                     incidents_per_day=1.0)  # fmt: skip
+    cfg = tiny_spider(days=10, fares_per_day=570, incidents_per_day=1.0)
     run = tmp_path_factory.mktemp("loop") / "run"
     scenario.simulate_sumo(cfg, run, say=lambda m: None)
     Run(run).split(10)
@@ -304,7 +301,11 @@ def test_the_loop_on_roads_drives_road_routes_with_sumos_information(tiny_run: P
     assert by["short"]["trips"] + by["long"]["trips"] == d["trips"]
     assert by["peak"]["trips"] == d["trips"] and by["off-peak"]["trips"] == 0  # 8-8.75 h
     assert by["short"]["saved_vs_sumo"]["n"] == by["short"]["trips"]
+    # The tiny city has no 10-minute trips: long is the upper half by free-flow time.
+    cut = next(iter(results["long_s"].values()))
+    assert 0 < cut < 600 and abs(by["long"]["trips"] - d["trips"] / 2) <= 0.1 * d["trips"]
     page = (tiny_run / "report" / "loop-roads.md").read_text()
+    assert f"at least {cut / 60:.1f} min" in page
     assert "Closed loop on roads" in page and "by trip length and departure" in page
 
 

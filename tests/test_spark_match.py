@@ -44,22 +44,10 @@ TIMES = ("setup_s", "match_s", "fixes_per_s", "match_cpu_s", "fixes_per_cpu_s", 
 @pytest.fixture(scope="module")
 def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A simulated SUMO city, ingested, with RUN/roads (not matched yet)."""
-    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.config import tiny_spider
     from cabbie.simulate.sumo.scenario import simulate_sumo
 
-    cfg = SumoConfig(
-        days=1,
-        spider_arms=6,
-        spider_rings=3,
-        spider_spacing_m=500.0,
-        bbox="116.36,39.895,116.40,39.925",
-        grid_size=(8, 8),
-        hours=(8.0, 9.0),
-        warmup_s=600.0,
-        background_per_day=1500,
-        fares_per_day=150,
-        incidents_per_day=1.0,
-    )
+    cfg = tiny_spider(incidents_per_day=1.0)
     run = tmp_path_factory.mktemp("city") / "run"
     simulate_sumo(cfg, run, say=lambda m: None)
     _spoil_trips(run / "points.parquet")

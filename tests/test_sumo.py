@@ -173,7 +173,7 @@ def test_a_missing_sumo_is_one_clear_line_not_a_traceback(
 
 def _tiny(**kw: object) -> Any:
     """The road tests' tiny spider (``roadcity.tiny_sumo``) with 200 fares a day."""
-    return tiny_sumo(**{"fares_per_day": 200, **kw})
+    return tiny_sumo(**{"fares_per_day": 570, **kw})
 
 
 def test_a_tiny_spider_end_to_end_into_the_normal_ingest(tmp_path: Path) -> None:
@@ -409,3 +409,23 @@ def test_the_north_sf_extract_becomes_a_net_cut_to_its_box(
     inside = (net.piece_lon > x0 - 0.003) & (net.piece_lon < x1 + 0.003)
     inside &= (net.piece_lat > y0 - 0.003) & (net.piece_lat < y1 + 0.003)
     assert inside.mean() > 0.97  # edges crossing the box are kept whole
+
+
+def test_simulated_hours_are_a_cut_of_the_weekday_not_a_squeeze_of_it() -> None:
+    """``--hours`` keeps the weekday's trips that fall in the window, the same ones a whole day
+    draws there; none of the evening peak is piled up at the window's end."""
+    from cabbie.simulate.sumo.config import tiny_spider
+    from cabbie.simulate.sumo.demand import od_trips
+
+    grid = _grid()
+    net = _network(grid, [(*_lonlat(grid, 1.5, 0.0), *_lonlat(grid, 1.5, 3.0), 10.0)] * 4)
+    day, cut = tiny_spider(hours=(8.0, 20.0)), tiny_spider(hours=(8.0, 11.0))
+    whole = od_trips(20_000, day, net, np.random.default_rng(3))
+    part = od_trips(20_000, cut, net, np.random.default_rng(3))
+    inside = whole.depart < cut.end_s
+    np.testing.assert_array_equal(part.depart, whole.depart[inside])
+    np.testing.assert_array_equal(part.kind, whole.kind[inside])
+    assert part.depart.min() >= cut.begin_s and part.depart.max() < cut.end_s
+    assert not np.any(part.kind == 2)  # the evening peak (18:00, sd 30 min) is outside 08-11
+    last_minute = np.mean(part.depart >= cut.end_s - 60)
+    assert last_minute < 0.01  # before: 40% of the trips (the evening's) departed here

@@ -362,7 +362,11 @@ def simulate_sumo_cmd(
     ] = None,
     grid: Annotated[str, typer.Option(help="ROWSxCOLS over the city's bbox.")] = "20x20",
     hours: Annotated[
-        str, typer.Option(help="START-END: the local hours simulated each day (e.g. 8-11).")
+        str,
+        typer.Option(
+            help="START-END: the local hours simulated each day (e.g. 8-11): a cut of the "
+            "08-20 weekday, whose trips outside them are not simulated."
+        ),
     ] = "8-20",
     spider: Annotated[
         str, typer.Option(help="ARMSxRINGS of the spider city (every 3rd arm an arterial).")

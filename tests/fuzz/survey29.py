@@ -37,12 +37,9 @@ def make_sumo_run(out: Path) -> Path:
     """Build the tiny SUMO city of tests/test_loop.py with one finished loop."""
     from cabbie.run import Run
     from cabbie.simulate.sumo import scenario
-    from cabbie.simulate.sumo.config import SumoConfig
+    from cabbie.simulate.sumo.config import tiny_spider
 
-    cfg = SumoConfig(days=10, spider_arms=6, spider_rings=3, spider_spacing_m=500.0,
-                     bbox="116.36,39.895,116.40,39.925", grid_size=(8, 8), hours=(8.0, 9.0),
-                     warmup_s=600.0, background_per_day=1500, fares_per_day=200,
-                     incidents_per_day=1.0)  # fmt: skip
+    cfg = tiny_spider(days=10, fares_per_day=570, incidents_per_day=1.0)
     scenario.simulate_sumo(cfg, out, say=lambda m: None)
     Run(out).split(10)
     res = cli(*loop_args(out))

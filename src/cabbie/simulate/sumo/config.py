@@ -148,8 +148,9 @@ def shared_data() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[4].parent / "shared" / "data"
 
 
-#: A tiny spider (6 arms, 3 rings, one morning hour a day, 1,500 background vehicles and 150
-#: fares): seconds to simulate, for the tests and the benchmarks' smoke runs.
+#: A tiny spider (6 arms, 3 rings, one morning hour a day cut from a weekday of 2,500 background
+#: vehicles and 425 fares: about 900 and 110 in the hour): seconds to simulate, for the tests
+#: and the benchmarks' smoke runs.
 TINY_SPIDER: dict[str, Any] = {
     "days": 1,
     "spider_arms": 6,
@@ -159,8 +160,8 @@ TINY_SPIDER: dict[str, Any] = {
     "grid_size": (8, 8),
     "hours": (8.0, 9.0),
     "warmup_s": 600.0,
-    "background_per_day": 1500,
-    "fares_per_day": 150,
+    "background_per_day": 2500,
+    "fares_per_day": 425,
 }
 
 

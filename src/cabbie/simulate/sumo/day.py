@@ -197,7 +197,9 @@ class _Day:
         now = self.slot_at(t)
         seen = np.array([libsumo.edge.getTraveltime(e) for e in self.net.edges])
         busy = np.array([libsumo.edge.getLastStepVehicleNumber(e) > 0 for e in self.net.edges])
-        ratio = np.where(busy, seen / self.known[now], 1.0)
+        known = self.known[now]
+        # An edge SUMO times at 0 s (a connector of an OSM net) keeps its known time: ratio 1.
+        ratio = np.divide(seen, known, out=np.ones_like(seen), where=busy & (known > 0))
         ahead = self.known[: min(now + AHEAD, self.cfg.n_slots)]
         self.set_weights(now, anticipate(ahead, now, ratio))
         for v in self.active:

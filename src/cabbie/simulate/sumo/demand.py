@@ -3,7 +3,8 @@
 - OD: a share ``cfg.morning_share`` of the day's trips goes *inbound* (an edge in the outer
   zone, beyond 60% of the net's radius, to one in the centre, within 35%) around 08:30 (sd 27
   min), ``cfg.evening_share`` outbound around 18:00 (sd 30 min), the rest between any two edges
-  at a uniform time.
+  at a uniform time, all over the weekday (08-20); simulated hours (``cfg.hours``) are a cut
+  of it: the trips outside them are dropped.
 - Equilibrium, once per day type (weekdays: one): ``marouter`` (SUMO's macroscopic assignment,
   stochastic user equilibrium, half-hour intervals, up to 3 routes per trip) routes a template
   day of 1.3 x the average demand; its per-interval edge times are also the taxis' knowledge
@@ -35,6 +36,8 @@ from cabbie.simulate.sumo.tools import run_tool
 HEADROOM = 1.3
 MORNING_H, MORNING_SD_H = 8.5, 0.45
 EVENING_H, EVENING_SD_H = 18.0, 0.5
+#: The weekday the OD pattern spans; ``--hours`` simulates a cut of it.
+WEEKDAY_HOURS = (8.0, 20.0)
 INNER, OUTER = 0.35, 0.6  # zone limits, shares of the net's largest radius
 ASSIGN_INTERVAL_S = 1800
 
@@ -103,9 +106,10 @@ def od_trips(
     morning, evening = peaks or (cfg.morning_share, cfg.evening_share)
     n_m, n_e = round(morning * n), round(evening * n)
     n_u = n - n_m - n_e
+    day0, day1 = weekday_span(cfg)
     depart = np.concatenate(
         [
-            rng.uniform(cfg.begin_s, cfg.end_s, n_u),
+            rng.uniform(day0, day1, n_u),
             rng.normal((MORNING_H + shift_h) * 3600, MORNING_SD_H * 3600, n_m),
             rng.normal((EVENING_H + shift_h) * 3600, EVENING_SD_H * 3600, n_e),
         ]
@@ -116,9 +120,21 @@ def od_trips(
     dest = np.concatenate([rng.choice(every, n_u), rng.choice(inner, n_m), rng.choice(outer, n_e)])
     dest = np.where(dest == origin, (dest + 1) % len(every), dest)
     kind = np.repeat(np.array([0, 1, 2], dtype=np.int8), [n_u, n_m, n_e])
-    depart = np.clip(depart, cfg.begin_s, cfg.end_s - 1.0)
-    order = np.argsort(depart, kind="stable")
+    depart = np.clip(depart, day0, day1 - 1.0)
+    # The simulated hours are a cut of the whole weekday: a trip outside them is not simulated
+    # (clipping it to the window's end would send the evening peak off in the last minute).
+    inside = (depart >= cfg.begin_s) & (depart < cfg.end_s)
+    order = np.flatnonzero(inside)[np.argsort(depart[inside], kind="stable")]
     return Trips(depart[order], origin[order], dest[order], kind[order])
+
+
+def weekday_span(cfg: SumoConfig) -> tuple[float, float]:
+    """Return the whole weekday the demand is drawn over (seconds after local midnight): 08-20
+    with the warm-up before it, or the simulated hours where they reach further."""
+    return (
+        min(cfg.begin_s, max(0.0, WEEKDAY_HOURS[0] * 3600 - cfg.warmup_s)),
+        max(cfg.end_s, WEEKDAY_HOURS[1] * 3600),
+    )
 
 
 def equilibrium(

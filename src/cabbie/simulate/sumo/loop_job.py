@@ -105,7 +105,8 @@ SHARES = (1.0, 5.0, 20.0, 50.0)
 VERSION = 1
 #: Bump when the road routes of cabbie's routers change (their simulations are then redone).
 ROAD_PLANNER_VERSION = 3
-#: On roads, a trip is long when its free-flow fastest time is at least this (s).
+#: On roads, a trip is long when its free-flow fastest time is at least this (s), or at least
+#: the median trip's where that is shorter (a small net such as north SF has no 10-min trips).
 LONG_S = 600.0
 #: The default window (local hours) of each network: on roads past the morning peak (08-10),
 #: so that off-peak departures are measured too.
@@ -521,12 +522,14 @@ def summarise(
     the strategy is faster) with 95% bootstrap intervals over trips."""
     table: list[dict[str, Any]] = []
     top = max(cfg.shares)  # the share the equilibrium was simulated with (it holds the others)
+    long_s: dict[float, float | None] = {}
     for p in cfg.shares:
         times = {
             s: _pooled(sims, s, p, days, cfg.seeds, window, top) for s in (*BASELINES, *routers)
         }
         keys = sorted(times[SUMO])
         groups = _groups(sims, p, days, cfg.seeds, keys) if cfg.network == "roads" else {}
+        long_s[p] = float(groups.pop("long_s")[0]) if groups else None
         for s in (*BASELINES, *routers):
             mine = np.array([times[s].get(x, np.nan) for x in keys])
             row: dict[str, Any] = {
@@ -556,6 +559,7 @@ def summarise(
         "window": asdict(window),
         "strategies": [*BASELINES, *routers],
         "rows": table,
+        "long_s": {f"{p:g}": v for p, v in long_s.items()},
     }
 
 
@@ -578,8 +582,9 @@ def _groups(
     keys: list[str],
 ) -> dict[str, np.ndarray]:
     """Return per group of ``GROUPS`` the mask over ``keys`` (day/seed/vehicle) of its trips:
-    by free-flow time (short < ``LONG_S`` <= long) and by departure (under SUMO's routing) in
-    or out of the peak hours."""
+    by free-flow time (short < threshold <= long: ``LONG_S`` or the median trip's free-flow
+    time where that is shorter; under "long_s", as a 1-element array) and by departure (under
+    SUMO's routing) in or out of the peak hours."""
     free: dict[str, float] = {}
     depart: dict[str, float] = {}
     for d in days:
@@ -592,8 +597,9 @@ def _groups(
     f = np.array([free.get(x, np.nan) for x in keys])
     h = np.array([depart.get(x, np.nan) for x in keys]) / 3600
     peak = np.any([(h >= a) & (h < b) for a, b in PEAK_HOURS], axis=0)
-    return {"short": f < LONG_S, "long": f >= LONG_S, "peak": peak,
-            "off-peak": np.isfinite(h) & ~peak}  # fmt: skip
+    cut = min(LONG_S, float(np.nanmedian(f))) if np.isfinite(f).any() else LONG_S
+    return {"short": f < cut, "long": f >= cut, "peak": peak,
+            "off-peak": np.isfinite(h) & ~peak, "long_s": np.array([cut])}  # fmt: skip
 
 
 def _as_planned(

@@ -173,7 +173,8 @@ def road_blocks(results: dict[str, Any], figure: str) -> list[Block]:
         ("h2", "Where the time goes: by trip length and departure"),
         (
             "p",
-            "Long: a free-flow fastest time of at least 10 minutes. Peak: departures in "
+            f"Long: a free-flow fastest time of at least {_long_text(results)} (10 minutes, "
+            "or the median trip's where that is shorter). Peak: departures in "
             "08-10 or 17-19. Saved against SUMO's own routing, as above.",
         ),
         ("table", split_table(results)),
@@ -199,3 +200,13 @@ def write_loop_report(run_dir: Path, results: dict[str, Any]) -> Path:
     page = out / f"{name}.html"
     page.write_text(to_html(blocks, "cabbie closed loop"))
     return page
+
+
+def _long_text(results: dict[str, Any]) -> str:
+    """Return the long-trip threshold(s) of a roads loop, per share where they differ."""
+    cuts = {k: v for k, v in (results.get("long_s") or {}).items() if v is not None}
+    if not cuts:
+        return "10 min"
+    if len(set(cuts.values())) == 1:
+        return f"{next(iter(cuts.values())) / 60:.1f} min"
+    return ", ".join(f"{v / 60:.1f} min at {k}%" for k, v in cuts.items())
