@@ -27,11 +27,13 @@ from cabbie.known import Known, build_known, road_truth
 from cabbie.roads.edgemaps import EdgeMaps
 from cabbie.routing.routers import (
     CurrentDijkstra,
+    FadingDijkstra,
     ForecastDijkstra,
     HindsightDijkstra,
     Queries,
     States,
     TimeDependentOracle,
+    fit_fade,
 )
 from cabbie.run import Run, write_npz
 from cabbie.vin.edges import (
@@ -50,7 +52,7 @@ from roadcity import matched_city
 @pytest.fixture(scope="module")
 def road_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     pytest.importorskip("libsumo")
-    return matched_city(tmp_path_factory.mktemp("roads") / "run", days=10, fares_per_day=200)
+    return matched_city(tmp_path_factory.mktemp("roads") / "run", days=10, fares_per_day=570)
 
 
 def test_the_line_graph_turns_onto_every_edge_leaving_the_junction() -> None:
@@ -179,6 +181,54 @@ def test_an_edge_forecast_is_read_and_planned_on(road_run: Path) -> None:
         path.unlink()
 
 
+def _with_maps(k: Known, z: np.ndarray) -> Known:
+    """Return ``k`` with an HA forecast of twice the free-flow times and the GPS map of slot t
+    at HA x exp(z[day, t]) (so the current map of slot s is that of s - 1)."""
+    assert k.roads is not None
+    ha = np.broadcast_to(2.0 * k.roads.free_time, z.shape).copy()
+    raw = np.full(z.shape, np.nan)
+    raw[:, 1:] = (ha * np.exp(z))[:, :-1]
+    return replace(k, current_raw=raw, current=k.filled(raw), forecasts={"ha": ha})
+
+
+def test_the_fading_dijkstra_learns_how_long_a_deviation_lasts_and_plans_on_it(
+    road_run: Path,
+) -> None:
+    k = _known(road_run)
+    rng = np.random.default_rng(4)
+    # Deviations from history that halve every slot (AR(1), rho 0.5) over 12 slots of every
+    # day: the fit finds beta[k] = 0.5 ** (k + 1), the current map being a slot old.
+    z = rng.normal(0.0, 0.3, (k.current.shape[0], 12, k.n_edges))
+    for t in range(1, z.shape[1]):
+        z[:, t] += 0.5 * z[:, t - 1]
+    ar = replace(_with_maps(k, z), fit_days=np.arange(z.shape[0]))
+    beta = fit_fade(ar)
+    np.testing.assert_allclose(beta[:3], [0.5, 0.25, 0.125], atol=0.04)
+    d, s = 8, 2
+    want = ar.forecasts["ha"][d, s + 1] * np.exp(beta[1] * z[d, s - 1])
+    np.testing.assert_allclose(FadingDijkstra().expected(ar, d, s)[s + 1], want, rtol=1e-9)
+    q = _queries(k, seed=2)
+    later = q.slot >= 1  # slot 0 has no current map
+    q = Queries(q.origin[later], q.dest[later], q.day[later], q.slot[later], q.t0[later])
+    # Today as usual: the fading router plans on history (the same times every slot here).
+    usual = _with_maps(k, np.zeros(k.current.shape))
+    assert fit_fade(usual)[0] == 0.0
+    fade = FadingDijkstra().plan(q, usual)
+    assert all(np.array_equal(a, b) for a, b in
+               zip(fade, ForecastDijkstra("ha").plan(q, usual), strict=True))  # fmt: skip
+    # A deviation that lasts all day (each edge its own): beta 1, the current map throughout.
+    lasting = _with_maps(k, np.broadcast_to(rng.normal(0, 0.5, k.current.shape[::2])[:, None],
+                                            k.current.shape))  # fmt: skip
+    np.testing.assert_allclose(fit_fade(lasting)[0], 1.0)  # 3 slots: one horizon to fit
+    fade = FadingDijkstra().plan(q, lasting)
+    now = CurrentDijkstra().plan(q, lasting)
+    assert all(np.array_equal(a, b) for a, b in zip(fade, now, strict=True))
+    assert not all(np.array_equal(a, b) for a, b in
+                   zip(now, ForecastDijkstra("ha").plan(q, lasting), strict=True))  # fmt: skip
+    assert all(p[0] == o and p[-1] == e and _valid(k, p) for p, o, e in
+               zip(fade, q.origin, q.dest, strict=True))  # fmt: skip
+
+
 def _write_forecast(run: Run, name: str, pred: np.ndarray) -> None:
     role = np.array(run.split(pred.shape[0]).roles(pred.shape[0]))
     path = run.road_forecast_npz(name)
@@ -234,14 +284,14 @@ def test_road_planners_train_evaluate_and_are_kept(road_run: Path) -> None:
     assert "dijkstra-predicted" not in methods  # the LSTM's name: there is no LSTM forecast
     # The VIN is compared with Dijkstra on its own forecast.
     own = r["vs_forecast_dijkstra"]["perfect-vin"]
-    # Paired over the cases both routed (training is not bit-reproducible across torch
+    # Paired over the cases both scored (training is not bit-reproducible across torch
     # threads, so a 2-epoch planner may miss a destination now and then).
-    missed = sum(
-        round((1 - methods[m]["all"]["success"]["mean"]) * r["cases"])
-        for m in ("perfect-vin", "dijkstra-perfect")
-    )
+    routes = pq.read_table(rep / "routes.parquet").to_pandas()
+    regret = {m: routes[routes["method"] == m].groupby("trip_id")["regret"].mean()
+              for m in ("perfect-vin", "dijkstra-perfect")}  # fmt: skip
+    both = int(np.isfinite(regret["perfect-vin"] - regret["dijkstra-perfect"]).sum())
     assert own["dijkstra"] == "dijkstra-perfect"
-    assert r["cases"] - missed <= own["all"]["n"] <= r["cases"]
+    assert own["all"]["n"] == both > 0.9 * r["cases"]
     agree = r["driver_agreement"]
     assert agree["trips"] > r["cases"] and agree["same_day"]["pairs"] <= agree["any_day"]["pairs"]
     for kind in ("same_day", "any_day"):

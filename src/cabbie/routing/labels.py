@@ -10,6 +10,7 @@ LABELS = {
     "ha-vin": "HA-VIN",
     "convlstm-vin": "ConvLSTM-VIN",
     "dijkstra-predicted": "Dijkstra (LSTM forecast)",
+    "dijkstra-fade": "Dijkstra (live fading into HA, time-dependent)",
     "td-oracle": "TD oracle",
     "dijkstra-true-map": "Dijkstra (true departure map)",
     "dijkstra-true-last": "Dijkstra (true last-slot map)",

@@ -198,6 +198,84 @@ class ForecastDijkstra:
         return static_rank(known, self.maps(known), states, k)
 
 
+#: The forecast the live map fades into (a history forecast: its later slots of a day are
+#: known at departure, made from earlier days only) and how many slots ahead the fade is fitted
+#: (beyond them the forecast alone).
+FADE_INTO, FADE_SLOTS = "ha", 6
+
+
+def fit_fade(known: Known, forecast: str = FADE_INTO, slots: int = FADE_SLOTS) -> np.ndarray:
+    """Return beta[k], k < ``slots``: how much of today's deviation from ``forecast`` persists
+    k slots on. Least squares through 0 of log(map of slot s+k / forecast of s+k) on log(current
+    map at s / forecast of s) over the fitting days' entries where all four are known (the
+    current map of slot s is the map of s - 1, so slot s+k's map is ``current_raw[s+k+1]``),
+    clipped to [0, 1]: a deviation is kept at most whole, never reversed."""
+    fc = known.predicted(forecast)[known.fit_days]
+    cur = known.current_raw[known.fit_days]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.log(cur / fc)
+    n_slots = cur.shape[1]
+    beta = np.zeros(slots)
+    for k in range(min(slots, n_slots - 1)):
+        span = n_slots - k - 1  # departures s whose slot s+k has a map (s+k+1 < n_slots)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            y = np.log(cur[:, k + 1 : k + 1 + span] / fc[:, k : k + span])
+        xs = x[:, :span]
+        ok = np.isfinite(xs) & np.isfinite(y)
+        den = float(np.sum(xs[ok] ** 2))
+        beta[k] = float(np.clip(np.sum(xs[ok] * y[ok]) / den, 0.0, 1.0)) if den > 0 else 0.0
+    return beta
+
+
+@dataclass(frozen=True)
+class FadingDijkstra:
+    """Time-dependent fastest route on the current map fading into a history forecast: slot
+    s+k of a trip departing in slot s is expected at forecast[s+k] x (current / forecast[s]) **
+    beta[k] (``fit_fade``; both filled as every router sees them, an edge with no current
+    measurement keeps the forecast). Live traffic
+    blended into history as Valhalla does, the fade learnt from the run's fitting days rather
+    than set by hand. On roads (the grid's maps have no history forecast of later slots)."""
+
+    forecast: str = FADE_INTO
+    method: str = "dijkstra-fade"
+    uses_truth: bool = False
+    plans: str = COMPILED
+
+    @property
+    def name(self) -> str:
+        return self.method
+
+    def expected(self, known: Known, day: int, slot: int) -> np.ndarray:
+        """Return [slot, *edges]: the times a trip departing in (``day``, ``slot``) expects."""
+        fc = self.forecast
+        history = known.memo(("filled", fc), lambda: known.filled(known.predicted(fc)))[day]
+        beta = known.memo(("fade", fc), lambda: fit_fade(known, fc))
+        now, raw = known.current[day, slot], known.current_raw[day, slot]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.log(raw / history[slot])  # the filled forecast: every measured edge counts
+        x = np.where(np.isfinite(x), x, 0.0)
+        out = np.array(history, dtype=np.float64)
+        out[:slot] = now
+        ahead = min(len(beta), out.shape[0] - slot)
+        out[slot : slot + ahead] *= np.exp(beta[:ahead, None] * x.reshape(1, -1)).reshape(
+            (ahead, *x.shape)
+        )
+        return out
+
+    def plan(self, queries: Queries, known: Known) -> list[np.ndarray]:
+        q = queries
+        keys = np.stack([q.day, q.slot], axis=1)
+        groups, which = np.unique(keys, axis=0, return_inverse=True)
+        costs = np.stack([self.expected(known, int(d), int(s)) for d, s in groups])
+        return td_plan(
+            known.graph, costs, which.reshape(-1), known.first_slot_s, known.slot_s,
+            q.origin, q.t0, q.dest,
+        )  # fmt: skip
+
+    def rank(self, states: States, known: Known, k: int) -> None:
+        return None
+
+
 @dataclass(frozen=True)
 class HindsightDijkstra:
     """Fastest route on maps no trip has at departure (the true departure-slot or last-slot
@@ -465,6 +543,14 @@ def forecast_dijkstra_methods(known: Known) -> dict[str, str]:
     return out
 
 
+def fading_dijkstra_routers(s: Setting) -> list[Router]:
+    """Dijkstra on the current map fading into the HA forecast (``FadingDijkstra``): on roads,
+    under the split of days, where the run has the HA edge forecast."""
+    k = s.known
+    ok = k.network == "roads" and k.split == "days" and FADE_INTO in k.forecasts
+    return [FadingDijkstra()] if ok else []
+
+
 def predicted_dijkstra_routers(s: Setting) -> list[Router]:
     """Dijkstra on a forecast of the departure slot (``forecast_dijkstra_methods``)."""
     return [ForecastDijkstra(f, m) for f, m in forecast_dijkstra_methods(s.known).items()]
@@ -526,6 +612,7 @@ ROUTERS: dict[str, RouterFactory] = {
     DRIVER: driver_routers,
     "dijkstra": dijkstra_routers,
     "dijkstra-predicted": predicted_dijkstra_routers,
+    "dijkstra-fade": fading_dijkstra_routers,
     "dijkstra-true-map": true_map_dijkstra_routers,
     TRUE_LAST: true_last_slot_dijkstra_routers,
     MAXENT: maxent_routers,
