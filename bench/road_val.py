@@ -7,7 +7,11 @@ regret difference (95% bootstrap interval, points) against Dijkstra on the curre
 and against Dijkstra on the forecast it was given; and each one's learned weights of its two
 reward maps (the current and the predicted edge map).
 
-Usage: python bench/road_val.py RUN [--max-cases N] [--against MODEL]
+``--fade 1,2,inf,fitted`` also scores ``dijkstra-fade`` with each of those fades (half-lives in
+slots of today's deviation from the HA forecast, ``routing.routers.FADE_HALF_LIFE``), each
+against Dijkstra on the current edge map, and prints the fitted fade.
+
+Usage: python bench/road_val.py RUN [--max-cases N] [--against MODEL] [--fade LIST]
 """
 
 from __future__ import annotations
@@ -26,8 +30,11 @@ from cabbie.roads.edgemaps import EdgeMaps
 from cabbie.routing.routers import (
     ORACLE,
     EdgePlannerRouter,
+    FadingDijkstra,
+    Router,
     Setting,
     States,
+    fit_fade,
     forecast_dijkstra_methods,
     make_routers,
 )
@@ -39,7 +46,17 @@ def fmt(b: dict[str, float]) -> str:
     return f"{100 * b['diff']:+.2f} [{100 * b['lo']:+.2f}, {100 * b['hi']:+.2f}]"
 
 
-def main(run_dir: str, max_cases: int | None, against: str | None) -> None:
+def fades(text: str | None) -> list[Router]:
+    """Return a FadingDijkstra per fade of ``--fade`` (half-lives in slots, inf, fitted)."""
+    out: list[Router] = []
+    for x in (text or "").split(","):
+        if x:
+            life = None if x == "fitted" else float(x)
+            out.append(FadingDijkstra(half_life=life, method=f"dijkstra-fade-{x}"))
+    return out
+
+
+def main(run_dir: str, max_cases: int | None, against: str | None, fade: str | None) -> None:
     t0 = time.perf_counter()
     run = Run(run_dir)
     maps = TrafficMaps.load(run.ttm)
@@ -55,7 +72,7 @@ def main(run_dir: str, max_cases: int | None, against: str | None) -> None:
     states = States(empty, empty, empty, empty, empty, node=empty)
     cap = CAP_FACTOR * hop_diameter(known.graph)
     per = {r.name: score_road_router(r, c, known, score, cap, states, empty)
-           for r in make_routers(setting)}  # fmt: skip
+           for r in [*make_routers(setting), *fades(fade)]}  # fmt: skip
     oracle = next(p for p in per.values() if p.method == ORACLE)
     with np.errstate(all="ignore"):  # a trip the oracle times at 0 s has no regret
         regret = {k: (p.seconds - oracle.seconds) / oracle.seconds for k, p in per.items()}
@@ -72,7 +89,7 @@ def main(run_dir: str, max_cases: int | None, against: str | None) -> None:
     by_method = {p.method: k for k, p in per.items()}
     for k, p in per.items():
         fc, vin, _ = p.method.partition("-vin")
-        if not vin and not p.method.startswith(("maxent", "vin")):
+        if not vin and not p.method.startswith(("maxent", "vin", "dijkstra-fade")):
             continue
         rows = [("dijkstra", "dijkstra")]
         if against is not None and against in per and against != k:
@@ -87,6 +104,8 @@ def main(run_dir: str, max_cases: int | None, against: str | None) -> None:
         if isinstance(r, EdgePlannerRouter):  # the two reward maps' learned weights
             w = torch.exp(r.model.mix.detach()) / 2
             print(f"{r.name}: weight of the current map {w[0]:.3f}, of the predicted {w[1]:.3f}")
+    if fade and "ha" in known.forecasts:
+        print("fitted fade beta[k]: " + " ".join(f"{b:.3f}" for b in fit_fade(known)))
     print(f"({time.perf_counter() - t0:.0f} s)")
 
 
@@ -95,5 +114,6 @@ if __name__ == "__main__":
     ap.add_argument("run")
     ap.add_argument("--max-cases", type=int, default=None)
     ap.add_argument("--against", help="also compare every learned planner with this one")
+    ap.add_argument("--fade", help="fades of dijkstra-fade to score: half-lives, inf, fitted")
     a = ap.parse_args()
-    main(a.run, a.max_cases, a.against)
+    main(a.run, a.max_cases, a.against, a.fade)

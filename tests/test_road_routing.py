@@ -513,11 +513,21 @@ def test_the_validation_scoring_script_scores_every_router_on_validation_days(
     """bench/road_val.py (where road settings are chosen) runs on a road run and scores the
     routers on validation trips only."""
     script = Path(__file__).resolve().parents[1] / "bench" / "road_val.py"
-    res = subprocess.run(
-        [sys.executable, str(script), str(road_run), "--max-cases", "30"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    run = Run(road_run)
+    etm = EdgeMaps.load(run.etm).etm.astype(np.float64)
+    _write_forecast(run, "ha", np.where(np.isfinite(etm), etm * 1.1, np.nan))
+    try:
+        res = subprocess.run(
+            [sys.executable, str(script), str(road_run), "--max-cases", "30", "--fade", "2,fitted"],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+    finally:
+        run.road_forecast_npz("ha").unlink()
     assert res.returncode == 0, res.stdout + res.stderr
+    for fade in ("dijkstra-fade-2", "dijkstra-fade-fitted", "dijkstra-fade"):
+        assert re.search(rf"^{fade} +\d+\.\d%", res.stdout, flags=re.MULTILINE), res.stdout
+    assert re.search(r"^dijkstra-fade-2 minus dijkstra: all [+-]", res.stdout, re.MULTILINE)
+    assert re.search(r"^fitted fade beta\[k\]: (\d\.\d{3} ?){6}$", res.stdout, re.MULTILINE)
     assert re.search(r": \d+ validation trips \(\d+ peak\), scored on true edge maps$",
                      res.stdout, flags=re.MULTILINE), res.stdout  # fmt: skip
     for router in ("td-oracle", "dijkstra"):

@@ -199,9 +199,21 @@ class ForecastDijkstra:
 
 
 #: The forecast the live map fades into (a history forecast: its later slots of a day are
-#: known at departure, made from earlier days only) and how many slots ahead the fade is fitted
+#: known at departure, made from earlier days only) and how many slots ahead the fade reaches
 #: (beyond them the forecast alone).
 FADE_INTO, FADE_SLOTS = "ha", 6
+#: The fade ``dijkstra-fade`` uses: None, fitted on the fitting days (``fit_fade``); else the
+#: half-life in slots of today's deviation (inf: it lasts). Chosen on the validation days of the
+#: spider city's default seed (``bench/road_val.py --fade``, docs/results.md).
+FADE_HALF_LIFE: float | None = None
+
+
+def fade_betas(known: Known, half_life: float | None, forecast: str = FADE_INTO) -> np.ndarray:
+    """Return beta[k] of ``FadingDijkstra``: fitted where ``half_life`` is None, else
+    0.5 ** (k / half_life) (the departure slot keeps the whole deviation)."""
+    if half_life is None:
+        return fit_fade(known, forecast)
+    return np.asarray(0.5 ** (np.arange(FADE_SLOTS) / half_life), dtype=np.float64)
 
 
 def fit_fade(known: Known, forecast: str = FADE_INTO, slots: int = FADE_SLOTS) -> np.ndarray:
@@ -237,6 +249,7 @@ class FadingDijkstra:
     than set by hand. On roads (the grid's maps have no history forecast of later slots)."""
 
     forecast: str = FADE_INTO
+    half_life: float | None = FADE_HALF_LIFE  # ``fade_betas``
     method: str = "dijkstra-fade"
     uses_truth: bool = False
     plans: str = COMPILED
@@ -245,11 +258,15 @@ class FadingDijkstra:
     def name(self) -> str:
         return self.method
 
+    def betas(self, known: Known) -> np.ndarray:
+        """Return beta[k], how much of today's deviation is expected k slots on."""
+        return fade_betas(known, self.half_life, self.forecast)
+
     def expected(self, known: Known, day: int, slot: int) -> np.ndarray:
         """Return [slot, *edges]: the times a trip departing in (``day``, ``slot``) expects."""
         fc = self.forecast
         history = known.memo(("filled", fc), lambda: known.filled(known.predicted(fc)))[day]
-        beta = known.memo(("fade", fc), lambda: fit_fade(known, fc))
+        beta = known.memo(("fade", fc, self.half_life), lambda: self.betas(known))
         now, raw = known.current[day, slot], known.current_raw[day, slot]
         with np.errstate(divide="ignore", invalid="ignore"):
             x = np.log(raw / history[slot])  # the filled forecast: every measured edge counts
