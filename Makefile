@@ -87,9 +87,10 @@ sumo-demo: $(SUMO_STAMP)
 	@echo "sumo-demo: reports in $(SUMO_RUN)/report/report.html and $(SUMO_RUN)/report/loop.html"
 
 # The road version end to end (issue 26): a small spider city (8 arms x 5 rings, 144 edges,
-# 08-11 cut from 10 weekdays of 21,000 background vehicles and 1,500 fares), matched onto its own roads, HA edge forecast, the graph VIN and MaxEnt
-# IRL on edges trained on the fastest routes of past trips, evaluated on roads, then driven in
-# SUMO's closed loop against SUMO's own routing (README: 14 min 39 s at load 7-9, 6 min CPU).
+# 08-11 cut from 10 weekdays of 21,000 background vehicles and 1,500 fares), matched onto its
+# own roads, HA edge forecast, the graph VIN and MaxEnt IRL on edges trained on the fastest
+# routes of past trips, evaluated on roads, then driven in SUMO's closed loop against SUMO's
+# own routing (docs/results.md: 12 min 20 s at load 7-8).
 ROADS_RUN ?= runs/roads-demo
 roads-demo: $(SUMO_STAMP)
 	$(BIN)/cabbie simulate sumo --out $(ROADS_RUN) --days 10 --spider 8x5 --hours 8-11 \
