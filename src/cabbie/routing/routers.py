@@ -205,7 +205,7 @@ FADE_INTO, FADE_SLOTS = "ha", 6
 #: The fade ``dijkstra-fade`` uses: None, fitted on the fitting days (``fit_fade``); else the
 #: half-life in slots of today's deviation (inf: it lasts). Chosen on the validation days of the
 #: spider city's default seed (``bench/road_val.py --fade``, docs/results.md).
-FADE_HALF_LIFE: float | None = None
+FADE_HALF_LIFE: float | None = None  # fitted: the least bad on validation (results.md)
 
 
 def fade_betas(known: Known, half_life: float | None, forecast: str = FADE_INTO) -> np.ndarray:
