@@ -23,16 +23,19 @@ from cabbie.cli import app
 from cabbie.errors import CabbieError
 from cabbie.evaluation.roads import evaluate_roads
 from cabbie.graph import line_graph, time_routes, times_to
-from cabbie.known import Known, build_known, road_truth
+from cabbie.known import Known, build_known, road_truth, with_true_last
 from cabbie.roads.edgemaps import EdgeMaps
+from cabbie.routing.labels import label
 from cabbie.routing.routers import (
     CurrentDijkstra,
     FadingDijkstra,
     ForecastDijkstra,
     HindsightDijkstra,
     Queries,
+    Setting,
     States,
     TimeDependentOracle,
+    edge_model_routers,
     fit_fade,
 )
 from cabbie.run import Run, write_npz
@@ -532,3 +535,40 @@ def test_the_validation_scoring_script_scores_every_router_on_validation_days(
                      res.stdout, flags=re.MULTILINE), res.stdout  # fmt: skip
     for router in ("td-oracle", "dijkstra"):
         assert re.search(rf"^{router} +\d+\.\d%", res.stdout, flags=re.MULTILINE), res.stdout
+
+
+def test_a_planner_trained_on_true_current_maps_is_a_ceiling_offline_and_drives_on_the_loops(
+    road_run: Path,
+) -> None:
+    """``--current true``: trained on the true last-slot edge maps (the closed loop's kind of
+    current map); offline it reads them (flagged), given the caller's own map it reads none."""
+    run = Run(road_run)
+    spec = EdgeSpec(kind="vin", forecast=None, epochs=1, demos="hindsight", current="true")
+    assert spec.name == "vin-td-now-true" and "true last-slot map" in label("ha-vin-td-now-true")
+    k = _known(road_run)
+    truth = road_truth(run, EdgeMaps.load(run.etm))
+    assert truth is not None
+    try:
+        assert train_edges(run, spec)["name"] == spec.name
+        ways = {"offline": (truth, True, False), "loop": (truth, True, True),
+                "gps": (None, False, False)}  # fmt: skip
+        mine = {  # offline (the truth handed over), in the loop, and on a run without truth
+            how: [r for r in edge_model_routers(Setting(run, k, sc, has, [], live), maxent=False)
+                  if r.name == spec.name]
+            for how, (sc, has, live) in ways.items()
+        }  # fmt: skip
+        assert mine["offline"][0].uses_truth and not mine["loop"][0].uses_truth
+        assert not mine["gps"]
+        q = _queries(k, seed=3)
+        ceiling = mine["offline"][0].plan(q, k)
+        given = mine["loop"][0].plan(q, with_true_last(k, truth))
+        assert all(np.array_equal(a, b) for a, b in zip(ceiling, given, strict=True))
+        own = mine["loop"][0].plan(q, k)  # the GPS current map: other routes somewhere
+        assert not all(np.array_equal(a, b) for a, b in zip(ceiling, own, strict=True))
+    finally:
+        shutil.rmtree(run.road_models_root / spec.name, ignore_errors=True)
+    res = CliRunner().invoke(
+        app, ["train", "--run", str(road_run), "--network", "roads", "--current", "own"]
+    )
+    assert res.exit_code != 0 and "--current 'own' on roads" in res.output
+    assert "Traceback" not in res.output

@@ -602,7 +602,9 @@ def train_cmd(
             help="The current map it is given: last (the last complete slot's GPS map), or an "
             "information ceiling: own (the departure slot's own GPS map), true (the last "
             "slot's true map) or own-true (the departure slot's true map: what the drivers "
-            "see); the true ones need the built-in city; name gets -now-<current>."
+            "see); the true ones need the built-in city; name gets -now-<current>. On roads: "
+            "last, or true (the last slot's true edge map, as complete as the closed loop's "
+            "measurements; a SUMO run; scored offline as an information ceiling)."
         ),
     ] = _VIN.current,
     score_routes: Annotated[
@@ -631,7 +633,7 @@ def train_cmd(
 
     if _network(network) == "roads":
         fc = None if forecast == "none" else forecast
-        _train_roads(run, "vin", fc, epochs, seed, demos, clock)
+        _train_roads(run, "vin", fc, epochs, seed, demos, clock, current)
         return
 
     spec = VINSpec(
@@ -679,10 +681,13 @@ def _train_roads(
     seed: int,
     demos: str = "drivers",
     clock: bool = False,
+    current: str = "last",
 ) -> None:
     from cabbie.vin.edgetrain import EdgeSpec, train_edges
 
-    spec = EdgeSpec(kind=kind, forecast=forecast, seed=seed, demos=demos, clock=clock)
+    spec = EdgeSpec(
+        kind=kind, forecast=forecast, seed=seed, demos=demos, clock=clock, current=current
+    )
     if epochs is not None:
         spec = replace(spec, epochs=epochs)
     with _bars() as tick:

@@ -334,6 +334,16 @@ def road_maps(run: Run, net: RoadNetwork) -> EdgeMaps:
     return etm
 
 
+def with_true_last(known: Known, truth: np.ndarray) -> Known:
+    """Return ``known`` with the true map of the last complete slot as each slot's current map
+    (slot 0 knows nothing, as with the GPS maps): complete and exact, the kind of current map
+    the closed loop measures. Reading it offline is reading the truth (an information
+    ceiling)."""
+    raw = np.full(truth.shape, np.nan)
+    raw[:, 1:] = truth[:, :-1]
+    return replace(known, current_raw=raw, current=known.filled(raw))
+
+
 def road_truth(run: Run, gps: EdgeMaps) -> np.ndarray | None:
     """Return RUN/truth/etm.npz on the GPS edge maps' days and edges (NaN: no true entry), or
     None without it."""

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from cabbie.graph import Graph, rank_actions, td_plan
-from cabbie.known import Known, current_maps
+from cabbie.known import Known, current_maps, with_true_last
 from cabbie.maps import TrafficMaps, direction_medians, never_seen
 from cabbie.maxent.model import METHOD as MAXENT
 from cabbie.maxent.train import cost_maps, trained_models
@@ -133,6 +133,9 @@ class Setting:
     score: np.ndarray | None  # the truth (inf: blocked) if the run has it, else GPS; None: none
     has_truth: bool
     recorded: list[np.ndarray]  # the drivers' recorded routes of the queries to be planned
+    #: The caller hands every router its own measured current map (the closed loop): a road
+    #: planner trained on true current maps then reads no truth at call time.
+    live_current: bool = False
 
 
 def static_plan(
@@ -458,10 +461,16 @@ class EdgePlannerRouter:
     uses_truth: bool = False
     #: A compiled search on costs made once per day of a ``Known`` (memo), as MaxEnt's.
     plans: str = COMPILED
+    #: The true edge maps whose last slot is its current map (``known.with_true_last``; a
+    #: planner trained ``--current true`` scored offline: an information ceiling).
+    truth: np.ndarray | None = None
 
     def costs(self, known: Known, days: np.ndarray) -> np.ndarray:
         """Return the learned turn costs [day, slot, T] of ``known``, those of ``days`` made
         (each once per ``Known``; inf where not made yet)."""
+        if self.truth is not None:
+            truth = self.truth
+            known = known.memo("true-last", lambda: with_true_last(known, truth))
         shape = (*known.current.shape[:2], known.graph.n_edges)
         out, made = known.memo(("edges", self.name), lambda: (np.full(shape, np.inf), set()))
         x = known.memo(("edge-inputs", self.cfg), lambda: EdgeInputs(known, self.cfg))
@@ -488,8 +497,14 @@ def edge_model_routers(s: Setting, *, maxent: bool) -> list[Router]:
     out: list[Router] = []
     for d in discover_edge_models(s.run):
         model, spec = load_edge_model(d)
-        if (spec.kind == "maxent") == maxent:
+        if (spec.kind == "maxent") != maxent:
+            continue
+        if spec.current == "last" or s.live_current:
             out.append(EdgePlannerRouter(spec.method, d.name, model, model.cfg))
+        elif s.has_truth and s.score is not None:  # trained on true current maps: a ceiling
+            out.append(
+                EdgePlannerRouter(spec.method, d.name, model, model.cfg, True, truth=s.score)
+            )
     return out
 
 

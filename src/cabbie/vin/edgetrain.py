@@ -31,7 +31,7 @@ import torch
 
 from cabbie.errors import CabbieError
 from cabbie.graph import td_plan
-from cabbie.known import Known, build_known, run_roles
+from cabbie.known import Known, build_known, road_truth, run_roles, with_true_last
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
 from cabbie.roads.edgemaps import EdgeMaps
@@ -59,6 +59,7 @@ from cabbie.vin.edges import (
 
 WEIGHTS, CONFIG, METRICS = "weights.npz", "config.json", "metrics.json"
 DEMO_SOURCES = ("drivers", "hindsight")
+EDGE_CURRENTS = ("last", "true")
 #: Bumped when training or the model change meaning (part of the fingerprint).
 VERSION = 1
 
@@ -79,10 +80,16 @@ class EdgeSpec:
     demos: str = "drivers"
     #: The time of day as a feature (``vin.edges.EdgeConfig.clock``; the name gets -clock).
     clock: bool = False
+    #: The current map it learns from: "last" (the last complete slot's GPS edge map) or
+    #: "true" (that slot's true edge map: complete and exact, as the closed loop's measured
+    #: edge times are; a SUMO run only; the name gets -now-true).
+    current: str = "last"
 
     def __post_init__(self) -> None:
         if self.kind not in EDGE_KINDS:
             raise CabbieError(f"--model {self.kind!r} on roads: choose one of {EDGE_KINDS}")
+        if self.current not in EDGE_CURRENTS:
+            raise CabbieError(f"--current {self.current!r} on roads: choose last or true")
         if self.demos not in DEMO_SOURCES:
             raise CabbieError(f"--demos {self.demos!r}: choose one of {', '.join(DEMO_SOURCES)}")
         if self.epochs < 0 or self.batch < 1 or not 0 <= self.seed < SEED_LIMIT:
@@ -92,6 +99,7 @@ class EdgeSpec:
     def method(self) -> str:
         """Return the report's row: ``maxent-irl``, ``<forecast>-vin`` or ``vin``."""
         td = ("-clock" if self.clock else "") + ("-td" if self.demos == "hindsight" else "")
+        td += "-now-true" if self.current == "true" else ""
         if self.kind == "maxent":
             return MAXENT + td
         return (f"{self.forecast}-vin" if self.forecast else "vin") + td
@@ -290,6 +298,12 @@ def train_edges(
         known.predicted(spec.forecast)  # the one error that names the command to make it
     out = models_root(run) / spec.name
     inputs = [run.etm, run.edge_demos, run.road_edges, run.split_path, run.trips]
+    if spec.current == "true":
+        truth = road_truth(run, EdgeMaps.load(run.etm))
+        if truth is None:
+            raise CabbieError(f"--current true: {run.root} has no true edge maps (a SUMO run has)")
+        known = with_true_last(known, truth)
+        inputs.append(run.truth_etm)
     inputs += [run.road_turns] if run.road_turns.exists() else []  # the turns it may take
     if spec.forecast:
         inputs.append(run.road_forecast_npz(spec.forecast))

@@ -80,7 +80,8 @@ def road_setting(run: Run, known: Known) -> Setting:
     """Return what the router factories build road routers from (the truth handed over so that
     the routers that read it are built, and refused for what they declare)."""
     truth = EdgeMaps.load(run.truth_etm).etm.astype(np.float64) if run.truth_etm.exists() else None
-    return Setting(run=run, known=known, score=truth, has_truth=truth is not None, recorded=[])
+    return Setting(run=run, known=known, score=truth, has_truth=truth is not None, recorded=[],
+                   live_current=True)  # fmt: skip
 
 
 def arcs(g: RoadGraph) -> set[tuple[int, int]]:
