@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -199,6 +200,9 @@ class LiveState:
         self.received_at = -np.inf  # when the last batch was received (its own clock)
         self.batches = 0
         self.tally: Counter[str] = Counter()  # kept, rejected reasons, trips, moves
+        #: Called with each processed window before it settles (the road state's trips:
+        #: ``cabbie.live.roads``); a function of the window, so it keeps the state's rules.
+        self.on_window: Callable[[_Window, _Stitched, np.ndarray, np.ndarray], None] | None = None
 
     # --- applying a batch ---------------------------------------------------------------------
 
@@ -337,6 +341,8 @@ class LiveState:
         sv = self._stitched(w)
         new = self._anchors(w, sv)
         self._moves_and_trips(w, sv, new)
+        if self.on_window is not None:
+            self.on_window(w, sv, rows, new)
         self._settle(w, sv, rows, new)
 
     def _window(self, rows: np.ndarray, flush: bool) -> _Window:

@@ -85,14 +85,33 @@ def day_slot(
 ) -> tuple[IntArray, IntArray, npt.NDArray[np.bool_]]:
     """Return (day index, slot index, inside) of UTC times on the maps' axes; ``inside`` is False
     for a time on a day the maps lack or outside their hours."""
-    local = t_utc + utc_offsets(t_utc, axes.tz)
-    day_no = np.floor(local / 86400).astype(np.int64)
-    second = local - day_no * 86400
+    day_no, slot, hours = local_day_slot(t_utc, axes.tz, axes.slot_start, axes.slot_s)
     days = (axes.day - EPOCH_DAY).astype(np.int64)
     pos = np.clip(np.searchsorted(days, day_no), 0, len(days) - 1)
-    slot = np.floor((second - axes.slot_start[0]) / axes.slot_s).astype(np.int64)
-    inside = (days[pos] == day_no) & (slot >= 0) & (slot < len(axes.slot_start))
+    inside = (days[pos] == day_no) & hours
     return pos, np.clip(slot, 0, len(axes.slot_start) - 1), inside
+
+
+def local_day_slot(
+    t_utc: FloatArray, tz: str, slot_start: IntArray, slot_s: float
+) -> tuple[IntArray, IntArray, npt.NDArray[np.bool_]]:
+    """Return (local day number since 1970-01-01, slot, inside the slots' hours) of UTC times:
+    :func:`day_slot` on any day (the live edge maps', ``cabbie.live.roads``)."""
+    local = t_utc + utc_offsets(t_utc, tz)
+    day_no = np.floor(local / 86400).astype(np.int64)
+    second = local - day_no * 86400
+    slot = np.floor((second - slot_start[0]) / slot_s).astype(np.int64)
+    return day_no, slot, (slot >= 0) & (slot < len(slot_start))
+
+
+def timed(t_enter: FloatArray, t_exit: FloatArray, share: FloatArray) -> npt.NDArray[np.bool_]:
+    """Return which traversals give their edge a time (the module's rule)."""
+    return (share >= MIN_SHARE) & (t_exit >= t_enter)
+
+
+def edge_seconds(t_enter: FloatArray, t_exit: FloatArray, share: FloatArray) -> FloatArray:
+    """Return the time of each traversal's edge: the part driven scaled to the whole edge."""
+    return (t_exit - t_enter) / share
 
 
 def build_etm(
@@ -106,10 +125,10 @@ def build_etm(
     """Return the GPS edge maps of traversals (the module's rule) on ``axes``' days and slots."""
     n_days, n_slots, n_edges = len(axes.day), len(axes.slot_start), len(edge_id)
     day, slot, inside = day_slot(t_enter, axes)
-    ok = inside & (share >= MIN_SHARE) & (t_exit >= t_enter)
+    ok = inside & timed(t_enter, t_exit, share)
     key = (day[ok] * n_slots + slot[ok]) * n_edges + edge[ok]
     size = n_days * n_slots * n_edges
-    seconds = (t_exit[ok] - t_enter[ok]) / share[ok]
+    seconds = edge_seconds(t_enter[ok], t_exit[ok], share[ok])
     total = np.bincount(key, weights=seconds, minlength=size)
     count = np.bincount(key, minlength=size)
     with np.errstate(invalid="ignore", divide="ignore"):

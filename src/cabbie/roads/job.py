@@ -196,6 +196,12 @@ def thin(start: np.ndarray, t: np.ndarray, interval_s: float) -> np.ndarray:
     return np.flatnonzero(first | last)
 
 
+def stored_ms(t: np.ndarray) -> np.ndarray:
+    """Return UTC seconds as the milliseconds traversals.parquet stores (and the edge maps are
+    made from, read back as ms / 1000): the live edge maps round the same way."""
+    return np.round(t * 1000).astype(np.int64)
+
+
 def _tables(
     net: RoadNetwork, ids: np.ndarray, n_fixes: np.ndarray, res: TripResult
 ) -> tuple[pa.Table, pa.Table]:
@@ -206,8 +212,8 @@ def _tables(
             "seq": pa.array(tr.seq, pa.int32()),
             "edge": pa.array(tr.edge, pa.int32()),
             "edge_id": pa.array(net.edge_id[tr.edge].astype(str), pa.string()),
-            "t_enter": pa.array(np.round(tr.t_enter * 1000).astype(np.int64), _MS),
-            "t_exit": pa.array(np.round(tr.t_exit * 1000).astype(np.int64), _MS),
+            "t_enter": pa.array(stored_ms(tr.t_enter), _MS),
+            "t_exit": pa.array(stored_ms(tr.t_exit), _MS),
             "share": tr.share,
             "fixes": pa.array(tr.fixes, pa.int32()),
         },
