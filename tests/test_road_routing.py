@@ -321,7 +321,7 @@ def test_the_road_service_answers_osrm_like_routes_along_the_edges(road_run: Pat
         assert res.status_code == status, res.text
         assert set(res.json()) == {"message", "code", "detail"} and res.json()["code"] == code
     now = client.post("/route", json={k: v for k, v in body.items() if k != "depart"})
-    assert now.status_code == 422 and "grid only" in now.json()["message"]
+    assert now.status_code == 422 and "need serve --live" in now.json()["message"]
     far = client.post("/route", json={**body, "origin": {"lon": 10.0, "lat": 10.0}})
     assert far.status_code == 422 and "from the nearest road" in far.json()["message"]
     unknown = client.post("/route", json={**body, "method": "nope"}).json()

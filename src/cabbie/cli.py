@@ -1208,7 +1208,8 @@ def serve(
     OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
     With --live also POST /fixes and GET /live (fleet fixes in, live maps out). With
     --network roads: POST /route answers road routes (OSRM /route/v1-like), GET /network
-    is the road network as GeoJSON, / its map page."""
+    is the road network as GeoJSON, / its map page; with --live too, live edge maps
+    (RUN/live/roads/) and road routes for now on them."""
     if not run.is_dir():
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
@@ -1220,22 +1221,6 @@ def serve(
     import sys
 
     import uvicorn
-
-    if _network(network) == "roads":
-        if live:
-            raise CabbieError("--live --network roads: live maps are kept for the grid only")
-        from cabbie.serve.app import listen
-        from cabbie.serve.roads import create_road_app, load_road_service
-
-        sock = listen(host, port)
-        with sock:
-            road = load_road_service(run)
-            url = f"http://{host}:{sock.getsockname()[1]}/"
-            n, default = len(road.routers), road.default
-            err.print(f"serving {run}'s roads at {url} ({n} routers, default {default})")
-            cfg = uvicorn.Config(create_road_app(road), log_level="warning")
-            uvicorn.Server(cfg).run(sockets=[sock])
-        return
 
     from cabbie.serve.app import create_app, listen
     from cabbie.serve.live import SWITCH_INTERVAL_S, TOKEN_ENV, LiveService
@@ -1255,6 +1240,24 @@ def serve(
                 f"--host {host}: --live beyond loopback needs a write token (--token or "
                 f"${TOKEN_ENV}); without one listen on 127.0.0.1"
             )
+    if _network(network) == "roads":  # live: edge maps kept live (cabbie.live.roads)
+        from cabbie.serve.roads import LiveRoadService, create_road_app, load_road_service
+
+        sock = listen(host, port)
+        with sock:
+            road = load_road_service(run)
+            live_road = (
+                LiveRoadService(road, token=token, snapshot_every=snapshot_every) if live else None
+            )
+            url = f"http://{host}:{sock.getsockname()[1]}/"
+            n, default = len(road.routers), road.default
+            more = "; live" if live else ""
+            err.print(f"serving {run}'s roads at {url} ({n} routers, default {default}{more})")
+            cfg = uvicorn.Config(create_road_app(road, live_road), log_level="warning")
+            if live:
+                sys.setswitchinterval(SWITCH_INTERVAL_S)  # as below
+            uvicorn.Server(cfg).run(sockets=[sock])
+        return
     sock = listen(host, port)  # before loading: a port in use is refused at once
     with sock:
         service = load_service(run, threads=threads)

@@ -125,7 +125,7 @@ def with_forecast(current: np.ndarray, pred: np.ndarray, now_slot: int) -> np.nd
     out = current.copy()
     ahead = np.zeros(len(current), bool)
     ahead[now_slot + 1 :] = True
-    use = ahead[:, None, None, None] & np.isfinite(pred)
+    use = ahead.reshape(-1, *[1] * (pred.ndim - 1)) & np.isfinite(pred)  # any map shape
     out[use] = pred[use]
     return out
 

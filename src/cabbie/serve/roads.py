@@ -20,7 +20,9 @@ flow for a departure), ``GET /`` the map page that draws it and the routes on it
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import threading
+import time
+from dataclasses import dataclass, replace
 from datetime import date, datetime
 from pathlib import Path
 from typing import Any
@@ -29,10 +31,18 @@ from zoneinfo import ZoneInfo
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
+from starlette.concurrency import run_in_threadpool
 
 from cabbie.evaluation.kinds import recommended
+from cabbie.forecast.models import Forecaster
+from cabbie.forecast.registry import load_forecaster
 from cabbie.graph import time_routes
 from cabbie.known import Known, build_known, road_truth
+from cabbie.live.fixes import FixBatch
+from cabbie.live.journal import Journal
+from cabbie.live.knowledge import LiveView, day_known, live_current
+from cabbie.live.knowledge import with_forecast as forecast_ahead
+from cabbie.live.roads import LiveRoads, forecast_edges, road_history
 from cabbie.roads.edgemaps import EdgeMaps
 from cabbie.roads.network import RoadNetwork, project
 from cabbie.routing.labels import label
@@ -40,6 +50,8 @@ from cabbie.routing.routers import DRIVER, ROUTERS, Queries, Router, Setting
 from cabbie.run import Run, read_json
 from cabbie.serve.errors import add_error_handlers
 from cabbie.serve.limits import parse
+from cabbie.serve.live import MAX_ANSWERS, FixesAnswer, check_token, read_fixes
+from cabbie.serve.now import REFRESH_S, WEEKDAYS
 from cabbie.serve.schemas import RouteRequest
 from cabbie.serve.service import FORECASTS, FieldError
 from cabbie.timezone import zone
@@ -75,7 +87,7 @@ class RoadService:
         its hours."""
         if when is None:
             raise FieldError(field, "give a departure on a day of the run: routes for now "
-                                    "are served on the grid only")  # fmt: skip
+                                    "need serve --live")  # fmt: skip
         local = when.astimezone(self.tz) if when.tzinfo else when.replace(tzinfo=self.tz)
         days = [str(d) for d in self.known.day.astype("datetime64[D]")]
         if local.date().isoformat() not in days:
@@ -239,8 +251,9 @@ def load_road_service(run_dir: Any) -> RoadService:
     return RoadService(run, known, routers, default, by or "current", pred)
 
 
-def create_road_app(service: RoadService) -> FastAPI:
-    """Return the HTTP app of the road service."""
+def create_road_app(service: RoadService, live: LiveRoadService | None = None) -> FastAPI:
+    """Return the HTTP app of the road service; with ``live``, ``POST /route`` answers any
+    departure (now if omitted) and ``POST /fixes``, ``GET /live`` take the fleet's fixes."""
     app = FastAPI(title="cabbie routes on roads")
 
     add_error_handlers(app)
@@ -264,6 +277,316 @@ def create_road_app(service: RoadService) -> FastAPI:
     @app.post("/route")
     async def route(request: Request) -> JSONResponse:
         req = await parse(request, RouteRequest)  # the body limits, the one error shape
-        return JSONResponse(service.route(req))
+        return JSONResponse(live.route(req) if live is not None else service.route(req))
 
+    if live is not None:
+        add_live_road_routes(app, live)
     return app
+
+
+# --- serve --live --network roads: fleet fixes in, live edge maps, routes for now ----------------
+
+
+@dataclass(frozen=True)
+class RoadDay:
+    """A road service for one date that is not a recorded day (or is the live one)."""
+
+    service: RoadService
+    information: dict[str, Any]
+    made: float  # wall time it was made
+    version: int  # the live state's batches when it was made
+    at: float  # the time (UTC epoch s) it is the knowledge of
+
+
+class LiveRoadService:
+    """``cabbie serve --live --network roads``: the live road state (``live.roads.LiveRoads``)
+    and its journal (RUN/live/roads/, ``live.journal``), answering routes for any departure.
+
+    A batch is journalled before it is applied and answered after, one at a time, a retried
+    batch id applied once (``serve.live.LiveService``'s rules). After a batch the live day's
+    road service is made again (at most once per ``now.REFRESH_S`` of wall time, at once when
+    the fleet's slot moves on): its one-day road ``Known`` holds the current edge maps by the
+    live rule (``knowledge.live_current`` on edges: the last 5 minutes, the slot's live map,
+    the previous slot's, history; fading into history over the hour ahead), each edge
+    forecaster's prediction made at the slot boundary from the live maps (slots ahead; the
+    live rule's elsewhere), and routes are planned by the run's road routers on it, timed on
+    the first forecast of ``FORECASTS`` it has. Hindsight methods are refused on such a day.
+    A departure on a recorded day that is not the live one is the run's own road service's."""
+
+    def __init__(
+        self, road: RoadService, *, token: str | None = None, snapshot_every: int = 500
+    ) -> None:
+        self.road, self.token, self.snapshot_every = road, token, snapshot_every
+        run = road.run
+        self.journal = Journal(run.root / "live" / "roads")
+        snap = self.journal.read_snapshot()
+        grid = road.known.grid
+        self.state = LiveRoads.for_run(run, road.net, grid, None if snap is None else snap[0])
+        self.answers: dict[str, dict[str, Any]] = {} if snap is None else snap[1]
+        self.etm = EdgeMaps.load(run.etm)
+        self.models: dict[str, Forecaster] = {}
+        for name in road.known.forecasts:
+            self.models[name] = load_forecaster(run.forecast_dir(name, "roads"))
+        self.lock = threading.Lock()
+        self.day_lock = threading.RLock()
+        self._days: dict[date, RoadDay] = {}  # replaced whole on each change, never edited
+        self._history: dict[int, tuple[np.ndarray, int]] = {}
+        self._forecasts: dict[tuple[date, int], dict[str, np.ndarray]] = {}
+        self._clock: tuple[float, float] | None = None
+        self.live_days: frozenset[date] = frozenset()
+        self.last_batch_wall: float | None = None
+        self.last_applied_ms: float | None = None
+        self.resumed = {"snapshot_batches": self.state.batches, "journal_batches": 0}
+        for batch_id, batch, received_at in self.journal.entries():
+            self._answered(batch_id, self._apply(batch_id, batch, received_at))
+            self.resumed["journal_batches"] += 1
+        self.refresh()
+
+    # --- fixes in ------------------------------------------------------------------------------
+
+    def _answered(self, batch_id: str, answer: dict[str, Any]) -> None:
+        self.answers[batch_id] = answer
+        while len(self.answers) > MAX_ANSWERS:
+            del self.answers[next(iter(self.answers))]
+
+    def _apply(self, batch_id: str, batch: FixBatch, received_at: float) -> dict[str, Any]:
+        t = time.perf_counter()
+        out = self.state.apply(batch, received_at)
+        return {"batch_id": batch_id, **out, "applied_ms": (time.perf_counter() - t) * 1e3}
+
+    def post(self, batch_id: str, batch: FixBatch) -> dict[str, Any]:
+        """Journal and apply one batch (once per id); return its answer."""
+        with self.lock:
+            if batch_id in self.answers:
+                first = self.answers[batch_id]
+                return {**first, "duplicate_batch": True, "totals": self.state.summary()}
+            received_at = time.time()
+            self.journal.append(batch_id, batch, received_at)
+            answer = self._apply(batch_id, batch, received_at)
+            self._answered(batch_id, answer)
+            self.last_batch_wall = time.time()
+            self.last_applied_ms = answer["applied_ms"]
+            self.refresh()
+            if self.journal.next - 1 - self.journal.held >= self.snapshot_every:
+                self.journal.write_snapshot(self.state.to_arrays(), self.answers)
+            return {**answer, "duplicate_batch": False, "totals": self.state.summary()}
+
+    def report(self) -> dict[str, Any]:
+        """Return ``GET /live``: the counts (the matching's under ``roads``), lag, coverage of
+        the edges in the current slot and the last 5 minutes."""
+        with self.lock:
+            st = self.state
+            summary = st.summary()
+            now, clock = self.now()
+            wm = st.watermark
+            out: dict[str, Any] = {
+                **summary,
+                "network": "roads",
+                "now": now.isoformat(),
+                "clock": clock,
+                "watermark": None
+                if not np.isfinite(wm)
+                else datetime.fromtimestamp(wm, ZoneInfo("UTC")).isoformat(),
+                "lag": {
+                    "since_last_batch_s": None
+                    if self.last_batch_wall is None
+                    else round(time.time() - self.last_batch_wall, 3),
+                    "last_batch_applied_ms": self.last_applied_ms,
+                    "pending_fixes": summary["pending"],
+                },
+                "coverage": None,
+            }
+            day = now.date()
+            if day in self.live_days:
+                _, counts = st.day_maps(np.datetime64(day, "D"))
+                _, recent = st.recent_map()
+                slot = self._slot(now)
+                n = st.n_edges
+                out["coverage"] = {
+                    "day": str(day),
+                    "slot": slot,
+                    "this_slot": round(float((counts[slot] > 0).sum()) / n, 4),
+                    "last_5_min": round(float((recent > 0).sum()) / n, 4),
+                    "per_slot": [round(float(x) / n, 4) for x in (counts > 0).sum(axis=1)],
+                }
+            return out
+
+    # --- routes for now ------------------------------------------------------------------------
+
+    def now(self) -> tuple[datetime, str]:
+        """Return (now, which clock): the fleet's (the newest fix, advanced by the wall time
+        since it was seen) once fixes arrive, else the wall's."""
+        wall, tz = time.time(), self.road.tz
+        if np.isfinite(self.state.watermark):
+            w = float(self.state.watermark)
+            if self._clock is None or self._clock[0] != w:
+                self._clock = (w, wall)
+            return datetime.fromtimestamp(w + wall - self._clock[1], tz), "fleet (newest fix)"
+        return datetime.fromtimestamp(wall, tz), "wall clock"
+
+    def route(self, req: RouteRequest) -> dict[str, Any]:
+        """Return ``POST /route`` at ``req.depart`` (now if omitted; any date), saying what it
+        used (``information``)."""
+        if req.depart is None:
+            when, clock = self.now()
+        else:
+            when, clock = req.depart, "given"
+        try:
+            local = when.astimezone(self.road.tz) if when.tzinfo else when.replace(
+                tzinfo=self.road.tz)  # fmt: skip
+        except OverflowError:
+            raise FieldError("depart", f"{when.isoformat()} is no time here") from None
+        day = local.date()
+        days = {d.astype(object) for d in self.road.known.day.astype("datetime64[D]")}
+        if day in days and day not in self.live_days:
+            answer = self.road.route(req.model_copy(update={"depart": local}))
+            answer["information"] = {"day": "recorded", "clock": clock,
+                                     "timed_on": self.road.predicted_by}  # fmt: skip
+            return {**answer, "depart": local.isoformat()}
+        ds = self.day_service(day, local)
+        for i, name in enumerate((req.method, *req.compare)):
+            if (
+                name is not None
+                and name not in ds.service.routers
+                and any(
+                    name in (r.name, r.method) for r in self.road.routers.values() if r.uses_truth
+                )
+            ):
+                field = "method" if i == 0 else f"compare[{i - 1}]"
+                raise FieldError(field, f"{name} reads the recorded truth: only the run's own days")
+        answer = ds.service.route(req.model_copy(update={"depart": local}))
+        answer["information"] = {**ds.information, "clock": clock}
+        return {**answer, "depart": local.isoformat()}
+
+    def _slot(self, local: datetime) -> int:
+        k = self.road.known
+        s = local.hour * 3600 + local.minute * 60 + local.second
+        return int(np.clip((s - k.first_slot_s) // k.slot_s, 0, len(k.slot_start) - 1))
+
+    def day_service(self, day: date, local: datetime) -> RoadDay:
+        """Return the road service of ``day``: the live day's snapshot (made after a batch;
+        again here only when it was made for a time more than ``REFRESH_S`` from the route's,
+        or for another slot), or one made once on history for any other date."""
+        old = self._days.get(day)
+        live = day in self.live_days
+        if old is not None:
+            if not live:
+                return old
+            near = abs(local.timestamp() - old.at) <= REFRESH_S
+            if near and old.information["slot"] == self._slot(local):
+                return old
+        with self.day_lock:
+            made = self._make(day, local if live else None)
+            self._days = {**self._days, day: made}
+            return made
+
+    def refresh(self) -> None:
+        """Make the live day's road service again after a batch (at most once per
+        ``REFRESH_S`` while batches come, at once when the fleet's slot moved on)."""
+        st = self.state
+        if not np.isfinite(st.watermark):
+            return
+        self.live_days = frozenset(d.astype(object) for d in st.days())
+        local = datetime.fromtimestamp(float(st.watermark), self.road.tz)
+        day = local.date()
+        old = self._days.get(day)
+        if old is not None and old.version == st.batches:
+            return
+        if (
+            old is not None
+            and time.time() - old.made < REFRESH_S
+            and old.information["slot"] == self._slot(local)
+        ):
+            return
+        with self.day_lock:
+            made = self._make(day, local)
+            self._days = {**self._days, day: made}
+
+    def history(self, weekday: int) -> tuple[np.ndarray, int]:
+        """Return the history of a weekday (made once): ``live.roads.road_history``."""
+        if weekday not in self._history:
+            k = self.road.known
+            assert k.roads is not None
+            self._history[weekday] = road_history(self.etm, k.fit_days, k.roads.free_time,
+                                                  weekday)  # fmt: skip
+        return self._history[weekday]
+
+    def forecasts(self, day: date, now_slot: int, slot_maps: np.ndarray) -> dict[str, np.ndarray]:
+        """Return each edge forecaster's prediction of ``day`` made at slot ``now_slot`` (once
+        per slot: at the slot boundary, from the live maps of the slots before it)."""
+        key = (day, now_slot)
+        with self.day_lock:
+            if key not in self._forecasts:
+                self._forecasts = {k: v for k, v in self._forecasts.items() if k[0] == day}
+                self._forecasts[key] = {
+                    name: forecast_edges(model, self.etm.etm, slot_maps, now_slot - 1)
+                    for name, model in self.models.items()
+                }
+            return self._forecasts[key]
+
+    def _make(self, day: date, local: datetime | None) -> RoadDay:
+        base, k = self.road, self.road.known
+        hist, n_days = self.history(day.weekday())
+        info: dict[str, Any] = {
+            "day": "history",
+            "history": {"weekday": WEEKDAYS[day.weekday()], "run_days": n_days},
+            "live": None,
+            "forecast": None,
+            "slot": None,
+        }
+        current = hist
+        forecasts = {name: hist for name in k.forecasts}
+        if local is not None:
+            st = self.state
+            now_s = local.hour * 3600 + local.minute * 60 + local.second + local.microsecond / 1e6
+            slot_maps, slot_counts = st.day_maps(np.datetime64(day, "D"))
+            recent, recent_counts = st.recent_map(min(local.timestamp(), float(st.watermark)))
+            view = LiveView(now_s, slot_maps, slot_counts, recent, recent_counts)
+            current, now_slot = live_current(view, hist, k.slot_start, k.slot_s)
+            n = max(st.n_edges, 1)
+            info.update(
+                day="live",
+                slot=now_slot,
+                maps_at=local.isoformat(),  # the time the live maps are read at
+                live={
+                    "traversals_this_slot": int(slot_counts[now_slot].sum()),
+                    "traversals_last_5_min": int(recent_counts.sum()),
+                    "coverage_this_slot": round(float((slot_counts[now_slot] > 0).sum()) / n, 4),
+                    "coverage_last_5_min": round(float((recent_counts > 0).sum()) / n, 4),
+                    "slots_with_live_data": int((slot_counts.sum(axis=1) > 0).sum()),
+                },
+            )
+            preds = self.forecasts(day, now_slot, slot_maps)
+            forecasts = {
+                name: forecast_ahead(current, preds[name], now_slot) if name in preds else current
+                for name in k.forecasts
+            }
+            if preds:
+                info["forecast"] = {"models": sorted(preds), "made_at_slot": now_slot}
+        known = day_known(k, np.datetime64(day, "D"), current, forecasts)
+        by = next((f for f in FORECASTS if f in known.forecasts), None)
+        predicted = known.filled(known.predicted(by)) if by else known.current
+        fair = {n: r for n, r in base.routers.items() if not r.uses_truth}
+        default = base.default if base.default in fair else "dijkstra"
+        service = replace(base, known=known, routers=fair, default=default,
+                          predicted_by=by or "current", predicted=predicted)  # fmt: skip
+        info["timed_on"] = service.predicted_by
+        at = local.timestamp() if local is not None else 0.0
+        return RoadDay(service, info, time.time(), self.state.batches, at)
+
+
+def add_live_road_routes(app: FastAPI, live: LiveRoadService) -> None:
+    """Add ``POST /fixes`` and ``GET /live`` (the grid's ``serve.live`` endpoints' shapes)."""
+
+    @app.post("/fixes", response_model=FixesAnswer)
+    async def fixes(request: Request) -> dict[str, Any]:
+        """Apply a batch of fleet fixes (JSON ``{"batch_id", "fixes": [...]}``, or Arrow IPC /
+        Parquet with a ``Batch-Id`` header); a retried batch id is applied once."""
+        check_token(request, live.token)
+        batch_id, batch = await read_fixes(request)
+        return await run_in_threadpool(live.post, batch_id, batch)
+
+    @app.get("/live")
+    def live_report() -> dict[str, Any]:
+        """Return the live state: fixes, trips matched, traversals; clock, lag, coverage."""
+        return live.report()
