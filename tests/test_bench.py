@@ -23,6 +23,9 @@ RATIO_LINES = {
     "spark.py": rf"^overhead spark local\[2\] / duckdb: {NUMBER}x$",
     "match.py": rf"^ratio fastmm / mapTrace fixes per CPU second: {NUMBER}x$",
     "live.py": rf"^ratio live \(\d+ s batches\) / one batch: {NUMBER}x wall, {NUMBER}x CPU$",
+    "live_roads.py": (
+        rf"^ratio live roads \(\d+ s batches\) / grid live: {NUMBER}x wall, {NUMBER}x CPU$"
+    ),
 }
 #: What bench/ holds beside the timed scripts: the HTTP client serve.py and live.py share, and
 #: the road planners' validation scoring (settings are chosen with it; tests/test_road_routing.py
