@@ -12,7 +12,8 @@ fleet time for each ``--windows`` w and applied in process, on one core:
    matched by ``cabbie match``'s matcher), then the maps read after every batch (the live
    day's edge maps and the last 5 minutes: the open trips matched provisionally), as the
    service does after a batch (it does so at most once a second; here after every batch, the
-   worst case). Fix-to-map latency: a batch's apply and read, p50 / p99.
+   worst case). Fix-to-map latency: a batch's apply and read, p50 / p99. Then the same state
+   with its maps never read: the completed trips' matching alone.
 
 Baseline and candidate alternate (A B A B, ``--rounds``), with the load average beside each;
 fixes/s by wall and by CPU time of this process. Also printed: the batch matcher's own rate on
@@ -158,6 +159,11 @@ def main() -> None:
             s = st.summary()["roads"]
             n_tr = f"{s['trips_matched']:,} trips matched, {s['traversals']:,} traversals"
             print(f"  matching: {st.match_cpu_s:.2f} CPU s of {b['cpu']:.2f} ({n_tr})")
+            c = timed_pass(LiveRoads(axes.grid, cfg, matcher, etm), parts, None)
+            cm = c["state"].match_cpu_s
+            print(f"  the same, maps never read (trips matched as they complete, none open): "
+                  f"{c['fixes_s']:,.0f} fixes/s ({c['fixes_cpu_s']:,.0f} /CPU s; matching "
+                  f"{cm:.2f} CPU s of {c['cpu']:.2f}; load {load()})")  # fmt: skip
             if not ratio_line:
                 ratio_line = (
                     f"ratio live roads ({w:.0f} s batches) / grid live: "
