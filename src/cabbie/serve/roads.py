@@ -19,6 +19,7 @@ flow for a departure), ``GET /`` the map page that draws it and the routes on it
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -33,6 +34,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
 from starlette.concurrency import run_in_threadpool
 
+from cabbie.errors import shorten
 from cabbie.evaluation.kinds import recommended
 from cabbie.forecast.models import Forecaster
 from cabbie.forecast.registry import load_forecaster
@@ -47,7 +49,7 @@ from cabbie.roads.edgemaps import EdgeMaps
 from cabbie.roads.network import RoadNetwork, project
 from cabbie.routing.labels import label
 from cabbie.routing.routers import DRIVER, ROUTERS, Queries, Router, Setting
-from cabbie.run import Run, read_json
+from cabbie.run import Run, RunError, read_json
 from cabbie.serve.errors import add_error_handlers
 from cabbie.serve.limits import parse
 from cabbie.serve.live import MAX_ANSWERS, FixesAnswer, check_token, read_fixes
@@ -325,8 +327,12 @@ class LiveRoadService:
         self.answers: dict[str, dict[str, Any]] = {} if snap is None else snap[1]
         self.etm = EdgeMaps.load(run.etm)
         self.models: dict[str, Forecaster] = {}
+        self.refused: dict[str, str] = {}  # forecasts whose model cannot be read: not live
         for name in road.known.forecasts:
-            self.models[name] = load_forecaster(run.forecast_dir(name, "roads"))
+            try:
+                self.models[name] = load_forecaster(run.forecast_dir(name, "roads"))
+            except (RunError, OSError, ValueError) as exc:
+                self.refused[name] = shorten(str(exc), 200)
         self.lock = threading.Lock()
         self.day_lock = threading.RLock()
         self._days: dict[date, RoadDay] = {}  # replaced whole on each change, never edited
@@ -475,7 +481,8 @@ class LiveRoadService:
             near = abs(local.timestamp() - old.at) <= REFRESH_S
             if near and old.information["slot"] == self._slot(local):
                 return old
-        with self.day_lock:
+        # The live state's maps are read under its lock (reading them matches the open trips).
+        with self.lock if live else contextlib.nullcontext(), self.day_lock:
             made = self._make(day, local if live else None)
             self._days = {**self._days, day: made}
             return made
