@@ -2,7 +2,8 @@
 ``cabbie match``'s matcher as they complete, routes for now on the road network.
 
 On the small SUMO city of tests/roadcity.py (10 days, matched onto its own roads, an edge
-``ha`` forecast); each test that writes RUN/live works on a copy.
+``ha`` forecast); each test that writes RUN/live works on a copy. The two that start
+``cabbie serve`` in a process of its own are marked slow.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from cabbie.graph import time_routes
 from cabbie.known import road_network
 from cabbie.live.fixes import FixBatch, from_arrow_ipc
 from cabbie.live.knowledge import FADE_S, LiveView, day_known, live_current, with_forecast
-from cabbie.live.replay import day_fixes, recorded_fixes, replay, take
+from cabbie.live.replay import day_fixes, http_post, recorded_fixes, replay, take
 from cabbie.live.roads import LiveRoads, road_history
 from cabbie.live.state import WINDOW_S
 from cabbie.maps import TrafficMaps
@@ -440,28 +441,32 @@ def _free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def test_serve_live_on_roads_is_fed_by_cabbie_replay(city: Path, tmp_path: Path) -> None:
-    """The commands: `cabbie serve --live --network roads`, `cabbie replay` into it, then
-    GET /live and a route for a time of the replayed day."""
-    run = _copy(city, tmp_path)
-    port = _free_port()
+def _serve(run: Path, port: int, *more: str) -> subprocess.Popen[str]:
     env = {**os.environ, "PYTHONPATH": str(ROOT / "src")}
-    serve = ["serve", "--run", str(run), "--live", "--network", "roads", "--port", str(port)]
+    args = ["serve", "--run", str(run), "--live", "--network", "roads", "--port", str(port)]
     proc = subprocess.Popen(
-        [sys.executable, "-c", "from cabbie.entry import main; main()", *serve],
+        [sys.executable, "-c", "from cabbie.entry import main; main()", *args, *more],
         stderr=subprocess.PIPE,
         text=True,
         env=env,
     )
     assert proc.stderr is not None
+    for line in proc.stderr:
+        if "serving" in line:
+            assert "roads" in line and "live" in line
+            threading.Thread(target=proc.stderr.read, daemon=True).start()
+            return proc
+    raise AssertionError(f"the server did not start: {proc.wait()}")
+
+
+@pytest.mark.slow
+def test_serve_live_on_roads_is_fed_by_cabbie_replay(city: Path, tmp_path: Path) -> None:
+    """The commands: `cabbie serve --live --network roads`, `cabbie replay` into it, then
+    GET /live and a route for a time of the replayed day."""
+    run = _copy(city, tmp_path)
+    port = _free_port()
+    proc = _serve(run, port)
     try:
-        for line in proc.stderr:
-            if "serving" in line:
-                assert "roads" in line and "live" in line
-                threading.Thread(target=proc.stderr.read, daemon=True).start()
-                break
-        else:
-            raise AssertionError(f"the server did not start: {proc.wait()}")
         days = TrafficMaps.load(Run(run).ttm).day
         url = f"http://127.0.0.1:{port}"
         r = CliRunner().invoke(cli_app, ["replay", "--run", str(run), "--day", str(days[DAY]),
@@ -481,3 +486,56 @@ def test_serve_live_on_roads_is_fed_by_cabbie_replay(city: Path, tmp_path: Path)
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait()
+
+
+@pytest.mark.slow
+def test_a_sigkill_during_a_batch_loses_no_fix_and_matches_no_trip_twice(
+    city: Path, tmp_path: Path
+) -> None:
+    """The road service (a snapshot every 7 batches) is SIGKILLed while a replay posts, and
+    restarted from its snapshot and the journal's tail; the replay sends its unanswered batch
+    again. The counts, the matching's included, equal an uninterrupted state's."""
+    run = _copy(city, tmp_path)
+    road = load_road_service(city)
+    day, fixes = _day(road)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    proc = _serve(run, port, "--snapshot-every", "7")
+    done: dict[str, Any] = {}
+    killed = threading.Event()
+    post = http_post(url + "/fixes")
+    calls = itertools.count()
+
+    def post_and_kill(body: bytes, headers: dict[str, str]) -> tuple[int, dict[str, Any]]:
+        if next(calls) == 20:  # the kill lands while the 21st batch is sent or applied
+            threading.Timer(0.005, lambda: (proc.send_signal(signal.SIGKILL), killed.set())).start()
+        return post(body, headers)
+
+    def client() -> None:
+        done["out"] = replay(fixes, post_and_kill, day=day, speed=0, give_up_s=120)
+
+    sender = threading.Thread(target=client)
+    sender.start()
+    assert killed.wait(timeout=120)
+    proc.wait()
+    assert (run / "live" / "roads" / "snapshot.npz").exists()
+    proc = _serve(run, port, "--snapshot-every", "7")
+    try:
+        sender.join(timeout=300)
+        with urllib.request.urlopen(url + "/live") as r:
+            after = json.loads(r.read())
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait()
+    assert "out" in done and done["out"].retries >= 1  # the kill cut a batch off
+    reference = LiveRoads.for_run(Run(city), road.net, road.known.grid)
+
+    def apply(body: bytes, headers: dict[str, str]) -> tuple[int, dict[str, Any]]:
+        reference.apply(from_arrow_ipc(body), time.time())
+        return 200, {}
+
+    replay(fixes, apply, day=day, speed=0)
+    ref = reference.summary()
+    assert after["received"] == len(fixes) == ref["received"]
+    for key in ("batches", "kept", "rejected_by_reason", "pending", "trips", "moves", "roads"):
+        assert after[key] == ref[key], key
