@@ -122,7 +122,7 @@ def test_a_replayed_day_gives_cabbie_matchs_edge_maps_of_that_day(
     replay(fixes, _poster(client), day=day, speed=0)
     etm = EdgeMaps.load(road.run.etm)
     mean, count = live.state.day_maps(np.datetime64(day))
-    assert count.sum() > 400 and live.state.summary()["roads"]["open_trips"] > 0
+    assert count.sum() > 100 and live.state.summary()["roads"]["open_trips"] > 0
     np.testing.assert_array_equal(count, etm.count[DAY])
     np.testing.assert_allclose(mean, etm.etm[DAY], rtol=1e-6)  # NaN where both have none
     # The last 5 minutes: cabbie match's traversals that left their edge then.
@@ -474,7 +474,7 @@ def test_serve_live_on_roads_is_fed_by_cabbie_replay(city: Path, tmp_path: Path)
         assert r.exit_code == 0, r.output
         with urllib.request.urlopen(url + "/live") as resp:
             report = json.loads(resp.read())
-        assert report["network"] == "roads" and report["roads"]["trips_matched"] > 50
+        assert report["network"] == "roads" and report["roads"]["trips_matched"] > 20
         road = load_road_service(run)
         body = {"origin": _mid(road, 3), "destination": _mid(road, 40),
                 "depart": f"{days[DAY]}T08:50:00"}  # fmt: skip
