@@ -1,6 +1,7 @@
 """Ingest throughput and memory: generated fixes (Parquet) -> RUN/ttm.npz and demos.
 
 Usage: python bench/ingest.py [--fixes 10000000] [--repeat 3] [--dir /tmp/cabbie-bench] [--smoke]
+[--whole]
 
 Prints, for the same Parquet file in the same run:
 - end-to-end ingest time (Parquet -> points, rejects, trips, moves, ttm.npz, demos) and fixes/s;
@@ -9,12 +10,13 @@ Prints, for the same Parquet file in the same run:
   matching, maps and writing cost on top;
 - the whole process: ``cabbie ingest`` as a user runs it (interpreter start, imports, the
   ingest) against ``bench/baselines/pandas_ttm.py``, a vectorised pandas script doing less (no
-  cleaning, trips, rejects or demos), also a whole process; the ratio pandas / cabbie (goal
-  >= 2x);
+  cleaning, trips, rejects or demos), also a whole process, run alternately with cabbie
+  (--repeat times each); every time, the medians and the ratio of the medians pandas / cabbie
+  (goal >= 2x); ``--whole``: only this comparison;
 - peak resident memory of an ingest of N/4 and of N fixes (separate processes), to show that
   memory stays flat as N grows (the input is streamed in batches of whole vehicles; DuckDB's
   sort spills to disk beyond its memory limit).
-Times are the best of --repeat runs; this machine is noisy, so read ratios, not absolutes.
+Other times are the best of --repeat runs; this machine is noisy, so read ratios, not absolutes.
 
 ``--cabspotting PATH`` (the San Francisco taxis' directory of ``new_<cab>.txt.gz``, e.g.
 runs/sf-input/train): the whole ``cabbie ingest --format cabspotting --bbox sf`` in a fresh
@@ -32,7 +34,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -91,6 +95,23 @@ def _pandas_once(raw: Path, out: Path) -> float:
     return time.perf_counter() - t
 
 
+def _whole_process(raw: Path, work: Path, repeat: int) -> None:
+    """Time ``cabbie ingest`` and the pandas script as whole processes, alternately (cabbie,
+    pandas, cabbie, pandas, ...: both see the same load on this shared machine), and print
+    every time, the medians and the ratio of the medians."""
+    cli, pandas = [], []
+    for _ in range(repeat):
+        cli.append(_cli_once(raw, work / "run-cli"))
+        pandas.append(_pandas_once(raw, work / "pandas-ttm.npz"))
+    cli_s, pandas_s = statistics.median(cli), statistics.median(pandas)
+    every = ", ".join(f"{a:.2f} / {b:.2f}" for a, b in zip(cli, pandas, strict=True))
+    print(f"whole process, alternately (cabbie / pandas, s): {every}")
+    print(f"whole process, cabbie ingest (start-up included): median {cli_s:.2f} s")
+    print(f"whole process, pandas script (bench/baselines/pandas_ttm.py): median {pandas_s:.2f} s")
+    print(f"ratio whole process pandas / cabbie: {pandas_s / cli_s:.2f}x   (goal: >= 2x)")
+    print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
 def _child(raw: Path, out: Path) -> None:
     r = _ingest_once(raw, out)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -114,6 +135,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "cabbie-bench")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes: check the script runs")
+    ap.add_argument(
+        "--whole", action="store_true", help="only the whole-process comparison with pandas"
+    )
     ap.add_argument("--cabspotting", type=Path, help="bench the SF taxis' text files instead")
     ap.add_argument("--child", nargs=2, type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--cab-child", nargs=2, type=Path, help=argparse.SUPPRESS)
@@ -129,14 +153,14 @@ def main() -> None:
         return
     if args.smoke:
         with tempfile.TemporaryDirectory(prefix="cabbie-bench-smoke-") as tmp:
-            _bench(SMOKE_FIXES, 1, Path(tmp))
+            _bench(SMOKE_FIXES, 1, Path(tmp), whole_only=args.whole)
     else:
-        _bench(args.fixes, args.repeat, args.dir)
+        _bench(args.fixes, args.repeat, args.dir, whole_only=args.whole)
 
 
-def _bench(n_fixes: int, repeat: int, work: Path) -> None:
+def _bench(n_fixes: int, repeat: int, work: Path, *, whole_only: bool = False) -> None:
     work.mkdir(parents=True, exist_ok=True)
-    sizes = {"N/4": n_fixes // 4, "N": n_fixes}
+    sizes = {"N": n_fixes} if whole_only else {"N/4": n_fixes // 4, "N": n_fixes}
     raws = {}
     for label, n in sizes.items():
         raw = work / f"fixes-{n}.parquet"
@@ -147,6 +171,9 @@ def _bench(n_fixes: int, repeat: int, work: Path) -> None:
         raws[label] = raw
 
     raw, out = raws["N"], work / "run"
+    if whole_only:
+        _whole_process(raw, work, repeat)
+        return
     ingest_s = min(_ingest_once(raw, out)["seconds"] for _ in range(repeat))
     base_s = min(_baseline_once(raw) for _ in range(repeat))
     m = Run(out).read_manifest()
@@ -165,11 +192,7 @@ def _bench(n_fixes: int, repeat: int, work: Path) -> None:
         f"{c['rows_in'] / base_s / 1e6:.2f} M fixes/s"
     )
     print(f"ratio ingest / baseline: {ingest_s / base_s:.2f}x")
-    cli_s = min(_cli_once(raw, work / "run-cli") for _ in range(repeat))
-    pandas_s = min(_pandas_once(raw, work / "pandas-ttm.npz") for _ in range(repeat))
-    print(f"whole process, cabbie ingest (start-up included): {cli_s:.2f} s")
-    print(f"whole process, pandas script (bench/baselines/pandas_ttm.py): {pandas_s:.2f} s")
-    print(f"ratio whole process pandas / cabbie: {pandas_s / cli_s:.2f}x   (goal: >= 2x)")
+    _whole_process(raw, work, repeat)
 
     peaks = {label: _peak(raws[label], work / f"run-{label.replace('/', '')}") for label in sizes}
     for label, p in peaks.items():

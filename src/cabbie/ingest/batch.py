@@ -8,7 +8,7 @@ across batches.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -47,21 +47,49 @@ BoolArray = npt.NDArray[np.bool_]
 _REASON_CODE = {r: i for i, r in enumerate(schema.REASONS)}
 
 
-def whole_vehicles(reader: pa.RecordBatchReader) -> Iterator[pa.Table]:
-    """Re-cut a stream sorted by vehicle into tables that each hold whole vehicles."""
-    carry: pa.Table | None = None
+#: A carried vehicle is joined to the rows after it when these are fewer (copying them is
+#: cheap), else it is a batch of its own and the rows after it are used in place.
+JOIN_ROWS = 65_536
+
+
+def whole_vehicles(reader: Iterable[pa.RecordBatch]) -> Iterator[pa.Table]:
+    """Re-cut a stream sorted by vehicle into tables that each hold whole vehicles.
+
+    Each batch's rows up to its last vehicle are used in place (one chunk, no copy); that
+    vehicle, which may go on in the next batch, is carried and becomes a table of its own, or
+    the head of the next batch's where that one is small (:data:`JOIN_ROWS`).
+    """
+    carry: list[pa.RecordBatch] = []  # the pieces of the last vehicle seen so far
     for rb in reader:
-        table = pa.Table.from_batches([rb])
-        if carry is not None:
-            table = pa.concat_tables([carry, table])
-        veh = table.column("vehicle")
+        if not len(rb):
+            continue
+        veh = rb.column("vehicle")
+        if carry:
+            last = carry[-1].column("vehicle")[len(carry[-1]) - 1]
+            other = pc.not_equal(veh, last).to_numpy(zero_copy_only=False)
+            if not other.any():  # the carried vehicle goes on past this batch
+                carry.append(rb)
+                continue
+            head = int(np.argmax(other))  # the rows that end the carried vehicle
+            carry.append(rb.slice(0, head))
+            rb, veh = rb.slice(head), veh.slice(head)
+            if len(rb) >= JOIN_ROWS:
+                yield _joined(carry)
+                carry = []
         same = pc.equal(veh, veh[len(veh) - 1]).to_numpy(zero_copy_only=False)
         cut = int(np.argmax(same))  # the last vehicle may go on in the next batch
-        carry = table.slice(cut)
         if cut:
-            yield table.slice(0, cut).combine_chunks()
-    if carry is not None and len(carry):
-        yield carry.combine_chunks()
+            part = rb.slice(0, cut)
+            yield _joined([*carry, part]) if carry else pa.Table.from_batches([part])
+            carry = []
+        carry.append(rb.slice(cut))
+    if carry:
+        yield _joined(carry)
+
+
+def _joined(pieces: list[pa.RecordBatch]) -> pa.Table:
+    """Return the pieces as one table of one chunk per column."""
+    return pa.Table.from_batches(pieces).combine_chunks()
 
 
 @dataclass

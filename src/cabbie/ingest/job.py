@@ -494,7 +494,14 @@ class CleanStage:
     def _batches(self) -> Iterator[pa.Table]:
         """Yield the sorted rows in batches of whole vehicles, timing the sort and the fetches."""
         with self.clock("sort"):
-            stream = whole_vehicles(sorted_rows(self.con, self.grid, self.batch_rows))
+            rows = sorted_rows(
+                self.con,
+                self.grid,
+                self.batch_rows,
+                one_file=len(self.src.files) == 1,
+                null_columns=self.src.null_columns,
+            )
+            stream = whole_vehicles(rows)
             batch = next(stream, None)
         while batch is not None:
             yield batch

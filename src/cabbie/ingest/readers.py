@@ -69,6 +69,9 @@ class Source:
     time_is_local: bool = False
     lines_skipped: int = 0
     by_vehicle: VehicleStream | None = None  # the rows grouped by vehicle, when the reader has them
+    #: Columns of ``src`` that are NULL on every row (a role the input has no column for): the
+    #: sort leaves them out and the batches get them back as NULL columns (:func:`sql.sorted_rows`).
+    null_columns: tuple[str, ...] = ()
 
 
 class Reader(Protocol):
@@ -847,7 +850,9 @@ def _register_tabular(
                         AND lat IS NOT NULL AND NOT {occ_bad} AS ok FROM f)
         {rejects}
     """)
-    return Source(fmt, [str(p) for p in paths], time_is_local=local)
+    roles = (("occupied", "occupied"), ("trip_key", "trip"))
+    nulls = tuple(c for c, role in roles if role not in cols)
+    return Source(fmt, [str(p) for p in paths], time_is_local=local, null_columns=nulls)
 
 
 def _checked_columns(path: Path, cols: dict[str, str], types: dict[str, str]) -> dict[str, str]:

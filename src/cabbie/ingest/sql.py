@@ -4,6 +4,7 @@ the rejects written straight from DuckDB, and the data's own bounding box.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import duckdb
@@ -33,14 +34,48 @@ def checked(grid: Grid) -> str:
     """
 
 
-def sorted_rows(
-    con: duckdb.DuckDBPyConnection, grid: Grid, batch_rows: int
-) -> pa.RecordBatchReader:
-    """Return the rows that passed the SQL checks, sorted by vehicle and time.
+#: The columns of :func:`candidates`, in its order.
+CANDIDATE_COLUMNS = ("fid", "line", "vehicle", "t", "lon", "lat", "occupied", "trip_key")
 
-    Only these rows are sorted, and without the columns that only rejects need.
+
+def sorted_rows(
+    con: duckdb.DuckDBPyConnection,
+    grid: Grid,
+    batch_rows: int,
+    *,
+    one_file: bool = False,
+    null_columns: tuple[str, ...] = (),
+) -> Iterator[pa.RecordBatch]:
+    """Yield the rows that passed the SQL checks, sorted by vehicle and time, in the columns of
+    :data:`CANDIDATE_COLUMNS`.
+
+    Only these rows are sorted, and without the columns that only rejects need. Columns that
+    hold one value on every row are not sorted or fetched either, but added to each batch:
+    ``fid`` (0) when the input is ``one_file``, and ``null_columns`` (NULL on every row:
+    :attr:`readers.Source.null_columns`); each costs the sort a payload column and the fetch
+    a conversion (a fifth of the sort and fetch for the usual two).
     """
-    return con.sql(f"{candidates(grid)} ORDER BY vehicle, t, fid, line").to_arrow_reader(batch_rows)
+    query = candidates(grid)
+    constant = {"fid"} if one_file else set()
+    constant |= set(null_columns) & {"occupied", "trip_key"}
+    if not constant:
+        yield from con.sql(f"{query} ORDER BY vehicle, t, fid, line").to_arrow_reader(batch_rows)
+        return
+    schema = con.sql(f"{query} LIMIT 0").to_arrow_table().schema
+    fetched = [c for c in CANDIDATE_COLUMNS if c not in constant]
+    order = "vehicle, t, line" if one_file else "vehicle, t, fid, line"
+    rel = con.sql(f"SELECT {', '.join(fetched)} FROM ({query}) ORDER BY {order}")
+    for rb in rel.to_arrow_reader(batch_rows):
+        n = len(rb)
+        arrays = [
+            rb.column(c)
+            if c not in constant
+            else pa.nulls(n, schema.field(c).type)
+            if c != "fid"
+            else pa.repeat(pa.scalar(0, schema.field(c).type), n)
+            for c in CANDIDATE_COLUMNS
+        ]
+        yield pa.RecordBatch.from_arrays(arrays, schema=schema)
 
 
 def candidates(grid: Grid) -> str:
