@@ -56,7 +56,7 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.ingest.demos import write_demos
 from cabbie.ingest.readers import Source, bbox_for, input_paths, open_source
 from cabbie.ingest.sink import ParquetSink
-from cabbie.ingest.sql import copy_sql_rejects, count_rows, data_bbox, merge_rejects, sorted_rows
+from cabbie.ingest.sql import RejectTail, count_rows, data_bbox, merge_rejects, sorted_rows
 from cabbie.ingest.ttm import build_ttm
 from cabbie.maps import TrafficMaps
 from cabbie.progress import Progress
@@ -330,6 +330,7 @@ class CleanStage:
     read_s: float = 0.0  # of which reading the input into ``src`` (recorded as step "read")
     clock: Clock = field(default_factory=Clock)
     counts: Counts = field(default_factory=Counts)
+    _tail_counted: int = 0  # the SQL rejects of the sorted stream counted in ``rows_in``
 
     def run_stage(self) -> dict[str, Any]:
         """Run the stage and return its manifest entry."""
@@ -363,10 +364,15 @@ class CleanStage:
         total = count_rows(self.con, "src")
         root = self.run.root
         sql_part, clean_part = root / ".rejects-sql.parquet", root / ".rejects-clean.parquet"
-        with self.clock("sql_rejects"):
-            self.counts.rows_in = copy_sql_rejects(self.con, self.grid, self.src.files, sql_part)
-        batches = ((None, b) for b in self._batches())
+        tail = RejectTail(root / ".rejects-tail.parquet")
+        batches = ((None, b) for b in self._batches(tail))
         self.write_batches(batches, clean_part, lambda: total, final_rejects=False)
+        with self.clock("sql_rejects"):
+            written = tail.copy(self.con, self.grid, self.src.files, sql_part)
+        if written != tail.rows:
+            raise RuntimeError(
+                f"internal accounting error: {tail.rows} SQL rejects sorted, {written} written"
+            )
         with self.clock("merge_rejects"):
             rejected = merge_rejects(
                 self.con, [sql_part, clean_part], self.run.rejects, fingerprint=self.fingerprint
@@ -491,8 +497,21 @@ class CleanStage:
             self.progress("rows", self.counts.rows_in, total())
         return next_trip + result.n_trips
 
-    def _batches(self) -> Iterator[pa.Table]:
-        """Yield the sorted rows in batches of whole vehicles, timing the sort and the fetches."""
+    def _counted(
+        self, tail: RejectTail, rows: Iterator[pa.RecordBatch]
+    ) -> Iterator[pa.RecordBatch]:
+        """Yield the candidates of ``rows`` (:meth:`RejectTail.split`), adding the rejected rows
+        to ``rows_in`` as the tail takes them."""
+        for rb in tail.split(rows):
+            self.counts.rows_in += tail.rows - self._tail_counted
+            self._tail_counted = tail.rows
+            yield rb
+        self.counts.rows_in += tail.rows - self._tail_counted
+        self._tail_counted = tail.rows
+
+    def _batches(self, tail: RejectTail) -> Iterator[pa.Table]:
+        """Yield the sorted rows that passed the SQL checks in batches of whole vehicles, the
+        rest to ``tail`` (counted in ``rows_in`` as they come); time the sort and the fetches."""
         with self.clock("sort"):
             rows = sorted_rows(
                 self.con,
@@ -500,8 +519,9 @@ class CleanStage:
                 self.batch_rows,
                 one_file=len(self.src.files) == 1,
                 null_columns=self.src.null_columns,
+                rejects=True,
             )
-            stream = whole_vehicles(rows)
+            stream = whole_vehicles(self._counted(tail, rows))
             batch = next(stream, None)
         while batch is not None:
             yield batch

@@ -4,11 +4,12 @@ the rejects written straight from DuckDB, and the data's own bounding box.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import duckdb
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from cabbie.db import first_row, literal, scalar
 from cabbie.grid import Grid
@@ -36,6 +37,21 @@ def checked(grid: Grid) -> str:
 
 #: The columns of :func:`candidates`, in its order.
 CANDIDATE_COLUMNS = ("fid", "line", "vehicle", "t", "lon", "lat", "occupied", "trip_key")
+#: :func:`sorted_rows` with ``rejects``: the column of each row's SQL reject reason, an index
+#: into ``schema.REASONS`` (NULL: a candidate; :data:`NEEDS_RAW`: see :func:`reason_code`).
+CODE = "code"
+#: The code of a rejected row that carries its input text (``raw``), which the sorted stream
+#: does not: its rejects are then written by :func:`copy_sql_rejects` (a second scan).
+NEEDS_RAW = -1
+
+
+def reason_code() -> str:
+    """SQL over :func:`checked`: the row's reject code (:data:`CODE`), NULL for a candidate."""
+    cases = " ".join(f"WHEN {literal(r)} THEN {i}" for i, r in enumerate(schema.REASONS))
+    return (
+        f"(CASE WHEN reason IS NULL THEN NULL WHEN raw IS NOT NULL THEN {NEEDS_RAW} "
+        f"ELSE (CASE reason {cases} ELSE {NEEDS_RAW} END) END)::TINYINT"
+    )
 
 
 def sorted_rows(
@@ -45,6 +61,7 @@ def sorted_rows(
     *,
     one_file: bool = False,
     null_columns: tuple[str, ...] = (),
+    rejects: bool = False,
 ) -> Iterator[pa.RecordBatch]:
     """Yield the rows that passed the SQL checks, sorted by vehicle and time, in the columns of
     :data:`CANDIDATE_COLUMNS`.
@@ -52,18 +69,26 @@ def sorted_rows(
     Only these rows are sorted, and without the columns that only rejects need. Columns that
     hold one value on every row are not sorted or fetched either, but added to each batch:
     ``fid`` (0) when the input is ``one_file``, and ``null_columns`` (NULL on every row:
-    :attr:`readers.Source.null_columns`); each costs the sort a payload column and the fetch
-    a conversion (a fifth of the sort and fetch for the usual two).
+    :attr:`readers.Source.null_columns`).
+
+    ``rejects``: every row of ``src``, with its :data:`CODE` column last, the rows that passed
+    (code NULL) first: one scan of the input for both (:class:`RejectTail` takes the rest).
     """
-    query = candidates(grid)
     constant = {"fid"} if one_file else set()
     constant |= set(null_columns) & {"occupied", "trip_key"}
-    if not constant:
-        yield from con.sql(f"{query} ORDER BY vehicle, t, fid, line").to_arrow_reader(batch_rows)
-        return
-    schema = con.sql(f"{query} LIMIT 0").to_arrow_table().schema
     fetched = [c for c in CANDIDATE_COLUMNS if c not in constant]
     order = "vehicle, t, line" if one_file else "vehicle, t, fid, line"
+    if rejects:
+        columns = ", ".join(CANDIDATE_COLUMNS)
+        query = f"SELECT {columns}, {reason_code()} AS {CODE} FROM ({checked(grid)})"
+        fetched.append(CODE)
+        order = f"{CODE} IS NOT NULL, {order}"
+    else:
+        query = candidates(grid)
+    if not constant:
+        yield from con.sql(f"{query} ORDER BY {order}").to_arrow_reader(batch_rows)
+        return
+    schema = con.sql(f"{query} LIMIT 0").to_arrow_table().schema
     rel = con.sql(f"SELECT {', '.join(fetched)} FROM ({query}) ORDER BY {order}")
     for rb in rel.to_arrow_reader(batch_rows):
         n = len(rb)
@@ -73,9 +98,85 @@ def sorted_rows(
             else pa.nulls(n, schema.field(c).type)
             if c != "fid"
             else pa.repeat(pa.scalar(0, schema.field(c).type), n)
-            for c in CANDIDATE_COLUMNS
+            for c in schema.names
         ]
         yield pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+class RejectTail:
+    """The SQL rejects at the end of :func:`sorted_rows` with ``rejects``: :meth:`split` passes
+    the candidates on and writes the rejected rows to a Parquet part at ``path`` (their number
+    in ``rows``); :meth:`copy` then writes them as :func:`copy_sql_rejects` does, which spares
+    the input's second scan (a fifth of the time DuckDB spends on a Parquet input)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows = 0
+        self.rescan = False
+        self._writer: pq.ParquetWriter | None = None
+
+    def split(self, batches: Iterable[pa.RecordBatch]) -> Iterator[pa.RecordBatch]:
+        """Yield the candidate rows of ``batches`` (without the code column); keep the rest."""
+        for rb in batches:
+            code = rb.column(CODE)
+            n_rejected = len(rb) - code.null_count
+            if n_rejected < len(rb):  # the rejects come last: the candidates are a head
+                yield rb.slice(0, len(rb) - n_rejected).drop_columns([CODE])
+            if n_rejected:
+                self._keep(rb.slice(len(rb) - n_rejected))
+
+    def _keep(self, rb: pa.RecordBatch) -> None:
+        self.rows += len(rb)
+        codes = rb.column(CODE).to_numpy(zero_copy_only=False)
+        vehicle = rb.schema.field("vehicle").type
+        plain = pa.types.is_integer(vehicle) or pa.types.is_string(vehicle)
+        # A vehicle of another type might not come back from Parquet as the same text.
+        self.rescan = self.rescan or not plain or bool((codes == NEEDS_RAW).any())
+        if self._writer is None:
+            self._writer = pq.ParquetWriter(self.path, rb.schema, compression="zstd")
+        self._writer.write_batch(rb)
+
+    def copy(self, con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str], path: Path) -> int:
+        """Write the kept rejects to ``path`` as :func:`copy_sql_rejects` writes them (by that
+        function itself, a second scan of the input, when a row needs its raw text or the
+        vehicle is neither an integer nor text) and return how many rows were written."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        try:
+            if self.rescan:
+                return copy_sql_rejects(con, grid, files, path)
+            if not self.rows:
+                rows = (
+                    "SELECT NULL::INTEGER AS fid, NULL::BIGINT AS line, NULL::VARCHAR AS vehicle, "
+                    "NULL::DOUBLE AS t, NULL::DOUBLE AS lon, NULL::DOUBLE AS lat, "
+                    "NULL::TINYINT AS code LIMIT 0"
+                )
+            else:
+                rows = f"SELECT * FROM read_parquet({literal(self.path)})"
+            _register_files(con, files)
+            con.register(
+                "reasons",
+                pa.table(
+                    {
+                        CODE: pa.array(range(len(schema.REASONS)), pa.int8()),
+                        "reason": pa.array(schema.REASONS, pa.string()),
+                    }
+                ),
+            )
+            con.sql(f"""
+                COPY (
+                    SELECT f.source, c.line::BIGINT AS line,
+                           CAST(c.vehicle AS VARCHAR) AS vehicle_id,
+                           CASE WHEN c.t BETWEEN -1e11 AND 1e11 THEN to_timestamp(c.t) END AS ts,
+                           c.lon, c.lat, NULL::VARCHAR AS raw, r.reason
+                    FROM ({rows}) c LEFT JOIN files f USING (fid) JOIN reasons r USING ({CODE})
+                    ORDER BY c.fid, c.line, c.t  -- in file order, the same on every run
+                ) TO {literal(path)} (FORMAT parquet, COMPRESSION zstd)
+            """)
+            return self.rows
+        finally:
+            self.path.unlink(missing_ok=True)
 
 
 def candidates(grid: Grid) -> str:
@@ -99,12 +200,7 @@ def copy_sql_rejects(
 
     Returns how many rows were written.
     """
-    con.register(
-        "files",
-        pa.table(
-            {"fid": pa.array(range(len(files)), pa.int32()), "source": pa.array(files, pa.string())}
-        ),
-    )
+    _register_files(con, files)
     con.sql(f"""
         COPY (
             SELECT f.source, c.line::BIGINT AS line, CAST(c.vehicle AS VARCHAR) AS vehicle_id,
@@ -116,6 +212,16 @@ def copy_sql_rejects(
         ) TO {literal(path)} (FORMAT parquet, COMPRESSION zstd)
     """)
     return count_rows(con, f"read_parquet({literal(path)})")
+
+
+def _register_files(con: duckdb.DuckDBPyConnection, files: list[str]) -> None:
+    """Register table ``files``: each file id (``fid``) with its name (``source``)."""
+    con.register(
+        "files",
+        pa.table(
+            {"fid": pa.array(range(len(files)), pa.int32()), "source": pa.array(files, pa.string())}
+        ),
+    )
 
 
 def merge_rejects(
