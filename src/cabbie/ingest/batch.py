@@ -266,11 +266,14 @@ def reject_codes(f: Fixes, cfg: IngestConfig) -> tuple[npt.NDArray[np.int8], Int
     """
     code = window_codes(f.local, cfg)
     alive = np.flatnonzero(code < 0)
-    dup, conflict = duplicate_masks(f.vid[alive], f.t[alive], f.lon[alive], f.lat[alive])
-    code[alive[dup]] = _REASON_CODE[schema.DUPLICATE]
-    code[alive[conflict]] = _REASON_CODE[schema.TIME_CONFLICT]
-    alive = np.flatnonzero(code < 0)
-    av, at, ax, ay = f.vid[alive], f.t[alive], f.x[alive], f.y[alive]
+    av, at = f.vid[alive], f.t[alive]
+    dup, conflict = duplicate_masks(av, at, f.lon, f.lat, rows=alive)
+    if dup.any() or conflict.any():
+        code[alive[dup]] = _REASON_CODE[schema.DUPLICATE]
+        code[alive[conflict]] = _REASON_CODE[schema.TIME_CONFLICT]
+        unique = ~(dup | conflict)
+        alive, av, at = alive[unique], av[unique], at[unique]
+    ax, ay = f.x[alive], f.y[alive]
     fast = fast_segments(av, at, ax, ay, cfg.max_speed_kmh)
     spikes = speed_spikes(av, at, ax, ay, cfg.max_speed_kmh, fast=fast)
     code[alive[spikes]] = _REASON_CODE[schema.SPEED_JUMP]

@@ -43,23 +43,34 @@ def window_masks(local_s: FloatArray, cfg: IngestConfig) -> tuple[BoolArray, Boo
 
 
 def duplicate_masks(
-    vid: IntArray, t: FloatArray, lon: FloatArray, lat: FloatArray
+    vid: IntArray,
+    t: FloatArray,
+    lon: FloatArray,
+    lat: FloatArray,
+    rows: npt.NDArray[np.intp] | None = None,
 ) -> tuple[BoolArray, BoolArray]:
     """Return (duplicate, time_conflict) masks.
 
     Within a run of fixes of one vehicle at the same time, the first (in file order) is kept; a
     later one at the same position is a duplicate, at another position a time conflict.
+    ``rows``: the rows of ``lon`` and ``lat`` that ``vid`` and ``t`` hold (default: all), so
+    that positions are read only where two fixes share a time.
     """
     n = len(t)
     tie_start = np.ones(n, dtype=bool)
     if n > 1:
         tie_start[1:] = (vid[1:] != vid[:-1]) | (t[1:] != t[:-1])
-    first = np.maximum.accumulate(np.where(tie_start, np.arange(n), 0))
     later = ~tie_start
     if not later.any():  # the common case: no two fixes of a vehicle share a timestamp
         return later, later.copy()
-    same_pos = (lon == lon[first]) & (lat == lat[first])
-    return later & same_pos, later & ~same_pos
+    first = np.maximum.accumulate(np.where(tie_start, np.arange(n), 0))
+    tie = np.flatnonzero(later)
+    a, b = (tie, first[tie]) if rows is None else (rows[tie], rows[first[tie]])
+    same_pos = (lon[a] == lon[b]) & (lat[a] == lat[b])
+    dup, conflict = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    dup[tie[same_pos]] = True
+    conflict[tie[~same_pos]] = True
+    return dup, conflict
 
 
 def fast_segments(
@@ -271,4 +282,9 @@ def segment_speed(
     dist = np.hypot(x1 - x0, y1 - y0)
     dt = t1 - t0
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(dt > 0, dist / np.where(dt > 0, dt, 1), np.where(dist > 0, np.inf, 0.0))
+        speed = dist / dt  # exact where dt > 0; the few others (a vehicle's edge) are set next
+    later = dt > 0
+    if not later.all():
+        stuck = ~later
+        speed[stuck] = np.where(dist[stuck] > 0, np.inf, 0.0)
+    return speed
