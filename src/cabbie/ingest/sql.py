@@ -138,22 +138,18 @@ class RejectTail:
 
     def copy(self, con: duckdb.DuckDBPyConnection, grid: Grid, files: list[str], path: Path) -> int:
         """Write the kept rejects to ``path`` as :func:`copy_sql_rejects` writes them (by that
-        function itself, a second scan of the input, when a row needs its raw text or the
-        vehicle is neither an integer nor text) and return how many rows were written."""
+        function itself, a second scan of the input, when a row needs its raw text, the
+        vehicle is neither an integer nor text, or there are none) and return how many rows
+        were written."""
         if self._writer is not None:
             self._writer.close()
             self._writer = None
         try:
-            if self.rescan:
+            # No tail at all: the scan writes the empty part in the input's column types (and
+            # NOT NULLs), which the merged rejects keep.
+            if self.rescan or not self.rows:
                 return copy_sql_rejects(con, grid, files, path)
-            if not self.rows:
-                rows = (
-                    "SELECT NULL::INTEGER AS fid, NULL::BIGINT AS line, NULL::VARCHAR AS vehicle, "
-                    "NULL::DOUBLE AS t, NULL::DOUBLE AS lon, NULL::DOUBLE AS lat, "
-                    "NULL::TINYINT AS code LIMIT 0"
-                )
-            else:
-                rows = f"SELECT * FROM read_parquet({literal(self.path)})"
+            rows = f"SELECT * FROM read_parquet({literal(self.path)})"
             _register_files(con, files)
             con.register(
                 "reasons",
