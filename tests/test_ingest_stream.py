@@ -6,6 +6,7 @@ tail instead of a second scan, positions read only at ties, speeds without where
 from __future__ import annotations
 
 import itertools
+import platform
 import subprocess
 import sys
 from pathlib import Path
@@ -179,17 +180,21 @@ def test_cabbie_ingest_keeps_pandas_out_and_writes_the_same(sample: Path, tmp_pa
         assert np.array_equal(a_maps[key], b_maps[key], equal_nan=True)
 
 
-def test_keep_out_refuses_pandas_in_a_fresh_process() -> None:
+def test_lean_process_settings_in_a_fresh_process() -> None:
     script = (
-        "from cabbie.ingest.nopandas import keep_out\n"
-        "assert keep_out() and not keep_out()\n"
+        "from cabbie.ingest.lean import keep_pandas_out\n"
+        "assert keep_pandas_out() and not keep_pandas_out()\n"
         "try:\n"
         "    import pandas\n"
         "except ModuleNotFoundError as exc:\n"
         "    print('refused', exc.name)\n"
         "import numpy as np, pyarrow as pa\n"
         "print(pa.array(np.arange(3)).to_pylist())\n"
+        "from cabbie.ingest.lean import keep_freed_memory\n"
+        "print(keep_freed_memory())\n"
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[:2] == ["refused pandas", "[0, 1, 2]"]
+    glibc = sys.platform == "linux" and platform.libc_ver()[0] == "glibc"
+    assert out.stdout.split("\n")[2] == str(glibc)  # mallopt took the settings

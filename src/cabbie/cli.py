@@ -224,10 +224,10 @@ def ingest(
     ] = None,
 ) -> None:
     """Read raw GPS fixes and write a run: cleaned points, rejects, trips, moves, maps, demos."""
-    if engine == "duckdb":  # this process ends with the ingest, which never uses pandas
-        from cabbie.ingest.nopandas import keep_out
+    if engine == "duckdb":  # this process ends with the ingest (pandas out, memory reused)
+        from cabbie.ingest.lean import lean_process
 
-        keep_out()
+        lean_process()
     from cabbie.ingest.job import IngestRequest
     from cabbie.ingest.readers import parse_columns, tz_for
 
