@@ -435,13 +435,15 @@ class CleanStage:
             "moves": (self.run.moves, schema.MOVES_SCHEMA),
         }
         with ExitStack() as stack:
-            pool = stack.enter_context(ThreadPoolExecutor(max_workers=1))
+            # One writer thread for the points (most of the bytes), one for the other three;
+            # a sink's writes stay in order on its thread.
+            pools = [stack.enter_context(ThreadPoolExecutor(max_workers=1)) for _ in range(2)]
             sinks = {
                 name: stack.enter_context(
                     ParquetSink(
                         path,
                         sch,
-                        pool,
+                        pools[name == "points"],
                         fingerprint=fp if name != "rejects" or final_rejects else "",
                         dictionary=REJECTS_CODED if name == "rejects" else (),
                     )

@@ -14,9 +14,9 @@ from cabbie.run import atomic_path, stamp
 class ParquetSink:
     """A Parquet writer to a temporary file, renamed onto ``path`` when the block succeeds.
 
-    Writes run on ``pool`` (one background thread shared by all sinks, so they keep their
-    order): Arrow releases the GIL while encoding, so writing overlaps the next batch's numpy
-    work on the second core. At most two writes are in flight per sink, which bounds memory.
+    Writes run on ``pool`` (one background thread, which sinks may share, so that each keeps
+    its order): Arrow releases the GIL while encoding, so writing overlaps the next batch's
+    numpy work on the second core. At most two writes are in flight per sink, which bounds memory.
     Text and dictionary columns are dictionary-encoded, floats byte-stream-split, 64-bit
     integers and times delta-encoded (the rejects' line and time columns: smaller and 20% less
     CPU than plain), all zstd.
