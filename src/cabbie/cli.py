@@ -1203,6 +1203,15 @@ def serve(
             "snapshot.npz; a restart applies only the journal after it).",
         ),
     ] = 500,
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            max=64,
+            help="--live: answer routes in this many worker processes, fixes in one more "
+            "(0: one process does both).",
+        ),
+    ] = 0,
 ) -> None:
     """Serve RUN's routers: HTTP API (POST /route, /routes; GET /methods, /maps, /health;
     OpenAPI at /docs) and the map page at /. Models load once, before the server listens.
@@ -1213,34 +1222,32 @@ def serve(
         raise RunError(
             f"--run {run}: no such directory; make a run first (`make demo` writes runs/demo)"
         )
-    import gc
     import ipaddress
     import os
     import socket
-    import sys
-
-    import uvicorn
 
     if _network(network) == "roads":
         if live:
             raise CabbieError("--live --network roads: live maps are kept for the grid only")
-        from cabbie.serve.app import listen
+        if workers:
+            raise CabbieError("--workers: with --live only (route workers read its live maps)")
         from cabbie.serve.roads import create_road_app, load_road_service
 
-        sock = listen(host, port)
-        with sock:
+        def roads(port: int) -> tuple[Any, str]:
             road = load_road_service(run)
-            url = f"http://{host}:{sock.getsockname()[1]}/"
             n, default = len(road.routers), road.default
-            err.print(f"serving {run}'s roads at {url} ({n} routers, default {default})")
-            cfg = uvicorn.Config(create_road_app(road), log_level="warning")
-            uvicorn.Server(cfg).run(sockets=[sock])
+            url = f"http://{host}:{port}/"
+            return create_road_app(
+                road
+            ), f"serving {run}'s roads at {url} ({n} routers, default {default})"
+
+        _listen_and_serve(host, port, roads)
         return
 
-    from cabbie.serve.app import create_app, listen
-    from cabbie.serve.live import SWITCH_INTERVAL_S, TOKEN_ENV, LiveService
-    from cabbie.serve.service import load_service
+    from cabbie.serve.live import TOKEN_ENV
 
+    if workers and not live:
+        raise CabbieError("--workers: with --live only (route workers read its live maps)")
     token = token or os.environ.get(TOKEN_ENV) or None
     if live and token is None:
         try:
@@ -1255,18 +1262,63 @@ def serve(
                 f"--host {host}: --live beyond loopback needs a write token (--token or "
                 f"${TOKEN_ENV}); without one listen on 127.0.0.1"
             )
-    sock = listen(host, port)  # before loading: a port in use is refused at once
-    with sock:
+    if workers:
+        from cabbie.serve.app import listen
+        from cabbie.serve.workers import serve_workers
+
+        sock = listen(host, port)
+        with sock:
+            url = f"http://{host}:{sock.getsockname()[1]}/"
+            serve_workers(
+                run,
+                sock,
+                workers=workers,
+                token=token,
+                snapshot_every=snapshot_every,
+                threads=threads,
+                say=lambda line: err.print(f"cabbie serve: {line}"),
+                announce=lambda: err.print(
+                    f"serving {run} at {url} (live: {workers} route workers and an ingest "
+                    "process); Ctrl-C stops"
+                ),
+            )
+        return
+
+    def grid(port: int) -> tuple[Any, str]:
+        from cabbie.serve.app import create_app
+        from cabbie.serve.live import LiveService
+        from cabbie.serve.service import load_service
+
         service = load_service(run, threads=threads)
         live_service = (
             LiveService(service, token=token, snapshot_every=snapshot_every) if live else None
         )
-        port = sock.getsockname()[1]
-        err.print(
+        said = (
             f"serving {run} at http://{host}:{port}/ ({len(service.routers)} models, default "
             f"{service.default}{'; live' if live else ''}); Ctrl-C stops"
         )
-        config = uvicorn.Config(create_app(service, live_service), log_level="warning")
+        return create_app(service, live_service), said
+
+    _listen_and_serve(host, port, grid, live=live)
+
+
+def _listen_and_serve(
+    host: str, port: int, make: Callable[[int], tuple[Any, str]], *, live: bool = False
+) -> None:
+    """Listen on (host, port) first (a port in use is refused before anything loads), then
+    load (``make(port)``: the app and the line to print) and serve with uvicorn."""
+    import gc
+    import sys
+
+    import uvicorn
+
+    from cabbie.serve.app import listen
+    from cabbie.serve.live import SWITCH_INTERVAL_S
+
+    sock = listen(host, port)
+    with sock:
+        app_, said = make(sock.getsockname()[1])
+        err.print(said)
         # The loaded run (models, maps, libraries: ~500k objects) never becomes garbage: out of
         # the collector's sight, a full collection (triggered by a batch's allocations) no
         # longer walks it for 50-600 ms with the GIL held, stalling every request.
@@ -1276,7 +1328,7 @@ def serve(
             # time the event loop lets it go (every socket write): 5 ms by default, a wait
             # a route pays many times over while batches come.
             sys.setswitchinterval(SWITCH_INTERVAL_S)
-        uvicorn.Server(config).run(sockets=[sock])
+        uvicorn.Server(uvicorn.Config(app_, log_level="warning")).run(sockets=[sock])
 
 
 @app.command()

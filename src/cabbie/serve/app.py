@@ -33,7 +33,7 @@ from __future__ import annotations
 import socket
 from datetime import date
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
@@ -60,6 +60,9 @@ from cabbie.serve.schemas import (
 )
 from cabbie.serve.service import Service
 from cabbie.serve.table import TableAnswer, TableRequest, table
+
+if TYPE_CHECKING:
+    from cabbie.serve.workers import IngestLink
 
 STATIC = Path(__file__).resolve().parent / "static"
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -94,9 +97,18 @@ def listen(host: str, port: int) -> socket.socket:
     return sock
 
 
-def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
+def create_app(
+    service: Service,
+    live: LiveService | None = None,
+    *,
+    now: Now | None = None,
+    forward: IngestLink | None = None,
+) -> FastAPI:
     """Return the FastAPI app answering from ``service`` (models loaded already, once); with
-    ``live``, the live endpoints too (``POST /fixes``, ``GET /live``: ``serve.live``)."""
+    ``live``, the live endpoints too (``POST /fixes``, ``GET /live``: ``serve.live``). A route
+    worker of ``serve --workers`` (``serve.workers``) passes its ``now`` (live from the
+    published view) and ``forward``, which sends ``/fixes`` and ``/live`` to the ingest
+    process."""
     app = FastAPI(
         title="cabbie routes",
         version=__version__,
@@ -108,7 +120,10 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
     add_offline_docs(app)
     app.state.service = service
     admission = app.state.admission = Admission()
-    now = app.state.now = live.now if live is not None else Now(service)
+    if now is None:
+        now = live.now if live is not None else Now(service)
+    answering_now: Now = now
+    app.state.now = now
 
     add_error_handlers(app)
 
@@ -158,8 +173,8 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
         live maps where the fleet reports (``information`` says which)."""
         req = await parse(request, RouteRequest)
         if service.plans_inline(req):
-            return JSONResponse(now.route(req))
-        return JSONResponse(await run_in_threadpool(now.route, req))
+            return JSONResponse(answering_now.route(req))
+        return JSONResponse(await run_in_threadpool(answering_now.route, req))
 
     @app.post("/routes", response_model=RoutesAnswer, responses=_ERRORS | _BUSY)
     async def routes(request: Request) -> Response:
@@ -167,7 +182,7 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
         trip its cells, whether it reached the destination and its ETA. Batches beyond the
         pairs the server plans at once wait their turn; 503 with Retry-After when too many do."""
         req = await parse(request, RoutesRequest, items="pairs")
-        answering, req = now.batch(req)  # the batch's depart: now if omitted, any date
+        answering, req = answering_now.batch(req)  # the batch's depart: now if omitted, any date
         batch = await run_in_threadpool(answering.batch, req)
         del req  # its 10,000 parsed pairs: arrays from here on, while it waits and plans
         async with admission.admit(len(batch)):
@@ -180,7 +195,7 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
         ``/table``): per pair the ETA (s) and distance (m) of ``method``'s route at
         ``depart`` (now if omitted), timed as ``/route`` times its routes."""
         req = await parse(request, TableRequest)
-        return JSONResponse(await run_in_threadpool(table, now, req))
+        return JSONResponse(await run_in_threadpool(table, answering_now, req))
 
     bodies: dict[str, type[BaseModel]] = {
         "/route": RouteRequest,
@@ -189,6 +204,11 @@ def create_app(service: Service, live: LiveService | None = None) -> FastAPI:
     }
     if live is not None:
         add_live_routes(app, live, _ERRORS)
+        bodies["/fixes"] = FixesRequest
+    elif forward is not None:
+        from cabbie.serve.workers import add_forwarded_routes
+
+        add_forwarded_routes(app, forward, _ERRORS)
         bodies["/fixes"] = FixesRequest
     _document_bodies(app, bodies)
     return app

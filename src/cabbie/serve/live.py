@@ -29,8 +29,9 @@ from cabbie.ingest.config import IngestConfig
 from cabbie.live.fixes import BatchError, FixBatch, from_arrow_ipc, from_json, from_parquet
 from cabbie.live.journal import MAX_BATCH_ID, Journal
 from cabbie.live.state import LiveState
+from cabbie.live.view import VIEW_NAME, view_arrays, write_view
 from cabbie.serve.limits import RequestError, content_type, parse, read_body
-from cabbie.serve.now import Now
+from cabbie.serve.now import REFRESH_S, Now
 from cabbie.serve.service import Service
 
 #: The most fixes one ``POST /fixes`` may hold.
@@ -93,6 +94,7 @@ class LiveService:
         *,
         token: str | None = None,
         snapshot_every: int = SNAPSHOT_EVERY,
+        publish: bool = False,
     ) -> None:
         self.service = service
         cfg = IngestConfig.from_dict(service.run.read_manifest()["config"])
@@ -115,6 +117,13 @@ class LiveService:
             self.resumed["journal_batches"] += 1
         self.now = Now(service, self.state)
         self.now.refresh()
+        # With route workers (``serve.workers``): the knowledge routes read, published to
+        # RUN/live/view.npz after each routes' snapshot this process makes.
+        self.view_path = self.journal.root / VIEW_NAME if publish else None
+        self.generation = 0
+        self.published: tuple[int, float] = (-1, 0.0)  # (batches, wall time) of the last
+        if publish:
+            self.publish()
 
     def _answered(self, batch_id: str, answer: dict[str, Any]) -> None:
         """Keep a batch's answer for its retries: the last ``MAX_ANSWERS`` batches' (memory
@@ -141,10 +150,34 @@ class LiveService:
             self._answered(batch_id, answer)
             self.last_batch_wall = time.time()
             self.last_applied_ms = answer["applied_ms"]
-            self.now.refresh()  # the routes' snapshot, made here: no route waits for it
+            if self.now.refresh():  # the routes' snapshot, made here: no route waits for it
+                self.publish()
             if self.journal.next - 1 - self.journal.held >= self.snapshot_every:
                 self.journal.write_snapshot(self.state.to_arrays(), self.answers)
             return {**answer, "duplicate_batch": False, "totals": self.state.summary()}
+
+    def publish(self) -> None:
+        """Write what routes read of the state to RUN/live/view.npz for the route workers
+        (``live.view``; call with the lock held, or before the service answers)."""
+        if self.view_path is None:
+            return
+        self.generation += 1
+        arrays = view_arrays(self.state, self.now.published_forecasts(), self.generation)
+        write_view(self.view_path, arrays)
+        self.published = (self.state.batches, time.time())
+
+    def publish_late(self) -> bool:
+        """Publish the batches that came after the last view once it is ``REFRESH_S`` old
+        (batches are published at most that often: the last ones of a burst wait here)."""
+        if self.view_path is None:
+            return False
+        with self.lock:
+            batches, when = self.published
+            if batches == self.state.batches or time.time() - when < REFRESH_S:
+                return False
+            self.now.refresh(force=True)
+            self.publish()
+            return True
 
     def report(self) -> dict[str, Any]:
         """Return ``GET /live``: counts, rejects by reason, lag and coverage."""

@@ -149,27 +149,44 @@ class Now:
             self._days = {**self._days, day: made}
             return made
 
-    def refresh(self) -> None:
+    def refresh(self, *, force: bool = False) -> bool:
         """Make the live day's snapshot again (the ingest calls it after each batch, with the
         state still; at most once per ``REFRESH_S`` while batches keep coming, and at once
-        when the fleet's slot moved on)."""
+        when the fleet's slot moved on; ``force``: whenever the state has new batches, as a
+        route worker does for each view it reads). Return whether it made one."""
         if self.live is None or not np.isfinite(self.live.watermark):
-            return
+            return False
         self.live_days = frozenset(d.astype(object) for d in self.live.days())
         local = datetime.fromtimestamp(float(self.live.watermark), self.service.tz)
         day = local.date()
         old = self._days.get(day)
         if old is not None and old.version == self.live.batches:
-            return
+            return False
         if (
-            old is not None
+            not force
+            and old is not None
             and time.time() - old.made < REFRESH_S
             and old.information["slot"] == self._slot(local)
         ):
-            return
+            return False
         with self.lock:
             made = self._make(day, local)
             self._days = {**self._days, day: made}
+        return True
+
+    def use(
+        self, live: LiveState, forecasts: dict[tuple[date, int], dict[str, np.ndarray]]
+    ) -> None:
+        """Read ``live`` from now on, with the forecasts already made from it (a route worker,
+        for each view the ingest process publishes: ``live.view``), and make its snapshot."""
+        with self.lock:
+            self._forecasts = dict(forecasts)
+            if np.isfinite(live.watermark):  # the snapshot first: no route sees the new
+                local = datetime.fromtimestamp(float(live.watermark), self.service.tz)
+                made = self._make(local.date(), local, live)  # clock with the old one
+                self._days = {**self._days, local.date(): made}
+            self.live_days = frozenset(d.astype(object) for d in live.days())
+            self.live = live
 
     def _slot(self, local: datetime) -> int:
         m = self.service.maps
@@ -182,8 +199,9 @@ class Now:
             self._history[weekday] = history(self.service.maps, self.service.known, weekday)
         return self._history[weekday]
 
-    def _make(self, day: date, local: datetime | None) -> DayService:
+    def _make(self, day: date, local: datetime | None, live: LiveState | None = None) -> DayService:
         s = self.service
+        live = self.live if live is None else live
         m = s.maps
         hist, n_days = self.history(day.weekday())
         info: dict[str, Any] = {
@@ -195,12 +213,12 @@ class Now:
         }
         forecasts = {name: hist for name in s.known.forecasts}
         current = hist
-        if local is not None and self.live is not None:
+        if local is not None and live is not None:
             now_s = local.hour * 3600 + local.minute * 60 + local.second + local.microsecond / 1e6
             d64 = np.datetime64(day, "D")
-            slot_maps, slot_counts = self.live.day_maps(d64)
+            slot_maps, slot_counts = live.day_maps(d64)
             now_t = local.timestamp()
-            recent, recent_counts = self.live.recent_map(min(now_t, float(self.live.watermark)))
+            recent, recent_counts = live.recent_map(min(now_t, float(live.watermark)))
             view = LiveView(now_s, slot_maps, slot_counts, recent, recent_counts)
             current, now_slot = live_current(view, hist, m.slot_start, float(m.slot_s))
             allowed = s.known.allowed
@@ -250,9 +268,15 @@ class Now:
             routers={n: r for n, r in s.routers.items() if not r.uses_truth},
             day_index={day: 0},
         )
-        version = self.live.batches if self.live is not None else 0
+        version = live.batches if live is not None else 0
         at = local.timestamp() if local is not None else 0.0
         return DayService(service, info, time.time(), version, at)
+
+    def published_forecasts(self) -> dict[tuple[date, int], dict[str, np.ndarray]]:
+        """Return the forecasts made so far (by day and slot: what a route worker is handed
+        with the live state, so that it routes on the same predictions)."""
+        with self.lock:
+            return dict(self._forecasts)
 
     def forecasts(self, day: date, now_slot: int, slot_maps: np.ndarray) -> dict[str, np.ndarray]:
         """Return each forecaster's prediction of ``day`` made at slot ``now_slot`` (made once

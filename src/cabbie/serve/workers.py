@@ -1,0 +1,428 @@
+"""``cabbie serve --live --workers N``: routes answered by N processes, fleet fixes by one.
+
+One Python process that both applies batches of fixes and answers routes shares one GIL
+between them: a route waits for the ingest's Python parts, and on a machine of few cores the
+routes of one event loop queue behind each other. Here the work is split by process:
+
+- **The supervisor** (``cabbie serve`` itself) listens on the port, starts the others, starts
+  again any that exits (and says so on stderr), and stops them all on Ctrl-C or SIGTERM. The
+  processes it starts end with it, even when it is killed (``PR_SET_PDEATHSIG``).
+- **The ingest process** is the single-process live service (:class:`~cabbie.serve.live.
+  LiveService`: the journal and snapshot under RUN/live/, batch ids applied once, the token,
+  the limits) serving its whole app on a private Unix socket. After each routes' snapshot it
+  makes (at most once a second while batches come, at once when the fleet's slot moves on, and
+  a second after the last batch of a burst) it publishes what routes read of the live state to
+  RUN/live/view.npz (:mod:`cabbie.live.view`).
+- **N route workers** share the listening socket (the kernel hands each new connection to one
+  of them) and answer ``/route``, ``/routes``, ``/table`` and every read endpoint from the run
+  and the published view: a thread re-reads the view when its file changes and makes the live
+  day's snapshot from it with the same code, on the same arrays, as the ingest process
+  (``Now.use``), so a worker's route equals the single process's on the same state.
+  ``POST /fixes`` and ``GET /live`` are checked (token, body size and type) and forwarded to
+  the ingest process as they came, its answer sent back as it is: one error shape, and a
+  batch that meets a restarting ingest process gets 503 (send it again: a batch id is applied
+  once).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import ctypes
+import gc
+import multiprocessing
+import os
+import secrets
+import signal
+import socket
+import sys
+import threading
+import time
+from collections.abc import Callable
+from multiprocessing.synchronize import Event
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import Response
+
+from cabbie.errors import CabbieError, shorten
+from cabbie.ingest.config import IngestConfig
+from cabbie.live.view import VIEW_NAME, ViewError, read_view, view_stamp
+from cabbie.serve.limits import RequestError, read_body
+from cabbie.serve.live import ARROW_TYPES, PARQUET_TYPES, FixesAnswer, check_token
+from cabbie.serve.now import Now
+
+#: How often a route worker looks for a new view (seconds).
+POLL_S = 0.02
+#: The longest a forwarded request waits for the ingest process's answer.
+FORWARD_TIMEOUT_S = 300.0
+#: The ingest process's answer to a forwarded request is read up to this size.
+MAX_ANSWER_BYTES = 64 * 2**20
+#: Restarts of one process within ``RESTART_WINDOW_S`` before the supervisor gives up.
+MAX_RESTARTS = 5
+RESTART_WINDOW_S = 60.0
+#: Request headers a forwarded request keeps (the body's type, the batch id, the token).
+FORWARDED = ("content-type", "batch-id", "authorization")
+#: Answer headers sent back from the ingest process.
+ANSWERED = ("content-type", "www-authenticate", "retry-after")
+
+
+# --- a route worker: the published view, and requests forwarded to the ingest process ---------
+
+
+class ViewWatcher:
+    """Reads RUN/live/view.npz again whenever it changes and hands it to a Now (a thread)."""
+
+    def __init__(self, path: Path, now: Now, cfg: IngestConfig) -> None:
+        self.path, self.now, self.cfg = path, now, cfg
+        self.stamp: Any = None
+        self.generation = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="view-watcher", daemon=True)
+
+    def poll(self) -> bool:
+        """Read the view if it changed since the last read; return whether it did."""
+        stamp = view_stamp(self.path)
+        if stamp is None or stamp == self.stamp:
+            return False
+        try:
+            view = read_view(self.path, self.now.service.grid, self.cfg)
+        except ViewError as exc:
+            print(f"cabbie serve: {shorten(str(exc), 300)}; the last view is kept", file=sys.stderr)
+            self.stamp = stamp
+            return False
+        self.now.use(view.state, view.forecasts)
+        self.stamp, self.generation = stamp, view.generation
+        return True
+
+    def wait_first(self, alive: Callable[[], bool] = lambda: True) -> None:
+        """Block until a first view has been read."""
+        while not self.poll():
+            if not alive():
+                raise CabbieError(f"{self.path}: no live view published")
+            time.sleep(POLL_S)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop.wait(POLL_S):
+            self.poll()
+
+
+class IngestLink:
+    """Forwards a request to the ingest process over its Unix socket (one connection each)."""
+
+    def __init__(self, address: str, token: str | None) -> None:
+        self.address, self.token = address, token
+
+    async def forward(
+        self, method: str, target: str, headers: dict[str, str], body: bytes
+    ) -> Response:
+        what = f"{method} {target.split('?')[0]}"
+        try:
+            reader, writer = await asyncio.wait_for(
+                asyncio.open_unix_connection(self.address, limit=MAX_ANSWER_BYTES), 10
+            )
+        except (OSError, TimeoutError):
+            raise RequestError(
+                503,
+                f"{what}: the live ingest is starting again; send it again",
+                {"Retry-After": "1"},
+            ) from None
+        try:
+            head = [f"{method} {target} HTTP/1.1", "Host: ingest", "Connection: close"]
+            head += [f"{k}: {v}" for k, v in headers.items()]
+            head.append(f"Content-Length: {len(body)}")
+            writer.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1") + body)
+            await writer.drain()
+            answer = await asyncio.wait_for(reader.read(MAX_ANSWER_BYTES), FORWARD_TIMEOUT_S)
+            while True:
+                more = await asyncio.wait_for(reader.read(MAX_ANSWER_BYTES), FORWARD_TIMEOUT_S)
+                if not more:
+                    break
+                answer += more
+        except (OSError, TimeoutError):
+            answer = b""
+        finally:
+            writer.close()
+        status, out_headers, content = _parse_answer(answer)
+        if status == 0:  # the ingest process stopped while it held the request
+            raise RequestError(
+                503, f"{what}: the live ingest stopped; send it again", {"Retry-After": "1"}
+            )
+        return Response(content, status_code=status, headers=out_headers)
+
+
+def _parse_answer(data: bytes) -> tuple[int, dict[str, str], bytes]:
+    """Return (status, the headers sent back, body) of an HTTP/1.1 answer read to its end;
+    status 0 if it is not a whole one."""
+    head, sep, rest = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    parts = lines[0].split(" ", 2)
+    if not sep or len(parts) < 2 or not parts[1].isdigit():
+        return 0, {}, b""
+    headers, length = {}, None
+    for line in lines[1:]:
+        name, _, value = line.partition(":")
+        key = name.strip().lower()
+        if key == "content-length" and value.strip().isdigit():
+            length = int(value)
+        elif key in ANSWERED:
+            headers[key] = value.strip()
+    if length is None or len(rest) < length:
+        return 0, {}, b""
+    return int(parts[1]), headers, rest[:length]
+
+
+def add_forwarded_routes(app: FastAPI, link: IngestLink, errors: dict[int | str, Any]) -> None:
+    """Add ``POST /fixes`` and ``GET /live``, answered by the ingest process."""
+    auth: dict[int | str, Any] = {401: {**errors[422], "description": "no or a wrong token"}}
+    busy: dict[int | str, Any] = {503: {**errors[422], "description": "the ingest restarts"}}
+
+    @app.post("/fixes", response_model=FixesAnswer, responses=errors | auth | busy)
+    async def fixes(request: Request) -> Response:
+        """Apply a batch of fleet fixes (JSON ``{"batch_id", "fixes": [...]}``, or Arrow IPC /
+        Parquet with a ``Batch-Id`` header); a retried batch id is applied once."""
+        check_token(request, link.token)
+        body = await read_body(request, ARROW_TYPES + PARQUET_TYPES)
+        headers = {k: v for k in FORWARDED if (v := request.headers.get(k)) is not None}
+        target = "/fixes" + (f"?{request.url.query}" if request.url.query else "")
+        return await link.forward("POST", target, headers, body)
+
+    @app.get("/live")
+    async def live_report() -> Response:
+        """Return the live state: fixes received, kept, rejected by reason, pending; trips and
+        moves; the clock, lag and coverage of the current slot and of the last 5 minutes."""
+        return await link.forward("GET", "/live", {}, b"")
+
+
+# --- the processes ---------------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """Have the kernel end this process when the supervisor ends (Linux; elsewhere a no-op)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _child(main: Callable[..., None], *args: Any) -> None:
+    """Run a process's main; a CabbieError is its one line on stderr and exit status 2."""
+    _die_with_parent()
+    try:
+        main(*args)
+    except CabbieError as exc:
+        print(f"cabbie serve: {exc}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _serve(app: FastAPI, sock: socket.socket) -> None:
+    import uvicorn
+
+    from cabbie.serve.live import SWITCH_INTERVAL_S
+
+    gc.freeze()  # the loaded run never becomes garbage (see cli.serve)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
+
+
+def ingest_process(*args: Any) -> None:
+    """The ingest process: the live service on the Unix socket ``address``, publishing."""
+    _child(_ingest_main, *args)
+
+
+def _ingest_main(
+    run: str, address: str, token: str | None, snapshot_every: int, threads: int, ready: Event
+) -> None:
+    from cabbie.serve.app import create_app
+    from cabbie.serve.live import LiveService
+    from cabbie.serve.service import load_service
+
+    service = load_service(run, threads=threads)
+    live = LiveService(service, token=token, snapshot_every=snapshot_every, publish=True)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.bind(address)
+    sock.listen(256)
+
+    def late() -> None:
+        while True:
+            time.sleep(0.1)
+            live.publish_late()
+
+    threading.Thread(target=late, name="publish-late", daemon=True).start()
+    ready.set()
+    _serve(create_app(service, live), sock)
+
+
+def route_process(*args: Any) -> None:
+    """A route worker: the run's app on the shared socket, live from the published view."""
+    _child(_route_main, *args)
+
+
+def _route_main(
+    run: str,
+    sock: socket.socket,
+    address: str,
+    token: str | None,
+    threads: int,
+    ready: Event,
+) -> None:
+    from cabbie.serve.app import create_app
+    from cabbie.serve.service import load_service
+
+    service = load_service(run, threads=threads)
+    cfg = IngestConfig.from_dict(service.run.read_manifest()["config"])
+    now = Now(service)
+    watcher = ViewWatcher(service.run.root / "live" / VIEW_NAME, now, cfg)
+    watcher.wait_first()
+    watcher.start()
+    app = create_app(service, now=now, forward=IngestLink(address, token))
+    ready.set()
+    _serve(app, sock)
+
+
+class Supervisor:
+    """Starts the ingest process and the route workers, and starts again any that exits."""
+
+    def __init__(
+        self,
+        run: Path,
+        sock: socket.socket,
+        *,
+        workers: int,
+        token: str | None,
+        snapshot_every: int,
+        threads: int,
+        say: Callable[[str], None],
+    ) -> None:
+        self.ctx = multiprocessing.get_context("spawn")
+        self.run, self.sock, self.workers = run, sock, workers
+        self.token, self.snapshot_every, self.threads = token, snapshot_every, threads
+        self.say = say
+        self.address = f"\0cabbie-ingest-{os.getpid()}-{secrets.token_hex(6)}"
+        self.procs: dict[str, Any] = {}
+        self.ready: dict[str, Event] = {}
+        self.exits: dict[str, list[float]] = {}
+        self.stopping = threading.Event()
+
+    def _start(self, name: str) -> None:
+        ready = self.ctx.Event()
+        if name == "ingest":
+            target: Callable[..., None] = ingest_process
+            args: tuple[Any, ...] = (
+                str(self.run), self.address, self.token, self.snapshot_every, self.threads, ready
+            )  # fmt: skip
+        else:
+            target = route_process
+            args = (str(self.run), self.sock, self.address, self.token, self.threads, ready)
+        proc = self.ctx.Process(target=target, args=args, name=f"cabbie-{name}", daemon=False)
+        proc.start()
+        self.procs[name], self.ready[name] = proc, ready
+
+    def start(self) -> None:
+        """Start every process; return once each serves (CabbieError if one exits first)."""
+        (self.run / "live").mkdir(exist_ok=True)
+        (self.run / "live" / VIEW_NAME).unlink(missing_ok=True)  # a worker waits for a new one
+        for name in self.names():
+            self._start(name)
+        for name in self.names():
+            while not self.ready[name].wait(0.2):
+                if self.stopping.is_set():
+                    return
+                if not self.procs[name].is_alive():
+                    self.stop()
+                    code = self.procs[name].exitcode
+                    raise CabbieError(
+                        f"serve --workers: the {name} process exited ({code}) "
+                        "before it served; see the lines above"
+                    )
+
+    def names(self) -> list[str]:
+        return ["ingest", *(f"worker {i + 1}" for i in range(self.workers))]
+
+    def watch(self) -> None:
+        """Start again any process that exits, until ``stop`` (CabbieError when one keeps
+        exiting: ``MAX_RESTARTS`` times within ``RESTART_WINDOW_S``)."""
+        while not self.stopping.wait(0.2):
+            for name, proc in list(self.procs.items()):
+                if proc.is_alive() or self.stopping.is_set():
+                    continue
+                t = time.monotonic()
+                recent = [x for x in self.exits.get(name, []) if t - x < RESTART_WINDOW_S]
+                self.exits[name] = [*recent, t]
+                how = _exit(proc.exitcode)
+                if len(recent) >= MAX_RESTARTS:
+                    raise CabbieError(
+                        f"serve --workers: the {name} process exited {len(recent) + 1} times "
+                        f"within {RESTART_WINDOW_S:g} s (last: {how}); stopping"
+                    )
+                self.say(f"the {name} process (pid {proc.pid}) exited ({how}); starting it again")
+                self._start(name)
+
+    def stop(self) -> None:
+        """Stop every process (SIGTERM: uvicorn's clean shutdown; killed after 10 s)."""
+        self.stopping.set()
+        for proc in self.procs.values():
+            if proc.is_alive():
+                proc.terminate()
+        deadline = time.monotonic() + 10
+        for proc in self.procs.values():
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+
+
+def _exit(code: int | None) -> str:
+    if code is not None and code < 0:
+        with contextlib.suppress(ValueError):
+            return f"killed by {signal.Signals(-code).name}"
+    return f"exit code {code}"
+
+
+def serve_workers(
+    run: Path,
+    sock: socket.socket,
+    *,
+    workers: int,
+    token: str | None,
+    snapshot_every: int,
+    threads: int,
+    say: Callable[[str], None],
+    announce: Callable[[], None],
+) -> None:
+    """Serve ``run`` live with ``workers`` route workers on ``sock`` until Ctrl-C or SIGTERM."""
+    sup = Supervisor(
+        run,
+        sock,
+        workers=workers,
+        token=token,
+        snapshot_every=snapshot_every,
+        threads=threads,
+        say=say,
+    )
+
+    def stop(signum: int, frame: Any) -> None:
+        sup.stopping.set()
+
+    old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        sup.start()
+        announce()
+        sup.watch()
+    finally:
+        sup.stop()
+        for s, handler in old.items():
+            signal.signal(s, handler)
+
+
+__all__ = [
+    "IngestLink",
+    "Supervisor",
+    "ViewWatcher",
+    "add_forwarded_routes",
+    "ingest_process",
+    "route_process",
+    "serve_workers",
+]
