@@ -1,7 +1,7 @@
 """The live service (issue 27): fixes into the live maps, routes while fixes stream in, memory.
 
 Usage: python bench/live.py [--run RUN] [--windows 60,300,1200] [--rate 10000]
-                            [--concurrency 8] [--requests 2000] [--smoke]
+                            [--concurrency 8] [--requests 2000] [--workers 0,2,0,2] [--smoke]
 
 On RUN (default: a fresh built-in city, 20x20, 10 days, with an `ha` forecast, a one-epoch
 MaxEnt IRL and an untrained Simple-VIN, evaluated) every recorded day's fixes are folded onto
@@ -16,7 +16,10 @@ one day (vehicle ids made per day: a fleet N days large), in time order. Then:
 2. Routes while ingesting: a real ``cabbie serve --live`` on loopback; ``POST /route`` with
    ``depart`` omitted (now, on the live day) at ``--concurrency``, first with no fixes coming
    (the baseline), then while a feeder posts ``--rate`` fixes/s (Arrow batches of a tenth of
-   a second); p50 / p99 of each and the ratio.
+   a second); p50 / p99 of each and the ratio. One round per ``--workers`` entry, in that
+   order (A B A B on a shared machine): 0 is one process doing both, N is ``serve --live
+   --workers N`` (N route workers, one ingest process); each N's is also given as a ratio
+   against the first one-process round's.
 3. Memory: the server's RSS at the start, middle and end of that fed day.
 """
 
@@ -155,7 +158,7 @@ def feed(port: int, fixes: FixBatch, rate: float, marks: dict[str, float], pid: 
     per = max(1, int(rate / 10))
     n = len(fixes)
     start = time.monotonic()
-    marks["start"] = rss_mb(pid)
+    marks["start"] = tree_rss_mb(pid)
     for k, a in enumerate(range(0, n, per)):
         time.sleep(max(0.0, start + k * 0.1 - time.monotonic()))
         body = arrow_ipc(take(fixes, np.arange(a, min(a + per, n))))
@@ -168,15 +171,32 @@ def feed(port: int, fixes: FixBatch, rate: float, marks: dict[str, float], pid: 
         with urllib.request.urlopen(req, timeout=60) as r:
             r.read()
         if a <= n // 2 < a + per:
-            marks["middle"] = rss_mb(pid)
-    marks["end"] = rss_mb(pid)
+            marks["middle"] = tree_rss_mb(pid)
+    marks["end"] = tree_rss_mb(pid)
     marks["fed_s"] = time.monotonic() - start
 
 
-def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
+def tree_rss_mb(pid: int) -> float:
+    """The RSS of ``pid`` and its children (``--workers``: the supervisor and its processes)."""
+    total = rss_mb(pid)
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            total += rss_mb(int(stat.parent.name))
+    return total
+
+
+def serving(run: Path, fixes: FixBatch, args: argparse.Namespace, workers: int) -> dict[str, float]:
+    """One serving round: ``workers`` route workers (0: one process); return its figures."""
     shutil.rmtree(run / "live", ignore_errors=True)
     port = free_port()
-    proc = start_server(run, port, run.parent / "live-bench-server.log", "--live")
+    more = ["--live", *(["--workers", str(workers)] if workers else [])]
+    how = f"{workers} route workers + an ingest process" if workers else "one process"
+    print(f"--- serving: {how} (load {os.getloadavg()[0]:.1f})")
+    proc = start_server(run, port, run.parent / "live-bench-server.log", *more)
     try:
         # The live day must exist for "now": a first batch, then the unloaded baseline.
         first = max(1, int(args.rate / 10))
@@ -219,10 +239,12 @@ def serving(run: Path, fixes: FixBatch, args: argparse.Namespace) -> None:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/live") as r:
             live = json.loads(r.read())
         print(
-            f"server RSS: start {marks['start']:.0f} MB, middle {marks['middle']:.0f} MB, "
-            f"end {marks['end']:.0f} MB of the fed day ({live['received']:,} fixes received, "
-            f"{live['kept']:,} kept, {live['pending']:,} pending)"
+            f"server RSS ({how}): start {marks['start']:.0f} MB, middle {marks['middle']:.0f} "
+            f"MB, end {marks['end']:.0f} MB of the fed day ({live['received']:,} fixes "
+            f"received, {live['kept']:,} kept, {live['pending']:,} pending); load "
+            f"{os.getloadavg()[0]:.1f}"
         )
+        return {"p50_idle": p50a, "p99_idle": p99a, "p50": p50, "p99": p99, "rate": achieved}
     finally:
         stop_server(proc)
 
@@ -234,10 +256,16 @@ def main() -> None:
     p.add_argument("--rate", type=float, default=10_000)
     p.add_argument("--concurrency", type=int, default=8)
     p.add_argument("--requests", type=int, default=2000)
+    p.add_argument(
+        "--workers",
+        default="0,2,0,2",
+        help="serving rounds, in this order: route workers of each (0: one process, the "
+        "baseline); ratios are against the first 0's",
+    )
     p.add_argument("--smoke", action="store_true")
     args = p.parse_args()
     if args.smoke:
-        args.windows, args.rate, args.requests = "300", 2000.0, 100
+        args.windows, args.rate, args.requests, args.workers = "300", 2000.0, 100, "0,2"
     run = args.run
     if run is None:
         run = Path("live-bench-run").resolve()
@@ -252,8 +280,27 @@ def main() -> None:
     fixes, day = folded_day(r, maps, cfg.tz)
     print(f"load: {os.getloadavg()[0]:.1f} (1 min) on {os.cpu_count()} cores")
     print(f"the fleet: {len(fixes):,} fixes of {len(set(fixes.vehicle)):,} vehicles on {day}")
-    ingest(fixes, maps.grid, cfg, [float(w) for w in args.windows.split(",")])
-    serving(run, fixes, args)
+    if args.windows:
+        ingest(fixes, maps.grid, cfg, [float(w) for w in args.windows.split(",")])
+    rounds = [(int(w), serving(run, fixes, args, int(w))) for w in args.workers.split(",")]
+    base = next((r for w, r in rounds if w == 0), None)
+    print("--- routes for now at concurrency", args.concurrency)
+    for w, r in rounds:
+        how = f"{w} route workers" if w else "one process"
+        line = (
+            f"{how:>16}: idle p50 {r['p50_idle']:.1f} / p99 {r['p99_idle']:.1f} ms; ingesting "
+            f"{r['rate']:,.0f} fixes/s: p50 {r['p50']:.1f} / p99 {r['p99']:.1f} ms"
+        )
+        if base is not None and w:
+            line += (
+                f" ({r['p50'] / base['p50']:.2f}x / {r['p99'] / base['p99']:.2f}x one process's)"
+            )
+        met = (
+            r["p50"] < GOAL_ROUTE_P50_MS
+            and r["p99"] < GOAL_ROUTE_P99_MS
+            and r["rate"] >= 0.95 * args.rate
+        )
+        print(line + ("; goal met" if met else "; goal not met"))
     print(f"load: {os.getloadavg()[0]:.1f} (1 min) at the end")
 
 

@@ -1277,9 +1277,9 @@ def serve(
                 snapshot_every=snapshot_every,
                 threads=threads,
                 say=lambda line: err.print(f"cabbie serve: {line}"),
-                announce=lambda: err.print(
+                announce=lambda pids: err.print(
                     f"serving {run} at {url} (live: {workers} route workers and an ingest "
-                    "process); Ctrl-C stops"
+                    f"process: {pids}); Ctrl-C stops"
                 ),
             )
         return

@@ -166,14 +166,15 @@ class LiveService:
         write_view(self.view_path, arrays)
         self.published = (self.state.batches, time.time())
 
-    def publish_late(self) -> bool:
-        """Publish the batches that came after the last view once it is ``REFRESH_S`` old
-        (batches are published at most that often: the last ones of a burst wait here)."""
+    def publish_late(self, min_age_s: float = REFRESH_S) -> bool:
+        """Publish the batches that came after the last view once it is ``min_age_s`` old
+        (batches are published at most that often: the last ones of a burst wait here);
+        return whether it did."""
         if self.view_path is None:
             return False
         with self.lock:
             batches, when = self.published
-            if batches == self.state.batches or time.time() - when < REFRESH_S:
+            if batches == self.state.batches or time.time() - when < min_age_s:
                 return False
             self.now.refresh(force=True)
             self.publish()

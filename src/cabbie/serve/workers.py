@@ -390,9 +390,11 @@ def serve_workers(
     snapshot_every: int,
     threads: int,
     say: Callable[[str], None],
-    announce: Callable[[], None],
+    announce: Callable[[str], None],
 ) -> None:
-    """Serve ``run`` live with ``workers`` route workers on ``sock`` until Ctrl-C or SIGTERM."""
+    """Serve ``run`` live with ``workers`` route workers on ``sock`` until Ctrl-C or SIGTERM
+    (``announce``: told the processes' pids once they all serve; ``say``: a process that
+    exited and was started again)."""
     sup = Supervisor(
         run,
         sock,
@@ -409,7 +411,7 @@ def serve_workers(
     old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         sup.start()
-        announce()
+        announce(", ".join(f"{name} pid {p.pid}" for name, p in sup.procs.items()))
         sup.watch()
     finally:
         sup.stop()
