@@ -9,10 +9,10 @@ routes of one event loop queue behind each other. Here the work is split by proc
   processes it starts end with it, even when it is killed (``PR_SET_PDEATHSIG``).
 - **The ingest process** is the single-process live service (:class:`~cabbie.serve.live.
   LiveService`: the journal and snapshot under RUN/live/, batch ids applied once, the token,
-  the limits) serving its whole app on a private Unix socket. After each routes' snapshot it
-  makes (at most once a second while batches come, at once when the fleet's slot moves on, and
-  a second after the last batch of a burst) it publishes what routes read of the live state to
-  RUN/live/view.npz (:mod:`cabbie.live.view`).
+  the limits) serving its whole app on a Unix socket in a folder only its user may open
+  (0700). After each routes' snapshot it makes (at most once a second while batches come, at
+  once when the fleet's slot moves on, and a second after the last batch of a burst) it
+  publishes what routes read of the live state to RUN/live/view.npz (:mod:`cabbie.live.view`).
 - **N route workers** share the listening socket (the kernel hands each new connection to one
   of them) and answer ``/route``, ``/routes``, ``/table`` and every read endpoint from the run
   and the published view: a thread re-reads the view when its file changes and makes the live
@@ -31,11 +31,11 @@ import contextlib
 import ctypes
 import gc
 import multiprocessing
-import os
-import secrets
+import shutil
 import signal
 import socket
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -242,6 +242,7 @@ def _ingest_main(
     service = load_service(run, threads=threads)
     live = LiveService(service, token=token, snapshot_every=snapshot_every, publish=True)
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    Path(address).unlink(missing_ok=True)  # left by an ingest process that was killed
     sock.bind(address)
     sock.listen(256)
 
@@ -300,7 +301,9 @@ class Supervisor:
         self.run, self.sock, self.workers = run, sock, workers
         self.token, self.snapshot_every, self.threads = token, snapshot_every, threads
         self.say = say
-        self.address = f"\0cabbie-ingest-{os.getpid()}-{secrets.token_hex(6)}"
+        # The ingest's socket, in a folder of the supervisor's only (0700), removed at stop.
+        self.folder = Path(tempfile.mkdtemp(prefix="cabbie-serve-"))
+        self.address = str(self.folder / "ingest.sock")
         self.procs: dict[str, Any] = {}
         self.ready: dict[str, Event] = {}
         self.exits: dict[str, list[float]] = {}
@@ -372,6 +375,7 @@ class Supervisor:
             if proc.is_alive():
                 proc.kill()
                 proc.join()
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def _exit(code: int | None) -> str:
