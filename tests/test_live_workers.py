@@ -34,10 +34,10 @@ from cabbie.live.replay import day_fixes, http_post, recorded_fixes, replay, tak
 from cabbie.live.state import LiveState
 from cabbie.live.view import VIEW_NAME, read_view
 from cabbie.serve.app import create_app
+from cabbie.serve.forward import ViewWatcher
 from cabbie.serve.live import LiveService
 from cabbie.serve.now import Now
 from cabbie.serve.service import Service, load_service
-from cabbie.serve.workers import ViewWatcher
 from test_live import _copy, _free_port, _poster, city  # noqa: F401  (the module's fixture)
 
 ROOT = Path(__file__).resolve().parents[1]

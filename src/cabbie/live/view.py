@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import date
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ import numpy as np
 from cabbie.errors import CabbieError
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
-from cabbie.live.state import LiveState, _Moves
+from cabbie.live.state import LiveState
 
 #: The view's file name in RUN/live/.
 VIEW_NAME = "view.npz"
@@ -105,7 +105,8 @@ def read_view(path: Path, grid: Grid, cfg: IngestConfig) -> View:
     for d, s, c in zip(arrays["days"].tolist(), arrays["sums"], arrays["counts"], strict=True):
         st.sums[int(d)], st.counts[int(d)] = s, c
     for name in _MOVES:
-        setattr(st, name, _Moves(*(arrays[f"{name}_{p}"] for p in _PARTS)))
+        moves = {p: arrays[f"{name}_{p}"] for p in _PARTS}
+        setattr(st, name, replace(getattr(st, name), **moves))
     st.watermark = float(scalars["watermark"])
     st.batches = int(scalars["batches"])
     forecasts: dict[tuple[date, int], dict[str, np.ndarray]] = {}

@@ -33,7 +33,7 @@ from __future__ import annotations
 import socket
 from datetime import date
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
@@ -46,6 +46,7 @@ from cabbie import __version__
 from cabbie.errors import CabbieError
 from cabbie.serve.docs import add_offline_docs
 from cabbie.serve.errors import add_error_handlers
+from cabbie.serve.forward import IngestLink, add_forwarded_routes
 from cabbie.serve.limits import Admission, parse
 from cabbie.serve.live import FixesRequest, LiveService, add_live_routes
 from cabbie.serve.now import Now
@@ -60,9 +61,6 @@ from cabbie.serve.schemas import (
 )
 from cabbie.serve.service import Service
 from cabbie.serve.table import TableAnswer, TableRequest, table
-
-if TYPE_CHECKING:
-    from cabbie.serve.workers import IngestLink
 
 STATIC = Path(__file__).resolve().parent / "static"
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -206,8 +204,6 @@ def create_app(
         add_live_routes(app, live, _ERRORS)
         bodies["/fixes"] = FixesRequest
     elif forward is not None:
-        from cabbie.serve.workers import add_forwarded_routes
-
         add_forwarded_routes(app, forward, _ERRORS)
         bodies["/fixes"] = FixesRequest
     _document_bodies(app, bodies)
