@@ -273,10 +273,19 @@ class Now:
         return DayService(service, info, time.time(), version, at)
 
     def published_forecasts(self) -> dict[tuple[date, int], dict[str, np.ndarray]]:
-        """Return the forecasts made so far (by day and slot: what a route worker is handed
-        with the live state, so that it routes on the same predictions)."""
+        """Return the forecasts of the newest fix's day and slot, those the live snapshot
+        uses (handed to a route worker with the live state, so that it routes on the same
+        predictions; one of another slot it makes itself, as this process does when first
+        asked)."""
+        if self.live is None or not np.isfinite(self.live.watermark):
+            return {}
+        day = datetime.fromtimestamp(float(self.live.watermark), self.service.tz).date()
+        made = self._days.get(day)
+        if made is None or made.information["slot"] is None:
+            return {}
+        key = (day, int(made.information["slot"]))
         with self.lock:
-            return dict(self._forecasts)
+            return {key: self._forecasts[key]} if key in self._forecasts else {}
 
     def forecasts(self, day: date, now_slot: int, slot_maps: np.ndarray) -> dict[str, np.ndarray]:
         """Return each forecaster's prediction of ``day`` made at slot ``now_slot`` (made once
