@@ -138,16 +138,24 @@ class Now:
         while fixes come; a route makes it itself only when the snapshot was made for a time
         more than ``REFRESH_S`` from its own (the fixes stopped coming) or another slot."""
         old = self._days.get(day)  # one read: the snapshot is swapped whole, never edited
-        if old is not None:
-            if not self._is_live(day):
-                return old
-            near = abs(local.timestamp() - old.at) <= REFRESH_S
-            if near and old.information["slot"] == self._slot(local):
-                return old
+        if old is not None and self._fits(old, day, local):
+            return old
         with self.lock:
+            old = self._days.get(day)  # made by the route that held the lock before this one?
+            if old is not None and self._fits(old, day, local):
+                return old
             made = self._make(day, local if self._is_live(day) else None)
             self._days = {**self._days, day: made}
             return made
+
+    def _fits(self, old: DayService, day: date, local: datetime) -> bool:
+        """Whether ``old`` answers a departure at ``local`` on ``day``: always, for a day
+        without live data; on the live day when made for a time within ``REFRESH_S`` of it,
+        in its slot."""
+        if not self._is_live(day):
+            return True
+        near = abs(local.timestamp() - old.at) <= REFRESH_S
+        return near and old.information["slot"] == self._slot(local)
 
     def refresh(self, *, force: bool = False) -> bool:
         """Make the live day's snapshot again (the ingest calls it after each batch, with the
