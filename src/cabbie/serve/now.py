@@ -138,38 +138,63 @@ class Now:
         while fixes come; a route makes it itself only when the snapshot was made for a time
         more than ``REFRESH_S`` from its own (the fixes stopped coming) or another slot."""
         old = self._days.get(day)  # one read: the snapshot is swapped whole, never edited
-        if old is not None:
-            if not self._is_live(day):
-                return old
-            near = abs(local.timestamp() - old.at) <= REFRESH_S
-            if near and old.information["slot"] == self._slot(local):
-                return old
+        if old is not None and self._fits(old, day, local):
+            return old
         with self.lock:
+            old = self._days.get(day)  # made by the route that held the lock before this one?
+            if old is not None and self._fits(old, day, local):
+                return old
             made = self._make(day, local if self._is_live(day) else None)
             self._days = {**self._days, day: made}
             return made
 
-    def refresh(self) -> None:
+    def _fits(self, old: DayService, day: date, local: datetime) -> bool:
+        """Whether ``old`` answers a departure at ``local`` on ``day``: always, for a day
+        without live data; on the live day when made for a time within ``REFRESH_S`` of it,
+        in its slot."""
+        if not self._is_live(day):
+            return True
+        near = abs(local.timestamp() - old.at) <= REFRESH_S
+        return near and old.information["slot"] == self._slot(local)
+
+    def refresh(self, *, force: bool = False) -> bool:
         """Make the live day's snapshot again (the ingest calls it after each batch, with the
         state still; at most once per ``REFRESH_S`` while batches keep coming, and at once
-        when the fleet's slot moved on)."""
+        when the fleet's slot moved on; ``force``: whenever the state has new batches, as a
+        route worker does for each view it reads). Return whether it made one."""
         if self.live is None or not np.isfinite(self.live.watermark):
-            return
+            return False
         self.live_days = frozenset(d.astype(object) for d in self.live.days())
         local = datetime.fromtimestamp(float(self.live.watermark), self.service.tz)
         day = local.date()
         old = self._days.get(day)
         if old is not None and old.version == self.live.batches:
-            return
+            return False
         if (
-            old is not None
+            not force
+            and old is not None
             and time.time() - old.made < REFRESH_S
             and old.information["slot"] == self._slot(local)
         ):
-            return
+            return False
         with self.lock:
             made = self._make(day, local)
             self._days = {**self._days, day: made}
+        return True
+
+    def use(
+        self, live: LiveState, forecasts: dict[tuple[date, int], dict[str, np.ndarray]]
+    ) -> None:
+        """Read ``live`` from now on, with the forecasts already made from it (a route worker,
+        for each view the ingest process publishes: ``live.view``), and make its snapshot."""
+        with self.lock:
+            self._forecasts = dict(forecasts)
+            if np.isfinite(live.watermark):  # the snapshot first: no route sees the new
+                local = datetime.fromtimestamp(float(live.watermark), self.service.tz)
+                made = self._make(local.date(), local, live)  # clock with the old one
+                self._days = {**self._days, local.date(): made}
+            self.live_days = frozenset(d.astype(object) for d in live.days())
+            self.live = live
 
     def _slot(self, local: datetime) -> int:
         m = self.service.maps
@@ -182,8 +207,9 @@ class Now:
             self._history[weekday] = history(self.service.maps, self.service.known, weekday)
         return self._history[weekday]
 
-    def _make(self, day: date, local: datetime | None) -> DayService:
+    def _make(self, day: date, local: datetime | None, live: LiveState | None = None) -> DayService:
         s = self.service
+        live = self.live if live is None else live
         m = s.maps
         hist, n_days = self.history(day.weekday())
         info: dict[str, Any] = {
@@ -195,12 +221,12 @@ class Now:
         }
         forecasts = {name: hist for name in s.known.forecasts}
         current = hist
-        if local is not None and self.live is not None:
+        if local is not None and live is not None:
             now_s = local.hour * 3600 + local.minute * 60 + local.second + local.microsecond / 1e6
             d64 = np.datetime64(day, "D")
-            slot_maps, slot_counts = self.live.day_maps(d64)
+            slot_maps, slot_counts = live.day_maps(d64)
             now_t = local.timestamp()
-            recent, recent_counts = self.live.recent_map(min(now_t, float(self.live.watermark)))
+            recent, recent_counts = live.recent_map(min(now_t, float(live.watermark)))
             view = LiveView(now_s, slot_maps, slot_counts, recent, recent_counts)
             current, now_slot = live_current(view, hist, m.slot_start, float(m.slot_s))
             allowed = s.known.allowed
@@ -250,9 +276,24 @@ class Now:
             routers={n: r for n, r in s.routers.items() if not r.uses_truth},
             day_index={day: 0},
         )
-        version = self.live.batches if self.live is not None else 0
+        version = live.batches if live is not None else 0
         at = local.timestamp() if local is not None else 0.0
         return DayService(service, info, time.time(), version, at)
+
+    def published_forecasts(self) -> dict[tuple[date, int], dict[str, np.ndarray]]:
+        """Return the forecasts of the newest fix's day and slot, those the live snapshot
+        uses (handed to a route worker with the live state, so that it routes on the same
+        predictions; one of another slot it makes itself, as this process does when first
+        asked)."""
+        if self.live is None or not np.isfinite(self.live.watermark):
+            return {}
+        day = datetime.fromtimestamp(float(self.live.watermark), self.service.tz).date()
+        made = self._days.get(day)
+        if made is None or made.information["slot"] is None:
+            return {}
+        key = (day, int(made.information["slot"]))
+        with self.lock:
+            return {key: self._forecasts[key]} if key in self._forecasts else {}
 
     def forecasts(self, day: date, now_slot: int, slot_maps: np.ndarray) -> dict[str, np.ndarray]:
         """Return each forecaster's prediction of ``day`` made at slot ``now_slot`` (made once
