@@ -545,6 +545,10 @@ def test_a_planner_trained_on_true_current_maps_is_a_ceiling_offline_and_drives_
     run = Run(road_run)
     spec = EdgeSpec(kind="vin", forecast=None, epochs=1, demos="hindsight", current="true")
     assert spec.name == "vin-td-now-true" and "true last-slot map" in label("ha-vin-td-now-true")
+    assert (
+        label(spec.name)
+        == "Current-map VIN (trained on fastest routes, true last-slot map as current map)"
+    )
     k = _known(road_run)
     truth = road_truth(run, EdgeMaps.load(run.etm))
     assert truth is not None

@@ -20,6 +20,7 @@ LABELS = {
     "last-vin": "Last-map VIN",
     "yesterday-vin": "Yesterday VIN",
     "dcrnn-vin": "DCRNN-VIN",
+    "vin": "Current-map VIN",  # a road VIN trained with no forecast (``--forecast none``)
 }
 #: Forecasters' names in the report (``dijkstra-<forecast>``: Dijkstra on that edge forecast).
 FORECAST_LABELS = {"ha": "HA", "gp": "GP", "lstm": "LSTM", "dcrnn": "DCRNN", "last": "last-slot",
