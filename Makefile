@@ -99,10 +99,13 @@ roads-demo: $(SUMO_STAMP)
 	$(BIN)/cabbie forecast --run $(ROADS_RUN) --network roads --model ha
 	$(BIN)/cabbie train --run $(ROADS_RUN) --network roads --forecast ha --demos hindsight \
 	  --epochs 2
+	$(BIN)/cabbie train --run $(ROADS_RUN) --network roads --forecast none --demos hindsight \
+	  --epochs 2
 	$(BIN)/cabbie maxent --run $(ROADS_RUN) --network roads --demos hindsight --epochs 2
 	$(BIN)/cabbie evaluate --run $(ROADS_RUN) --network roads
 	$(BIN)/cabbie loop --run $(ROADS_RUN) --network roads \
-	  --router dijkstra,maxent-irl-td,ha-vin-td --share 5,20 --seeds 1 --days 1 --window 9-10.5
+	  --router dijkstra,maxent-irl-td,ha-vin-td,vin-td --share 5,20 --seeds 1 --days 1 \
+	  --window 9-10.5
 	@echo "roads-demo: reports in $(ROADS_RUN)/roads/report/report.md and" \
 	  "$(ROADS_RUN)/report/loop-roads.html"
 
