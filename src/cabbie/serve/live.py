@@ -85,45 +85,30 @@ class FixesAnswer(BaseModel):
     totals: dict[str, Any]
 
 
-class LiveService:
-    """The live state of a served run, its journal, and the routes of ``now``."""
+class BatchLog:
+    """What a live service does with a batch of fixes, grid or roads: journalled before it is
+    applied, applied once per batch id, answered after, its answer kept for retries, a snapshot
+    every ``snapshot_every`` batches. A subclass sets ``state``, ``journal``, ``answers``,
+    ``lock`` and ``snapshot_every``, calls ``_resume`` once they are set and says in
+    ``_after_batch`` what follows each batch."""
 
-    def __init__(
-        self,
-        service: Service,
-        *,
-        token: str | None = None,
-        snapshot_every: int = SNAPSHOT_EVERY,
-        publish: bool = False,
-    ) -> None:
-        self.service = service
-        cfg = IngestConfig.from_dict(service.run.read_manifest()["config"])
-        self.journal = Journal(service.run.root / "live")
-        self.snapshot_every = snapshot_every
-        snap = self.journal.read_snapshot()
-        if snap is None:
-            self.state = LiveState(service.grid, cfg)
-            self.answers: dict[str, dict[str, Any]] = {}
-        else:
-            self.state = LiveState.from_arrays(service.grid, cfg, snap[0])
-            self.answers = snap[1]
-        self.lock = threading.Lock()
-        self.token = token
-        self.last_batch_wall: float | None = None
-        self.last_applied_ms: float | None = None
+    state: Any  # LiveState or LiveRoads: apply, summary, to_arrays, batches
+    journal: Journal
+    answers: dict[str, dict[str, Any]]
+    lock: threading.Lock
+    snapshot_every: int
+    last_batch_wall: float | None = None
+    last_applied_ms: float | None = None
+
+    def _resume(self) -> None:
+        """Apply the journal's entries after the snapshot the state was read from."""
         self.resumed = {"snapshot_batches": self.state.batches, "journal_batches": 0}
         for batch_id, batch, received_at in self.journal.entries():
             self._answered(batch_id, self._apply(batch_id, batch, received_at))
             self.resumed["journal_batches"] += 1
-        self.now = Now(service, self.state)
-        self.now.refresh()
-        # With route workers (``serve.workers``): the knowledge routes read, published to
-        # RUN/live/view.npz after each routes' snapshot this process makes.
-        self.view_path = self.journal.root / VIEW_NAME if publish else None
-        self.generation = 0
-        self.published: tuple[int, float] = (-1, 0.0)  # (batches, wall time) of the last
-        if publish:
-            self.publish()
+
+    def _after_batch(self) -> None:
+        """What follows a batch newly applied, under the lock (the routes' snapshot)."""
 
     def _answered(self, batch_id: str, answer: dict[str, Any]) -> None:
         """Keep a batch's answer for its retries: the last ``MAX_ANSWERS`` batches' (memory
@@ -150,11 +135,50 @@ class LiveService:
             self._answered(batch_id, answer)
             self.last_batch_wall = time.time()
             self.last_applied_ms = answer["applied_ms"]
-            if self.now.refresh():  # the routes' snapshot, made here: no route waits for it
-                self.publish()
+            self._after_batch()
             if self.journal.next - 1 - self.journal.held >= self.snapshot_every:
                 self.journal.write_snapshot(self.state.to_arrays(), self.answers)
             return {**answer, "duplicate_batch": False, "totals": self.state.summary()}
+
+
+class LiveService(BatchLog):
+    """The live state of a served run, its journal, and the routes of ``now``."""
+
+    def __init__(
+        self,
+        service: Service,
+        *,
+        token: str | None = None,
+        snapshot_every: int = SNAPSHOT_EVERY,
+        publish: bool = False,
+    ) -> None:
+        self.service = service
+        cfg = IngestConfig.from_dict(service.run.read_manifest()["config"])
+        self.journal = Journal(service.run.root / "live")
+        self.snapshot_every = snapshot_every
+        snap = self.journal.read_snapshot()
+        if snap is None:
+            self.state = LiveState(service.grid, cfg)
+            self.answers: dict[str, dict[str, Any]] = {}
+        else:
+            self.state = LiveState.from_arrays(service.grid, cfg, snap[0])
+            self.answers = snap[1]
+        self.lock = threading.Lock()
+        self.token = token
+        self._resume()
+        self.now = Now(service, self.state)
+        self.now.refresh()
+        # With route workers (``serve.workers``): the knowledge routes read, published to
+        # RUN/live/view.npz after each routes' snapshot this process makes.
+        self.view_path = self.journal.root / VIEW_NAME if publish else None
+        self.generation = 0
+        self.published: tuple[int, float] = (-1, 0.0)  # (batches, wall time) of the last
+        if publish:
+            self.publish()
+
+    def _after_batch(self) -> None:
+        if self.now.refresh():  # the routes' snapshot, made here: no route waits for it
+            self.publish()
 
     def publish(self) -> None:
         """Write what routes read of the state to RUN/live/view.npz for the route workers

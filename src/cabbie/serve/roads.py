@@ -40,7 +40,6 @@ from cabbie.forecast.models import Forecaster
 from cabbie.forecast.registry import load_forecaster
 from cabbie.graph import time_routes
 from cabbie.known import Known, build_known, road_truth
-from cabbie.live.fixes import FixBatch
 from cabbie.live.journal import Journal
 from cabbie.live.knowledge import LiveView, day_known, live_current
 from cabbie.live.knowledge import with_forecast as forecast_ahead
@@ -52,7 +51,7 @@ from cabbie.routing.routers import DRIVER, ROUTERS, Queries, Router, Setting
 from cabbie.run import Run, RunError, read_json
 from cabbie.serve.errors import add_error_handlers
 from cabbie.serve.limits import parse
-from cabbie.serve.live import MAX_ANSWERS, FixesAnswer, check_token, read_fixes
+from cabbie.serve.live import BatchLog, FixesAnswer, check_token, read_fixes
 from cabbie.serve.now import REFRESH_S, WEEKDAYS
 from cabbie.serve.schemas import RouteRequest
 from cabbie.serve.service import FORECASTS, FieldError
@@ -300,7 +299,7 @@ class RoadDay:
     at: float  # the time (UTC epoch s) it is the knowledge of
 
 
-class LiveRoadService:
+class LiveRoadService(BatchLog):
     """``cabbie serve --live --network roads``: the live road state (``live.roads.LiveRoads``)
     and its journal (RUN/live/roads/, ``live.journal``), answering routes for any departure.
 
@@ -340,42 +339,13 @@ class LiveRoadService:
         self._forecasts: dict[tuple[date, int], dict[str, np.ndarray]] = {}
         self._clock: tuple[float, float] | None = None
         self.live_days: frozenset[date] = frozenset()
-        self.last_batch_wall: float | None = None
-        self.last_applied_ms: float | None = None
-        self.resumed = {"snapshot_batches": self.state.batches, "journal_batches": 0}
-        for batch_id, batch, received_at in self.journal.entries():
-            self._answered(batch_id, self._apply(batch_id, batch, received_at))
-            self.resumed["journal_batches"] += 1
+        self._resume()
         self.refresh()
 
-    # --- fixes in ------------------------------------------------------------------------------
+    # --- fixes in (``BatchLog.post``) -----------------------------------------------------------
 
-    def _answered(self, batch_id: str, answer: dict[str, Any]) -> None:
-        self.answers[batch_id] = answer
-        while len(self.answers) > MAX_ANSWERS:
-            del self.answers[next(iter(self.answers))]
-
-    def _apply(self, batch_id: str, batch: FixBatch, received_at: float) -> dict[str, Any]:
-        t = time.perf_counter()
-        out = self.state.apply(batch, received_at)
-        return {"batch_id": batch_id, **out, "applied_ms": (time.perf_counter() - t) * 1e3}
-
-    def post(self, batch_id: str, batch: FixBatch) -> dict[str, Any]:
-        """Journal and apply one batch (once per id); return its answer."""
-        with self.lock:
-            if batch_id in self.answers:
-                first = self.answers[batch_id]
-                return {**first, "duplicate_batch": True, "totals": self.state.summary()}
-            received_at = time.time()
-            self.journal.append(batch_id, batch, received_at)
-            answer = self._apply(batch_id, batch, received_at)
-            self._answered(batch_id, answer)
-            self.last_batch_wall = time.time()
-            self.last_applied_ms = answer["applied_ms"]
-            self.refresh()
-            if self.journal.next - 1 - self.journal.held >= self.snapshot_every:
-                self.journal.write_snapshot(self.state.to_arrays(), self.answers)
-            return {**answer, "duplicate_batch": False, "totals": self.state.summary()}
+    def _after_batch(self) -> None:
+        self.refresh()
 
     def report(self) -> dict[str, Any]:
         """Return ``GET /live``: the counts (the matching's under ``roads``), lag, coverage of
