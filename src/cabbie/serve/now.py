@@ -21,7 +21,7 @@ import threading
 import time
 from dataclasses import dataclass, replace
 from datetime import date, datetime
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -41,11 +41,16 @@ REFRESH_S = 1.0
 WEEKDAYS = ("Monday", "Tuesday", "Wednesday", "Thursday", "Friday", "Saturday", "Sunday")
 
 
-@dataclass(frozen=True)
-class DayService:
-    """A Service for one date that is not a recorded day, and what it was made from."""
+#: The service a day's knowledge is served by: the grid's ``Service`` or a ``RoadService``.
+S = TypeVar("S")
 
-    service: Service
+
+@dataclass(frozen=True)
+class DayService(Generic[S]):
+    """A service for one date that is not a recorded day (or is the live one), and what it
+    was made from."""
+
+    service: S
     information: dict[str, Any]
     made: float  # wall time it was made
     version: int  # the live state's batches when it was made
@@ -132,7 +137,7 @@ class Now:
     def _is_live(self, day: date) -> bool:
         return day in self.live_days
 
-    def day_service(self, day: date, local: datetime) -> DayService:
+    def day_service(self, day: date, local: datetime) -> DayService[Service]:
         """Return the Service of ``day``. A live day's is a snapshot that the ingest makes
         again after a batch (``refresh``), so a route never waits for a batch or a rebuild
         while fixes come; a route makes it itself only when the snapshot was made for a time
@@ -148,7 +153,7 @@ class Now:
             self._days = {**self._days, day: made}
             return made
 
-    def _fits(self, old: DayService, day: date, local: datetime) -> bool:
+    def _fits(self, old: DayService[Service], day: date, local: datetime) -> bool:
         """Whether ``old`` answers a departure at ``local`` on ``day``: always, for a day
         without live data; on the live day when made for a time within ``REFRESH_S`` of it,
         in its slot."""
@@ -207,7 +212,9 @@ class Now:
             self._history[weekday] = history(self.service.maps, self.service.known, weekday)
         return self._history[weekday]
 
-    def _make(self, day: date, local: datetime | None, live: LiveState | None = None) -> DayService:
+    def _make(
+        self, day: date, local: datetime | None, live: LiveState | None = None
+    ) -> DayService[Service]:
         s = self.service
         live = self.live if live is None else live
         m = s.maps

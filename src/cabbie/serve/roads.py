@@ -52,7 +52,7 @@ from cabbie.run import Run, RunError, read_json
 from cabbie.serve.errors import add_error_handlers
 from cabbie.serve.limits import parse
 from cabbie.serve.live import BatchLog, FixesAnswer, check_token, read_fixes
-from cabbie.serve.now import REFRESH_S, WEEKDAYS
+from cabbie.serve.now import REFRESH_S, WEEKDAYS, DayService
 from cabbie.serve.schemas import RouteRequest
 from cabbie.serve.service import FORECASTS, FieldError
 from cabbie.timezone import zone
@@ -288,15 +288,8 @@ def create_road_app(service: RoadService, live: LiveRoadService | None = None) -
 # --- serve --live --network roads: fleet fixes in, live edge maps, routes for now ----------------
 
 
-@dataclass(frozen=True)
-class RoadDay:
-    """A road service for one date that is not a recorded day (or is the live one)."""
-
-    service: RoadService
-    information: dict[str, Any]
-    made: float  # wall time it was made
-    version: int  # the live state's batches when it was made
-    at: float  # the time (UTC epoch s) it is the knowledge of
+#: A road service for one date that is not a recorded day (or is the live one).
+RoadDay = DayService[RoadService]
 
 
 class LiveRoadService(BatchLog):
