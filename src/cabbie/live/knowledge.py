@@ -50,19 +50,27 @@ class LiveView:
 def history(maps: TrafficMaps, known: Known, weekday: int) -> tuple[np.ndarray, int]:
     """Return (H [slot, 8, R, C] filled seconds, the run days it averages) for a weekday
     (Monday 0): the mean over the run's days of that weekday, all days where none."""
-    wd = (maps.day.astype("datetime64[D]").astype(np.int64) + 3) % 7
-    days = np.flatnonzero(wd == weekday)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
-        mean_all = np.nanmean(maps.ttm, axis=0)
-        by_day = np.nanmean(maps.ttm[days], axis=0) if len(days) else mean_all
-    h = np.asarray(by_day, dtype=np.float64).copy()
-    blank = ~np.isfinite(h)
-    h[blank] = np.asarray(mean_all)[blank]
+    h, n_days = weekday_mean(maps.day, maps.ttm, weekday)
     fit = np.asarray(known.fit_days)
     stacked = np.concatenate([maps.ttm[fit], h[np.newaxis].astype(np.float32)])
     filled = fill_blanks(stacked, np.arange(len(fit)), known.allowed)[-1]
-    return filled, len(days)
+    return filled, n_days
+
+
+def weekday_mean(day: np.ndarray, maps: np.ndarray, weekday: int) -> tuple[np.ndarray, int]:
+    """Return (the mean of ``maps`` [day, ...] over its days of ``weekday`` (Monday 0; ``day``
+    the dates), the mean over all its days where those have none or no entry; how many days
+    it averages). Entries never observed stay NaN."""
+    wd = (day.astype("datetime64[D]").astype(np.int64) + 3) % 7
+    days = np.flatnonzero(wd == weekday)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
+        mean_all = np.nanmean(maps, axis=0)
+        by_day = np.nanmean(maps[days], axis=0) if len(days) else mean_all
+    h = np.asarray(by_day, dtype=np.float64).copy()
+    blank = ~np.isfinite(h)
+    h[blank] = np.asarray(mean_all)[blank]
+    return h, len(days)
 
 
 def live_current(view: LiveView, hist: np.ndarray, slot_start: np.ndarray, slot_s: float) -> Any:

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -50,6 +49,7 @@ from cabbie.forecast.models import Forecaster
 from cabbie.grid import Grid
 from cabbie.ingest.config import IngestConfig
 from cabbie.known import FORECAST_FLOOR_S
+from cabbie.live.knowledge import weekday_mean
 from cabbie.live.state import WINDOW_S, LiveError, LiveState
 from cabbie.maps import EPOCH_DAY, fill_edge_blanks
 from cabbie.roads.edgemaps import EdgeMaps, edge_seconds, local_day_slot, timed
@@ -422,18 +422,10 @@ def road_history(etm: EdgeMaps, fit_days: np.ndarray, free_s: np.ndarray, weekda
     0): the mean of the run's edge maps over its days of that weekday (over all its days where
     those have none), filled as every road router sees the run's maps (``fill_edge_blanks``
     with the run's fitting days)."""
-    wd = (etm.day.astype("datetime64[D]").astype(np.int64) + 3) % 7
-    days = np.flatnonzero(wd == weekday)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # entries never observed stay NaN
-        mean_all = np.nanmean(etm.etm, axis=0)
-        by_day = np.nanmean(etm.etm[days], axis=0) if len(days) else mean_all
-    h = np.asarray(by_day, dtype=np.float64).copy()
-    blank = ~np.isfinite(h)
-    h[blank] = np.asarray(mean_all)[blank]
+    h, n_days = weekday_mean(etm.day, etm.etm, weekday)
     fit = np.asarray(fit_days)
     stacked = np.concatenate([etm.etm[fit], h[np.newaxis].astype(np.float32)])
-    return fill_edge_blanks(stacked, np.arange(len(fit)), free_s)[-1], len(days)
+    return fill_edge_blanks(stacked, np.arange(len(fit)), free_s)[-1], n_days
 
 
 def forecast_edges(
